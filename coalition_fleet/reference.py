@@ -1,0 +1,154 @@
+"""The same program for general-purpose MIQP solvers (SCIP, Gurobi), to check and race `solve`.
+
+Hull form (the disaggregation used by our relaxation, exact with binary z):
+    x_m = Σ_r w_m^r,  0 ≤ w_m^r ≤ N z_m^r,  Σ_r z_m^r = 1,  Σ_m x_m ≤ N,
+    (strict) Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r,
+    min Σ_m Σ_r ‖Qᵀ w_m^r − ŷ_m^(r) z_m^r‖².
+Compact form (for size-limited licences): one quadratic epigraph per (task, strategy),
+    t_m ≥ ‖Qᵀx_m − ŷ_m^(r)‖² − B (1 − z_m^r),  (strict) Qᵀx_m ≥ ŷ_m^(r) − B' (1 − z_m^r).
+Neither solver is a runtime dependency; both are imported on use.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class PeerResult:
+    status: str  # "optimal" | "infeasible" | "time_limit" | "error: ..."
+    objective: float | None
+    X: np.ndarray | None
+    seconds: float
+
+
+def _big_m(Q: np.ndarray, N: np.ndarray, y: np.ndarray) -> float:
+    top = N @ Q
+    return float(np.sum(np.maximum(top, y) ** 2)) + 1.0
+
+
+def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "hull") -> PeerResult:
+    import pyscipopt
+
+    S, U = Q.shape
+    M = len(Y)
+    model = pyscipopt.Model()
+    model.hideOutput()
+    model.setParam("limits/time", float(time_limit_s))
+    model.setParam("limits/gap", 1e-9)
+    model.setParam("limits/absgap", 1e-9)
+    x = [[model.addVar(vtype="I", lb=0, ub=int(N[s])) for s in range(S)] for m in range(M)]
+    obj_terms = []
+    for m, Ym in enumerate(Y):
+        P = Ym.shape[0]
+        z = [model.addVar(vtype="B") for _ in range(P)]
+        model.addCons(pyscipopt.quicksum(z) == 1)
+        if form == "hull":
+            w = [[model.addVar(lb=0.0, ub=float(N[s])) for s in range(S)] for _ in range(P)]
+            for s in range(S):
+                model.addCons(x[m][s] == pyscipopt.quicksum(w[r][s] for r in range(P)))
+                for r in range(P):
+                    model.addCons(w[r][s] <= float(N[s]) * z[r])
+            for r in range(P):
+                for u in range(U):
+                    expr = pyscipopt.quicksum(float(Q[s, u]) * w[r][s] for s in range(S))
+                    if strict:
+                        model.addCons(expr >= float(Ym[r, u]) * z[r])
+                    e = model.addVar(lb=None)
+                    model.addCons(e == expr - float(Ym[r, u]) * z[r])
+                    obj_terms.append(e)
+        else:
+            t = model.addVar(lb=0.0)
+            obj_terms.append(("t", t))
+            for r in range(P):
+                B = _big_m(Q, N, Ym[r])
+                d = [pyscipopt.quicksum(float(Q[s, u]) * x[m][s] for s in range(S)) - float(Ym[r, u])
+                     for u in range(U)]
+                model.addCons(t >= pyscipopt.quicksum(di * di for di in d) - B * (1 - z[r]))
+                if strict:
+                    for u in range(U):
+                        model.addCons(d[u] >= -float(Ym[r, u]) * (1 - z[r]))
+    for s in range(S):
+        model.addCons(pyscipopt.quicksum(x[m][s] for m in range(M)) <= int(N[s]))
+    tot = model.addVar(lb=0.0)
+    quad = [v for v in obj_terms if not isinstance(v, tuple)]
+    lin = [v[1] for v in obj_terms if isinstance(v, tuple)]
+    model.addCons(tot >= pyscipopt.quicksum(e * e for e in quad) + pyscipopt.quicksum(lin))
+    model.setObjective(tot, "minimize")
+    t0 = time.perf_counter()
+    model.optimize()
+    seconds = time.perf_counter() - t0
+    st = model.getStatus()
+    if st == "infeasible":
+        return PeerResult("infeasible", None, None, seconds)
+    if model.getNSols() == 0:
+        return PeerResult("time_limit" if st == "timelimit" else f"error: {st}", None, None, seconds)
+    X = np.array([[round(model.getVal(x[m][s])) for s in range(S)] for m in range(M)])
+    status = "optimal" if st == "optimal" else "time_limit"
+    return PeerResult(status, float(model.getObjVal()), X, seconds)
+
+
+def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
+                 form: str = "hull") -> PeerResult:
+    import gurobipy as gp
+
+    S, U = Q.shape
+    M = len(Y)
+    try:
+        env = gp.Env(empty=True)
+        env.setParam("OutputFlag", 0)
+        env.start()
+        model = gp.Model(env=env)
+        model.Params.TimeLimit = float(time_limit_s)
+        model.Params.MIPGap = 1e-9
+        model.Params.MIPGapAbs = 1e-9
+        model.Params.Threads = 1
+        x = model.addVars(M, S, vtype=gp.GRB.INTEGER, lb=0, ub={(m, s): int(N[s]) for m in range(M)
+                                                                 for s in range(S)})
+        obj = gp.QuadExpr()
+        for m, Ym in enumerate(Y):
+            P = Ym.shape[0]
+            z = model.addVars(P, vtype=gp.GRB.BINARY)
+            model.addConstr(z.sum() == 1)
+            if form == "hull":
+                w = model.addVars(P, S, lb=0.0)
+                for s in range(S):
+                    model.addConstr(x[m, s] == gp.quicksum(w[r, s] for r in range(P)))
+                    for r in range(P):
+                        model.addConstr(w[r, s] <= float(N[s]) * z[r])
+                for r in range(P):
+                    for u in range(U):
+                        e = gp.quicksum(float(Q[s, u]) * w[r, s] for s in range(S)) \
+                            - float(Ym[r, u]) * z[r]
+                        if strict:
+                            model.addConstr(e >= 0)
+                        obj += e * e
+            else:
+                t = model.addVar(lb=0.0)
+                obj += t
+                for r in range(P):
+                    B = _big_m(Q, N, Ym[r])
+                    d = [gp.quicksum(float(Q[s, u]) * x[m, s] for s in range(S)) - float(Ym[r, u])
+                         for u in range(U)]
+                    model.addQConstr(t >= gp.quicksum(di * di for di in d) - B * (1 - z[r]))
+                    if strict:
+                        for u in range(U):
+                            model.addConstr(d[u] >= -float(Ym[r, u]) * (1 - z[r]))
+        for s in range(S):
+            model.addConstr(gp.quicksum(x[m, s] for m in range(M)) <= int(N[s]))
+        model.setObjective(obj, gp.GRB.MINIMIZE)
+        t0 = time.perf_counter()
+        model.optimize()
+        seconds = time.perf_counter() - t0
+    except gp.GurobiError as exc:
+        return PeerResult(f"error: {exc}", None, None, 0.0)
+    if model.Status == gp.GRB.INFEASIBLE:
+        return PeerResult("infeasible", None, None, seconds)
+    if model.SolCount == 0:
+        return PeerResult("time_limit", None, None, seconds)
+    X = np.array([[round(x[m, s].X) for s in range(S)] for m in range(M)])
+    status = "optimal" if model.Status == gp.GRB.OPTIMAL else "time_limit"
+    return PeerResult(status, float(model.ObjVal), X, seconds)

@@ -1,0 +1,284 @@
+"""Node relaxation of the allocation program: a convex QP solved by ProxSuite.
+
+For task m with candidate strategies r ∈ A_m the disjunction "x_m serves exactly one ŷ_m^(r)"
+is relaxed by its disaggregated (hull) form
+
+    x_m = Σ_r w_m^r,   Σ_r z_m^r = 1,   lo_m z_m^r ≤ w_m^r ≤ hi_m z_m^r,
+    objective Σ_r ‖Qᵀ w_m^r − ŷ_m^(r) z_m^r‖²,
+
+which equals the paper's E_m = z_mᵀ e_m (eq. cost) at every integer point and is jointly
+convex in (w, z).  A task with a single candidate keeps only x_m and ‖Qᵀx_m − ŷ_m‖².
+Tasks couple only through Σ_m x_m ≤ N (eq. num_agent_consv).
+
+In strict mode the requirement rows Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r (eq. desired-task-req) get
+non-negative slacks with a linear penalty, so every node QP is feasible (ProxSuite does not
+certify infeasibility) and its value stays a lower bound; nodes whose slacks stay positive
+are checked for infeasibility with an LP (HiGHS).
+
+The bound returned is not ProxSuite's objective but a Lagrangian bound evaluated at its
+primal-dual point, which is valid whatever the QP tolerance ("safeguarded bound").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+from scipy.optimize import linprog
+
+INF = 1e20  # ProxSuite's notion of an absent bound
+
+
+@dataclass
+class NodeSolution:
+    bound: float  # safeguarded lower bound on the node's integer optimum (scaled units)
+    x: np.ndarray  # M×S relaxed counts
+    z: list[np.ndarray]  # per task, relaxed strategy weights over its candidates
+    violation: float  # total slack on requirement rows (strict mode)
+    infeasible: bool  # certified: no point of the node satisfies the constraints
+    warm: tuple[np.ndarray, np.ndarray]  # (primal, equality dual) to start the children from
+
+
+@dataclass
+class _TaskLayout:
+    x: np.ndarray  # S indices
+    w: np.ndarray | None  # p×S indices (hull tasks)
+    z: np.ndarray | None  # p indices (hull tasks)
+    s: np.ndarray | None  # p×U slack indices (strict mode)
+    lower_rows: np.ndarray | None  # p×S rows of w − lo z ≥ 0
+    upper_rows: np.ndarray | None  # p×S rows of w − hi z ≤ 0
+
+
+class HullRelaxation:
+    """The QP relaxation of one branch-and-bound tree; nodes differ only in bounds.
+
+    Q (S×U) and the candidate requirement matrices (each p_m×U) are in scaled units.
+    """
+
+    def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
+                 ftol: float = 0.0, penalty: float = 1e3, eps: float = 1e-9) -> None:
+        self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
+        # Requirement rows are loosened by the feasibility tolerance used at integer points,
+        # so the relaxation contains every point the search accepts as feasible.
+        Yreq = [np.maximum(Ym - ftol, 0.0) for Ym in candidates]
+        S, U = Q.shape
+        self.M = M = len(candidates)
+        layouts: list[_TaskLayout] = []
+        n = 0
+        for Ym in candidates:
+            p = Ym.shape[0]
+            x = np.arange(n, n + S)
+            n += S
+            w = z = s = None
+            if p > 1:
+                w = np.arange(n, n + p * S).reshape(p, S)
+                n += p * S
+                z = np.arange(n, n + p)
+                n += p
+            if strict:
+                s = np.arange(n, n + p * U).reshape(p, U)
+                n += p * U
+            layouts.append(_TaskLayout(x, w, z, s, None, None))
+        self.n = n
+        H = np.zeros((n, n))
+        g = np.zeros(n)
+        const = 0.0
+        QQt = Q @ Q.T
+        A_rows: list[np.ndarray] = []
+        b: list[float] = []
+        C_rows: list[np.ndarray] = []
+        lo_c: list[float] = []
+        up_c: list[float] = []
+
+        def c_row() -> np.ndarray:
+            C_rows.append(np.zeros(n))
+            return C_rows[-1]
+
+        if M > 1:  # Σ_m x_m ≤ N
+            for s_ in range(S):
+                row = c_row()
+                for L in layouts:
+                    row[L.x[s_]] = 1.0
+                lo_c.append(-INF)
+                up_c.append(float(N[s_]))
+        for L, Ym, Yr in zip(layouts, candidates, Yreq):
+            p = Ym.shape[0]
+            if L.w is None:  # single strategy: ‖Qᵀx − ŷ‖²
+                y = Ym[0]
+                H[np.ix_(L.x, L.x)] += 2 * QQt
+                g[L.x] += -2 * Q @ y
+                const += float(y @ y)
+                if strict:  # Qᵀx + s ≥ ŷ
+                    for u in range(U):
+                        row = c_row()
+                        row[L.x] = Q[:, u]
+                        row[L.s[0, u]] = 1.0
+                        lo_c.append(float(Yr[0, u]))
+                        up_c.append(INF)
+                continue
+            for s_ in range(S):  # x_m − Σ_r w_m^r = 0
+                row = np.zeros(n)
+                row[L.x[s_]] = 1.0
+                row[L.w[:, s_]] = -1.0
+                A_rows.append(row)
+                b.append(0.0)
+            row = np.zeros(n)
+            row[L.z] = 1.0
+            A_rows.append(row)
+            b.append(1.0)
+            lower, upper = np.zeros((p, S), int), np.zeros((p, S), int)
+            for r in range(p):
+                y = Ym[r]
+                idx = np.r_[L.w[r], L.z[r]]
+                block = np.zeros((S + 1, S + 1))
+                block[:S, :S] = QQt
+                block[:S, S] = block[S, :S] = -Q @ y
+                block[S, S] = y @ y
+                H[np.ix_(idx, idx)] += 2 * block
+                for s_ in range(S):
+                    lower[r, s_] = len(C_rows)
+                    c_row()[L.w[r, s_]] = 1.0
+                    lo_c.append(0.0)
+                    up_c.append(INF)
+                    upper[r, s_] = len(C_rows)
+                    c_row()[L.w[r, s_]] = 1.0
+                    lo_c.append(-INF)
+                    up_c.append(0.0)
+                if strict:  # Qᵀw^r − ŷ^r z^r + s^r ≥ 0
+                    for u in range(U):
+                        row = c_row()
+                        row[L.w[r]] = Q[:, u]
+                        row[L.z[r]] = -Yr[r, u]
+                        row[L.s[r, u]] = 1.0
+                        lo_c.append(0.0)
+                        up_c.append(INF)
+            L.lower_rows, L.upper_rows = lower, upper
+        for L in layouts:
+            if L.s is not None:
+                g[L.s] = penalty
+        self.layouts = layouts
+        self.H, self.g, self.const = H, g, const
+        self.A = np.array(A_rows) if A_rows else np.zeros((0, n))
+        self.b = np.array(b)
+        self.C = np.array(C_rows) if C_rows else np.zeros((0, n))
+        self.l_in, self.u_in = np.array(lo_c), np.array(up_c)
+        self.eps = eps
+        self.solves = 0
+
+    # ------------------------------------------------------------------ bounds of a node
+    def _node_bounds(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]):
+        n = self.n
+        lb, ub = np.zeros(n), np.zeros(n)
+        C = self.C.copy()
+        for m, L in enumerate(self.layouts):
+            lb[L.x], ub[L.x] = lo[m], hi[m]
+            en = enabled[m]
+            if L.w is not None:
+                for r in range(len(en)):
+                    ub[L.w[r]] = hi[m] if en[r] else 0.0
+                    C[L.lower_rows[r], L.z[r]] = -lo[m]
+                    C[L.upper_rows[r], L.z[r]] = -hi[m]
+                ub[L.z] = en.astype(float)
+                if en.sum() == 1:
+                    lb[L.z] = en.astype(float)
+            if L.s is not None:
+                ub[L.s] = np.where(en[:, None], self.Y[m], 0.0)
+        return lb, ub, C
+
+    def _new_qp(self) -> proxsuite.proxqp.dense.QP:
+        qp = proxsuite.proxqp.dense.QP(self.n, self.A.shape[0], self.C.shape[0], True)
+        qp.settings.eps_abs = self.eps
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = 5000
+        return qp
+
+    def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
+              warm: tuple[np.ndarray, np.ndarray] | None = None,
+              cutoff: float = np.inf) -> NodeSolution:
+        """Relax the node {lo ≤ x ≤ hi, z_m^r = 0 where not enabled} and bound it from below.
+
+        `warm` is the parent's (primal, equality dual).  Each node gets a fresh ProxSuite
+        model: re-using one with WARM_START_WITH_PREVIOUS_RESULT across nodes whose boxes
+        differ made ProxSuite 0.8 stall or report false infeasibility, and passing inequality
+        duals together with box constraints crashes it, so only x and y are carried over.
+        """
+        lb, ub, C = self._node_bounds(lo, hi, enabled)
+        A = self.A if self.A.shape[0] else None
+        b = self.b if self.A.shape[0] else None
+        Cn = C if C.shape[0] else None
+        ln = self.l_in if Cn is not None else None
+        un = self.u_in if Cn is not None else None
+        qp = self._new_qp()
+        if warm is not None:
+            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+        qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub)
+        if warm is not None:
+            qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
+        else:
+            qp.solve()
+        self.solves += 1
+        bound, xhat = self._safeguarded_bound(qp.results, lb, ub, C)
+        objective = self._objective(xhat)
+        if warm is not None and (not np.isfinite(bound)
+                                 or objective - bound > 1e-7 * (1.0 + abs(objective))):
+            qp = self._new_qp()  # an inaccurate warm-started solve: retry from scratch once
+            qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub)
+            qp.solve()
+            self.solves += 1
+            bound2, xhat2 = self._safeguarded_bound(qp.results, lb, ub, C)
+            if bound2 > bound:
+                bound, xhat = bound2, xhat2
+        X = np.array([xhat[L.x] for L in self.layouts])
+        Z = [xhat[L.z] if L.z is not None else np.ones(1) for L in self.layouts]
+        violation = float(sum(xhat[L.s].sum() for L in self.layouts if L.s is not None))
+        infeasible = violation > 1e-7 and bound < cutoff and self._lp_infeasible(lb, ub, C)
+        return NodeSolution(max(bound, 0.0), X, Z, violation, infeasible,
+                            (xhat, qp.results.y.copy()))
+
+    def _objective(self, x: np.ndarray) -> float:
+        return float(0.5 * x @ self.H @ x + self.g @ x + self.const)
+
+    def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray, C: np.ndarray):
+        """min over the box of the Lagrangian linearised at ProxSuite's point: a valid bound.
+
+        For convex f, f(x) ≥ f(x̂) + ∇f(x̂)ᵀ(x − x̂); adding y·(Ax − b) and the sign-correct
+        multiples of the inequality rows can only lower the value on the feasible set, and the
+        remaining linear function is minimised over the box in closed form.
+        """
+        xhat = np.clip(res.x, lb, ub)
+        grad = self.H @ xhat + self.g
+        value = self._objective(xhat) - grad @ xhat
+        c = grad.copy()
+        if self.A.shape[0]:
+            y = res.y
+            c += self.A.T @ y
+            value -= y @ self.b
+        if C.shape[0]:
+            zin = res.z[: C.shape[0]]
+            zp = np.where(self.u_in < INF, np.maximum(zin, 0.0), 0.0)
+            zm = np.where(self.l_in > -INF, np.maximum(-zin, 0.0), 0.0)
+            c += C.T @ (zp - zm)
+            value += -zp @ np.where(self.u_in < INF, self.u_in, 0.0) + zm @ np.where(
+                self.l_in > -INF, self.l_in, 0.0)
+        value += np.minimum(c * lb, c * ub).sum()
+        return float(value), xhat
+
+    def _lp_infeasible(self, lb: np.ndarray, ub: np.ndarray, C: np.ndarray) -> bool:
+        """Certify that the node's constraints (slacks fixed to zero) admit no point."""
+        ub = ub.copy()
+        for L in self.layouts:
+            if L.s is not None:
+                ub[L.s] = 0.0
+        A_ub, b_ub = [], []
+        if C.shape[0]:
+            fin_u = self.u_in < INF
+            fin_l = self.l_in > -INF
+            A_ub += [C[fin_u], -C[fin_l]]
+            b_ub += [self.u_in[fin_u], -self.l_in[fin_l]]
+        res = linprog(np.zeros(self.n), A_ub=np.vstack(A_ub) if A_ub else None,
+                      b_ub=np.concatenate(b_ub) if b_ub else None,
+                      A_eq=self.A if self.A.shape[0] else None,
+                      b_eq=self.b if self.A.shape[0] else None,
+                      bounds=np.c_[lb, ub], method="highs")
+        return res.status == 2

@@ -1,0 +1,336 @@
+"""Exact resource-aware coalition formation: the program (opt)–(desired-task-req) and Algorithm 1.
+
+    min_{x_m ∈ Z^S_+, z_m one-hot}  Σ_m ‖ŷ_m^(r_m) − Qᵀx_m‖²
+    s.t.  Σ_m x_m ≤ N,   (strict) Ŷ_m z_m ≤ Qᵀx_m.
+
+Solved by branch-and-bound whose node relaxations are the hull QPs of `relaxation.py`.
+Search order:
+ 1. every (task, strategy) pair alone: an integer least-squares problem, solved by the same
+    search; its optimum v_m^r bounds the pair in any allocation, and Σ_m min_r v_m^r bounds
+    the whole program.  If the best pairs fit the team together they are optimal.
+ 2. strategies whose v_m^r cannot beat the incumbent are dropped before the joint tree.
+ 3. the joint tree branches on the most fractional strategy selector, then on counts.
+The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound and
+Σ_m min over its enabled strategies of v_m^r.  Optimality is proved, not assumed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .incumbent import Evaluator, local_search, repair
+from .relaxation import HullRelaxation
+
+MODES = ("auto", "strict", "relaxed")
+REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
+FEAS_TOL = 1e-9  # requirements count as met within this (relative to the largest value)
+INT_TOL = 1e-6
+
+
+@dataclass
+class Allocation:
+    """What the solver found, in the problem's original units."""
+
+    status: str  # "optimal" | "infeasible" | "time_limit"
+    relaxed: bool  # requirements (desired-task-req) dropped, per Algorithm 1
+    X: np.ndarray | None  # M×S robot counts
+    strategy: np.ndarray | None  # chosen strategy index per task
+    objective: float | None
+    bound: float
+    nodes: int
+    qp_solves: int
+    solve_time_s: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def gap(self) -> float | None:
+        if self.objective is None:
+            return None
+        return _gap(self.objective, self.bound)
+
+
+def _gap(ub: float, lb: float) -> float:
+    if ub <= lb:
+        return 0.0
+    return (ub - lb) / max(abs(ub), 1e-12)
+
+
+@dataclass(order=True)
+class _Node:
+    bound: float
+    neg_depth: int
+    tie: int
+    fixed: tuple = field(compare=False)  # chosen strategy per task, -1 while free
+    lo: np.ndarray = field(compare=False)
+    hi: np.ndarray = field(compare=False)
+    warm: tuple | None = field(compare=False, default=None)  # (pattern, primal, dual)
+
+
+@dataclass
+class _TreeResult:
+    X: np.ndarray | None
+    value: float
+    bound: float
+    nodes: int
+    qp_solves: int
+    complete: bool  # False when stopped by the deadline
+
+
+class _Tree:
+    """One branch-and-bound over scaled data.
+
+    `pair_bounds[m][r]` is v_m^r (0 when unknown); `enabled[m]` the strategies still in play.
+    Tasks are first given a strategy each (P_m-way branching, children bounded by the v_m^r),
+    then counts are branched.  The QP of a node covers the tasks whose strategy is fixed and,
+    while small enough, the free tasks in hull form over their enabled strategies.
+    """
+
+    HULL_LIMIT = 120  # largest QP (variables) for which free tasks enter in hull form
+
+    def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
+                 enabled=None, incumbent=None):
+        self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
+        self.deadline = deadline
+        self.M, self.S = len(Y), Q.shape[0]
+        self.ev = Evaluator(Q, Y, strict, ftol)
+        self.pair = pair_bounds or [np.zeros(Ym.shape[0]) for Ym in Y]
+        self.pair_x = pair_x or [np.zeros((Ym.shape[0], self.S), np.int64) for Ym in Y]
+        self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
+        self.best_X, self.best = None, np.inf
+        self._relaxations: dict = {}
+        self.qp_solves = 0
+        if incumbent is not None:
+            self.offer(incumbent, polish=False)
+
+    def offer(self, X: np.ndarray, polish: bool = True) -> None:
+        X = repair(X, self.N, self.ev)
+        if polish:
+            X, value = local_search(X, self.N, self.ev)
+        else:
+            value = self.ev.total(X)[0]
+        if value < self.best:
+            self.best_X, self.best = X.copy(), value
+
+    def _tol(self) -> float:
+        return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
+
+    def _sep(self, fixed) -> float:
+        """Σ_m v_m^(r_m) over fixed tasks plus Σ_m min_r v_m^r over free ones."""
+        return float(sum(self.pair[m][r] if r >= 0 else self.pair[m][self.enabled[m]].min()
+                         for m, r in enumerate(fixed)))
+
+    def _relaxation(self, fixed):
+        """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP)."""
+        if fixed in self._relaxations:
+            return self._relaxations[fixed]
+        tasks = [m for m, r in enumerate(fixed) if r >= 0]
+        cands = {m: np.array([fixed[m]]) for m in tasks}
+        size = len(tasks) * self.S
+        for m, r in enumerate(fixed):  # free tasks join in hull form while the QP stays small
+            if r < 0:
+                idx = np.flatnonzero(self.enabled[m])
+                extra = (len(idx) + 1) * self.S + len(idx)
+                if size + extra <= self.HULL_LIMIT:
+                    cands[m] = idx
+                    size += extra
+        tasks = sorted(cands)
+        relax = None
+        if tasks:
+            relax = HullRelaxation(self.Q, self.N, [self.Y[m][cands[m]] for m in tasks],
+                                   self.strict, self.ftol)
+        self._relaxations[fixed] = (tasks, cands, relax)
+        return self._relaxations[fixed]
+
+    def run(self) -> _TreeResult:
+        M, S = self.M, self.S
+        if not all(en.any() for en in self.enabled):
+            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+        fixed = tuple(int(np.flatnonzero(en)[0]) if en.sum() == 1 else -1 for en in self.enabled)
+        lo = np.zeros((M, S), np.int64)
+        hi = np.repeat(self.N[None, :], M, axis=0).astype(np.int64)
+        counter = itertools.count()
+        heap = [_Node(self._sep(fixed), 0, next(counter), fixed, lo, hi)]
+        nodes = 0
+        complete = True
+        while heap:
+            node = heapq.heappop(heap)
+            if node.bound >= self.best - self._tol():
+                continue
+            if time.perf_counter() > self.deadline:
+                heapq.heappush(heap, node)
+                complete = False
+                break
+            nodes += 1
+            for child in self._expand(node, counter):
+                heapq.heappush(heap, child)
+        open_bound = min((n.bound for n in heap), default=np.inf) if not complete else np.inf
+        bound = min(self.best, open_bound)
+        return _TreeResult(self.best_X, self.best, bound, nodes, self.qp_solves, complete)
+
+    def _expand(self, node: _Node, counter):
+        lo, hi, fixed = node.lo, node.hi, node.fixed
+        if (lo.sum(axis=0) > self.N).any():
+            return []
+        if self.strict:  # Q ≥ 0: a fixed requirement beyond the node's upper counts is out
+            for m, r in enumerate(fixed):
+                if r >= 0 and not (self.Y[m][r] <= hi[m] @ self.Q + self.ftol).all():
+                    return []
+        sep = self._sep(fixed)
+        bound = max(node.bound, sep)
+        all_fixed = min(fixed) >= 0
+        if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
+            value = self.ev.total(lo)[0]
+            if value < self.best:
+                self.best_X, self.best = lo.copy(), value
+            return []
+        tasks, cands, relax = self._relaxation(fixed)
+        sol = None
+        if relax is not None:
+            warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
+            sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
+                              warm, cutoff=self.best - self._tol())
+            self.qp_solves += relax.solves
+            relax.solves = 0
+            if sol.infeasible:
+                return []
+            uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
+                            if r < 0 and m not in cands)
+            bound = max(bound, sol.bound + uncovered)
+        if bound >= self.best - self._tol():
+            return []
+        # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
+        X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
+            np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
+        if sol is not None:
+            X[tasks] = np.rint(sol.x)
+        self.offer(X)
+        if bound >= self.best - self._tol():
+            return []
+        depth = -node.neg_depth + 1
+        warm = (fixed, *sol.warm) if sol is not None else None
+        if not all_fixed:
+            # give a strategy to the free task whose cheapest strategy costs most
+            free = [m for m, r in enumerate(fixed) if r < 0]
+            m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
+            children = []
+            base = sep - self.pair[m][self.enabled[m]].min()
+            for r in np.flatnonzero(self.enabled[m]):
+                f = fixed[:m] + (int(r),) + fixed[m + 1:]
+                b = max(bound, base + self.pair[m][r])
+                if b < self.best - self._tol():
+                    children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
+            return children
+        x = sol.x
+        frac = np.abs(x - np.rint(x))
+        frac[lo == hi] = -1.0
+        if frac.max() > INT_TOL:
+            m, s = np.unravel_index(np.argmax(frac), frac.shape)
+            v = x[m, s]
+        else:
+            # Integral relaxation whose bound is not yet tight (QP tolerance): split the
+            # widest box so the search still terminates.
+            width = hi - lo
+            m, s = np.unravel_index(np.argmax(width), width.shape)
+            v = (lo[m, s] + hi[m, s]) / 2.0
+        down_hi = hi.copy()
+        down_hi[m, s] = int(np.floor(v))
+        up_lo = lo.copy()
+        up_lo[m, s] = int(np.floor(v)) + 1
+        return [_Node(bound, -depth, next(counter), fixed, lo, down_hi, warm),
+                _Node(bound, -depth, next(counter), fixed, up_lo, hi, warm)]
+
+
+def _solve_mode(Q, N, Y, strict, deadline) -> _TreeResult:
+    """Steps 1–3 of the module docstring for one mode, on scaled data."""
+    ftol = FEAS_TOL
+    S = Q.shape[0]
+    nodes = qps = 0
+    complete = True
+    # 1. every (task, strategy) pair alone: v_m^r and its optimal counts
+    pair = [np.full(Ym.shape[0], np.inf) for Ym in Y]
+    pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
+    reach = N @ Q
+    for m, Ym in enumerate(Y):
+        for r in range(Ym.shape[0]):
+            y = Ym[r:r + 1]
+            if strict and not (y[0] <= reach + ftol).all():
+                continue  # Q ≥ 0: not even the whole team meets it
+            start = N[None, :] if strict else np.zeros((1, S), np.int64)
+            res = _Tree(Q, N, [y], strict, ftol, deadline, incumbent=start).run()
+            nodes, qps = nodes + res.nodes, qps + res.qp_solves
+            complete &= res.complete
+            pair[m][r] = res.value if res.complete else res.bound
+            if res.X is not None:
+                pair_x[m][r] = res.X[0]
+    if not all(np.isfinite(p).any() for p in pair):
+        return _TreeResult(None, np.inf, np.inf, nodes, qps, complete)
+    best_r = [int(np.argmin(p)) for p in pair]
+    root_bound = float(sum(p[r] for p, r in zip(pair, best_r)))
+    X0 = np.array([pair_x[m][r] for m, r in enumerate(best_r)])
+    tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=pair, pair_x=pair_x, incumbent=X0)
+    if tree.best > root_bound + REL_GAP * max(1.0, root_bound):
+        tree.offer(X0)  # the best pairs do not fit together: polish their union
+    tol = tree._tol()
+    if tree.best <= root_bound + tol:
+        return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, complete)
+    # 2. strategies that cannot be part of anything better than the incumbent are dropped
+    mins = np.array([p.min() for p in pair])
+    tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
+    res = tree.run()  # 3.
+    res.nodes += nodes
+    res.qp_solves += qps
+    res.complete &= complete
+    res.bound = min(max(res.bound, root_bound), res.value)
+    return res
+
+
+def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
+             time_limit_s: float = 10.0) -> Allocation:
+    """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
+
+    Q: S×U species-trait matrix (≥ 0); N: robots per species; Y: per task its P_m×U strategies.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    t0 = time.perf_counter()
+    deadline = t0 + float(time_limit_s)
+    Q = np.asarray(Q, float)
+    N = np.asarray(N, np.int64)
+    Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
+    sigma = max(1.0, float(np.abs(Q).max(initial=0.0)),
+                max(float(np.abs(Ym).max(initial=0.0)) for Ym in Y))
+    Qs, Ys = Q / sigma, [Ym / sigma for Ym in Y]
+    notes: list[str] = []
+    nodes = qps = 0
+    relaxed = mode == "relaxed"
+    res = None
+    if mode in ("auto", "strict"):
+        res = _solve_mode(Qs, N, Ys, True, deadline)
+        nodes, qps = nodes + res.nodes, qps + res.qp_solves
+        if res.X is None and mode == "auto":
+            if res.complete:
+                notes.append("requirements cannot all be met by this team: solved without them")
+            else:
+                notes.append("no allocation meeting every requirement found within the time "
+                             "limit: solved without them")
+            relaxed = True
+            res = None
+    if res is None:
+        res = _solve_mode(Qs, N, Ys, False, deadline)
+        nodes, qps = nodes + res.nodes, qps + res.qp_solves
+    elapsed = time.perf_counter() - t0
+    if res.X is None:
+        status = "infeasible" if res.complete else "time_limit"
+        return Allocation(status, relaxed, None, None, None, res.bound * sigma**2, nodes, qps,
+                          elapsed, notes)
+    X = res.X.astype(np.int64)
+    ev = Evaluator(Q, Y, not relaxed, FEAS_TOL * sigma)
+    objective, strategy = ev.total(X)
+    bound = min(res.bound * sigma**2, objective)
+    status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else "time_limit"
+    return Allocation(status, relaxed, X, strategy, objective, bound, nodes, qps, elapsed, notes)
