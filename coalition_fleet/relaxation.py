@@ -10,10 +10,11 @@ which equals the paper's E_m = z_mᵀ e_m (eq. cost) at every integer point and 
 convex in (w, z).  A task with a single candidate keeps only x_m and ‖Qᵀx_m − ŷ_m‖².
 Tasks couple only through Σ_m x_m ≤ N (eq. num_agent_consv).
 
-In strict mode the requirement rows Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r (eq. desired-task-req) get
-non-negative slacks with a linear penalty, so every node QP is feasible (ProxSuite does not
-certify infeasibility) and its value stays a lower bound; nodes whose slacks stay positive
-are checked for infeasibility with an LP (HiGHS).
+In strict mode the requirement rows Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r (eq. desired-task-req) are first
+imposed as they are.  ProxSuite does not certify infeasibility (it runs to its iteration
+limit), so when that solve fails the node is checked with an LP (HiGHS) and, if feasible,
+re-solved in elastic form: non-negative slacks on the requirement rows with a linear penalty,
+a QP that is always feasible and whose value is still a lower bound.
 
 The bound returned is not ProxSuite's objective but a Lagrangian bound evaluated at its
 primal-dual point, which is valid whatever the QP tolerance ("safeguarded bound").
@@ -37,7 +38,7 @@ class NodeSolution:
     z: list[np.ndarray]  # per task, relaxed strategy weights over its candidates
     violation: float  # total slack on requirement rows (strict mode)
     infeasible: bool  # certified: no point of the node satisfies the constraints
-    warm: tuple[np.ndarray, np.ndarray]  # (primal, equality dual) to start the children from
+    warm: tuple[np.ndarray, np.ndarray] | None  # (primal, equality dual) for the children
 
 
 @dataclass
@@ -57,8 +58,12 @@ class HullRelaxation:
     """
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
-                 ftol: float = 0.0, penalty: float = 1e3, eps: float = 1e-9) -> None:
+                 ftol: float = 0.0, elastic: bool = False, penalty: float = 1e3,
+                 eps: float = 1e-9) -> None:
         self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
+        self.elastic = elastic
+        self._twin: HullRelaxation | None = None  # the elastic form, built on first need
+        self._args = (Q, N, candidates, strict, ftol, True, penalty, eps)
         # Requirement rows are loosened by the feasibility tolerance used at integer points,
         # so the relaxation contains every point the search accepts as feasible.
         Yreq = [np.maximum(Ym - ftol, 0.0) for Ym in candidates]
@@ -76,7 +81,7 @@ class HullRelaxation:
                 n += p * S
                 z = np.arange(n, n + p)
                 n += p
-            if strict:
+            if strict and elastic:
                 s = np.arange(n, n + p * U).reshape(p, U)
                 n += p * U
             layouts.append(_TaskLayout(x, w, z, s, None, None))
@@ -113,7 +118,8 @@ class HullRelaxation:
                     for u in range(U):
                         row = c_row()
                         row[L.x] = Q[:, u]
-                        row[L.s[0, u]] = 1.0
+                        if L.s is not None:
+                            row[L.s[0, u]] = 1.0
                         lo_c.append(float(Yr[0, u]))
                         up_c.append(INF)
                 continue
@@ -150,7 +156,8 @@ class HullRelaxation:
                         row = c_row()
                         row[L.w[r]] = Q[:, u]
                         row[L.z[r]] = -Yr[r, u]
-                        row[L.s[r, u]] = 1.0
+                        if L.s is not None:
+                            row[L.s[r, u]] = 1.0
                         lo_c.append(0.0)
                         up_c.append(INF)
             L.lower_rows, L.upper_rows = lower, upper
@@ -190,7 +197,8 @@ class HullRelaxation:
         qp = proxsuite.proxqp.dense.QP(self.n, self.A.shape[0], self.C.shape[0], True)
         qp.settings.eps_abs = self.eps
         qp.settings.eps_rel = 0.0
-        qp.settings.max_iter = 5000
+        # The hard strict form fails fast on infeasible nodes; the others always converge.
+        qp.settings.max_iter = 300 if self.strict and not self.elastic else 5000
         return qp
 
     def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
@@ -218,6 +226,18 @@ class HullRelaxation:
         else:
             qp.solve()
         self.solves += 1
+        if self.strict and not self.elastic and \
+                qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            if self._lp_infeasible(lb, ub, C):
+                return NodeSolution(np.inf, np.zeros((self.M, self.Q.shape[0])), [], 0.0, True,
+                                    None)
+            if self._twin is None:
+                self._twin = HullRelaxation(*self._args)
+            sol = self._twin.solve(lo, hi, enabled, None, cutoff)
+            self.solves += self._twin.solves
+            self._twin.solves = 0
+            sol.warm = None
+            return sol
         bound, xhat = self._safeguarded_bound(qp.results, lb, ub, C)
         objective = self._objective(xhat)
         if warm is not None and (not np.isfinite(bound)

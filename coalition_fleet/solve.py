@@ -103,11 +103,17 @@ class _Tree:
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
+        self._tried: set[bytes] = set()
         self.qp_solves = 0
         if incumbent is not None:
             self.offer(incumbent, polish=False)
 
     def offer(self, X: np.ndarray, polish: bool = True) -> None:
+        """Try an integer point (repaired to fit the team, then locally improved) as incumbent."""
+        key = X.tobytes()
+        if key in self._tried:
+            return
+        self._tried.add(key)
         X = repair(X, self.N, self.ev)
         if polish:
             X, value = local_search(X, self.N, self.ev)
@@ -208,11 +214,12 @@ class _Tree:
             np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
         if sol is not None:
             X[tasks] = np.rint(sol.x)
+        X = X.astype(np.int64)
         self.offer(X)
         if bound >= self.best - self._tol():
             return []
         depth = -node.neg_depth + 1
-        warm = (fixed, *sol.warm) if sol is not None else None
+        warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
         if not all_fixed:
             # give a strategy to the free task whose cheapest strategy costs most
             free = [m for m, r in enumerate(fixed) if r < 0]
