@@ -40,7 +40,7 @@ def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
             for m in np.flatnonzero(X[:, s] > 0):
                 x = X[m].copy()
                 x[s] -= 1
-                delta = ev.costs(m, x)[0][0] - ev.costs(m, X[m])[0][0]
+                delta = float(_delta(ev.costs(m, x)[0], ev.costs(m, X[m])[0][0])[0])
                 if best_m < 0 or delta < best:
                     best, best_m = delta, m
             X[best_m, s] -= 1

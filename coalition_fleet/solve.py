@@ -341,3 +341,56 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     bound = min(res.bound * sigma**2, objective)
     status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else "time_limit"
     return Allocation(status, relaxed, X, strategy, objective, bound, nodes, qps, elapsed, notes)
+
+
+def solve(problem: dict) -> dict:
+    """Solve a problem document (schemas/problem.schema.json) into a result document.
+
+    Raises ValueError with a one-line message for any invalid input.
+    """
+    from .documents import parse_problem
+
+    team, library, mode, time_limit_s = parse_problem(problem)
+    if mode not in MODES:
+        raise ValueError(f"problem: mode must be one of {', '.join(MODES)}")
+    alloc = allocate(team.Q, team.N, library.requirements(), mode, time_limit_s)
+    return result_document(team, library, alloc, mode)
+
+
+def result_document(team, library, alloc: Allocation, mode: str) -> dict:
+    """The allocation in words of the problem: per task its strategy, robots and traits."""
+    tasks = []
+    if alloc.X is not None:
+        Y = alloc.X @ team.Q
+        for m, t in enumerate(library.tasks):
+            r = int(alloc.strategy[m])
+            req = t.requirements[r]
+            scale = max(1.0, float(np.abs(req).max(initial=0.0)))
+            tasks.append({
+                "name": t.name,
+                "strategy": r,
+                "assignment": {s: int(c) for s, c in zip(team.species, alloc.X[m])},
+                "traits": [float(v) for v in Y[m]],
+                "requirement": [float(v) for v in req],
+                "mismatch": float(np.sum((req - Y[m]) ** 2)),
+                "met": bool((Y[m] >= req - FEAS_TOL * scale).all()),
+            })
+        used = alloc.X.sum(axis=0)
+    else:
+        used = np.zeros(len(team.species), np.int64)
+    return {
+        "status": alloc.status,
+        "relaxed": alloc.relaxed,
+        "mode": mode,
+        "objective": alloc.objective,
+        "tasks": tasks,
+        "unassigned": {s: int(n - u) for s, n, u in zip(team.species, team.N, used)},
+        "stats": {
+            "nodes": alloc.nodes,
+            "qp_solves": alloc.qp_solves,
+            "bound": float(alloc.bound) if np.isfinite(alloc.bound) else None,
+            "gap": alloc.gap,
+            "solve_time_s": alloc.solve_time_s,
+        },
+        "notes": alloc.notes,
+    }

@@ -1,0 +1,8 @@
+"""coalition-fleet: learn heterogeneous coalition strategies from demonstrations and allocate
+robot teams to tasks exactly (Srikanthan & Ravichandar, "Resource-Aware Adaptation of
+Heterogeneous Strategies for Coalition Formation")."""
+
+from .solve import Allocation, allocate, solve
+
+__all__ = ["Allocation", "allocate", "solve"]
+__version__ = "0.1.0"

@@ -1,0 +1,180 @@
+"""`coalition-fleet` command line: solve problem files and learn strategy libraries.
+
+User errors (bad files, bad values) print one line on stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from . import __version__
+from .documents import library_document, load_json
+from .solve import MODES, solve
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """An error in what the user gave us: reported in one line, exit status 2."""
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> None:
+    st = res["stats"]
+    head = f"[bold]{name}[/bold]: {res['status']}"
+    if res["objective"] is not None:
+        head += f", mismatch {_fmt(res['objective'])}"
+    if res["relaxed"]:
+        head += " [yellow](requirements relaxed: team under-resourced)[/yellow]"
+    head += f"  ({st['nodes']} nodes, {st['solve_time_s'] * 1e3:.1f} ms"
+    if st["gap"]:
+        head += f", gap {st['gap']:.2%}"
+    console.print(head + ")")
+    for note in res.get("notes", []):
+        console.print(f"  note: {note}")
+    if not res["tasks"]:
+        return
+    table = Table(show_header=True, header_style="bold")
+    for col in ("task", "strategy", "robots", *traits, "mismatch", "met"):
+        table.add_column(col, justify="left" if col in ("task", "robots") else "right")
+    for t in res["tasks"]:
+        robots = ", ".join(f"{c} {s}" for s, c in t["assignment"].items() if c) or "-"
+        cells = [f"{_fmt(p)} / {_fmt(r)}" for p, r in zip(t["traits"], t["requirement"])]
+        table.add_row(t["name"], str(t["strategy"]), robots, *cells, _fmt(t["mismatch"]),
+                      "yes" if t["met"] else "[red]no[/red]")
+    console.print(table)
+    idle = ", ".join(f"{c} {s}" for s, c in res["unassigned"].items() if c) or "none"
+    console.print(f"  traits shown as provided / required; idle robots: {idle}")
+
+
+def _problem_from(path: str, library: dict | None, args) -> dict:
+    doc = load_json(path)
+    if library is not None:  # FILE is a team: its species plus the library's tasks
+        if not isinstance(doc, dict) or "species" not in doc:
+            raise UserError(f"{path}: a team file needs a 'species' member")
+        if "traits" in doc and doc["traits"] != library["traits"]:
+            raise UserError(f"{path}: traits {doc['traits']} differ from the strategy "
+                            f"library's {library['traits']}")
+        doc = {**doc, "traits": library["traits"], "tasks": library["tasks"]}
+    if isinstance(doc, dict):
+        if args.mode:
+            doc = {**doc, "mode": args.mode}
+        if args.time_limit is not None:
+            doc = {**doc, "time_limit_s": args.time_limit}
+    return doc
+
+
+def _console() -> Console:
+    return Console() if sys.stdout.isatty() else Console(width=140)
+
+
+def cmd_solve(args) -> int:
+    console = _console()
+    library = None
+    if args.strategies:
+        from .documents import parse_strategies
+
+        library = load_json(args.strategies)
+        parse_strategies(library)
+    failed = 0
+    for path in args.files:
+        try:
+            problem = _problem_from(path, library, args)
+            res = solve(problem)
+        except (ValueError, UserError) as exc:
+            msg = str(exc)
+            print(f"coalition-fleet: {msg if msg.startswith(path) else f'{path}: {msg}'}",
+                  file=sys.stderr)
+            failed += 1
+            continue
+        if args.json:
+            print(json.dumps({"file": path, **res}), flush=True)
+        else:
+            _print_result(console, path, res, problem["traits"])
+    return EXIT_USAGE if failed else 0
+
+
+def cmd_learn(args) -> int:
+    from .documents import parse_demonstrations
+    from .learn import StrategyLearner
+
+    traits, tasks, demos = parse_demonstrations(load_json(args.demos))
+    learner = StrategyLearner(n_strategies=args.n_strategies, linkage=args.linkage,
+                              standardize=args.standardize,
+                              distance_threshold=args.distance_threshold)
+    learner.fit(demos, traits, tasks)
+    doc = library_document(learner.strategies_)
+    out = Path(args.out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+    except OSError as exc:
+        raise UserError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    console = _console()
+    for t in learner.strategies_.tasks:
+        console.print(f"{t.name}: {t.n_strategies} strategies "
+                      f"(support {list(t.support)}; {learner.criterion_[t.name]})")
+    if args.plots:
+        from .dendrogram import plot_dendrograms
+
+        for p in plot_dendrograms(learner, args.plots):
+            console.print(f"  dendrogram: {p}")
+    console.print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("solve", help="allocate a team to tasks, one result per problem file")
+    s.add_argument("files", nargs="+", metavar="FILE",
+                   help="problem JSON (or team JSON with --strategies)")
+    s.add_argument("--strategies", metavar="STRATEGIES.json",
+                   help="a learned library; each FILE then only needs 'species'")
+    s.add_argument("--json", action="store_true", help="print one JSON result per line")
+    s.add_argument("--mode", choices=MODES, help="override the problem's mode")
+    s.add_argument("--time-limit", type=float, metavar="S", help="override time_limit_s")
+    s.set_defaults(func=cmd_solve)
+
+    c = sub.add_parser("learn", help="learn strategies from demonstrations")
+    c.add_argument("demos", metavar="DEMOS.json")
+    c.add_argument("--out", required=True, metavar="STRATEGIES.json")
+    c.add_argument("--plots", metavar="DIR", help="write one dendrogram PNG per task here")
+    c.add_argument("--strategies", dest="n_strategies", type=int, metavar="K",
+                   help="fix the number of strategies per task (default: automatic)")
+    c.add_argument("--distance-threshold", type=float, metavar="D",
+                   help="cut every dendrogram at this height instead")
+    c.add_argument("--linkage", default="ward", choices=("ward", "average", "complete", "single"))
+    c.add_argument("--standardize", action="store_true",
+                   help="cluster on per-trait standardised values (strategies stay in units)")
+    c.set_defaults(func=cmd_learn)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, UserError) as exc:
+        print(f"coalition-fleet: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:  # e.g. piped into `head`
+        sys.stderr.close()
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""Shared helpers: an independent brute-force solver for tiny instances."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+
+def _splits(n: int, k: int):
+    """All k-tuples of non-negative integers with sum ≤ n."""
+    if k == 0:
+        yield ()
+        return
+    for a in range(n + 1):
+        for rest in _splits(n - a, k - 1):
+            yield (a, *rest)
+
+
+def brute_force(Q, N, Y, strict: bool, ftol: float = 1e-9) -> tuple[float, np.ndarray | None]:
+    """Enumerate every assignment X (Σ_m x_m ≤ N) and every strategy: the exact optimum."""
+    Q = np.asarray(Q, float)
+    M, S = len(Y), len(N)
+    scale = max(1.0, float(np.abs(Q).max()), max(float(np.abs(y).max()) for y in Y))
+    best, arg = np.inf, None
+    for cols in itertools.product(*[list(_splits(int(N[s]), M)) for s in range(S)]):
+        X = np.array(cols, dtype=np.int64).T.reshape(M, S)
+        total = 0.0
+        for m in range(M):
+            D = np.asarray(Y[m], float) - X[m] @ Q
+            err = (D**2).sum(axis=1)
+            if strict:
+                err = np.where((D <= ftol * scale).all(axis=1), err, np.inf)
+            total += err.min()
+        if total < best:
+            best, arg = total, X
+    return best, arg

@@ -1,0 +1,132 @@
+"""The allocator is exact: it agrees with brute force and with SCIP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import brute_force
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from coalition_fleet import allocate
+from coalition_fleet.instances import demonstration_strategies, numerical_design
+from coalition_fleet.reference import solve_scip
+
+
+@st.composite
+def tiny_instances(draw):
+    S = draw(st.integers(1, 3))
+    U = draw(st.integers(1, 3))
+    M = draw(st.integers(1, 3))
+    trait = st.integers(0, 6).map(float) | st.floats(0, 6, allow_nan=False).map(
+        lambda v: round(v, 2))
+    Q = np.array(draw(st.lists(st.lists(trait, min_size=U, max_size=U), min_size=S,
+                               max_size=S)))
+    N = np.array(draw(st.lists(st.integers(0, 3), min_size=S, max_size=S)))
+    req = st.integers(0, 14).map(float) | st.floats(0, 14, allow_nan=False).map(
+        lambda v: round(v, 2))
+    Y = [np.array(draw(st.lists(st.lists(req, min_size=U, max_size=U), min_size=1,
+                                max_size=3))) for _ in range(M)]
+    return Q, N, Y
+
+
+def _close(a: float, b: float) -> bool:
+    if np.isinf(a) or np.isinf(b):
+        return np.isinf(a) and np.isinf(b)
+    return abs(a - b) <= 1e-6 * max(1.0, abs(b))
+
+
+def _check_allocation(res, Q, N, Y, strict):
+    """What the solver returns is a real allocation with the objective it claims."""
+    assert res.X.shape == (len(Y), len(N))
+    assert (res.X >= 0).all() and (res.X.sum(axis=0) <= N).all()
+    total = 0.0
+    for m, r in enumerate(res.strategy):
+        d = Y[m][r] - res.X[m] @ Q
+        total += float(d @ d)
+        if strict:
+            assert (d <= 1e-9 * max(1.0, np.abs(Y[m]).max(), np.abs(Q).max())).all()
+    assert _close(total, res.objective)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances(), st.sampled_from(["strict", "relaxed"]))
+def test_matches_brute_force(inst, mode):
+    Q, N, Y = inst
+    strict = mode == "strict"
+    res = allocate(Q, N, Y, mode=mode, time_limit_s=60)
+    expected, _ = brute_force(Q, N, Y, strict)
+    if np.isinf(expected):
+        assert res.status == "infeasible" and res.X is None
+        return
+    assert res.status == "optimal"
+    assert _close(res.objective, expected), (res.objective, expected)
+    assert res.bound <= res.objective + 1e-9 and res.gap <= 1e-6
+    _check_allocation(res, Q, N, Y, strict)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances())
+def test_auto_is_algorithm_1(inst):
+    """auto = strict if the team can meet the requirements, else the relaxed program."""
+    Q, N, Y = inst
+    res = allocate(Q, N, Y, mode="auto", time_limit_s=60)
+    strict_opt, _ = brute_force(Q, N, Y, True)
+    if np.isfinite(strict_opt):
+        assert not res.relaxed and _close(res.objective, strict_opt)
+    else:
+        relaxed_opt, _ = brute_force(Q, N, Y, False)
+        assert res.relaxed and res.notes and _close(res.objective, relaxed_opt)
+    assert res.status == "optimal"
+
+
+def _scip_agrees(inst, strict):
+    ours = allocate(inst.Q, inst.N, inst.Y, mode="strict" if strict else "relaxed",
+                    time_limit_s=120)
+    peer = solve_scip(inst.Q, inst.N, inst.Y, strict, time_limit_s=120)
+    assert peer.status in ("optimal", "infeasible"), peer.status
+    if peer.status == "infeasible":
+        assert ours.status == "infeasible"
+        return
+    assert ours.status == "optimal"
+    assert abs(ours.objective - peer.objective) <= 1e-6 * max(1.0, abs(peer.objective)), (
+        ours.objective, peer.objective)
+    _check_allocation(ours, inst.Q, inst.N, inst.Y, strict)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("strict", [True, False], ids=["strict", "relaxed"])
+def test_matches_scip_on_paper_design(seed, strict):
+    """4 species, 3 traits, 3 tasks, 3 strategies, 6–33 robots: under- to over-resourced."""
+    for inst in numerical_design(np.random.default_rng(seed), 3):
+        _scip_agrees(inst, strict)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("strict", [True, False], ids=["strict", "relaxed"])
+def test_matches_scip_with_dozens_of_strategies(seed, strict):
+    rng = np.random.default_rng(100 + seed)
+    inst = numerical_design(rng, 1)[0]
+    inst.Y = [Ym[:24] for Ym in demonstration_strategies(rng, inst.Y, 8)]
+    _scip_agrees(inst, strict)
+
+
+def test_time_limit_reports_incumbent_bound_and_gap():
+    rng = np.random.default_rng(7)
+    inst = numerical_design(rng, 1, S=10, U=6, M=8, P=5, n_min=20, n_max=100)[0]
+    res = allocate(inst.Q, inst.N, inst.Y, mode="relaxed", time_limit_s=0.5)
+    assert res.status in ("optimal", "time_limit")
+    assert res.X is not None and res.bound <= res.objective + 1e-9
+    if res.status == "time_limit":
+        assert res.gap > 0
+
+
+def test_under_resourced_team_is_relaxed_and_says_so():
+    Q = np.array([[1.0, 0.0], [0.0, 1.0]])
+    N = np.array([2, 1])
+    Y = [np.array([[5.0, 0.0]]), np.array([[0.0, 3.0], [3.0, 3.0]])]
+    res = allocate(Q, N, Y)
+    assert res.relaxed and res.status == "optimal"
+    assert "cannot all be met" in res.notes[0]
+    assert allocate(Q, N, Y, mode="strict").status == "infeasible"
