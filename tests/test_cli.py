@@ -1,0 +1,69 @@
+"""The command line end to end: solve tables and JSON lines, team files with a library."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+
+from coalition_fleet import solve
+from coalition_fleet.documents import schema, validate
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "robotarium.json"
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "coalition_fleet.cli", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_robotarium_example_meets_every_strategy():
+    """The paper's test team can meet one strategy of each task exactly in count terms."""
+    res = solve(json.loads(EXAMPLE.read_text()))
+    validate(res, "result")
+    assert res["status"] == "optimal" and not res["relaxed"]
+    assert all(t["met"] for t in res["tasks"])
+    by_task = {t["name"]: t["assignment"] for t in res["tasks"]}
+    assert by_task["move_debris"]["ground"] == 5
+    assert by_task["search_urban"]["aerial"] == 4
+    assert by_task["retrieve_narrow"]["mini_ground"] == 3
+    assert res["unassigned"] == {"ground": 0, "aerial": 0, "mini_ground": 0, "mini_aerial": 1}
+
+
+def test_solve_json_lines_one_per_file(tmp_path):
+    second = tmp_path / "small.json"
+    doc = json.loads(EXAMPLE.read_text())
+    doc["species"][0]["count"] = 1  # now under-resourced for both debris strategies
+    second.write_text(json.dumps(doc))
+    out = _cli("solve", str(EXAMPLE), str(second), "--json")
+    assert out.returncode == 0, out.stderr
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert [r["file"] for r in rows] == [str(EXAMPLE), str(second)]
+    for r in rows:
+        jsonschema.validate({k: v for k, v in r.items() if k != "file"}, schema("result"))
+    assert rows[1]["relaxed"] and rows[1]["notes"]
+
+
+def test_solve_table(tmp_path):
+    out = _cli("solve", str(EXAMPLE))
+    assert out.returncode == 0, out.stderr
+    assert "optimal" in out.stdout and "move_debris" in out.stdout
+    assert "idle robots: 1 mini_aerial" in out.stdout
+
+
+def test_team_file_with_strategy_library(tmp_path):
+    doc = json.loads(EXAMPLE.read_text())
+    lib = tmp_path / "strategies.json"
+    lib.write_text(json.dumps({"traits": doc["traits"], "tasks": doc["tasks"]}))
+    team = tmp_path / "team.json"
+    team.write_text(json.dumps({"species": doc["species"]}))
+    out = _cli("solve", "--strategies", str(lib), str(team), "--json", "--mode", "strict")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["objective"] == solve(doc)["objective"]
+    team.write_text(json.dumps({"traits": ["x"], "species": doc["species"]}))
+    out = _cli("solve", "--strategies", str(lib), str(team))
+    assert out.returncode == 2 and "differ" in out.stderr
