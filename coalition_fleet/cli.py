@@ -15,7 +15,7 @@ from rich.table import Table
 
 from . import __version__
 from .documents import library_document, load_json
-from .solve import MODES, solve
+from .solver import MODES, solve
 
 EXIT_USAGE = 2
 

@@ -48,7 +48,6 @@ import numpy as np
 import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import pdist, squareform
 from sklearn.base import BaseEstimator
-from sklearn.metrics import silhouette_score
 
 from coalition_fleet.model import Demonstration, StrategyLibrary, TaskStrategies
 
@@ -275,19 +274,45 @@ def _cut_height(Z: np.ndarray, k: int) -> float:
     return (lower + float(heights[n - k])) / 2 if k < n else float(heights[0]) / 2
 
 
-def _gap_ratio(D: np.ndarray, labels: np.ndarray) -> float:
-    """Smallest between-cluster distance over the longest minimum-spanning-tree edge inside."""
-    inner, gap = 0.0, np.inf
+def _gap_ratio(D: np.ndarray, labels: np.ndarray, inner_cache: dict[bytes, float]) -> float:
+    """Smallest between-cluster distance over the longest minimum-spanning-tree edge inside.
+
+    The longest MST edge of a cluster is the top merge of its single-linkage dendrogram;
+    ``inner_cache`` keeps it per cluster because cuts at k and k+1 share all but one cluster.
+    """
+    inner = 0.0
     for c in np.unique(labels):
         member = labels == c
         if member.sum() < 2:
             return 0.0
-        sub = squareform(D[np.ix_(member, member)], checks=False)
-        inner = max(inner, float(sch.linkage(sub, method="single")[-1, 2]))
-        gap = min(gap, float(D[np.ix_(member, ~member)].min()))
+        key = np.packbits(member).tobytes()
+        if key not in inner_cache:
+            sub = squareform(D[np.ix_(member, member)], checks=False)
+            inner_cache[key] = float(sch.linkage(sub, method="single")[-1, 2])
+        inner = max(inner, inner_cache[key])
+    gap = float(D[labels[:, None] != labels[None, :]].min())
     if gap <= 0:
         return 0.0
     return np.inf if inner == 0 else gap / inner
+
+
+def _silhouette(D: np.ndarray, labels: np.ndarray) -> float:
+    """Mean silhouette (b - a) / max(a, b), as sklearn.metrics.silhouette_score, vectorised.
+
+    Scoring the many one-blob reference samples with sklearn would dominate the fit time.
+    """
+    n = len(labels)
+    _, inverse, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    member = np.zeros((n, counts.size))
+    member[np.arange(n), inverse] = 1.0
+    mean_to = (D @ member) / counts  # mean distance from each point to each cluster
+    own = counts[inverse] - 1
+    a = mean_to[np.arange(n), inverse] * counts[inverse] / np.maximum(own, 1)
+    mean_to[np.arange(n), inverse] = np.inf
+    b = mean_to.min(axis=1)
+    denom = np.maximum(a, b)
+    s = np.where((own > 0) & (denom > 0), (b - a) / np.where(denom > 0, denom, 1.0), 0.0)
+    return float(s.mean())
 
 
 def _scores(
@@ -295,13 +320,13 @@ def _scores(
 ) -> dict[int, tuple[float, float]]:
     """Silhouette s_k and gap ratio g_k of the k-cluster cuts that exist, k = 2..k_max."""
     D = squareform(pdist(data))
-    out = {}
+    out: dict[int, tuple[float, float]] = {}
+    inner_cache: dict[bytes, float] = {}
     for k in range(2, k_max + 1):
         labels = sch.fcluster(Z, k, criterion="maxclust")
         if np.unique(labels).size != k:  # tied merge heights: this k is not a cut
             continue
-        out[k] = (float(silhouette_score(D, labels, metric="precomputed")),
-                  _gap_ratio(D, labels))
+        out[k] = (_silhouette(D, labels), _gap_ratio(D, labels, inner_cache))
     return out
 
 

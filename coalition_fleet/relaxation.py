@@ -12,9 +12,10 @@ Tasks couple only through Σ_m x_m ≤ N (eq. num_agent_consv).
 
 In strict mode the requirement rows Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r (eq. desired-task-req) are first
 imposed as they are.  ProxSuite does not certify infeasibility (it runs to its iteration
-limit), so when that solve fails the node is checked with an LP (HiGHS) and, if feasible,
-re-solved in elastic form: non-negative slacks on the requirement rows with a linear penalty,
-a QP that is always feasible and whose value is still a lower bound.
+limit), so when that solve fails the node is re-solved in elastic form: non-negative slacks
+on the requirement rows with a linear penalty, a QP that is always feasible and whose value
+is still a lower bound.  If that bound does not prune the node but its slacks stay positive,
+an LP (HiGHS) decides whether the node is infeasible.
 
 The bound returned is not ProxSuite's objective but a Lagrangian bound evaluated at its
 primal-dual point, which is valid whatever the QP tolerance ("safeguarded bound").
@@ -28,7 +29,10 @@ import numpy as np
 import proxsuite
 from scipy.optimize import linprog
 
+import os
 INF = 1e20  # ProxSuite's notion of an absent bound
+PRECONDITION = os.environ.get("CF_PRE", "1") == "1"
+EPS = float(os.environ.get("CF_EPS", "1e-9"))
 
 
 @dataclass
@@ -59,7 +63,7 @@ class HullRelaxation:
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
                  ftol: float = 0.0, elastic: bool = False, penalty: float = 1e3,
-                 eps: float = 1e-9) -> None:
+                 eps: float = EPS) -> None:
         self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
@@ -198,7 +202,7 @@ class HullRelaxation:
         qp.settings.eps_abs = self.eps
         qp.settings.eps_rel = 0.0
         # The hard strict form fails fast on infeasible nodes; the others always converge.
-        qp.settings.max_iter = 300 if self.strict and not self.elastic else 5000
+        qp.settings.max_iter = 100 if self.strict and not self.elastic else 5000
         return qp
 
     def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
@@ -220,7 +224,7 @@ class HullRelaxation:
         qp = self._new_qp()
         if warm is not None:
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-        qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub)
+        qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub, compute_preconditioner=PRECONDITION)
         if warm is not None:
             qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
         else:
@@ -228,9 +232,6 @@ class HullRelaxation:
         self.solves += 1
         if self.strict and not self.elastic and \
                 qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-            if self._lp_infeasible(lb, ub, C):
-                return NodeSolution(np.inf, np.zeros((self.M, self.Q.shape[0])), [], 0.0, True,
-                                    None)
             if self._twin is None:
                 self._twin = HullRelaxation(*self._args)
             sol = self._twin.solve(lo, hi, enabled, None, cutoff)
@@ -243,7 +244,7 @@ class HullRelaxation:
         if warm is not None and (not np.isfinite(bound)
                                  or objective - bound > 1e-7 * (1.0 + abs(objective))):
             qp = self._new_qp()  # an inaccurate warm-started solve: retry from scratch once
-            qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub)
+            qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub, compute_preconditioner=PRECONDITION)
             qp.solve()
             self.solves += 1
             bound2, xhat2 = self._safeguarded_bound(qp.results, lb, ub, C)

@@ -30,6 +30,7 @@ MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
 FEAS_TOL = 1e-9  # requirements count as met within this (relative to the largest value)
 INT_TOL = 1e-6
+POLISH_WITHIN = 1.25  # local search from rounded points within 25 % of the incumbent
 
 
 @dataclass
@@ -69,6 +70,7 @@ class _Node:
     lo: np.ndarray = field(compare=False)
     hi: np.ndarray = field(compare=False)
     warm: tuple | None = field(compare=False, default=None)  # (pattern, primal, dual)
+    branch: tuple | None = field(compare=False, default=None)  # (up, m, s, distance)
 
 
 @dataclass
@@ -104,6 +106,9 @@ class _Tree:
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
         self._tried: set[bytes] = set()
+        # pseudo-costs: bound gain per unit of rounding distance, per direction and count
+        self._pc = np.zeros((2, self.M, self.S))
+        self._pc_n = np.zeros((2, self.M, self.S))
         self.qp_solves = 0
         if incumbent is not None:
             self.offer(incumbent, polish=False)
@@ -115,10 +120,10 @@ class _Tree:
             return
         self._tried.add(key)
         X = repair(X, self.N, self.ev)
-        if polish:
+        value = self.ev.total(X)[0]
+        # Descent pays off only from points near the incumbent; far ones are left as they are.
+        if polish and (not np.isfinite(self.best) or value < self.best * POLISH_WITHIN):
             X, value = local_search(X, self.N, self.ev)
-        else:
-            value = self.ev.total(X)[0]
         if value < self.best:
             self.best_X, self.best = X.copy(), value
 
@@ -207,6 +212,10 @@ class _Tree:
             uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
                             if r < 0 and m not in cands)
             bound = max(bound, sol.bound + uncovered)
+            if node.branch is not None:
+                up, bm, bs, dist = node.branch
+                self._pc[up, bm, bs] += max(bound - node.bound, 0.0) / max(dist, 1e-6)
+                self._pc_n[up, bm, bs] += 1
         if bound >= self.best - self._tol():
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
@@ -236,7 +245,7 @@ class _Tree:
         frac = np.abs(x - np.rint(x))
         frac[lo == hi] = -1.0
         if frac.max() > INT_TOL:
-            m, s = np.unravel_index(np.argmax(frac), frac.shape)
+            m, s = self._branching_variable(x, frac)
             v = x[m, s]
         else:
             # Integral relaxation whose bound is not yet tight (QP tolerance): split the
@@ -248,8 +257,20 @@ class _Tree:
         down_hi[m, s] = int(np.floor(v))
         up_lo = lo.copy()
         up_lo[m, s] = int(np.floor(v)) + 1
-        return [_Node(bound, -depth, next(counter), fixed, lo, down_hi, warm),
-                _Node(bound, -depth, next(counter), fixed, up_lo, hi, warm)]
+        f = v - np.floor(v)
+        return [_Node(bound, -depth, next(counter), fixed, lo, down_hi, warm, (0, m, s, f)),
+                _Node(bound, -depth, next(counter), fixed, up_lo, hi, warm, (1, m, s, 1 - f))]
+
+    def _branching_variable(self, x: np.ndarray, frac: np.ndarray) -> tuple[int, int]:
+        """Pseudo-cost branching (product rule); unseen directions get the mean pseudo-cost."""
+        seen = self._pc_n > 0
+        mean = self._pc[seen].sum() / self._pc_n[seen].sum() if seen.any() else 1.0
+        pc = np.where(seen, self._pc / np.maximum(self._pc_n, 1), mean)
+        f = x - np.floor(x)
+        score = np.maximum(pc[0] * f, 1e-12) * np.maximum(pc[1] * (1 - f), 1e-12)
+        score[frac <= INT_TOL] = -1.0
+        m, s = np.unravel_index(np.argmax(score), score.shape)
+        return int(m), int(s)
 
 
 def _solve_mode(Q, N, Y, strict, deadline) -> _TreeResult:

@@ -1,0 +1,548 @@
+"""Race `coalition_fleet.allocate` against Gurobi and SCIP on the same instances.
+
+    .venv/bin/python benchmarks/solver.py [--family NAME ...] [--quick] [--time-limit S]
+                                          [--seed N] [--markdown FILE] [--peers NAME ...]
+
+Every solver runs Algorithm 1 ("auto"): the strict program (requirements Qᵀx_m ≥ ŷ_m^r) and,
+only if that is infeasible, the relaxed one.  Ours does this inside `allocate`; the peers
+(`coalition_fleet.reference`) are called strict first and relaxed after an infeasible
+verdict, and the wall time of the whole thing (model building included) is what is reported.
+All three run single-threaded in this process, one after the other, with the same time limit.
+
+Gurobi's pip licence is size-limited (at most 2000 variables and 2000 constraints, and at most
+200 variables once the model is quadratic, as this program always is).  Gurobi is given the
+hull form when that fits and the compact form (fewer variables) otherwise; attempts rejected
+by the licence are not timed, and an instance where neither form fits is reported as
+"size limit".  SCIP always gets the hull form.
+
+Instances are reproducible from (--seed, family, index): each family draws from its own
+generator, and a --quick family is a prefix of the full one (same first instances).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from anywhere, without installing
+    sys.path.insert(0, str(ROOT))
+
+from coalition_fleet.instances import demonstration_strategies, numerical_design  # noqa: E402
+from coalition_fleet.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
+from coalition_fleet import allocate  # noqa: E402
+
+FAMILIES = ("paper", "na40", "na240", "scale", "growth")
+FAMILY_IDS = {name: i + 1 for i, name in enumerate(FAMILIES)}  # seeds the family's generator
+COUNTS = {"paper": (60, 3), "na40": (20, 2), "na240": (10, 2), "scale": (10, 2)}  # full, quick
+NA_STRATEGIES = {"na40": 40, "na240": 240}
+GROWTH: dict[str, tuple[float, ...]] = {  # one dimension varied around the paper's design
+    "tasks": (2, 3, 4, 5, 6),
+    "species": (2, 4, 6, 8, 10),
+    "strategies": (2, 5, 10, 15, 20),
+    "team size ×": (0.5, 1, 2, 4, 8),  # robots per species in [6, 33] scaled
+}
+GROWTH_COUNTS = (3, 1)  # instances per setting: full, quick
+PEERS = ("gurobi", "scip")
+PEER_NAMES = {"gurobi": "Gurobi", "scip": "SCIP"}
+DEFAULT_LIMIT, QUICK_LIMIT = 60.0, 2.0
+REL_TOL = 1e-6  # objectives agree within this, relative (floor 1)
+LIMIT_FRACTION = 0.9  # a phase stopped after this share of its limit ran out of time
+
+DONE = ("optimal", "infeasible")
+UNRUN = ("size limit", "error", "unavailable")
+VERDICTS = ("agree", "disagree", "time limit", "size limit", "error", "unavailable")
+
+
+@dataclass
+class Case:
+    family: str
+    index: int
+    Q: np.ndarray
+    N: np.ndarray
+    Y: list[np.ndarray]
+    setting: tuple[str, float] | None = None  # growth: (dimension, value)
+
+    @property
+    def label(self) -> str:
+        where = f" {self.setting[0]}={_num(self.setting[1])}" if self.setting else ""
+        return f"{self.family}{where} #{self.index}"
+
+
+@dataclass
+class Run:
+    """One solver's Algorithm 1 on one case."""
+
+    status: str  # optimal | infeasible | time limit | size limit | error | unavailable
+    relaxed: bool | None = None  # requirements dropped (strict program infeasible)
+    objective: float | None = None  # as the solver reported it
+    evaluated: float | None = None  # its X evaluated here, in its mode
+    X: np.ndarray | None = None
+    seconds: float | None = None
+    nodes: int | None = None
+    form: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ran(self) -> bool:
+        return self.status not in UNRUN
+
+    @property
+    def value(self) -> float | None:
+        """The objective to trust: the evaluation of X when there is one."""
+        if self.evaluated is not None and math.isfinite(self.evaluated):
+            return self.evaluated
+        return self.objective
+
+
+@dataclass
+class Result:
+    case: Case
+    ours: Run
+    peers: dict[str, Run]
+    verdicts: dict[str, str]
+
+
+# ---------------------------------------------------------------------------------------------
+# instances
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
+
+
+def _rng(seed: int, *keys: int) -> np.random.Generator:
+    return np.random.default_rng([seed, *keys])
+
+
+def _no_abstraction(rng: np.random.Generator, Y: list[np.ndarray],
+                    count: int) -> list[np.ndarray]:
+    """Every demonstration a strategy: `count` noisy demonstrations per task, spread evenly."""
+    per = math.ceil(count / max(Ym.shape[0] for Ym in Y))
+    out = []
+    for Ym in demonstration_strategies(rng, Y, per):
+        keep = np.sort(rng.choice(Ym.shape[0], size=count, replace=False))
+        out.append(Ym[keep])
+    return out
+
+
+def _growth_design(dim: str, value: float) -> dict[str, int]:
+    if dim == "tasks":
+        return {"M": int(value)}
+    if dim == "species":
+        return {"S": int(value)}
+    if dim == "strategies":
+        return {"P": int(value)}
+    return {"n_min": max(1, round(6 * value)), "n_max": max(1, round(33 * value))}
+
+
+def build_family(name: str, seed: int, quick: bool) -> list[Case]:
+    fid = FAMILY_IDS[name]
+    if name == "growth":
+        cases = []
+        n = GROWTH_COUNTS[quick]
+        for d, (dim, values) in enumerate(GROWTH.items()):
+            for v, value in enumerate(values):
+                if quick and value not in (values[0], values[-1]):
+                    continue
+                teams = numerical_design(_rng(seed, fid, d, v), n, **_growth_design(dim, value))
+                cases += [Case(name, i, t.Q, t.N, t.Y, (dim, value)) for i, t in enumerate(teams)]
+        return cases
+    n = COUNTS[name][quick]
+    if name == "scale":
+        teams = numerical_design(_rng(seed, fid), n, S=10, U=6, M=8, P=5, n_min=20, n_max=100)
+    else:
+        teams = numerical_design(_rng(seed, fid), n)
+    Y = teams[0].Y  # the team set shares one strategy library
+    if name in NA_STRATEGIES:  # its own generator, so quick is a prefix of full
+        Y = _no_abstraction(_rng(seed, fid, 1), Y, NA_STRATEGIES[name])
+    return [Case(name, i, t.Q, t.N, Y) for i, t in enumerate(teams)]
+
+
+# ---------------------------------------------------------------------------------------------
+# running
+
+
+def evaluate(case: Case, X: np.ndarray | None, strict: bool) -> float | None:
+    """Σ_m min_r ‖ŷ_m^r − Qᵀx_m‖² over the strategies X meets (strict), ∞ if X is infeasible."""
+    if X is None:
+        return None
+    X = np.asarray(X, np.int64)
+    if (X < 0).any() or (X.sum(axis=0) > case.N).any():
+        return math.inf
+    scale = max(1.0, float(np.abs(case.Q).max()), max(float(np.abs(Ym).max()) for Ym in case.Y))
+    total = 0.0
+    for m, Ym in enumerate(case.Y):
+        supply = X[m] @ case.Q
+        cost = ((Ym - supply) ** 2).sum(axis=1)
+        if strict:
+            cost = np.where((Ym <= supply + 1e-9 * scale).all(axis=1), cost, np.inf)
+        total += float(cost.min())
+    return total
+
+
+def run_ours(case: Case, limit: float) -> Run:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        t0 = time.perf_counter()
+        a = allocate(case.Q, case.N, case.Y, mode="auto", time_limit_s=limit)
+        seconds = time.perf_counter() - t0
+    notes = list(a.notes)
+    notes += sorted({f"{w.category.__name__}: {w.message} ({Path(w.filename).name}:{w.lineno})"
+                     for w in caught})
+    status = "time limit" if a.status == "time_limit" else a.status
+    if a.relaxed and any("time limit" in n for n in a.notes):
+        status = "time limit"  # strict infeasibility not proven: the strict phase ran out
+    return Run(status, a.relaxed, a.objective, evaluate(case, a.X, not a.relaxed), a.X, seconds,
+               a.nodes, notes=notes)
+
+
+Solve = Callable[..., PeerResult]
+
+
+def _size_limited(res: PeerResult) -> bool:
+    return res.status.startswith("error") and ("size-limited" in res.status
+                                               or "too large" in res.status)
+
+
+def _phase(solve: Solve, forms: Sequence[str], case: Case, strict: bool,
+           limit: float) -> tuple[PeerResult, str | None, float]:
+    """The first form the licence accepts: (result, form, wall seconds of that attempt)."""
+    res = PeerResult("error: no form", None, None, 0.0)
+    for form in forms:
+        t0 = time.perf_counter()
+        res = solve(case.Q, case.N, case.Y, strict, limit, form=form)
+        seconds = time.perf_counter() - t0
+        if not _size_limited(res):
+            return res, form, seconds
+    return res, None, 0.0
+
+
+def _normalise(res: PeerResult, limit: float, peer: str, notes: list[str]) -> PeerResult:
+    """Read a "time_limit" that came well before the limit for what it is."""
+    if res.status != "time_limit" or res.seconds >= LIMIT_FRACTION * limit:
+        return res
+    if res.X is None:
+        # reference.py reads every solution-less stop but INFEASIBLE as a time limit; Gurobi's
+        # presolve answers INF_OR_UNBD, and the objective (a sum of squares) is bounded.
+        notes.append(f"{PEER_NAMES[peer]} stopped without a solution after {res.seconds:.3g} s: "
+                     "read as infeasible (INF_OR_UNBD)")
+        return PeerResult("infeasible", None, None, res.seconds)
+    # e.g. SCIP's gap limit (1e-9): optimal for our purposes
+    notes.append(f"{PEER_NAMES[peer]} stopped with a solution after {res.seconds:.3g} s, before "
+                 "its time limit: read as optimal")
+    return PeerResult("optimal", res.objective, res.X, res.seconds)
+
+
+def run_peer(peer: str, case: Case, limit: float) -> Run:
+    """Algorithm 1 with a general-purpose solver: strict, relaxed after an infeasible verdict."""
+    solve: Solve = {"gurobi": solve_gurobi, "scip": solve_scip}[peer]
+    forms = ("hull", "compact") if peer == "gurobi" else ("hull",)
+    notes: list[str] = []
+    res, form, seconds = _phase(solve, forms, case, True, limit)
+    res = _normalise(res, limit, peer, notes)
+    relaxed = False
+    if form is not None and res.status == "infeasible":
+        relaxed = True  # Algorithm 1: the strict program is infeasible, drop the requirements
+        rest = max(limit - seconds, 0.5)
+        res, form, more = _phase(solve, forms, case, False, rest)
+        res = _normalise(res, rest, peer, notes)
+        seconds += more
+    if form is None:
+        return Run("size limit", notes=[res.status])
+    if res.status.startswith("error"):
+        return Run("error", form=form, seconds=seconds, notes=[res.status])
+    status = "time limit" if res.status == "time_limit" else res.status
+    return Run(status, relaxed, res.objective, evaluate(case, res.X, not relaxed), res.X,
+               seconds, form=form, notes=notes)
+
+
+def _close(a: float, b: float) -> bool:
+    return abs(a - b) <= REL_TOL * max(1.0, abs(a), abs(b))
+
+
+def _values(run: Run) -> list[float]:
+    return [v for v in (run.objective, run.evaluated) if v is not None and math.isfinite(v)]
+
+
+def _beats(a: Run, b: Run) -> bool:
+    """Run a holds a solution strictly better than b's proven optimum, or b wrongly relaxed."""
+    if b.status != "optimal" or a.value is None or not math.isfinite(a.value):
+        return False
+    if b.relaxed and not a.relaxed:  # a meets every requirement, b claimed nothing does
+        return True
+    return a.relaxed == b.relaxed and b.value is not None and a.value < b.value and not _close(
+        a.value, b.value)
+
+
+def verdict(ours: Run, peer: Run) -> str:
+    if not peer.ran:
+        return peer.status
+    if ours.status in DONE and peer.status in DONE:
+        if ours.status != peer.status or ours.relaxed != peer.relaxed:
+            return "disagree"
+        if ours.status == "infeasible":
+            return "agree"
+        same = any(_close(a, b) for a in _values(ours) for b in _values(peer))
+        return "agree" if same else "disagree"
+    # one of them stopped at its limit: only a contradiction of a proof counts against it
+    if _beats(peer, ours) or _beats(ours, peer):
+        return "disagree"
+    return "time limit"
+
+
+def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str, bool]) -> Result:
+    ours = run_ours(case, limit)
+    runs = {p: run_peer(p, case, limit) if available[p] else Run("unavailable") for p in peers}
+    return Result(case, ours, runs, {p: verdict(ours, r) for p, r in runs.items()})
+
+
+# ---------------------------------------------------------------------------------------------
+# reporting
+
+
+def _t(v: float | None) -> str:
+    return "—" if v is None or not math.isfinite(v) else f"{v:.3f}"
+
+
+def _ratio(a: float | None, b: float | None) -> str:
+    return "—" if a is None or b is None or b <= 0 else f"{a / b:.2f}×"
+
+
+def _median(xs: Sequence[float]) -> float | None:
+    return float(np.median(xs)) if len(xs) else None
+
+
+def _status(run: Run) -> str:
+    s = run.status
+    if run.relaxed and s in ("optimal", "time limit"):
+        s += " (relaxed)"
+    if run.form and run.form != "hull":
+        s += f" [{run.form}]"
+    return s
+
+
+def _counts(verdicts: Sequence[str]) -> str:
+    c = Counter(verdicts)
+    return ", ".join(f"{c[v]} {v}" for v in VERDICTS if c[v]) or "—"
+
+
+@dataclass
+class Summary:
+    """One row of a summary table: a family or a growth setting."""
+
+    key: list[str]
+    n: int
+    ours: float | None
+    nodes: float | None
+    peer: dict[str, float | None]  # median over the instances the peer ran
+    ratio: dict[str, str]  # median of ours / median of the peer, over those same instances
+    agree: dict[str, str]
+    forms: str
+    limits: str
+
+
+def summarize(key: list[str], results: Sequence[Result], peers: Sequence[str]) -> Summary:
+    ours = [r.ours.seconds or 0.0 for r in results]
+    nodes = [float(r.ours.nodes) for r in results if r.ours.nodes is not None]
+    med, ratio, agree = {}, {}, {}
+    for p in peers:
+        ran = [r for r in results if r.peers[p].ran]
+        med[p] = _median([r.peers[p].seconds or 0.0 for r in ran])
+        ratio[p] = _ratio(_median([r.ours.seconds or 0.0 for r in ran]), med[p])
+        agree[p] = _counts([r.verdicts[p] for r in results])
+    forms = Counter(r.peers["gurobi"].form for r in results
+                    if "gurobi" in r.peers and r.peers["gurobi"].form)
+    limits = [f"ours {sum(r.ours.status == 'time limit' for r in results)}"]
+    limits += [f"{PEER_NAMES[p]} {sum(r.peers[p].status == 'time limit' for r in results)}"
+               for p in peers]
+    return Summary(key, len(results), _median(ours), _median(nodes), med, ratio, agree,
+                   ", ".join(f"{f} {k}" for f, k in forms.most_common()) or "—",
+                   " / ".join(limits))
+
+
+def summary_rows(rows: Sequence[Summary], peers: Sequence[str],
+                 key_names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    head = [*key_names, "n", "ours median s", "ours nodes median"]
+    for p in peers:
+        head += [f"{PEER_NAMES[p]} median s", f"ours / {PEER_NAMES[p]}"]
+    if "gurobi" in peers:
+        head.append("Gurobi form")
+    head += [f"agreement {PEER_NAMES[p]}" for p in peers]
+    head.append("time limits hit")
+    body = []
+    for s in rows:
+        row = [*s.key, str(s.n), _t(s.ours), "—" if s.nodes is None else f"{s.nodes:.0f}"]
+        for p in peers:
+            row += [_t(s.peer[p]), s.ratio[p]]
+        if "gurobi" in peers:
+            row.append(s.forms)
+        row += [s.agree[p] for p in peers]
+        row.append(s.limits)
+        body.append(row)
+    return head, body
+
+
+def rich_table(title: str, head: Sequence[str], body: Sequence[Sequence[str]]) -> Table:
+    table = Table(title=title, title_justify="left")
+    for h in head:
+        table.add_column(h, justify="left" if h in ("family", "dimension", "setting") else "right")
+    for row in body:
+        table.add_row(*[f"[bold red]{c}[/]" if c == "disagree" else c for c in row])
+    return table
+
+
+def markdown_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def instance_table(family: str, results: Sequence[Result], peers: Sequence[str]) -> Table:
+    head = ["#"] + (["setting"] if family == "growth" else [])
+    head += ["ours", "objective", "nodes", "ours s"]
+    for p in peers:
+        head += [PEER_NAMES[p], f"{PEER_NAMES[p]} s", "agree"]
+    body = []
+    for r in results:
+        row = [str(r.case.index)]
+        if r.case.setting:
+            row.append(f"{r.case.setting[0]}={_num(r.case.setting[1])}")
+        row += [_status(r.ours), "—" if r.ours.objective is None else f"{r.ours.objective:.6g}",
+                str(r.ours.nodes), _t(r.ours.seconds)]
+        for p in peers:
+            run = r.peers[p]
+            row += [_status(run), _t(run.seconds) if run.ran else "—", r.verdicts[p]]
+        body.append(row)
+    return rich_table(f"{family}: per instance", head, body)
+
+
+def _array(a: np.ndarray) -> str:
+    return np.array2string(np.asarray(a), separator=", ", threshold=sys.maxsize,
+                           max_line_width=100, floatmode="unique")
+
+
+def disagreement_report(r: Result, peer: str, seed: int) -> str:
+    run, c = r.peers[peer], r.case
+    lines = [f"{c.label} (seed {seed}): ours {_status(r.ours)} objective {r.ours.objective!r} "
+             f"(X evaluates to {r.ours.evaluated!r}), {PEER_NAMES[peer]} {_status(run)} "
+             f"objective {run.objective!r} (X evaluates to {run.evaluated!r})",
+             f"ours X = {_array(r.ours.X) if r.ours.X is not None else None}",
+             f"{PEER_NAMES[peer]} X = {_array(run.X) if run.X is not None else None}",
+             f"Q = {_array(c.Q)}", f"N = {_array(c.N)}"]
+    lines += [f"Y[{m}] = {_array(Ym)}" for m, Ym in enumerate(c.Y)]
+    lines += [f"note: {n}" for n in r.ours.notes + run.notes]
+    return "\n".join(lines)
+
+
+def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
+    available, versions = {}, []
+    for p in peers:
+        try:
+            if p == "gurobi":
+                import gurobipy
+
+                versions.append("Gurobi " + ".".join(map(str, gurobipy.gurobi.version())))
+            else:
+                import pyscipopt
+
+                versions.append(f"SCIP {pyscipopt.Model().version()} "
+                                f"(PySCIPOpt {pyscipopt.__version__})")
+            available[p] = True
+        except Exception as exc:  # a peer that is not installed is reported, not fatal
+            available[p] = False
+            versions.append(f"{PEER_NAMES[p]} unavailable ({exc})")
+    return available, versions
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--family", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    ap.add_argument("--quick", action="store_true",
+                    help=f"2–3 instances per family, time limit {QUICK_LIMIT:g} s by default")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help=f"per solver and instance, seconds (default {DEFAULT_LIMIT:g})")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--peers", nargs="+", choices=PEERS, default=list(PEERS))
+    ap.add_argument("--markdown", type=Path, default=None, help="write the summaries here")
+    args = ap.parse_args(argv)
+    limit = args.time_limit or (QUICK_LIMIT if args.quick else DEFAULT_LIMIT)
+    peers = [p for p in PEERS if p in args.peers]
+    probe = Console()
+    console = probe if probe.is_terminal else Console(width=max(probe.width, 180))
+    available, versions = _versions(peers)
+    header = (f"seed {args.seed}, time limit {limit:g} s per solver and instance"
+              f"{', quick' if args.quick else ''}; {'; '.join(versions)}")
+    console.print(header)
+
+    results: dict[str, list[Result]] = {}
+    disagreements: list[str] = []
+    t_start = time.perf_counter()
+    for family in [f for f in FAMILIES if f in args.family]:
+        cases = build_family(family, args.seed, args.quick)
+        out: list[Result] = []
+        with console.status("") as status:
+            for k, case in enumerate(cases):
+                status.update(f"{case.label} ({k + 1}/{len(cases)})")
+                out.append(run_case(case, limit, peers, available))
+        results[family] = out
+        console.print(instance_table(family, out, peers))
+        for r in out:
+            for p in peers:
+                if r.verdicts[p] == "disagree":
+                    disagreements.append(disagreement_report(r, p, args.seed))
+
+    fam = [summarize([f], rs, peers) for f, rs in results.items() if f != "growth"]
+    tables: list[tuple[str, list[str], list[list[str]]]] = []
+    if fam:
+        tables.append(("Per family", *summary_rows(fam, peers, ["family"])))
+    if "growth" in results:
+        groups: dict[tuple[str, float], list[Result]] = {}
+        for r in results["growth"]:
+            assert r.case.setting is not None
+            groups.setdefault(r.case.setting, []).append(r)
+        grow = [summarize([dim, _num(v)], rs, peers) for (dim, v), rs in groups.items()]
+        tables.append(("Growth (one dimension varied around the paper's design)",
+                       *summary_rows(grow, peers, ["dimension", "setting"])))
+    for title, head, body in tables:
+        console.print(rich_table(title, head, body))
+    notes = sorted({n for rs in results.values() for r in rs for n in r.ours.notes
+                    if "Warning" in n})
+    for n in notes:
+        console.print(f"[yellow]ours warned[/]: {n}")
+    if disagreements:
+        console.print(f"[bold red]{len(disagreements)} disagreement(s):[/]")
+        for d in disagreements:
+            console.print(d, markup=False, highlight=False)
+    else:
+        console.print("No disagreements.")
+    console.print(f"total {time.perf_counter() - t_start:.1f} s")
+
+    if args.markdown:
+        parts = [f"Benchmark: {header}.", ""]
+        for title, head, body in tables:
+            parts += [f"**{title}**", "", markdown_table(head, body), ""]
+        parts += ["Times are wall seconds of the whole of Algorithm 1 (model building included); "
+                  "a run stopped by its time limit counts as the limit.  Ratios are medians "
+                  "over the instances the peer could run.", ""]
+        if disagreements:
+            parts += ["**Disagreements**", ""] + [f"```\n{d}\n```" for d in disagreements]
+        args.markdown.write_text("\n".join(parts) + "\n")
+        console.print(f"wrote {args.markdown}")
+    return 1 if disagreements else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
