@@ -39,9 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere, without installing
     sys.path.insert(0, str(ROOT))
 
+from coalition_fleet import allocate  # noqa: E402
 from coalition_fleet.instances import demonstration_strategies, numerical_design  # noqa: E402
 from coalition_fleet.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
-from coalition_fleet import allocate  # noqa: E402
 
 FAMILIES = ("paper", "na40", "na240", "scale", "growth")
 FAMILY_IDS = {name: i + 1 for i, name in enumerate(FAMILIES)}  # seeds the family's generator
@@ -287,6 +287,7 @@ def _beats(a: Run, b: Run) -> bool:
 
 
 def verdict(ours: Run, peer: Run) -> str:
+    """agree | disagree | time limit[, ours/peer better] | size limit | error | unavailable."""
     if not peer.ran:
         return peer.status
     if ours.status in DONE and peer.status in DONE:
@@ -299,7 +300,10 @@ def verdict(ours: Run, peer: Run) -> str:
     # one of them stopped at its limit: only a contradiction of a proof counts against it
     if _beats(peer, ours) or _beats(ours, peer):
         return "disagree"
-    return "time limit"
+    a, b = ours.value, peer.value
+    if a is None or b is None or ours.relaxed != peer.relaxed or _close(a, b):
+        return "time limit"
+    return f"time limit, {'ours' if a < b else 'peer'} better"
 
 
 def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str, bool]) -> Result:
@@ -334,8 +338,11 @@ def _status(run: Run) -> str:
 
 
 def _counts(verdicts: Sequence[str]) -> str:
-    c = Counter(verdicts)
-    return ", ".join(f"{c[v]} {v}" for v in VERDICTS if c[v]) or "—"
+    """"k/n" instances agreeing, then what the others were."""
+    c = Counter(v.split(",")[0] for v in verdicts)
+    rest = ", ".join(f"{c[v]} {'DISAGREE' if v == 'disagree' else v}" for v in VERDICTS[1:]
+                     if c[v])
+    return f"{c['agree']}/{len(verdicts)}" + (f" ({rest})" if rest else "")
 
 
 @dataclass
@@ -364,42 +371,47 @@ def summarize(key: list[str], results: Sequence[Result], peers: Sequence[str]) -
         agree[p] = _counts([r.verdicts[p] for r in results])
     forms = Counter(r.peers["gurobi"].form for r in results
                     if "gurobi" in r.peers and r.peers["gurobi"].form)
-    limits = [f"ours {sum(r.ours.status == 'time limit' for r in results)}"]
-    limits += [f"{PEER_NAMES[p]} {sum(r.peers[p].status == 'time limit' for r in results)}"
-               for p in peers]
+    limits = [sum(r.ours.status == "time limit" for r in results)]
+    limits += [sum(r.peers[p].status == "time limit" for r in results) for p in peers]
     return Summary(key, len(results), _median(ours), _median(nodes), med, ratio, agree,
                    ", ".join(f"{f} {k}" for f, k in forms.most_common()) or "—",
-                   " / ".join(limits))
+                   " / ".join(map(str, limits)))
 
 
-def summary_rows(rows: Sequence[Summary], peers: Sequence[str],
-                 key_names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+def time_rows(rows: Sequence[Summary], peers: Sequence[str],
+              key_names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
     head = [*key_names, "n", "ours median s", "ours nodes median"]
     for p in peers:
         head += [f"{PEER_NAMES[p]} median s", f"ours / {PEER_NAMES[p]}"]
-    if "gurobi" in peers:
-        head.append("Gurobi form")
-    head += [f"agreement {PEER_NAMES[p]}" for p in peers]
-    head.append("time limits hit")
     body = []
     for s in rows:
         row = [*s.key, str(s.n), _t(s.ours), "—" if s.nodes is None else f"{s.nodes:.0f}"]
         for p in peers:
             row += [_t(s.peer[p]), s.ratio[p]]
-        if "gurobi" in peers:
-            row.append(s.forms)
-        row += [s.agree[p] for p in peers]
-        row.append(s.limits)
         body.append(row)
+    return head, body
+
+
+def agreement_rows(rows: Sequence[Summary], peers: Sequence[str],
+                   key_names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    head = [*key_names, "n"] + (["Gurobi form"] if "gurobi" in peers else [])
+    head += [f"agree with {PEER_NAMES[p]}" for p in peers]
+    head.append("time limits hit (" + " / ".join(["ours"] + [PEER_NAMES[p] for p in peers]) + ")")
+    body = []
+    for s in rows:
+        row = [*s.key, str(s.n)] + ([s.forms] if "gurobi" in peers else [])
+        body.append(row + [s.agree[p] for p in peers] + [s.limits])
     return head, body
 
 
 def rich_table(title: str, head: Sequence[str], body: Sequence[Sequence[str]]) -> Table:
     table = Table(title=title, title_justify="left")
     for h in head:
-        table.add_column(h, justify="left" if h in ("family", "dimension", "setting") else "right")
+        numeric = h in ("#", "n", "nodes", "objective") or "median" in h or h.endswith(" s") \
+            or h.startswith("ours / ")
+        table.add_column(h, justify="right" if numeric else "left")
     for row in body:
-        table.add_row(*[f"[bold red]{c}[/]" if c == "disagree" else c for c in row])
+        table.add_row(*[f"[bold red]{c}[/]" if "disagree" in c.lower() else c for c in row])
     return table
 
 
@@ -507,15 +519,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     fam = [summarize([f], rs, peers) for f, rs in results.items() if f != "growth"]
     tables: list[tuple[str, list[str], list[list[str]]]] = []
     if fam:
-        tables.append(("Per family", *summary_rows(fam, peers, ["family"])))
+        tables.append(("Per family: median wall seconds", *time_rows(fam, peers, ["family"])))
+        tables.append(("Per family: agreement", *agreement_rows(fam, peers, ["family"])))
     if "growth" in results:
         groups: dict[tuple[str, float], list[Result]] = {}
         for r in results["growth"]:
             assert r.case.setting is not None
             groups.setdefault(r.case.setting, []).append(r)
         grow = [summarize([dim, _num(v)], rs, peers) for (dim, v), rs in groups.items()]
-        tables.append(("Growth (one dimension varied around the paper's design)",
-                       *summary_rows(grow, peers, ["dimension", "setting"])))
+        keys = ["dimension", "setting"]
+        tables.append(("Growth, one dimension varied around the paper's design: median wall "
+                       "seconds", *time_rows(grow, peers, keys)))
+        tables.append(("Growth: agreement", *agreement_rows(grow, peers, keys)))
     for title, head, body in tables:
         console.print(rich_table(title, head, body))
     notes = sorted({n for rs in results.values() for r in rs for n in r.ours.notes

@@ -106,6 +106,7 @@ def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
         model.Params.MIPGap = 1e-9
         model.Params.MIPGapAbs = 1e-9
         model.Params.Threads = 1
+        model.Params.DualReductions = 0  # so that infeasible is reported as INFEASIBLE
         x = model.addVars(M, S, vtype=gp.GRB.INTEGER, lb=0, ub={(m, s): int(N[s]) for m in range(M)
                                                                  for s in range(S)})
         obj = gp.QuadExpr()
@@ -145,7 +146,7 @@ def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
         seconds = time.perf_counter() - t0
     except gp.GurobiError as exc:
         return PeerResult(f"error: {exc}", None, None, 0.0)
-    if model.Status == gp.GRB.INFEASIBLE:
+    if model.Status in (gp.GRB.INFEASIBLE, gp.GRB.INF_OR_UNBD):  # objective ≥ 0: not unbounded
         return PeerResult("infeasible", None, None, seconds)
     if model.SolCount == 0:
         return PeerResult("time_limit", None, None, seconds)

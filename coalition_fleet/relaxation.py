@@ -29,10 +29,9 @@ import numpy as np
 import proxsuite
 from scipy.optimize import linprog
 
-import os
 INF = 1e20  # ProxSuite's notion of an absent bound
-PRECONDITION = os.environ.get("CF_PRE", "1") == "1"
-EPS = float(os.environ.get("CF_EPS", "1e-9"))
+PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
+EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this is about speed)
 
 
 @dataclass

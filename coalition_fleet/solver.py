@@ -93,6 +93,7 @@ class _Tree:
     """
 
     HULL_LIMIT = 120  # largest QP (variables) for which free tasks enter in hull form
+    PARTIAL_QP = True  # solve QPs before every task has a strategy
 
     def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
                  enabled=None, incumbent=None):
@@ -199,9 +200,15 @@ class _Tree:
             if value < self.best:
                 self.best_X, self.best = lo.copy(), value
             return []
+        pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
+            np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
+        if node.branch is None:  # first visit of this pattern: do its best pairs fit together?
+            self.offer(pair_X)
+            if bound >= self.best - self._tol():
+                return []
         tasks, cands, relax = self._relaxation(fixed)
         sol = None
-        if relax is not None:
+        if relax is not None and (all_fixed or self.PARTIAL_QP):
             warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
             sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
                               warm, cutoff=self.best - self._tol())
@@ -219,14 +226,12 @@ class _Tree:
         if bound >= self.best - self._tol():
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
-        X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
-            np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
         if sol is not None:
+            X = pair_X.copy()
             X[tasks] = np.rint(sol.x)
-        X = X.astype(np.int64)
-        self.offer(X)
-        if bound >= self.best - self._tol():
-            return []
+            self.offer(X)
+            if bound >= self.best - self._tol():
+                return []
         depth = -node.neg_depth + 1
         warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
         if not all_fixed:
