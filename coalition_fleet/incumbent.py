@@ -7,7 +7,11 @@ requirements Qᵀx_m meets (eq. desired-task-req) in strict mode.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
+
+SHORTFALL_PRICE = 1e4  # per squared unit of unmet requirement, in the solver's scaled units
 
 
 class Evaluator:
@@ -26,6 +30,20 @@ class Evaluator:
         r = err.argmin(axis=1)
         return err[np.arange(len(r)), r], r
 
+    def merit(self, m: int, xs: np.ndarray) -> np.ndarray:
+        """What the heuristics descend on: the cost plus a heavy price on unmet requirements.
+
+        Finite everywhere, so a search that starts from an allocation missing requirements
+        (strict mode) is led towards one meeting them instead of being stuck at inf.
+        """
+        traits = np.atleast_2d(xs) @ self.Q
+        D = self.Y[m][None, :, :] - traits[:, None, :]
+        err = np.einsum("kpu,kpu->kp", D, D)
+        if self.strict:
+            short = np.maximum(D - self.ftol, 0.0)
+            err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
+        return err.min(axis=1)
+
     def total(self, X: np.ndarray) -> tuple[float, np.ndarray]:
         out = [self.costs(m, X[m]) for m in range(X.shape[0])]
         return float(sum(c[0] for c, _ in out)), np.array([r[0] for _, r in out])
@@ -40,7 +58,7 @@ def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
             for m in np.flatnonzero(X[:, s] > 0):
                 x = X[m].copy()
                 x[s] -= 1
-                delta = float(_delta(ev.costs(m, x)[0], ev.costs(m, X[m])[0][0])[0])
+                delta = float(ev.merit(m, x)[0] - ev.merit(m, X[m])[0])
                 if best_m < 0 or delta < best:
                     best, best_m = delta, m
             X[best_m, s] -= 1
@@ -54,13 +72,16 @@ def _delta(new: np.ndarray, old: float) -> np.ndarray:
 
 
 def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 200,
-                 tol: float = 1e-12) -> tuple[np.ndarray, float]:
-    """Best-improvement descent over add, remove, swap-species and move-between-tasks steps."""
+                 tol: float = 1e-12, deadline: float = np.inf) -> tuple[np.ndarray, float]:
+    """Best-improvement descent on the merit over add, remove, swap-species and
+    move-between-tasks steps; returns the point and its exact objective."""
     X = X.copy()
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
-    cur = np.array([ev.costs(m, X[m])[0][0] for m in range(M)])
+    cur = np.array([ev.merit(m, X[m])[0] for m in range(M)])
     for _ in range(max_moves):
+        if time.perf_counter() > deadline:
+            break
         free = N - X.sum(axis=0)
         scale = 1.0 + float(np.abs(cur).sum()) if np.isfinite(cur).all() else 1.0
         best_delta, best_X = -tol * scale, None
@@ -69,8 +90,8 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
         for m in range(M):
             plus = X[m] + eye
             minus = X[m] - eye
-            c_plus = ev.costs(m, plus)[0]
-            c_minus = np.where(X[m] > 0, ev.costs(m, np.maximum(minus, 0))[0], np.inf)
+            c_plus = ev.merit(m, plus)
+            c_minus = np.where(X[m] > 0, ev.merit(m, np.maximum(minus, 0)), np.inf)
             add[m] = _delta(c_plus, cur[m])
             rem[m] = _delta(c_minus, cur[m])
             # swap one robot of species a for one of species b inside task m
@@ -79,7 +100,7 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
             ok &= ~np.eye(S, dtype=bool).reshape(-1)
             if ok.any():
                 c_swap = np.full(S * S, np.inf)
-                c_swap[ok] = _delta(ev.costs(m, swaps[ok])[0], cur[m])
+                c_swap[ok] = _delta(ev.merit(m, swaps[ok]), cur[m])
                 k = int(np.argmin(c_swap))
                 if c_swap[k] < best_delta:
                     best_delta, best_X = c_swap[k], (m, swaps[k])
@@ -101,12 +122,12 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
                 best_X = None
                 X[a, s] -= 1
                 X[b, s] += 1
-                cur[a] = ev.costs(a, X[a])[0][0]
-                cur[b] = ev.costs(b, X[b])[0][0]
+                cur[a] = ev.merit(a, X[a])[0]
+                cur[b] = ev.merit(b, X[b])[0]
                 continue
         if best_X is None:
             break
         m, x = best_X
         X[m] = x
-        cur[m] = ev.costs(m, x)[0][0]
-    return X, float(cur.sum())
+        cur[m] = ev.merit(m, x)[0]
+    return X, ev.total(X)[0]

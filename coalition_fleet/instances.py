@@ -3,7 +3,7 @@
 S species, U traits, M tasks, P strategies per task.  Each task's strategies are the means of
 a P-component Gaussian mixture in trait space; team sizes are uniform in [n_min, n_max] per
 species.  Requirements are scaled so that the average team is about sufficiently resourced,
-which makes the small teams under- and the large ones over-resourced.
+which makes the small teams under- and the large ones over-resourced (see LOW, HIGH).
 """
 
 from __future__ import annotations
@@ -11,6 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+# A strategy asks, per trait, for LOW..HIGH times a task's share of the average team's supply:
+# with 6–33 robots per species about a quarter of the teams cannot meet the requirements
+# (under-resourced), large teams leave many robots idle (over-resourced).
+LOW, HIGH = 0.4, 1.8
 
 
 @dataclass
@@ -38,7 +43,7 @@ def mixture_strategies(rng: np.random.Generator, Q: np.ndarray, M: int, P: int,
     for _ in range(M):
         means = []
         for _ in range(P):
-            v = rng.uniform(0.2, 1.2, size=U) * supply
+            v = rng.uniform(LOW, HIGH, size=U) * supply
             v[rng.random(U) < 0.3] = 0.0  # strategies differ in which traits they use
             means.append(v)
         out.append(np.round(np.array(means), 2))

@@ -92,13 +92,14 @@ class _Tree:
     while small enough, the free tasks in hull form over their enabled strategies.
     """
 
-    HULL_LIMIT = 120  # largest QP (variables) for which free tasks enter in hull form
+    HULL_LIMIT = 40  # largest QP (variables) for which free tasks enter in hull form
     PARTIAL_QP = True  # solve QPs before every task has a strategy
 
     def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
                  enabled=None, incumbent=None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.deadline = deadline
+        self.give_up = deadline  # without any feasible point, stop here (auto mode: earlier)
         self.M, self.S = len(Y), Q.shape[0]
         self.ev = Evaluator(Q, Y, strict, ftol)
         self.pair = pair_bounds or [np.zeros(Ym.shape[0]) for Ym in Y]
@@ -123,8 +124,9 @@ class _Tree:
         X = repair(X, self.N, self.ev)
         value = self.ev.total(X)[0]
         # Descent pays off only from points near the incumbent; far ones are left as they are.
-        if polish and (not np.isfinite(self.best) or value < self.best * POLISH_WITHIN):
-            X, value = local_search(X, self.N, self.ev)
+        merit = sum(float(self.ev.merit(m, X[m])[0]) for m in range(self.M))
+        if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
+            X, value = local_search(X, self.N, self.ev, deadline=self.deadline)
         if value < self.best:
             self.best_X, self.best = X.copy(), value
 
@@ -173,7 +175,8 @@ class _Tree:
             node = heapq.heappop(heap)
             if node.bound >= self.best - self._tol():
                 continue
-            if time.perf_counter() > self.deadline:
+            now = time.perf_counter()
+            if now > self.deadline or (self.best_X is None and now > self.give_up):
                 heapq.heappush(heap, node)
                 complete = False
                 break
@@ -226,10 +229,11 @@ class _Tree:
         if bound >= self.best - self._tol():
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
-        if sol is not None:
-            X = pair_X.copy()
-            X[tasks] = np.rint(sol.x)
-            self.offer(X)
+        if sol is not None:  # round the relaxation, and in strict mode also round it up
+            for rounding in (np.rint, np.ceil) if self.strict else (np.rint,):
+                X = pair_X.copy()
+                X[tasks] = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                self.offer(X)
             if bound >= self.best - self._tol():
                 return []
         depth = -node.neg_depth + 1
@@ -278,7 +282,7 @@ class _Tree:
         return int(m), int(s)
 
 
-def _solve_mode(Q, N, Y, strict, deadline) -> _TreeResult:
+def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
     S = Q.shape[0]
@@ -314,6 +318,8 @@ def _solve_mode(Q, N, Y, strict, deadline) -> _TreeResult:
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
     mins = np.array([p.min() for p in pair])
     tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
+    if give_up is not None:
+        tree.give_up = give_up
     res = tree.run()  # 3.
     res.nodes += nodes
     res.qp_solves += qps
@@ -343,7 +349,10 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     relaxed = mode == "relaxed"
     res = None
     if mode in ("auto", "strict"):
-        res = _solve_mode(Qs, N, Ys, True, deadline)
+        # In auto mode a strict search that has found nothing by half time yields to the
+        # relaxed program, which then has the other half.
+        give_up = t0 + time_limit_s / 2 if mode == "auto" else None
+        res = _solve_mode(Qs, N, Ys, True, deadline, give_up)
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
         if res.X is None and mode == "auto":
             if res.complete:
