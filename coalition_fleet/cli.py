@@ -36,7 +36,7 @@ def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> 
     if res["relaxed"]:
         head += " [yellow](requirements relaxed: team under-resourced)[/yellow]"
     head += f"  ({st['nodes']} nodes, {st['solve_time_s'] * 1e3:.1f} ms"
-    if st["gap"]:
+    if st["gap"] and st["gap"] > 1e-9:
         head += f", gap {st['gap']:.2%}"
     console.print(head + ")")
     for note in res.get("notes", []):

@@ -12,32 +12,45 @@ given (``n_strategies``), a cut height (``distance_threshold``) or chosen automa
 
 Automatic choice of P_m
 -----------------------
-For k = 2 … K, K = min(max_strategies, n - 1) with n the task's demonstrations (k = 1 when
-n < 3), the dendrogram is cut into k clusters and the cut is scored twice:
+P_m = 1 when n < 3 (n: the task's demonstrations).  Otherwise, for k = 2 … K with
+K = min(max_strategies, n - 1), the dendrogram is cut into k clusters (``fcluster``
+maxclust; a k that tied merge heights make impossible is skipped) and the cut is scored:
 
-* silhouette s_k (``sklearn.metrics.silhouette_score``), the usual compactness-versus-
-  separation score;
-* gap ratio g_k = (smallest distance between demonstrations in different clusters) /
-  (largest single-linkage step inside any cluster, i.e. the longest edge of a cluster's
-  minimum spanning tree); g_k = 0 when some cluster is a lone demonstration.
+* s_k, the mean silhouette (the value of ``sklearn.metrics.silhouette_score``, computed
+  vectorised because it is also evaluated on many reference samples);
+* g_k, the gap ratio: over all pairs of clusters the smallest (distance between the two
+  clusters) / (larger of their internal steps), where a cluster's internal step is the upper
+  quartile of its minimum-spanning-tree edges; g_k = 0 if a cluster has < 3 demonstrations.
 
-k_sil = argmax_k s_k is accepted when s_k ≥ min_silhouette, and k_gap = the largest k with
-g_k ≥ min_gap_ratio; P_m = max of the accepted ones, else 1.  Both scores are also held to
-what a single blob produces: ``n_reference`` samples of n points drawn uniformly from the
-box the data spans along its principal axes (the reference of Tibshirani, Walther & Hastie's
-gap statistic) are clustered the same way, and a score must also exceed the 95th percentile
-of their best scores.  Why the two additions:
+One-blob reference: ``n_reference`` samples of n points uniform in the box the data spans
+along its principal axes (the reference of Tibshirani, Walther & Hastie's gap statistic) are
+clustered the same way; S_ref and G_ref are the 95th percentiles of their best s and g.
 
-* the silhouette compares a cluster's own diameter with the distance to its neighbour, so a
-  wide cluster next to a tight one scores low even with empty space between them and the
-  silhouette alone would merge them; the gap ratio is indifferent to spread, it only asks
-  whether the clusters are separated by more than any step inside them;
-* with one or two traits a single blob cut in two already has a silhouette of 0.5–0.6 and
-  small samples often have one long gap, so fixed thresholds alone would split blobs;
-  the reference samples calibrate both scores to the task's n and trait-space shape.
+1. k_sil = argmax_k s_k.  A cut passes the silhouette test when s_k ≥
+   max(min_silhouette, S_ref).
+2. k_gap = the largest k with g_k ≥ max(min_gap_ratio, G_ref), else 1.
+3. The base cut is k_gap if k_gap > 1, else the smallest k passing the silhouette test;
+   P_m = 1 when there is neither.  P_m = the base unless k_sil is finer: then P_m = k_sil
+   if every base cluster that the k_sil cut splits passes the silhouette test on its own
+   (its silhouette under that cut against its own reference), else the base.
 
-``n_reference=0`` drops the reference test and leaves the plain thresholds.  Repeated
-identical trait vectors form a cluster of zero spread and count as perfectly separated.
+Why not the silhouette alone (each case is a test in tests/test_learn.py):
+
+* it merges clearly separated clusters, tight or wide, when another cluster is far away:
+  their points' nearest other cluster becomes the far one, so the merged cut scores higher.
+  The gap ratio judges each pair by its own distance and internal steps, indifferent to
+  spread and to far clusters;
+* with one or two traits a single blob cut in two scores 0.5–0.6, so the fixed threshold
+  splits blobs; the reference calibrates both scores to the task's n and trait-space shape;
+* it rises when an elongated cluster is chopped into compact pieces (e.g. standardised data
+  with a pure-noise trait), hence the check that a finer cut splits more than single blobs.
+
+``n_reference=0`` drops the reference and leaves the plain thresholds.  Repeated identical
+trait vectors form a zero-spread cluster and count as perfectly separated.  A cut is one
+height across the dendrogram: when a wide cluster's internal merges lie above the merge of
+two close tight clusters (e.g. spreads 3 and 0.2, tight centres 3 apart, with any of the
+four linkages), no cut separates the tight pair without splitting the wide cluster, and
+the pair stays one strategy; a fixed, larger ``n_strategies`` splits both.
 """
 
 from __future__ import annotations
@@ -53,6 +66,8 @@ from coalition_fleet.model import Demonstration, StrategyLibrary, TaskStrategies
 
 LINKAGES = ("ward", "average", "complete", "single")
 _NULL_QUANTILE = 0.95
+_INNER_QUANTILE = 0.75
+_GAP_MIN_SUPPORT = 3
 
 
 class StrategyLearner(BaseEstimator):
@@ -270,30 +285,39 @@ def _cut_height(Z: np.ndarray, k: int) -> float:
     if k <= 1:
         top = float(heights[-1])
         return 1.05 * top if top > 0 else 1.0
-    lower = float(heights[n - k - 1]) if k < n else 0.0
-    return (lower + float(heights[n - k])) / 2 if k < n else float(heights[0]) / 2
+    if k >= n:
+        return float(heights[0]) / 2
+    return (float(heights[n - k - 1]) + float(heights[n - k])) / 2
 
 
 def _gap_ratio(D: np.ndarray, labels: np.ndarray, inner_cache: dict[bytes, float]) -> float:
-    """Smallest between-cluster distance over the longest minimum-spanning-tree edge inside.
+    """min over cluster pairs of their distance / the larger of their internal steps.
 
-    The longest MST edge of a cluster is the top merge of its single-linkage dendrogram;
+    A cluster's internal step is the upper quartile of its minimum-spanning-tree edges (the
+    merge heights of its single-linkage dendrogram), so one straggler does not hide a gap;
     ``inner_cache`` keeps it per cluster because cuts at k and k+1 share all but one cluster.
     """
-    inner = 0.0
+    members, inner = [], []
     for c in np.unique(labels):
         member = labels == c
-        if member.sum() < 2:
+        if member.sum() < _GAP_MIN_SUPPORT:
             return 0.0
         key = np.packbits(member).tobytes()
         if key not in inner_cache:
             sub = squareform(D[np.ix_(member, member)], checks=False)
-            inner_cache[key] = float(sch.linkage(sub, method="single")[-1, 2])
-        inner = max(inner, inner_cache[key])
-    gap = float(D[labels[:, None] != labels[None, :]].min())
-    if gap <= 0:
-        return 0.0
-    return np.inf if inner == 0 else gap / inner
+            edges = sch.linkage(sub, method="single")[:, 2]
+            inner_cache[key] = float(np.quantile(edges, _INNER_QUANTILE))
+        members.append(member)
+        inner.append(inner_cache[key])
+    ratio = np.inf
+    for i in range(len(members)):
+        for j in range(i + 1, len(members)):
+            gap = float(D[np.ix_(members[i], members[j])].min())
+            step = max(inner[i], inner[j])
+            if gap <= 0:
+                return 0.0
+            ratio = min(ratio, gap / step if step > 0 else np.inf)
+    return ratio
 
 
 def _silhouette(D: np.ndarray, labels: np.ndarray) -> float:
@@ -338,6 +362,51 @@ def _reference(data: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(proj.min(axis=0), proj.max(axis=0), size=proj.shape) @ Vt
 
 
+def _reference_levels(
+    data: np.ndarray, method: str, k_max: int, n_reference: int, rng: np.random.Generator
+) -> tuple[float, float]:
+    """95th percentiles of the best silhouette and gap ratio of one-blob reference samples."""
+    best_s, best_g = [], []
+    for _ in range(n_reference):
+        ref = _reference(data, rng)
+        ref_scores = _scores(ref, sch.linkage(ref, method=method), k_max)
+        best_s.append(max((s for s, _ in ref_scores.values()), default=-1.0))
+        best_g.append(max((g for _, g in ref_scores.values()), default=0.0))
+    return float(np.quantile(best_s, _NULL_QUANTILE)), float(np.quantile(best_g, _NULL_QUANTILE))
+
+
+def _splits_are_real(
+    data: np.ndarray,
+    coarse: np.ndarray,
+    fine: np.ndarray,
+    method: str,
+    k_max: int,
+    min_silhouette: float,
+    n_reference: int,
+    rng: np.random.Generator,
+) -> bool:
+    """Whether every cluster of the coarse cut that the fine cut splits is several blobs.
+
+    The silhouette likes to chop an elongated cluster into compact pieces; judged on its own
+    such a cluster looks like one blob, a cluster made of touching blobs does not.
+    """
+    for c in np.unique(coarse):
+        member = coarse == c
+        parts = fine[member]
+        if np.unique(parts).size < 2:
+            continue
+        if np.unique(parts).size >= member.sum():
+            return False
+        sub = data[member]
+        level = min_silhouette
+        if n_reference > 0:
+            k_sub = min(k_max, len(sub) - 1)
+            level = max(level, _reference_levels(sub, method, k_sub, n_reference, rng)[0])
+        if _silhouette(squareform(pdist(sub)), parts) < level:
+            return False
+    return True
+
+
 def _auto_k(
     data: np.ndarray,
     Z: np.ndarray,
@@ -348,39 +417,43 @@ def _auto_k(
     n_reference: int,
     rng: np.random.Generator,
 ) -> tuple[int, str]:
-    """Number of strategies by silhouette, gap ratio and a one-blob reference (module doc)."""
+    """Number of strategies by silhouette, gap ratio and one-blob references (module doc)."""
     n = len(data)
     if n < 3:
         return 1, f"{n} demonstrations < 3"
+    if k_max < 2:
+        return 1, "max_strategies=1"
     scores = _scores(data, Z, k_max)
     if not scores:
         return 1, "no cut into 2 or more clusters (identical demonstrations)"
+    s_best = max(s for s, _ in scores.values())
     k_sil = max(scores, key=lambda k: scores[k][0])
-    s_best = scores[k_sil][0]
     g_best = max(g for _, g in scores.values())
     if s_best < min_silhouette and g_best < min_gap_ratio:
-        return 1, (f"one blob: silhouette {s_best:.2f} < {min_silhouette:g} (k={k_sil}), "
+        return 1, (f"one blob: best silhouette {s_best:.3f} < {min_silhouette:g}, "
                    f"gap ratio {g_best:.2f} < {min_gap_ratio:g}")
     null_s, null_g = -1.0, 0.0
     if n_reference > 0:
-        best_s, best_g = [], []
-        for _ in range(n_reference):
-            ref = _reference(data, rng)
-            ref_scores = _scores(ref, sch.linkage(ref, method=method), k_max)
-            best_s.append(max((s for s, _ in ref_scores.values()), default=-1.0))
-            best_g.append(max((g for _, g in ref_scores.values()), default=0.0))
-        null_s = float(np.quantile(best_s, _NULL_QUANTILE))
-        null_g = float(np.quantile(best_g, _NULL_QUANTILE))
-    reasons, k = [], 1
-    if s_best >= max(min_silhouette, null_s):
-        k = k_sil
-        reasons.append(f"silhouette {s_best:.2f} at k={k_sil}")
-    passing = [j for j, (_, g) in scores.items() if g >= max(min_gap_ratio, null_g)]
-    if passing and max(passing) > k:
-        k = max(passing)
-        reasons.append(f"gap ratio {scores[k][1]:.2f} at k={k}")
-    if k == 1:
-        return 1, (f"one blob: silhouette {s_best:.2f} (k={k_sil}) and gap ratio "
-                   f"{g_best:.2f} within reference {null_s:.2f} / {null_g:.2f}")
-    ref = f" (reference {null_s:.2f} / {null_g:.2f})" if n_reference > 0 else ""
-    return k, "; ".join(reasons) + ref
+        null_s, null_g = _reference_levels(data, method, k_max, n_reference, rng)
+    ref = f" (reference {null_s:.3f} / {null_g:.2f})" if n_reference > 0 else ""
+    k_gap = max((k for k, (_, g) in scores.items() if g >= max(min_gap_ratio, null_g)),
+                default=1)
+    accepted = [k for k, (s, _) in scores.items() if s >= max(min_silhouette, null_s)]
+    if not accepted and k_gap == 1:
+        return 1, (f"one blob: best silhouette {s_best:.3f} and gap ratio {g_best:.2f} "
+                   f"within reference {null_s:.3f} / {null_g:.2f}")
+    gap = f"gap ratio {scores[k_gap][1]:.2f} at k={k_gap}" if k_gap > 1 else ""
+    if not accepted:
+        return k_gap, f"{gap}; best silhouette {s_best:.3f} too low{ref}"
+    sil = f"silhouette {s_best:.3f} at k={k_sil}"
+    base = k_gap if k_gap > 1 else min(accepted)  # gap-separated clusters are trusted first
+    why = gap if base == k_gap else f"silhouette {scores[base][0]:.3f} at k={base}"
+    if k_sil == base:
+        return base, "; ".join(w for w in (sil, gap) if w) + ref
+    if k_sil < base:
+        return base, f"{why}; coarser {sil}{ref}"
+    coarse = sch.fcluster(Z, base, criterion="maxclust")
+    fine = sch.fcluster(Z, k_sil, criterion="maxclust")
+    if _splits_are_real(data, coarse, fine, method, k_max, min_silhouette, n_reference, rng):
+        return k_sil, f"{sil}, refining {why}{ref}"
+    return base, f"{why}; finer {sil} only splits single blobs{ref}"

@@ -51,7 +51,8 @@ class TaskStrategies:
     spread: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "requirements", np.atleast_2d(np.asarray(self.requirements, float)))
+        Y = np.atleast_2d(np.asarray(self.requirements, float))
+        object.__setattr__(self, "requirements", Y)
 
     @property
     def n_strategies(self) -> int:

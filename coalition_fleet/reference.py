@@ -65,8 +65,8 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
             obj_terms.append(("t", t))
             for r in range(P):
                 B = _big_m(Q, N, Ym[r])
-                d = [pyscipopt.quicksum(float(Q[s, u]) * x[m][s] for s in range(S)) - float(Ym[r, u])
-                     for u in range(U)]
+                d = [pyscipopt.quicksum(float(Q[s, u]) * x[m][s] for s in range(S))
+                     - float(Ym[r, u]) for u in range(U)]
                 model.addCons(t >= pyscipopt.quicksum(di * di for di in d) - B * (1 - z[r]))
                 if strict:
                     for u in range(U):
@@ -85,7 +85,8 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
     if st == "infeasible":
         return PeerResult("infeasible", None, None, seconds)
     if model.getNSols() == 0:
-        return PeerResult("time_limit" if st == "timelimit" else f"error: {st}", None, None, seconds)
+        status = "time_limit" if st == "timelimit" else f"error: {st}"
+        return PeerResult(status, None, None, seconds)
     X = np.array([[round(model.getVal(x[m][s])) for s in range(S)] for m in range(M)])
     status = "optimal" if st == "optimal" else "time_limit"
     return PeerResult(status, float(model.getObjVal()), X, seconds)

@@ -108,6 +108,9 @@ class _Tree:
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
         self._tried: set[bytes] = set()
+        self._heap: list[_Node] | None = None
+        self._counter = itertools.count()
+        self.nodes = 0
         # pseudo-costs: bound gain per unit of rounding distance, per direction and count
         self._pc = np.zeros((2, self.M, self.S))
         self._pc_n = np.zeros((2, self.M, self.S))
@@ -160,32 +163,41 @@ class _Tree:
         self._relaxations[fixed] = (tasks, cands, relax)
         return self._relaxations[fixed]
 
-    def run(self) -> _TreeResult:
-        M, S = self.M, self.S
-        if not all(en.any() for en in self.enabled):
-            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
-        fixed = tuple(int(np.flatnonzero(en)[0]) if en.sum() == 1 else -1 for en in self.enabled)
-        lo = np.zeros((M, S), np.int64)
-        hi = np.repeat(self.N[None, :], M, axis=0).astype(np.int64)
-        counter = itertools.count()
-        heap = [_Node(self._sep(fixed), 0, next(counter), fixed, lo, hi)]
+    def run(self, stop_at: float = np.inf, max_nodes: float = np.inf) -> _TreeResult:
+        """Search until proved, or until every open node's bound reaches `stop_at`, or
+        `max_nodes` more nodes, or the deadline; a later call resumes where this one stopped.
+
+        `complete` says the tree is closed: `value` is then its optimum; otherwise `bound`
+        is a valid lower bound on it.
+        """
+        if self._heap is None:
+            if not all(en.any() for en in self.enabled):
+                self._heap = []
+            else:
+                fixed = tuple(int(np.flatnonzero(en)[0]) if en.sum() == 1 else -1
+                              for en in self.enabled)
+                lo = np.zeros((self.M, self.S), np.int64)
+                hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
+                self._heap = [_Node(self._sep(fixed), 0, next(self._counter), fixed, lo, hi)]
+        heap = self._heap
         nodes = 0
-        complete = True
         while heap:
-            node = heapq.heappop(heap)
+            node = heap[0]
             if node.bound >= self.best - self._tol():
+                heapq.heappop(heap)
                 continue
             now = time.perf_counter()
-            if now > self.deadline or (self.best_X is None and now > self.give_up):
-                heapq.heappush(heap, node)
-                complete = False
+            if (node.bound >= stop_at or nodes >= max_nodes or now > self.deadline
+                    or (self.best_X is None and now > self.give_up)):
                 break
+            heapq.heappop(heap)
             nodes += 1
-            for child in self._expand(node, counter):
+            for child in self._expand(node, self._counter):
                 heapq.heappush(heap, child)
-        open_bound = min((n.bound for n in heap), default=np.inf) if not complete else np.inf
-        bound = min(self.best, open_bound)
-        return _TreeResult(self.best_X, self.best, bound, nodes, self.qp_solves, complete)
+        self.nodes += nodes
+        complete = not heap
+        bound = self.best if complete else min(self.best, heap[0].bound)
+        return _TreeResult(self.best_X, self.best, bound, self.nodes, self.qp_solves, complete)
 
     def _expand(self, node: _Node, counter):
         lo, hi, fixed = node.lo, node.hi, node.fixed
@@ -288,30 +300,55 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
     S = Q.shape[0]
     nodes = qps = 0
     complete = True
-    # 1. every (task, strategy) pair alone: v_m^r and its optimal counts
-    pair = [np.full(Ym.shape[0], np.inf) for Ym in Y]
-    pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
+    # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
+    #    Each pair gets its root node first; then pairs are searched only until their bound
+    #    reaches what could still beat the incumbent built from the best pairs so far.
+    pairs: dict[tuple[int, int], _Tree] = {}
     reach = N @ Q
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
-            y = Ym[r:r + 1]
-            if strict and not (y[0] <= reach + ftol).all():
+            if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # Q ≥ 0: not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            res = _Tree(Q, N, [y], strict, ftol, deadline, incumbent=start).run()
-            nodes, qps = nodes + res.nodes, qps + res.qp_solves
-            complete &= res.complete
-            pair[m][r] = res.value if res.complete else res.bound
-            if res.X is not None:
-                pair_x[m][r] = res.X[0]
-    if not all(np.isfinite(p).any() for p in pair):
-        return _TreeResult(None, np.inf, np.inf, nodes, qps, complete)
-    best_r = [int(np.argmin(p)) for p in pair]
-    root_bound = float(sum(p[r] for p, r in zip(pair, best_r)))
-    X0 = np.array([pair_x[m][r] for m, r in enumerate(best_r)])
-    tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=pair, pair_x=pair_x, incumbent=X0)
-    if tree.best > root_bound + REL_GAP * max(1.0, root_bound):
-        tree.offer(X0)  # the best pairs do not fit together: polish their union
+            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, deadline, incumbent=start)
+    lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
+    pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
+    done: dict[tuple[int, int], bool] = {}
+
+    def advance(key, **limits) -> None:
+        res = pairs[key].run(**limits)
+        lb[key[0]][key[1]] = res.bound
+        done[key] = res.complete
+        if res.X is not None:
+            pair_x[key[0]][key[1]] = res.X[0]
+
+    for key in pairs:
+        advance(key, max_nodes=1)
+    if not all(np.isfinite(p).any() for p in lb):
+        return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
+                           sum(t.qp_solves for t in pairs.values()), True)
+    heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
+                            for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
+    tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=lb, pair_x=pair_x)
+    tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    while time.perf_counter() < deadline:
+        mins = np.array([p.min() for p in lb])
+        open_ = [(lb[m][r], (m, r)) for (m, r) in pairs if not done[m, r]
+                 and lb[m][r] + mins.sum() - mins[m] < tree.best - tree._tol()]
+        if not open_:
+            break
+        _, key = min(open_)
+        m = key[0]
+        advance(key, stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]))
+        if done[key] or pairs[key].best < np.inf:
+            best_r = [int(np.argmin(p)) for p in lb]
+            tree.offer(np.array([pair_x[k][r] for k, r in enumerate(best_r)]))
+    complete = all(done[k] or lb[k[0]][k[1]] + sum(p.min() for p in lb) - lb[k[0]].min()
+                   >= tree.best - tree._tol() for k in pairs)
+    nodes = sum(t.nodes for t in pairs.values())
+    qps = sum(t.qp_solves for t in pairs.values())
+    pair = lb
+    root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
     if tree.best <= root_bound + tol:
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, complete)

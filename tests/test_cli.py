@@ -67,3 +67,38 @@ def test_team_file_with_strategy_library(tmp_path):
     team.write_text(json.dumps({"traits": ["x"], "species": doc["species"]}))
     out = _cli("solve", "--strategies", str(lib), str(team))
     assert out.returncode == 2 and "differ" in out.stderr
+
+
+def test_learn_then_solve_end_to_end(tmp_path):
+    """Bundled Robotarium demonstrations → learned library (the paper's two strategies per
+    task) → the paper's test team meets a learned strategy for every task."""
+    lib = tmp_path / "strategies.json"
+    plots = tmp_path / "plots"
+    out = _cli("learn", str(ROOT / "examples" / "robotarium-demos.json"), "--out", str(lib),
+               "--plots", str(plots))
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(lib.read_text())
+    validate(doc, "strategies")
+    assert [len(t["strategies"]) for t in doc["tasks"]] == [2, 2, 2]
+    assert sorted(p.name for p in plots.iterdir()) == [
+        "move-debris.png", "retrieve-narrow.png", "search-urban.png"]
+    demos = json.loads((ROOT / "examples" / "robotarium-demos.json").read_text())
+    for t in doc["tasks"]:
+        covered = sum(t["name"] in d["assignment"] for d in demos["demonstrations"])
+        assert sum(t["support"]) == covered
+    team = tmp_path / "team.json"
+    team.write_text(json.dumps({"species": json.loads(EXAMPLE.read_text())["species"]}))
+    out = _cli("solve", "--strategies", str(lib), str(team), "--json", "--mode", "relaxed")
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    by_task = {t["name"]: t["assignment"] for t in res["tasks"]}
+    assert by_task["move_debris"]["ground"] == 5 and by_task["search_urban"]["aerial"] == 4
+    assert by_task["retrieve_narrow"]["mini_ground"] == 3
+
+
+def test_example_demonstrations_are_reproducible(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "make_robotarium_demos.py"),
+                          "--out", str(tmp_path / "d.json")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "d.json").read_text()) == json.loads(
+        (ROOT / "examples" / "robotarium-demos.json").read_text())
