@@ -52,16 +52,20 @@ class Evaluator:
 def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
     """Make Σ_m x_m ≤ N by removing, one at a time, the robot whose loss costs least."""
     X = np.clip(X, 0, N[None, :]).astype(np.int64)
-    for s in np.flatnonzero(X.sum(axis=0) > N):
-        while X[:, s].sum() > N[s]:
-            best, best_m = np.inf, -1
-            for m in np.flatnonzero(X[:, s] > 0):
-                x = X[m].copy()
-                x[s] -= 1
-                delta = float(ev.merit(m, x)[0] - ev.merit(m, X[m])[0])
-                if best_m < 0 or delta < best:
-                    best, best_m = delta, m
-            X[best_m, s] -= 1
+    over = np.flatnonzero(X.sum(axis=0) > N)
+    if not len(over):
+        return X
+    cur = np.array([ev.merit(m, X[m])[0] for m in range(X.shape[0])])
+    eye = np.eye(X.shape[1], dtype=np.int64)
+    for s in over:
+        # merit change of removing one robot of species s from each task, kept up to date
+        loss = np.array([ev.merit(m, X[m] - eye[s])[0] - cur[m] if X[m, s] > 0 else np.inf
+                         for m in range(X.shape[0])])
+        for _ in range(int(X[:, s].sum() - N[s])):
+            m = int(np.argmin(loss))
+            X[m, s] -= 1
+            cur[m] += loss[m]
+            loss[m] = ev.merit(m, X[m] - eye[s])[0] - cur[m] if X[m, s] > 0 else np.inf
     return X
 
 
