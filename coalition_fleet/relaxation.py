@@ -201,7 +201,7 @@ class HullRelaxation:
         qp.settings.eps_abs = self.eps
         qp.settings.eps_rel = 0.0
         # The hard strict form fails fast on infeasible nodes; the others always converge.
-        qp.settings.max_iter = 100 if self.strict and not self.elastic else 5000
+        qp.settings.max_iter = 40 if self.strict and not self.elastic else 5000
         return qp
 
     def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
