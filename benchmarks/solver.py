@@ -147,11 +147,11 @@ def _growth_design(dim: str, value: float) -> dict[str, int]:
     return {"n_min": max(1, round(6 * value)), "n_max": max(1, round(33 * value))}
 
 
-def build_family(name: str, seed: int, quick: bool) -> list[Case]:
+def build_family(name: str, seed: int, quick: bool, cap: int | None = None) -> list[Case]:
     fid = FAMILY_IDS[name]
     if name == "growth":
         cases = []
-        n = GROWTH_COUNTS[quick]
+        n = min(GROWTH_COUNTS[quick], cap or GROWTH_COUNTS[quick])
         for d, (dim, values) in enumerate(GROWTH.items()):
             for v, value in enumerate(values):
                 if quick and value not in (values[0], values[-1]):
@@ -159,7 +159,7 @@ def build_family(name: str, seed: int, quick: bool) -> list[Case]:
                 teams = numerical_design(_rng(seed, fid, d, v), n, **_growth_design(dim, value))
                 cases += [Case(name, i, t.Q, t.N, t.Y, (dim, value)) for i, t in enumerate(teams)]
         return cases
-    n = COUNTS[name][quick]
+    n = min(COUNTS[name][quick], cap or COUNTS[name][quick])
     if name == "scale":
         teams = numerical_design(_rng(seed, fid), n, S=10, U=6, M=8, P=5, n_min=20, n_max=100)
     else:
@@ -484,6 +484,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--family", nargs="+", choices=FAMILIES, default=list(FAMILIES))
     ap.add_argument("--quick", action="store_true",
                     help=f"2–3 instances per family, time limit {QUICK_LIMIT:g} s by default")
+    ap.add_argument("--instances", type=int, default=None, metavar="N",
+                    help="at most N instances per family (per setting for growth)")
     ap.add_argument("--time-limit", type=float, default=None,
                     help=f"per solver and instance, seconds (default {DEFAULT_LIMIT:g})")
     ap.add_argument("--seed", type=int, default=0)
@@ -503,7 +505,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     disagreements: list[str] = []
     t_start = time.perf_counter()
     for family in [f for f in FAMILIES if f in args.family]:
-        cases = build_family(family, args.seed, args.quick)
+        cases = build_family(family, args.seed, args.quick, args.instances)
         out: list[Result] = []
         with console.status("") as status:
             for k, case in enumerate(cases):

@@ -284,6 +284,10 @@ class HullRelaxation:
         value += np.minimum(c * lb, c * ub).sum()
         return float(value), xhat
 
+    def infeasible(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]) -> bool:
+        """Certify by LP that the node has no point meeting the constraints (strict mode)."""
+        return self._lp_infeasible(*self._node_bounds(lo, hi, enabled))
+
     def _lp_infeasible(self, lb: np.ndarray, ub: np.ndarray, C: np.ndarray) -> bool:
         """Certify that the node's constraints (slacks fixed to zero) admit no point."""
         ub = ub.copy()

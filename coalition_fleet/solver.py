@@ -294,12 +294,28 @@ class _Tree:
         return int(m), int(s)
 
 
+def _hull_lp_infeasible(Q, N, Y, ftol) -> bool:
+    """Strict mode's quick exit: the LP of the whole program in hull form has no point, so no
+    integer allocation meets the requirements (under-resourced teams end here)."""
+    reach = N @ Q
+    cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
+    if not all(len(c) for c in cands):
+        return True
+    relax = HullRelaxation(Q, N, cands, True, ftol)
+    M, S = len(Y), Q.shape[0]
+    lo = np.zeros((M, S))
+    hi = np.repeat(N[None, :].astype(float), M, axis=0)
+    return relax.infeasible(lo, hi, [np.ones(len(c), bool) for c in cands])
+
+
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
     S = Q.shape[0]
     nodes = qps = 0
     complete = True
+    if strict and _hull_lp_infeasible(Q, N, Y, ftol):
+        return _TreeResult(None, np.inf, np.inf, 0, 0, True)
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
