@@ -3,15 +3,18 @@
     min_{x_m ∈ Z^S_+, z_m one-hot}  Σ_m ‖ŷ_m^(r_m) − Qᵀx_m‖²
     s.t.  Σ_m x_m ≤ N,   (strict) Ŷ_m z_m ≤ Qᵀx_m.
 
-Solved by branch-and-bound whose node relaxations are the hull QPs of `relaxation.py`.
-Search order:
- 1. every (task, strategy) pair alone: an integer least-squares problem, solved by the same
-    search; its optimum v_m^r bounds the pair in any allocation, and Σ_m min_r v_m^r bounds
-    the whole program.  If the best pairs fit the team together they are optimal.
- 2. strategies whose v_m^r cannot beat the incumbent are dropped before the joint tree.
- 3. the joint tree branches on the most fractional strategy selector, then on counts.
+Solved by branch-and-bound whose node relaxations are the QPs of `relaxation.py` (ProxSuite).
+Search order (docs/solver.md has the details and the measurements):
+ 0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program.
+ 1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
+    search: its optimum v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the
+    program; if the best pairs fit the team together they are optimal.  Pairs are searched
+    only as far as the incumbent makes them matter.
+ 2. strategies whose v_m^r cannot beat the incumbent are dropped.
+ 3. the joint tree gives each task a strategy (one child per strategy), then branches on
+    counts (pseudo-costs).
 The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound and
-Σ_m min over its enabled strategies of v_m^r.  Optimality is proved, not assumed.
+Σ_m v_m^r over its strategies.  Optimality is proved, not assumed.
 """
 
 from __future__ import annotations
@@ -93,7 +96,6 @@ class _Tree:
     """
 
     HULL_LIMIT = 40  # largest QP (variables) for which free tasks enter in hull form
-    PARTIAL_QP = True  # solve QPs before every task has a strategy
 
     def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
                  enabled=None, incumbent=None):
@@ -223,7 +225,7 @@ class _Tree:
                 return []
         tasks, cands, relax = self._relaxation(fixed)
         sol = None
-        if relax is not None and (all_fixed or self.PARTIAL_QP):
+        if relax is not None:
             warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
             sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
                               warm, cutoff=self.best - self._tol())
