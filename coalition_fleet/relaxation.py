@@ -14,8 +14,8 @@ In strict mode the requirement rows Qᵀ w_m^r ≥ ŷ_m^(r) z_m^r (eq. desired-t
 imposed as they are.  ProxSuite does not certify infeasibility (it runs to its iteration
 limit), so when that solve fails the node is re-solved in elastic form: non-negative slacks
 on the requirement rows with a linear penalty, a QP that is always feasible and whose value
-is still a lower bound.  If that bound does not prune the node but its slacks stay positive,
-an LP (HiGHS) decides whether the node is infeasible.
+is still a lower bound.  If that bound does not prune the node, an LP (HiGHS) decides whether
+the node is infeasible.
 
 The bound returned is not ProxSuite's objective but a Lagrangian bound evaluated at its
 primal-dual point, which is valid whatever the QP tolerance ("safeguarded bound").
@@ -206,7 +206,7 @@ class HullRelaxation:
 
     def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
               warm: tuple[np.ndarray, np.ndarray] | None = None,
-              cutoff: float = np.inf) -> NodeSolution:
+              cutoff: float = np.inf, suspect: bool = False) -> NodeSolution:
         """Relax the node {lo ≤ x ≤ hi, z_m^r = 0 where not enabled} and bound it from below.
 
         `warm` is the parent's (primal, equality dual).  Each node gets a fresh ProxSuite
@@ -233,7 +233,7 @@ class HullRelaxation:
                 qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
             if self._twin is None:
                 self._twin = HullRelaxation(*self._args)
-            sol = self._twin.solve(lo, hi, enabled, None, cutoff)
+            sol = self._twin.solve(lo, hi, enabled, None, cutoff, suspect=True)
             self.solves += self._twin.solves
             self._twin.solves = 0
             sol.warm = None
@@ -252,7 +252,9 @@ class HullRelaxation:
         X = np.array([xhat[L.x] for L in self.layouts])
         Z = [xhat[L.z] if L.z is not None else np.ones(1) for L in self.layouts]
         violation = float(sum(xhat[L.s].sum() for L in self.layouts if L.s is not None))
-        infeasible = violation > 1e-7 and bound < cutoff and self._lp_infeasible(lb, ub, C)
+        # The LP decides when slacks stay positive, or when the hard form already failed.
+        infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
+            self._lp_infeasible(lb, ub, C)
         return NodeSolution(max(bound, 0.0), X, Z, violation, infeasible,
                             (xhat, qp.results.y.copy()))
 
