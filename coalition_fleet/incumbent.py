@@ -69,69 +69,59 @@ def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
     return X
 
 
-def _delta(new: np.ndarray, old: float) -> np.ndarray:
-    """new − old, with unmet (inf) targets never chosen and leaving an unmet state preferred."""
-    with np.errstate(invalid="ignore"):
-        return np.where(np.isinf(new), np.inf, new - old)
-
-
 def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 200,
                  tol: float = 1e-12, deadline: float = np.inf) -> tuple[np.ndarray, float]:
     """Best-improvement descent on the merit over add, remove, swap-species and
-    move-between-tasks steps; returns the point and its exact objective."""
+    move-between-tasks steps; returns the point and its exact objective.
+
+    Each task's neighbourhood is evaluated in one batch and kept until the task changes, so a
+    step costs one or two batches whatever the number of tasks.
+    """
     X = X.copy()
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
-    cur = np.array([ev.merit(m, X[m])[0] for m in range(M)])
+    swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b
+    no_swap = np.eye(S, dtype=bool)
+
+    def neighbourhood(m: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        x = X[m]
+        rows = np.vstack([x[None, :], x + eye, np.maximum(x - eye, 0), x + swap_shift])
+        v = ev.merit(m, rows)
+        remove = np.where(x > 0, v[1 + S:1 + 2 * S], np.inf)
+        swap = v[1 + 2 * S:].reshape(S, S)
+        swap = np.where((x[:, None] > 0) & ~no_swap, swap, np.inf)
+        return float(v[0]), v[1:1 + S], remove, swap
+
+    hood = [neighbourhood(m) for m in range(M)]
     for _ in range(max_moves):
         if time.perf_counter() > deadline:
             break
         free = N - X.sum(axis=0)
-        scale = 1.0 + float(np.abs(cur).sum()) if np.isfinite(cur).all() else 1.0
-        best_delta, best_X = -tol * scale, None
-        add = np.empty((M, S))
-        rem = np.empty((M, S))
-        for m in range(M):
-            plus = X[m] + eye
-            minus = X[m] - eye
-            c_plus = ev.merit(m, plus)
-            c_minus = np.where(X[m] > 0, ev.merit(m, np.maximum(minus, 0)), np.inf)
-            add[m] = _delta(c_plus, cur[m])
-            rem[m] = _delta(c_minus, cur[m])
-            # swap one robot of species a for one of species b inside task m
-            swaps = (X[m][None, None, :] - eye[:, None, :] + eye[None, :, :]).reshape(S * S, S)
-            ok = ((X[m] > 0)[:, None] & (free > 0)[None, :]).reshape(-1)
-            ok &= ~np.eye(S, dtype=bool).reshape(-1)
-            if ok.any():
-                c_swap = np.full(S * S, np.inf)
-                c_swap[ok] = _delta(ev.merit(m, swaps[ok]), cur[m])
-                k = int(np.argmin(c_swap))
-                if c_swap[k] < best_delta:
-                    best_delta, best_X = c_swap[k], (m, swaps[k])
+        cur = np.array([h[0] for h in hood])
+        add = np.array([h[1] for h in hood]) - cur[:, None]
+        rem = np.array([h[2] for h in hood]) - cur[:, None]
+        best, step = -tol * (1.0 + float(np.abs(cur).sum())), None
         add_ok = np.where(free[None, :] > 0, add, np.inf)
         m, s = np.unravel_index(np.argmin(add_ok), add_ok.shape)
-        if add_ok[m, s] < best_delta:
-            best_delta, best_X = add_ok[m, s], (m, X[m] + eye[s])
+        if add_ok[m, s] < best:
+            best, step = add_ok[m, s], [(m, eye[s])]
         m, s = np.unravel_index(np.argmin(rem), rem.shape)
-        if rem[m, s] < best_delta:
-            best_delta, best_X = rem[m, s], (m, X[m] - eye[s])
+        if rem[m, s] < best:
+            best, step = rem[m, s], [(m, -eye[s])]
+        for m in range(M):
+            sw = np.where(free[None, :] > 0, hood[m][3] - cur[m], np.inf)
+            a, b = np.unravel_index(np.argmin(sw), sw.shape)
+            if sw[a, b] < best:
+                best, step = sw[a, b], [(m, eye[b] - eye[a])]
         if M > 1:  # move one robot of species s from task a to task b
-            with np.errstate(invalid="ignore"):
-                move = rem[:, None, :] + add[None, :, :]
-            move = np.where(np.isnan(move), np.inf, move)
+            move = rem[:, None, :] + add[None, :, :]
             move[np.arange(M), np.arange(M), :] = np.inf
             a, b, s = np.unravel_index(np.argmin(move), move.shape)
-            if move[a, b, s] < best_delta:
-                best_delta = move[a, b, s]
-                best_X = None
-                X[a, s] -= 1
-                X[b, s] += 1
-                cur[a] = ev.merit(a, X[a])[0]
-                cur[b] = ev.merit(b, X[b])[0]
-                continue
-        if best_X is None:
+            if move[a, b, s] < best:
+                best, step = move[a, b, s], [(a, -eye[s]), (b, eye[s])]
+        if step is None:
             break
-        m, x = best_X
-        X[m] = x
-        cur[m] = ev.merit(m, x)[0]
+        for m, d in step:
+            X[m] += d
+            hood[m] = neighbourhood(m)
     return X, ev.total(X)[0]
