@@ -125,3 +125,22 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
             X[m] += d
             hood[m] = neighbourhood(m)
     return X, ev.total(X)[0]
+
+
+def greedy(N: np.ndarray, ev: Evaluator, order: list[int], deadline: float = np.inf
+           ) -> np.ndarray:
+    """Staff the tasks one after another from what is left, each by local search on its own.
+
+    The union of the tasks' separate optima can ask for the team several times over; this
+    builds an allocation that fits by construction, for the joint search to improve.
+    """
+    M, S = len(ev.Y), ev.Q.shape[0]
+    X = np.zeros((M, S), np.int64)
+    left = N.copy()
+    for m in order:
+        alone = Evaluator(ev.Q, [ev.Y[m]], ev.strict, ev.ftol)
+        x, _ = local_search(np.zeros((1, S), np.int64), left, alone, max_moves=4 * int(N.sum()),
+                            deadline=deadline)
+        X[m] = x[0]
+        left = left - x[0]
+    return X

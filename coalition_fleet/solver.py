@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .incumbent import Evaluator, local_search, repair
+from .incumbent import Evaluator, greedy, local_search, repair
 from .relaxation import HullRelaxation
 
 MODES = ("auto", "strict", "relaxed")
@@ -165,12 +165,14 @@ class _Tree:
         self._relaxations[fixed] = (tasks, cands, relax)
         return self._relaxations[fixed]
 
-    def run(self, stop_at: float = np.inf, max_nodes: float = np.inf) -> _TreeResult:
+    def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
+            force_root: bool = False) -> _TreeResult:
         """Search until proved, or until every open node's bound reaches `stop_at`, or
         `max_nodes` more nodes, or the deadline; a later call resumes where this one stopped.
 
         `complete` says the tree is closed: `value` is then its optimum; otherwise `bound`
-        is a valid lower bound on it.
+        is a valid lower bound on it.  `force_root` expands the root even when late, so that
+        there is always a rounded, locally improved point to build an allocation from.
         """
         if self._heap is None:
             if not all(en.any() for en in self.enabled):
@@ -189,8 +191,9 @@ class _Tree:
                 heapq.heappop(heap)
                 continue
             now = time.perf_counter()
-            if (node.bound >= stop_at or nodes >= max_nodes or now > self.deadline
-                    or (self.best_X is None and now > self.give_up)):
+            late = now > self.deadline or (self.best_X is None and now > self.give_up)
+            if node.bound >= stop_at or nodes >= max_nodes or (late and not
+                                                                 (force_root and self.nodes == 0)):
                 break
             heapq.heappop(heap)
             nodes += 1
@@ -310,7 +313,7 @@ def _hull_lp_infeasible(Q, N, Y, ftol) -> bool:
     return relax.infeasible(lo, hi, [np.ones(len(c), bool) for c in cands])
 
 
-def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
+def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
     S = Q.shape[0]
@@ -322,13 +325,14 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
     pairs: dict[tuple[int, int], _Tree] = {}
+    stop = deadline if give_up is None else give_up  # pairs refine no later than this
     reach = N @ Q
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # Q ≥ 0: not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, deadline, incumbent=start)
+            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done: dict[tuple[int, int], bool] = {}
@@ -341,7 +345,7 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
-        advance(key, max_nodes=1)
+        advance(key, max_nodes=1, force_root=last)
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
                            sum(t.qp_solves for t in pairs.values()), True)
@@ -349,7 +353,10 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None) -> _TreeResult:
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
     tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=lb, pair_x=pair_x)
     tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
-    while time.perf_counter() < deadline:
+    # the most demanding tasks first, staffed from what the others leave
+    order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
+    tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
+    while time.perf_counter() < (deadline if tree.best_X is not None else stop):
         mins = np.array([p.min() for p in lb])
         open_ = [(lb[m][r], (m, r)) for (m, r) in pairs if not done[m, r]
                  and lb[m][r] + mins.sum() - mins[m] < tree.best - tree._tol()]
@@ -407,7 +414,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
         # In auto mode a strict search that has found nothing by half time yields to the
         # relaxed program, which then has the other half.
         give_up = t0 + time_limit_s / 2 if mode == "auto" else None
-        res = _solve_mode(Qs, N, Ys, True, deadline, give_up)
+        res = _solve_mode(Qs, N, Ys, True, deadline, give_up, last=mode == "strict")
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
         if res.X is None and mode == "auto":
             if res.complete:
