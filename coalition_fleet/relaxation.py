@@ -308,3 +308,49 @@ class HullRelaxation:
                       b_eq=self.b if self.A.shape[0] else None,
                       bounds=np.c_[lb, ub], method="highs")
         return res.status == 2
+
+
+def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
+                       ftol: float = 0.0) -> bool:
+    """True when even the LP of the whole strict program in hull form has no point.
+
+    Variables w_m^r (S each) and z_m^r per (task, strategy): w_m^r ≤ N z_m^r,
+    Qᵀw_m^r ≥ ŷ_m^(r) z_m^r, Σ_r z_m^r = 1, Σ_{m,r} w_m^r ≤ N.  Built sparse, so it stays
+    cheap with hundreds of strategies per task.
+    """
+    from scipy.sparse import coo_matrix
+
+    S, U = Q.shape
+    pairs = [(m, r) for m, Ym in enumerate(candidates) for r in range(Ym.shape[0])]
+    K = len(pairs)
+    n = K * (S + 1)  # w blocks first, then the z's
+    w = np.arange(K * S).reshape(K, S)
+    z = K * S + np.arange(K)
+    rows, cols, vals = [], [], []
+    row = 0
+    for k in range(K):  # w − N z ≤ 0
+        rows += list(range(row, row + S)) * 2
+        cols += list(w[k]) + [z[k]] * S
+        vals += [1.0] * S + list(-N.astype(float))
+        row += S
+    y = np.array([np.maximum(candidates[m][r] - ftol, 0.0) for m, r in pairs])
+    for k in range(K):  # −Qᵀw + ŷ z ≤ 0
+        for u in range(U):
+            rows += [row] * (S + 1)
+            cols += list(w[k]) + [z[k]]
+            vals += list(-Q[:, u]) + [float(y[k, u])]
+            row += 1
+    for s in range(S):  # Σ w_s ≤ N_s
+        rows += [row] * K
+        cols += list(w[:, s])
+        vals += [1.0] * K
+        row += 1
+    b_ub = np.r_[np.zeros(row - S), N.astype(float)]
+    A_ub = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
+    M = len(candidates)
+    eq_rows = [m for m, _ in pairs]
+    A_eq = coo_matrix((np.ones(K), (eq_rows, z)), shape=(M, n)).tocsr()
+    ub = np.r_[np.tile(N.astype(float), K), np.ones(K)]
+    res = linprog(np.zeros(n), A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.ones(M),
+                  bounds=np.c_[np.zeros(n), ub], method="highs")
+    return res.status == 2

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .incumbent import Evaluator, greedy, local_search, repair
-from .relaxation import HullRelaxation
+from .relaxation import HullRelaxation, hull_lp_infeasible
 
 MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
@@ -306,11 +306,7 @@ def _hull_lp_infeasible(Q, N, Y, ftol) -> bool:
     cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
     if not all(len(c) for c in cands):
         return True
-    relax = HullRelaxation(Q, N, cands, True, ftol)
-    M, S = len(Y), Q.shape[0]
-    lo = np.zeros((M, S))
-    hi = np.repeat(N[None, :].astype(float), M, axis=0)
-    return relax.infeasible(lo, hi, [np.ones(len(c), bool) for c in cands])
+    return hull_lp_infeasible(Q, N, cands, ftol)
 
 
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
@@ -335,12 +331,12 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
             pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
-    done: dict[tuple[int, int], bool] = {}
+    done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
 
     def advance(key, **limits) -> None:
         res = pairs[key].run(**limits)
         lb[key[0]][key[1]] = res.bound
-        done[key] = res.complete
+        done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
 
@@ -356,20 +352,26 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     # the most demanding tasks first, staffed from what the others leave
     order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
     tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
-    while time.perf_counter() < (deadline if tree.best_X is not None else stop):
+    def unsettled() -> list[np.ndarray]:
+        """Per task, the pairs not yet proved whose bound could still beat the incumbent."""
         mins = np.array([p.min() for p in lb])
-        open_ = [(lb[m][r], (m, r)) for (m, r) in pairs if not done[m, r]
-                 and lb[m][r] + mins.sum() - mins[m] < tree.best - tree._tol()]
-        if not open_:
+        cut = tree.best - tree._tol()
+        return [~d & (p + mins.sum() - mins[m] < cut) for m, (p, d) in enumerate(zip(lb, done))]
+
+    while time.perf_counter() < (deadline if tree.best_X is not None else stop):
+        todo = unsettled()
+        if not any(t.any() for t in todo):
             break
-        _, key = min(open_)
-        m = key[0]
-        advance(key, stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]))
-        if done[key] or pairs[key].best < np.inf:
+        # the unsettled pair with the lowest bound, searched until it could no longer matter
+        m = min((k for k in range(len(Y)) if todo[k].any()),
+                key=lambda k: lb[k][todo[k]].min())
+        r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
+        mins = np.array([p.min() for p in lb])
+        advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]))
+        if done[m][r] or pairs[m, r].best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
-            tree.offer(np.array([pair_x[k][r] for k, r in enumerate(best_r)]))
-    complete = all(done[k] or lb[k[0]][k[1]] + sum(p.min() for p in lb) - lb[k[0]].min()
-                   >= tree.best - tree._tol() for k in pairs)
+            tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
+    complete = not any(t.any() for t in unsettled())
     nodes = sum(t.nodes for t in pairs.values())
     qps = sum(t.qp_solves for t in pairs.values())
     pair = lb

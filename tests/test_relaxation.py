@@ -73,3 +73,15 @@ def test_strict_infeasible_node_is_certified():
     sol = relax.solve(np.zeros((2, 2)), box, [np.ones(1, bool)] * 2)
     assert sol.infeasible
     assert relax.infeasible(np.zeros((2, 2)), box, [np.ones(1, bool)] * 2)
+
+
+def test_sparse_hull_lp_agrees_with_the_node_lp():
+    from coalition_fleet.relaxation import hull_lp_infeasible
+
+    for seed in range(12):
+        Q, N, Y = _scaled(seed)
+        N = np.maximum(N // (1 + seed % 4), 0)  # from sufficient to starved teams
+        relax = HullRelaxation(Q, N, Y, strict=True)
+        box = np.repeat(N[None, :].astype(float), len(Y), axis=0)
+        node = relax.infeasible(np.zeros_like(box), box, [np.ones(len(y), bool) for y in Y])
+        assert hull_lp_infeasible(Q, N, Y) == node
