@@ -312,7 +312,14 @@ class HullRelaxation:
 
 def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
                        ftol: float = 0.0) -> bool:
-    """True when even the LP of the whole strict program in hull form has no point.
+    """True when even the LP of the whole strict program in hull form has no point."""
+    return hull_lp(Q, N, candidates, ftol) is None
+
+
+def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
+            ftol: float = 0.0) -> np.ndarray | None:
+    """The strict program's hull LP: None if it has no point, else its counts per task (M×S)
+    at least total overshoot of the requirements, a start for rounding heuristics.
 
     Variables w_m^r (S each) and z_m^r per (task, strategy): w_m^r ≤ N z_m^r,
     Qᵀw_m^r ≥ ŷ_m^(r) z_m^r, Σ_r z_m^r = 1, Σ_{m,r} w_m^r ≤ N.  Built sparse, so it stays
@@ -351,6 +358,15 @@ def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray
     eq_rows = [m for m, _ in pairs]
     A_eq = coo_matrix((np.ones(K), (eq_rows, z)), shape=(M, n)).tocsr()
     ub = np.r_[np.tile(N.astype(float), K), np.ones(K)]
-    res = linprog(np.zeros(n), A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.ones(M),
+    # least total overshoot: a point near the requirements, for rounding heuristics
+    c = np.r_[np.tile(Q.sum(axis=1), K), -y.sum(axis=1)]
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.ones(M),
                   bounds=np.c_[np.zeros(n), ub], method="highs")
-    return res.status == 2
+    if res.status == 2:
+        return None
+    if res.x is None:
+        return np.zeros((M, S))
+    X = np.zeros((M, S))
+    for k, (m, _) in enumerate(pairs):
+        X[m] += res.x[w[k]]
+    return X

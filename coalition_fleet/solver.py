@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .incumbent import Evaluator, greedy, local_search, repair
-from .relaxation import HullRelaxation, hull_lp_infeasible
+from .relaxation import HullRelaxation, hull_lp
 
 MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
@@ -299,24 +299,19 @@ class _Tree:
         return int(m), int(s)
 
 
-def _hull_lp_infeasible(Q, N, Y, ftol) -> bool:
-    """Strict mode's quick exit: the LP of the whole program in hull form has no point, so no
-    integer allocation meets the requirements (under-resourced teams end here)."""
-    reach = N @ Q
-    cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
-    if not all(len(c) for c in cands):
-        return True
-    return hull_lp_infeasible(Q, N, cands, ftol)
-
-
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
     S = Q.shape[0]
     nodes = qps = 0
     complete = True
-    if strict and _hull_lp_infeasible(Q, N, Y, ftol):
-        return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+    lp_point = None
+    if strict:
+        reach = N @ Q
+        cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
+        lp_point = hull_lp(Q, N, cands, ftol) if all(len(c) for c in cands) else None
+        if lp_point is None:
+            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
@@ -352,6 +347,9 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     # the most demanding tasks first, staffed from what the others leave
     order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
     tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
+    if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
+        tree.offer(np.rint(lp_point).astype(np.int64))
+        tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
     def unsettled() -> list[np.ndarray]:
         """Per task, the pairs not yet proved whose bound could still beat the incumbent."""
         mins = np.array([p.min() for p in lb])
