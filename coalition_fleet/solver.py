@@ -303,11 +303,9 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
     S = Q.shape[0]
-    nodes = qps = 0
-    complete = True
+    reach = N @ Q  # Q ≥ 0: what the whole team can supply
     lp_point = None
     if strict:
-        reach = N @ Q
         cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
         lp_point = hull_lp(Q, N, cands, ftol) if all(len(c) for c in cands) else None
         if lp_point is None:
@@ -317,11 +315,10 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     #    reaches what could still beat the incumbent built from the best pairs so far.
     pairs: dict[tuple[int, int], _Tree] = {}
     stop = deadline if give_up is None else give_up  # pairs refine no later than this
-    reach = N @ Q
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
-                continue  # Q ≥ 0: not even the whole team meets it
+                continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
             pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
@@ -350,6 +347,7 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
+
     def unsettled() -> list[np.ndarray]:
         """Per task, the pairs not yet proved whose bound could still beat the incumbent."""
         mins = np.array([p.min() for p in lb])
