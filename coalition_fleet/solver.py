@@ -9,7 +9,7 @@ Search order (docs/solver.md has the details and the measurements):
  1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
     search: its optimum v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the
     program; if the best pairs fit the team together they are optimal.  Pairs are searched
-    only as far as the incumbent makes them matter.
+    only as far as the incumbent makes them matter, within a node budget.
  2. strategies whose v_m^r cannot beat the incumbent are dropped.
  3. the joint tree gives each task a strategy (one child per strategy), then branches on
     counts (pseudo-costs).
@@ -33,6 +33,9 @@ MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
 FEAS_TOL = 1e-9  # requirements count as met within this (relative to the largest value)
 INT_TOL = 1e-6
+# Pair bounds only need to be good enough to prune strategies; when species outnumber traits
+# proving a pair's optimum can take thousands of nodes, which the joint tree does better.
+PAIR_NODES = 64
 POLISH_WITHIN = 1.25  # local search from rounded points within 25 % of the incumbent
 
 
@@ -348,11 +351,15 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
 
+    spent = [np.zeros(Ym.shape[0], bool) for Ym in Y]  # pairs that used their node budget
+
     def unsettled() -> list[np.ndarray]:
-        """Per task, the pairs not yet proved whose bound could still beat the incumbent."""
+        """Per task, the pairs worth refining: not proved, within budget, and with a bound
+        that could still beat the incumbent."""
         mins = np.array([p.min() for p in lb])
         cut = tree.best - tree._tol()
-        return [~d & (p + mins.sum() - mins[m] < cut) for m, (p, d) in enumerate(zip(lb, done))]
+        return [~d & ~b & (p + mins.sum() - mins[m] < cut)
+                for m, (p, d, b) in enumerate(zip(lb, done, spent))]
 
     while time.perf_counter() < (deadline if tree.best_X is not None else stop):
         todo = unsettled()
@@ -363,18 +370,19 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
-        advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]))
+        advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
+                max_nodes=PAIR_NODES)
+        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES
         if done[m][r] or pairs[m, r].best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
-    complete = not any(t.any() for t in unsettled())
     nodes = sum(t.nodes for t in pairs.values())
     qps = sum(t.qp_solves for t in pairs.values())
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
-    if tree.best <= root_bound + tol:
-        return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, complete)
+    if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
+        return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
     mins = np.array([p.min() for p in pair])
     tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
@@ -383,7 +391,6 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     res = tree.run()  # 3.
     res.nodes += nodes
     res.qp_solves += qps
-    res.complete &= complete
     res.bound = min(max(res.bound, root_bound), res.value)
     return res
 
