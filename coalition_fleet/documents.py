@@ -37,6 +37,12 @@ def schema(kind: str) -> dict:
     return json.loads((SCHEMA_DIR / f"{kind}.schema.json").read_text())
 
 
+@cache
+def _validator(kind: str):
+    cls = jsonschema.validators.validator_for(schema(kind))
+    return cls(schema(kind), registry=_registry())
+
+
 def _path(parts) -> str:
     out = ""
     for p in parts:
@@ -49,9 +55,7 @@ def validate(doc: Any, kind: str) -> None:
     if not isinstance(doc, dict):
         raise ValueError(f"{kind}: expected a JSON object, got {type(doc).__name__}")
     _finite(doc, kind, [])
-    cls = jsonschema.validators.validator_for(schema(kind))
-    validator = cls(schema(kind), registry=_registry())
-    error = jsonschema.exceptions.best_match(validator.iter_errors(doc))
+    error = jsonschema.exceptions.best_match(_validator(kind).iter_errors(doc))
     if error is not None:
         where = _path(error.absolute_path)
         raise ValueError(f"{kind}: {where + ': ' if where else ''}{error.message}")

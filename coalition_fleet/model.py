@@ -32,10 +32,6 @@ class Team:
         object.__setattr__(self, "Q", Q)
         object.__setattr__(self, "N", N)
 
-    @property
-    def size(self) -> int:
-        return int(self.N.sum())
-
 
 @dataclass(frozen=True)
 class TaskStrategies:

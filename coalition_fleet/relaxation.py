@@ -38,8 +38,6 @@ EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this 
 class NodeSolution:
     bound: float  # safeguarded lower bound on the node's integer optimum (scaled units)
     x: np.ndarray  # M×S relaxed counts
-    z: list[np.ndarray]  # per task, relaxed strategy weights over its candidates
-    violation: float  # total slack on requirement rows (strict mode)
     infeasible: bool  # certified: no point of the node satisfies the constraints
     warm: tuple[np.ndarray, np.ndarray] | None  # (primal, equality dual) for the children
 
@@ -250,12 +248,11 @@ class HullRelaxation:
             if bound2 > bound:
                 bound, xhat = bound2, xhat2
         X = np.array([xhat[L.x] for L in self.layouts])
-        Z = [xhat[L.z] if L.z is not None else np.ones(1) for L in self.layouts]
         violation = float(sum(xhat[L.s].sum() for L in self.layouts if L.s is not None))
         # The LP decides when slacks stay positive, or when the hard form already failed.
         infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
             self._lp_infeasible(lb, ub, C)
-        return NodeSolution(max(bound, 0.0), X, Z, violation, infeasible,
+        return NodeSolution(max(bound, 0.0), X, infeasible,
                             (xhat, qp.results.y.copy()))
 
     def _objective(self, x: np.ndarray) -> float:

@@ -395,6 +395,12 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     return res
 
 
+def _scale(Q: np.ndarray, Y: list[np.ndarray]) -> float:
+    """The common unit the solver divides traits and requirements by (at least 1)."""
+    return max(1.0, float(np.abs(Q).max(initial=0.0)),
+               max(float(np.abs(Ym).max(initial=0.0)) for Ym in Y))
+
+
 def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
              time_limit_s: float = 10.0) -> Allocation:
     """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
@@ -408,8 +414,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     Q = np.asarray(Q, float)
     N = np.asarray(N, np.int64)
     Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
-    sigma = max(1.0, float(np.abs(Q).max(initial=0.0)),
-                max(float(np.abs(Ym).max(initial=0.0)) for Ym in Y))
+    sigma = _scale(Q, Y)
     Qs, Ys = Q / sigma, [Ym / sigma for Ym in Y]
     notes: list[str] = []
     nodes = qps = 0
@@ -464,10 +469,10 @@ def result_document(team, library, alloc: Allocation, mode: str) -> dict:
     tasks = []
     if alloc.X is not None:
         Y = alloc.X @ team.Q
+        scale = _scale(team.Q, library.requirements())  # the solver's tolerance, as it used it
         for m, t in enumerate(library.tasks):
             r = int(alloc.strategy[m])
             req = t.requirements[r]
-            scale = max(1.0, float(np.abs(req).max(initial=0.0)))
             tasks.append({
                 "name": t.name,
                 "strategy": r,
