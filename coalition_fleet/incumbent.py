@@ -48,24 +48,45 @@ class Evaluator:
         out = [self.costs(m, X[m]) for m in range(X.shape[0])]
         return float(sum(c[0] for c, _ in out)), np.array([r[0] for _, r in out])
 
+    def score(self, X: np.ndarray) -> tuple[float, float]:
+        """(objective, merit) of one allocation X (M×S), in one pass over the tasks."""
+        T = X @ self.Q
+        value = merit = 0.0
+        for m, Ym in enumerate(self.Y):
+            D = Ym - T[m]
+            err = np.einsum("pu,pu->p", D, D)
+            if self.strict:
+                short = np.maximum(D - self.ftol, 0.0)
+                met = ~(short > 0).any(axis=1)
+                value += float(err[met].min()) if met.any() else np.inf
+                merit += float((err + SHORTFALL_PRICE * np.einsum("pu,pu->p", short, short)).min())
+            else:
+                value += float(err.min())
+        return value, (merit if self.strict else value)
+
 
 def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
-    """Make Σ_m x_m ≤ N by removing, one at a time, the robot whose loss costs least."""
+    """Make Σ_m x_m ≤ N by removing, one at a time, the robot whose loss costs least.
+
+    A task's merit after losing k robots of species s is computed for every k in one batch,
+    so each over-used species costs one evaluation per task however many robots go.
+    """
     X = np.clip(X, 0, N[None, :]).astype(np.int64)
     over = np.flatnonzero(X.sum(axis=0) > N)
-    if not len(over):
-        return X
-    cur = np.array([ev.merit(m, X[m])[0] for m in range(X.shape[0])])
-    eye = np.eye(X.shape[1], dtype=np.int64)
     for s in over:
-        # merit change of removing one robot of species s from each task, kept up to date
-        loss = np.array([ev.merit(m, X[m] - eye[s])[0] - cur[m] if X[m, s] > 0 else np.inf
-                         for m in range(X.shape[0])])
-        for _ in range(int(X[:, s].sum() - N[s])):
-            m = int(np.argmin(loss))
-            X[m, s] -= 1
-            cur[m] += loss[m]
-            loss[m] = ev.merit(m, X[m] - eye[s])[0] - cur[m] if X[m, s] > 0 else np.inf
+        excess = int(X[:, s].sum() - N[s])
+        curves = []  # per task: merit after removing 0, 1, ... robots of species s
+        for m in range(X.shape[0]):
+            k = np.arange(min(int(X[m, s]), excess) + 1)
+            rows = np.repeat(X[m][None, :], len(k), axis=0)
+            rows[:, s] -= k
+            curves.append(ev.merit(m, rows))
+        taken = np.zeros(X.shape[0], np.int64)
+        for _ in range(excess):
+            loss = [c[t + 1] - c[t] if t + 1 < len(c) else np.inf
+                    for c, t in zip(curves, taken)]
+            taken[int(np.argmin(loss))] += 1
+        X[:, s] -= taken
     return X
 
 

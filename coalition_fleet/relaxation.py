@@ -60,7 +60,7 @@ class HullRelaxation:
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
                  ftol: float = 0.0, elastic: bool = False, penalty: float = 1e3,
-                 eps: float = EPS) -> None:
+                 eps: float | None = None) -> None:
         self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
@@ -171,8 +171,14 @@ class HullRelaxation:
         self.b = np.array(b)
         self.C = np.array(C_rows) if C_rows else np.zeros((0, n))
         self.l_in, self.u_in = np.array(lo_c), np.array(up_c)
-        self.eps = eps
+        # for the safeguarded bound: which inequality sides exist, and their finite values
+        self._has_u, self._has_l = self.u_in < INF, self.l_in > -INF
+        self._u_fin = np.where(self._has_u, self.u_in, 0.0)
+        self._l_fin = np.where(self._has_l, self.l_in, 0.0)
+        self.eps = EPS if eps is None else eps
         self.solves = 0
+        self._qp: proxsuite.proxqp.dense.QP | None = None  # built on the first node
+        self._hull = any(L.w is not None for L in layouts)  # rows of C depend on the box
 
     # ------------------------------------------------------------------ bounds of a node
     def _node_bounds(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]):
@@ -207,10 +213,12 @@ class HullRelaxation:
               cutoff: float = np.inf, suspect: bool = False) -> NodeSolution:
         """Relax the node {lo ≤ x ≤ hi, z_m^r = 0 where not enabled} and bound it from below.
 
-        `warm` is the parent's (primal, equality dual).  Each node gets a fresh ProxSuite
-        model: re-using one with WARM_START_WITH_PREVIOUS_RESULT across nodes whose boxes
-        differ made ProxSuite 0.8 stall or report false infeasibility, and passing inequality
-        duals together with box constraints crashes it, so only x and y are carried over.
+        `warm` is the parent's (primal, equality dual).  One ProxSuite model serves every node
+        of this relaxation: a node changes its box (and, for hull tasks, the rows that depend
+        on it) through `update`, keeping the factorised problem, and is warm-started with x
+        and y.  ProxSuite 0.8's WARM_START_WITH_PREVIOUS_RESULT is not used: across box
+        changes it stalled or reported false infeasibility; and passing inequality duals
+        together with box constraints crashes it, so only x and y are carried over.
         """
         lb, ub, C = self._node_bounds(lo, hi, enabled)
         A = self.A if self.A.shape[0] else None
@@ -218,13 +226,20 @@ class HullRelaxation:
         Cn = C if C.shape[0] else None
         ln = self.l_in if Cn is not None else None
         un = self.u_in if Cn is not None else None
-        qp = self._new_qp()
-        if warm is not None:
-            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-        qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub, compute_preconditioner=PRECONDITION)
-        if warm is not None:
-            qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
+        qp = self._qp
+        if qp is None:
+            qp = self._qp = self._new_qp()
+            qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub,
+                    compute_preconditioner=PRECONDITION)
         else:
+            qp.update(C=Cn if self._hull else None, l_box=lb, u_box=ub,
+                      update_preconditioner=False)
+        guess = proxsuite.proxqp.InitialGuess
+        if warm is not None:
+            qp.settings.initial_guess = guess.WARM_START
+            qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
+        else:  # ProxSuite's own start, which converges more reliably than any fixed point
+            qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
             qp.solve()
         self.solves += 1
         if self.strict and not self.elastic and \
@@ -236,15 +251,13 @@ class HullRelaxation:
             self._twin.solves = 0
             sol.warm = None
             return sol
-        bound, xhat = self._safeguarded_bound(qp.results, lb, ub, C)
-        objective = self._objective(xhat)
-        if warm is not None and (not np.isfinite(bound)
-                                 or objective - bound > 1e-7 * (1.0 + abs(objective))):
+        bound, xhat, objective = self._safeguarded_bound(qp.results, lb, ub, C)
+        if not np.isfinite(bound) or objective - bound > 1e-7 * (1.0 + abs(objective)):
             qp = self._new_qp()  # an inaccurate warm-started solve: retry from scratch once
             qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub, compute_preconditioner=PRECONDITION)
             qp.solve()
             self.solves += 1
-            bound2, xhat2 = self._safeguarded_bound(qp.results, lb, ub, C)
+            bound2, xhat2, _ = self._safeguarded_bound(qp.results, lb, ub, C)
             if bound2 > bound:
                 bound, xhat = bound2, xhat2
         X = np.array([xhat[L.x] for L in self.layouts])
@@ -255,33 +268,31 @@ class HullRelaxation:
         return NodeSolution(max(bound, 0.0), X, infeasible,
                             (xhat, qp.results.y.copy()))
 
-    def _objective(self, x: np.ndarray) -> float:
-        return float(0.5 * x @ self.H @ x + self.g @ x + self.const)
-
     def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray, C: np.ndarray):
         """min over the box of the Lagrangian linearised at ProxSuite's point: a valid bound.
 
         For convex f, f(x) ≥ f(x̂) + ∇f(x̂)ᵀ(x − x̂); adding y·(Ax − b) and the sign-correct
         multiples of the inequality rows can only lower the value on the feasible set, and the
         remaining linear function is minimised over the box in closed form.
+        Returns (bound, x̂, f(x̂)).
         """
         xhat = np.clip(res.x, lb, ub)
-        grad = self.H @ xhat + self.g
-        value = self._objective(xhat) - grad @ xhat
-        c = grad.copy()
+        Hx = self.H @ xhat
+        objective = float(0.5 * xhat @ Hx + self.g @ xhat + self.const)
+        value = self.const - 0.5 * float(xhat @ Hx)  # f(x̂) − ∇f(x̂)ᵀx̂
+        c = Hx + self.g
         if self.A.shape[0]:
             y = res.y
             c += self.A.T @ y
             value -= y @ self.b
         if C.shape[0]:
             zin = res.z[: C.shape[0]]
-            zp = np.where(self.u_in < INF, np.maximum(zin, 0.0), 0.0)
-            zm = np.where(self.l_in > -INF, np.maximum(-zin, 0.0), 0.0)
+            zp = np.where(self._has_u, np.maximum(zin, 0.0), 0.0)
+            zm = np.where(self._has_l, np.maximum(-zin, 0.0), 0.0)
             c += C.T @ (zp - zm)
-            value += -zp @ np.where(self.u_in < INF, self.u_in, 0.0) + zm @ np.where(
-                self.l_in > -INF, self.l_in, 0.0)
+            value += zm @ self._l_fin - zp @ self._u_fin
         value += np.minimum(c * lb, c * ub).sum()
-        return float(value), xhat
+        return float(value), xhat, objective
 
     def infeasible(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]) -> bool:
         """Certify by LP that the node has no point meeting the constraints (strict mode)."""

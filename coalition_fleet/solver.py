@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .incumbent import Evaluator, greedy, local_search, repair
-from .relaxation import HullRelaxation, hull_lp
+from .relaxation import HullRelaxation, NodeSolution, hull_lp
 
 MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
@@ -36,7 +36,12 @@ INT_TOL = 1e-6
 # Pair bounds only need to be good enough to prune strategies; when species outnumber traits
 # proving a pair's optimum can take thousands of nodes, which the joint tree does better.
 PAIR_NODES = 64
-POLISH_WITHIN = 1.25  # local search from rounded points within 25 % of the incumbent
+SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
+POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
+RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
+LOOKAHEAD = 4  # strong branching stops after this many candidates without a better score
+STRONG_MAX = 8  # and after this many candidates in any case
+_PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
 @dataclass
@@ -77,6 +82,7 @@ class _Node:
     hi: np.ndarray = field(compare=False)
     warm: tuple | None = field(compare=False, default=None)  # (pattern, primal, dual)
     branch: tuple | None = field(compare=False, default=None)  # (up, m, s, distance)
+    solved: object = field(compare=False, default=None)  # its QP, solved by strong branching
 
 
 @dataclass
@@ -130,9 +136,8 @@ class _Tree:
             return
         self._tried.add(key)
         X = repair(X, self.N, self.ev)
-        value = self.ev.total(X)[0]
+        value, merit = self.ev.score(X)
         # Descent pays off only from points near the incumbent; far ones are left as they are.
-        merit = sum(float(self.ev.merit(m, X[m])[0]) for m in range(self.M))
         if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
             X, value = local_search(X, self.N, self.ev, deadline=self.deadline)
         if value < self.best:
@@ -232,17 +237,16 @@ class _Tree:
         tasks, cands, relax = self._relaxation(fixed)
         sol = None
         if relax is not None:
-            warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
-            sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
-                              warm, cutoff=self.best - self._tol())
-            self.qp_solves += relax.solves
-            relax.solves = 0
+            sol = node.solved
+            if sol is None:
+                warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
+                sol = self._solve(relax, tasks, cands, lo, hi, warm)
             if sol.infeasible:
                 return []
             uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
                             if r < 0 and m not in cands)
             bound = max(bound, sol.bound + uncovered)
-            if node.branch is not None:
+            if node.branch is not None and node.solved is None:
                 up, bm, bs, dist = node.branch
                 self._pc[up, bm, bs] += max(bound - node.bound, 0.0) / max(dist, 1e-6)
                 self._pc_n[up, bm, bs] += 1
@@ -273,8 +277,12 @@ class _Tree:
         x = sol.x
         frac = np.abs(x - np.rint(x))
         frac[lo == hi] = -1.0
+        solved: tuple = (None, None)
         if frac.max() > INT_TOL:
-            m, s = self._branching_variable(x, frac)
+            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, cands,
+                                                    warm)
+            if m < 0:  # strong branching proved both children of some variable useless
+                return []
             v = x[m, s]
         else:
             # Integral relaxation whose bound is not yet tight (QP tolerance): split the
@@ -287,19 +295,77 @@ class _Tree:
         up_lo = lo.copy()
         up_lo[m, s] = int(np.floor(v)) + 1
         f = v - np.floor(v)
-        return [_Node(bound, -depth, next(counter), fixed, lo, down_hi, warm, (0, m, s, f)),
-                _Node(bound, -depth, next(counter), fixed, up_lo, hi, warm, (1, m, s, 1 - f))]
+        children = []
+        for up, box, dist, pre in ((0, (lo, down_hi), f, solved[0]),
+                                   (1, (up_lo, hi), 1 - f, solved[1])):
+            b = bound if pre is None else max(bound, pre.bound)
+            if pre is not None and (pre.infeasible or b >= self.best - self._tol()):
+                continue
+            children.append(_Node(b, -depth, next(counter), fixed, *box, warm, (up, m, s, dist),
+                                  pre))
+        return children
 
-    def _branching_variable(self, x: np.ndarray, frac: np.ndarray) -> tuple[int, int]:
-        """Pseudo-cost branching (product rule); unseen directions get the mean pseudo-cost."""
+    def _solve(self, relax, tasks, cands, lo, hi, warm):
+        sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
+                          warm, cutoff=self.best - self._tol())
+        self.qp_solves += relax.solves
+        relax.solves = 0
+        return sol
+
+    def _branching_variable(self, x, frac, node, bound, relax, tasks, cands, warm):
+        """Reliability branching: pseudo-costs (product rule) where they rest on `RELIABLE`
+        observations per direction; otherwise both children's QPs are solved (strong
+        branching), which teaches the pseudo-costs and whose solutions the children keep.
+
+        Returns (m, s, (down solution, up solution)); m = -1 when strong branching found a
+        variable both of whose children can be pruned, so the node itself can.
+        """
         seen = self._pc_n > 0
         mean = self._pc[seen].sum() / self._pc_n[seen].sum() if seen.any() else 1.0
         pc = np.where(seen, self._pc / np.maximum(self._pc_n, 1), mean)
         f = x - np.floor(x)
         score = np.maximum(pc[0] * f, 1e-12) * np.maximum(pc[1] * (1 - f), 1e-12)
         score[frac <= INT_TOL] = -1.0
-        m, s = np.unravel_index(np.argmax(score), score.shape)
-        return int(m), int(s)
+        unreliable = (self._pc_n.min(axis=0) < RELIABLE) & (frac > INT_TOL)
+        best_ms = np.unravel_index(np.argmax(score), score.shape)
+        best, best_sols, quiet = -1.0, (None, None), 0
+        cut = self.best - self._tol()
+        for tried, k in enumerate(np.argsort(-np.where(unreliable, score, -1.0), axis=None)):
+            m, s = np.unravel_index(k, score.shape)
+            if not unreliable[m, s] or quiet >= LOOKAHEAD or tried >= STRONG_MAX:
+                break
+            v = np.floor(x[m, s])
+            gains, sols = [], []
+            for up in (0, 1):
+                lo, hi = node.lo, node.hi
+                if up:
+                    lo = lo.copy()
+                    lo[m, s] = v + 1
+                else:
+                    hi = hi.copy()
+                    hi[m, s] = v
+                if (lo.sum(axis=0) > self.N).any():
+                    sol, b = None, np.inf
+                else:
+                    sol = self._solve(relax, tasks, cands, lo, hi, warm[1:] if warm else None)
+                    b = np.inf if sol.infeasible else max(bound, sol.bound)
+                    if np.isfinite(min(b, cut)):
+                        dist = f[m, s] if not up else 1 - f[m, s]
+                        self._pc[up, m, s] += (min(b, cut) - bound) / max(dist, 1e-6)
+                        self._pc_n[up, m, s] += 1
+                gains.append(min(b, cut) - bound)
+                sols.append(sol if sol is not None else _PRUNED)
+            if min(gains) >= cut - bound:  # both children pruned: so is this node
+                return -1, -1, (None, None)
+            sc = max(gains[0], 1e-12) * max(gains[1], 1e-12)
+            if sc > best:
+                best, best_ms, best_sols, quiet = sc, (m, s), tuple(sols), 0
+            else:
+                quiet += 1
+        m, s = best_ms
+        if best < 0:
+            best_sols = (None, None)
+        return int(m), int(s), best_sols
 
 
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
@@ -358,7 +424,7 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
         that could still beat the incumbent."""
         mins = np.array([p.min() for p in lb])
         cut = tree.best - tree._tol()
-        return [~d & ~b & (p + mins.sum() - mins[m] < cut)
+        return [~d & ~b & (p + mins.sum() - mins[m] < cut) & (len(p) >= SCREEN_FROM)
                 for m, (p, d, b) in enumerate(zip(lb, done, spent))]
 
     while time.perf_counter() < (deadline if tree.best_X is not None else stop):
