@@ -50,6 +50,7 @@ class _TaskLayout:
     s: np.ndarray | None  # p×U slack indices (strict mode)
     lower_rows: np.ndarray | None  # p×S rows of w − lo z ≥ 0
     upper_rows: np.ndarray | None  # p×S rows of w − hi z ≤ 0
+    req_rows: np.ndarray | None = None  # U requirement rows (single strategy, strict mode)
 
 
 class HullRelaxation:
@@ -116,6 +117,7 @@ class HullRelaxation:
                 g[L.x] += -2 * Q @ y
                 const += float(y @ y)
                 if strict:  # Qᵀx + s ≥ ŷ
+                    L.req_rows = np.arange(len(C_rows), len(C_rows) + U)
                     for u in range(U):
                         row = c_row()
                         row[L.x] = Q[:, u]
@@ -179,6 +181,34 @@ class HullRelaxation:
         self.solves = 0
         self._qp: proxsuite.proxqp.dense.QP | None = None  # built on the first node
         self._hull = any(L.w is not None for L in layouts)  # rows of C depend on the box
+        self._retargeted = False  # g and l changed since the model last saw them
+
+    def retarget(self, targets: list[np.ndarray]) -> None:
+        """Give each task (all with a single strategy) a new requirement vector.
+
+        Only the linear term, the constant and the requirement rows' bounds depend on it, so
+        one relaxation, and one ProxSuite model, serves every pattern over the same tasks.
+        """
+        targets = [np.atleast_2d(t) for t in targets]
+        if all(np.array_equal(t, y) for t, y in zip(targets, self.Y)):
+            return
+        assert all(L.w is None for L in self.layouts), "only single-strategy tasks retarget"
+        self.Y = targets
+        self._args = (self.Q, self.N, targets, *self._args[3:])
+        self.g = np.zeros(self.n)
+        self.const = 0.0
+        ftol = self._args[4]
+        for L, t in zip(self.layouts, targets):
+            self.g[L.x] = -2 * self.Q @ t[0]
+            self.const += float(t[0] @ t[0])
+            if L.req_rows is not None:
+                self.l_in[L.req_rows] = np.maximum(t[0] - ftol, 0.0)
+            if L.s is not None:
+                self.g[L.s] = self._args[6]  # the elastic penalty
+        self._l_fin = np.where(self._has_l, self.l_in, 0.0)
+        self._retargeted = True
+        if self._twin is not None:
+            self._twin.retarget(targets)
 
     # ------------------------------------------------------------------ bounds of a node
     def _node_bounds(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]):
@@ -232,8 +262,11 @@ class HullRelaxation:
             qp.init(self.H, self.g, A, b, Cn, ln, un, lb, ub,
                     compute_preconditioner=PRECONDITION)
         else:
-            qp.update(C=Cn if self._hull else None, l_box=lb, u_box=ub,
-                      update_preconditioner=False)
+            qp.update(g=self.g if self._retargeted else None,
+                      C=Cn if self._hull else None,
+                      l=ln if self._retargeted and self.strict else None,
+                      l_box=lb, u_box=ub, update_preconditioner=False)
+        self._retargeted = False
         guess = proxsuite.proxqp.InitialGuess
         if warm is not None:
             qp.settings.initial_guess = guess.WARM_START

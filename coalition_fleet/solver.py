@@ -39,8 +39,10 @@ PAIR_NODES = 64
 SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
-LOOKAHEAD = 4  # strong branching stops after this many candidates without a better score
+LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
 STRONG_MAX = 8  # and after this many candidates in any case
+SKIP_PAIR_ROOTS = False
+STRONG_AFTER = 0  # count-branching nodes before strong branching starts
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -118,6 +120,7 @@ class _Tree:
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
+        self._shared: dict = {}  # covered tasks → the single-strategy relaxation over them
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -126,6 +129,7 @@ class _Tree:
         self._pc = np.zeros((2, self.M, self.S))
         self._pc_n = np.zeros((2, self.M, self.S))
         self.qp_solves = 0
+        self._count_nodes = 0  # nodes branched on counts so far
         if incumbent is not None:
             self.offer(incumbent, polish=False)
 
@@ -152,9 +156,16 @@ class _Tree:
                          for m, r in enumerate(fixed)))
 
     def _relaxation(self, fixed):
-        """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP)."""
+        """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP).
+
+        Patterns that cover the same tasks, each with its single strategy, share one QP that
+        is retargeted to the pattern's requirements.
+        """
         if fixed in self._relaxations:
-            return self._relaxations[fixed]
+            tasks, cands, relax = self._relaxations[fixed]
+            if relax is not None and all(len(cands[m]) == 1 for m in tasks):
+                relax.retarget([self.Y[m][cands[m]] for m in tasks])
+            return tasks, cands, relax
         tasks = [m for m, r in enumerate(fixed) if r >= 0]
         cands = {m: np.array([fixed[m]]) for m in tasks}
         size = len(tasks) * self.S
@@ -167,9 +178,15 @@ class _Tree:
                     size += extra
         tasks = sorted(cands)
         relax = None
-        if tasks:
+        single = all(len(cands[m]) == 1 for m in tasks)
+        if tasks and single and tuple(tasks) in self._shared:
+            relax = self._shared[tuple(tasks)]
+            relax.retarget([self.Y[m][cands[m]] for m in tasks])
+        elif tasks:
             relax = HullRelaxation(self.Q, self.N, [self.Y[m][cands[m]] for m in tasks],
                                    self.strict, self.ftol)
+            if single:
+                self._shared[tuple(tasks)] = relax
         self._relaxations[fixed] = (tasks, cands, relax)
         return self._relaxations[fixed]
 
@@ -274,6 +291,7 @@ class _Tree:
                 if b < self.best - self._tol():
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
+        self._count_nodes += 1
         x = sol.x
         frac = np.abs(x - np.rint(x))
         frac[lo == hi] = -1.0
@@ -327,6 +345,8 @@ class _Tree:
         score = np.maximum(pc[0] * f, 1e-12) * np.maximum(pc[1] * (1 - f), 1e-12)
         score[frac <= INT_TOL] = -1.0
         unreliable = (self._pc_n.min(axis=0) < RELIABLE) & (frac > INT_TOL)
+        if self._count_nodes < STRONG_AFTER:
+            unreliable[:] = False
         best_ms = np.unravel_index(np.argmax(score), score.shape)
         best, best_sols, quiet = -1.0, (None, None), 0
         cut = self.best - self._tol()
@@ -402,6 +422,10 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
+        if SKIP_PAIR_ROOTS and not strict and len(Y[key[0]]) < SCREEN_FROM:
+            lb[key[0]][key[1]] = 0.0
+            done[key[0]][key[1]] = False
+            continue
         advance(key, max_nodes=1, force_root=last)
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
