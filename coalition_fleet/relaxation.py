@@ -182,6 +182,7 @@ class HullRelaxation:
         self._qp: proxsuite.proxqp.dense.QP | None = None  # built on the first node
         self._hull = any(L.w is not None for L in layouts)  # rows of C depend on the box
         self._retargeted = False  # g and l changed since the model last saw them
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last node's solution
 
     def retarget(self, targets: list[np.ndarray]) -> None:
         """Give each task (all with a single strategy) a new requirement vector.
@@ -268,6 +269,8 @@ class HullRelaxation:
                       l_box=lb, u_box=ub, update_preconditioner=False)
         self._retargeted = False
         guess = proxsuite.proxqp.InitialGuess
+        if warm is None:  # any point is a start; the last node's is usually close
+            warm = self._last
         if warm is not None:
             qp.settings.initial_guess = guess.WARM_START
             qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
@@ -298,8 +301,8 @@ class HullRelaxation:
         # The LP decides when slacks stay positive, or when the hard form already failed.
         infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
             self._lp_infeasible(lb, ub, C)
-        return NodeSolution(max(bound, 0.0), X, infeasible,
-                            (xhat, qp.results.y.copy()))
+        self._last = (xhat, qp.results.y.copy())
+        return NodeSolution(max(bound, 0.0), X, infeasible, self._last)
 
     def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray, C: np.ndarray):
         """min over the box of the Lagrangian linearised at ProxSuite's point: a valid bound.

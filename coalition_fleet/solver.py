@@ -41,7 +41,7 @@ POLISH_WITHIN = 1.0  # local search only from rounded points that already beat t
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
 STRONG_MAX = 8  # and after this many candidates in any case
-SKIP_PAIR_ROOTS = False
+LEAF_PATTERNS = 27  # at most this many patterns left: enumerate them instead of branching
 STRONG_AFTER = 0  # count-branching nodes before strong branching starts
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
@@ -251,6 +251,20 @@ class _Tree:
             self.offer(pair_X)
             if bound >= self.best - self._tol():
                 return []
+        free = [m for m, r in enumerate(fixed) if r < 0]
+        if free and np.prod([self.enabled[m].sum() for m in free]) <= LEAF_PATTERNS:
+            # few patterns left: give every free task its strategy at once, each pattern
+            # bounded by its pairs, rather than a QP per partial pattern
+            depth = -node.neg_depth + 1
+            children = []
+            for combo in itertools.product(*[np.flatnonzero(self.enabled[m]) for m in free]):
+                f = list(fixed)
+                for m, r in zip(free, combo):
+                    f[m] = int(r)
+                b = max(bound, self._sep(tuple(f)))
+                if b < self.best - self._tol():
+                    children.append(_Node(b, -depth, next(counter), tuple(f), lo, hi))
+            return children
         tasks, cands, relax = self._relaxation(fixed)
         sol = None
         if relax is not None:
@@ -422,10 +436,6 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
-        if SKIP_PAIR_ROOTS and not strict and len(Y[key[0]]) < SCREEN_FROM:
-            lb[key[0]][key[1]] = 0.0
-            done[key[0]][key[1]] = False
-            continue
         advance(key, max_nodes=1, force_root=last)
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
