@@ -41,8 +41,8 @@ POLISH_WITHIN = 1.0  # local search only from rounded points that already beat t
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
 STRONG_MAX = 8  # and after this many candidates in any case
+PAIR_STRONG = False  # pair trees are many and small: pseudo-costs alone
 LEAF_PATTERNS = 27  # at most this many patterns left: enumerate them instead of branching
-STRONG_AFTER = 0  # count-branching nodes before strong branching starts
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -109,7 +109,7 @@ class _Tree:
     HULL_LIMIT = 40  # largest QP (variables) for which free tasks enter in hull form
 
     def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
-                 enabled=None, incumbent=None):
+                 enabled=None, incumbent=None, shared=None, strong=True):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.deadline = deadline
         self.give_up = deadline  # without any feasible point, stop here (auto mode: earlier)
@@ -120,7 +120,9 @@ class _Tree:
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
-        self._shared: dict = {}  # covered tasks → the single-strategy relaxation over them
+        # covered tasks → the single-strategy relaxation over them (trees may share these)
+        self._shared: dict = {} if shared is None else shared
+        self.strong = strong  # strong branching while pseudo-costs are unreliable
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -129,7 +131,6 @@ class _Tree:
         self._pc = np.zeros((2, self.M, self.S))
         self._pc_n = np.zeros((2, self.M, self.S))
         self.qp_solves = 0
-        self._count_nodes = 0  # nodes branched on counts so far
         if incumbent is not None:
             self.offer(incumbent, polish=False)
 
@@ -305,7 +306,6 @@ class _Tree:
                 if b < self.best - self._tol():
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
-        self._count_nodes += 1
         x = sol.x
         frac = np.abs(x - np.rint(x))
         frac[lo == hi] = -1.0
@@ -359,7 +359,7 @@ class _Tree:
         score = np.maximum(pc[0] * f, 1e-12) * np.maximum(pc[1] * (1 - f), 1e-12)
         score[frac <= INT_TOL] = -1.0
         unreliable = (self._pc_n.min(axis=0) < RELIABLE) & (frac > INT_TOL)
-        if self._count_nodes < STRONG_AFTER:
+        if not self.strong:
             unreliable[:] = False
         best_ms = np.unravel_index(np.argmax(score), score.shape)
         best, best_sols, quiet = -1.0, (None, None), 0
@@ -417,13 +417,15 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
     pairs: dict[tuple[int, int], _Tree] = {}
+    pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     stop = deadline if give_up is None else give_up  # pairs refine no later than this
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start)
+            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start,
+                                shared=pair_relaxations, strong=PAIR_STRONG)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
