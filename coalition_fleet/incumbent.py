@@ -7,6 +7,7 @@ requirements Qᵀx_m meets (eq. desired-task-req) in strict mode.
 
 from __future__ import annotations
 
+import heapq
 import time
 
 import numpy as np
@@ -81,12 +82,17 @@ def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
             rows = np.repeat(X[m][None, :], len(k), axis=0)
             rows[:, s] -= k
             curves.append(ev.merit(m, rows))
-        taken = np.zeros(X.shape[0], np.int64)
-        for _ in range(excess):
-            loss = [c[t + 1] - c[t] if t + 1 < len(c) else np.inf
-                    for c, t in zip(curves, taken)]
-            taken[int(np.argmin(loss))] += 1
-        X[:, s] -= taken
+        curves = [c.tolist() for c in curves]
+        taken = [0] * X.shape[0]
+        heap = [(c[1] - c[0], m) for m, c in enumerate(curves) if len(c) > 1]
+        heapq.heapify(heap)
+        for _ in range(excess):  # the cheapest next removal, task by task
+            _, m = heapq.heappop(heap)
+            taken[m] += 1
+            c, t = curves[m], taken[m]
+            if t + 1 < len(c):
+                heapq.heappush(heap, (c[t + 1] - c[t], m))
+        X[:, s] -= np.array(taken, np.int64)
     return X
 
 

@@ -446,9 +446,10 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
     tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=lb, pair_x=pair_x)
     tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
-    # the most demanding tasks first, staffed from what the others leave
-    order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
-    tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
+    if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
+        # the most demanding tasks first, staffed from what the others leave
+        order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
+        tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
