@@ -246,12 +246,6 @@ class _Tree:
             if value < self.best:
                 self.best_X, self.best = lo.copy(), value
             return []
-        pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
-            np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
-        if node.branch is None:  # first visit of this pattern: do its best pairs fit together?
-            self.offer(pair_X)
-            if bound >= self.best - self._tol():
-                return []
         free = [m for m, r in enumerate(fixed) if r < 0]
         if free and np.prod([self.enabled[m].sum() for m in free]) <= LEAF_PATTERNS:
             # few patterns left: give every free task its strategy at once, each pattern
@@ -286,6 +280,8 @@ class _Tree:
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
         if sol is not None:  # round the relaxation, and in strict mode also round it up
+            pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
+                np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
             for rounding in (np.rint, np.ceil) if self.strict else (np.rint,):
                 X = pair_X.copy()
                 X[tasks] = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
@@ -296,7 +292,6 @@ class _Tree:
         warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
         if not all_fixed:
             # give a strategy to the free task whose cheapest strategy costs most
-            free = [m for m, r in enumerate(fixed) if r < 0]
             m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
             children = []
             base = sep - self.pair[m][self.enabled[m]].min()
