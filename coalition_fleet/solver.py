@@ -397,6 +397,24 @@ class _Tree:
         return int(m), int(s), best_sols
 
 
+def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
+                   limit: int = 20000) -> bool:
+    """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
+    Σ_m Qᵀx_m ≤ QᵀN, the strict program is then infeasible.  A necessary condition only, and
+    cheap: partial sums that already exceed the team's reach are dropped as tasks are added;
+    past `limit` partial sums it answers True and leaves the question to the hull LP.
+    """
+    sums = np.zeros((1, len(reach)))
+    for Ym in Y:
+        sums = (sums[:, None, :] + np.maximum(Ym - ftol, 0.0)[None, :, :]).reshape(-1, len(reach))
+        sums = sums[(sums <= reach + ftol).all(axis=1)]
+        if not len(sums):
+            return False
+        if len(sums) > limit:
+            return True
+    return True
+
+
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data."""
     ftol = FEAS_TOL
@@ -405,7 +423,9 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     lp_point = None
     if strict:
         cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
-        lp_point = hull_lp(Q, N, cands, ftol) if all(len(c) for c in cands) else None
+        if not all(len(c) for c in cands) or not _fits_together(cands, reach, ftol):
+            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+        lp_point = hull_lp(Q, N, cands, ftol)
         if lp_point is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
