@@ -182,6 +182,9 @@ class HullRelaxation:
         self._qp: proxsuite.proxqp.dense.QP | None = None  # built on the first node
         self._hull = any(L.w is not None for L in layouts)  # rows of C depend on the box
         self._retargeted = False  # g and l changed since the model last saw them
+        self._x_all = np.concatenate([L.x for L in layouts])  # every x_m, task by task
+        self._s_all = np.concatenate([L.s.ravel() for L in layouts if L.s is not None]
+                                     or [np.zeros(0, int)])
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last node's solution
 
     def retarget(self, targets: list[np.ndarray]) -> None:
@@ -190,6 +193,8 @@ class HullRelaxation:
         Only the linear term, the constant and the requirement rows' bounds depend on it, so
         one relaxation, and one ProxSuite model, serves every pattern over the same tasks.
         """
+        if all(t is y for t, y in zip(targets, self.Y)):
+            return
         targets = [np.atleast_2d(t) for t in targets]
         if all(np.array_equal(t, y) for t, y in zip(targets, self.Y)):
             return
@@ -215,9 +220,11 @@ class HullRelaxation:
     def _node_bounds(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]):
         n = self.n
         lb, ub = np.zeros(n), np.zeros(n)
-        C = self.C.copy()
+        lb[self._x_all], ub[self._x_all] = lo.reshape(-1), hi.reshape(-1)
+        if not self._hull and not self.elastic:
+            return lb, ub, self.C
+        C = self.C.copy() if self._hull else self.C
         for m, L in enumerate(self.layouts):
-            lb[L.x], ub[L.x] = lo[m], hi[m]
             en = enabled[m]
             if L.w is not None:
                 for r in range(len(en)):
@@ -296,8 +303,8 @@ class HullRelaxation:
             bound2, xhat2, _ = self._safeguarded_bound(qp.results, lb, ub, C)
             if bound2 > bound:
                 bound, xhat = bound2, xhat2
-        X = np.array([xhat[L.x] for L in self.layouts])
-        violation = float(sum(xhat[L.s].sum() for L in self.layouts if L.s is not None))
+        X = xhat[self._x_all].reshape(self.M, -1)
+        violation = float(xhat[self._s_all].sum())
         # The LP decides when slacks stay positive, or when the hard form already failed.
         infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
             self._lp_infeasible(lb, ub, C)

@@ -163,9 +163,9 @@ class _Tree:
         is retargeted to the pattern's requirements.
         """
         if fixed in self._relaxations:
-            tasks, cands, relax = self._relaxations[fixed]
-            if relax is not None and all(len(cands[m]) == 1 for m in tasks):
-                relax.retarget([self.Y[m][cands[m]] for m in tasks])
+            tasks, cands, relax, targets = self._relaxations[fixed]
+            if targets is not None:
+                relax.retarget(targets)
             return tasks, cands, relax
         tasks = [m for m, r in enumerate(fixed) if r >= 0]
         cands = {m: np.array([fixed[m]]) for m in tasks}
@@ -178,18 +178,20 @@ class _Tree:
                     cands[m] = idx
                     size += extra
         tasks = sorted(cands)
-        relax = None
-        single = all(len(cands[m]) == 1 for m in tasks)
-        if tasks and single and tuple(tasks) in self._shared:
-            relax = self._shared[tuple(tasks)]
-            relax.retarget([self.Y[m][cands[m]] for m in tasks])
-        elif tasks:
-            relax = HullRelaxation(self.Q, self.N, [self.Y[m][cands[m]] for m in tasks],
-                                   self.strict, self.ftol)
-            if single:
-                self._shared[tuple(tasks)] = relax
-        self._relaxations[fixed] = (tasks, cands, relax)
-        return self._relaxations[fixed]
+        relax = targets = None
+        if tasks:
+            Yc = [self.Y[m][cands[m]] for m in tasks]
+            if all(len(cands[m]) == 1 for m in tasks):  # shared, retargeted per pattern
+                targets = Yc
+                relax = self._shared.get(tuple(tasks))
+                if relax is None:
+                    relax = self._shared[tuple(tasks)] = HullRelaxation(
+                        self.Q, self.N, Yc, self.strict, self.ftol)
+                relax.retarget(targets)
+            else:
+                relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol)
+        self._relaxations[fixed] = (tasks, cands, relax, targets)
+        return tasks, cands, relax
 
     def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
             force_root: bool = False) -> _TreeResult:
