@@ -1,4 +1,5 @@
-"""`coalition-fleet` command line: solve problem files and learn strategy libraries.
+"""`coalition-fleet` command line: solve problem files, learn strategy libraries, and run the
+paper's experiments.
 
 User errors (bad files, bad values) print one line on stderr and exit with status 2.
 """
@@ -15,6 +16,7 @@ from rich.table import Table
 
 from . import __version__
 from .documents import library_document, load_json
+from .experiments import EXPERIMENTS
 from .solver import MODES, solve
 
 EXIT_USAGE = 2
@@ -132,6 +134,20 @@ def cmd_learn(args) -> int:
     return 0
 
 
+def cmd_experiment(args) -> int:
+    from .experiments import run
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    summary = run(args.name, out, seed=args.seed, quick=args.quick)
+    console = _console()
+    console.print((out / "summary.md").read_text(), markup=False, highlight=False)
+    console.print(f"wrote {out}/rows.csv, summary.json, summary.md and plots "
+                  f"({len(summary.get('methods', {}))} methods)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -159,6 +175,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--standardize", action="store_true",
                    help="cluster on per-trait standardised values (strategies stay in units)")
     c.set_defaults(func=cmd_learn)
+
+    e = sub.add_parser("experiment", help="run one of the paper's experiments")
+    e.add_argument("name", choices=EXPERIMENTS)
+    e.add_argument("--out", required=True, metavar="DIR", help="where its files go")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--quick", action="store_true", help="a small version, in seconds")
+    e.set_defaults(func=cmd_experiment)
     return p
 
 
