@@ -39,6 +39,7 @@ class Outcome:
     relaxed: bool = False  # Algorithm 1 dropped the requirements
     violations: int = 0  # BC: robots asked for beyond the team, before cutting down
     strategy: np.ndarray | None = None  # chosen strategy per task, where there is one
+    requirements: list[np.ndarray] | None = None  # the strategies the method gave the program
 
 
 def _program(Q, N, Y, time_limit_s: float) -> Outcome:
@@ -46,7 +47,8 @@ def _program(Q, N, Y, time_limit_s: float) -> Outcome:
     a = allocate(Q, N, Y, "auto", time_limit_s)
     seconds = time.perf_counter() - t0
     X = a.X if a.X is not None else np.zeros((len(Y), len(N)), np.int64)
-    return Outcome(X, seconds, a.status, a.relaxed, strategy=a.strategy)
+    return Outcome(X, seconds, a.status, a.relaxed, strategy=a.strategy,
+                   requirements=[np.atleast_2d(Ym) for Ym in Y])
 
 
 def ours(Q, N, strategies: list[np.ndarray], time_limit_s: float = 10.0) -> Outcome:

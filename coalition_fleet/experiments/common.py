@@ -14,7 +14,7 @@ from ..model import Demonstration, Team
 from ..solver import allocate
 from .report import Row, measured, rows_for
 
-MEMORY_TEAMS = 3  # teams per method rerun under tracemalloc for the peak-memory figure
+MEMORY_TEAMS = 2  # teams per method rerun under tracemalloc for the peak-memory figure
 
 
 @dataclass

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..baselines import Outcome
-from ..metrics import score_tasks
+from ..metrics import min_mismatch, score_tasks
 from ..stats import compare
 
 METRICS = ("e_min", "e_exact", "ru")
@@ -33,6 +33,7 @@ class Row:
     e_exact: float
     ru: float
     met: bool
+    e_min_own: float  # E_min against the strategies the method itself pursued (NaN: none)
     success: bool | None  # the task's outcome where the experiment has one (else None)
     relaxed: bool
     status: str
@@ -59,7 +60,9 @@ def rows_for(team: int, method: str, tasks: Sequence[str], out: Outcome, peak_mi
              Q, N, reference: list[np.ndarray],
              success: Sequence[bool] | None = None) -> list[Row]:
     scores = score_tasks(out.X, Q, N, reference)
-    return [Row(team, method, t, s.e_min, s.e_exact, s.ru, s.met,
+    own = [min_mismatch(out.X[m], Q, out.requirements[m]) if out.requirements else float("nan")
+           for m in range(len(tasks))]
+    return [Row(team, method, t, s.e_min, s.e_exact, s.ru, s.met, own[m],
                 None if success is None else bool(success[m]), out.relaxed, out.status,
                 out.violations, out.seconds, peak_mib)
             for m, (t, s) in enumerate(zip(tasks, scores))]

@@ -1,0 +1,71 @@
+"""Each experiment's --quick run writes its files; ours meets the requirements (E_min = 0)
+wherever the strict program is feasible."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from coalition_fleet.cli import main
+from coalition_fleet.experiments import EXPERIMENTS, run
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = {}
+    for name in EXPERIMENTS:
+        d = tmp_path_factory.mktemp(name)
+        out[name] = (d, run(name, d, seed=0, quick=True))
+    return out
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_quick_run_writes_rows_summary_and_plots(results, name):
+    d, summary = results[name]
+    for f in ("rows.csv", "summary.json", "summary.md", "metrics.png"):
+        assert (d / f).stat().st_size > 0, f
+    assert json.loads((d / "summary.json").read_text())["methods"].keys() == \
+        summary["methods"].keys()
+    rows = list(csv.DictReader(open(d / "rows.csv")))
+    assert {r["method"] for r in rows} == set(summary["methods"])
+    for r in rows:  # every metric is a finite percentage-able number
+        assert all(np.isfinite(float(r[k])) for k in ("e_min", "e_exact", "ru"))
+    md = (d / "summary.md").read_text()
+    assert "Kruskal–Wallis" in md and "ours" in md
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_ours_meets_every_requirement_when_the_program_is_strictly_feasible(results, name):
+    """E_min against the strategies ours pursued (learned ones, where learning is part of
+    the experiment) is 0 on every team the strict program could staff."""
+    d, _ = results[name]
+    rows = [r for r in csv.DictReader(open(d / "rows.csv")) if r["method"] == "ours"]
+    strict = [r for r in rows if r["relaxed"] == "False" and r["status"] == "optimal"]
+    assert strict or name == "starcraft"  # starcraft's quick teams may all be short
+    for r in strict:
+        assert float(r["e_min_own"]) == 0.0
+
+
+def test_robotarium_ours_succeeds_everywhere(results):
+    _, summary = results["robotarium"]
+    assert summary["methods"]["ours"]["sr"] == 100.0
+    assert summary["methods"]["RA"]["sr"] < 100.0
+
+
+def test_starcraft_learning_recovers_the_papers_strategies(results):
+    _, summary = results["starcraft"]
+    assert summary["meta"]["learned_strategies"] == 3
+
+
+def test_cli_runs_an_experiment_and_refuses_a_file_as_out(tmp_path, capsys):
+    assert main(["experiment", "robotarium", "--out", str(tmp_path / "r"), "--quick"]) == 0
+    assert "Success rate per task" in capsys.readouterr().out
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["experiment", "robotarium", "--out", str(f), "--quick"]) == 2
+    assert "not a directory" in capsys.readouterr().err

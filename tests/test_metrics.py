@@ -1,0 +1,70 @@
+"""Metrics and statistics on cases small enough to compute by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from coalition_fleet.metrics import (
+    exact_mismatch,
+    meets,
+    min_mismatch,
+    score_tasks,
+    success_rate,
+    utilisation,
+)
+from coalition_fleet.stats import compare
+
+Q = np.array([[1.0, 0.0], [0.0, 2.0]])  # species a: 1 of trait 0; species b: 2 of trait 1
+
+
+def test_exact_mismatch_is_the_relative_distance_to_the_nearest_strategy():
+    Y = np.array([[3.0, 4.0], [10.0, 0.0]])
+    # x = (3, 1) gives traits (3, 2): distance 2 to (3, 4) (norm 5), 7.28 to (10, 0) (norm 10)
+    assert exact_mismatch([3, 1], Q, Y) == pytest.approx(min(2 / 5, math.hypot(7, 2) / 10))
+    assert exact_mismatch([3, 2], Q, Y) == 0.0
+
+
+def test_min_mismatch_ignores_overprovision_and_is_zero_when_a_strategy_is_met():
+    Y = np.array([[3.0, 4.0]])
+    assert min_mismatch([5, 5], Q, Y) == 0.0  # traits (5, 10) ≥ (3, 4)
+    # traits (1, 10): short by 2 on trait 0 only → 2 / 5
+    assert min_mismatch([1, 5], Q, Y) == pytest.approx(0.4)
+    # the nearest strategy to being met counts: (1, 10) meets (0, 6) fully
+    assert min_mismatch([1, 5], Q, np.array([[3.0, 4.0], [0.0, 6.0]])) == 0.0
+    assert exact_mismatch([5, 5], Q, Y) > 0  # while E_exact does penalise it
+
+
+def test_zero_strategy_is_normalised_by_one():
+    assert exact_mismatch([1, 0], Q, np.zeros((1, 2))) == pytest.approx(1.0)
+    assert min_mismatch([0, 0], Q, np.zeros((1, 2))) == 0.0
+
+
+def test_utilisation_success_and_meets():
+    assert utilisation([2, 1], [4, 4]) == pytest.approx(3 / 8)
+    assert success_rate(3, 4) == 75.0
+    assert math.isnan(success_rate(0, 0))
+    assert meets([3, 2], Q, np.array([[3.0, 4.0]]))
+    assert not meets([2, 2], Q, np.array([[3.0, 4.0]]))
+
+
+def test_score_tasks_checks_the_shape():
+    s = score_tasks(np.array([[3, 2], [0, 0]]), Q, [4, 4], [np.array([[3.0, 4.0]])] * 2)
+    assert s[0].met and s[0].e_min == 0.0 and s[0].ru == pytest.approx(5 / 8)
+    assert not s[1].met and s[1].e_min == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shape"):
+        score_tasks(np.zeros((3, 2)), Q, [4, 4], [np.array([[3.0, 4.0]])] * 2)
+
+
+def test_kruskal_and_dunn_separate_shifted_samples_and_not_equal_ones():
+    rng = np.random.default_rng(0)
+    a, b, c = rng.normal(0, 1, 40), rng.normal(0, 1, 40), rng.normal(3, 1, 40)
+    res = compare("e", {"a": a, "b": b, "c": c})
+    assert res.kruskal_p < 1e-6
+    assert res.p("a", "c") < 1e-4 and res.p("b", "c") < 1e-4
+    assert res.p("a", "b") > 0.05
+    assert math.isnan(res.p("a", "a"))
+    same = compare("e", {"a": np.zeros(5), "b": np.zeros(5)})
+    assert same.kruskal_p == 1.0
