@@ -120,6 +120,8 @@ class _Tree:
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
         self._relaxations: dict = {}
+        self._reach = N @ Q  # the whole team's traits
+        self._reach_bound = bool((Q >= 0).all())  # _shared_traits needs Q ≥ 0
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
@@ -155,6 +157,25 @@ class _Tree:
         """Σ_m v_m^(r_m) over fixed tasks plus Σ_m min_r v_m^r over free ones."""
         return float(sum(self.pair[m][r] if r >= 0 else self.pair[m][self.enabled[m]].min()
                          for m, r in enumerate(fixed)))
+
+    def _shared_traits(self, fixed) -> float:
+        """A bound from the team's total traits, without a QP.
+
+        Since Q ≥ 0, the tasks' traits y_m = Qᵀx_m add up to at most R = QᵀN, so
+        Σ_m ‖y_m − ŷ_m‖² ≥ Σ_u max(Σ_m ŷ_mu − R_u, 0)² / M (the best the tasks can do is to
+        share each trait's shortfall equally).  Free tasks count with their smallest
+        requirement per trait, which keeps the bound valid for every strategy they may get.
+        """
+        if not self._reach_bound:
+            return 0.0
+        total = np.zeros(self.Q.shape[1])
+        for m, r in enumerate(fixed):
+            total += self.Y[m][r] if r >= 0 else self.Y[m][self.enabled[m]].min(axis=0)
+        short = np.maximum(total - self._reach, 0.0)
+        return float(short @ short) / self.M
+
+    def _cheap_bound(self, fixed) -> float:
+        return max(self._sep(fixed), self._shared_traits(fixed))
 
     def _relaxation(self, fixed):
         """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP).
@@ -210,7 +231,8 @@ class _Tree:
                               for en in self.enabled)
                 lo = np.zeros((self.M, self.S), np.int64)
                 hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
-                self._heap = [_Node(self._sep(fixed), 0, next(self._counter), fixed, lo, hi)]
+                self._heap = [_Node(self._cheap_bound(fixed), 0, next(self._counter), fixed,
+                                    lo, hi)]
         heap = self._heap
         nodes = 0
         while heap:
@@ -241,7 +263,7 @@ class _Tree:
                 if r >= 0 and not (self.Y[m][r] <= hi[m] @ self.Q + self.ftol).all():
                     return []
         sep = self._sep(fixed)
-        bound = max(node.bound, sep)
+        bound = max(node.bound, sep, self._shared_traits(fixed))
         all_fixed = min(fixed) >= 0
         if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
             value = self.ev.total(lo)[0]
@@ -258,7 +280,7 @@ class _Tree:
                 f = list(fixed)
                 for m, r in zip(free, combo):
                     f[m] = int(r)
-                b = max(bound, self._sep(tuple(f)))
+                b = max(bound, self._cheap_bound(tuple(f)))
                 if b < self.best - self._tol():
                     children.append(_Node(b, -depth, next(counter), tuple(f), lo, hi))
             return children
@@ -299,7 +321,7 @@ class _Tree:
             base = sep - self.pair[m][self.enabled[m]].min()
             for r in np.flatnonzero(self.enabled[m]):
                 f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, base + self.pair[m][r])
+                b = max(bound, base + self.pair[m][r], self._shared_traits(f))
                 if b < self.best - self._tol():
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
@@ -400,21 +422,32 @@ class _Tree:
 
 
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
-                   limit: int = 20000) -> bool:
+                   limit: int = 4000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
     Σ_m Qᵀx_m ≤ QᵀN, the strict program is then infeasible.  A necessary condition only, and
-    cheap: partial sums that already exceed the team's reach are dropped as tasks are added;
-    past `limit` partial sums it answers True and leaves the question to the hull LP.
+    cheap: as tasks are added, partial sums that exceed the team's reach are dropped, and so
+    are those another partial sum undercuts in every trait; past `limit` partial sums it
+    answers True and leaves the question to the hull LP.
     """
     sums = np.zeros((1, len(reach)))
     for Ym in Y:
         sums = (sums[:, None, :] + np.maximum(Ym - ftol, 0.0)[None, :, :]).reshape(-1, len(reach))
-        sums = sums[(sums <= reach + ftol).all(axis=1)]
+        sums = _pareto_minimal(sums[(sums <= reach + ftol).all(axis=1)])
         if not len(sums):
             return False
         if len(sums) > limit:
             return True
     return True
+
+
+def _pareto_minimal(P: np.ndarray) -> np.ndarray:
+    """The rows of P that no other row is ≤ in every column (duplicates kept once)."""
+    P = np.unique(P, axis=0)
+    if len(P) < 2:
+        return P
+    le = (P[:, None, :] <= P[None, :, :]).all(axis=2)  # le[i, j]: row i ≤ row j everywhere
+    np.fill_diagonal(le, False)
+    return P[~le.any(axis=0)]
 
 
 def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
