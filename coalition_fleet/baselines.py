@@ -20,6 +20,7 @@ only in the strategies they give it.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,6 +119,7 @@ class BehaviouralCloning:
 
     def fit(self, teams: list[tuple[np.ndarray, np.ndarray]], assignments: list[np.ndarray]
             ) -> BehaviouralCloning:
+        from sklearn.exceptions import ConvergenceWarning
         from sklearn.neural_network import MLPRegressor
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
@@ -133,7 +135,10 @@ class BehaviouralCloning:
             StandardScaler(),
             MLPRegressor(hidden_layer_sizes=self.hidden_layer_sizes, max_iter=self.max_iter,
                          random_state=self.random_state))
-        self.model_.fit(F, T)
+        with warnings.catch_warnings(record=True) as caught:  # reported, not printed
+            warnings.simplefilter("always", ConvergenceWarning)
+            self.model_.fit(F, T)
+        self.converged_ = not any(issubclass(w.category, ConvergenceWarning) for w in caught)
         return self
 
     def predict(self, Q, N) -> Outcome:

@@ -422,7 +422,7 @@ class _Tree:
 
 
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
-                   limit: int = 4000) -> bool:
+                   limit: int = 3000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
     Σ_m Qᵀx_m ≤ QᵀN, the strict program is then infeasible.  A necessary condition only, and
     cheap: as tasks are added, partial sums that exceed the team's reach are dropped, and so
@@ -432,11 +432,12 @@ def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
     sums = np.zeros((1, len(reach)))
     for Ym in Y:
         sums = (sums[:, None, :] + np.maximum(Ym - ftol, 0.0)[None, :, :]).reshape(-1, len(reach))
-        sums = _pareto_minimal(sums[(sums <= reach + ftol).all(axis=1)])
+        sums = sums[(sums <= reach + ftol).all(axis=1)]
         if not len(sums):
             return False
         if len(sums) > limit:
             return True
+        sums = _pareto_minimal(sums)
     return True
 
 
@@ -488,6 +489,10 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
+        if time.perf_counter() > deadline:  # out of time: the trivial bound, no point
+            lb[key[0]][key[1]] = 0.0
+            done[key[0]][key[1]] = False
+            continue
         advance(key, max_nodes=1, force_root=last)
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),

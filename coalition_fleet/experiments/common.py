@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,37 +81,80 @@ def progress() -> Progress:
                     TimeElapsedColumn(), transient=True)
 
 
+@dataclass
+class Context:
+    """What the methods know besides the target team (picklable, for worker processes)."""
+
+    n_tasks: int
+    strategies: list[np.ndarray]  # learned (or given) strategies per task
+    demonstrated: list[np.ndarray]  # every demonstration's traits per task
+    time_limit_s: float
+    bc: B.BehaviouralCloning | None = None
+
+
+def call_method(method: str, Q, N, ctx: Context, seed: int) -> B.Outcome:
+    """One method on one team; random methods draw from their own seeded generator, so
+    results do not depend on which process ran them or in what order."""
+    rng = np.random.default_rng(seed)
+    if method == "ours":
+        return B.ours(Q, N, ctx.strategies, ctx.time_limit_s)
+    if method == "NH":
+        return B.no_heterogeneity(Q, N, ctx.demonstrated, ctx.time_limit_s)
+    if method == "NC":
+        return B.no_context(Q, N, ctx.strategies, rng, ctx.time_limit_s)
+    if method == "NA":
+        return B.no_abstraction(Q, N, ctx.demonstrated, ctx.time_limit_s)
+    if method == "RA":
+        return B.random_allocation(N, ctx.n_tasks, rng)
+    if method == "BC":
+        if ctx.bc is None:
+            raise ValueError("BC needs a fitted model")
+        return ctx.bc.predict(Q, N)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def _job(args) -> B.Outcome:
+    return call_method(*args)
+
+
 def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.ndarray]],
                 tasks: Sequence[str], reference: list[np.ndarray], strategies: list[np.ndarray],
                 demonstrated: list[np.ndarray], rng: np.random.Generator,
                 time_limit_s: float, bc: B.BehaviouralCloning | None = None,
                 judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
-                label: str = "") -> list[Row]:
+                label: str = "", workers: int | None = None) -> list[Row]:
     """Every method on every team; rows scored against the reference strategies.
 
-    `judge(X, Q, N)` gives each task's success where the experiment has an outcome model.
+    Teams run in `workers` processes (default: one per CPU), each method call timed where it
+    runs; `judge(X, Q, N)` gives each task's success where the experiment has an outcome
+    model, and peak memory is traced in this process on the first teams.
     """
-    M = len(tasks)
-    calls: dict[str, Callable] = {
-        "ours": lambda Q, N: B.ours(Q, N, strategies, time_limit_s),
-        "NH": lambda Q, N: B.no_heterogeneity(Q, N, demonstrated, time_limit_s),
-        "NC": lambda Q, N: B.no_context(Q, N, strategies, rng, time_limit_s),
-        "NA": lambda Q, N: B.no_abstraction(Q, N, demonstrated, time_limit_s),
-        "RA": lambda Q, N: B.random_allocation(N, M, rng),
-        "BC": lambda Q, N: bc.predict(Q, N),
-    }
+    ctx = Context(len(tasks), strategies, demonstrated, time_limit_s, bc)
+    seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
+    keys = [(m, j) for m in methods for j in range(len(teams))]
+    jobs = [(m, *teams[j], ctx, seeds[m, j]) for m, j in keys]
+    workers = workers or os.cpu_count() or 1
     rows: list[Row] = []
     with progress() as bar:
-        job = bar.add_task(f"{label} methods × teams", total=len(methods) * len(teams))
-        for method in methods:
-            # memory is traced on a rerun of the first teams only: tracing slows Python down
-            # several times, so the timed runs are untraced
-            call = calls[method]
-            peak = max(measured(lambda Q=Q, N=N, call=call: call(Q, N))[1]
-                       for Q, N in teams[:MEMORY_TEAMS])
-            for j, (Q, N) in enumerate(teams):
-                out = call(Q, N)
-                success = judge(out.X, Q, N) if judge is not None else None
-                rows += rows_for(j, method, tasks, out, peak, Q, N, reference, success)
-                bar.advance(job)
+        task = bar.add_task(f"{label} methods × teams", total=len(jobs))
+        if workers > 1 and len(jobs) > 1:
+            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            results = pool.map(_job, jobs, chunksize=1)
+        else:
+            pool, results = None, map(_job, jobs)
+        outcomes = []
+        for out in results:
+            outcomes.append(out)
+            bar.advance(task)
+        if pool is not None:
+            pool.shutdown()
+    # memory is traced on a rerun of the first teams only: tracing slows Python down several
+    # times, so the timed runs are untraced
+    peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,
+                                                                    seeds[m, j]))[1]
+                    for j, (Q, N) in enumerate(teams[:MEMORY_TEAMS])) for m in methods}
+    for (m, j), out in zip(keys, outcomes):
+        Q, N = teams[j]
+        success = judge(out.X, Q, N) if judge is not None else None
+        rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, success)
     return rows

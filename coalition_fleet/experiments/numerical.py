@@ -31,7 +31,7 @@ def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int 
 
 
 def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, *,
-                S=4, U=3, M=3, P=3, n_demos=240, n_teams=60, time_limit_s=10.0,
+                S=4, U=3, M=3, P=3, n_demos=240, n_teams=60, time_limit_s=1.0,
                 meta: dict | None = None) -> tuple[list, dict]:
     """One dataset: demonstrations, learning, every method on the target teams."""
     base, Y, draw_team = design(rng, S, U, M, P)
