@@ -20,7 +20,8 @@ from referencing import Registry, Resource
 from .model import Demonstration, StrategyLibrary, TaskStrategies, Team
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
-KINDS = ("problem", "strategies", "demonstrations", "result")
+KINDS = ("problem", "strategies", "demonstrations", "result",
+         "advertisement", "assignment", "ack", "task-status", "coalition", "plan")
 
 
 @cache

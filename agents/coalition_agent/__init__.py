@@ -1,0 +1,161 @@
+"""The robot side of coalition-fleet: embed `FleetAgent` in a robot's software.
+
+Depends only on eclipse-zenoh and msgpack.  An agent declares its presence (a Zenoh
+liveliness token), advertises its id, species and named traits, updates them at run time,
+receives, acknowledges and releases assignments, and reports task status.
+
+    with FleetAgent("demo", "ground-1", "ground", {"payload_lb": 10.0, "ground": 1.0},
+                    on_assignment=print) as robot:
+        ...
+        robot.update_traits(payload_lb=4.0)  # a weakened battery
+        robot.report("completed")
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import msgpack
+import zenoh
+
+from .keys import Keys, check_name
+
+__all__ = ["FleetAgent", "Keys", "client_config"]
+STATES = ("underway", "completed", "failed")
+
+
+def client_config(connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
+                  config_file: str | None = None) -> zenoh.Config:
+    """A Zenoh client session towards the fleet's router(s), multicast scouting off."""
+    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if not config_file:
+        config.insert_json5("mode", '"client"')
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+class FleetAgent:
+    """One robot on the bus.
+
+    `on_assignment(assignment)` is called (on a Zenoh thread) with each new assignment
+    message, a dict with at least "plan" and "task" (None when released).
+    """
+
+    def __init__(self, fleet: str, agent_id: str, species: str, traits: dict[str, float], *,
+                 connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
+                 config: zenoh.Config | None = None,
+                 mavlink: dict | None = None,
+                 on_assignment: Callable[[dict], None] | None = None,
+                 advertise_every_s: float = 2.0, auto_ack: bool = True) -> None:
+        self.keys = Keys(fleet)
+        self.id = check_name(agent_id, "agent id")
+        self.species = check_name(species, "species")
+        self.traits = {k: float(v) for k, v in traits.items()}
+        self.mavlink = mavlink
+        self.on_assignment = on_assignment
+        self.advertise_every_s = advertise_every_s
+        self.auto_ack = auto_ack
+        self._config = config or client_config(connect)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.assignment: dict | None = None
+        self.session: zenoh.Session | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> FleetAgent:
+        self.session = zenoh.open(self._config)
+        s = self.session
+        self._token = s.liveliness().declare_token(self.keys.agent(self.id, "alive"))
+        self._advert = s.declare_publisher(self.keys.agent(self.id, "advertisement"),
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        self._ack = s.declare_publisher(self.keys.agent(self.id, "ack"),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        self._status = s.declare_publisher(self.keys.agent(self.id, "status"),
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
+                                         self._on_assignment)
+        self.advertise()
+        if self.advertise_every_s > 0:  # late coordinators learn of us without asking
+            self._ticker = threading.Thread(target=self._tick, daemon=True,
+                                            name=f"advertise-{self.id}")
+            self._ticker.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.session is not None:
+            self.session.close()  # undeclares the token: the coordinator sees us leave
+            self.session = None
+
+    def __enter__(self) -> FleetAgent:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.advertise_every_s):
+            try:
+                self.advertise()
+            except Exception:  # the session closed under us: we are stopping
+                return
+
+    # ------------------------------------------------------------------ what we say
+    def _put(self, publisher, message: dict) -> None:
+        publisher.put(msgpack.packb(message, use_bin_type=True))
+
+    def advertise(self) -> None:
+        msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
+               "traits": dict(self.traits)}
+        if self.mavlink:
+            msg["mavlink"] = dict(self.mavlink)
+        self._put(self._advert, msg)
+
+    def update_traits(self, **traits: float) -> None:
+        """Change traits at run time (a drained battery, a failed sensor) and re-advertise."""
+        with self._lock:
+            self.traits.update({k: float(v) for k, v in traits.items()})
+        self.advertise()
+
+    def ack(self, state: str = "accepted") -> None:
+        a = self.assignment
+        if a is None:
+            return
+        self._put(self._ack, {"schema": "ack/1", "plan": int(a["plan"]), "agent": self.id,
+                              "task": a.get("task"), "state": state})
+
+    def release(self) -> None:
+        """Give the assignment back (the robot cannot do it)."""
+        self.ack("released")
+
+    def report(self, state: str, detail: str = "") -> None:
+        """Report the assigned task's status: underway, completed or failed."""
+        if state not in STATES:
+            raise ValueError(f"state must be one of {', '.join(STATES)}")
+        a = self.assignment
+        if a is None or a.get("task") is None:
+            raise ValueError("no task assigned")
+        msg = {"schema": "task_status/1", "agent": self.id, "task": a["task"], "state": state}
+        if detail:
+            msg["detail"] = detail[:1024]
+        self._put(self._status, msg)
+
+    # ------------------------------------------------------------------ what we hear
+    def _on_assignment(self, sample) -> None:
+        try:
+            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:
+            return
+        if not (isinstance(msg, dict) and msg.get("schema") == "assignment/1"
+                and isinstance(msg.get("plan"), int) and msg.get("agent") == self.id):
+            return
+        self.assignment = msg
+        self.assigned_at = time.monotonic()
+        if self.auto_ack:
+            self.ack()
+        if self.on_assignment is not None:
+            self.on_assignment(msg)

@@ -1,0 +1,354 @@
+"""The coordinator daemon: live registry → team (Q, N) → exact allocation → assignments.
+
+Wires the pure core (registry, solver, assign, explain) to the bus (Zenoh).  Every bus event
+only marks the plan dirty; one planner thread re-plans, debounced, so bursts of joins and
+losses cost one solve.  Key expressions and payloads: docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from .assign import assign_agents, moved
+from .explain import explain
+from .fleets import TaskSpec
+from .model import StrategyLibrary
+from .protocol import Keys, Rejections, decode, encode
+from .registry import Agent, Registry
+from .solver import FEAS_TOL, allocate
+
+log = logging.getLogger("coalition_fleet.coordinator")
+
+
+def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
+                  connect: Sequence[str] = (), config_file: str | None = None) -> zenoh.Config:
+    """The coordinator's session: by default an embedded router on `listen`, so nothing else
+    has to run; `connect` joins other routers; a zenoh JSON5 file overrides everything."""
+    if config_file:
+        return zenoh.Config.from_file(config_file)
+    c = zenoh.Config()
+    c.insert_json5("mode", '"router"')
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+@dataclass
+class PlanRecord:
+    """What was last published."""
+
+    number: int = 0
+    assignments: dict[str, str] = field(default_factory=dict)  # agent → task
+    message: dict | None = None
+    at: float = 0.0
+
+
+class Coordinator:
+    """One fleet's coordinator (see module docstring)."""
+
+    def __init__(self, fleet: str, tasks: Sequence[TaskSpec], library: StrategyLibrary,
+                 config: zenoh.Config | None = None, *, grouping: str = "species",
+                 debounce_s: float = 0.05, time_limit_s: float = 2.0,
+                 explain_alternatives: bool = True) -> None:
+        self.keys = Keys(fleet)
+        names = {t.name for t in library.tasks}
+        unknown = [t.name for t in tasks if t.name not in names]
+        if unknown:
+            raise ValueError(f"tasks {unknown} have no strategies in the library")
+        self.tasks = list(tasks)
+        self.library = library
+        self.traits = tuple(library.traits)
+        self.registry = Registry(self.traits, grouping)
+        self.config = config or router_config()
+        self.debounce_s = debounce_s
+        self.time_limit_s = time_limit_s
+        self.explain_alternatives = explain_alternatives
+        self.rejections = Rejections()
+        self.plan = PlanRecord()
+        self.alive: set[str] = set()
+        self.adverts: dict[str, Agent] = {}
+        self.released: set[str] = set()  # gave their assignment back; out until traits change
+        self.finished: dict[str, str] = {}  # task → completed | failed (out of the task set)
+        self.acks: dict[str, int] = {}  # agent → plan number it acknowledged
+        self.events: list[tuple[float, str]] = []
+        self._lock = threading.RLock()
+        self._dirty = threading.Event()
+        self._stop = threading.Event()
+        self._why: list[str] = []
+        self.session: zenoh.Session | None = None
+        self.plans_made = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Coordinator:
+        s = self.session = zenoh.open(self.config)
+        k = self.keys
+        self._token = s.liveliness().declare_token(k.coordinator("alive"))
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs = [
+            s.liveliness().declare_subscriber(k.agents("alive"), self._on_alive, history=True),
+            s.declare_subscriber(k.agents("advertisement"), self._on_advert),
+            s.declare_subscriber(k.agents("ack"), self._on_ack),
+            s.declare_subscriber(k.agents("status"), self._on_status),
+        ]
+        self._queryables = [s.declare_queryable(k.coordinator(leaf), handler) for leaf, handler in
+                            (("status", self._q_status), ("plan", self._q_plan),
+                             ("tasks", self._q_tasks), ("solve", self._q_solve))]
+        self._planner = threading.Thread(target=self._plan_loop, daemon=True, name="planner")
+        self._planner.start()
+        self._mark("coordinator started")
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._dirty.set()
+        if getattr(self, "_planner", None) is not None:
+            self._planner.join(timeout=5)
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> Coordinator:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ bus input
+    def _reject(self, key, reason: str) -> None:
+        with self._lock:
+            self.rejections.add(str(key), reason)
+        log.warning("rejected %s: %s", key, reason)
+
+    def _event(self, text: str) -> None:
+        self.events = (self.events + [(time.time(), text)])[-200:]
+
+    def _mark(self, why: str) -> None:
+        with self._lock:
+            self._why.append(why)
+            self._event(why)
+        self._dirty.set()
+
+    def _on_alive(self, sample) -> None:
+        aid = self.keys.agent_id(sample.key_expr)
+        if aid is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(aid)
+                if aid in self.adverts:
+                    self._admit(self.adverts[aid], f"agent {aid} joined")
+            else:
+                self.alive.discard(aid)
+                self.adverts.pop(aid, None)
+                self.released.discard(aid)
+                if self.registry.remove(aid):
+                    self._mark(f"agent {aid} lost")
+
+    def _admit(self, agent: Agent, why: str) -> None:
+        try:
+            changed = self.registry.upsert(agent)
+        except ValueError as exc:
+            self._reject(self.keys.agent(agent.id, "advertisement"), str(exc))
+            return
+        if changed:
+            self.released.discard(agent.id)
+            self._mark(why)
+
+    def _on_advert(self, sample) -> None:
+        key = sample.key_expr
+        try:
+            msg = decode(sample.payload.to_bytes(), "advertisement/1")
+        except ValueError as exc:
+            self._reject(key, str(exc))
+            return
+        aid = self.keys.agent_id(key)
+        if msg["id"] != aid:
+            self._reject(key, f"advertisement for {msg['id']!r} on {aid!r}'s key")
+            return
+        agent = Agent(aid, msg["species"], {t: float(v) for t, v in msg["traits"].items()},
+                      msg.get("mavlink"))
+        with self._lock:
+            known = aid in self.registry.agents
+            self.adverts[aid] = agent
+            if aid in self.alive:
+                self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
+
+    def _on_ack(self, sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), "ack/1")
+        except ValueError as exc:
+            self._reject(sample.key_expr, str(exc))
+            return
+        aid = self.keys.agent_id(sample.key_expr)
+        if msg["agent"] != aid:
+            self._reject(sample.key_expr, f"ack for {msg['agent']!r} on {aid!r}'s key")
+            return
+        with self._lock:
+            if msg["state"] == "accepted":
+                self.acks[aid] = msg["plan"]
+            elif aid not in self.released:
+                self.released.add(aid)
+                self._mark(f"agent {aid} released its assignment")
+
+    def _on_status(self, sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), "task_status/1")
+        except ValueError as exc:
+            self._reject(sample.key_expr, str(exc))
+            return
+        with self._lock:
+            task = msg["task"]
+            if task not in {t.name for t in self.tasks}:
+                self._reject(sample.key_expr, f"status for unknown task {task!r}")
+                return
+            if msg["state"] in ("completed", "failed") and task not in self.finished:
+                self.finished[task] = msg["state"]
+                self._mark(f"task {task} {msg['state']} (reported by {msg['agent']})")
+
+    # ------------------------------------------------------------------ planning
+    def _plan_loop(self) -> None:
+        while not self._stop.is_set():
+            self._dirty.wait()
+            if self._stop.is_set():
+                return
+            time.sleep(self.debounce_s)  # let a burst of events settle into one plan
+            self._dirty.clear()
+            try:
+                self.replan()
+            except Exception:  # a planning bug must not kill the daemon
+                log.exception("planning failed")
+
+    def active_tasks(self) -> list[TaskSpec]:
+        return [t for t in self.tasks if t.name not in self.finished]
+
+    def replan(self) -> dict:
+        """Solve for the live team and publish what changed; returns the plan message."""
+        with self._lock:
+            why, self._why = self._why, []
+            reg = Registry(self.traits, self.registry.grouping)
+            for aid, agent in self.registry.agents.items():
+                if aid in self.alive and aid not in self.released:
+                    reg.agents[aid] = agent
+            before = dict(self.plan.assignments)
+            number = self.plan.number + 1
+        tasks = self.active_tasks()
+        lib = {t.name: t for t in self.library.tasks}
+        t0 = time.perf_counter()
+        msg: dict = {"schema": "plan/1", "plan": number, "reason": "; ".join(why)[:2000]}
+        if not reg.agents or not tasks:
+            after: dict[str, str] = {}
+            msg.update(status="empty", relaxed=False, objective=None, assignments={},
+                       idle=sorted(reg.agents), coalitions=[],
+                       explanation={"summary": "no agents" if not reg.agents else "no tasks"})
+        else:
+            team, members = reg.team()
+            Y = [lib[t.name].requirements for t in tasks]
+            a = allocate(team.Q, team.N, Y, "auto", self.time_limit_s)
+            after = assign_agents(a.X, [t.name for t in tasks], list(team.species), members,
+                                  before) if a.X is not None else {}
+            coalitions = []
+            for m, t in enumerate(tasks):
+                members_m = sorted(x for x, task in after.items() if task == t.name)
+                if a.X is not None:
+                    r = int(a.strategy[m])
+                    req, got = Y[m][r], a.X[m] @ team.Q
+                    scale = max(1.0, float(np.abs(team.Q).max()), float(np.abs(req).max()))
+                    coalitions.append({
+                        "schema": "coalition/1", "plan": number, "task": t.name, "strategy": r,
+                        "members": members_m,
+                        "counts": {s: int(c) for s, c in zip(team.species, a.X[m]) if c},
+                        "required": dict(zip(self.traits, map(float, req))),
+                        "provided": dict(zip(self.traits, map(float, got))),
+                        "relaxed": bool(a.relaxed),
+                        "met": bool((got >= req - FEAS_TOL * scale).all())})
+                else:
+                    coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
+                                       "strategy": None, "members": [], "relaxed": a.relaxed})
+            expl = explain(team.Q, team.N, Y, a, [t.name for t in tasks], list(self.traits),
+                           list(team.species),
+                           max_alternatives=24 if self.explain_alternatives else 0)
+            msg.update(status=a.status, relaxed=bool(a.relaxed), objective=a.objective,
+                       assignments=after, idle=sorted(set(reg.agents) - set(after)),
+                       coalitions=coalitions, explanation=expl,
+                       team={s: int(n) for s, n in zip(team.species, team.N)})
+        msg["solve_time_s"] = time.perf_counter() - t0
+        self._publish(number, before, after, msg)
+        return msg
+
+    def _pub(self, key: str) -> zenoh.Publisher:
+        p = self._pubs.get(key)
+        if p is None:
+            p = self._pubs[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH)
+        return p
+
+    def _publish(self, number: int, before: dict[str, str], after: dict[str, str],
+                 msg: dict) -> None:
+        changed = moved(before, after)
+        with self._lock:
+            self.plan = PlanRecord(number, after, msg, time.time())
+            self.plans_made += 1
+        if self.session is None:
+            return
+        strategy = {c["task"]: c.get("strategy") for c in msg.get("coalitions", [])}
+        members = {c["task"]: c.get("members", []) for c in msg.get("coalitions", [])}
+        for aid in changed:  # withdraw or replace only what changed
+            task = after.get(aid)
+            self._pub(self.keys.agent(aid, "assignment")).put(encode({
+                "schema": "assignment/1", "plan": number, "agent": aid, "task": task,
+                "strategy": strategy.get(task) if task else None,
+                "coalition": members.get(task, []) if task else [],
+                "relaxed": bool(msg.get("relaxed"))}))
+        for c in msg.get("coalitions", []):
+            self._pub(self.keys.task(c["task"])).put(encode(c))
+        self._pub(self.keys.plan).put(encode(msg))
+        self._event(f"plan {number}: {msg['status']}, {len(changed)} agents moved")
+
+    # ------------------------------------------------------------------ queries
+    def status(self) -> dict:
+        with self._lock:
+            return {"fleet": self.keys.fleet, "plan": self.plan.number,
+                    "agents": sorted(self.registry.agents), "alive": sorted(self.alive),
+                    "released": sorted(self.released), "finished": dict(self.finished),
+                    "acknowledged": {a: p for a, p in self.acks.items()},
+                    "rejections": {"total": self.rejections.total,
+                                   "by_reason": dict(self.rejections.counts),
+                                   "recent": list(self.rejections.recent)},
+                    "plans_made": self.plans_made,
+                    "events": [{"t": t, "event": e} for t, e in self.events[-50:]]}
+
+    def _reply(self, query, obj) -> None:
+        query.reply(query.key_expr, json.dumps(obj, default=float).encode(),
+                    encoding="application/json")
+
+    def _q_status(self, query) -> None:
+        self._reply(query, self.status())
+
+    def _q_plan(self, query) -> None:
+        self._reply(query, self.plan.message or {"plan": 0, "status": "none"})
+
+    def _q_tasks(self, query) -> None:
+        self._reply(query, {"tasks": [{"name": t.name, "location": t.location,
+                                       "state": self.finished.get(t.name, "active")}
+                                      for t in self.tasks]})
+
+    def _q_solve(self, query) -> None:
+        from .solver import solve
+
+        try:
+            problem = json.loads(query.payload.to_bytes()) if query.payload is not None else None
+            self._reply(query, solve(problem))
+        except (ValueError, TypeError) as exc:
+            self._reject(query.key_expr, str(exc))
+            query.reply_err(str(exc).encode())

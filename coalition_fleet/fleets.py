@@ -1,0 +1,110 @@
+"""FLEET.toml (simulated fleets) and TASKS.toml (a coordinator's task set), read and checked.
+
+FLEET.toml:
+    fleet = "robotarium"
+    [[species]]
+    name = "ground"
+    count = 5
+    traits = { coverage_m2 = 2.0, ground = 1.0, payload_lb = 10.0 }
+
+TASKS.toml:
+    [[task]]
+    name = "move_debris"
+    location = { lat = 33.7756, lon = -84.3963, alt = 10.0 }   # optional (aerial missions)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .protocol import check_name
+
+
+@dataclass(frozen=True)
+class SpeciesSpec:
+    name: str
+    count: int
+    traits: dict[str, float]
+    mavlink: bool = False  # simulated as a MAVLink vehicle (aerial units)
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    fleet: str
+    species: tuple[SpeciesSpec, ...]
+
+    def agents(self) -> list[tuple[str, SpeciesSpec]]:
+        """(agent id, species) for every robot: ids are `<species>-<n>`."""
+        return [(f"{s.name}-{i + 1}", s) for s in self.species for i in range(s.count)]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    location: dict[str, float] = field(default_factory=dict)
+
+
+def _read(path: str | Path, what: str) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{what} {path}: not TOML ({str(exc).splitlines()[0]})") from None
+
+
+def _number(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{where} must be a finite number ≥ 0, got {v!r}")
+    return float(v)
+
+
+def read_fleet(path: str | Path) -> FleetSpec:
+    doc = _read(path, "fleet file")
+    fleet = check_name(doc.get("fleet", "demo"), "fleet name")
+    raw = doc.get("species")
+    if not isinstance(raw, list) or not raw:
+        raise ValueError(f"fleet file {path}: needs at least one [[species]]")
+    out, names = [], set()
+    for i, s in enumerate(raw):
+        where = f"fleet file {path}: species[{i}]"
+        if not isinstance(s, dict):
+            raise ValueError(f"{where} is not a table")
+        name = check_name(s.get("name"), f"{where}.name")
+        if name in names:
+            raise ValueError(f"{where}: duplicate species {name!r}")
+        names.add(name)
+        count = s.get("count")
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"{where}.count must be a whole number ≥ 0, got {count!r}")
+        traits = s.get("traits")
+        if not isinstance(traits, dict) or not traits:
+            raise ValueError(f"{where}.traits must be a table of named numbers")
+        out.append(SpeciesSpec(name, count, {k: _number(v, f"{where}.traits.{k}")
+                                             for k, v in traits.items()},
+                               bool(s.get("mavlink", False))))
+    return FleetSpec(fleet, tuple(out))
+
+
+def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:
+    doc = _read(path, "tasks file")
+    raw = doc.get("task")
+    if not isinstance(raw, list) or not raw:
+        raise ValueError(f"tasks file {path}: needs at least one [[task]]")
+    out, names = [], set()
+    for i, t in enumerate(raw):
+        where = f"tasks file {path}: task[{i}]"
+        if not isinstance(t, dict):
+            raise ValueError(f"{where} is not a table")
+        name = check_name(t.get("name"), f"{where}.name")
+        if name in names:
+            raise ValueError(f"{where}: duplicate task {name!r}")
+        names.add(name)
+        loc = t.get("location", {})
+        if not isinstance(loc, dict):
+            raise ValueError(f"{where}.location must be a table")
+        out.append(TaskSpec(name, {k: float(v) for k, v in loc.items()}))
+    return tuple(out)

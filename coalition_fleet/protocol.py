@@ -1,0 +1,78 @@
+"""The bus protocol: key expressions and message codec (docs/protocol.md is the reference).
+
+Every key starts with `coalition/<fleet>/`, so fleets sharing a Zenoh network never see each
+other's traffic.  Payloads are msgpack maps carrying `"schema": "<type>/<version>"`, checked
+against the JSON Schemas of `schemas/` before use.  Pure: no Zenoh here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgpack
+from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key layout
+
+from .documents import validate
+
+MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
+MESSAGES = {  # schema tag → schema document kind
+    "advertisement/1": "advertisement",
+    "assignment/1": "assignment",
+    "ack/1": "ack",
+    "task_status/1": "task-status",
+    "coalition/1": "coalition",
+    "plan/1": "plan",
+}
+__all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
+           "Rejections"]
+
+
+def encode(message: dict) -> bytes:
+    """msgpack bytes of a message, validated first (a bug here is ours, not the peer's)."""
+    decode_checked(message)
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def decode(payload: bytes, expect: str) -> dict:
+    """Decode and validate a payload of message type `expect` (a key of MESSAGES).
+
+    Raises ValueError with a one-line reason for anything malformed, oversized, of another
+    type or against its schema.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ValueError(f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(msg, dict):
+        raise ValueError("payload is not a map")
+    if msg.get("schema") != expect:
+        raise ValueError(f"expected schema {expect!r}, got {msg.get('schema')!r}")
+    return decode_checked(msg)
+
+
+def decode_checked(msg: dict) -> dict:
+    tag = msg.get("schema")
+    if tag not in MESSAGES:
+        raise ValueError(f"unknown message schema {tag!r}")
+    validate(msg, MESSAGES[tag])
+    return msg
+
+
+@dataclass
+class Rejections:
+    """Counted rejections of bad bus input, by reason class; the last few kept for status."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    recent: list[str] = field(default_factory=list)
+    keep: int = 20
+
+    def add(self, key: str, reason: str) -> None:
+        kind = reason.split(":")[0][:40]
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self.recent = (self.recent + [f"{key}: {reason}"])[-self.keep:]
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
