@@ -148,6 +148,68 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def cmd_coordinator(args) -> int:
+    import time
+
+    from .coordinator import Coordinator, router_config
+    from .documents import parse_strategies
+    from .fleets import read_tasks
+
+    tasks = read_tasks(args.tasks)
+    library = parse_strategies(load_json(args.strategies))
+    config = router_config(args.listen or ["tcp/127.0.0.1:7447"], args.connect or [],
+                           args.zenoh_config)
+    console = _console()
+    with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping) as c:
+        console.print(f"coordinator for fleet {args.fleet!r}: {len(tasks)} tasks; Ctrl-C stops")
+        seen, t0 = 0, time.monotonic()
+        try:
+            while args.seconds is None or time.monotonic() - t0 < args.seconds:
+                time.sleep(0.2)
+                msg = c.plan.message
+                if msg and msg["plan"] != seen:
+                    seen = msg["plan"]
+                    console.print(f"plan {seen} ({msg['status']}): "
+                                  + (msg.get("explanation") or {}).get("summary", ""))
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def cmd_agents(args) -> int:
+    import random
+    import time
+
+    from .fleets import read_fleet
+    from .simulation import SimulatedFleet
+
+    spec = read_fleet(args.fleet_file)
+    rng = random.Random(args.seed)
+    console = _console()
+    with SimulatedFleet(spec, args.connect or ["tcp/127.0.0.1:7447"]) as sim:
+        console.print(f"{len(sim.procs)} agents of fleet {spec.fleet!r} started; Ctrl-C stops")
+        t0 = last_kill = last_add = time.monotonic()
+        try:
+            while args.seconds is None or time.monotonic() - t0 < args.seconds:
+                time.sleep(0.05)
+                now = time.monotonic()
+                if args.kill_every and now - last_kill >= args.kill_every:
+                    console.print(f"killed {sim.kill_random(rng)}")
+                    last_kill = now
+                if args.add_every and now - last_add >= args.add_every:
+                    console.print(f"added {sim.add(rng)}")
+                    last_add = now
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run
+
+    return run(args.seconds, args.listen)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -182,6 +244,33 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
     e.set_defaults(func=cmd_experiment)
+
+    d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
+    d.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
+    d.set_defaults(func=cmd_demo)
+
+    co = sub.add_parser("coordinator", help="run the coordinator daemon for one fleet")
+    co.add_argument("--tasks", required=True, metavar="TASKS.toml")
+    co.add_argument("--strategies", required=True, metavar="STRATEGIES.json")
+    co.add_argument("--fleet", default="demo", help="fleet name (a key segment)")
+    co.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="embedded router endpoint (default tcp/127.0.0.1:7447); repeatable")
+    co.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="other routers to join; repeatable")
+    co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
+    co.add_argument("--grouping", choices=("species", "traits"), default="species")
+    co.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    co.set_defaults(func=cmd_coordinator)
+
+    ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
+    ag.add_argument("fleet_file", metavar="FLEET.toml")
+    ag.add_argument("--connect", action="append", metavar="ENDPOINT")
+    ag.add_argument("--kill-every", type=float, metavar="S", help="SIGKILL a random agent")
+    ag.add_argument("--add-every", type=float, metavar="S", help="start another agent")
+    ag.add_argument("--seed", type=int, default=0)
+    ag.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    ag.set_defaults(func=cmd_agents)
     return p
 
 

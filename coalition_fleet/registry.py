@@ -6,6 +6,7 @@ asks it for the current team.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 
@@ -28,14 +29,20 @@ class Agent:
 
 @dataclass
 class Registry:
-    """Agents by id; species from the advertised names (`grouping="species"`: a member whose
-    traits disagree with its species' first member is rejected) or from identical trait
-    vectors (`grouping="traits"`)."""
+    """Agents by id, grouped into species.
+
+    `grouping="species"`: by advertised species name.  An agent joining with traits that
+    disagree with its species' reference (the first member's) is rejected; a member whose
+    traits change at run time (a drained battery, a failed sensor) is kept, as a variant
+    species `<name>~<digest of its traits>` shared by members with the same change.
+    `grouping="traits"`: by identical trait vectors, whatever the names.
+    """
 
     traits: tuple[str, ...]
     grouping: str = "species"
     rel_tol: float = 1e-9
     agents: dict[str, Agent] = field(default_factory=dict)
+    reference: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.grouping not in GROUPINGS:
@@ -52,33 +59,38 @@ class Registry:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is not a finite number")
             if v < 0:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is negative")
-        if self.grouping == "species":
-            for other in self.agents.values():
-                if other.species == agent.species and other.id != agent.id:
-                    if not self._same(other, agent):
-                        raise ValueError(
-                            f"agent {agent.id!r} advertises species {agent.species!r} with "
-                            f"traits that disagree with {other.id!r}'s")
-                    break
+        ref = self.reference.get(agent.species)
+        if self.grouping == "species" and agent.id not in self.agents and ref is not None \
+                and not self._same_traits(ref, agent.traits):
+            raise ValueError(f"agent {agent.id!r} joins species {agent.species!r} with traits "
+                             "that disagree with the species' reference")
+
+    def _same_traits(self, a: dict[str, float], b: dict[str, float]) -> bool:
+        return all(math.isclose(a[t], b[t], rel_tol=self.rel_tol, abs_tol=1e-12)
+                   for t in self.traits)
 
     def _same(self, a: Agent, b: Agent) -> bool:
-        return all(math.isclose(a.traits[t], b.traits[t], rel_tol=self.rel_tol, abs_tol=1e-12)
-                   for t in self.traits)
+        return self._same_traits(a.traits, b.traits)
 
     def upsert(self, agent: Agent) -> bool:
         """Add or update an agent; True if the team changed (new agent or new traits)."""
         self.check(agent)
         old = self.agents.get(agent.id)
         self.agents[agent.id] = agent
+        self.reference.setdefault(agent.species, dict(agent.traits))
         return old is None or old.species != agent.species or not self._same(old, agent)
 
     def remove(self, agent_id: str) -> bool:
         return self.agents.pop(agent_id, None) is not None
 
     def species_of(self, agent: Agent) -> str:
-        if self.grouping == "species":
+        vector = ",".join(f"{agent.traits[t]:.12g}" for t in self.traits)
+        if self.grouping == "traits":
+            return "traits:" + vector
+        ref = self.reference.get(agent.species)
+        if ref is None or self._same_traits(ref, agent.traits):
             return agent.species
-        return "traits:" + ",".join(f"{agent.traits[t]:g}" for t in self.traits)
+        return f"{agent.species}~{hashlib.sha1(vector.encode()).hexdigest()[:6]}"
 
     def members(self) -> dict[str, list[str]]:
         """Species name → its agents' ids (sorted), species in order of first id."""

@@ -1,0 +1,79 @@
+"""`coalition-fleet demo`: the whole system in one process tree, shown live in the terminal.
+
+An embedded Zenoh router and the coordinator (in this process), the Robotarium
+emergency-response tasks with strategies learned from the bundled demonstrations, and the
+simulated Robotarium team (one process per robot).  A robot is killed along the way so the
+fleet can be seen re-planning without it.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from importlib import resources
+
+import numpy as np
+from rich.console import Group
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+
+from .coordinator import Coordinator, router_config
+from .documents import parse_demonstrations
+from .fleets import read_fleet, read_tasks
+from .learn import learn_strategies
+from .simulation import SimulatedFleet
+
+
+def _scenario(name: str) -> str:
+    return str(resources.files("coalition_fleet.scenarios") / name)
+
+
+def robotarium_library():
+    """Strategies learned from the bundled Robotarium demonstrations (24, seed 0)."""
+    from .experiments.robotarium import demonstrations
+
+    traits, tasks, demos = parse_demonstrations(demonstrations(24, np.random.default_rng(0)))
+    return learn_strategies(demos, traits, tasks)
+
+
+def render(c: Coordinator) -> Group:
+    msg = c.plan.message or {}
+    t = Table(title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
+                    f"({msg.get('status', 'waiting for agents')}"
+                    f"{', relaxed' if msg.get('relaxed') else ''})")
+    for col in ("task", "strategy", "members", "met"):
+        t.add_column(col)
+    for co in msg.get("coalitions", []):
+        t.add_row(co["task"], str(co.get("strategy")), ", ".join(co.get("members", [])),
+                  "yes" if co.get("met") else "no")
+    idle = ", ".join(msg.get("idle", [])) or "none"
+    expl = (msg.get("explanation") or {}).get("summary", "")
+    events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
+                       for ts, e in c.events[-8:])
+    return Group(t, Panel(f"idle: {idle}\n{expl}", title="why"), Panel(events, title="events"))
+
+
+def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
+        kill_after_s: float = 4.0, seed: int = 0, console=None) -> int:
+    fleet = read_fleet(_scenario("robotarium-fleet.toml"))
+    tasks = read_tasks(_scenario("robotarium-tasks.toml"))
+    rng = random.Random(seed)
+    with Coordinator(fleet.fleet, tasks, robotarium_library(), router_config([listen])) as c, \
+            SimulatedFleet(fleet, [listen]) as sim, \
+            Live(render(c), console=console, refresh_per_second=4) as live:
+        t0 = time.monotonic()
+        killed = False
+        try:
+            while seconds is None or time.monotonic() - t0 < seconds:
+                time.sleep(0.25)
+                if not killed and time.monotonic() - t0 > kill_after_s and c.plan.assignments:
+                    victim = rng.choice(sorted(c.plan.assignments))
+                    sim.kill(victim)
+                    c._event(f"demo: killed {victim}'s process (SIGKILL)")
+                    killed = True
+                live.update(render(c))
+        except KeyboardInterrupt:
+            pass
+        live.update(render(c))
+    return 0

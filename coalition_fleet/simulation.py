@@ -1,0 +1,83 @@
+"""Simulated fleets: every agent a separate process (`python -m coalition_agent.sim`), so
+each is a real Zenoh participant that can be killed like a crashed robot."""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from .fleets import FleetSpec, SpeciesSpec
+
+
+@dataclass
+class SimulatedFleet:
+    """Start, kill and add agent processes of one fleet."""
+
+    spec: FleetSpec
+    connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    species: dict[str, SpeciesSpec] = field(default_factory=dict)
+    _next: dict[str, int] = field(default_factory=dict)
+
+    def start(self) -> SimulatedFleet:
+        for aid, sp in self.spec.agents():
+            self.spawn(aid, sp)
+        return self
+
+    def spawn(self, agent_id: str, sp: SpeciesSpec) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", "coalition_agent.sim", "--fleet", self.spec.fleet,
+               "--id", agent_id, "--species", sp.name, "--traits", json.dumps(sp.traits)]
+        for ep in self.connect:
+            cmd += ["--connect", ep]
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.procs[agent_id] = p
+        self.species[agent_id] = sp
+        n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
+        self._next[sp.name] = max(self._next.get(sp.name, 0), n) + 1
+        return p
+
+    def add(self, rng: random.Random) -> str:
+        sp = rng.choice([s for s in self.spec.species])
+        aid = f"{sp.name}-{self._next.get(sp.name, 1)}"
+        self.spawn(aid, sp)
+        return aid
+
+    def kill(self, agent_id: str, sig: int = signal.SIGKILL) -> None:
+        p = self.procs.pop(agent_id)
+        p.send_signal(sig)
+        p.wait(timeout=10)
+
+    def kill_random(self, rng: random.Random) -> str | None:
+        if not self.procs:
+            return None
+        aid = rng.choice(sorted(self.procs))
+        self.kill(aid)
+        return aid
+
+    def alive(self) -> list[str]:
+        return sorted(a for a, p in self.procs.items() if p.poll() is None)
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self.procs.clear()
+
+    def __enter__(self) -> SimulatedFleet:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,234 @@
+"""The fleet middleware on real Zenoh sessions over loopback (multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from coalition_agent import FleetAgent
+
+from coalition_fleet.assign import assign_agents, moved
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.documents import load_json, parse_problem
+from coalition_fleet.fleets import FleetSpec, SpeciesSpec, TaskSpec, read_fleet
+from coalition_fleet.protocol import MAX_PAYLOAD, Keys, encode
+from coalition_fleet.registry import Agent, Registry
+from coalition_fleet.simulation import SimulatedFleet
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+TEAM, LIBRARY, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
+TASKS = [TaskSpec(t) for t in LIBRARY.task_names]
+FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait(pred, timeout=5.0, step=0.01):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
+@pytest.fixture
+def port():
+    return free_port()
+
+
+@pytest.fixture
+def coordinator(port):
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                     debounce_s=0.02) as c:
+        yield c
+
+
+def start_agents(port, fleet="robotarium", spec=FLEET):
+    return [FleetAgent(fleet, aid, sp.name, sp.traits, connect=[f"tcp/127.0.0.1:{port}"],
+                       advertise_every_s=0).start() for aid, sp in spec.agents()]
+
+
+def settled(c: Coordinator, agents) -> bool:
+    """Every agent holds exactly what the last plan says (nothing for idle ones)."""
+    plan = c.plan
+    if plan.message is None or plan.message.get("status") == "empty":
+        return False
+    if sum(plan.message.get("team", {}).values()) != len(agents):
+        return False
+    return all((a.assignment or {}).get("task") == plan.assignments.get(a.id) for a in agents)
+
+
+def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        plan = coordinator.plan.message
+        assert plan["status"] == "optimal" and not plan["relaxed"]
+        # the coalitions published are the assignments, and they respect the team
+        members = [m for co in plan["coalitions"] for m in co["members"]]
+        assert len(members) == len(set(members)) == len(plan["assignments"])
+        assert all(co["met"] for co in plan["coalitions"])
+        assert plan["idle"] == ["mini_aerial-1"]
+        assert "binding" in plan["explanation"]["summary"]
+        assert wait(lambda: all(coordinator.acks.get(a.id) for a in agents
+                                if a.id in coordinator.plan.assignments))
+    finally:
+        for a in agents:
+            a.close()
+
+
+def test_a_killed_agent_process_is_planned_around_within_a_second(coordinator, port):
+    spec = FleetSpec("robotarium", FLEET.species)
+    with SimulatedFleet(spec, [f"tcp/127.0.0.1:{port}"]) as sim:
+        assert wait(lambda: len(coordinator.plan.assignments) == 12, timeout=20)
+        victim = sorted(coordinator.plan.assignments)[0]
+        n = coordinator.plan.number
+        t0 = time.monotonic()
+        sim.kill(victim)
+        assert wait(lambda: coordinator.plan.number > n and victim not in
+                    coordinator.plan.assignments, timeout=1.0)
+        assert time.monotonic() - t0 < 1.0
+        assert victim not in coordinator.registry.agents
+
+
+def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        before = dict(coordinator.plan.assignments)
+        # ground robots lose their payload: debris must go to the aerial robots (strategy 0)
+        n = coordinator.plan.number
+        for a in agents:
+            if a.species == "ground":
+                a.update_traits(payload_lb=0.0)
+        assert wait(lambda: coordinator.plan.number > n and coordinator.plan.message[
+            "coalitions"][0]["strategy"] == 0 and settled(coordinator, agents), timeout=5)
+        assert coordinator.plan.assignments != before
+        # malformed, oversized and wrong-schema payloads: rejected, counted, plan untouched
+        plan_no = coordinator.plan.number
+        keys = Keys("robotarium")
+        with zenoh.open(_client(port)) as s:
+            time.sleep(0.2)
+            s.put(keys.agent("ground-1", "advertisement"), b"\xc1not msgpack")
+            s.put(keys.agent("ground-1", "advertisement"), b"\x00" * (MAX_PAYLOAD + 1))
+            s.put(keys.agent("ground-1", "advertisement"),
+                  msgpack.packb({"schema": "advertisement/1", "id": "ground-1"}))
+            s.put(keys.agent("ground-1", "advertisement"),  # someone else's key
+                  msgpack.packb({"schema": "advertisement/1", "id": "aerial-1",
+                                 "species": "aerial", "traits": {"aerial": 1.0}}))
+            s.put(keys.agent("ground-1", "status"), encode(
+                {"schema": "task_status/1", "agent": "ground-1", "task": "nope",
+                 "state": "failed"}))
+            assert wait(lambda: coordinator.rejections.total >= 5)
+        time.sleep(0.2)
+        assert coordinator.plan.number == plan_no
+        status = coordinator.status()
+        assert status["rejections"]["total"] == 5
+        assert any("not msgpack" in r for r in status["rejections"]["recent"])
+    finally:
+        for a in agents:
+            a.close()
+
+
+def test_two_fleets_on_one_router_stay_apart(coordinator, port):
+    other = Coordinator("second", TASKS, LIBRARY, _client(port)).start()
+    small = FleetSpec("second", (SpeciesSpec("ground", 5, FLEET.species[0].traits),))
+    ours = start_agents(port)
+    theirs = start_agents(port, "second", small)
+    try:
+        assert wait(lambda: settled(coordinator, ours))
+        assert wait(lambda: other.plan.message is not None and
+                    sum(other.plan.message.get("team", {}).values()) == 5)
+        assert set(other.registry.agents) == {f"ground-{i}" for i in range(1, 6)}
+        assert len(coordinator.registry.agents) == 13
+        assert other.plan.message["relaxed"]  # five ground robots cannot do it all
+    finally:
+        for a in ours + theirs:
+            a.close()
+        other.close()
+
+
+def test_queryables_answer_status_plan_tasks_and_solve(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        keys = Keys("robotarium")
+        with zenoh.open(_client(port)) as s:
+            def ask(leaf, payload=None):
+                replies = list(s.get(keys.coordinator(leaf), payload=payload, timeout=5))
+                return replies[0]
+            assert json.loads(ask("status").ok.payload.to_bytes())["agents"]
+            assert json.loads(ask("plan").ok.payload.to_bytes())["status"] == "optimal"
+            tasks = json.loads(ask("tasks").ok.payload.to_bytes())["tasks"]
+            assert [t["name"] for t in tasks] == list(LIBRARY.task_names)
+            problem = load_json(ROOT / "examples" / "robotarium.json")
+            res = json.loads(ask("solve", json.dumps(problem).encode()).ok.payload.to_bytes())
+            assert res["status"] == "optimal"
+            bad = ask("solve", b"{not json")
+            assert bad.err is not None
+    finally:
+        for a in agents:
+            a.close()
+
+
+def _client(port) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+def test_registry_groups_species_and_rejects_disagreeing_members():
+    r = Registry(("a", "b"))
+    assert r.upsert(Agent("x1", "x", {"a": 1.0, "b": 2.0}))
+    assert not r.upsert(Agent("x1", "x", {"a": 1.0, "b": 2.0}))  # same again: no change
+    with pytest.raises(ValueError, match="disagree"):
+        r.upsert(Agent("x2", "x", {"a": 5.0, "b": 2.0}))  # joining with other traits
+    r.upsert(Agent("x3", "x", {"a": 1.0, "b": 2.0}))
+    assert r.upsert(Agent("x3", "x", {"a": 0.5, "b": 2.0}))  # a member's traits change
+    assert r.species_of(r.agents["x3"]).startswith("x~")
+    r.remove("x3")
+    with pytest.raises(ValueError, match="does not advertise"):
+        r.upsert(Agent("y1", "y", {"a": 1.0}))
+    with pytest.raises(ValueError, match="finite"):
+        r.upsert(Agent("y1", "y", {"a": float("nan"), "b": 1.0}))
+    r.upsert(Agent("y1", "y", {"a": 0.0, "b": 1.0}))
+    team, members = r.team()
+    assert team.species == ("x", "y") and list(team.N) == [1, 1]
+    by_traits = Registry(("a",), grouping="traits")
+    by_traits.upsert(Agent("p", "whatever", {"a": 1.0}))
+    by_traits.upsert(Agent("q", "other", {"a": 1.0}))
+    assert list(by_traits.team()[0].N) == [2]
+
+
+def test_assignment_keeps_agents_where_they_are():
+    members = {"g": ["g1", "g2", "g3"]}
+    first = assign_agents(np.array([[2], [1]]), ["a", "b"], ["g"], members, {})
+    assert sorted(first.values()) == ["a", "a", "b"]
+    again = assign_agents(np.array([[1], [2]]), ["a", "b"], ["g"], members, first)
+    assert len(moved(first, again)) == 1  # one robot changes task, not three
+    with pytest.raises(ValueError, match="has 3"):
+        assign_agents(np.array([[4], [0]]), ["a", "b"], ["g"], members, {})
+
+
+@pytest.mark.slow
+def test_demo_runs_and_exits_zero():
+    port = free_port()
+    r = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "demo", "--seconds", "7",
+                        "--listen", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "killed" in r.stdout and "lost" in r.stdout
