@@ -87,6 +87,8 @@ class Coordinator:
         self._why: list[str] = []
         self.session: zenoh.Session | None = None
         self.plans_made = 0
+        self.adverts_seen = 0  # valid advertisements decoded (load measurements)
+        self._last_advert: dict[str, bytes] = {}  # agent → its last accepted payload
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
@@ -150,6 +152,7 @@ class Coordinator:
             else:
                 self.alive.discard(aid)
                 self.adverts.pop(aid, None)
+                self._last_advert.pop(aid, None)
                 self.released.discard(aid)
                 if self.registry.remove(aid):
                     self._mark(f"agent {aid} lost")
@@ -166,12 +169,17 @@ class Coordinator:
 
     def _on_advert(self, sample) -> None:
         key = sample.key_expr
+        payload = sample.payload.to_bytes()
+        aid = self.keys.agent_id(key)
+        if self._last_advert.get(aid) == payload:  # the periodic repeat: already applied
+            self.adverts_seen += 1
+            return
         try:
-            msg = decode(sample.payload.to_bytes(), "advertisement/1")
+            msg = decode(payload, "advertisement/1")
         except ValueError as exc:
             self._reject(key, str(exc))
             return
-        aid = self.keys.agent_id(key)
+        self.adverts_seen += 1
         if msg["id"] != aid:
             self._reject(key, f"advertisement for {msg['id']!r} on {aid!r}'s key")
             return
@@ -182,6 +190,8 @@ class Coordinator:
             self.adverts[aid] = agent
             if aid in self.alive:
                 self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
+            if aid in self.registry.agents and self.registry.agents[aid] == agent:
+                self._last_advert[aid] = payload  # accepted: repeats of it can skip checks
 
     def _on_ack(self, sample) -> None:
         try:
@@ -217,16 +227,21 @@ class Coordinator:
 
     # ------------------------------------------------------------------ planning
     def _plan_loop(self) -> None:
+        last = -np.inf
         while not self._stop.is_set():
             self._dirty.wait()
             if self._stop.is_set():
                 return
-            time.sleep(self.debounce_s)  # let a burst of events settle into one plan
+            # An event after a quiet spell is planned at once; events that follow a plan
+            # within `debounce_s` wait for the rest of that window, so a burst of joins or
+            # losses costs one or two solves, not one per event.
+            time.sleep(max(0.0, last + self.debounce_s - time.monotonic()))
             self._dirty.clear()
             try:
                 self.replan()
             except Exception:  # a planning bug must not kill the daemon
                 log.exception("planning failed")
+            last = time.monotonic()
 
     def active_tasks(self) -> list[TaskSpec]:
         return [t for t in self.tasks if t.name not in self.finished]
