@@ -232,3 +232,27 @@ def test_demo_runs_and_exits_zero():
                        timeout=60)
     assert r.returncode == 0, r.stderr
     assert "killed" in r.stdout and "lost" in r.stdout
+
+
+def test_a_failed_task_frees_its_coalition_and_a_release_is_planned_around(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        by_id = {a.id: a for a in agents}
+        debris = [a for a, t in coordinator.plan.assignments.items() if t == "move_debris"]
+        n = coordinator.plan.number
+        by_id[debris[0]].report("failed", "debris too heavy")
+        assert wait(lambda: coordinator.plan.number > n and "move_debris" not in
+                    {c["task"] for c in coordinator.plan.message["coalitions"]})
+        assert coordinator.status()["finished"] == {"move_debris": "failed"}
+        assert wait(lambda: all(by_id[a].assignment["task"] != "move_debris" for a in debris))
+        # an agent gives its assignment back: it is left out until its traits change
+        holder = sorted(coordinator.plan.assignments)[0]
+        n = coordinator.plan.number
+        by_id[holder].release()
+        assert wait(lambda: coordinator.plan.number > n and holder not in
+                    coordinator.plan.assignments)
+        assert holder in coordinator.status()["released"]
+    finally:
+        for a in agents:
+            a.close()
