@@ -62,21 +62,28 @@ def _number(v, where: str) -> float:
     return float(v)
 
 
+def _named_tables(doc: dict, table: str, what: str):
+    """(where, entry, name) for each [[table]] entry, names checked and unique."""
+    raw = doc.get(table)
+    if not isinstance(raw, list) or not raw:
+        raise ValueError(f"{what}: needs at least one [[{table}]]")
+    names = set()
+    for i, entry in enumerate(raw):
+        where = f"{what}: {table}[{i}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where} is not a table")
+        name = check_name(entry.get("name"), f"{where}.name")
+        if name in names:
+            raise ValueError(f"{where}: duplicate {table} {name!r}")
+        names.add(name)
+        yield where, entry, name
+
+
 def read_fleet(path: str | Path) -> FleetSpec:
     doc = _read(path, "fleet file")
     fleet = check_name(doc.get("fleet", "demo"), "fleet name")
-    raw = doc.get("species")
-    if not isinstance(raw, list) or not raw:
-        raise ValueError(f"fleet file {path}: needs at least one [[species]]")
-    out, names = [], set()
-    for i, s in enumerate(raw):
-        where = f"fleet file {path}: species[{i}]"
-        if not isinstance(s, dict):
-            raise ValueError(f"{where} is not a table")
-        name = check_name(s.get("name"), f"{where}.name")
-        if name in names:
-            raise ValueError(f"{where}: duplicate species {name!r}")
-        names.add(name)
+    out = []
+    for where, s, name in _named_tables(doc, "species", f"fleet file {path}"):
         count = s.get("count")
         if isinstance(count, bool) or not isinstance(count, int) or count < 0:
             raise ValueError(f"{where}.count must be a whole number ≥ 0, got {count!r}")
@@ -91,20 +98,18 @@ def read_fleet(path: str | Path) -> FleetSpec:
 
 def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:
     doc = _read(path, "tasks file")
-    raw = doc.get("task")
-    if not isinstance(raw, list) or not raw:
-        raise ValueError(f"tasks file {path}: needs at least one [[task]]")
-    out, names = [], set()
-    for i, t in enumerate(raw):
-        where = f"tasks file {path}: task[{i}]"
-        if not isinstance(t, dict):
-            raise ValueError(f"{where} is not a table")
-        name = check_name(t.get("name"), f"{where}.name")
-        if name in names:
-            raise ValueError(f"{where}: duplicate task {name!r}")
-        names.add(name)
+    out = []
+    for where, t, name in _named_tables(doc, "task", f"tasks file {path}"):
         loc = t.get("location", {})
         if not isinstance(loc, dict):
             raise ValueError(f"{where}.location must be a table")
-        out.append(TaskSpec(name, {k: float(v) for k, v in loc.items()}))
+        out.append(TaskSpec(name, {k: _number(v, f"{where}.location.{k}") if k == "alt"
+                                   else _finite(v, f"{where}.location.{k}")
+                                   for k, v in loc.items()}))
     return tuple(out)
+
+
+def _finite(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"{where} must be a finite number, got {v!r}")
+    return float(v)

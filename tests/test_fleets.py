@@ -1,0 +1,43 @@
+"""FLEET.toml and TASKS.toml: read, and refused with one clear line."""
+
+from __future__ import annotations
+
+import pytest
+
+from coalition_fleet.cli import main
+from coalition_fleet.fleets import read_fleet, read_tasks
+
+
+def test_shipped_fleets_and_tasks_read(tmp_path):
+    root = __import__("pathlib").Path(__file__).resolve().parents[1] / "agents" / "fleets"
+    rob = read_fleet(root / "robotarium.toml")
+    assert [s.count for s in rob.species] == [5, 4, 3, 1]
+    assert read_fleet(root / "starcraft.toml").fleet == "starcraft"
+    assert [t.name for t in read_tasks(root / "robotarium-tasks.toml")] == [
+        "move_debris", "search_urban", "retrieve_narrow"]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("not = [toml", "not TOML"),
+    ('fleet = "x"\n', "needs at least one [[species]]"),
+    ('[[species]]\nname = "a"\ncount = -1\ntraits = {p = 1}\n', "whole number"),
+    ('[[species]]\nname = "a"\ncount = 1\ntraits = {p = -1}\n', "≥ 0"),
+    ('[[species]]\nname = "a b"\ncount = 1\ntraits = {p = 1}\n', "must be 1"),
+    ('[[species]]\nname = "a"\ncount = 1\ntraits = {p = 1}\n'
+     '[[species]]\nname = "a"\ncount = 1\ntraits = {p = 1}\n', "duplicate"),
+])
+def test_bad_fleet_files_are_refused(tmp_path, capsys, text, message):
+    f = tmp_path / "fleet.toml"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=message.replace("[", r"\[")):
+        read_fleet(f)
+    assert main(["agents", str(f), "--seconds", "0"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_tasks_file_is_refused_by_the_coordinator_command(tmp_path, capsys):
+    f = tmp_path / "tasks.toml"
+    f.write_text('[[task]]\nname = "a"\nlocation = {lat = "north"}\n')
+    assert main(["coordinator", "--tasks", str(f), "--strategies", "nope.json"]) == 2
+    assert "finite number" in capsys.readouterr().err
