@@ -244,6 +244,8 @@ class HullRelaxation:
         qp.settings.eps_rel = 0.0
         # The hard strict form fails fast on infeasible nodes; the others always converge.
         qp.settings.max_iter = 40 if self.strict and not self.elastic else 5000
+        if self.strict and not self.elastic:  # and each outer step gives up early too:
+            qp.settings.max_iter_in = 50  # an infeasible node otherwise ran ~30k inner steps
         return qp
 
     def solve(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray],
