@@ -208,6 +208,24 @@ def main(argv=None) -> int:
     print(f"  raw zenoh        {raw_rate:10.0f}  (sent {raw_sent / args.flood_s:.0f}/s; a counting "
           "callback on the coordinator's own session)")
     print(f"  ours / raw       {ingested / max(raw_rate, 1e-9):.2f}×")
+    # 3: the full check a changed advertisement gets (decode + JSON Schema), in-process
+    import msgpack
+
+    from coalition_fleet.protocol import decode
+    payloads = [msgpack.packb({"schema": "advertisement/1", "id": f"ground-{i}",
+                               "species": "ground",
+                               "traits": {**TRAITS["ground"], "payload_lb": float(i)}})
+                for i in range(2000)]
+    t = time.perf_counter()
+    for b in payloads:
+        decode(b, "advertisement/1")
+    full = (time.perf_counter() - t) / len(payloads) * 1e6
+    t = time.perf_counter()
+    for b in payloads:
+        msgpack.unpackb(b)
+    bare = (time.perf_counter() - t) / len(payloads) * 1e6
+    print(f"\na changed advertisement's full check: {full:.1f} µs (msgpack alone {bare:.1f} µs; "
+          f"a raw Zenoh delivery here costs {1e6 / max(raw_rate, 1e-9):.1f} µs)")
     for p in pipes:
         p.send(("stop", None))
         p.recv()
