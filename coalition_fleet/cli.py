@@ -163,9 +163,17 @@ def cmd_coordinator(args) -> int:
     with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping) as c:
         console.print(f"coordinator for fleet {args.fleet!r}: {len(tasks)} tasks; Ctrl-C stops")
         seen, t0 = 0, time.monotonic()
+        stamp = Path(args.tasks).stat().st_mtime_ns
         try:
             while args.seconds is None or time.monotonic() - t0 < args.seconds:
                 time.sleep(0.2)
+                try:  # an edited TASKS.toml is the new task set
+                    now = Path(args.tasks).stat().st_mtime_ns
+                    if now != stamp:
+                        stamp = now
+                        c.set_tasks(read_tasks(args.tasks))
+                except (OSError, ValueError) as exc:
+                    console.print(f"[red]{args.tasks} not reloaded: {exc}[/red]")
                 msg = c.plan.message
                 if msg and msg["plan"] != seen:
                     seen = msg["plan"]

@@ -243,6 +243,20 @@ class Coordinator:
                 log.exception("planning failed")
             last = time.monotonic()
 
+    def set_tasks(self, tasks: Sequence[TaskSpec]) -> None:
+        """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies."""
+        names = {t.name for t in self.library.tasks}
+        unknown = [t.name for t in tasks if t.name not in names]
+        if unknown:
+            raise ValueError(f"tasks {unknown} have no strategies in the library")
+        with self._lock:
+            old = [t.name for t in self.tasks]
+            self.tasks = list(tasks)
+            self.finished = {k: v for k, v in self.finished.items()
+                             if k in {t.name for t in tasks}}
+        if old != [t.name for t in tasks]:
+            self._mark(f"task set changed: {', '.join(t.name for t in tasks)}")
+
     def active_tasks(self) -> list[TaskSpec]:
         return [t for t in self.tasks if t.name not in self.finished]
 

@@ -256,3 +256,19 @@ def test_a_failed_task_frees_its_coalition_and_a_release_is_planned_around(coord
     finally:
         for a in agents:
             a.close()
+
+
+def test_a_changed_task_set_is_planned_for(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        n = coordinator.plan.number
+        coordinator.set_tasks([TaskSpec("search_urban")])
+        assert wait(lambda: coordinator.plan.number > n and [
+            c["task"] for c in coordinator.plan.message["coalitions"]] == ["search_urban"])
+        assert wait(lambda: settled(coordinator, agents))
+        with pytest.raises(ValueError, match="no strategies"):
+            coordinator.set_tasks([TaskSpec("cook_dinner")])
+    finally:
+        for a in agents:
+            a.close()
