@@ -212,6 +212,67 @@ def cmd_agents(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    import signal
+    import time
+
+    import zenoh
+    from coalition_agent import client_config
+
+    from .recorder import Recorder
+
+    stop = {"now": False}
+
+    def on_signal(*_):
+        stop["now"] = True
+
+    for sig in (signal.SIGINT, signal.SIGTERM):  # finish the file, then exit
+        signal.signal(sig, on_signal)
+    session = zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
+                                       args.zenoh_config))
+    rec = Recorder(session, args.fleet, args.out,
+                   rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
+                   rotate_s=args.rotate_s).start()
+    console = _console()
+    console.print(f"recording fleet {args.fleet!r} to {args.out}; Ctrl-C stops", highlight=False)
+    t0 = time.monotonic()
+    try:
+        while not stop["now"] and (args.seconds is None or time.monotonic() - t0 < args.seconds):
+            time.sleep(0.1)
+    finally:
+        rec.close()
+        session.close()
+    console.print(f"wrote {', '.join(map(str, rec.files))}; {rec.rejections.total} bad "
+                  "messages left out", highlight=False)
+    return 0
+
+
+def cmd_log(args) -> int:
+    from . import logs
+
+    console = _console()
+    if args.action == "info":
+        i = logs.info(args.log)
+        t = Table(title=f"{args.log}: {i.messages} messages over {i.seconds:.1f} s"
+                        f"{'' if i.complete else ' (unfinished file)'}")
+        t.add_column("channel")
+        t.add_column("messages", justify="right")
+        for topic, n in sorted(i.channels.items()):
+            t.add_row(topic, str(n))
+        console.print(t)
+        for name, data in i.metadata.items():
+            console.print(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in data.items()),
+                          highlight=False)
+        demos = i.types.get("demonstration/1", 0)
+        console.print(f"demonstrations found: {demos}", highlight=False)
+        return 0
+    if not args.out:
+        raise UserError("log recover needs --out FIXED.mcap")
+    i = logs.recover(args.log, args.out)
+    console.print(f"recovered {i.messages} messages into {args.out}", highlight=False)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run
 
@@ -270,6 +331,22 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--grouping", choices=("species", "traits"), default="species")
     co.add_argument("--seconds", type=float, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
+
+    rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
+    rc.add_argument("--fleet", default="demo")
+    rc.add_argument("--out", required=True, metavar="LOG.mcap")
+    rc.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rc.add_argument("--zenoh-config", metavar="FILE")
+    rc.add_argument("--rotate-mb", type=float, metavar="MB", help="start a new file past this")
+    rc.add_argument("--rotate-s", type=float, metavar="S", help="start a new file this often")
+    rc.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    rc.set_defaults(func=cmd_record)
+
+    lg = sub.add_parser("log", help="inspect or salvage a recorded log")
+    lg.add_argument("action", choices=("info", "recover"))
+    lg.add_argument("log", metavar="LOG.mcap")
+    lg.add_argument("--out", metavar="FIXED.mcap", help="recover: where the salvage goes")
+    lg.set_defaults(func=cmd_log)
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")

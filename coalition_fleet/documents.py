@@ -21,7 +21,7 @@ from .model import Demonstration, StrategyLibrary, TaskStrategies, Team
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 KINDS = ("problem", "strategies", "demonstrations", "result",
-         "advertisement", "assignment", "ack", "task-status", "coalition", "plan")
+         "advertisement", "assignment", "ack", "task-status", "coalition", "plan", "presence")
 
 
 @cache

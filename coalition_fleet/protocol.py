@@ -22,6 +22,7 @@ MESSAGES = {  # schema tag → schema document kind
     "task_status/1": "task-status",
     "coalition/1": "coalition",
     "plan/1": "plan",
+    "presence/1": "presence",  # written by the recorder from liveliness, never sent
 }
 __all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
            "Rejections"]

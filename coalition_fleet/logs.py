@@ -1,0 +1,151 @@
+"""Reading flight-recorder logs: what is in them, every message, and salvaging broken ones."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass
+class LogMessage:
+    topic: str
+    message_type: str
+    log_time_ns: int
+    data: dict
+
+
+@dataclass
+class LogInfo:
+    path: str
+    messages: int = 0
+    channels: Counter = field(default_factory=Counter)  # topic → count
+    types: Counter = field(default_factory=Counter)  # message type → count
+    start_ns: int | None = None
+    end_ns: int | None = None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    complete: bool = True  # False: the file ends without its summary (recorder killed)
+
+    @property
+    def seconds(self) -> float:
+        if self.start_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+
+def _open(path: str | Path):
+    p = Path(path)
+    try:
+        f = open(p, "rb")
+    except OSError as exc:
+        raise ValueError(f"log {p}: {exc.strerror or exc}") from None
+    if f.read(len(MAGIC)) != MAGIC:
+        f.close()
+        raise ValueError(f"log {p}: not an MCAP file")
+    f.seek(0)
+    return f
+
+
+def read(path: str | Path, info: LogInfo | None = None):
+    """Every message of a log, in file order, also from a file whose writer died (records
+    are read as a stream up to the last complete one).  Raises ValueError, one line, for a
+    file that is not MCAP or whose records are damaged before any summary."""
+    info = info if info is not None else LogInfo(str(path))
+    channels, schemas = {}, {}
+    with _open(path) as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                kind = type(rec).__name__
+                if kind == "Schema":
+                    schemas[rec.id] = rec
+                elif kind == "Channel":
+                    channels[rec.id] = rec
+                elif kind == "Metadata":
+                    info.metadata[rec.name] = dict(rec.metadata)
+                elif kind == "Message":
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        raise ValueError(f"log {path}: message on unknown channel "
+                                         f"{rec.channel_id}")
+                    try:
+                        data = json.loads(rec.data)
+                    except ValueError:
+                        raise ValueError(f"log {path}: a message on {ch.topic} is not JSON") \
+                            from None
+                    mtype = ch.metadata.get("message_type", schemas[ch.schema_id].name
+                                            if ch.schema_id in schemas else "")
+                    info.messages += 1
+                    info.channels[ch.topic] += 1
+                    info.types[mtype] += 1
+                    t = rec.log_time
+                    info.start_ns = t if info.start_ns is None else min(info.start_ns, t)
+                    info.end_ns = t if info.end_ns is None else max(info.end_ns, t)
+                    yield LogMessage(ch.topic, mtype, t, data)
+                elif kind == "Footer":
+                    return
+        except (McapError, EOFError, ValueError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith("log "):
+                raise
+            info.complete = False  # truncated or killed mid-record: stop at what is whole
+            return
+        except Exception as exc:  # the reader's own parsing errors (struct, zstd)
+            info.complete = False
+            if info.messages == 0:
+                raise ValueError(f"log {path}: unreadable ({type(exc).__name__})") from None
+            return
+    info.complete = False  # no footer
+
+
+def info(path: str | Path) -> LogInfo:
+    out = LogInfo(str(path))
+    for _ in read(path, out):
+        pass
+    if out.complete:  # cross-check with the summary the writer left
+        with _open(path) as f:
+            try:
+                make_reader(f).get_summary()
+            except Exception:
+                out.complete = False
+    return out
+
+
+def recover(path: str | Path, out: str | Path) -> LogInfo:
+    """Rewrite every readable message (with its channel and schema) into a finished file."""
+    src = LogInfo(str(path))
+    schemas, channels = {}, {}
+    with _open(path) as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                kind = type(rec).__name__
+                if kind == "Schema":
+                    schemas[rec.id] = rec
+                elif kind == "Channel":
+                    channels[rec.id] = rec
+        except Exception:
+            pass
+    with open(out, "wb") as g:
+        w = Writer(g, compression=CompressionType.ZSTD)
+        w.start(profile="", library="coalition-fleet log recover")
+        sid, cid = {}, {}
+        for m in read(path, src):
+            ch = next(c for c in channels.values() if c.topic == m.topic)
+            if ch.schema_id not in sid:
+                s = schemas[ch.schema_id]
+                sid[ch.schema_id] = w.register_schema(s.name, s.encoding, s.data)
+            if ch.id not in cid:
+                cid[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                sid[ch.schema_id], dict(ch.metadata))
+            w.add_message(cid[ch.id], m.log_time_ns, json.dumps(m.data).encode(),
+                          m.log_time_ns)
+        for name, data in src.metadata.items():
+            w.add_metadata(name, data)
+        w.finish()
+    return src

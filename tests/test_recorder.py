@@ -1,0 +1,157 @@
+"""The flight recorder on a live bus: real Zenoh sessions, real MCAP files."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from coalition_agent import FleetAgent, client_config
+from mcap.reader import make_reader
+from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+
+from coalition_fleet import logs
+from coalition_fleet.cli import main
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.documents import validate
+from coalition_fleet.protocol import MESSAGES
+from coalition_fleet.recorder import Recorder
+
+
+@pytest.fixture
+def bus():
+    port = free_port()
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                     debounce_s=0.02) as c:
+        yield port, c
+
+
+def agents_on(port):
+    return [FleetAgent("robotarium", aid, sp.name, sp.traits,
+                       connect=[f"tcp/127.0.0.1:{port}"]).start() for aid, sp in FLEET.agents()]
+
+
+def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tmp_path):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "log.mcap",
+                   metadata={"tasks": {"names": ",".join(LIBRARY.task_names)}}).start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        agents[0].close()
+        assert wait(lambda: "ground-1" not in c.registry.agents)
+        time.sleep(0.3)
+    finally:
+        rec.close()
+        session.close()
+        for a in agents[1:]:
+            a.close()
+    info = logs.info(tmp_path / "log.mcap")
+    assert info.complete and info.messages > 40
+    for kind in ("advertisement/1", "assignment/1", "ack/1", "coalition/1", "plan/1",
+                 "presence/1"):
+        assert info.types[kind] > 0, kind
+    assert info.metadata["fleet"]["name"] == "robotarium" and "tasks" in info.metadata
+    for m in logs.read(tmp_path / "log.mcap"):
+        validate(m.data, MESSAGES[m.message_type])
+    presence = [m.data for m in logs.read(tmp_path / "log.mcap") if m.message_type == "presence/1"]
+    assert {"schema": "presence/1", "agent": "ground-1", "alive": False} in presence
+    with open(tmp_path / "log.mcap", "rb") as f:  # what Foxglove needs: jsonschema + json
+        summary = make_reader(f).get_summary()
+    assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
+    assert {ch.message_encoding for ch in summary.channels.values()} == {"json"}
+    assert summary.chunk_indexes  # chunked
+    assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+
+
+def test_rotation_by_size(bus, tmp_path):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "log.mcap", rotate_bytes=4000).start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        time.sleep(0.5)
+    finally:
+        rec.close()
+        session.close()
+        for a in agents:
+            a.close()
+    assert len(rec.files) >= 2
+    assert sum(logs.info(f).messages for f in rec.files) > 40
+    assert all(logs.info(f).complete for f in rec.files)
+
+
+def _record(port, out, seconds=30):
+    return subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "record",
+                             "--fleet", "robotarium", "--out", str(out), "--seconds", str(seconds),
+                             "--connect", f"tcp/127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_what_was_written_readable_and_recover_finishes_it(bus, tmp_path):
+    port, c = bus
+    out = tmp_path / "killed.mcap"
+    p = _record(port, out)
+    time.sleep(2.0)  # let it subscribe
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        for _ in range(30):  # enough traffic for a few chunks
+            for a in agents:
+                a.update_traits(payload_lb=a.traits["payload_lb"])
+            time.sleep(0.02)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    finally:
+        for a in agents:
+            a.close()
+    info = logs.info(out)
+    assert not info.complete and info.messages > 0  # the chunks written before the kill
+    fixed = tmp_path / "fixed.mcap"
+    assert main(["log", "recover", str(out), "--out", str(fixed)]) == 0
+    again = logs.info(fixed)
+    assert again.complete and again.messages == info.messages
+    with open(fixed, "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == info.messages
+
+
+@pytest.mark.slow
+def test_sigint_finishes_the_file(bus, tmp_path):
+    port, _ = bus
+    out = tmp_path / "stopped.mcap"
+    p = _record(port, out)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGINT)
+    assert p.wait(timeout=10) == 0
+    assert logs.info(out).complete
+
+
+def test_corrupt_and_truncated_logs_give_one_line_errors(bus, tmp_path, capsys):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "ok.mcap").start()
+    agents = agents_on(port)
+    assert wait(lambda: len(c.plan.assignments) == 12)
+    rec.close()
+    session.close()
+    for a in agents:
+        a.close()
+    data = (tmp_path / "ok.mcap").read_bytes()
+    (tmp_path / "half.mcap").write_bytes(data[: len(data) // 2])
+    half = logs.info(tmp_path / "half.mcap")
+    assert not half.complete  # read up to the damage, no crash
+    (tmp_path / "garbage.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 4)
+    (tmp_path / "text.mcap").write_text("hello")
+    for name in ("garbage.mcap", "text.mcap", "missing.mcap"):
+        assert main(["log", "info", str(tmp_path / name)]) in (0, 2)
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+    assert main(["log", "info", str(tmp_path / "text.mcap")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
