@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from rich.console import Console
@@ -109,7 +110,15 @@ def cmd_learn(args) -> int:
     from .documents import parse_demonstrations
     from .learn import StrategyLearner
 
-    traits, tasks, demos = parse_demonstrations(load_json(args.demos))
+    if any(str(p).endswith(".mcap") for p in args.demos):  # recorded logs
+        from .logs import demonstrations_document
+
+        doc = demonstrations_document(args.demos)
+    elif len(args.demos) == 1:
+        doc = load_json(args.demos[0])
+    else:
+        raise UserError("learn takes one DEMOS.json, or one or more LOG.mcap")
+    traits, tasks, demos = parse_demonstrations(doc)
     learner = StrategyLearner(n_strategies=args.n_strategies, linkage=args.linkage,
                               standardize=args.standardize,
                               distance_threshold=args.distance_threshold)
@@ -149,7 +158,6 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_coordinator(args) -> int:
-    import time
 
     from .coordinator import Coordinator, router_config
     from .documents import parse_strategies
@@ -186,7 +194,6 @@ def cmd_coordinator(args) -> int:
 
 def cmd_agents(args) -> int:
     import random
-    import time
 
     from .fleets import read_fleet
     from .simulation import SimulatedFleet
@@ -214,7 +221,6 @@ def cmd_agents(args) -> int:
 
 def cmd_record(args) -> int:
     import signal
-    import time
 
     import zenoh
     from coalition_agent import client_config
@@ -273,6 +279,36 @@ def cmd_log(args) -> int:
     return 0
 
 
+def cmd_operator(args) -> int:
+    import zenoh
+    from coalition_agent import client_config
+
+    from .documents import parse_demonstrations
+    from .protocol import Keys, encode
+
+    keys = Keys(args.fleet)
+    assignment = load_json(args.assignment)
+    with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
+        replies = list(s.get(keys.coordinator("status"), timeout=5))
+        ok = [r.ok for r in replies if r.ok is not None]
+        if not ok:
+            raise UserError(f"no coordinator answers for fleet {args.fleet!r}")
+        status = json.loads(ok[0].payload.to_bytes())
+        msg = {"schema": "demonstration/1", "traits": status["traits"],
+               "tasks": status["tasks"], "species": status["team"],
+               "assignment": assignment, "source": "operator"}
+        if args.operator:
+            msg["operator"] = args.operator
+        parse_demonstrations({"traits": msg["traits"], "tasks": msg["tasks"],  # checks counts
+                              "demonstrations": [{"species": msg["species"],
+                                                  "assignment": assignment}]})
+        s.put(keys.operator("demonstration"), encode(msg))
+        time.sleep(0.2)  # let it leave before the session closes
+    _console().print(f"demonstration for {len(assignment)} tasks published on "
+                     f"{keys.operator('demonstration')}", highlight=False)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run
 
@@ -295,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_solve)
 
     c = sub.add_parser("learn", help="learn strategies from demonstrations")
-    c.add_argument("demos", metavar="DEMOS.json")
+    c.add_argument("demos", nargs="+", metavar="DEMOS.json|LOG.mcap")
     c.add_argument("--out", required=True, metavar="STRATEGIES.json")
     c.add_argument("--plots", metavar="DIR", help="write one dendrogram PNG per task here")
     c.add_argument("--strategies", dest="n_strategies", type=int, metavar="K",
@@ -347,6 +383,15 @@ def build_parser() -> argparse.ArgumentParser:
     lg.add_argument("log", metavar="LOG.mcap")
     lg.add_argument("--out", metavar="FIXED.mcap", help="recover: where the salvage goes")
     lg.set_defaults(func=cmd_log)
+
+    op = sub.add_parser("operator", help="operator actions on a live fleet")
+    op.add_argument("action", choices=("demonstrate",))
+    op.add_argument("--fleet", default="demo")
+    op.add_argument("--assignment", required=True, metavar="ASSIGNMENT.json",
+                    help='{"task": {"species": count, ...}, ...} for the live team')
+    op.add_argument("--operator", help="who demonstrates (kept in the log)")
+    op.add_argument("--connect", action="append", metavar="ENDPOINT")
+    op.set_defaults(func=cmd_operator)
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")

@@ -345,9 +345,23 @@ class Coordinator:
         self._event(f"plan {number}: {msg['status']}, {len(changed)} agents moved")
 
     # ------------------------------------------------------------------ queries
+    def team_snapshot(self) -> list[dict]:
+        """The live team as a demonstrations document's "species" (traits in library order)."""
+        with self._lock:
+            reg = Registry(self.traits, self.registry.grouping)
+            reg.agents = {a: g for a, g in self.registry.agents.items() if a in self.alive}
+            if not reg.agents:
+                return []
+            team, _ = reg.team()
+        return [{"name": s, "count": int(n), "traits": [float(v) for v in q]}
+                for s, n, q in zip(team.species, team.N, team.Q)]
+
     def status(self) -> dict:
+        team = self.team_snapshot()
         with self._lock:
             return {"fleet": self.keys.fleet, "plan": self.plan.number,
+                    "traits": list(self.traits), "tasks": [t.name for t in self.tasks],
+                    "team": team,
                     "agents": sorted(self.registry.agents), "alive": sorted(self.alive),
                     "released": sorted(self.released), "finished": dict(self.finished),
                     "acknowledged": {a: p for a, p in self.acks.items()},

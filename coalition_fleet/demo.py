@@ -1,7 +1,7 @@
 """`coalition-fleet demo`: the whole system in one process tree, shown live in the terminal.
 
 An embedded Zenoh router and the coordinator (in this process), the Robotarium
-emergency-response tasks with strategies learned from the bundled demonstrations, and the
+emergency-response tasks with strategies learned from the bundled demonstration log, and the
 simulated Robotarium team (one process per robot).  A robot is killed along the way so the
 fleet can be seen re-planning without it.
 """
@@ -12,7 +12,6 @@ import random
 import time
 from importlib import resources
 
-import numpy as np
 from rich.console import Group
 from rich.live import Live
 from rich.panel import Panel
@@ -30,10 +29,12 @@ def _scenario(name: str) -> str:
 
 
 def robotarium_library():
-    """Strategies learned from the bundled Robotarium demonstrations (24, seed 0)."""
-    from .experiments.robotarium import demonstrations
+    """Strategies learned from the bundled Robotarium demonstration log (24 demonstrations,
+    written by examples/make_demo_logs.py)."""
+    from .logs import demonstrations_document
 
-    traits, tasks, demos = parse_demonstrations(demonstrations(24, np.random.default_rng(0)))
+    doc = demonstrations_document([_scenario("robotarium-demos.mcap")])
+    traits, tasks, demos = parse_demonstrations(doc)
     return learn_strategies(demos, traits, tasks)
 
 

@@ -20,8 +20,9 @@ from referencing import Registry, Resource
 from .model import Demonstration, StrategyLibrary, TaskStrategies, Team
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
-KINDS = ("problem", "strategies", "demonstrations", "result",
-         "advertisement", "assignment", "ack", "task-status", "coalition", "plan", "presence")
+KINDS = ("problem", "strategies", "demonstrations", "result",  # files
+         "advertisement", "assignment", "ack", "task-status", "coalition", "plan",  # the bus
+         "presence", "demonstration")
 
 
 @cache

@@ -149,3 +149,24 @@ def recover(path: str | Path, out: str | Path) -> LogInfo:
             w.add_metadata(name, data)
         w.finish()
     return src
+
+
+def demonstrations_document(paths) -> dict:
+    """A demonstrations document (schemas/demonstrations.schema.json) from the
+    `demonstration/1` messages of one or more logs; traits and tasks must agree."""
+    traits = tasks = None
+    demos = []
+    for path in paths:
+        for m in read(path):
+            if m.message_type != "demonstration/1":
+                continue
+            d = m.data
+            if traits is None:
+                traits, tasks = d["traits"], d["tasks"]
+            elif d["traits"] != traits or d["tasks"] != tasks:
+                raise ValueError(f"log {path}: a demonstration's traits or tasks differ from "
+                                 "the first one's")
+            demos.append({"species": d["species"], "assignment": d["assignment"]})
+    if not demos:
+        raise ValueError("no demonstrations in " + ", ".join(map(str, paths)))
+    return {"traits": traits, "tasks": tasks, "demonstrations": demos}

@@ -23,6 +23,7 @@ MESSAGES = {  # schema tag → schema document kind
     "coalition/1": "coalition",
     "plan/1": "plan",
     "presence/1": "presence",  # written by the recorder from liveliness, never sent
+    "demonstration/1": "demonstration",
 }
 __all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
            "Rejections"]

@@ -50,6 +50,10 @@ class Keys:
     def plan(self) -> str:
         return f"{self.base}/plan"
 
+    def operator(self, leaf: str) -> str:
+        """`coalition/<fleet>/operator/<leaf>`; leaf: demonstration."""
+        return f"{self.base}/operator/{leaf}"
+
     def coordinator(self, leaf: str) -> str:
         """`coalition/<fleet>/coordinator/<leaf>`; leaf: alive, status, plan, tasks, solve."""
         return f"{self.base}/coordinator/{leaf}"
