@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -168,7 +169,17 @@ def cmd_coordinator(args) -> int:
     config = router_config(args.listen or ["tcp/127.0.0.1:7447"], args.connect or [],
                            args.zenoh_config)
     console = _console()
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the log as on Ctrl-C
     with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping) as c:
+        rec = None
+        if args.record:
+            from .recorder import Recorder
+
+            rec = Recorder(c.session, args.fleet, args.record,
+                           rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
+                           rotate_s=args.rotate_s, metadata={
+                               "strategies": {"library": json.dumps(library_document(library))},
+                               "tasks": {t.name: json.dumps(t.location) for t in tasks}}).start()
         console.print(f"coordinator for fleet {args.fleet!r}: {len(tasks)} tasks; Ctrl-C stops")
         seen, t0 = 0, time.monotonic()
         stamp = Path(args.tasks).stat().st_mtime_ns
@@ -189,6 +200,10 @@ def cmd_coordinator(args) -> int:
                                   + (msg.get("explanation") or {}).get("summary", ""))
         except KeyboardInterrupt:
             pass
+        finally:
+            if rec is not None:
+                rec.close()
+                console.print(f"wrote {', '.join(map(str, rec.files))}", highlight=False)
     return 0
 
 
@@ -279,6 +294,25 @@ def cmd_log(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    import signal
+
+    import zenoh
+    from coalition_agent import client_config
+
+    from .replay import FLEET_SIDE, replay
+
+    stop = {"now": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("now", True))
+    types = tuple(args.types) if args.types else FLEET_SIDE
+    with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
+        time.sleep(0.3)  # let subscriptions reach us
+        n = replay(s, args.log, args.speed, types, stop=lambda: stop["now"])
+        time.sleep(0.3)
+    _console().print(f"replayed {n} messages from {args.log}", highlight=False)
+    return 0
+
+
 def cmd_operator(args) -> int:
     import zenoh
     from coalition_agent import client_config
@@ -365,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=("species", "traits"), default="species")
+    co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
+    co.add_argument("--rotate-mb", type=float, metavar="MB")
+    co.add_argument("--rotate-s", type=float, metavar="S")
     co.add_argument("--seconds", type=float, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
 
@@ -383,6 +420,15 @@ def build_parser() -> argparse.ArgumentParser:
     lg.add_argument("log", metavar="LOG.mcap")
     lg.add_argument("--out", metavar="FIXED.mcap", help="recover: where the salvage goes")
     lg.set_defaults(func=cmd_log)
+
+    rp = sub.add_parser("replay", help="republish a recorded log with its original timing")
+    rp.add_argument("log", metavar="LOG.mcap")
+    rp.add_argument("--speed", type=float, default=1.0, help="2 = twice as fast, 0 = at once")
+    rp.add_argument("--types", nargs="+", metavar="TYPE",
+                    help="message types to replay (default: what the fleet said: presence/1 "
+                         "advertisement/1 ack/1 task_status/1 demonstration/1)")
+    rp.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rp.set_defaults(func=cmd_replay)
 
     op = sub.add_parser("operator", help="operator actions on a live fleet")
     op.add_argument("action", choices=("demonstrate",))

@@ -155,3 +155,65 @@ def test_corrupt_and_truncated_logs_give_one_line_errors(bus, tmp_path, capsys):
         assert "Traceback" not in err
     assert main(["log", "info", str(tmp_path / "text.mcap")]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
+    from coalition_fleet.replay import replay
+
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "live.mcap").start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        time.sleep(0.3)
+        live = c.plan.message
+    finally:
+        rec.close()
+        session.close()
+    port2 = free_port()
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port2}"]),
+                     debounce_s=0.02) as fresh, \
+            zenoh.open(client_config([f"tcp/127.0.0.1:{port2}"])) as s:
+        time.sleep(0.3)
+        assert replay(s, tmp_path / "live.mcap", speed=4.0) > 0
+        assert wait(lambda: fresh.plan.message is not None and
+                    len(fresh.plan.assignments) == 12)
+        again = fresh.plan.message
+    for a in agents:
+        a.close()
+    assert again["assignments"] == live["assignments"]
+    assert [(co["task"], co["strategy"], co["members"]) for co in again["coalitions"]] == \
+        [(co["task"], co["strategy"], co["members"]) for co in live["coalitions"]]
+
+
+def test_an_operator_demonstration_is_logged_and_learned_from(bus, tmp_path, capsys):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "demo.mcap").start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.registry.agents) == 13)
+        f = tmp_path / "assignment.json"
+        f.write_text('{"move_debris": {"ground": 5}, "search_urban": {"aerial": 4}, '
+                     '"retrieve_narrow": {"mini_ground": 3}}')
+        args = ["operator", "demonstrate", "--fleet", "robotarium", "--assignment", str(f),
+                "--connect", f"tcp/127.0.0.1:{port}", "--operator", "ada"]
+        assert main(args) == 0
+        f.write_text('{"move_debris": {"ground": 9}}')  # more than the live team has
+        assert main(args) == 2
+        assert "but the team has 5" in capsys.readouterr().err
+        time.sleep(0.5)  # the demonstration reaches the recorder
+    finally:
+        rec.close()
+        session.close()
+        for a in agents:
+            a.close()
+    demos = [m.data for m in logs.read(tmp_path / "demo.mcap")
+             if m.message_type == "demonstration/1"]
+    assert len(demos) == 1 and demos[0]["operator"] == "ada"
+    assert {s["name"]: s["count"] for s in demos[0]["species"]} == {
+        "aerial": 4, "ground": 5, "mini_aerial": 1, "mini_ground": 3}
+    out = tmp_path / "lib.json"
+    assert main(["learn", str(tmp_path / "demo.mcap"), "--out", str(out)]) == 0
+    assert out.exists()
