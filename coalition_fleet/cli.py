@@ -114,7 +114,7 @@ def cmd_learn(args) -> int:
     if any(str(p).endswith(".mcap") for p in args.demos):  # recorded logs
         from .logs import demonstrations_document
 
-        doc = demonstrations_document(args.demos)
+        doc = demonstrations_document(args.demos, executed_plans=args.executed_plans)
     elif len(args.demos) == 1:
         doc = load_json(args.demos[0])
     else:
@@ -368,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("demos", nargs="+", metavar="DEMOS.json|LOG.mcap")
     c.add_argument("--out", required=True, metavar="STRATEGIES.json")
     c.add_argument("--plots", metavar="DIR", help="write one dendrogram PNG per task here")
+    c.add_argument("--executed-plans", action="store_true",
+                   help="from logs: coalitions whose task reported completed count too")
     c.add_argument("--strategies", dest="n_strategies", type=int, metavar="K",
                    help="fix the number of strategies per task (default: automatic)")
     c.add_argument("--distance-threshold", type=float, metavar="D",

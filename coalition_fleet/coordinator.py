@@ -309,7 +309,10 @@ class Coordinator:
             msg.update(status=a.status, relaxed=bool(a.relaxed), objective=a.objective,
                        assignments=after, idle=sorted(set(reg.agents) - set(after)),
                        coalitions=coalitions, explanation=expl,
-                       team={s: int(n) for s, n in zip(team.species, team.N)})
+                       team={s: int(n) for s, n in zip(team.species, team.N)},
+                       team_traits={s: [float(v) for v in q]
+                                    for s, q in zip(team.species, team.Q)},
+                       traits=list(self.traits))
         msg["solve_time_s"] = time.perf_counter() - t0
         self._publish(number, before, after, msg)
         return msg

@@ -151,21 +151,45 @@ def recover(path: str | Path, out: str | Path) -> LogInfo:
     return src
 
 
-def demonstrations_document(paths) -> dict:
+def _executed(path) -> list[dict]:
+    """Executed plans as demonstrations: for every task reported completed, its coalition in
+    the last plan before the report, with that plan's team snapshot."""
+    plan = None
+    out = []
+    for m in read(path):
+        if m.message_type == "plan/1" and "team_traits" in m.data:
+            plan = m.data
+        elif m.message_type == "task_status/1" and m.data["state"] == "completed" and plan:
+            co = next((c for c in plan.get("coalitions", []) if c["task"] == m.data["task"]),
+                      None)
+            if co is None or not co.get("counts"):
+                continue
+            species = [{"name": s, "count": int(plan["team"][s]), "traits": q}
+                       for s, q in plan["team_traits"].items()]
+            out.append({"schema": "demonstration/1", "traits": plan["traits"],
+                        "tasks": [c["task"] for c in plan["coalitions"]], "species": species,
+                        "assignment": {co["task"]: co["counts"]}, "source": "executed_plan"})
+            plan = {**plan, "coalitions": [c for c in plan["coalitions"] if c is not co]}
+    return out
+
+
+def demonstrations_document(paths, executed_plans: bool = False) -> dict:
     """A demonstrations document (schemas/demonstrations.schema.json) from the
-    `demonstration/1` messages of one or more logs; traits and tasks must agree."""
+    `demonstration/1` messages of one or more logs; traits and tasks must agree.  With
+    `executed_plans`, coalitions whose task reported completed count too."""
     traits = tasks = None
     demos = []
     for path in paths:
-        for m in read(path):
-            if m.message_type != "demonstration/1":
-                continue
-            d = m.data
+        found = [m.data for m in read(path) if m.message_type == "demonstration/1"]
+        if executed_plans:
+            found += _executed(path)
+        for d in found:
             if traits is None:
-                traits, tasks = d["traits"], d["tasks"]
-            elif d["traits"] != traits or d["tasks"] != tasks:
-                raise ValueError(f"log {path}: a demonstration's traits or tasks differ from "
-                                 "the first one's")
+                traits, tasks = d["traits"], []
+            elif d["traits"] != traits:
+                raise ValueError(f"log {path}: a demonstration's traits differ from the "
+                                 "first one's")
+            tasks += [t for t in d["tasks"] if t not in tasks]
             demos.append({"species": d["species"], "assignment": d["assignment"]})
     if not demos:
         raise ValueError("no demonstrations in " + ", ".join(map(str, paths)))

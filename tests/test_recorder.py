@@ -217,3 +217,31 @@ def test_an_operator_demonstration_is_logged_and_learned_from(bus, tmp_path, cap
     out = tmp_path / "lib.json"
     assert main(["learn", str(tmp_path / "demo.mcap"), "--out", str(out)]) == 0
     assert out.exists()
+
+
+def test_executed_plans_that_succeeded_count_as_demonstrations_when_asked(bus, tmp_path,
+                                                                          capsys):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "run.mcap").start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        assert wait(lambda: all(a.assignment for a in agents if a.id in c.plan.assignments))
+        done = next(a for a in agents if c.plan.assignments.get(a.id) == "search_urban")
+        done.report("completed")
+        assert wait(lambda: c.finished.get("search_urban") == "completed")
+        time.sleep(0.3)
+    finally:
+        rec.close()
+        session.close()
+        for a in agents:
+            a.close()
+    with pytest.raises(ValueError, match="no demonstrations"):
+        logs.demonstrations_document([tmp_path / "run.mcap"])  # off by default
+    doc = logs.demonstrations_document([tmp_path / "run.mcap"], executed_plans=True)
+    assert [d["assignment"] for d in doc["demonstrations"]] == [{"search_urban": {"aerial": 4}}]
+    # one success is not enough to learn every task from: said in one line
+    assert main(["learn", str(tmp_path / "run.mcap"), "--executed-plans",
+                 "--out", str(tmp_path / "lib.json")]) == 2
+    assert "has no demonstrations" in capsys.readouterr().err
