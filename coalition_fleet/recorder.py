@@ -64,7 +64,9 @@ class McapLog:
         self.bytes = 0
         self.opened = time.monotonic()
 
-    def write(self, key: str, tag: str, message: dict, log_time_ns: int) -> None:
+    def write(self, key: str, tag: str, message: dict, log_time_ns: int,
+              data: bytes | None = None) -> bytes:
+        """Log one message (or its already encoded JSON `data`); returns the JSON bytes."""
         kind = MESSAGES[tag]
         if kind not in self._schemas:
             self._schemas[kind] = self._writer.register_schema(
@@ -73,11 +75,13 @@ class McapLog:
             self._channels[key] = self._writer.register_channel(
                 topic=key, message_encoding="json", schema_id=self._schemas[kind],
                 metadata={"message_type": tag})
-        data = json.dumps(message, separators=(",", ":")).encode()
+        if data is None:
+            data = json.dumps(message, separators=(",", ":")).encode()
         self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns)
         self.messages += 1
         self.bytes += len(data)
+        return data
 
     def close(self) -> None:
         self._writer.finish()
@@ -101,6 +105,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._log: McapLog | None = None
         self._subs: list = []
+        self._last: dict[str, tuple[bytes, bytes]] = {}  # key → (last payload, its JSON)
 
     def _path(self) -> Path:
         if not self.rotate_bytes and not self.rotate_s:
@@ -130,27 +135,36 @@ class Recorder:
             lg.close()
             self._open()
 
-    def record(self, key: str, tag: str, message: dict) -> None:
+    def record(self, key: str, tag: str, message: dict | None, data: bytes | None = None
+               ) -> bytes | None:
         with self._lock:
             if self._log is None:
-                return
-            self._log.write(key, tag, message, time.time_ns())
+                return None
+            out = self._log.write(key, tag, message, time.time_ns(), data)
             self._rotate_if_due()
+            return out
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
         tag = message_type(key)
         if tag is None or tag == "presence/1" or sample.kind != zenoh.SampleKind.PUT:
             return
+        payload = sample.payload.to_bytes()
+        last = self._last.get(key)
+        if last is not None and last[0] == payload:  # a repeat: checked and encoded before
+            self.record(key, tag, None, last[1])
+            return
         try:
-            msg = decode(sample.payload.to_bytes(), tag)
+            msg = decode(payload, tag)
         except ValueError as exc:  # the log keeps what the bus meant, not its garbage
             self.rejections.add(key, str(exc))
             return
         except msgpack.ExtraData as exc:
             self.rejections.add(key, f"not msgpack: {exc}")
             return
-        self.record(key, tag, msg)
+        data = self.record(key, tag, msg)
+        if data is not None:
+            self._last[key] = (payload, data)
 
     def _on_presence(self, sample) -> None:
         key = str(sample.key_expr)

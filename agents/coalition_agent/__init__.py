@@ -106,7 +106,11 @@ class FleetAgent:
 
     # ------------------------------------------------------------------ what we say
     def _put(self, publisher, message: dict) -> None:
-        publisher.put(msgpack.packb(message, use_bin_type=True))
+        try:
+            publisher.put(msgpack.packb(message, use_bin_type=True))
+        except zenoh.ZError:  # the session closed under a late callback: we are leaving
+            if self.session is not None:
+                raise
 
     def advertise(self) -> None:
         msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,

@@ -1,0 +1,91 @@
+"""Recording overhead at 200 agents: bus messages per second and coordinator CPU, without and
+with the flight recorder in the coordinator's session, side by side in one run.
+
+    .venv/bin/python benchmarks/recorder.py [--agents 200] [--workers 4] [--flood-s 3]
+
+The agents (benchmarks/bus.py's workers) re-advertise as fast as they can; every message is
+recorded (decoded, validated, JSON-encoded, written to zstd chunks).  CPU is the coordinator
+process's CPU time (all threads) over the flood, per second of wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bus import TRAITS, free_port, worker  # noqa: E402
+
+
+def flood(c, pipes, seconds: float) -> tuple[float, float]:
+    seen0, cpu0, t0 = c.adverts_seen, time.process_time(), time.monotonic()
+    for p in pipes:
+        p.send(("flood", seconds))
+    for p in pipes:
+        p.recv()
+    time.sleep(0.3)
+    wall = time.monotonic() - t0
+    return (c.adverts_seen - seen0) / seconds, (time.process_time() - cpu0) / wall
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, default=200)
+    ap.add_argument("--workers", type=int, default=4)
+    ap.add_argument("--flood-s", type=float, default=3.0)
+    args = ap.parse_args(argv)
+
+    from coalition_fleet import logs
+    from coalition_fleet.coordinator import Coordinator, router_config
+    from coalition_fleet.documents import load_json, parse_problem
+    from coalition_fleet.fleets import TaskSpec
+    from coalition_fleet.recorder import Recorder
+
+    _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
+    port = free_port()
+    c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
+                    router_config([f"tcp/127.0.0.1:{port}"]),
+                    explain_alternatives=False).start()
+    species = list(TRAITS)
+    ids = [f"{species[i % len(species)]}-{i}" for i in range(args.agents)]
+    ctx = mp.get_context("spawn")
+    pipes = []
+    for w in range(args.workers):
+        a, b = ctx.Pipe()
+        ctx.Process(target=worker, args=(port, ids[w::args.workers], b), daemon=True).start()
+        pipes.append(a)
+    for a in pipes:
+        assert a.recv() == "up"
+    while len(c.registry.agents) < args.agents:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    rate_off, cpu_off = flood(c, pipes, args.flood_s)
+    with tempfile.TemporaryDirectory() as d:
+        rec = Recorder(c.session, "bench", Path(d) / "bench.mcap").start()
+        time.sleep(0.3)
+        rate_on, cpu_on = flood(c, pipes, args.flood_s)
+        rec.close()
+        info = logs.info(Path(d) / "bench.mcap")
+        size = (Path(d) / "bench.mcap").stat().st_size
+    print(f"{args.agents} agents, {args.flood_s:g} s floods of advertisements")
+    print(f"{'':18}{'ingested msg/s':>16}{'coordinator CPU':>18}")
+    print(f"{'without recorder':18}{rate_off:16.0f}{cpu_off:17.0%}")
+    print(f"{'with recorder':18}{rate_on:16.0f}{cpu_on:17.0%}")
+    print(f"recorded {info.messages} messages ({info.messages / args.flood_s:.0f}/s) into "
+          f"{size / 2**20:.1f} MiB")
+    for p in pipes:
+        p.send(("stop", None))
+        p.recv()
+    c.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
