@@ -307,7 +307,8 @@ def cmd_replay(args) -> int:
     types = tuple(args.types) if args.types else FLEET_SIDE
     with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
         time.sleep(0.3)  # let subscriptions reach us
-        n = replay(s, args.log, args.speed, types, stop=lambda: stop["now"])
+        n = replay(s, args.log, args.speed, types, stop=lambda: stop["now"],
+                   topics=args.topics)
         time.sleep(0.3)
     _console().print(f"replayed {n} messages from {args.log}", highlight=False)
     return 0
@@ -429,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--types", nargs="+", metavar="TYPE",
                     help="message types to replay (default: what the fleet said: presence/1 "
                          "advertisement/1 ack/1 task_status/1 demonstration/1)")
+    rp.add_argument("--topics", nargs="+", metavar="KEYEXPR",
+                    help="only keys intersecting these key expressions")
     rp.add_argument("--connect", action="append", metavar="ENDPOINT")
     rp.set_defaults(func=cmd_replay)
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from .assign import assign_agents, moved
+from .assign import assign_agents
 from .explain import explain
 from .fleets import TaskSpec
 from .model import StrategyLibrary
@@ -26,6 +26,7 @@ from .registry import Agent, Registry
 from .solver import FEAS_TOL, allocate
 
 log = logging.getLogger("coalition_fleet.coordinator")
+SOLVE_LIMIT_S = 10.0  # the most an ad-hoc solve query may take
 
 
 def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
@@ -89,6 +90,12 @@ class Coordinator:
         self.plans_made = 0
         self.adverts_seen = 0  # valid advertisements decoded (load measurements)
         self._last_advert: dict[str, bytes] = {}  # agent → its last accepted payload
+        self._published_tasks: dict | None = None
+        self.epoch = time.time_ns()  # orders our assignments after any earlier coordinator's
+        self._sent: dict[str, tuple] = {}  # agent → (task, strategy, coalition, relaxed) sent
+        self._told: set[str] = set()  # agents this coordinator has sent an assignment to
+        self._resend: set[str] = set()  # agents to tell again (restarted processes)
+        self._sessions: dict[str, str] = {}  # agent → its advertised session nonce
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
@@ -132,7 +139,8 @@ class Coordinator:
         log.warning("rejected %s: %s", key, reason)
 
     def _event(self, text: str) -> None:
-        self.events = (self.events + [(time.time(), text)])[-200:]
+        with self._lock:
+            self.events = (self.events + [(time.time(), text)])[-200:]
 
     def _mark(self, why: str) -> None:
         with self._lock:
@@ -151,6 +159,8 @@ class Coordinator:
                     self._admit(self.adverts[aid], f"agent {aid} joined")
             else:
                 self.alive.discard(aid)
+                self.acks.pop(aid, None)
+                self._sessions.pop(aid, None)
                 self.adverts.pop(aid, None)
                 self._last_advert.pop(aid, None)
                 self.released.discard(aid)
@@ -186,6 +196,12 @@ class Coordinator:
         agent = Agent(aid, msg["species"], {t: float(v) for t, v in msg["traits"].items()},
                       msg.get("mavlink"))
         with self._lock:
+            nonce = msg.get("session")
+            if nonce is not None and self._sessions.get(aid, nonce) != nonce:
+                self._resend.add(aid)  # the same id in a new process: tell it again
+                self._mark(f"agent {aid} restarted")
+            if nonce is not None:
+                self._sessions[aid] = nonce
             known = aid in self.registry.agents
             self.adverts[aid] = agent
             if aid in self.alive:
@@ -204,9 +220,13 @@ class Coordinator:
             self._reject(sample.key_expr, f"ack for {msg['agent']!r} on {aid!r}'s key")
             return
         with self._lock:
+            held = self._sent.get(aid, (None,))[0]
+            if msg.get("task") != held:  # about an assignment since replaced: nothing to do
+                log.debug("stale ack from %s for %r (holds %r)", aid, msg.get("task"), held)
+                return
             if msg["state"] == "accepted":
                 self.acks[aid] = msg["plan"]
-            elif aid not in self.released:
+            elif held is not None and aid not in self.released:
                 self.released.add(aid)
                 self._mark(f"agent {aid} released its assignment")
 
@@ -216,10 +236,18 @@ class Coordinator:
         except ValueError as exc:
             self._reject(sample.key_expr, str(exc))
             return
+        aid = self.keys.agent_id(sample.key_expr)
         with self._lock:
             task = msg["task"]
+            if msg["agent"] != aid:
+                self._reject(sample.key_expr, f"status for {msg['agent']!r} on {aid!r}'s key")
+                return
             if task not in {t.name for t in self.tasks}:
                 self._reject(sample.key_expr, f"status for unknown task {task!r}")
+                return
+            if self._sent.get(aid, (None,))[0] != task:
+                self._reject(sample.key_expr, f"status for task {task!r}, which {aid!r} is "
+                             "not assigned to")
                 return
             if msg["state"] in ("completed", "failed") and task not in self.finished:
                 self.finished[task] = msg["state"]
@@ -264,13 +292,13 @@ class Coordinator:
         """Solve for the live team and publish what changed; returns the plan message."""
         with self._lock:
             why, self._why = self._why, []
-            reg = Registry(self.traits, self.registry.grouping)
-            for aid, agent in self.registry.agents.items():
-                if aid in self.alive and aid not in self.released:
-                    reg.agents[aid] = agent
+            reg = self.registry.snapshot(a for a in self.registry.agents
+                                         if a in self.alive and a not in self.released)
             before = dict(self.plan.assignments)
+            sent_before = dict(self._sent)
+            resend, self._resend = self._resend, set()
             number = self.plan.number + 1
-        tasks = self.active_tasks()
+            tasks = self.active_tasks()
         lib = {t.name: t for t in self.library.tasks}
         t0 = time.perf_counter()
         msg: dict = {"schema": "plan/1", "plan": number, "reason": "; ".join(why)[:2000]}
@@ -314,7 +342,7 @@ class Coordinator:
                                     for s, q in zip(team.species, team.Q)},
                        traits=list(self.traits))
         msg["solve_time_s"] = time.perf_counter() - t0
-        self._publish(number, before, after, msg)
+        self._publish(number, sent_before, after, msg, resend | set(reg.agents) - self._told)
         return msg
 
     def _pub(self, key: str) -> zenoh.Publisher:
@@ -325,34 +353,47 @@ class Coordinator:
                 priority=zenoh.Priority.INTERACTIVE_HIGH)
         return p
 
-    def _publish(self, number: int, before: dict[str, str], after: dict[str, str],
-                 msg: dict) -> None:
-        changed = moved(before, after)
-        with self._lock:
-            self.plan = PlanRecord(number, after, msg, time.time())
-            self.plans_made += 1
-        if self.session is None:
-            return
+    def _publish(self, number: int, sent_before: dict[str, tuple], after: dict[str, str],
+                 msg: dict, resend: set[str]) -> None:
+        """Send each agent whose assignment (task, strategy or coalition) changed, or who
+        must hear it again (restarted agent, first plan of this coordinator), then the
+        coalitions and the plan; record the plan once it is out."""
         strategy = {c["task"]: c.get("strategy") for c in msg.get("coalitions", [])}
         members = {c["task"]: c.get("members", []) for c in msg.get("coalitions", [])}
-        for aid in changed:  # withdraw or replace only what changed
+        relaxed = bool(msg.get("relaxed"))
+        sent = {}
+        for aid in set(sent_before) | set(after) | resend:
             task = after.get(aid)
-            self._pub(self.keys.agent(aid, "assignment")).put(encode({
-                "schema": "assignment/1", "plan": number, "agent": aid, "task": task,
-                "strategy": strategy.get(task) if task else None,
-                "coalition": members.get(task, []) if task else [],
-                "relaxed": bool(msg.get("relaxed"))}))
-        for c in msg.get("coalitions", []):
-            self._pub(self.keys.task(c["task"])).put(encode(c))
-        self._pub(self.keys.plan).put(encode(msg))
-        self._event(f"plan {number}: {msg['status']}, {len(changed)} agents moved")
+            sent[aid] = (task, strategy.get(task) if task else None,
+                         tuple(members.get(task, [])) if task else (), relaxed if task else False)
+        changed = sorted(a for a in sent if sent[a] != sent_before.get(a) or a in resend)
+        with self._lock:  # before sending: acknowledgements can come back at once
+            self._sent = {a: v for a, v in sent.items() if v[0] is not None}
+        if self.session is not None:
+            for aid in changed:
+                task, strat, coalition, rel = sent[aid]
+                self._pub(self.keys.agent(aid, "assignment")).put(encode({
+                    "schema": "assignment/1", "epoch": self.epoch, "plan": number,
+                    "agent": aid, "task": task, "strategy": strat,
+                    "coalition": list(coalition), "relaxed": rel}))
+            for c in msg.get("coalitions", []):
+                self._pub(self.keys.task(c["task"])).put(encode(c))
+            self._pub(self.keys.plan).put(encode(msg))
+            tasks = self.task_set()
+            if tasks != self._published_tasks:  # the task set or a task's state changed
+                self._pub(self.keys.task_set).put(encode(tasks))
+                self._published_tasks = tasks
+        with self._lock:
+            self.plan = PlanRecord(number, after, msg, time.time())
+            self._told |= set(changed)
+            self.plans_made += 1
+            self._event(f"plan {number}: {msg['status']}, {len(changed)} agents told")
 
     # ------------------------------------------------------------------ queries
     def team_snapshot(self) -> list[dict]:
         """The live team as a demonstrations document's "species" (traits in library order)."""
         with self._lock:
-            reg = Registry(self.traits, self.registry.grouping)
-            reg.agents = {a: g for a, g in self.registry.agents.items() if a in self.alive}
+            reg = self.registry.snapshot(a for a in self.registry.agents if a in self.alive)
             if not reg.agents:
                 return []
             team, _ = reg.team()
@@ -384,17 +425,26 @@ class Coordinator:
     def _q_plan(self, query) -> None:
         self._reply(query, self.plan.message or {"plan": 0, "status": "none"})
 
+    def task_set(self) -> dict:
+        with self._lock:
+            return {"schema": "task_set/1",
+                    "tasks": [{"name": t.name, "location": dict(t.location),
+                               "state": self.finished.get(t.name, "active")}
+                              for t in self.tasks]}
+
     def _q_tasks(self, query) -> None:
-        self._reply(query, {"tasks": [{"name": t.name, "location": t.location,
-                                       "state": self.finished.get(t.name, "active")}
-                                      for t in self.tasks]})
+        self._reply(query, self.task_set())
 
     def _q_solve(self, query) -> None:
         from .solver import solve
 
         try:
             problem = json.loads(query.payload.to_bytes()) if query.payload is not None else None
+            if isinstance(problem, dict):  # ad-hoc solves must not hold the planner up for long
+                problem["time_limit_s"] = min(float(problem.get("time_limit_s", 10)),
+                                              SOLVE_LIMIT_S)
             self._reply(query, solve(problem))
-        except (ValueError, TypeError) as exc:
-            self._reject(query.key_expr, str(exc))
-            query.reply_err(str(exc).encode())
+        except (ValueError, TypeError, RecursionError) as exc:
+            reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+            self._reject(query.key_expr, reason)
+            query.reply_err(reason.encode())

@@ -23,6 +23,8 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
         return {"summary": "no allocation: " + "; ".join(alloc.notes or [alloc.status]),
                 "tasks": [], "idle": {s: int(n) for s, n in zip(species, N)}}
     traits = alloc.X @ Q
+    if not Y:
+        return {"summary": "no tasks", "tasks": [], "idle": {s: int(n) for s, n in zip(species, N)}}
     n_alt = sum(len(Ym) - 1 for Ym in Y)
     scale = max(1.0, float(np.abs(Q).max(initial=0.0)),
                 max(float(np.abs(Ym).max(initial=0.0)) for Ym in Y))
@@ -48,17 +50,20 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
                              "objective": a.objective,
                              "extra_cost": None if a.objective is None or alloc.objective is None
                              else float(a.objective - alloc.objective),
-                             "feasible": a.X is not None,
-                             "proved": a.status == "optimal"})
+                             "feasible": a.status != "infeasible",
+                             "proved": a.status in ("optimal", "infeasible")})
         tasks.append({"task": name, "strategy": r, "binding": binding, "short": short,
                       "alternatives": alts})
         why = f"{name}: strategy {r}"
         lost = [a for a in alts if a["feasible"] and a["extra_cost"] is not None]
-        infeasible = [a["strategy"] for a in alts if not a["feasible"]]
+        infeasible = [a["strategy"] for a in alts if a["proved"] and not a["feasible"]]
         if lost:
             best = min(lost, key=lambda a: a["extra_cost"])
-            why += (f" (strategy {best['strategy']} would cost {best['extra_cost']:+.3g} "
+            found = "would cost" if best["proved"] else "found, within its time, costs"
+            why += (f" (strategy {best['strategy']} {found} {best['extra_cost']:+.3g} "
                     f"in total mismatch)")
+        elif n_alt > max_alternatives and len(Y[m]) > 1:
+            why += f" (alternatives not weighed: {n_alt} in the plan)"
         if infeasible:
             why += f"; strategies {infeasible} cannot be staffed"
         if short:

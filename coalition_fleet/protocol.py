@@ -7,6 +7,7 @@ against the JSON Schemas of `schemas/` before use.  Pure: no Zenoh here.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import msgpack
@@ -24,6 +25,7 @@ MESSAGES = {  # schema tag → schema document kind
     "plan/1": "plan",
     "presence/1": "presence",  # written by the recorder from liveliness, never sent
     "demonstration/1": "demonstration",
+    "task_set/1": "task-set",
 }
 __all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
            "Rejections"]
@@ -58,7 +60,10 @@ def decode_checked(msg: dict) -> dict:
     tag = msg.get("schema")
     if tag not in MESSAGES:
         raise ValueError(f"unknown message schema {tag!r}")
-    validate(msg, MESSAGES[tag])
+    try:
+        validate(msg, MESSAGES[tag])
+    except RecursionError:
+        raise ValueError("message nested too deeply") from None
     return msg
 
 
@@ -71,7 +76,9 @@ class Rejections:
     keep: int = 20
 
     def add(self, key: str, reason: str) -> None:
-        kind = reason.split(":")[0][:40]
+        # the class of a reason: its words without numbers and quoted names, so that what
+        # peers send cannot grow the table
+        kind = re.sub(r"'[^']*'|\"[^\"]*\"|\d+(\.\d+)?", "_", reason.split(":")[0])[:40]
         self.counts[kind] = self.counts.get(kind, 0) + 1
         self.recent = (self.recent + [f"{key}: {reason}"])[-self.keep:]
 

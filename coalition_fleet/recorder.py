@@ -42,6 +42,8 @@ def message_type(key: str) -> str | None:
         return "coalition/1"
     if len(parts) == 3 and leaf == "plan":
         return "plan/1"
+    if len(parts) == 3 and leaf == "tasks":
+        return "task_set/1"
     if len(parts) == 4 and parts[2] == "operator" and leaf == "demonstration":
         return "demonstration/1"
     return None

@@ -15,6 +15,7 @@ import numpy as np
 from .model import Team
 
 GROUPINGS = ("species", "traits")
+MAX_TRAIT = 1e9  # larger values would swamp the solver's tolerances (schema maximum too)
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,8 @@ class Registry:
             v = agent.traits[t]
             if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is not a finite number")
-            if v < 0:
-                raise ValueError(f"agent {agent.id!r}: trait {t!r} is negative")
+            if v < 0 or v > MAX_TRAIT:
+                raise ValueError(f"agent {agent.id!r}: trait {t!r} is outside [0, {MAX_TRAIT:g}]")
         ref = self.reference.get(agent.species)
         if self.grouping == "species" and agent.id not in self.agents and ref is not None \
                 and not self._same_traits(ref, agent.traits):
@@ -81,7 +82,11 @@ class Registry:
         return old is None or old.species != agent.species or not self._same(old, agent)
 
     def remove(self, agent_id: str) -> bool:
-        return self.agents.pop(agent_id, None) is not None
+        agent = self.agents.pop(agent_id, None)
+        if agent is not None and not any(a.species == agent.species
+                                         for a in self.agents.values()):
+            self.reference.pop(agent.species, None)  # the next member sets it afresh
+        return agent is not None
 
     def species_of(self, agent: Agent) -> str:
         vector = ",".join(f"{agent.traits[t]:.12g}" for t in self.traits)
@@ -97,6 +102,13 @@ class Registry:
         out: dict[str, list[str]] = {}
         for aid in sorted(self.agents):
             out.setdefault(self.species_of(self.agents[aid]), []).append(aid)
+        return out
+
+    def snapshot(self, ids) -> Registry:
+        """A copy holding only `ids` (same species references, so variants stay variants)."""
+        out = Registry(self.traits, self.grouping, self.rel_tol)
+        out.agents = {a: self.agents[a] for a in ids if a in self.agents}
+        out.reference = dict(self.reference)
         return out
 
     def team(self) -> tuple[Team, dict[str, list[str]]]:

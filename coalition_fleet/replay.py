@@ -20,11 +20,14 @@ FLEET_SIDE = ("presence/1", "advertisement/1", "ack/1", "task_status/1", "demons
 
 
 def replay(session: zenoh.Session, path, speed: float = 1.0,
-           types: Sequence[str] = FLEET_SIDE, stop=None) -> int:
-    """Republish the log's messages of the given types; returns how many were sent.
+           types: Sequence[str] = FLEET_SIDE, stop=None,
+           topics: Sequence[str] | None = None) -> int:
+    """Republish the log's messages of the given types (and, if given, only on keys that
+    intersect one of the key expressions `topics`); returns how many were sent.
 
     `speed` scales time (2 = twice as fast; 0 = as fast as possible).  `stop()` may end it.
     """
+    patterns = [zenoh.KeyExpr(t) for t in topics] if topics else None
     if speed < 0:
         raise ValueError("speed must be ≥ 0")
     tokens: dict[str, zenoh.LivelinessToken] = {}
@@ -34,6 +37,8 @@ def replay(session: zenoh.Session, path, speed: float = 1.0,
     try:
         for m in read(path):
             if m.message_type not in types:
+                continue
+            if patterns and not any(p.intersects(zenoh.KeyExpr(m.topic)) for p in patterns):
                 continue
             if t_log is None:
                 t_log = m.log_time_ns

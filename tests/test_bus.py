@@ -272,3 +272,55 @@ def test_a_changed_task_set_is_planned_for(coordinator, port):
     finally:
         for a in agents:
             a.close()
+
+
+def test_one_member_whose_traits_change_is_planned_as_its_own_variant(coordinator, port):
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        n = coordinator.plan.number
+        next(a for a in agents if a.id == "ground-1").update_traits(payload_lb=0.0)
+        assert wait(lambda: coordinator.plan.number > n and any(
+            s.startswith("ground~") for s in coordinator.plan.message.get("team", {})))
+        team = coordinator.plan.message["team"]
+        assert team["ground"] == 4 and sum(v for s, v in team.items()
+                                           if s.startswith("ground~")) == 1
+        assert all(c["met"] or c["relaxed"] for c in coordinator.plan.message["coalitions"])
+    finally:
+        for a in agents:
+            a.close()
+
+
+def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_task(port):
+    cfg = router_config([f"tcp/127.0.0.1:{port}"])
+    first = Coordinator("robotarium", TASKS, LIBRARY, cfg, debounce_s=0.02).start()
+    agents = []
+    try:
+        agents = start_agents(port)
+        assert wait(lambda: settled(first, agents))
+        first.close()
+        # agents reconnect to the new router on the same port by themselves
+        second = Coordinator("robotarium", [TaskSpec("search_urban")], LIBRARY,
+                             router_config([f"tcp/127.0.0.1:{port}"]), debounce_s=0.02).start()
+        try:
+            def readvertise():  # what the periodic advertisement does, once reconnected
+                for a in agents:
+                    a.advertise()
+                time.sleep(0.2)
+                return settled(second, agents)
+            assert wait(readvertise, timeout=15)
+            held = {a.id: (a.assignment or {}).get("task") for a in agents}
+            assert set(held.values()) <= {"search_urban", None}
+            # the same id in a new process, while the old one is still closing
+            old = next(a for a in agents if held[a.id] == "search_urban")
+            new = FleetAgent("robotarium", old.id, old.species, old.traits,
+                             connect=[f"tcp/127.0.0.1:{port}"], advertise_every_s=0).start()
+            old.close()
+            agents[agents.index(old)] = new
+            assert wait(lambda: (new.assignment or {}).get("task") ==
+                        second.plan.assignments.get(new.id), timeout=5)
+        finally:
+            second.close()
+    finally:
+        for a in agents:
+            a.close()

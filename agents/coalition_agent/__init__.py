@@ -14,6 +14,7 @@ receives, acknowledges and releases assignments, and reports task status.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -60,7 +61,8 @@ class FleetAgent:
         self.advertise_every_s = advertise_every_s
         self.auto_ack = auto_ack
         self._config = config or client_config(connect)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
+        self._nonce = f"{os.getpid()}-{time.monotonic_ns()}"  # tells a restart from a repeat
         self._stop = threading.Event()
         self.assignment: dict | None = None
         self.session: zenoh.Session | None = None
@@ -109,21 +111,22 @@ class FleetAgent:
         try:
             publisher.put(msgpack.packb(message, use_bin_type=True))
         except zenoh.ZError:  # the session closed under a late callback: we are leaving
-            if self.session is not None:
+            if not self._stop.is_set():
                 raise
 
     def advertise(self) -> None:
-        msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
-               "traits": dict(self.traits)}
-        if self.mavlink:
-            msg["mavlink"] = dict(self.mavlink)
-        self._put(self._advert, msg)
+        with self._lock:  # a snapshot taken and sent in one piece: never an older one last
+            msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
+                   "traits": dict(self.traits), "session": self._nonce}
+            if self.mavlink:
+                msg["mavlink"] = dict(self.mavlink)
+            self._put(self._advert, msg)
 
     def update_traits(self, **traits: float) -> None:
         """Change traits at run time (a drained battery, a failed sensor) and re-advertise."""
         with self._lock:
             self.traits.update({k: float(v) for k, v in traits.items()})
-        self.advertise()
+            self.advertise()
 
     def ack(self, state: str = "accepted") -> None:
         a = self.assignment
@@ -157,7 +160,12 @@ class FleetAgent:
         if not (isinstance(msg, dict) and msg.get("schema") == "assignment/1"
                 and isinstance(msg.get("plan"), int) and msg.get("agent") == self.id):
             return
-        self.assignment = msg
+        order = (msg.get("epoch", 0), msg["plan"])
+        with self._lock:
+            if self.assignment is not None and order < (self.assignment.get("epoch", 0),
+                                                        self.assignment["plan"]):
+                return  # older than what we hold: delivered late
+            self.assignment = msg
         self.assigned_at = time.monotonic()
         if self.auto_ack:
             self.ack()

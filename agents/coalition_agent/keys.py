@@ -50,6 +50,10 @@ class Keys:
     def plan(self) -> str:
         return f"{self.base}/plan"
 
+    @property
+    def task_set(self) -> str:
+        return f"{self.base}/tasks"
+
     def operator(self, leaf: str) -> str:
         """`coalition/<fleet>/operator/<leaf>`; leaf: demonstration."""
         return f"{self.base}/operator/{leaf}"
