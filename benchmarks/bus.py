@@ -98,6 +98,34 @@ def pct(xs, p):
     return xs[min(len(xs) - 1, int(round(p / 100 * (len(xs) - 1))))]
 
 
+def start_fleet(n_agents: int, n_workers: int):
+    """A coordinator (embedded router, default 50 ms debounce, no explanations of
+    alternatives) and `n_agents` agents in `n_workers` processes, all registered."""
+    from coalition_fleet.coordinator import Coordinator, router_config
+    from coalition_fleet.documents import load_json, parse_problem
+    from coalition_fleet.fleets import TaskSpec
+
+    _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
+    port = free_port()
+    c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
+                    router_config([f"tcp/127.0.0.1:{port}"]), explain_alternatives=False).start()
+    species = list(TRAITS)
+    ids = [f"{species[i % len(species)]}-{i}" for i in range(n_agents)]
+    ctx = mp.get_context("spawn")
+    pipes = []
+    for w in range(n_workers):
+        a, b = ctx.Pipe()
+        ctx.Process(target=worker, args=(port, ids[w::n_workers], b), daemon=True).start()
+        pipes.append(a)
+    for a in pipes:
+        assert a.recv() == "up"
+    t0 = time.monotonic()
+    while len(c.registry.agents) < n_agents and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    return c, pipes, ids, port
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=200)
@@ -108,32 +136,8 @@ def main(argv=None) -> int:
 
     import zenoh
 
-    from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.documents import load_json, parse_problem
-    from coalition_fleet.fleets import TaskSpec
-
-    _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
-    port = free_port()
-    c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
-                    router_config([f"tcp/127.0.0.1:{port}"]),
-                    explain_alternatives=False).start()  # the default 50 ms debounce
-    species = list(TRAITS)
-    ids = [f"{species[i % len(species)]}-{i}" for i in range(args.agents)]
-    ctx = mp.get_context("spawn")
-    pipes, procs = [], []
-    for w in range(args.workers):
-        a, b = ctx.Pipe()
-        p = ctx.Process(target=worker, args=(port, ids[w::args.workers], b), daemon=True)
-        p.start()
-        pipes.append(a)
-        procs.append(p)
-    for a in pipes:
-        assert a.recv() == "up"
+    c, pipes, ids, port = start_fleet(args.agents, args.workers)
     owner = {aid: w for w in range(args.workers) for aid in ids[w::args.workers]}
-    t0 = time.monotonic()
-    while len(c.registry.agents) < args.agents and time.monotonic() - t0 < 60:
-        time.sleep(0.05)
-    time.sleep(1.0)
     print(f"{len(c.registry.agents)} agents registered; plan {c.plan.number}")
 
     # raw peer for 1: liveliness DELETE latency seen by a plain subscriber

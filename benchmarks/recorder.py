@@ -11,7 +11,6 @@ process's CPU time (all threads) over the flood, per second of wall time.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 import tempfile
 import time
@@ -21,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bus import TRAITS, free_port, worker  # noqa: E402
+from bus import start_fleet  # noqa: E402
 
 
 def flood(c, pipes, seconds: float) -> tuple[float, float]:
@@ -43,29 +42,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from coalition_fleet import logs
-    from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.documents import load_json, parse_problem
-    from coalition_fleet.fleets import TaskSpec
     from coalition_fleet.recorder import Recorder
 
-    _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
-    port = free_port()
-    c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
-                    router_config([f"tcp/127.0.0.1:{port}"]),
-                    explain_alternatives=False).start()
-    species = list(TRAITS)
-    ids = [f"{species[i % len(species)]}-{i}" for i in range(args.agents)]
-    ctx = mp.get_context("spawn")
-    pipes = []
-    for w in range(args.workers):
-        a, b = ctx.Pipe()
-        ctx.Process(target=worker, args=(port, ids[w::args.workers], b), daemon=True).start()
-        pipes.append(a)
-    for a in pipes:
-        assert a.recv() == "up"
-    while len(c.registry.agents) < args.agents:
-        time.sleep(0.05)
-    time.sleep(1.0)
+    c, pipes, _, _ = start_fleet(args.agents, args.workers)
     rate_off, cpu_off = flood(c, pipes, args.flood_s)
     with tempfile.TemporaryDirectory() as d:
         rec = Recorder(c.session, "bench", Path(d) / "bench.mcap").start()

@@ -54,12 +54,17 @@ def _open(path: str | Path):
     return f
 
 
-def read(path: str | Path, info: LogInfo | None = None):
+def read(path: str | Path, info: LogInfo | None = None, catalog: dict | None = None):
     """Every message of a log, in file order, also from a file whose writer died (records
     are read as a stream up to the last complete one).  Raises ValueError, one line, for a
-    file that is not MCAP or whose records are damaged before any summary."""
+    file that is not MCAP or whose records are damaged before any summary.
+
+    `catalog`, if given, collects the schema and channel records: {"schemas", "channels"}.
+    """
     info = info if info is not None else LogInfo(str(path))
     channels, schemas = {}, {}
+    if catalog is not None:
+        catalog.update(schemas=schemas, channels=channels)
     with _open(path) as f:
         try:
             for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
@@ -120,22 +125,13 @@ def info(path: str | Path) -> LogInfo:
 def recover(path: str | Path, out: str | Path) -> LogInfo:
     """Rewrite every readable message (with its channel and schema) into a finished file."""
     src = LogInfo(str(path))
-    schemas, channels = {}, {}
-    with _open(path) as f:
-        try:
-            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                kind = type(rec).__name__
-                if kind == "Schema":
-                    schemas[rec.id] = rec
-                elif kind == "Channel":
-                    channels[rec.id] = rec
-        except Exception:
-            pass
+    catalog: dict = {}
     with open(out, "wb") as g:
         w = Writer(g, compression=CompressionType.ZSTD)
         w.start(profile="", library="coalition-fleet log recover")
         sid, cid = {}, {}
-        for m in read(path, src):
+        for m in read(path, src, catalog):
+            schemas, channels = catalog["schemas"], catalog["channels"]
             ch = next(c for c in channels.values() if c.topic == m.topic)
             if ch.schema_id not in sid:
                 s = schemas[ch.schema_id]
