@@ -309,6 +309,8 @@ def cmd_replay(args) -> int:
         time.sleep(0.3)  # let subscriptions reach us
         n = replay(s, args.log, args.speed, types, stop=lambda: stop["now"],
                    topics=args.topics)
+        while args.hold and not stop["now"]:  # the recorded fleet stays until Ctrl-C
+            time.sleep(0.1)
         time.sleep(0.3)
     _console().print(f"replayed {n} messages from {args.log}", highlight=False)
     return 0
@@ -432,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "advertisement/1 ack/1 task_status/1 demonstration/1)")
     rp.add_argument("--topics", nargs="+", metavar="KEYEXPR",
                     help="only keys intersecting these key expressions")
+    rp.add_argument("--hold", action="store_true",
+                    help="keep the agents alive at the end of the log present until Ctrl-C")
     rp.add_argument("--connect", action="append", metavar="ENDPOINT")
     rp.set_defaults(func=cmd_replay)
 

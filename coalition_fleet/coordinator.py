@@ -307,6 +307,7 @@ class Coordinator:
             msg.update(status="empty", relaxed=False, objective=None, assignments={},
                        idle=sorted(reg.agents), coalitions=[],
                        explanation={"summary": "no agents" if not reg.agents else "no tasks"})
+            explainer = None
         else:
             team, members = reg.team()
             Y = [lib[t.name].requirements for t in tasks]
@@ -331,18 +332,21 @@ class Coordinator:
                 else:
                     coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
                                        "strategy": None, "members": [], "relaxed": a.relaxed})
-            expl = explain(team.Q, team.N, Y, a, [t.name for t in tasks], list(self.traits),
-                           list(team.species),
-                           max_alternatives=24 if self.explain_alternatives else 0)
+            def explainer(a=a, team=team, Y=Y, tasks=tasks):
+                return explain(team.Q, team.N, Y, a, [t.name for t in tasks],
+                               list(self.traits), list(team.species),
+                               max_alternatives=24 if self.explain_alternatives else 0)
+
             msg.update(status=a.status, relaxed=bool(a.relaxed), objective=a.objective,
                        assignments=after, idle=sorted(set(reg.agents) - set(after)),
-                       coalitions=coalitions, explanation=expl,
+                       coalitions=coalitions,
                        team={s: int(n) for s, n in zip(team.species, team.N)},
                        team_traits={s: [float(v) for v in q]
                                     for s, q in zip(team.species, team.Q)},
                        traits=list(self.traits))
         msg["solve_time_s"] = time.perf_counter() - t0
-        self._publish(number, sent_before, after, msg, resend | set(reg.agents) - self._told)
+        self._publish(number, sent_before, after, msg, resend | set(reg.agents) - self._told,
+                      explainer)
         return msg
 
     def _pub(self, key: str) -> zenoh.Publisher:
@@ -354,10 +358,11 @@ class Coordinator:
         return p
 
     def _publish(self, number: int, sent_before: dict[str, tuple], after: dict[str, str],
-                 msg: dict, resend: set[str]) -> None:
+                 msg: dict, resend: set[str], explainer=None) -> None:
         """Send each agent whose assignment (task, strategy or coalition) changed, or who
         must hear it again (restarted agent, first plan of this coordinator), then the
-        coalitions and the plan; record the plan once it is out."""
+        coalitions; only then explain the plan (which re-solves for the alternatives) and
+        publish it; record it once it is out."""
         strategy = {c["task"]: c.get("strategy") for c in msg.get("coalitions", [])}
         members = {c["task"]: c.get("members", []) for c in msg.get("coalitions", [])}
         relaxed = bool(msg.get("relaxed"))
@@ -378,6 +383,9 @@ class Coordinator:
                     "coalition": list(coalition), "relaxed": rel}))
             for c in msg.get("coalitions", []):
                 self._pub(self.keys.task(c["task"])).put(encode(c))
+        if explainer is not None:
+            msg["explanation"] = explainer()
+        if self.session is not None:
             self._pub(self.keys.plan).put(encode(msg))
             tasks = self.task_set()
             if tasks != self._published_tasks:  # the task set or a task's state changed

@@ -26,11 +26,13 @@ def replay(session: zenoh.Session, path, speed: float = 1.0,
     intersect one of the key expressions `topics`); returns how many were sent.
 
     `speed` scales time (2 = twice as fast; 0 = as fast as possible).  `stop()` may end it.
+    Agents alive at the end of the log stay alive (their liveliness tokens belong to
+    `session`) until the session closes, as the recorded fleet was still there.
     """
     patterns = [zenoh.KeyExpr(t) for t in topics] if topics else None
     if speed < 0:
         raise ValueError("speed must be ≥ 0")
-    tokens: dict[str, zenoh.LivelinessToken] = {}
+    tokens = _TOKENS.setdefault(id(session), {})
     sent = 0
     t_wall = time.monotonic()
     t_log = None
@@ -59,6 +61,13 @@ def replay(session: zenoh.Session, path, speed: float = 1.0,
                 session.put(m.topic, msgpack.packb(m.data, use_bin_type=True))
             sent += 1
     finally:
-        for t in tokens.values():
-            t.undeclare()
+        if stop is not None and stop():  # interrupted: the fleet leaves with us
+            for t in tokens.values():
+                t.undeclare()
+            tokens.clear()
     return sent
+
+
+# Liveliness tokens are undeclared when garbage-collected: keep them while their session is
+# open (one replay per session at a time).
+_TOKENS: dict[int, dict[str, zenoh.LivelinessToken]] = {}
