@@ -324,13 +324,14 @@ def cmd_operator(args) -> int:
     from .protocol import Keys, encode
 
     keys = Keys(args.fleet)
-    assignment = load_json(args.assignment)
     with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
         replies = list(s.get(keys.coordinator("status"), timeout=5))
         ok = [r.ok for r in replies if r.ok is not None]
         if not ok:
             raise UserError(f"no coordinator answers for fleet {args.fleet!r}")
         status = json.loads(ok[0].payload.to_bytes())
+        assignment = (load_json(args.assignment) if args.assignment
+                      else _ask_assignment(status))
         msg = {"schema": "demonstration/1", "traits": status["traits"],
                "tasks": status["tasks"], "species": status["team"],
                "assignment": assignment, "source": "operator"}
@@ -344,6 +345,34 @@ def cmd_operator(args) -> int:
     _console().print(f"demonstration for {len(assignment)} tasks published on "
                      f"{keys.operator('demonstration')}", highlight=False)
     return 0
+
+
+def _ask_assignment(status: dict) -> dict:
+    """Ask the operator, task by task, which robots of the live team join (stdin)."""
+    console = _console()
+    t = Table(title=f"live team of fleet {status['fleet']!r}")
+    for col in ("species", "count", *status["traits"]):
+        t.add_column(col)
+    for sp in status["team"]:
+        t.add_row(sp["name"], str(sp["count"]), *(f"{v:g}" for v in sp["traits"]))
+    console.print(t)
+    console.print("for each task, the robots that join it as species=count, ... (empty: none)")
+    out: dict = {}
+    for task in status["tasks"]:
+        line = input(f"{task}: ").strip()
+        if not line:
+            continue
+        counts = {}
+        for part in line.split(","):
+            name, _, n = part.partition("=")
+            try:
+                counts[name.strip()] = int(n)
+            except ValueError:
+                raise UserError(f"{task}: {part.strip()!r} is not species=count") from None
+        out[task] = counts
+    if not out:
+        raise UserError("no robots assigned: nothing to demonstrate")
+    return out
 
 
 def cmd_demo(args) -> int:
@@ -442,8 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
     op = sub.add_parser("operator", help="operator actions on a live fleet")
     op.add_argument("action", choices=("demonstrate",))
     op.add_argument("--fleet", default="demo")
-    op.add_argument("--assignment", required=True, metavar="ASSIGNMENT.json",
-                    help='{"task": {"species": count, ...}, ...} for the live team')
+    op.add_argument("--assignment", metavar="ASSIGNMENT.json",
+                    help='{"task": {"species": count, ...}, ...} for the live team '
+                         "(without it: asked task by task)")
     op.add_argument("--operator", help="who demonstrates (kept in the log)")
     op.add_argument("--connect", action="append", metavar="ENDPOINT")
     op.set_defaults(func=cmd_operator)

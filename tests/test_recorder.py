@@ -245,3 +245,30 @@ def test_executed_plans_that_succeeded_count_as_demonstrations_when_asked(bus, t
     assert main(["learn", str(tmp_path / "run.mcap"), "--executed-plans",
                  "--out", str(tmp_path / "lib.json")]) == 2
     assert "has no demonstrations" in capsys.readouterr().err
+
+
+def test_an_operator_can_demonstrate_interactively(bus, tmp_path):
+    port, c = bus
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "ask.mcap").start()
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.registry.agents) == 13)
+        r = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "operator",
+                            "demonstrate", "--fleet", "robotarium",
+                            "--connect", f"tcp/127.0.0.1:{port}"],
+                           input="ground=5\naerial=4\nmini_ground=3\n", text=True,
+                           capture_output=True, timeout=30)
+        assert r.returncode == 0, r.stderr
+        assert "live team" in r.stdout
+        time.sleep(0.5)
+    finally:
+        rec.close()
+        session.close()
+        for a in agents:
+            a.close()
+    demos = [m.data for m in logs.read(tmp_path / "ask.mcap")
+             if m.message_type == "demonstration/1"]
+    assert demos and demos[0]["assignment"] == {"move_debris": {"ground": 5},
+                                                "search_urban": {"aerial": 4},
+                                                "retrieve_narrow": {"mini_ground": 3}}
