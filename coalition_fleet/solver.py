@@ -13,8 +13,9 @@ Search order (docs/solver.md has the details and the measurements):
  2. strategies whose v_m^r cannot beat the incumbent are dropped.
  3. the joint tree gives each task a strategy (one child per strategy), then branches on
     counts (pseudo-costs).
-The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound and
-Σ_m v_m^r over its strategies.  Optimality is proved, not assumed.
+The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound,
+Σ_m v_m^r over its strategies and the shared-traits bound (`_Tree._shared_traits`).
+Optimality is proved, not assumed.
 """
 
 from __future__ import annotations
