@@ -209,16 +209,25 @@ class Coordinator:
             if aid in self.registry.agents and self.registry.agents[aid] == agent:
                 self._last_advert[aid] = payload  # accepted: repeats of it can skip checks
 
-    def _on_ack(self, sample) -> None:
+    def _from_agent(self, sample, tag: str) -> tuple[str, dict] | None:
+        """(agent id, message) of an agent's own message; None (rejected, counted) for a
+        malformed one or one about another agent than the key's."""
         try:
-            msg = decode(sample.payload.to_bytes(), "ack/1")
+            msg = decode(sample.payload.to_bytes(), tag)
         except ValueError as exc:
             self._reject(sample.key_expr, str(exc))
-            return
+            return None
         aid = self.keys.agent_id(sample.key_expr)
         if msg["agent"] != aid:
-            self._reject(sample.key_expr, f"ack for {msg['agent']!r} on {aid!r}'s key")
+            self._reject(sample.key_expr, f"{tag} for {msg['agent']!r} on {aid!r}'s key")
+            return None
+        return aid, msg
+
+    def _on_ack(self, sample) -> None:
+        got = self._from_agent(sample, "ack/1")
+        if got is None:
             return
+        aid, msg = got
         with self._lock:
             held = self._sent.get(aid, (None,))[0]
             if msg.get("task") != held:  # about an assignment since replaced: nothing to do
@@ -231,17 +240,12 @@ class Coordinator:
                 self._mark(f"agent {aid} released its assignment")
 
     def _on_status(self, sample) -> None:
-        try:
-            msg = decode(sample.payload.to_bytes(), "task_status/1")
-        except ValueError as exc:
-            self._reject(sample.key_expr, str(exc))
+        got = self._from_agent(sample, "task_status/1")
+        if got is None:
             return
-        aid = self.keys.agent_id(sample.key_expr)
+        aid, msg = got
         with self._lock:
             task = msg["task"]
-            if msg["agent"] != aid:
-                self._reject(sample.key_expr, f"status for {msg['agent']!r} on {aid!r}'s key")
-                return
             if task not in {t.name for t in self.tasks}:
                 self._reject(sample.key_expr, f"status for unknown task {task!r}")
                 return
