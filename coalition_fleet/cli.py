@@ -170,7 +170,10 @@ def cmd_coordinator(args) -> int:
                            args.zenoh_config)
     console = _console()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the log as on Ctrl-C
-    with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping) as c:
+    if args.mavlink_lost_after <= 1.0:
+        raise UserError("--mavlink-lost-after must exceed the 1 s heartbeat period")
+    with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping,
+                     mavlink_lost_after_s=args.mavlink_lost_after) as c:
         rec = None
         if args.record:
             from .recorder import Recorder
@@ -433,6 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=("species", "traits"), default="species")
+    co.add_argument("--mavlink-lost-after", type=float, default=3.0, metavar="S",
+                    help="an aerial unit whose autopilot sends no HEARTBEAT for this long is "
+                         "planned around (default 3)")
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
     co.add_argument("--rotate-mb", type=float, metavar="MB")
     co.add_argument("--rotate-s", type=float, metavar="S")

@@ -18,6 +18,7 @@ import numpy as np
 import zenoh
 
 from .assign import assign_agents
+from .bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
 from .explain import explain
 from .fleets import TaskSpec
 from .model import StrategyLibrary
@@ -60,7 +61,8 @@ class Coordinator:
     def __init__(self, fleet: str, tasks: Sequence[TaskSpec], library: StrategyLibrary,
                  config: zenoh.Config | None = None, *, grouping: str = "species",
                  debounce_s: float = 0.05, time_limit_s: float = 2.0,
-                 explain_alternatives: bool = True) -> None:
+                 explain_alternatives: bool = True,
+                 mavlink_lost_after_s: float = LOST_AFTER_S) -> None:
         self.keys = Keys(fleet)
         names = {t.name for t in library.tasks}
         unknown = [t.name for t in tasks if t.name not in names]
@@ -96,6 +98,13 @@ class Coordinator:
         self._told: set[str] = set()  # agents this coordinator has sent an assignment to
         self._resend: set[str] = set()  # agents to tell again (restarted processes)
         self._sessions: dict[str, str] = {}  # agent → its advertised session nonce
+        # MAVLink: vehicles whose heartbeat stopped, and units whose autopilot refused or
+        # never took their mission, are planned around (the latter until they restart,
+        # change traits or their link comes back)
+        self.bridge = MavlinkBridge(self._on_vehicle, lost_after_s=mavlink_lost_after_s)
+        self.vehicle_lost: set[str] = set()
+        self.mission_refused: dict[str, str] = {}  # agent → why
+        self.mission_errors = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
@@ -122,6 +131,7 @@ class Coordinator:
         self._dirty.set()
         if getattr(self, "_planner", None) is not None:
             self._planner.join(timeout=5)
+        self.bridge.close()
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -164,6 +174,9 @@ class Coordinator:
                 self.adverts.pop(aid, None)
                 self._last_advert.pop(aid, None)
                 self.released.discard(aid)
+                self.vehicle_lost.discard(aid)
+                self.mission_refused.pop(aid, None)
+                self.bridge.detach(aid)  # its mission is cleared if the vehicle still answers
                 if self.registry.remove(aid):
                     self._mark(f"agent {aid} lost")
 
@@ -175,7 +188,22 @@ class Coordinator:
             return
         if changed:
             self.released.discard(agent.id)
+            self.mission_refused.pop(agent.id, None)
             self._mark(why)
+        self._attach_vehicle(agent)
+
+    def _attach_vehicle(self, agent: Agent) -> None:
+        m = agent.mavlink
+        if m is None:
+            if self.bridge.online(agent.id) is not None:  # it stopped declaring a vehicle
+                self.bridge.detach(agent.id)
+                self.vehicle_lost.discard(agent.id)
+            return
+        try:
+            self.bridge.attach(agent.id, m["system"], m["component"], m["endpoint"])
+        except (ValueError, OSError) as exc:  # e.g. a host that does not resolve
+            self._reject(self.keys.agent(agent.id, "advertisement"), str(exc))
+            self.vehicle_lost.add(agent.id)  # it cannot be sent missions: plan around it
 
     def _on_advert(self, sample) -> None:
         key = sample.key_expr
@@ -193,12 +221,19 @@ class Coordinator:
         if msg["id"] != aid:
             self._reject(key, f"advertisement for {msg['id']!r} on {aid!r}'s key")
             return
-        agent = Agent(aid, msg["species"], {t: float(v) for t, v in msg["traits"].items()},
-                      msg.get("mavlink"))
+        m = msg.get("mavlink")
+        if m is not None:
+            try:
+                self.bridge.check(aid, m["system"], m["component"], m["endpoint"])
+            except ValueError as exc:
+                self._reject(key, str(exc))
+                return
+        agent = Agent(aid, msg["species"], {t: float(v) for t, v in msg["traits"].items()}, m)
         with self._lock:
             nonce = msg.get("session")
             if nonce is not None and self._sessions.get(aid, nonce) != nonce:
                 self._resend.add(aid)  # the same id in a new process: tell it again
+                self.mission_refused.pop(aid, None)
                 self._mark(f"agent {aid} restarted")
             if nonce is not None:
                 self._sessions[aid] = nonce
@@ -275,6 +310,10 @@ class Coordinator:
                 log.exception("planning failed")
             last = time.monotonic()
 
+    def _available(self, aid: str) -> bool:
+        return aid in self.alive and aid not in self.released and \
+            aid not in self.vehicle_lost and aid not in self.mission_refused
+
     def set_tasks(self, tasks: Sequence[TaskSpec]) -> None:
         """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies."""
         names = {t.name for t in self.library.tasks}
@@ -296,8 +335,7 @@ class Coordinator:
         """Solve for the live team and publish what changed; returns the plan message."""
         with self._lock:
             why, self._why = self._why, []
-            reg = self.registry.snapshot(a for a in self.registry.agents
-                                         if a in self.alive and a not in self.released)
+            reg = self.registry.snapshot(a for a in self.registry.agents if self._available(a))
             before = dict(self.plan.assignments)
             sent_before = dict(self._sent)
             resend, self._resend = self._resend, set()
@@ -354,12 +392,13 @@ class Coordinator:
         return msg
 
     def _pub(self, key: str) -> zenoh.Publisher:
-        p = self._pubs.get(key)
-        if p is None:
-            p = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.INTERACTIVE_HIGH)
-        return p
+        with self._lock:  # the planner and the MAVLink links both publish
+            p = self._pubs.get(key)
+            if p is None:
+                p = self._pubs[key] = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.INTERACTIVE_HIGH)
+            return p
 
     def _publish(self, number: int, sent_before: dict[str, tuple], after: dict[str, str],
                  msg: dict, resend: set[str], explainer=None) -> None:
@@ -387,6 +426,7 @@ class Coordinator:
                     "coalition": list(coalition), "relaxed": rel}))
             for c in msg.get("coalitions", []):
                 self._pub(self.keys.task(c["task"])).put(encode(c))
+        self._send_missions(number, after)
         if explainer is not None:
             msg["explanation"] = explainer()
         if self.session is not None:
@@ -400,6 +440,59 @@ class Coordinator:
             self._told |= set(changed)
             self.plans_made += 1
             self._event(f"plan {number}: {msg['status']}, {len(changed)} agents told")
+
+    # ------------------------------------------------------------------ MAVLink
+    def _send_missions(self, number: int, after: dict[str, str]) -> None:
+        """Every aerial unit's mission for its task in this plan (none: cleared); the bridge
+        sends only what changed."""
+        where = {t.name: t.location for t in self.tasks}
+        with self._lock:
+            vehicles = [a for a, agent in self.registry.agents.items() if agent.mavlink]
+        for aid in vehicles:
+            task = after.get(aid)
+            self.bridge.assign(aid, number, task, where.get(task) if task else None)
+
+    def _on_vehicle(self, e: MissionEvent) -> None:
+        """A vehicle's news (on its link's thread): on the bus, and into planning."""
+        v = self.bridge.states().get(e.agent, {})
+        msg = {"schema": "mission/1", "agent": e.agent, "state": e.kind, "plan": e.plan,
+               "task": e.task, "seq": e.seq, "result": e.result, "detail": e.detail[:1024]}
+        if v:
+            msg.update(system=v["system"], component=v["component"])
+        if self.session is not None:
+            try:
+                self._pub(self.keys.agent(e.agent, "mission")).put(encode(msg))
+            except zenoh.ZError:  # closing
+                return
+        with self._lock:
+            if e.agent not in self.registry.agents:
+                return
+            held = self._sent.get(e.agent, (None,))[0]
+            if e.kind == "lost":
+                log.warning("agent %s: MAVLink %s", e.agent, e.detail)
+                if e.agent not in self.vehicle_lost:
+                    self.vehicle_lost.add(e.agent)
+                    self._mark(f"agent {e.agent}: vehicle lost ({e.detail})")
+            elif e.kind == "online":
+                back = e.agent in self.vehicle_lost or e.agent in self.mission_refused
+                self.vehicle_lost.discard(e.agent)
+                self.mission_refused.pop(e.agent, None)
+                if back:
+                    self._mark(f"agent {e.agent}: vehicle heartbeat back")
+            elif e.kind in ("refused", "failed"):
+                self.mission_errors += 1
+                what = e.result or e.detail
+                log.warning("agent %s: mission for %s %s: %s", e.agent, e.task, e.kind, what)
+                text = f"agent {e.agent}: mission for {e.task or 'release'} {e.kind} ({what})"
+                # a refused mission for the task it holds: plan around the unit
+                if e.task is not None and e.task == held and e.agent not in self.mission_refused:
+                    self.mission_refused[e.agent] = f"mission for {e.task} {e.kind}: {what}"
+                    self._mark(text)
+                else:
+                    self._event(text)
+            elif e.kind in ("accepted", "cleared"):
+                self._event(f"agent {e.agent}: mission {e.kind}"
+                            + (f" for {e.task}" if e.task else ""))
 
     # ------------------------------------------------------------------ queries
     def team_snapshot(self) -> list[dict]:
@@ -420,6 +513,10 @@ class Coordinator:
                     "team": team,
                     "agents": sorted(self.registry.agents), "alive": sorted(self.alive),
                     "released": sorted(self.released), "finished": dict(self.finished),
+                    "vehicles": self.bridge.states(),
+                    "vehicle_lost": sorted(self.vehicle_lost),
+                    "mission_refused": dict(self.mission_refused),
+                    "mission_errors": self.mission_errors,
                     "acknowledged": {a: p for a, p in self.acks.items()},
                     "rejections": {"total": self.rejections.total,
                                    "by_reason": dict(self.rejections.counts),

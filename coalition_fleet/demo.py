@@ -2,13 +2,15 @@
 
 An embedded Zenoh router and the coordinator (in this process), the Robotarium
 emergency-response tasks with strategies learned from the bundled demonstration log, and the
-simulated Robotarium team (one process per robot).  A robot is killed along the way so the
-fleet can be seen re-planning without it.
+simulated Robotarium team (one process per robot; the aerial ones fly simulated autopilots
+that receive their missions over MAVLink).  A robot is killed along the way, and later an
+autopilot goes silent for a while, so the fleet can be seen re-planning around both.
 """
 
 from __future__ import annotations
 
 import random
+import signal
 import time
 from importlib import resources
 
@@ -52,7 +54,16 @@ def render(c: Coordinator) -> Group:
     expl = (msg.get("explanation") or {}).get("summary", "")
     events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
                        for ts, e in c.events[-8:])
-    return Group(t, Panel(f"idle: {idle}\n{expl}", title="why"), Panel(events, title="events"))
+    air = Table(title="aerial units (MAVLink)")
+    for col in ("agent", "link", "mission", "task", "item"):
+        air.add_column(col)
+    for aid, v in c.bridge.states().items():
+        m = v["mission"]
+        air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})" if m["state"] == "refused"
+                                                  else ""),
+                    m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
+    return Group(t, air, Panel(f"idle: {idle}\n{expl}", title="why"),
+                 Panel(events, title="events"))
 
 
 def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
@@ -65,6 +76,8 @@ def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
             Live(render(c), console=console, refresh_per_second=4) as live:
         t0 = time.monotonic()
         killed = False
+        silenced: str | None = None
+        silence_at, revive_at = kill_after_s + 4.0, kill_after_s + 10.0
         try:
             while seconds is None or time.monotonic() - t0 < seconds:
                 time.sleep(0.25)
@@ -73,6 +86,16 @@ def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
                     sim.kill(victim)
                     c._event(f"demo: killed {victim}'s process (SIGKILL)")
                     killed = True
+                now = time.monotonic() - t0
+                flying = [a for a in sorted(sim.systems) if c.plan.assignments.get(a)]
+                if silenced is None and killed and now > silence_at and flying:
+                    silenced = rng.choice(flying)
+                    sim.signal(silenced, signal.SIGUSR1)
+                    c._event(f"demo: silenced {silenced}'s autopilot")
+                if silenced and now > revive_at and silenced in sim.procs:
+                    sim.signal(silenced, signal.SIGUSR2)
+                    c._event(f"demo: {silenced}'s autopilot speaks again")
+                    silenced, revive_at = "", float("inf")
                 live.update(render(c))
         except KeyboardInterrupt:
             pass

@@ -22,7 +22,7 @@ from .model import Demonstration, StrategyLibrary, TaskStrategies, Team
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 KINDS = ("problem", "strategies", "demonstrations", "result",  # files
          "advertisement", "assignment", "ack", "task-status", "coalition", "plan",  # the bus
-         "presence", "demonstration", "task-set")
+         "presence", "demonstration", "task-set", "mission")
 
 
 @cache

@@ -1,16 +1,21 @@
 """MAVLink for aerial units: an assignment becomes a mission, uploaded by the standard mission
-protocol (MISSION_COUNT → MISSION_REQUEST_INT → MISSION_ITEM_INT → MISSION_ACK).
+protocol (MISSION_COUNT → MISSION_REQUEST_INT → MISSION_ITEM_INT → MISSION_ACK); a release
+clears it (MISSION_CLEAR_ALL → MISSION_ACK).
 
-The uploader speaks as a ground station (component MAV_COMP_ID_MISSIONPLANNER) in MAVLink 2,
-targets the vehicle's system and component ids, answers MISSION_REQUEST_INT and the older
-MISSION_REQUEST alike, resends MISSION_COUNT when the vehicle does not ask, and reports the
-vehicle's MISSION_ACK result (MAV_MISSION_ACCEPTED or the error code).
+The uploader speaks as a ground station (system 255, component MAV_COMP_ID_MISSIONPLANNER)
+in MAVLink 2, targets the vehicle's system and component ids, answers MISSION_REQUEST_INT and
+the deprecated MISSION_REQUEST alike (with MISSION_ITEM_INT, as the spec asks of a GCS),
+resends what the vehicle did not answer, cancels a transfer it gives up on
+(MAV_MISSION_OPERATION_CANCELLED), and reports the vehicle's MISSION_ACK result
+(MAV_MISSION_ACCEPTED or the error code).  No Zenoh here; bridge.py wires it to the fleet.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink speaks MAVLink 1 unless told otherwise
@@ -21,6 +26,10 @@ GCS_SYSTEM = 255  # the ground-station convention
 GCS_COMPONENT = mav.MAV_COMP_ID_MISSIONPLANNER
 ITEM_TIMEOUT_S = 1.5  # the mission service's default per-item timeout
 RETRIES = 5
+MISSION = mav.MAV_MISSION_TYPE_MISSION
+ENDPOINT = re.compile(r"^(udpin|udpout|udp|tcp):[A-Za-z0-9_.-]{1,100}:\d{1,5}$")
+
+Observer = Callable[[object | None], None]  # every message received (None: a quiet slice)
 
 
 @dataclass(frozen=True)
@@ -36,8 +45,7 @@ class Item:
 
 
 def mission_for(location: dict[str, float] | None, loiter_s: float = 60.0) -> list[Item]:
-    """Take off, fly to the task's location and loiter there; no location: an empty mission
-    (released units get their mission cleared)."""
+    """Take off, fly to the task's location and loiter there; no location: no mission."""
     if not location:
         return []
     lat, lon, alt = location.get("lat", 0.0), location.get("lon", 0.0), location.get("alt", 10.0)
@@ -46,51 +54,107 @@ def mission_for(location: dict[str, float] | None, loiter_s: float = 60.0) -> li
             Item(mav.MAV_CMD_NAV_LOITER_TIME, lat, lon, alt, param1=loiter_s)]
 
 
+def result_name(code: int) -> str:
+    """MAV_MISSION_RESULT name of an ack code, e.g. 'MAV_MISSION_DENIED'."""
+    entry = mav.enums["MAV_MISSION_RESULT"].get(int(code))
+    return entry.name if entry is not None else f"MAV_MISSION_RESULT({int(code)})"
+
+
 class UploadError(RuntimeError):
     pass
+
+
+def check_endpoint(endpoint: str) -> str:
+    """A pymavlink connection string the coordinator may open: `udpout:host:port` (the
+    vehicle listens), `udpin:host:port` (it sends to us), `udp:`, `tcp:`; a bare
+    `host:port` means udpout."""
+    if isinstance(endpoint, str) and re.match(r"^[A-Za-z0-9_.-]{1,100}:\d{1,5}$", endpoint):
+        endpoint = "udpout:" + endpoint
+    if not isinstance(endpoint, str) or not ENDPOINT.match(endpoint) or \
+            not 0 < int(endpoint.rsplit(":", 1)[1]) < 65536:
+        raise ValueError(f"MAVLink endpoint {endpoint!r} is not udpin|udpout|udp|tcp:host:port")
+    return endpoint
 
 
 def connect(endpoint: str, source_system: int = GCS_SYSTEM,
             source_component: int = GCS_COMPONENT):
     """A MAVLink 2 connection, e.g. "udpout:127.0.0.1:14550"."""
-    return mavutil.mavlink_connection(endpoint, source_system=source_system,
+    return mavutil.mavlink_connection(check_endpoint(endpoint), source_system=source_system,
                                       source_component=source_component, dialect="common")
 
 
+def _from(msg, system: int, component: int) -> bool:
+    return msg.get_srcSystem() == system and component in (0, msg.get_srcComponent()) and \
+        getattr(msg, "mission_type", MISSION) == MISSION and \
+        getattr(msg, "target_system", GCS_SYSTEM) in (0, GCS_SYSTEM)
+
+
+def _await(conn, types: tuple[str, ...], system: int, component: int, timeout_s: float,
+           observe: Observer | None):
+    """The next of `types` from the vehicle within `timeout_s`, else None; everything else
+    (and every quiet 0.1 s) goes to `observe`, which may raise to abort."""
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        msg = conn.recv_match(blocking=True, timeout=min(left, 0.1))
+        if msg is not None and msg.get_type() in types and _from(msg, system, component):
+            return msg
+        if observe is not None:
+            observe(msg)
+    return None
+
+
 def upload(conn, items: list[Item], target_system: int, target_component: int,
-           timeout_s: float = ITEM_TIMEOUT_S, retries: int = RETRIES) -> int:
+           timeout_s: float = ITEM_TIMEOUT_S, retries: int = RETRIES,
+           observe: Observer | None = None) -> int:
     """Upload `items` as the vehicle's mission; returns the MAV_MISSION_RESULT it acknowledged
     (MAV_MISSION_ACCEPTED = 0).  Raises UploadError if the vehicle stops answering."""
-    mtype = mav.MAV_MISSION_TYPE_MISSION
-
     def send_count():
-        conn.mav.mission_count_send(target_system, target_component, len(items), mtype)
+        conn.mav.mission_count_send(target_system, target_component, len(items), MISSION)
+
+    def send_item(seq: int):
+        it = items[seq]
+        conn.mav.mission_item_int_send(
+            target_system, target_component, seq, it.frame, it.command, 1 if seq == 0 else 0, 1,
+            it.param1, 0, 0, 0, int(round(it.lat * 1e7)), int(round(it.lon * 1e7)), it.alt,
+            MISSION)
 
     while conn.recv_match(blocking=False) is not None:  # answers to an earlier transaction
         pass
     send_count()
-    tries, deadline = 0, time.monotonic() + timeout_s
+    last: int | None = None  # the last item sent: what to resend when the vehicle is quiet
+    tries = 0
     while True:
-        msg = conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"],
-                              blocking=True, timeout=max(deadline - time.monotonic(), 0.01))
-        if msg is None:  # nothing in time: say it again (count or the last item)
+        msg = _await(conn, ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"),
+                     target_system, target_component, timeout_s, observe)
+        if msg is None:
             tries += 1
             if tries > retries:
+                conn.mav.mission_ack_send(target_system, target_component,
+                                          mav.MAV_MISSION_OPERATION_CANCELLED, MISSION)
                 raise UploadError(f"vehicle {target_system}:{target_component} did not answer "
                                   f"after {retries} retries")
-            send_count()
-            deadline = time.monotonic() + timeout_s
-            continue
-        if msg.get_srcSystem() != target_system or getattr(msg, "mission_type", 0) != mtype:
+            send_count() if last is None else send_item(last)
             continue
         if msg.get_type() == "MISSION_ACK":
             return int(msg.type)
         seq = int(msg.seq)
         if not 0 <= seq < len(items):
             continue  # a request out of range: the vehicle will time out and ask again
-        it = items[seq]
-        conn.mav.mission_item_int_send(
-            target_system, target_component, seq, it.frame, it.command, 1 if seq == 0 else 0, 1,
-            it.param1, 0, 0, 0, int(round(it.lat * 1e7)), int(round(it.lon * 1e7)), it.alt,
-            mtype)
-        tries, deadline = 0, time.monotonic() + timeout_s
+        send_item(seq)
+        last, tries = seq, 0
+
+
+def clear(conn, target_system: int, target_component: int,
+          timeout_s: float = ITEM_TIMEOUT_S, retries: int = RETRIES,
+          observe: Observer | None = None) -> int:
+    """Clear the vehicle's mission (MISSION_CLEAR_ALL); returns the ack's result code."""
+    while conn.recv_match(blocking=False) is not None:
+        pass
+    for _ in range(retries + 1):
+        conn.mav.mission_clear_all_send(target_system, target_component, MISSION)
+        msg = _await(conn, ("MISSION_ACK",), target_system, target_component, timeout_s,
+                     observe)
+        if msg is not None:
+            return int(msg.type)
+    raise UploadError(f"vehicle {target_system}:{target_component} did not acknowledge "
+                      f"clearing after {retries} retries")

@@ -26,6 +26,7 @@ MESSAGES = {  # schema tag → schema document kind
     "presence/1": "presence",  # written by the recorder from liveliness, never sent
     "demonstration/1": "demonstration",
     "task_set/1": "task-set",
+    "mission/1": "mission",
 }
 __all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
            "Rejections"]

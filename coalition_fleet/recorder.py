@@ -37,7 +37,8 @@ def message_type(key: str) -> str | None:
     leaf = parts[-1] if parts else ""
     if len(parts) >= 5 and parts[2] == "agent":
         return {"advertisement": "advertisement/1", "assignment": "assignment/1",
-                "ack": "ack/1", "status": "task_status/1", "alive": "presence/1"}.get(leaf)
+                "ack": "ack/1", "status": "task_status/1", "alive": "presence/1",
+                "mission": "mission/1"}.get(leaf)
     if len(parts) >= 5 and parts[2] == "task" and leaf == "coalition":
         return "coalition/1"
     if len(parts) == 3 and leaf == "plan":

@@ -23,6 +23,7 @@ class SimulatedFleet:
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     species: dict[str, SpeciesSpec] = field(default_factory=dict)
+    systems: dict[str, int] = field(default_factory=dict)  # aerial agent → MAVLink system id
     _next: dict[str, int] = field(default_factory=dict)
 
     def start(self) -> SimulatedFleet:
@@ -30,11 +31,18 @@ class SimulatedFleet:
             self.spawn(aid, sp)
         return self
 
-    def spawn(self, agent_id: str, sp: SpeciesSpec) -> subprocess.Popen:
+    def spawn(self, agent_id: str, sp: SpeciesSpec, *vehicle_options: str) -> subprocess.Popen:
+        """Start one agent; aerial species (`mavlink = true`) run a simulated MAVLink vehicle
+        too, with the next free system id (`vehicle_options`: e.g. "--vehicle-refuse")."""
         cmd = [sys.executable, "-m", "coalition_agent.sim", "--fleet", self.spec.fleet,
                "--id", agent_id, "--species", sp.name, "--traits", json.dumps(sp.traits)]
         for ep in self.connect:
             cmd += ["--connect", ep]
+        if sp.mavlink:
+            used = set(self.systems.values())
+            system = next(i for i in range(1, 255) if i not in used)
+            self.systems[agent_id] = system
+            cmd += ["--vehicle", str(system), *vehicle_options]
         p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         self.procs[agent_id] = p
         self.species[agent_id] = sp
@@ -50,8 +58,14 @@ class SimulatedFleet:
 
     def kill(self, agent_id: str, sig: int = signal.SIGKILL) -> None:
         p = self.procs.pop(agent_id)
+        self.systems.pop(agent_id, None)
         p.send_signal(sig)
         p.wait(timeout=10)
+
+    def signal(self, agent_id: str, sig: int) -> None:
+        """Signal an agent process without stopping it (SIGUSR1/2: silence/revive its
+        vehicle)."""
+        self.procs[agent_id].send_signal(sig)
 
     def kill_random(self, rng: random.Random) -> str | None:
         if not self.procs:

@@ -1,12 +1,22 @@
-"""Mission upload over real MAVLink 2 on UDP loopback, against a simulated vehicle."""
+"""The MAVLink mission protocol over real MAVLink 2 on UDP loopback: our ground-station side
+against the simulated autopilot (the coordinator's bridge: test_aerial.py)."""
 
 from __future__ import annotations
 
 import socket
+import time
 
 import pytest
 
-from coalition_fleet.mavlink import UploadError, connect, mav, mission_for, upload
+from coalition_fleet.mavlink import (
+    UploadError,
+    check_endpoint,
+    clear,
+    connect,
+    mav,
+    mission_for,
+    upload,
+)
 from coalition_fleet.vehicle import SimulatedVehicle
 
 LOCATION = {"lat": 33.7756, "lon": -84.3963, "alt": 10.0}
@@ -50,9 +60,39 @@ def test_a_unit_receives_exactly_the_mission_for_its_task(link):
 
 def test_dropped_packets_are_recovered_by_re_requests(link):
     vehicle, conn = link(drop=0.3, seed=3)
-    assert upload(conn, mission_for(LOCATION), 7, 1, timeout_s=0.5, retries=20) == \
-        mav.MAV_MISSION_ACCEPTED
-    assert len(vehicle.mission) == 3
+    for _ in range(3):  # a lost final ACK is recovered too (the vehicle acknowledges again)
+        assert upload(conn, mission_for(LOCATION), 7, 1, timeout_s=0.5, retries=20) == \
+            mav.MAV_MISSION_ACCEPTED
+        assert len(vehicle.mission) == 3
+    assert clear(conn, 7, 1, timeout_s=0.5, retries=20) == mav.MAV_MISSION_ACCEPTED
+    assert vehicle.mission == [] and vehicle.clears == 1
+
+
+def test_the_deprecated_mission_request_is_answered_with_items_int(link):
+    vehicle, conn = link(legacy=True)
+    assert upload(conn, mission_for(LOCATION), 7, 1) == mav.MAV_MISSION_ACCEPTED
+    assert [i.command for i in vehicle.mission][0] == mav.MAV_CMD_NAV_TAKEOFF
+
+
+def test_a_vehicle_flies_its_mission_reporting_current_and_reached_items(link):
+    vehicle, conn = link(item_s=0.1)
+    assert upload(conn, mission_for(LOCATION), 7, 1) == mav.MAV_MISSION_ACCEPTED
+    seen = {"MISSION_CURRENT": set(), "MISSION_ITEM_REACHED": set()}
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and len(seen["MISSION_ITEM_REACHED"]) < 3:
+        m = conn.recv_match(type=list(seen), blocking=True, timeout=0.2)
+        if m is not None:
+            seen[m.get_type()].add(int(m.seq))
+    assert seen == {"MISSION_CURRENT": {0, 1, 2}, "MISSION_ITEM_REACHED": {0, 1, 2}}
+    assert vehicle.reached == [0, 1, 2]
+
+
+@pytest.mark.parametrize("endpoint", ["file:/etc/passwd", "udpout:127.0.0.1:0", "tcp:a b:1",
+                                      "udpout:127.0.0.1:99999", 7])
+def test_endpoints_other_than_udp_or_tcp_host_port_are_refused(endpoint):
+    with pytest.raises(ValueError, match="not udpin|udpout|udp|tcp:host:port"):
+        check_endpoint(endpoint)
+    assert check_endpoint("127.0.0.1:14550") == "udpout:127.0.0.1:14550"
 
 
 def test_a_refused_mission_is_reported_and_a_silent_vehicle_detected(link):

@@ -33,7 +33,7 @@ class Keys:
 
     def agent(self, agent_id: str, leaf: str) -> str:
         """`coalition/<fleet>/agent/<id>/<leaf>`; leaf: alive, advertisement, assignment, ack,
-        status."""
+        status, mission."""
         return f"{self.base}/agent/{check_name(agent_id, 'agent id')}/{leaf}"
 
     def agents(self, leaf: str) -> str:

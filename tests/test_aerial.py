@@ -1,0 +1,206 @@
+"""Aerial units end to end: a coordinator (real Zenoh router on loopback) whose MAVLink bridge
+uploads missions to simulated autopilots over real UDP, and plans around the ones that go
+silent or refuse."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import msgpack
+import pytest
+import zenoh
+from coalition_agent import FleetAgent, client_config
+from test_bus import FLEET, LIBRARY, ROOT, free_port, wait
+
+from coalition_fleet import logs
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.fleets import read_tasks
+from coalition_fleet.mavlink import mission_for
+from coalition_fleet.recorder import Recorder
+from coalition_fleet.simulation import SimulatedFleet
+from coalition_fleet.vehicle import SimulatedVehicle
+
+TASKS = list(read_tasks(ROOT / "agents" / "fleets" / "robotarium-tasks.toml"))
+WHERE = {t.name: t.location for t in TASKS}
+LOST_AFTER_S = 2.0  # two missed 1 Hz heartbeats
+
+
+class Air:
+    """The Robotarium fleet in one process: 13 agents, the 5 aerial ones with autopilots."""
+
+    def __init__(self, refuse: tuple[str, ...] = ()) -> None:
+        self.port = free_port()
+        self.c = Coordinator("robotarium", TASKS, LIBRARY,
+                             router_config([f"tcp/127.0.0.1:{self.port}"]), debounce_s=0.02,
+                             mavlink_lost_after_s=LOST_AFTER_S).start()
+        self.vehicles: dict[str, SimulatedVehicle] = {}
+        self.agents: dict[str, FleetAgent] = {}
+        self.events: list[dict] = []
+        self.watch = zenoh.open(client_config([f"tcp/127.0.0.1:{self.port}"]))
+        self.watch.declare_subscriber("coalition/robotarium/agent/*/mission", lambda s:
+                                      self.events.append(msgpack.unpackb(s.payload.to_bytes())))
+        for n, (aid, sp) in enumerate(FLEET.agents()):
+            mavlink = None
+            if sp.mavlink:
+                v = self.vehicles[aid] = SimulatedVehicle(0, 10 + n, 1, refuse=aid in refuse,
+                                                          item_s=0.1).start()
+                mavlink = {"system": v.system, "component": 1, "endpoint": v.endpoint}
+            self.agents[aid] = FleetAgent("robotarium", aid, sp.name, sp.traits,
+                                          connect=[f"tcp/127.0.0.1:{self.port}"],
+                                          mavlink=mavlink, advertise_every_s=0).start()
+
+    def flies_its_task(self, aid: str) -> bool:
+        task = self.c.plan.assignments.get(aid)
+        return self.vehicles[aid].mission == mission_for(WHERE[task] if task else None)
+
+    def all_fly_their_tasks(self) -> bool:
+        return self.c.plan.number > 0 and all(self.flies_its_task(a) for a in self.vehicles)
+
+    def close(self) -> None:
+        for a in self.agents.values():
+            a.close()
+        self.watch.close()
+        self.c.close()
+        for v in self.vehicles.values():
+            v.close()
+
+
+@pytest.fixture
+def air():
+    made: list[Air] = []
+
+    def make(**kw) -> Air:
+        made.append(Air(**kw))
+        return made[-1]
+    yield make
+    for a in made:
+        a.close()
+
+
+def test_each_aerial_unit_flies_exactly_the_mission_for_its_task_and_reassignment_replaces_it(
+        air):
+    a = air()
+    assert wait(lambda: len(a.c.plan.assignments) == 12 and a.all_fly_their_tasks(), 10)
+    flying = [aid for aid in a.vehicles if a.c.plan.assignments.get(aid)]
+    assert len(flying) == 4  # the Robotarium plan sends the four aerial units to search
+    status = a.c.status()
+    assert {v["link"] for v in status["vehicles"].values()} == {"online"}
+    assert all(v.gcs_heartbeats > 0 for v in a.vehicles.values())  # heartbeats both ways
+    # the autopilots report their progress on the bus
+    assert wait(lambda: {e["agent"] for e in a.events if e["state"] == "reached"
+                         and e["seq"] == 2} == set(flying), 10)
+    last = {e["agent"]: e for e in a.events if e["state"] in ("accepted", "cleared")}
+    assert {x: e["task"] for x, e in last.items()} == \
+        {x: a.c.plan.assignments.get(x) for x in a.vehicles}
+    # a new task set moves units: each gets its new mission, units left idle are cleared
+    before = {aid: list(a.vehicles[aid].mission) for aid in a.vehicles}
+    a.c.set_tasks([t for t in TASKS if t.name != "search_urban"])
+    assert wait(lambda: "search_urban" not in a.c.plan.assignments.values()
+                and a.all_fly_their_tasks(), 10)
+    after = {aid: a.vehicles[aid].mission for aid in a.vehicles}
+    assert sum(before[x] != after[x] for x in a.vehicles) >= 4
+    for aid in a.vehicles:
+        if a.c.plan.assignments.get(aid) is None and before[aid]:
+            assert a.vehicles[aid].clears >= 1 and after[aid] == []
+
+
+def test_a_silent_vehicle_is_detected_and_planned_around_then_taken_back(air):
+    a = air()
+    assert wait(lambda: len(a.c.plan.assignments) == 12 and a.all_fly_their_tasks(), 10)
+    aid = next(x for x in a.vehicles if a.c.plan.assignments.get(x))
+    task = a.c.plan.assignments[aid]
+    a.vehicles[aid].silent = True
+    t0 = time.monotonic()
+    assert wait(lambda: aid in a.c.status()["vehicle_lost"]
+                and aid not in a.c.plan.assignments, 10)
+    lost_in = time.monotonic() - t0
+    assert LOST_AFTER_S - 1 <= lost_in < LOST_AFTER_S + 2  # the last beat was ≤ 1 s ago
+    plan = a.c.plan.message
+    assert sum(plan["team"].values()) == 12 and aid in plan["reason"]
+    assert task in a.c.plan.assignments.values()  # its task is still covered
+    assert any(e["agent"] == aid and e["state"] == "lost" for e in a.events)
+    assert a.c.status()["vehicles"][aid]["link"] == "lost"
+    a.vehicles[aid].silent = False  # heartbeats resume: the unit is planned with again
+    assert wait(lambda: aid not in a.c.status()["vehicle_lost"]
+                and sum(a.c.plan.message["team"].values()) == 13 and a.all_fly_their_tasks(),
+                10)
+    assert any(e["agent"] == aid and e["state"] == "online" for e in a.events)
+
+
+def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_path):
+    refuser = "aerial-2"
+    a = air(refuse=(refuser,))
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{a.port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
+    try:
+        assert wait(lambda: refuser in a.c.status()["mission_refused"], 10)
+        assert wait(lambda: sum(a.c.plan.message["team"].values()) == 12
+                    and refuser not in a.c.plan.assignments and a.all_fly_their_tasks(), 10)
+        status = a.c.status()
+        assert status["mission_errors"] >= 1
+        assert "MAV_MISSION_DENIED" in status["mission_refused"][refuser]
+        assert status["vehicles"][refuser]["mission"]["result"] == "MAV_MISSION_DENIED"
+        assert any(refuser in e["event"] and "refused" in e["event"] for e in status["events"])
+        refusal = next(e for e in a.events if e["agent"] == refuser and e["state"] == "refused")
+        assert refusal["result"] == "MAV_MISSION_DENIED" and refusal["task"] is not None
+        # the unit is planned around, and its task given to others
+        assert refusal["task"] in a.c.plan.assignments.values()
+        assert sum(a.c.plan.message["team"].values()) == 12
+        time.sleep(0.3)
+    finally:
+        rec.close()
+        session.close()
+    logged = [m.data for m in logs.read(tmp_path / "log.mcap") if m.message_type == "mission/1"]
+    assert any(m["agent"] == refuser and m["state"] == "refused" for m in logged)
+    assert any(m["state"] == "accepted" for m in logged)
+
+
+def test_advertised_vehicles_that_cannot_be_reached_safely_are_rejected(air):
+    a = air()
+    port = f"tcp/127.0.0.1:{a.port}"
+    bad = [FleetAgent("robotarium", "rogue-1", "aerial", FLEET.species[1].traits,
+                      connect=[port], advertise_every_s=0,
+                      mavlink={"system": 1, "component": 1, "endpoint": "file:/etc/passwd"}),
+           FleetAgent("robotarium", "rogue-2", "aerial", FLEET.species[1].traits,
+                      connect=[port], advertise_every_s=0,
+                      mavlink={"system": 255, "component": 1, "endpoint": "127.0.0.1:9"}),
+           FleetAgent("robotarium", "rogue-3", "aerial", FLEET.species[1].traits,
+                      connect=[port], advertise_every_s=0,
+                      mavlink={"system": a.vehicles["aerial-1"].system, "component": 1,
+                               "endpoint": a.vehicles["aerial-1"].endpoint})]
+    assert wait(lambda: "aerial-1" in a.c.registry.agents)
+    for b in bad:
+        b.start()
+    try:
+        assert wait(lambda: a.c.rejections.total >= 3)
+        reasons = " ".join(a.c.rejections.recent)
+        assert "is not udpin|udpout|udp|tcp:host:port" in reasons
+        assert "ground station" in reasons and "already agent 'aerial-1'" in reasons
+        assert not {"rogue-1", "rogue-2", "rogue-3"} & set(a.c.registry.agents)
+    finally:
+        for b in bad:
+            b.close()
+
+
+@pytest.mark.slow
+def test_simulated_aerial_agent_processes_speak_mavlink_and_a_silenced_one_is_replanned():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
+                     mavlink_lost_after_s=LOST_AFTER_S) as c, \
+            SimulatedFleet(FLEET, connect=[ep]) as fleet:
+        def missions_accepted() -> bool:
+            vs = c.status()["vehicles"]
+            return len(vs) == 5 and all(
+                v["link"] == "online" and v["mission"]["state"] in ("accepted", "cleared")
+                and v["mission"]["task"] == c.plan.assignments.get(aid)
+                for aid, v in vs.items())
+        assert wait(lambda: len(c.plan.assignments) == 12 and missions_accepted(), 30)
+        aid = next(x for x in fleet.systems if c.plan.assignments.get(x))
+        fleet.signal(aid, signal.SIGUSR1)  # the autopilot goes quiet; the agent stays
+        assert wait(lambda: aid in c.status()["vehicle_lost"]
+                    and aid not in c.plan.assignments and aid in c.alive, 10)
+        fleet.signal(aid, signal.SIGUSR2)
+        assert wait(lambda: aid not in c.status()["vehicle_lost"] and missions_accepted()
+                    and sum(c.plan.message["team"].values()) == 13, 10)
