@@ -319,11 +319,41 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def cmd_console(args) -> int:
+    import zenoh
+
+    from .console import Console
+
+    if not 0 <= args.port < 65536:
+        raise UserError(f"--port {args.port} is not a port")
+    try:
+        console = Console(args.fleet, args.connect or ["tcp/127.0.0.1:7447"],
+                          port=args.port).start()
+    except OSError as exc:
+        raise UserError(f"cannot serve on 127.0.0.1:{args.port}: {exc.strerror}") from None
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    _console().print(f"operator console for fleet {args.fleet!r}: {console.url}",
+                     highlight=False)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        console.close()
+    return 0
+
+
 def cmd_operator(args) -> int:
+    if args.action == "console":
+        return cmd_console(args)
     import zenoh
     from coalition_agent import client_config
 
-    from .documents import parse_demonstrations
+    from .demonstration import demonstration_message
     from .protocol import Keys, encode
 
     keys = Keys(args.fleet)
@@ -335,14 +365,7 @@ def cmd_operator(args) -> int:
         status = json.loads(ok[0].payload.to_bytes())
         assignment = (load_json(args.assignment) if args.assignment
                       else _ask_assignment(status))
-        msg = {"schema": "demonstration/1", "traits": status["traits"],
-               "tasks": status["tasks"], "species": status["team"],
-               "assignment": assignment, "source": "operator"}
-        if args.operator:
-            msg["operator"] = args.operator
-        parse_demonstrations({"traits": msg["traits"], "tasks": msg["tasks"],  # checks counts
-                              "demonstrations": [{"species": msg["species"],
-                                                  "assignment": assignment}]})
+        msg = demonstration_message(status, assignment, args.operator)
         s.put(keys.operator("demonstration"), encode(msg))
         time.sleep(0.2)  # let it leave before the session closes
     _console().print(f"demonstration for {len(assignment)} tasks published on "
@@ -381,7 +404,7 @@ def _ask_assignment(status: dict) -> dict:
 def cmd_demo(args) -> int:
     from .demo import run
 
-    return run(args.seconds, args.listen)
+    return run(args.seconds, args.listen, console_port=args.console_port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -424,6 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
     d.add_argument("--seconds", type=float, default=None, help="stop after this long")
     d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
+    d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
+                   help="the operator console's port on 127.0.0.1 (taken: any free one)")
     d.set_defaults(func=cmd_demo)
 
     co = sub.add_parser("coordinator", help="run the coordinator daemon for one fleet")
@@ -475,8 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=cmd_replay)
 
     op = sub.add_parser("operator", help="operator actions on a live fleet")
-    op.add_argument("action", choices=("demonstrate",))
+    op.add_argument("action", choices=("demonstrate", "console"),
+                    help="demonstrate: publish one demonstration; console: serve the browser "
+                         "console on 127.0.0.1")
     op.add_argument("--fleet", default="demo")
+    op.add_argument("--port", type=int, default=8765, help="console: its port (0: any free)")
+    op.add_argument("--seconds", type=float, default=None, help="console: stop after this long")
     op.add_argument("--assignment", metavar="ASSIGNMENT.json",
                     help='{"task": {"species": count, ...}, ...} for the live team '
                          "(without it: asked task by task)")

@@ -19,6 +19,7 @@ import zenoh
 
 from .assign import assign_agents
 from .bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
+from .documents import library_document
 from .explain import explain
 from .fleets import TaskSpec
 from .model import StrategyLibrary
@@ -120,7 +121,8 @@ class Coordinator:
         ]
         self._queryables = [s.declare_queryable(k.coordinator(leaf), handler) for leaf, handler in
                             (("status", self._q_status), ("plan", self._q_plan),
-                             ("tasks", self._q_tasks), ("solve", self._q_solve))]
+                             ("tasks", self._q_tasks), ("strategies", self._q_strategies),
+                             ("solve", self._q_solve))]
         self._planner = threading.Thread(target=self._plan_loop, daemon=True, name="planner")
         self._planner.start()
         self._mark("coordinator started")
@@ -543,6 +545,9 @@ class Coordinator:
 
     def _q_tasks(self, query) -> None:
         self._reply(query, self.task_set())
+
+    def _q_strategies(self, query) -> None:
+        self._reply(query, library_document(self.library))
 
     def _q_solve(self, query) -> None:
         from .solver import solve

@@ -14,11 +14,13 @@ import signal
 import time
 from importlib import resources
 
+from rich.console import Console as RichConsole
 from rich.console import Group
 from rich.live import Live
 from rich.panel import Panel
 from rich.table import Table
 
+from .console import Console as OperatorConsole
 from .coordinator import Coordinator, router_config
 from .documents import parse_demonstrations
 from .fleets import read_fleet, read_tasks
@@ -40,9 +42,10 @@ def robotarium_library():
     return learn_strategies(demos, traits, tasks)
 
 
-def render(c: Coordinator) -> Group:
+def render(c: Coordinator, url: str = "") -> Group:
     msg = c.plan.message or {}
-    t = Table(title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
+    t = Table(caption=f"operator console: {url}" if url else None,
+              title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
                     f"({msg.get('status', 'waiting for agents')}"
                     f"{', relaxed' if msg.get('relaxed') else ''})")
     for col in ("task", "strategy", "members", "met"):
@@ -66,38 +69,55 @@ def render(c: Coordinator) -> Group:
                  Panel(events, title="events"))
 
 
+def _operator_console(fleet: str, listen: str, port: int) -> OperatorConsole:
+    try:
+        return OperatorConsole(fleet, [listen], port=port).start()
+    except OSError:  # the port is taken (another console?): any free one
+        return OperatorConsole(fleet, [listen], port=0).start()
+
+
 def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
-        kill_after_s: float = 4.0, seed: int = 0, console=None) -> int:
+        kill_after_s: float = 4.0, seed: int = 0, console=None,
+        console_port: int = 8765) -> int:
     fleet = read_fleet(_scenario("robotarium-fleet.toml"))
     tasks = read_tasks(_scenario("robotarium-tasks.toml"))
     rng = random.Random(seed)
     with Coordinator(fleet.fleet, tasks, robotarium_library(), router_config([listen])) as c, \
-            SimulatedFleet(fleet, [listen]) as sim, \
-            Live(render(c), console=console, refresh_per_second=4) as live:
-        t0 = time.monotonic()
-        killed = False
-        silenced: str | None = None
-        silence_at, revive_at = kill_after_s + 4.0, kill_after_s + 10.0
-        try:
-            while seconds is None or time.monotonic() - t0 < seconds:
-                time.sleep(0.25)
-                if not killed and time.monotonic() - t0 > kill_after_s and c.plan.assignments:
-                    victim = rng.choice(sorted(c.plan.assignments))
-                    sim.kill(victim)
-                    c._event(f"demo: killed {victim}'s process (SIGKILL)")
-                    killed = True
-                now = time.monotonic() - t0
-                flying = [a for a in sorted(sim.systems) if c.plan.assignments.get(a)]
-                if silenced is None and killed and now > silence_at and flying:
-                    silenced = rng.choice(flying)
-                    sim.signal(silenced, signal.SIGUSR1)
-                    c._event(f"demo: silenced {silenced}'s autopilot")
-                if silenced and now > revive_at and silenced in sim.procs:
-                    sim.signal(silenced, signal.SIGUSR2)
-                    c._event(f"demo: {silenced}'s autopilot speaks again")
-                    silenced, revive_at = "", float("inf")
-                live.update(render(c))
-        except KeyboardInterrupt:
-            pass
-        live.update(render(c))
+            _operator_console(fleet.fleet, listen, console_port) as page, \
+            SimulatedFleet(fleet, [listen]) as sim:
+        out = console or RichConsole()
+        out.print(f"operator console: {page.url}", highlight=False)
+        with Live(render(c, page.url), console=out, refresh_per_second=4) as live:
+            _show(c, sim, live, page.url, seconds, kill_after_s, rng)
     return 0
+
+
+def _show(c: Coordinator, sim: SimulatedFleet, live: Live, url: str, seconds: float | None,
+          kill_after_s: float, rng: random.Random) -> None:
+    """Kill a robot, later silence an autopilot for a while, and show the fleet coping."""
+    t0 = time.monotonic()
+    killed = False
+    silenced: str | None = None
+    silence_at, revive_at = kill_after_s + 4.0, kill_after_s + 10.0
+    try:
+        while seconds is None or time.monotonic() - t0 < seconds:
+            time.sleep(0.25)
+            if not killed and time.monotonic() - t0 > kill_after_s and c.plan.assignments:
+                victim = rng.choice(sorted(c.plan.assignments))
+                sim.kill(victim)
+                c._event(f"demo: killed {victim}'s process (SIGKILL)")
+                killed = True
+            now = time.monotonic() - t0
+            flying = [a for a in sorted(sim.systems) if c.plan.assignments.get(a)]
+            if silenced is None and killed and now > silence_at and flying:
+                silenced = rng.choice(flying)
+                sim.signal(silenced, signal.SIGUSR1)
+                c._event(f"demo: silenced {silenced}'s autopilot")
+            if silenced and now > revive_at and silenced in sim.procs:
+                sim.signal(silenced, signal.SIGUSR2)
+                c._event(f"demo: {silenced}'s autopilot speaks again")
+                silenced, revive_at = "", float("inf")
+            live.update(render(c, url))
+    except KeyboardInterrupt:
+        pass
+    live.update(render(c, url))

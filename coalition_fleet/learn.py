@@ -185,6 +185,12 @@ class StrategyLearner(BaseEstimator):
                 "standardize": self.standardize,
                 "criterion": dict(self.criterion_),
                 "n_demonstrations": {t: len(r) for t, r in self.demonstration_indices_.items()},
+                # enough to draw each dendrogram with its cut (the operator console does)
+                "dendrograms": {t: {"linkage": None if self.linkage_[t] is None
+                                    else np.round(self.linkage_[t], 9).tolist(),
+                                    "cut": round(float(self.cut_height_[t]), 9),
+                                    "demonstrations": self.demonstration_indices_[t].tolist()}
+                                for t in tasks},
             },
         )
         return self

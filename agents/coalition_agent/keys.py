@@ -59,7 +59,8 @@ class Keys:
         return f"{self.base}/operator/{leaf}"
 
     def coordinator(self, leaf: str) -> str:
-        """`coalition/<fleet>/coordinator/<leaf>`; leaf: alive, status, plan, tasks, solve."""
+        """`coalition/<fleet>/coordinator/<leaf>`; leaf: alive, status, plan, tasks, strategies,
+        solve."""
         return f"{self.base}/coordinator/{leaf}"
 
     def agent_id(self, key: str) -> str | None:

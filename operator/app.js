@@ -1,0 +1,258 @@
+// The operator console's page: renders the snapshots the console pushes (server-sent
+// events from /api/events) and posts demonstrations to /api/demonstration.
+// Everything that came from the bus is inserted as text, never as markup.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const SVG = "http://www.w3.org/2000/svg";
+
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v;
+    else if (k === "text") e.textContent = v;
+    else e.setAttribute(k, v);
+  }
+  for (const c of children) e.append(c);
+  return e;
+}
+
+function svg(tag, attrs = {}) {
+  const e = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  return e;
+}
+
+const fmt = (v) => (v === null || v === undefined ? "–" : Number(v).toPrecision(3).replace(/\.?0+$/, ""));
+
+// ------------------------------------------------------------------ header
+function renderHeader(s) {
+  $("fleet").textContent = s.fleet;
+  const c = $("coordinator");
+  c.textContent = s.coordinator ? "coordinator up" : "no coordinator";
+  c.className = "badge " + (s.coordinator ? "ok" : "bad");
+  const p = s.plan || {};
+  $("plan").textContent = p.plan ? `plan ${p.plan}: ${p.status}${p.relaxed ? ", relaxed" : ""}` : "no plan yet";
+  $("plan").className = "badge " + (p.relaxed ? "warn" : p.plan ? "ok" : "");
+}
+
+// ------------------------------------------------------------------ fleet
+function vehicleText(v) {
+  if (!v) return "";
+  const m = v.mission || {};
+  let t = v.link || "waiting";
+  if (m.state && m.state !== "none") t += ` · mission ${m.state}` + (m.task ? ` (${m.task})` : "");
+  if (m.state === "refused" && m.result) t += ` ${m.result}`;
+  if (v.current !== null && v.current !== undefined) t += ` · item ${v.current}`;
+  return t;
+}
+
+function renderAgents(s) {
+  const body = $("agents").tBodies[0];
+  body.replaceChildren();
+  const bySpecies = new Map();
+  for (const a of s.agents) {
+    const k = a.species || "(not advertised)";
+    if (!bySpecies.has(k)) bySpecies.set(k, []);
+    bySpecies.get(k).push(a);
+  }
+  for (const [species, agents] of [...bySpecies.entries()].sort()) {
+    const online = agents.filter((a) => a.online).length;
+    body.append(el("tr", { class: "species-head" },
+      el("td", { colspan: "5", text: `${species}: ${online} online of ${agents.length}` })));
+    for (const a of agents) {
+      const traits = Object.entries(a.traits || {}).map(([k, v]) => `${k} ${fmt(v)}`).join(" · ");
+      const state = a.online ? "online" : "lost";
+      const row = el("tr", { class: state, "data-agent": a.id },
+        el("td", { text: a.id }), el("td", { text: species }), el("td", { class: "num", text: traits }),
+        el("td", {}, el("span", { class: "state " + state, text: state })),
+        el("td", { class: "mavlink", text: vehicleText(a.vehicle) }));
+      body.append(row);
+    }
+  }
+}
+
+// ------------------------------------------------------------------ tasks
+function renderTasks(s) {
+  const box = $("tasks");
+  box.replaceChildren();
+  const expl = s.explanation || {};
+  $("summary").textContent = expl.summary || "";
+  const why = new Map((expl.tasks || []).map((t) => [t.task, t]));
+  const coalitions = new Map((s.coalitions || []).map((c) => [c.task, c]));
+  for (const task of s.tasks) {
+    const c = coalitions.get(task.name);
+    const card = el("div", { class: "task", "data-task": task.name });
+    let head = task.name;
+    if (task.state && task.state !== "active") head += ` (${task.state})`;
+    const badges = el("span");
+    if (c && c.strategy !== null && c.strategy !== undefined) {
+      badges.append(el("span", { class: "badge", text: `strategy ${c.strategy}` }));
+      badges.append(el("span", { class: "badge " + (c.met ? "ok" : "warn"),
+        text: c.met ? "requirements met" : "relaxed" }));
+    }
+    card.append(el("h3", { text: head + " " }, badges));
+    if (!c) { card.append(el("p", { class: "muted", text: "no coalition" })); box.append(card); continue; }
+    card.append(el("p", { class: "members", text: "members: " + ((c.members || []).join(", ") || "none") }));
+    if (c.required) {
+      const bars = el("div", { class: "bars" });
+      for (const t of Object.keys(c.required)) {
+        const req = c.required[t], got = (c.provided || {})[t] || 0;
+        const top = Math.max(req, got, 1e-9);
+        const bar = el("div", { class: "bar", title: `${t}: required ${fmt(req)}, provided ${fmt(got)}` });
+        const p = el("div", { class: "provided" + (got + 1e-9 < req ? " short" : "") });
+        p.style.width = `${(100 * got) / top}%`;
+        const r = el("div", { class: "required" });
+        r.style.left = `calc(${(100 * req) / top}% - 1px)`;
+        bar.append(p, r);
+        bars.append(el("span", { text: t }), bar, el("span", { class: "num", text: `${fmt(got)} / ${fmt(req)}` }));
+      }
+      card.append(bars);
+    }
+    const w = why.get(task.name);
+    if (w) {
+      const parts = [];
+      const alts = (w.alternatives || []).filter((a) => a.extra_cost !== null && a.extra_cost !== undefined);
+      if (alts.length) parts.push(alts.map((a) => `strategy ${a.strategy} would cost ${fmt(a.extra_cost)} more`).join("; "));
+      if (w.short && Object.keys(w.short).length) parts.push("short of " + Object.entries(w.short).map(([k, v]) => `${k} by ${fmt(v)}`).join(", "));
+      if (w.binding && w.binding.length) parts.push("binding: " + w.binding.join(", "));
+      if (parts.length) card.append(el("p", { class: "explanation muted", text: parts.join(". ") }));
+    }
+    box.append(card);
+  }
+}
+
+// ------------------------------------------------------------------ library
+let libraryShown = null;
+
+function dendrogram(d) {
+  const xs = d.icoord.flat(), ys = d.dcoord.flat();
+  const W = 400, H = 170, pad = 14;
+  const x0 = Math.min(...xs), x1 = Math.max(...xs);
+  const y1 = Math.max(...ys, d.cut) * 1.1 || 1;
+  const X = (x) => pad + ((x - x0) / Math.max(x1 - x0, 1e-9)) * (W - 2 * pad);
+  const Y = (y) => H - 18 - (y / y1) * (H - 28);
+  const s = svg("svg", { class: "dendrogram", viewBox: `0 0 ${W} ${H}`, role: "img" });
+  d.icoord.forEach((ic, i) => {
+    const pts = ic.map((x, j) => `${X(x)},${Y(d.dcoord[i][j])}`).join(" ");
+    s.append(svg("polyline", { points: pts }));
+  });
+  s.append(svg("line", { class: "cut", x1: 0, x2: W, y1: Y(d.cut), y2: Y(d.cut) }));
+  d.labels.forEach((label, i) => {
+    const t = svg("text", { x: X(5 + 10 * i), y: H - 4, "text-anchor": "middle" });
+    t.textContent = label;
+    s.append(t);
+  });
+  return s;
+}
+
+function renderLibrary(s) {
+  const lib = s.library;
+  const key = lib && JSON.stringify([lib.traits, lib.tasks]);
+  if (!lib || libraryShown === key) return;
+  const box = $("library");
+  box.replaceChildren();
+  const learning = lib.learning || {};
+  if (learning.method) {
+    box.append(el("p", { class: "muted", text: `learned: ${learning.method}, ${learning.linkage} linkage` }));
+  }
+  for (const task of lib.tasks) {
+    const card = el("div", { class: "task", "data-library-task": task.name });
+    const n = (learning.n_demonstrations || {})[task.name];
+    card.append(el("h3", { text: `${task.name}: ${task.strategies.length} strategies` + (n ? ` from ${n} demonstrations` : "") }));
+    const t = el("table");
+    t.append(el("tr", {}, el("th", { text: "strategy" }), ...lib.traits.map((x) => el("th", { text: x })), el("th", { text: "support" })));
+    task.strategies.forEach((row, r) => {
+      t.append(el("tr", {}, el("td", { text: String(r) }), ...row.map((v) => el("td", { class: "num", text: fmt(v) })),
+        el("td", { class: "num", text: task.support ? String(task.support[r]) : "" })));
+    });
+    card.append(t);
+    const d = (lib.dendrograms || {})[task.name];
+    if (d) card.append(dendrogram(d));
+    else card.append(el("p", { class: "muted", text: "no dendrogram (hand-written or a single demonstration)" }));
+    box.append(card);
+  }
+  libraryShown = key;
+}
+
+// ------------------------------------------------------------------ timeline
+function renderTimeline(s) {
+  const list = $("timeline");
+  list.replaceChildren();
+  for (const e of [...s.timeline].reverse()) {
+    const bad = e.kind === "mission" && /refused|failed|lost/.test(e.text);
+    const t = new Date(e.t * 1000).toLocaleTimeString();
+    list.append(el("li", { "data-kind": e.kind }, el("time", { text: t }),
+      el("span", { class: "kind " + (bad ? "mission-bad" : e.kind), text: e.kind }),
+      document.createTextNode(e.text)));
+  }
+}
+
+// ------------------------------------------------------------------ demonstrations
+let gridKey = "";
+
+function renderDemoGrid(s) {
+  const species = s.team.map((t) => `${t.name}:${t.count}`).join(",");
+  const key = species + "|" + s.tasks.map((t) => t.name).join(",");
+  if (key === gridKey) return; // keep what the operator typed while the team holds
+  gridKey = key;
+  const grid = $("demo-grid");
+  grid.tHead.replaceChildren(el("tr", {}, el("th", { text: "task" }),
+    ...s.team.map((t) => el("th", { text: `${t.name} (${t.count})` }))));
+  const body = grid.tBodies[0];
+  body.replaceChildren();
+  for (const task of s.tasks) {
+    body.append(el("tr", {}, el("td", { text: task.name }), ...s.team.map((t) => el("td", {},
+      el("input", { type: "number", min: "0", max: String(t.count), value: "0",
+        "data-task": task.name, "data-species": t.name, "aria-label": `${task.name} ${t.name}` })))));
+  }
+}
+
+async function saveDemonstration(ev) {
+  ev.preventDefault();
+  const assignment = {};
+  for (const input of $("demo-grid").querySelectorAll("input")) {
+    const n = parseInt(input.value || "0", 10);
+    if (!n) continue;
+    const task = input.dataset.task;
+    (assignment[task] = assignment[task] || {})[input.dataset.species] = n;
+  }
+  const out = $("demo-result");
+  out.className = "";
+  out.textContent = "saving…";
+  try {
+    const r = await fetch("/api/demonstration", {
+      method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ assignment, operator: $("operator").value || null }),
+    });
+    const reply = await r.json();
+    if (!r.ok) throw new Error(reply.error || r.statusText);
+    out.className = "ok";
+    out.textContent = `saved: demonstration for ${reply.tasks.join(", ")}`;
+  } catch (e) {
+    out.className = "bad";
+    out.textContent = `not saved: ${e.message}`;
+  }
+}
+
+// ------------------------------------------------------------------ wiring
+function render(s) {
+  renderHeader(s);
+  renderAgents(s);
+  renderTasks(s);
+  renderLibrary(s);
+  renderTimeline(s);
+  renderDemoGrid(s);
+  document.body.dataset.version = s.version;
+}
+
+function connect() {
+  const bus = $("bus");
+  const events = new EventSource("/api/events");
+  events.onopen = () => { bus.textContent = "live"; bus.className = "badge ok"; };
+  events.onmessage = (m) => render(JSON.parse(m.data));
+  events.onerror = () => { bus.textContent = "reconnecting…"; bus.className = "badge bad"; };
+}
+
+$("demonstrate").addEventListener("submit", saveDemonstration);
+fetch("/api/state").then((r) => r.json()).then(render).finally(connect);
