@@ -1,0 +1,158 @@
+"""The operator console in a real headless Chromium (Debian's package, driven by Playwright),
+against a live fleet: coordinator, recorder and one process per simulated robot."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import urllib.error
+import urllib.request
+
+import pytest
+import zenoh
+from coalition_agent import client_config
+from test_aerial import TASKS
+from test_bus import FLEET, free_port, wait
+
+from coalition_fleet import logs
+from coalition_fleet.console import Console
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.demo import robotarium_library
+from coalition_fleet.recorder import Recorder
+from coalition_fleet.simulation import SimulatedFleet
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+LIBRARY = robotarium_library()  # learned from the bundled log: it has dendrograms
+# as root in a closed network: no sandbox, and none of Chromium's own connections
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    assert shutil.which(CHROMIUM), "Debian's chromium is needed (the README's test command " \
+        "installs it)"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def live(tmp_path):
+    """A fleet on the bus, recorded, with its console."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02) as c:
+        session = zenoh.open(client_config([ep]))
+        rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
+        try:
+            with Console("robotarium", [ep]) as console, \
+                    SimulatedFleet(FLEET, connect=[ep]) as fleet:
+                yield c, console, fleet, rec
+        finally:
+            rec.close()
+            session.close()
+
+
+def test_the_page_shows_the_live_team_follows_a_kill_and_records_a_demonstration(
+        browser, live, tmp_path):
+    c, console, fleet, rec = live
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(console.url)
+    # the live team, by species, with traits and MAVLink state
+    for aid, _ in FLEET.agents():
+        page.wait_for_selector(f'tr[data-agent="{aid}"] .state.online', timeout=30_000)
+    row = page.locator('tr[data-agent="ground-1"]')
+    assert "payload_lb 10" in row.inner_text()
+    page.wait_for_function(
+        "() => document.querySelector('tr[data-agent=\"aerial-1\"] .mavlink')"
+        ".textContent.includes('mission accepted')", timeout=20_000)
+    # each task: strategy, members, required vs provided bars; the library with dendrograms
+    assert wait(lambda: sum((c.plan.message or {}).get("team", {}).values()) == 13, 20)
+    page.wait_for_function(f"() => document.body.dataset.version >= 0 && "
+                           f"document.querySelector('#plan').textContent.includes("
+                           f"'plan {c.plan.number}')", timeout=10_000)
+    for task in LIBRARY.task_names:
+        card = page.locator(f'#tasks [data-task="{task}"]')
+        members = [a for a, t in c.plan.assignments.items() if t == task]
+        text = card.inner_text()
+        assert all(m in text for m in members) and "strategy" in text
+        assert card.locator(".bar").count() == len(LIBRARY.traits)
+    page.wait_for_selector("#library svg.dendrogram")
+    assert page.locator("#library [data-library-task]").count() == len(LIBRARY.tasks)
+    assert page.locator("#timeline li[data-kind=join]").count() >= 13
+    # a robot's process is killed: the page shows it lost and the re-plan, unprompted
+    before = c.plan.number
+    fleet.kill("ground-3")
+    page.wait_for_selector('tr[data-agent="ground-3"] .state.lost', timeout=10_000)
+    page.wait_for_selector("#timeline li[data-kind=loss]:has-text('ground-3 lost')")
+    assert wait(lambda: c.plan.number > before and "ground-3" not in c.plan.assignments)
+    page.wait_for_function(f"() => document.querySelector('#plan').textContent.includes("
+                           f"'plan {c.plan.number}')", timeout=10_000)
+    shown = [m for t in page.locator("#tasks .members").all_inner_texts()
+             for m in t.removeprefix("members: ").split(", ")]
+    assert "ground-3" not in shown and "ground-1" in shown
+    # the operator records a demonstration for the team that is left
+    page.wait_for_selector("#demo-grid th:has-text('ground (4)')", timeout=10_000)
+    chosen = {"move_debris": {"ground": 4}, "search_urban": {"aerial": 4},
+              "retrieve_narrow": {"mini_ground": 3, "mini_aerial": 1}}
+    for task, counts in chosen.items():
+        for species, n in counts.items():
+            page.fill(f'#demo-grid input[data-task="{task}"][data-species="{species}"]', str(n))
+    page.fill("#operator", "alice")
+    page.click("#save")
+    page.wait_for_selector("#demo-result.ok", timeout=10_000)
+    page.wait_for_selector("#timeline li[data-kind=demonstration]:has-text('alice')")
+    # more robots than the team has: refused with the reason, nothing published
+    page.fill('#demo-grid input[data-task="move_debris"][data-species="ground"]', "5")
+    page.click("#save")
+    page.wait_for_selector("#demo-result.bad", timeout=10_000)
+    assert "ground" in page.inner_text("#demo-result")
+    assert errors == []
+    page.close()
+    rec.close()
+    demos = [m.data for m in logs.read(tmp_path / "log.mcap")
+             if m.message_type == "demonstration/1"]
+    assert len(demos) == 1
+    assert demos[0]["assignment"] == chosen and demos[0]["operator"] == "alice"
+    team = {s["name"]: s["count"] for s in demos[0]["species"]}
+    assert team["ground"] == 4 and team["aerial"] == 4
+
+
+def test_the_console_serves_only_its_own_files_and_refuses_foreign_posts(live):
+    _, console, _, _ = live
+
+    def get(path):
+        try:
+            with urllib.request.urlopen(console.url.rstrip("/") + path, timeout=5) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+
+    assert get("/")[0] == 200 and get("/app.js")[0] == 200
+    for path in ("/../pyproject.toml", "/%2e%2e/README.md", "/console.py", "/api/nothing"):
+        assert get(path)[0] == 404, path
+    state = json.loads(get("/api/state")[1])
+    assert state["fleet"] == "robotarium" and "agents" in state
+
+    def post(body: bytes, origin: str | None = None):
+        req = urllib.request.Request(console.url + "api/demonstration", data=body,
+                                     headers={"Content-Type": "application/json",
+                                              **({"Origin": origin} if origin else {})})
+        try:
+            with urllib.request.urlopen(req, timeout=5) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read())
+
+    assert post(b'{"assignment": {}}', "http://evil.example")[0] == 403
+    code, reply = post(b"{not json")
+    assert code == 400 and reply["error"]
+    code, reply = post(b'{"assignment": {"move_debris": {"ground": 1}}, "operator": 5}')
+    assert code == 400 and "operator" in reply["error"]
+    assert console.rejections.total == 2
