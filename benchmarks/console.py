@@ -71,7 +71,7 @@ def main() -> None:
                                    f".includes('plan {n}:')", polling=5, timeout=10_000)
             t_plan = time.perf_counter() - t0
             with seen:
-                seen.wait_for(lambda: aid in gone, 5)
+                seen.wait_for(lambda aid=aid: aid in gone, 5)
             rows.append((gone[aid] - t0, t_lost, t_plan))
             time.sleep(0.5)
         browser.close()

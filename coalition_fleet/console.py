@@ -90,14 +90,19 @@ class Console:
         return f"http://{self.host}:{self.port}/"
 
     def start(self) -> Console:
-        s = self.session = zenoh.open(self.config)
+        # the port first: a taken one must fail before a Zenoh session exists to be left open
+        self.server = ThreadingHTTPServer((self.host, self.port), _handler(self))
+        self.server.daemon_threads = True
+        self.port = self.server.server_address[1]
+        try:
+            s = self.session = zenoh.open(self.config)
+        except zenoh.ZError:
+            self.server.server_close()
+            raise
         base = self.keys.base
         self._subs = [s.declare_subscriber(f"{base}/**", self._on_sample),
                       s.liveliness().declare_subscriber(self.keys.agents("alive"),
                                                         self._on_alive, history=True)]
-        self.server = ThreadingHTTPServer((self.host, self.port), _handler(self))
-        self.server.daemon_threads = True
-        self.port = self.server.server_address[1]
         self._threads = [threading.Thread(target=self.server.serve_forever, daemon=True,
                                           name="console-http"),
                          threading.Thread(target=self._poll, daemon=True, name="console-poll")]

@@ -102,3 +102,35 @@ def test_example_demonstrations_are_reproducible(tmp_path):
     assert out.returncode == 0, out.stderr
     assert json.loads((tmp_path / "d.json").read_text()) == json.loads(
         (ROOT / "examples" / "robotarium-demos.json").read_text())
+
+
+def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_error():
+    import socket
+    import urllib.request
+
+    from test_bus import LIBRARY, free_port
+
+    from coalition_fleet.coordinator import Coordinator, router_config
+    from coalition_fleet.fleets import TaskSpec
+
+    zport, web = free_port(), free_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    with Coordinator("robotarium", [TaskSpec(t) for t in LIBRARY.task_names], LIBRARY,
+                     router_config([ep])):
+        proc = subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "operator",
+                                 "console", "--fleet", "robotarium", "--connect", ep,
+                                 "--port", str(web), "--seconds", "6"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{web}/" in line
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/api/state", timeout=5) as r:
+            assert json.loads(r.read())["fleet"] == "robotarium"
+        assert proc.wait(timeout=30) == 0
+        with socket.socket() as taken:
+            taken.bind(("127.0.0.1", 0))
+            taken.listen()
+            busy = taken.getsockname()[1]
+            r = _cli("operator", "console", "--connect", ep, "--port", str(busy),
+                     "--seconds", "1")
+        assert r.returncode == 2 and "cannot serve on 127.0.0.1" in r.stderr
+        assert "Traceback" not in r.stderr
