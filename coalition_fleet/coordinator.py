@@ -29,6 +29,7 @@ from .solver import FEAS_TOL, allocate
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SOLVE_LIMIT_S = 10.0  # the most an ad-hoc solve query may take
+REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 
 
 def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
@@ -63,7 +64,8 @@ class Coordinator:
                  config: zenoh.Config | None = None, *, grouping: str = "species",
                  debounce_s: float = 0.05, time_limit_s: float = 2.0,
                  explain_alternatives: bool = True,
-                 mavlink_lost_after_s: float = LOST_AFTER_S) -> None:
+                 mavlink_lost_after_s: float = LOST_AFTER_S,
+                 refusal_retry_s: float = REFUSAL_RETRY_S) -> None:
         self.keys = Keys(fleet)
         names = {t.name for t in library.tasks}
         unknown = [t.name for t in tasks if t.name not in names]
@@ -104,8 +106,9 @@ class Coordinator:
         # change traits or their link comes back)
         self.bridge = MavlinkBridge(self._on_vehicle, lost_after_s=mavlink_lost_after_s)
         self.vehicle_lost: set[str] = set()
-        self.mission_refused: dict[str, str] = {}  # agent → why
+        self.mission_refused: dict[str, tuple[str, float]] = {}  # agent → (why, retry at)
         self.mission_errors = 0
+        self.refusal_retry_s = refusal_retry_s
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
@@ -196,10 +199,10 @@ class Coordinator:
 
     def _attach_vehicle(self, agent: Agent) -> None:
         m = agent.mavlink
-        if m is None:
-            if self.bridge.online(agent.id) is not None:  # it stopped declaring a vehicle
-                self.bridge.detach(agent.id)
-                self.vehicle_lost.discard(agent.id)
+        if m is None:  # (no longer) a vehicle: nothing to wait for
+            self.bridge.detach(agent.id)
+            self.vehicle_lost.discard(agent.id)
+            self.mission_refused.pop(agent.id, None)
             return
         try:
             self.bridge.attach(agent.id, m["system"], m["component"], m["endpoint"])
@@ -287,6 +290,9 @@ class Coordinator:
                 self._reject(sample.key_expr, f"status for unknown task {task!r}")
                 return
             if self._sent.get(aid, (None,))[0] != task:
+                if not self._available(aid):  # planned around: its news is stale, not bad
+                    log.debug("status from %s, planned around, for %r", aid, task)
+                    return
                 self._reject(sample.key_expr, f"status for task {task!r}, which {aid!r} is "
                              "not assigned to")
                 return
@@ -298,7 +304,8 @@ class Coordinator:
     def _plan_loop(self) -> None:
         last = -np.inf
         while not self._stop.is_set():
-            self._dirty.wait()
+            if not self._dirty.wait(self._retry_refused()):
+                continue  # woken by a refusal's retry time: _retry_refused marks it
             if self._stop.is_set():
                 return
             # An event after a quiet spell is planned at once; events that follow a plan
@@ -315,6 +322,19 @@ class Coordinator:
     def _available(self, aid: str) -> bool:
         return aid in self.alive and aid not in self.released and \
             aid not in self.vehicle_lost and aid not in self.mission_refused
+
+    def _retry_refused(self) -> float | None:
+        """Units whose mission was refused are tried again after REFUSAL_RETRY_S (a busy or
+        not-yet-ready autopilot gets another chance; one that keeps refusing costs one
+        attempt per period); returns the seconds to the next such retry."""
+        now = time.monotonic()
+        with self._lock:
+            due = [a for a, (_, at) in self.mission_refused.items() if at <= now]
+            for aid in due:
+                del self.mission_refused[aid]
+                self._mark(f"agent {aid}: trying its vehicle again after a refused mission")
+            later = [at - now for _, at in self.mission_refused.values()]
+        return min(later) if later else None
 
     def set_tasks(self, tasks: Sequence[TaskSpec]) -> None:
         """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies."""
@@ -475,11 +495,9 @@ class Coordinator:
                 if e.agent not in self.vehicle_lost:
                     self.vehicle_lost.add(e.agent)
                     self._mark(f"agent {e.agent}: vehicle lost ({e.detail})")
-            elif e.kind == "online":
-                back = e.agent in self.vehicle_lost or e.agent in self.mission_refused
-                self.vehicle_lost.discard(e.agent)
-                self.mission_refused.pop(e.agent, None)
-                if back:
+            elif e.kind == "online":  # a refusal stands until its retry time
+                if e.agent in self.vehicle_lost:
+                    self.vehicle_lost.discard(e.agent)
                     self._mark(f"agent {e.agent}: vehicle heartbeat back")
             elif e.kind in ("refused", "failed"):
                 self.mission_errors += 1
@@ -488,7 +506,8 @@ class Coordinator:
                 text = f"agent {e.agent}: mission for {e.task or 'release'} {e.kind} ({what})"
                 # a refused mission for the task it holds: plan around the unit
                 if e.task is not None and e.task == held and e.agent not in self.mission_refused:
-                    self.mission_refused[e.agent] = f"mission for {e.task} {e.kind}: {what}"
+                    self.mission_refused[e.agent] = (f"mission for {e.task} {e.kind}: {what}",
+                                                     time.monotonic() + self.refusal_retry_s)
                     self._mark(text)
                 else:
                     self._event(text)
@@ -498,9 +517,11 @@ class Coordinator:
 
     # ------------------------------------------------------------------ queries
     def team_snapshot(self) -> list[dict]:
-        """The live team as a demonstrations document's "species" (traits in library order)."""
+        """The team plans are made for, as a demonstrations document's "species" (traits in
+        library order): live agents, less released ones and units without a working
+        vehicle."""
         with self._lock:
-            reg = self.registry.snapshot(a for a in self.registry.agents if a in self.alive)
+            reg = self.registry.snapshot(a for a in self.registry.agents if self._available(a))
             if not reg.agents:
                 return []
             team, _ = reg.team()
@@ -517,7 +538,7 @@ class Coordinator:
                     "released": sorted(self.released), "finished": dict(self.finished),
                     "vehicles": self.bridge.states(),
                     "vehicle_lost": sorted(self.vehicle_lost),
-                    "mission_refused": dict(self.mission_refused),
+                    "mission_refused": {a: why for a, (why, _) in self.mission_refused.items()},
                     "mission_errors": self.mission_errors,
                     "acknowledged": {a: p for a, p in self.acks.items()},
                     "rejections": {"total": self.rejections.total,

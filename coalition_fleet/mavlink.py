@@ -83,10 +83,24 @@ def connect(endpoint: str, source_system: int = GCS_SYSTEM,
                                       source_component=source_component, dialect="common")
 
 
-def _from(msg, system: int, component: int) -> bool:
+# answers worth trying again (a busy or interrupted vehicle), unlike refusals such as DENIED
+TRANSIENT = {mav.MAV_MISSION_ERROR, mav.MAV_MISSION_OPERATION_CANCELLED,
+             mav.MAV_MISSION_INVALID_SEQUENCE}
+
+
+def _from(conn, msg, system: int, component: int) -> bool:
+    """A mission answer from the vehicle, to us (not to another ground station)."""
     return msg.get_srcSystem() == system and component in (0, msg.get_srcComponent()) and \
         getattr(msg, "mission_type", MISSION) == MISSION and \
-        getattr(msg, "target_system", GCS_SYSTEM) in (0, GCS_SYSTEM)
+        getattr(msg, "target_system", conn.mav.srcSystem) in (0, conn.mav.srcSystem) and \
+        getattr(msg, "target_component", conn.mav.srcComponent) in (0, conn.mav.srcComponent)
+
+
+def _drain(conn, observe: Observer | None) -> None:
+    """Answers left from an earlier transaction go; everything else is still seen."""
+    while (msg := conn.recv_match(blocking=False)) is not None:
+        if observe is not None and not msg.get_type().startswith("MISSION_"):
+            observe(msg)
 
 
 def _await(conn, types: tuple[str, ...], system: int, component: int, timeout_s: float,
@@ -96,7 +110,7 @@ def _await(conn, types: tuple[str, ...], system: int, component: int, timeout_s:
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
         msg = conn.recv_match(blocking=True, timeout=min(left, 0.1))
-        if msg is not None and msg.get_type() in types and _from(msg, system, component):
+        if msg is not None and msg.get_type() in types and _from(conn, msg, system, component):
             return msg
         if observe is not None:
             observe(msg)
@@ -107,9 +121,12 @@ def upload(conn, items: list[Item], target_system: int, target_component: int,
            timeout_s: float = ITEM_TIMEOUT_S, retries: int = RETRIES,
            observe: Observer | None = None) -> int:
     """Upload `items` as the vehicle's mission; returns the MAV_MISSION_RESULT it acknowledged
-    (MAV_MISSION_ACCEPTED = 0).  Raises UploadError if the vehicle stops answering."""
+    (MAV_MISSION_ACCEPTED = 0).  Raises UploadError if the vehicle stops answering; any abort
+    (also by `observe` raising) cancels the transfer on the vehicle."""
+    n = len(items)
+
     def send_count():
-        conn.mav.mission_count_send(target_system, target_component, len(items), MISSION)
+        conn.mav.mission_count_send(target_system, target_component, n, MISSION)
 
     def send_item(seq: int):
         it = items[seq]
@@ -118,38 +135,44 @@ def upload(conn, items: list[Item], target_system: int, target_component: int,
             it.param1, 0, 0, 0, int(round(it.lat * 1e7)), int(round(it.lon * 1e7)), it.alt,
             MISSION)
 
-    while conn.recv_match(blocking=False) is not None:  # answers to an earlier transaction
-        pass
+    _drain(conn, observe)
     send_count()
     last: int | None = None  # the last item sent: what to resend when the vehicle is quiet
     tries = 0
-    while True:
-        msg = _await(conn, ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"),
-                     target_system, target_component, timeout_s, observe)
-        if msg is None:
-            tries += 1
-            if tries > retries:
-                conn.mav.mission_ack_send(target_system, target_component,
-                                          mav.MAV_MISSION_OPERATION_CANCELLED, MISSION)
-                raise UploadError(f"vehicle {target_system}:{target_component} did not answer "
-                                  f"after {retries} retries")
-            send_count() if last is None else send_item(last)
-            continue
-        if msg.get_type() == "MISSION_ACK":
-            return int(msg.type)
-        seq = int(msg.seq)
-        if not 0 <= seq < len(items):
-            continue  # a request out of range: the vehicle will time out and ask again
-        send_item(seq)
-        last, tries = seq, 0
+    # a vehicle that keeps asking must still finish: a bound on the whole transfer
+    give_up = time.monotonic() + timeout_s * (n + 1) * (retries + 1)
+    try:
+        while True:
+            msg = _await(conn, ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"),
+                         target_system, target_component, timeout_s, observe)
+            if msg is None or time.monotonic() > give_up:
+                tries += 1
+                if tries > retries or time.monotonic() > give_up:
+                    raise UploadError(f"vehicle {target_system}:{target_component} did not "
+                                      f"answer after {retries} retries")
+                send_count() if last is None else send_item(last)
+                continue
+            if msg.get_type() == "MISSION_ACK":
+                code = int(msg.type)
+                if code == mav.MAV_MISSION_ACCEPTED and n and last != n - 1:
+                    continue  # a late ACK of an earlier transfer, not of this one
+                return code
+            seq = int(msg.seq)
+            if not 0 <= seq < n:
+                continue  # a request out of range: the vehicle will time out and ask again
+            send_item(seq)
+            last, tries = seq, 0
+    except BaseException:
+        conn.mav.mission_ack_send(target_system, target_component,
+                                  mav.MAV_MISSION_OPERATION_CANCELLED, MISSION)
+        raise
 
 
 def clear(conn, target_system: int, target_component: int,
           timeout_s: float = ITEM_TIMEOUT_S, retries: int = RETRIES,
           observe: Observer | None = None) -> int:
     """Clear the vehicle's mission (MISSION_CLEAR_ALL); returns the ack's result code."""
-    while conn.recv_match(blocking=False) is not None:
-        pass
+    _drain(conn, observe)
     for _ in range(retries + 1):
         conn.mav.mission_clear_all_send(target_system, target_component, MISSION)
         msg = _await(conn, ("MISSION_ACK",), target_system, target_component, timeout_s,

@@ -17,17 +17,20 @@ class SimulatedVehicle:
 
     `mission` is the last accepted mission; `current` the item being flown (-1: none);
     `reached` the items reached, in order.  `silent`, `drop` and `refuse` may be changed at
-    any time; `legacy` asks for items with the deprecated MISSION_REQUEST.
+    any time; `legacy` asks for items with the deprecated MISSION_REQUEST; `busy` answers
+    that many uploads with MAV_MISSION_ERROR first, as PX4 does while it is busy.
     """
 
     def __init__(self, port: int = 0, system: int = 1, component: int = 1, *,
-                 drop: float = 0.0, refuse: bool = False, legacy: bool = False, seed: int = 0,
+                 drop: float = 0.0, refuse: bool = False, legacy: bool = False, busy: int = 0,
+                 seed: int = 0,
                  request_timeout_s: float = 0.3, item_s: float = 1.0) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system,
                                                source_component=component, dialect="common")
         self.port = self.conn.port.getsockname()[1]
         self.system, self.component = system, component
         self.drop, self.refuse, self.legacy, self.silent = drop, refuse, legacy, False
+        self.busy = busy
         self.rng = random.Random(seed)
         self.request_timeout_s = request_timeout_s
         self.item_s = item_s  # flight time per mission item
@@ -143,6 +146,10 @@ class SimulatedVehicle:
         ack = self.conn.mav.mission_ack_send
         if self.refuse:
             self._send(ack, *gcs, mav.MAV_MISSION_DENIED, MISSION)
+            return None
+        if self.busy > 0:
+            self.busy -= 1
+            self._send(ack, *gcs, mav.MAV_MISSION_ERROR, MISSION)
             return None
         request = self.conn.mav.mission_request_send if self.legacy else \
             self.conn.mav.mission_request_int_send

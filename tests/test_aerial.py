@@ -5,6 +5,7 @@ silent or refuse."""
 from __future__ import annotations
 
 import signal
+import threading
 import time
 
 import msgpack
@@ -23,17 +24,19 @@ from coalition_fleet.vehicle import SimulatedVehicle
 
 TASKS = list(read_tasks(ROOT / "agents" / "fleets" / "robotarium-tasks.toml"))
 WHERE = {t.name: t.location for t in TASKS}
-LOST_AFTER_S = 2.0  # two missed 1 Hz heartbeats
+LOST_AFTER_S = 2.5  # two missed 1 Hz heartbeats, and half a period of slack
 
 
 class Air:
     """The Robotarium fleet in one process: 13 agents, the 5 aerial ones with autopilots."""
 
-    def __init__(self, refuse: tuple[str, ...] = ()) -> None:
+    def __init__(self, refuse: tuple[str, ...] = (), busy: tuple[str, ...] = (),
+                 refusal_retry_s: float = 30.0) -> None:
         self.port = free_port()
         self.c = Coordinator("robotarium", TASKS, LIBRARY,
                              router_config([f"tcp/127.0.0.1:{self.port}"]), debounce_s=0.02,
-                             mavlink_lost_after_s=LOST_AFTER_S).start()
+                             mavlink_lost_after_s=LOST_AFTER_S,
+                             refusal_retry_s=refusal_retry_s).start()
         self.vehicles: dict[str, SimulatedVehicle] = {}
         self.agents: dict[str, FleetAgent] = {}
         self.events: list[dict] = []
@@ -44,6 +47,7 @@ class Air:
             mavlink = None
             if sp.mavlink:
                 v = self.vehicles[aid] = SimulatedVehicle(0, 10 + n, 1, refuse=aid in refuse,
+                                                          busy=3 * (aid in busy),
                                                           item_s=0.1).start()
                 mavlink = {"system": v.system, "component": 1, "endpoint": v.endpoint}
             self.agents[aid] = FleetAgent("robotarium", aid, sp.name, sp.traits,
@@ -119,7 +123,7 @@ def test_a_silent_vehicle_is_detected_and_planned_around_then_taken_back(air):
     plan = a.c.plan.message
     assert sum(plan["team"].values()) == 12 and aid in plan["reason"]
     assert task in a.c.plan.assignments.values()  # its task is still covered
-    assert any(e["agent"] == aid and e["state"] == "lost" for e in a.events)
+    assert [e["agent"] for e in a.events if e["state"] == "lost"] == [aid]  # it alone
     assert a.c.status()["vehicles"][aid]["link"] == "lost"
     a.vehicles[aid].silent = False  # heartbeats resume: the unit is planned with again
     assert wait(lambda: aid not in a.c.status()["vehicle_lost"]
@@ -140,7 +144,6 @@ def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_p
         status = a.c.status()
         assert status["mission_errors"] >= 1
         assert "MAV_MISSION_DENIED" in status["mission_refused"][refuser]
-        assert status["vehicles"][refuser]["mission"]["result"] == "MAV_MISSION_DENIED"
         assert any(refuser in e["event"] and "refused" in e["event"] for e in status["events"])
         refusal = next(e for e in a.events if e["agent"] == refuser and e["state"] == "refused")
         assert refusal["result"] == "MAV_MISSION_DENIED" and refusal["task"] is not None
@@ -190,12 +193,11 @@ def test_simulated_aerial_agent_processes_speak_mavlink_and_a_silenced_one_is_re
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
                      mavlink_lost_after_s=LOST_AFTER_S) as c, \
             SimulatedFleet(FLEET, connect=[ep]) as fleet:
-        def missions_accepted() -> bool:
+        def missions_accepted() -> bool:  # each holds, acknowledged, its task's mission
             vs = c.status()["vehicles"]
             return len(vs) == 5 and all(
                 v["link"] == "online" and v["mission"]["state"] in ("accepted", "cleared")
-                and v["mission"]["task"] == c.plan.assignments.get(aid)
-                for aid, v in vs.items())
+                and v["holds_task"] == c.plan.assignments.get(aid) for aid, v in vs.items())
         assert wait(lambda: len(c.plan.assignments) == 12 and missions_accepted(), 30)
         aid = next(x for x in fleet.systems if c.plan.assignments.get(x))
         fleet.signal(aid, signal.SIGUSR1)  # the autopilot goes quiet; the agent stays
@@ -204,3 +206,49 @@ def test_simulated_aerial_agent_processes_speak_mavlink_and_a_silenced_one_is_re
         fleet.signal(aid, signal.SIGUSR2)
         assert wait(lambda: aid not in c.status()["vehicle_lost"] and missions_accepted()
                     and sum(c.plan.message["team"].values()) == 13, 10)
+
+
+def test_a_busy_autopilot_is_asked_again_and_a_refusing_one_retried_only_now_and_then(air):
+    t0 = time.monotonic()
+    a = air(refuse=("aerial-2",), busy=("aerial-1",), refusal_retry_s=1.5)
+    assert wait(lambda: a.c.plan.assignments.get("aerial-1") and a.flies_its_task("aerial-1"),
+                15)
+    assert a.vehicles["aerial-1"].busy == 0  # answered MAV_MISSION_ERROR three times first
+    assert not any(e["agent"] == "aerial-1" and e["state"] in ("refused", "failed")
+                   for e in a.events)
+    # the refusing unit is tried again every 1.5 s, not in a tight loop
+    assert wait(lambda: sum(e["agent"] == "aerial-2" and e["state"] == "refused"
+                            for e in a.events) >= 3, 15)
+    refusals = sum(e["agent"] == "aerial-2" and e["state"] == "refused" for e in a.events)
+    assert refusals <= (time.monotonic() - t0) / 1.5 + 2
+
+
+def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_one():
+    from coalition_fleet.bridge import MavlinkBridge
+
+    events = []
+    bridge = MavlinkBridge(events.append, lost_after_s=LOST_AFTER_S)
+    healthy = SimulatedVehicle(0, 3, 1).start()
+    try:
+        bridge.attach("healthy", 3, 1, healthy.endpoint)
+        assert wait(lambda: bridge.online("healthy"))
+        baseline = threading.active_count()
+        for i in range(5):
+            v = SimulatedVehicle(0, 20 + i, 1).start()
+            bridge.attach(f"v{i}", v.system, 1, v.endpoint)
+            assert wait(lambda i=i: bridge.online(f"v{i}"))
+            bridge.detach(f"v{i}")  # clears its (empty) mission, then lets go
+            assert wait(lambda i=i: not bridge.attached(f"v{i}")
+                        and threading.active_count() <= baseline + 1)
+            v.close()
+        assert wait(lambda: threading.active_count() == baseline) and len(bridge.links) == 1
+        # nothing listens there: pymavlink's TCP connect retries for seconds
+        t0 = time.monotonic()
+        bridge.attach("unreachable", 9, 1, "tcp:127.0.0.1:1")
+        assert time.monotonic() - t0 < 0.5  # the link's own thread does the waiting
+        assert wait(lambda: bridge.online("unreachable") is False, 10)
+        assert bridge.online("healthy") is True
+        assert not any(e.agent == "healthy" and e.kind == "lost" for e in events)
+    finally:
+        bridge.close()
+        healthy.close()

@@ -102,3 +102,35 @@ def test_a_refused_mission_is_reported_and_a_silent_vehicle_detected(link):
     silent.silent = True
     with pytest.raises(UploadError, match="did not answer"):
         upload(conn2, mission_for(LOCATION), 7, 1, timeout_s=0.2, retries=2)
+
+
+def test_a_late_ack_of_an_earlier_upload_is_not_taken_for_this_one():
+    """A scripted vehicle (real MAVLink on UDP) sends a stale MISSION_ACK first."""
+    import threading
+
+    from coalition_fleet.mavlink import GCS_COMPONENT, GCS_SYSTEM, mavutil
+
+    port = free_udp_port()
+    vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=7,
+                                         source_component=1, dialect="common")
+    conn = connect(f"udpout:127.0.0.1:{port}")
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(code=upload(conn, mission_for(LOCATION), 7, 1,
+                                                               timeout_s=1.0)))
+    t.start()
+    try:
+        assert vehicle.recv_match(type="MISSION_COUNT", blocking=True, timeout=5).count == 3
+        ack = vehicle.mav.mission_ack_send
+        ack(GCS_SYSTEM, GCS_COMPONENT, mav.MAV_MISSION_ACCEPTED, 0)  # the previous upload's
+        got = []
+        for seq in range(3):
+            vehicle.mav.mission_request_int_send(GCS_SYSTEM, GCS_COMPONENT, seq, 0)
+            item = vehicle.recv_match(type="MISSION_ITEM_INT", blocking=True, timeout=5)
+            got.append(None if item is None else item.seq)
+        ack(GCS_SYSTEM, GCS_COMPONENT, mav.MAV_MISSION_ACCEPTED, 0)
+        t.join(timeout=5)
+        assert got == [0, 1, 2] and out["code"] == mav.MAV_MISSION_ACCEPTED
+    finally:
+        t.join(timeout=10)
+        vehicle.close()
+        conn.close()
