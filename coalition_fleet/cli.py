@@ -158,6 +158,30 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def cmd_router(args) -> int:
+    import zenoh
+
+    from .coordinator import router_config
+
+    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    config = router_config(listen, args.connect or [], args.zenoh_config)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot start the router: {exc}") from None
+    _console().print(f"zenoh router {session.zid()} on {', '.join(listen)}", highlight=False)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    return 0
+
+
 def cmd_coordinator(args) -> int:
 
     from .coordinator import Coordinator, router_config
@@ -469,6 +493,15 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--rotate-s", type=float, metavar="S")
     co.add_argument("--seconds", type=float, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
+
+    ro = sub.add_parser("router", help="a plain Zenoh router (coordinators and agents meet "
+                                       "there, so none of them is the network)")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="default tcp/127.0.0.1:7447; repeatable")
+    ro.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers")
+    ro.add_argument("--zenoh-config", metavar="FILE")
+    ro.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    ro.set_defaults(func=cmd_router)
 
     rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
     rc.add_argument("--fleet", default="demo")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Sequence
@@ -29,6 +30,7 @@ from .solver import FEAS_TOL, allocate
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SOLVE_LIMIT_S = 10.0  # the most an ad-hoc solve query may take
+SETTLE_S = 3.0  # a new leader waits at most this for every present agent to advertise
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 
 
@@ -65,7 +67,8 @@ class Coordinator:
                  debounce_s: float = 0.05, time_limit_s: float = 2.0,
                  explain_alternatives: bool = True,
                  mavlink_lost_after_s: float = LOST_AFTER_S,
-                 refusal_retry_s: float = REFUSAL_RETRY_S) -> None:
+                 refusal_retry_s: float = REFUSAL_RETRY_S,
+                 settle_s: float = SETTLE_S) -> None:
         self.keys = Keys(fleet)
         names = {t.name for t in library.tasks}
         unknown = [t.name for t in tasks if t.name not in names]
@@ -97,6 +100,16 @@ class Coordinator:
         self._last_advert: dict[str, bytes] = {}  # agent → its last accepted payload
         self._published_tasks: dict | None = None
         self.epoch = time.time_ns()  # orders our assignments after any earlier coordinator's
+        # leadership: the oldest live candidate leads, the others stand by (docs/protocol.md)
+        self.candidate = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
+        self.candidates: set[str] = set()
+        self.leading = False
+        self.started_at = time.monotonic()
+        self.led_at: float | None = None  # when this coordinator last took the lead
+        self.settle_s = settle_s
+        self._holds: dict[str, str | None] = {}  # agent → the task it says it holds
+        self._queryables: list = []
+        self._led_plans = 0  # plans published since this coordinator last took the lead
         self._sent: dict[str, tuple] = {}  # agent → (task, strategy, coalition, relaxed) sent
         self._told: set[str] = set()  # agents this coordinator has sent an assignment to
         self._resend: set[str] = set()  # agents to tell again (restarted processes)
@@ -114,22 +127,81 @@ class Coordinator:
     def start(self) -> Coordinator:
         s = self.session = zenoh.open(self.config)
         k = self.keys
-        self._token = s.liveliness().declare_token(k.coordinator("alive"))
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs = [
             s.liveliness().declare_subscriber(k.agents("alive"), self._on_alive, history=True),
             s.declare_subscriber(k.agents("advertisement"), self._on_advert),
             s.declare_subscriber(k.agents("ack"), self._on_ack),
             s.declare_subscriber(k.agents("status"), self._on_status),
+            s.liveliness().declare_subscriber(k.coordinator("candidate/*"), self._on_candidate,
+                                              history=True),
         ]
+        self._candidacy = s.liveliness().declare_token(
+            k.coordinator(f"candidate/{self.candidate}"))
+        self._token = s.liveliness().declare_token(k.coordinator("alive"))  # agents re-advertise
+        self._planner = threading.Thread(target=self._plan_loop, daemon=True, name="planner")
+        self._planner.start()
+        self._mark("coordinator started")
+        self._elect()
+        return self
+
+    # ------------------------------------------------------------------ leadership
+    def _on_candidate(self, sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.candidates.add(name)
+            else:
+                self.candidates.discard(name)
+        self._elect(joined=sample.kind == zenoh.SampleKind.PUT and name != self.candidate)
+
+    @staticmethod
+    def _seniority(name: str) -> tuple[int, str]:
+        head, _, rest = name.partition("-")
+        return (int(head) if head.isdigit() else 2**63, rest)
+
+    def _elect(self, joined: bool = False) -> None:
+        """Lead if we are the oldest live candidate, else stand by.  A leader that sees
+        another candidate appear re-stamps every assignment with a fresh epoch, so after a
+        healed split agents follow the one leader left, never a stale one."""
+        with self._lock:
+            if self.session is None or self._stop.is_set():
+                return
+            live = self.candidates | {self.candidate}
+            lead = min(live, key=self._seniority) == self.candidate
+            if lead and not self.leading:
+                self._take_lead()
+            elif not lead and self.leading:
+                self._stand_by()
+            elif lead and joined:
+                self.epoch = max(time.time_ns(), self.epoch + 1)
+                self._resend |= set(self.registry.agents)
+                self._mark("another coordinator appeared: assignments re-stamped")
+
+    def _take_lead(self) -> None:
+        s, k = self.session, self.keys
+        self.leading, self.led_at = True, time.monotonic()
+        self.epoch = max(time.time_ns(), self.epoch + 1)
+        self._told, self._sent = set(), {}  # everyone hears this leader's plan
+        self._led_plans = 0
+        self._published_tasks = None
         self._queryables = [s.declare_queryable(k.coordinator(leaf), handler) for leaf, handler in
                             (("status", self._q_status), ("plan", self._q_plan),
                              ("tasks", self._q_tasks), ("strategies", self._q_strategies),
                              ("solve", self._q_solve))]
-        self._planner = threading.Thread(target=self._plan_loop, daemon=True, name="planner")
-        self._planner.start()
-        self._mark("coordinator started")
-        return self
+        for agent in list(self.registry.agents.values()):
+            self._attach_vehicle(agent)
+        self._mark("leading the fleet")
+
+    def _stand_by(self) -> None:
+        self.leading = False
+        for q in self._queryables:
+            q.undeclare()
+        self._queryables = []
+        for aid in list(self.registry.agents):
+            self.bridge.detach(aid, clear_first=False)  # one ground station per vehicle
+        self._event("standing by: an older coordinator leads")
+        log.warning("fleet %s: another coordinator leads; standing by", self.keys.fleet)
 
     def close(self) -> None:
         self._stop.set()
@@ -177,6 +249,7 @@ class Coordinator:
                 self.acks.pop(aid, None)
                 self._sessions.pop(aid, None)
                 self.adverts.pop(aid, None)
+                self._holds.pop(aid, None)
                 self._last_advert.pop(aid, None)
                 self.released.discard(aid)
                 self.vehicle_lost.discard(aid)
@@ -198,6 +271,8 @@ class Coordinator:
         self._attach_vehicle(agent)
 
     def _attach_vehicle(self, agent: Agent) -> None:
+        if not self.leading:
+            return  # only the leader talks to vehicles
         m = agent.mavlink
         if m is None:  # (no longer) a vehicle: nothing to wait for
             self.bridge.detach(agent.id)
@@ -234,6 +309,7 @@ class Coordinator:
                 self._reject(key, str(exc))
                 return
         agent = Agent(aid, msg["species"], {t: float(v) for t, v in msg["traits"].items()}, m)
+        held = msg.get("holds")
         with self._lock:
             nonce = msg.get("session")
             if nonce is not None and self._sessions.get(aid, nonce) != nonce:
@@ -244,6 +320,7 @@ class Coordinator:
                 self._sessions[aid] = nonce
             known = aid in self.registry.agents
             self.adverts[aid] = agent
+            self._holds[aid] = held.get("task") if held else None
             if aid in self.alive:
                 self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
             if aid in self.registry.agents and self.registry.agents[aid] == agent:
@@ -313,11 +390,26 @@ class Coordinator:
             # losses costs one or two solves, not one per event.
             time.sleep(max(0.0, last + self.debounce_s - time.monotonic()))
             self._dirty.clear()
+            if not self.leading:
+                continue  # standing by: the registry follows the bus, nothing is published
+            self._settle()
             try:
                 self.replan()
             except Exception:  # a planning bug must not kill the daemon
                 log.exception("planning failed")
             last = time.monotonic()
+
+    def _settle(self) -> None:
+        """A new leader's first plan waits (at most `settle_s`) until every agent present has
+        advertised, so it is made for the whole team and keeps agents where they are."""
+        if self._led_plans > 0:
+            return
+        deadline = (self.led_at or time.monotonic()) + self.settle_s
+        while time.monotonic() < deadline and not self._stop.is_set():
+            with self._lock:
+                if self.alive <= set(self.adverts):
+                    return
+            time.sleep(0.01)
 
     def _available(self, aid: str) -> bool:
         return aid in self.alive and aid not in self.released and \
@@ -359,6 +451,8 @@ class Coordinator:
             why, self._why = self._why, []
             reg = self.registry.snapshot(a for a in self.registry.agents if self._available(a))
             before = dict(self.plan.assignments)
+            if not self._led_plans:  # new leader: keep agents on what they say they hold
+                before = {a: t for a, t in self._holds.items() if t is not None}
             sent_before = dict(self._sent)
             resend, self._resend = self._resend, set()
             number = self.plan.number + 1
@@ -461,6 +555,7 @@ class Coordinator:
             self.plan = PlanRecord(number, after, msg, time.time())
             self._told |= set(changed)
             self.plans_made += 1
+            self._led_plans += 1
             self._event(f"plan {number}: {msg['status']}, {len(changed)} agents told")
 
     # ------------------------------------------------------------------ MAVLink
@@ -532,6 +627,8 @@ class Coordinator:
         team = self.team_snapshot()
         with self._lock:
             return {"fleet": self.keys.fleet, "plan": self.plan.number,
+                    "role": "leader" if self.leading else "standby", "epoch": self.epoch,
+                    "coordinators": len(self.candidates | {self.candidate}),
                     "traits": list(self.traits), "tasks": [t.name for t in self.tasks],
                     "team": team,
                     "agents": sorted(self.registry.agents), "alive": sorted(self.alive),

@@ -80,6 +80,9 @@ class FleetAgent:
                                            congestion_control=zenoh.CongestionControl.BLOCK)
         self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
                                          self._on_assignment)
+        # a coordinator (re)starting or taking over hears from us at once, not in 2 s
+        self._coordinators = s.liveliness().declare_subscriber(
+            self.keys.coordinator("alive"), self._on_coordinator)
         self.advertise()
         if self.advertise_every_s > 0:  # late coordinators learn of us without asking
             self._ticker = threading.Thread(target=self._tick, daemon=True,
@@ -120,6 +123,10 @@ class FleetAgent:
                    "traits": dict(self.traits), "session": self._nonce}
             if self.mavlink:
                 msg["mavlink"] = dict(self.mavlink)
+            a = self.assignment
+            if a is not None:  # what we hold: a new coordinator keeps us on it if it can
+                msg["holds"] = {"epoch": int(a.get("epoch", 0)), "plan": int(a["plan"]),
+                                "task": a.get("task")}
             self._put(self._advert, msg)
 
     def update_traits(self, **traits: float) -> None:
@@ -152,6 +159,12 @@ class FleetAgent:
         self._put(self._status, msg)
 
     # ------------------------------------------------------------------ what we hear
+    def _on_coordinator(self, sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT and not self._stop.is_set():
+            try:
+                self.advertise()
+            except zenoh.ZError:
+                pass  # closing
     def _on_assignment(self, sample) -> None:
         try:
             msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
@@ -169,5 +182,6 @@ class FleetAgent:
         self.assigned_at = time.monotonic()
         if self.auto_ack:
             self.ack()
+        self.advertise()  # what we hold now, for a coordinator that takes over
         if self.on_assignment is not None:
             self.on_assignment(msg)

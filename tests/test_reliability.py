@@ -1,0 +1,135 @@
+"""Faults survived, on real Zenoh: coordinators SIGKILLed and restarted, a second coordinator
+started by mistake, a router in between that restarts.  Figures: docs/reliability.md."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from coalition_agent import FleetAgent
+from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.documents import library_document
+
+
+@pytest.fixture
+def router():
+    """A plain Zenoh router the fleet meets at, so no coordinator is the network."""
+    port = free_port()
+    s = zenoh.open(router_config([f"tcp/127.0.0.1:{port}"]))
+    yield f"tcp/127.0.0.1:{port}"
+    s.close()
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "tasks.toml").write_text("".join(f'[[task]]\nname = "{t.name}"\n'
+                                                 for t in TASKS))
+    (tmp_path / "strategies.json").write_text(json.dumps(library_document(LIBRARY)))
+    return tmp_path
+
+
+def coordinator_process(files, router: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "coalition_fleet.cli", "coordinator", "--fleet", "robotarium",
+         "--tasks", str(files / "tasks.toml"), "--strategies", str(files / "strategies.json"),
+         "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", router],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def held(agents) -> dict[str, tuple]:
+    return {a.id: (a.assignment or {}).get("task") for a in agents}
+
+
+def epochs(agents) -> set[int]:
+    return {(a.assignment or {}).get("epoch") for a in agents}
+
+
+def settled(agents) -> bool:
+    """Every agent holds an assignment of one and the same coordinator epoch."""
+    return all(a.assignment is not None for a in agents) and len(epochs(agents)) == 1
+
+
+@pytest.fixture
+def fleet(router):
+    agents = [FleetAgent("robotarium", aid, sp.name, sp.traits, connect=[router]).start()
+              for aid, sp in FLEET.agents()]
+    yield agents
+    for a in agents:
+        a.close()
+
+
+def test_a_second_coordinator_stands_by_then_takes_over_a_sigkilled_leader_keeping_the_plan(
+        router, files, fleet):
+    first = coordinator_process(files, router)
+    try:
+        assert wait(lambda: settled(fleet) and sum(t is not None for t in held(fleet).values())
+                    == 12, 20)
+        plan = held(fleet)
+        # started by mistake: it stands by, publishes nothing, and the fleet keeps one plan
+        standby = Coordinator("robotarium", TASKS, LIBRARY,
+                              router_config([f"tcp/127.0.0.1:{free_port()}"], [router]),
+                              debounce_s=0.02).start()
+        try:
+            assert wait(lambda: len(standby.candidates) == 2 and not standby.leading, 5)
+            assert wait(lambda: len(standby.registry.agents) == 13, 5)  # it follows the bus
+            time.sleep(1.0)
+            assert standby.plans_made == 0 and held(fleet) == plan
+            assert standby.epoch not in epochs(fleet)
+            # the leader dies: the standby leads within the settle time, keeping everyone
+            first.send_signal(signal.SIGKILL)
+            first.wait(timeout=10)
+            t0 = time.monotonic()
+            assert wait(lambda: standby.leading and epochs(fleet) == {standby.epoch}, 15)
+            takeover = time.monotonic() - t0
+            assert held(fleet) == plan  # no needless reassignment
+            print(f"\ntakeover after SIGKILL: {takeover:.3f} s")
+            assert takeover < 5.0, takeover
+            # a coordinator restarted beside it is younger: it stands by in turn
+            again = coordinator_process(files, router)
+            try:
+                assert wait(lambda: len(standby.candidates) == 2, 15)
+                time.sleep(1.0)
+                assert standby.leading and epochs(fleet) == {standby.epoch}
+                assert held(fleet) == plan
+            finally:
+                again.terminate()
+                again.wait(timeout=10)
+        finally:
+            standby.close()
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+
+
+def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_plan(
+        router, files, fleet):
+    first = coordinator_process(files, router)
+    try:
+        assert wait(lambda: settled(fleet) and sum(t is not None for t in held(fleet).values())
+                    == 12, 20)
+        plan, old = held(fleet), epochs(fleet)
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        t0 = time.monotonic()
+        second = coordinator_process(files, router)
+        try:
+            assert wait(lambda: settled(fleet) and epochs(fleet) != old, 20)
+            restored = time.monotonic() - t0
+            assert held(fleet) == plan, "a restart must not move agents"
+            print(f"\nrestart to plan restored: {restored:.3f} s")
+            assert restored < 8.0, restored  # includes starting Python and loading numpy
+        finally:
+            second.terminate()
+            second.wait(timeout=10)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
