@@ -1,0 +1,177 @@
+"""Churn and load on real Zenoh: many agents joining and leaving fast, and a thousand agents
+advertising at 1 Hz.  One Zenoh session stands in for many robots (a liveliness token and an
+advertisement per agent id), so a thousand agents cost one process.  Figures:
+docs/reliability.md."""
+
+from __future__ import annotations
+
+import random
+import resource
+import threading
+import time
+from collections import Counter
+
+import pytest
+import zenoh
+from coalition_agent import client_config
+from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.protocol import Keys, decode, encode
+
+SPECIES = {sp.name: sp.traits for sp in FLEET.species}
+
+
+class Crowd:
+    """Agents of one fleet, all in one client session: join, leave, advertise."""
+
+    def __init__(self, endpoint: str, fleet: str = "robotarium") -> None:
+        self.keys = Keys(fleet)
+        self.session = zenoh.open(client_config([endpoint]))
+        self.tokens: dict[str, zenoh.LivelinessToken] = {}
+        self.species: dict[str, str] = {}
+        self.joined: dict[str, list[float]] = {}  # agent → join times
+        self.lost: dict[str, list[float]] = {}  # agent → loss times
+
+    def advertise(self, aid: str) -> None:
+        self.session.put(self.keys.agent(aid, "advertisement"), encode(
+            {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
+             "traits": SPECIES[self.species[aid]], "session": "crowd"}))
+
+    def join(self, aid: str, species: str) -> None:
+        self.species[aid] = species
+        self.advertise(aid)
+        self.tokens[aid] = self.session.liveliness().declare_token(self.keys.agent(aid, "alive"))
+        self.joined.setdefault(aid, []).append(time.monotonic())
+
+    def leave(self, aid: str) -> None:
+        self.tokens.pop(aid).undeclare()
+        self.lost.setdefault(aid, []).append(time.monotonic())
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class Watcher:
+    """Every plan as the bus carried it, with when it arrived."""
+
+    def __init__(self, endpoint: str, fleet: str = "robotarium") -> None:
+        self.session = zenoh.open(client_config([endpoint]))
+        self.plans: list[tuple[float, dict]] = []
+        self.holding: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        k = Keys(fleet)
+        self.session.declare_subscriber(k.plan, self._on_plan)
+        self.session.declare_subscriber(k.agents("assignment"), self._on_assignment)
+
+    def _on_plan(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), "plan/1")
+        with self._lock:
+            self.plans.append((time.monotonic(), msg))
+
+    def _on_assignment(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), "assignment/1")
+        with self._lock:
+            old = self.holding.get(msg["agent"])
+            if old is None or (msg["epoch"], msg["plan"]) >= (old["epoch"], old["plan"]):
+                self.holding[msg["agent"]] = msg
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def check_plans(plans, crowd: Crowd, slack_s: float) -> int:
+    """Each plan: one task per agent, coalitions that respect its team, and no agent lost
+    more than `slack_s` before it arrived; returns how many plans were checked."""
+    for at, plan in plans:
+        if plan["status"] == "empty":
+            continue
+        members = [m for c in plan["coalitions"] for m in c["members"]]
+        assert len(members) == len(set(members)), f"plan {plan['plan']}: an agent twice"
+        assert set(members) == set(plan["assignments"])
+        used = Counter(crowd.species[m] for m in members)
+        assert all(used[s] <= plan["team"].get(s, 0) for s in used), plan["plan"]
+        for m in members:  # alive when the plan left, give or take the slack
+            joins = [t for t in crowd.joined[m] if t <= at]
+            losses = [t for t in crowd.lost.get(m, []) if joins and t >= joins[-1]]
+            assert joins, f"plan {plan['plan']} has {m}, who had not joined"
+            assert not losses or losses[0] > at - slack_s, \
+                f"plan {plan['plan']} still has {m}, lost {at - losses[0]:.2f} s before"
+    return len(plans)
+
+
+@pytest.fixture
+def bus():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
+        crowd, watcher = Crowd(ep), Watcher(ep)
+        yield c, crowd, watcher
+        crowd.close()
+        watcher.close()
+
+
+@pytest.mark.slow
+def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
+    c, crowd, watcher = bus
+    rng = random.Random(7)
+    names = list(SPECIES)
+    t0 = time.monotonic()
+    n = 0
+    while n < 1000:  # keep 20-120 agents present, joining and leaving at random
+        present = sorted(crowd.tokens)
+        if len(present) < 20 or (len(present) < 120 and rng.random() < 0.5):
+            crowd.join(f"r{n}", rng.choice(names))
+            n += 1
+        else:
+            crowd.leave(rng.choice(present))
+        time.sleep(0.01)
+    while crowd.tokens:
+        crowd.leave(sorted(crowd.tokens)[0])
+        time.sleep(0.01)
+    for i in range(30):  # a settled team at the end
+        crowd.join(f"last{i}", names[i % len(names)])
+    churn_s = time.monotonic() - t0
+    assert churn_s < 60
+    assert wait(lambda: len(c.registry.agents) == 30 and watcher.plans
+                and set(watcher.plans[-1][1]["assignments"]) <= set(crowd.tokens)
+                and sum(watcher.plans[-1][1]["team"].values()) == 30, 20)
+    time.sleep(0.5)
+    joins = sum(map(len, crowd.joined.values()))
+    losses = sum(map(len, crowd.lost.values()))
+    assert joins >= 1000 and losses >= 1000
+    checked = check_plans(list(watcher.plans), crowd, slack_s=1.0)
+    # no agent holds two assignments: what each was last told is what the last plan says
+    final = watcher.plans[-1][1]["assignments"]
+    for aid in crowd.tokens:
+        assert watcher.holding.get(aid, {}).get("task") == final.get(aid), aid
+    print(f"\nchurn: {joins} joins, {losses} losses in {churn_s:.1f} s; {checked} plans "
+          f"checked; coordinator made {c.plans_made} plans")
+
+
+def test_a_thousand_agents_advertising_at_one_hertz(bus):
+    c, crowd, watcher = bus
+    names = list(SPECIES)
+    for i in range(1000):
+        crowd.join(f"a{i}", names[i % len(names)])
+    assert wait(lambda: len(c.registry.agents) == 1000 and watcher.plans
+                and sum(watcher.plans[-1][1]["team"].values()) == 1000, 30)
+    cpu0, seen0, t0 = time.process_time(), c.adverts_seen, time.monotonic()
+    for _ in range(5):  # five seconds of 1 Hz advertising, one round per second
+        start = time.monotonic()
+        for aid in list(crowd.tokens):
+            crowd.advertise(aid)
+        time.sleep(max(0.0, 1.0 - (time.monotonic() - start)))
+    span = time.monotonic() - t0
+    assert wait(lambda: c.adverts_seen - seen0 >= 5000, 10)
+    cpu = (time.process_time() - cpu0) / span  # this process: coordinator and the crowd
+    # a loss is re-planned promptly under that load
+    before = c.plan.number
+    t1 = time.monotonic()
+    crowd.leave("a0")
+    assert wait(lambda: c.plan.number > before and "a0" not in c.plan.assignments, 5)
+    replan_s = time.monotonic() - t1
+    assert check_plans(list(watcher.plans), crowd, slack_s=1.0) > 0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\nload: 1000 agents at 1 Hz, {c.adverts_seen - seen0} adverts in {span:.1f} s, "
+          f"CPU {100 * cpu:.0f} % of a core (coordinator and crowd), peak RSS {rss:.0f} MiB, "
+          f"loss re-planned in {1000 * replan_s:.0f} ms")
