@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 
 import pytest
 import zenoh
@@ -133,3 +134,44 @@ def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_pl
         if first.poll() is None:
             first.kill()
             first.wait()
+
+
+def router_process(endpoint: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "router", "--listen",
+                          endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert "zenoh router" in p.stdout.readline()
+    return p
+
+
+def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = router_process(ep)
+    c = Coordinator("robotarium", TASKS, LIBRARY,
+                    router_config([f"tcp/127.0.0.1:{free_port()}"], [ep]),
+                    debounce_s=0.02).start()
+    agents = [FleetAgent("robotarium", aid, sp.name, sp.traits, connect=[ep]).start()
+              for aid, sp in FLEET.agents()]
+    try:
+        assert wait(lambda: settled(agents) and len(c.registry.agents) == 13, 20)
+        plan = held(agents)
+        r.send_signal(signal.SIGKILL)
+        r.wait(timeout=10)
+        assert wait(lambda: not c.alive, 10)  # the coordinator sees the fleet go
+        t0 = time.monotonic()
+        r = router_process(ep)
+        assert wait(lambda: len(c.alive) == 13 and settled(agents)
+                    and c.plan.number > 0 and set(c.plan.assignments) <= c.alive
+                    and sum(c.plan.message.get("team", {}).values()) == 13, 30)
+        converged = time.monotonic() - t0
+        print(f"\nrouter restart to a converged fleet: {converged:.2f} s")
+        # converged: every agent holds what the coordinator's plan says, and the plan has
+        # the same coalition sizes as before the router went away
+        assert held(agents) == {a.id: c.plan.assignments.get(a.id) for a in agents}
+        assert sorted(Counter(plan.values()).items(), key=str) == \
+            sorted(Counter(held(agents).values()).items(), key=str)
+    finally:
+        for a in agents:
+            a.close()
+        c.close()
+        r.kill()
+        r.wait()
