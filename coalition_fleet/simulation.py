@@ -24,6 +24,7 @@ class SimulatedFleet:
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     species: dict[str, SpeciesSpec] = field(default_factory=dict)
     systems: dict[str, int] = field(default_factory=dict)  # aerial agent → MAVLink system id
+    wrap: Sequence[str] = ()  # a command prefix, e.g. ("ip", "netns", "exec", "robots")
     _next: dict[str, int] = field(default_factory=dict)
 
     def start(self) -> SimulatedFleet:
@@ -34,7 +35,7 @@ class SimulatedFleet:
     def spawn(self, agent_id: str, sp: SpeciesSpec, *vehicle_options: str) -> subprocess.Popen:
         """Start one agent; aerial species (`mavlink = true`) run a simulated MAVLink vehicle
         too, with the next free system id (`vehicle_options`: e.g. "--vehicle-refuse")."""
-        cmd = [sys.executable, "-m", "coalition_agent.sim", "--fleet", self.spec.fleet,
+        cmd = [*self.wrap, sys.executable, "-m", "coalition_agent.sim", "--fleet", self.spec.fleet,
                "--id", agent_id, "--species", sp.name, "--traits", json.dumps(sp.traits)]
         for ep in self.connect:
             cmd += ["--connect", ep]

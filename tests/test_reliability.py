@@ -3,7 +3,10 @@ started by mistake, a router in between that restarts.  Figures: docs/reliabilit
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,6 +20,8 @@ from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.documents import library_document
+from coalition_fleet.fleets import FleetSpec
+from coalition_fleet.simulation import SimulatedFleet
 
 
 @pytest.fixture
@@ -175,3 +180,61 @@ def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
         c.close()
         r.kill()
         r.wait()
+
+
+@pytest.fixture
+def robots_netns():
+    """A network namespace for the robots, joined to ours by a veth pair: 10.77.<n>.1 here,
+    .2 there.  Yields (namespace, our address, the veth on our side)."""
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("network namespaces need root and iproute2")
+    n = os.getpid() % 200 + 20
+    ns, here, there = f"cf-robots-{n}", f"cfh{n}", f"cfr{n}"
+
+    def ip(*args, ns_=None):
+        cmd = ["ip", *(["netns", "exec", ns_, "ip"] if ns_ else []), *args]
+        subprocess.run(cmd, check=True, capture_output=True)
+
+    try:
+        ip("netns", "add", ns)
+    except subprocess.CalledProcessError as exc:
+        pytest.skip(f"this machine does not allow network namespaces: {exc.stderr!r}")
+    try:
+        ip("link", "add", here, "type", "veth", "peer", "name", there)
+        ip("link", "set", there, "netns", ns)
+        ip("addr", "add", f"10.77.{n}.1/24", "dev", here)
+        ip("link", "set", here, "up")
+        ip("addr", "add", f"10.77.{n}.2/24", "dev", there, ns_=ns)
+        ip("link", "set", there, "up", ns_=ns)
+        ip("link", "set", "lo", "up", ns_=ns)
+        yield ns, f"10.77.{n}.1", here
+    finally:
+        subprocess.run(["ip", "link", "del", here], capture_output=True)
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@pytest.mark.slow
+def test_a_network_split_between_hosts_heals_and_the_fleet_converges(robots_netns):
+    ns, addr, veth = robots_netns
+    ep = f"tcp/{addr}:{free_port()}"
+    # ground robots only: the simulated autopilots listen on their own host's loopback
+    spec = FleetSpec(FLEET.fleet, tuple(dataclasses.replace(s, mavlink=False)
+                                        for s in FLEET.species))
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02) as c, \
+            SimulatedFleet(spec, connect=[ep], wrap=("ip", "netns", "exec", ns)):
+        assert wait(lambda: len(c.alive) == 13 and len(c.plan.assignments) == 12, 30)
+        subprocess.run(["ip", "link", "set", veth, "down"], check=True)  # the split
+        t0 = time.monotonic()
+        assert wait(lambda: len(c.alive) < 13, 30)  # Zenoh's 10 s lease runs out
+        detected = time.monotonic() - t0
+        planned_around = wait(lambda: set(c.plan.assignments) <= c.alive, 5)
+        time.sleep(max(0.0, 12 - (time.monotonic() - t0)))
+        lost = 13 - len(c.alive)
+        subprocess.run(["ip", "link", "set", veth, "up"], check=True)  # healed
+        t1 = time.monotonic()
+        assert wait(lambda: len(c.alive) == 13 and len(c.plan.assignments) == 12
+                    and sum(c.plan.message.get("team", {}).values()) == 13, 60)
+        healed = time.monotonic() - t1
+        print(f"\nsplit: first loss seen after {detected:.1f} s, {lost} of 13 lost after 12 s; "
+              f"healed fleet converged in {healed:.1f} s")
+        assert planned_around, "agents the coordinator saw go must leave the plan"
