@@ -6,7 +6,6 @@ docs/reliability.md."""
 from __future__ import annotations
 
 import random
-import resource
 import threading
 import time
 from collections import Counter
@@ -148,30 +147,68 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
           f"checked; coordinator made {c.plans_made} plans")
 
 
-def test_a_thousand_agents_advertising_at_one_hertz(bus):
-    c, crowd, watcher = bus
+def crowd_process(endpoint: str, n: int, commands, replies) -> None:
+    """In its own process, so that the coordinator's CPU is measured alone: n agents join,
+    then follow commands ("advertise" one round, "leave <id>", "stop")."""
+    crowd = Crowd(endpoint)
     names = list(SPECIES)
-    for i in range(1000):
+    for i in range(n):
         crowd.join(f"a{i}", names[i % len(names)])
-    assert wait(lambda: len(c.registry.agents) == 1000 and watcher.plans
-                and sum(watcher.plans[-1][1]["team"].values()) == 1000, 30)
-    cpu0, seen0, t0 = time.process_time(), c.adverts_seen, time.monotonic()
-    for _ in range(5):  # five seconds of 1 Hz advertising, one round per second
-        start = time.monotonic()
-        for aid in list(crowd.tokens):
-            crowd.advertise(aid)
-        time.sleep(max(0.0, 1.0 - (time.monotonic() - start)))
-    span = time.monotonic() - t0
-    assert wait(lambda: c.adverts_seen - seen0 >= 5000, 10)
-    cpu = (time.process_time() - cpu0) / span  # this process: coordinator and the crowd
-    # a loss is re-planned promptly under that load
-    before = c.plan.number
-    t1 = time.monotonic()
-    crowd.leave("a0")
-    assert wait(lambda: c.plan.number > before and "a0" not in c.plan.assignments, 5)
-    replan_s = time.monotonic() - t1
-    assert check_plans(list(watcher.plans), crowd, slack_s=1.0) > 0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\nload: 1000 agents at 1 Hz, {c.adverts_seen - seen0} adverts in {span:.1f} s, "
-          f"CPU {100 * cpu:.0f} % of a core (coordinator and crowd), peak RSS {rss:.0f} MiB, "
-          f"loss re-planned in {1000 * replan_s:.0f} ms")
+    replies.put("joined")
+    while (cmd := commands.get()) != "stop":
+        if cmd == "advertise":
+            for aid in list(crowd.tokens):
+                crowd.advertise(aid)
+        elif cmd.startswith("leave "):
+            crowd.leave(cmd.split()[1])
+        replies.put(cmd)
+    crowd.close()
+
+
+def rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def test_a_thousand_agents_advertising_at_one_hertz():
+    import multiprocessing as mp
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ctx = mp.get_context("spawn")
+    commands, replies = ctx.Queue(), ctx.Queue()
+    rss0 = rss_mib()
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
+        proc = ctx.Process(target=crowd_process, args=(ep, 1000, commands, replies))
+        proc.start()
+        try:
+            assert replies.get(timeout=60) == "joined"
+            assert wait(lambda: len(c.registry.agents) == 1000 and c.plan.message
+                        and sum(c.plan.message.get("team", {}).values()) == 1000, 30)
+            cpu0, seen0, t0 = time.process_time(), c.adverts_seen, time.monotonic()
+            for _ in range(10):  # ten seconds of 1 Hz advertising
+                start = time.monotonic()
+                commands.put("advertise")
+                assert replies.get(timeout=10) == "advertise"
+                time.sleep(max(0.0, 1.0 - (time.monotonic() - start)))
+            assert wait(lambda: c.adverts_seen - seen0 >= 10_000, 10)
+            span = time.monotonic() - t0
+            cpu = (time.process_time() - cpu0) / span  # the coordinator's process alone
+            rss = rss_mib() - rss0
+            latencies = []
+            for i in range(5):  # losses under that load: how soon the plan leaves them out
+                before = c.plan.number
+                t1 = time.monotonic()
+                commands.put(f"leave a{i}")
+                assert wait(lambda i=i, before=before: c.plan.number > before
+                            and f"a{i}" not in c.plan.assignments, 5)
+                latencies.append(time.monotonic() - t1)
+                assert replies.get(timeout=10).startswith("leave")
+            commands.put("stop")
+            proc.join(timeout=30)
+        finally:
+            if proc.is_alive():
+                proc.kill()
+    assert len(c.registry.agents) <= 995
+    print(f"\nload: 1000 agents at 1 Hz for {span:.1f} s: coordinator CPU {100 * cpu:.0f} % "
+          f"of a core, RSS +{rss:.0f} MiB, loss to plan without it: "
+          f"{', '.join(f'{1000 * x:.0f}' for x in latencies)} ms")
