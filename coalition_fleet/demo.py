@@ -9,6 +9,7 @@ autopilot goes silent for a while, so the fleet can be seen re-planning around b
 
 from __future__ import annotations
 
+import logging
 import random
 import signal
 import time
@@ -87,6 +88,9 @@ def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
             SimulatedFleet(fleet, [listen]) as sim:
         out = console or RichConsole()
         out.print(f"operator console: {page.url}", highlight=False)
+        # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
+        # tear the live display
+        logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
         with Live(render(c, page.url), console=out, refresh_per_second=4) as live:
             _show(c, sim, live, page.url, seconds, kill_after_s, rng)
     return 0
