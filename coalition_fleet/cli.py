@@ -158,6 +158,20 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def _run_until(seconds: float | None, close) -> int:
+    """Serve until `seconds` pass, Ctrl-C or SIGTERM; then `close`."""
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        while seconds is None or time.monotonic() - t0 < seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        close()
+    return 0
+
+
 def cmd_router(args) -> int:
     import zenoh
 
@@ -170,16 +184,7 @@ def cmd_router(args) -> int:
     except zenoh.ZError as exc:
         raise UserError(f"cannot start the router: {exc}") from None
     _console().print(f"zenoh router {session.zid()} on {', '.join(listen)}", highlight=False)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    try:
-        t0 = time.monotonic()
-        while args.seconds is None or time.monotonic() - t0 < args.seconds:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        session.close()
-    return 0
+    return _run_until(args.seconds, session.close)
 
 
 def cmd_coordinator(args) -> int:
@@ -359,16 +364,7 @@ def cmd_console(args) -> int:
         raise UserError(f"cannot reach the fleet's router: {exc}") from None
     _console().print(f"operator console for fleet {args.fleet!r}: {console.url}",
                      highlight=False)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    try:
-        t0 = time.monotonic()
-        while args.seconds is None or time.monotonic() - t0 < args.seconds:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        console.close()
-    return 0
+    return _run_until(args.seconds, console.close)
 
 
 def cmd_operator(args) -> int:
