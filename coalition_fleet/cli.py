@@ -350,14 +350,15 @@ def cmd_replay(args) -> int:
 
 def cmd_console(args) -> int:
     import zenoh
+    from coalition_agent import client_config
 
     from .console import Console
 
     if not 0 <= args.port < 65536:
         raise UserError(f"--port {args.port} is not a port")
     try:
-        console = Console(args.fleet, args.connect or ["tcp/127.0.0.1:7447"],
-                          port=args.port).start()
+        config = client_config(args.connect or ["tcp/127.0.0.1:7447"], args.zenoh_config)
+        console = Console(args.fleet, port=args.port, config=config).start()
     except OSError as exc:
         raise UserError(f"cannot serve on 127.0.0.1:{args.port}: {exc.strerror}") from None
     except zenoh.ZError as exc:
@@ -377,7 +378,12 @@ def cmd_operator(args) -> int:
     from .protocol import Keys, encode
 
     keys = Keys(args.fleet)
-    with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
+    try:
+        session = zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
+                                           args.zenoh_config))
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    with session as s:
         replies = list(s.get(keys.coordinator("status"), timeout=5))
         ok = [r.ok for r in replies if r.ok is not None]
         if not ok:
@@ -540,6 +546,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(without it: asked task by task)")
     op.add_argument("--operator", help="who demonstrates (kept in the log)")
     op.add_argument("--connect", action="append", metavar="ENDPOINT")
+    op.add_argument("--zenoh-config", metavar="FILE",
+                    help="a zenoh JSON5 configuration (e.g. examples/security/operator.json5)")
     op.set_defaults(func=cmd_operator)
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")

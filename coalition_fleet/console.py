@@ -334,7 +334,18 @@ def _handler(console: Console):
         def _json(self, code: int, obj) -> None:
             self._send(code, json.dumps(obj, default=float).encode(), "application/json")
 
+        def _foreign_host(self) -> bool:
+            """DNS rebinding: a page whose own name resolves to 127.0.0.1 names itself in
+            Host; only our own address (or localhost) is served."""
+            ok = {f"{console.host}:{console.port}", f"localhost:{console.port}"}
+            if self.headers.get("Host") in ok:
+                return False
+            self._json(403, {"error": "requests for another host are not accepted"})
+            return True
+
         def do_GET(self) -> None:  # noqa: N802 (the stdlib's name)
+            if self._foreign_host():
+                return
             path = self.path.split("?", 1)[0]
             if path == "/api/state":
                 return self._json(200, console.snapshot())
@@ -368,6 +379,8 @@ def _handler(console: Console):
                 return  # the page went away
 
         def do_POST(self) -> None:  # noqa: N802
+            if self._foreign_host():
+                return
             if self.path != "/api/demonstration":
                 return self._json(404, {"error": f"no {self.path}"})
             origin = self.headers.get("Origin")
