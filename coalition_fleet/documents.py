@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -39,33 +40,62 @@ def schema(kind: str) -> dict:
     return json.loads((SCHEMA_DIR / f"{kind}.schema.json").read_text())
 
 
+def _pattern(validator, pattern: str, instance, schema):
+    """`pattern` as JSON Schema means it (ECMA 262): `$` is the end of the string, where
+    Python's `$` also matches before a final newline ("ground-1\\n" passed as a name)."""
+    if validator.is_type(instance, "string") and \
+            not re.search(re.sub(r"(?<!\\)\$$", r"\\Z", pattern), instance):
+        yield jsonschema.ValidationError(f"{instance!r} does not match {pattern!r}")
+
+
 @cache
 def _validator(kind: str):
     cls = jsonschema.validators.validator_for(schema(kind))
+    cls = jsonschema.validators.extend(cls, {"pattern": _pattern})
     return cls(schema(kind), registry=_registry())
+
+
+MAX_REASON = 300  # characters: a reason quotes what was sent, it does not repeat it
+
+
+def one_line(reason: str) -> str:
+    """A reason as one short line, whatever names and values it quotes."""
+    reason = " ".join(reason.splitlines())
+    return reason if len(reason) <= MAX_REASON else reason[:MAX_REASON - 1] + "…"
 
 
 def _path(parts) -> str:
     out = ""
     for p in parts:
-        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+        if isinstance(p, int):
+            out += f"[{p}]"
+        else:  # names with line breaks or other unprintables are quoted
+            p = p if isinstance(p, str) and p.isprintable() and p else repr(p)
+            out += f".{p}" if out else p
     return out
 
 
 def validate(doc: Any, kind: str) -> None:
-    """Schema check first (shape and ranges), then values JSON cannot rule out (NaN, ±inf)."""
+    """Schema check first (shape and ranges), then values JSON cannot rule out (NaN, ±inf,
+    integers beyond 64 bits)."""
     if not isinstance(doc, dict):
         raise ValueError(f"{kind}: expected a JSON object, got {type(doc).__name__}")
-    _finite(doc, kind, [])
-    error = jsonschema.exceptions.best_match(_validator(kind).iter_errors(doc))
+    try:
+        _finite(doc, kind, [])
+        error = jsonschema.exceptions.best_match(_validator(kind).iter_errors(doc))
+    except RecursionError:
+        raise ValueError(f"{kind}: nested too deeply") from None
     if error is not None:
         where = _path(error.absolute_path)
-        raise ValueError(f"{kind}: {where + ': ' if where else ''}{error.message}")
+        raise ValueError(one_line(f"{kind}: {where + ': ' if where else ''}{error.message}"))
 
 
 def _finite(value: Any, kind: str, at: list) -> None:
     if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"{kind}: {_path(at)}: {value} is not a finite number")
+        raise ValueError(one_line(f"{kind}: {_path(at)}: {value} is not a finite number"))
+    if isinstance(value, int) and not isinstance(value, bool) and \
+            not -2**63 <= value < 2**63:
+        raise ValueError(one_line(f"{kind}: {_path(at)}: integer beyond 64 bits"))
     if isinstance(value, dict):
         for k, v in value.items():
             _finite(v, kind, at + [k])
@@ -86,6 +116,10 @@ def load_json(path: str | Path) -> Any:
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON: {exc.msg} (line {exc.lineno}, column "
                          f"{exc.colno})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid JSON: nested too deeply") from None
+    except ValueError as exc:  # an integer of thousands of digits
+        raise ValueError(one_line(f"{path}: not valid JSON: {exc}")) from None
 
 
 def _unique(names: list[str], what: str, kind: str) -> None:
@@ -164,10 +198,11 @@ def parse_demonstrations(doc: Any) -> tuple[tuple[str, ...], tuple[str, ...], li
                     raise ValueError(f"{kind}: demonstrations[{i}].assignment.{task}: unknown "
                                      f"species {sp!r}")
                 X[m, team.species.index(sp)] = int(c)
-        over = X.sum(axis=0) > team.N
+        total = X.sum(axis=0, dtype=object)  # Python ints: counts near 2**63 must not wrap
+        over = np.array([int(t) > int(n) for t, n in zip(total, team.N)], bool)
         if over.any():
             s = int(np.flatnonzero(over)[0])
-            raise ValueError(f"{kind}: demonstrations[{i}] assigns {int(X[:, s].sum())} "
+            raise ValueError(f"{kind}: demonstrations[{i}] assigns {int(total[s])} "
                              f"{team.species[s]!r} robots but the team has {int(team.N[s])}")
         out.append(Demonstration(team, X, covered))
     return traits, tasks, out

@@ -20,7 +20,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .protocol import check_name
+from coalition_agent.keys import NAME
+
+from .documents import one_line
+from .protocol import check_name as _check_name
 
 
 @dataclass(frozen=True)
@@ -52,14 +55,36 @@ def _read(path: str | Path, what: str) -> dict:
         return tomllib.loads(Path(path).read_text())
     except OSError as exc:
         raise ValueError(f"{what} {path}: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{what} {path}: not TOML ({str(exc).splitlines()[0]})") from None
+    except RecursionError:
+        raise ValueError(f"{what} {path}: not TOML (nested too deeply)") from None
+    except ValueError as exc:  # TOMLDecodeError, UnicodeDecodeError, an int of 5000 digits
+        raise ValueError(one_line(f"{what} {path}: not TOML ({exc})")) from None
+
+
+def _key(k) -> str:
+    """A table key as it may appear in a reason: unprintable ones quoted."""
+    return k if isinstance(k, str) and k.isprintable() and k else repr(k)
+
+
+def check_name(value, what: str) -> str:
+    try:
+        _check_name(value, what)
+    except ValueError as exc:  # it quotes the value in full
+        raise ValueError(one_line(str(exc))) from None
+    if not NAME.fullmatch(value):  # its `$` lets "ground\n" through
+        raise ValueError(one_line(f"{what} {value!r} must be 1-64 of A-Z a-z 0-9 _ . : -"))
+    return value
 
 
 def _number(v, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-        raise ValueError(f"{where} must be a finite number ≥ 0, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, int | float) or not _is_finite(v) or v < 0:
+        raise ValueError(one_line(f"{where} must be a finite number ≥ 0, got {v!r}"))
     return float(v)
+
+
+def _is_finite(v: int | float) -> bool:
+    """Finite and a float: integers too large for one are not."""
+    return math.isfinite(v) if isinstance(v, float) else abs(v) <= 1e308
 
 
 def _named_tables(doc: dict, table: str, what: str):
@@ -85,12 +110,13 @@ def read_fleet(path: str | Path) -> FleetSpec:
     out = []
     for where, s, name in _named_tables(doc, "species", f"fleet file {path}"):
         count = s.get("count")
-        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
-            raise ValueError(f"{where}.count must be a whole number ≥ 0, got {count!r}")
+        if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count < 2**63:
+            raise ValueError(one_line(f"{where}.count must be a whole number ≥ 0, got "
+                                      f"{count!r}"))
         traits = s.get("traits")
         if not isinstance(traits, dict) or not traits:
             raise ValueError(f"{where}.traits must be a table of named numbers")
-        out.append(SpeciesSpec(name, count, {k: _number(v, f"{where}.traits.{k}")
+        out.append(SpeciesSpec(name, count, {k: _number(v, f"{where}.traits.{_key(k)}")
                                              for k, v in traits.items()},
                                bool(s.get("mavlink", False))))
     return FleetSpec(fleet, tuple(out))
@@ -103,13 +129,13 @@ def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:
         loc = t.get("location", {})
         if not isinstance(loc, dict):
             raise ValueError(f"{where}.location must be a table")
-        out.append(TaskSpec(name, {k: _number(v, f"{where}.location.{k}") if k == "alt"
-                                   else _finite(v, f"{where}.location.{k}")
+        out.append(TaskSpec(name, {k: _number(v, f"{where}.location.{_key(k)}") if k == "alt"
+                                   else _finite(v, f"{where}.location.{_key(k)}")
                                    for k, v in loc.items()}))
     return tuple(out)
 
 
 def _finite(v, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ValueError(f"{where} must be a finite number, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, int | float) or not _is_finite(v):
+        raise ValueError(one_line(f"{where} must be a finite number, got {v!r}"))
     return float(v)

@@ -12,6 +12,8 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from .documents import one_line, validate
+
 MAGIC = b"\x89MCAP0\r\n"
 
 
@@ -21,6 +23,7 @@ class LogMessage:
     message_type: str
     log_time_ns: int
     data: dict
+    channel_id: int | None = field(default=None, compare=False, repr=False)  # in its log
 
 
 @dataclass
@@ -93,7 +96,7 @@ def read(path: str | Path, info: LogInfo | None = None, catalog: dict | None = N
                     t = rec.log_time
                     info.start_ns = t if info.start_ns is None else min(info.start_ns, t)
                     info.end_ns = t if info.end_ns is None else max(info.end_ns, t)
-                    yield LogMessage(ch.topic, mtype, t, data)
+                    yield LogMessage(ch.topic, mtype, t, data, ch.id)
                 elif kind == "Footer":
                     return
         except (McapError, EOFError, ValueError) as exc:
@@ -132,10 +135,11 @@ def recover(path: str | Path, out: str | Path) -> LogInfo:
         sid, cid = {}, {}
         for m in read(path, src, catalog):
             schemas, channels = catalog["schemas"], catalog["channels"]
-            ch = next(c for c in channels.values() if c.topic == m.topic)
+            ch = channels[m.channel_id]  # not by topic: two channels may share one
             if ch.schema_id not in sid:
-                s = schemas[ch.schema_id]
-                sid[ch.schema_id] = w.register_schema(s.name, s.encoding, s.data)
+                s = schemas.get(ch.schema_id)  # 0 (or one lost): a channel without schema
+                sid[ch.schema_id] = 0 if s is None else w.register_schema(s.name, s.encoding,
+                                                                          s.data)
             if ch.id not in cid:
                 cid[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
                                                 sid[ch.schema_id], dict(ch.metadata))
@@ -147,24 +151,43 @@ def recover(path: str | Path, out: str | Path) -> LogInfo:
     return src
 
 
+def _checked(path, m: LogMessage, kind: str) -> dict:
+    """A logged message's data, valid as `kind`, else a ValueError naming the log."""
+    try:
+        validate(m.data, kind)
+    except ValueError as exc:
+        raise ValueError(one_line(f"log {path}: a {m.message_type} message on {m.topic} is "
+                                  f"not valid: {exc}")) from None
+    return m.data
+
+
 def _executed(path) -> list[dict]:
     """Executed plans as demonstrations: for every task reported completed, its coalition in
     the last plan before the report, with that plan's team snapshot."""
     plan = None
     out = []
     for m in read(path):
-        if m.message_type == "plan/1" and "team_traits" in m.data:
-            plan = m.data
-        elif m.message_type == "task_status/1" and m.data["state"] == "completed" and plan:
-            co = next((c for c in plan.get("coalitions", []) if c["task"] == m.data["task"]),
-                      None)
-            if co is None or not co.get("counts"):
+        if m.message_type == "plan/1" and isinstance(m.data, dict) and "team_traits" in m.data:
+            plan = _checked(path, m, "plan")
+        elif m.message_type == "task_status/1" and plan:
+            status = _checked(path, m, "task-status")
+            if status["state"] != "completed":
                 continue
-            species = [{"name": s, "count": int(plan["team"][s]), "traits": q}
-                       for s, q in plan["team_traits"].items()]
-            out.append({"schema": "demonstration/1", "traits": plan["traits"],
+            try:  # a plan's coalitions and team are free-form in its schema
+                co = next((c for c in plan.get("coalitions", []) if c["task"] == status["task"]),
+                          None)
+                if co is None or not co.get("counts"):
+                    continue
+                species = [{"name": s, "count": int(plan["team"][s]), "traits": q}
+                           for s, q in plan["team_traits"].items()]
+                demo = {"schema": "demonstration/1", "traits": plan["traits"],
                         "tasks": [c["task"] for c in plan["coalitions"]], "species": species,
-                        "assignment": {co["task"]: co["counts"]}, "source": "executed_plan"})
+                        "assignment": {co["task"]: co["counts"]}, "source": "executed_plan"}
+            except (KeyError, TypeError, AttributeError, ValueError, OverflowError):
+                raise ValueError(f"log {path}: plan {plan['plan']} does not describe its "
+                                 "coalitions and team") from None
+            out.append(_checked(path, LogMessage(m.topic, "demonstration/1", m.log_time_ns,
+                                                 demo), "demonstration"))
             plan = {**plan, "coalitions": [c for c in plan["coalitions"] if c is not co]}
     return out
 
@@ -176,7 +199,8 @@ def demonstrations_document(paths, executed_plans: bool = False) -> dict:
     traits = tasks = None
     demos = []
     for path in paths:
-        found = [m.data for m in read(path) if m.message_type == "demonstration/1"]
+        found = [_checked(path, m, "demonstration") for m in read(path)
+                 if m.message_type == "demonstration/1"]
         if executed_plans:
             found += _executed(path)
         for d in found:

@@ -27,7 +27,7 @@ GCS_COMPONENT = mav.MAV_COMP_ID_MISSIONPLANNER
 ITEM_TIMEOUT_S = 1.5  # the mission service's default per-item timeout
 RETRIES = 5
 MISSION = mav.MAV_MISSION_TYPE_MISSION
-ENDPOINT = re.compile(r"^(udpin|udpout|udp|tcp):[A-Za-z0-9_.-]{1,100}:\d{1,5}$")
+ENDPOINT = re.compile(r"^(udpin|udpout|udp|tcp):[A-Za-z0-9_.-]{1,100}:[0-9]{1,5}\Z")
 
 Observer = Callable[[object | None], None]  # every message received (None: a quiet slice)
 
@@ -68,19 +68,52 @@ def check_endpoint(endpoint: str) -> str:
     """A pymavlink connection string the coordinator may open: `udpout:host:port` (the
     vehicle listens), `udpin:host:port` (it sends to us), `udp:`, `tcp:`; a bare
     `host:port` means udpout."""
-    if isinstance(endpoint, str) and re.match(r"^[A-Za-z0-9_.-]{1,100}:\d{1,5}$", endpoint):
+    if isinstance(endpoint, str) and re.fullmatch(r"[A-Za-z0-9_.-]{1,100}:[0-9]{1,5}", endpoint):
         endpoint = "udpout:" + endpoint
-    if not isinstance(endpoint, str) or not ENDPOINT.match(endpoint) or \
+    if not isinstance(endpoint, str) or not ENDPOINT.fullmatch(endpoint) or \
             not 0 < int(endpoint.rsplit(":", 1)[1]) < 65536:
-        raise ValueError(f"MAVLink endpoint {endpoint!r} is not udpin|udpout|udp|tcp:host:port")
+        raise ValueError(f"MAVLink endpoint {endpoint!r:.200} is not "
+                         "udpin|udpout|udp|tcp:host:port")
     return endpoint
 
 
 def connect(endpoint: str, source_system: int = GCS_SYSTEM,
             source_component: int = GCS_COMPONENT):
     """A MAVLink 2 connection, e.g. "udpout:127.0.0.1:14550"."""
-    return mavutil.mavlink_connection(check_endpoint(endpoint), source_system=source_system,
-                                      source_component=source_component, dialect="common")
+    return whole_datagrams(mavutil.mavlink_connection(
+        check_endpoint(endpoint), source_system=source_system,
+        source_component=source_component, dialect="common"))
+
+
+def whole_datagrams(conn):
+    """On UDP no frame spans datagrams, but pymavlink's parser keeps an unfinished frame and
+    reads the next datagram into it: one stray byte (0xFD) swallows the next ~265 bytes of
+    good packets, a vehicle's heartbeats for seconds.  Here an unfinished frame still held
+    when the next datagram arrives is dropped (and counted as a receive error)."""
+    if not isinstance(conn, mavutil.mavudp):
+        return conn  # a stream (tcp:): frames do span reads
+    recv = conn.recv
+
+    def fresh(n=None):
+        p = conn.mav  # looked up each time: pymavlink may replace it
+        left = p.buf_len()
+        if left:
+            head = p.buf[p.buf_index:p.buf_index + 3]
+            if head[0] not in (mav.PROTOCOL_MARKER_V1, mav.PROTOCOL_MARKER_V2):
+                return b""  # garbage the parser skips by itself
+            if len(head) == 3:
+                v2 = head[0] == mav.PROTOCOL_MARKER_V2
+                need = head[1] + (mav.HEADER_LEN_V2 if v2 else mav.HEADER_LEN_V1) + 2 + \
+                    (mav.MAVLINK_SIGNATURE_BLOCK_LEN if v2 and head[2] & mav.MAVLINK_IFLAG_SIGNED
+                     else 0)
+                if left >= need:
+                    return b""  # a whole frame still to parse first
+            p.buf, p.buf_index, p.expected_length = bytearray(), 0, mav.HEADER_LEN_V1 + 2
+            p.total_receive_errors += 1
+        return recv(n)
+
+    conn.recv = fresh
+    return conn
 
 
 # answers worth trying again (a busy or interrupted vehicle), unlike refusals such as DENIED

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import msgpack
 from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key layout
 
-from .documents import validate
+from .documents import one_line, validate
 
 MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
 MESSAGES = {  # schema tag → schema document kind
@@ -53,14 +53,14 @@ def decode(payload: bytes, expect: str) -> dict:
     if not isinstance(msg, dict):
         raise ValueError("payload is not a map")
     if msg.get("schema") != expect:
-        raise ValueError(f"expected schema {expect!r}, got {msg.get('schema')!r}")
+        raise ValueError(one_line(f"expected schema {expect!r}, got {msg.get('schema')!r}"))
     return decode_checked(msg)
 
 
 def decode_checked(msg: dict) -> dict:
     tag = msg.get("schema")
-    if tag not in MESSAGES:
-        raise ValueError(f"unknown message schema {tag!r}")
+    if not isinstance(tag, str) or tag not in MESSAGES:  # a list is not even hashable
+        raise ValueError(one_line(f"unknown message schema {tag!r}"))
     try:
         validate(msg, MESSAGES[tag])
     except RecursionError:

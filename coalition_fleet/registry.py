@@ -56,7 +56,8 @@ class Registry:
             raise ValueError(f"agent {agent.id!r} does not advertise traits {missing}")
         for t in self.traits:
             v = agent.traits[t]
-            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+            if not isinstance(v, int | float) or isinstance(v, bool) or \
+                    (isinstance(v, float) and not math.isfinite(v)):  # huge ints: below
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is not a finite number")
             if v < 0 or v > MAX_TRAIT:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is outside [0, {MAX_TRAIT:g}]")

@@ -9,7 +9,7 @@ import random
 import threading
 import time
 
-from .mavlink import MISSION, Item, mav, mavutil
+from .mavlink import MISSION, Item, mav, mavutil, whole_datagrams
 
 
 class SimulatedVehicle:
@@ -25,8 +25,9 @@ class SimulatedVehicle:
                  drop: float = 0.0, refuse: bool = False, legacy: bool = False, busy: int = 0,
                  seed: int = 0,
                  request_timeout_s: float = 0.3, item_s: float = 1.0) -> None:
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system,
-                                               source_component=component, dialect="common")
+        self.conn = whole_datagrams(mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=system, source_component=component,
+            dialect="common"))
         self.port = self.conn.port.getsockname()[1]
         self.system, self.component = system, component
         self.drop, self.refuse, self.legacy, self.silent = drop, refuse, legacy, False

@@ -13,8 +13,9 @@ NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # fleet names and agent ids: one 
 
 
 def check_name(value: str, what: str) -> str:
-    if not isinstance(value, str) or not NAME.match(value):
-        raise ValueError(f"{what} {value!r} must be 1-64 of A-Z a-z 0-9 _ . : -")
+    if not isinstance(value, str) or not NAME.fullmatch(value):  # "x\n" is no name
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:79] + "…"
+        raise ValueError(f"{what} {shown} must be 1-64 of A-Z a-z 0-9 _ . : -")
     return value
 
 
