@@ -363,6 +363,15 @@ class MavlinkBridge:
             return {a: link.vehicles[a].summary() for link in self.links.values()
                     for a in sorted(link.vehicles)}
 
+    def link_stats(self) -> dict[str, dict]:
+        """Per endpoint: vehicles behind it, and frames that failed to parse (garbage,
+        bad CRCs, frames cut short), counted rather than fatal."""
+        with self.lock:
+            return {ep: {"vehicles": len(link.vehicles),
+                         "receive_errors": int(getattr(getattr(link.conn, "mav", None),
+                                                       "total_receive_errors", 0) or 0)}
+                    for ep, link in self.links.items()}
+
     def close(self) -> None:
         with self.lock:
             self.closed = True

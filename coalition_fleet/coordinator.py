@@ -634,6 +634,7 @@ class Coordinator:
                     "agents": sorted(self.registry.agents), "alive": sorted(self.alive),
                     "released": sorted(self.released), "finished": dict(self.finished),
                     "vehicles": self.bridge.states(),
+                    "mavlink_links": self.bridge.link_stats(),
                     "vehicle_lost": sorted(self.vehicle_lost),
                     "mission_refused": {a: why for a, (why, _) in self.mission_refused.items()},
                     "mission_errors": self.mission_errors,

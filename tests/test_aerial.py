@@ -252,3 +252,25 @@ def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_o
     finally:
         bridge.close()
         healthy.close()
+
+
+def test_garbage_on_a_link_is_counted_and_the_vehicle_stays_online():
+    import socket
+
+    from coalition_fleet.bridge import MavlinkBridge
+
+    vehicle = SimulatedVehicle(0, 5, 1).start()
+    bridge = MavlinkBridge(lost_after_s=LOST_AFTER_S)
+    try:
+        bridge.attach("x", 5, 1, vehicle.endpoint)
+        assert wait(lambda: bridge.online("x"))
+        port = bridge.links[vehicle.endpoint].conn.port.getsockname()[1]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for _ in range(20):  # frames that start well and fail their CRC
+                s.sendto(bytes([0xFD, 9, 0, 0, 0, 5, 1, 0, 0, 0]) + bytes(11), ("127.0.0.1", port))
+        assert wait(lambda: bridge.link_stats()[vehicle.endpoint]["receive_errors"] >= 20)
+        time.sleep(LOST_AFTER_S + 0.5)
+        assert bridge.online("x") is True
+    finally:
+        bridge.close()
+        vehicle.close()
