@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import random
+import re
 import signal
 import time
 from importlib import resources
@@ -43,6 +44,9 @@ def robotarium_library():
     return learn_strategies(demos, traits, tasks)
 
 
+ROUTINE = re.compile(r": mission (accepted|cleared)")  # shown in the aerial table instead
+
+
 def render(c: Coordinator, url: str = "") -> Group:
     msg = c.plan.message or {}
     t = Table(caption=f"operator console: {url}" if url else None,
@@ -57,7 +61,8 @@ def render(c: Coordinator, url: str = "") -> Group:
     idle = ", ".join(msg.get("idle", [])) or "none"
     expl = (msg.get("explanation") or {}).get("summary", "")
     events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
-                       for ts, e in c.events[-8:])
+                       for ts, e in [(ts, e) for ts, e in c.events
+                                     if not ROUTINE.search(e)][-8:])
     air = Table(title="aerial units (MAVLink)")
     for col in ("agent", "link", "mission", "task", "item"):
         air.add_column(col)

@@ -133,7 +133,7 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
     assert churn_s < 60
     assert wait(lambda: len(c.registry.agents) == 30 and watcher.plans
                 and set(watcher.plans[-1][1]["assignments"]) <= set(crowd.tokens)
-                and sum(watcher.plans[-1][1]["team"].values()) == 30, 20)
+                and sum(watcher.plans[-1][1].get("team", {}).values()) == 30, 20)
     time.sleep(0.5)
     joins = sum(map(len, crowd.joined.values()))
     losses = sum(map(len, crowd.lost.values()))
