@@ -141,6 +141,12 @@ class Coordinator:
         self._token = s.liveliness().declare_token(k.coordinator("alive"))  # agents re-advertise
         self._planner = threading.Thread(target=self._plan_loop, daemon=True, name="planner")
         self._planner.start()
+        # who else is standing, asked outright: the subscriber's history may come later,
+        # and a younger coordinator must not lead (and publish) even for a moment
+        for reply in s.liveliness().get(k.coordinator("candidate/*"), timeout=2.0):
+            if reply.ok is not None:
+                with self._lock:
+                    self.candidates.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         self._mark("coordinator started")
         self._elect()
         return self
