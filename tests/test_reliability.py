@@ -53,6 +53,11 @@ def held(agents) -> dict[str, tuple]:
     return {a.id: (a.assignment or {}).get("task") for a in agents}
 
 
+def planned(agents) -> bool:
+    """Settled on one coordinator's plan, with the Robotarium team's 12 assignments."""
+    return settled(agents) and sum(t is not None for t in held(agents).values()) == 12
+
+
 def epochs(agents) -> set[int]:
     return {(a.assignment or {}).get("epoch") for a in agents}
 
@@ -75,8 +80,7 @@ def test_a_second_coordinator_stands_by_then_takes_over_a_sigkilled_leader_keepi
         router, files, fleet):
     first = coordinator_process(files, router)
     try:
-        assert wait(lambda: settled(fleet) and sum(t is not None for t in held(fleet).values())
-                    == 12, 20)
+        assert wait(lambda: planned(fleet), 20)
         plan = held(fleet)
         # started by mistake: it stands by, publishes nothing, and the fleet keeps one plan
         standby = Coordinator("robotarium", TASKS, LIBRARY,
@@ -119,8 +123,7 @@ def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_pl
         router, files, fleet):
     first = coordinator_process(files, router)
     try:
-        assert wait(lambda: settled(fleet) and sum(t is not None for t in held(fleet).values())
-                    == 12, 20)
+        assert wait(lambda: planned(fleet), 20)
         plan, old = held(fleet), epochs(fleet)
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=10)
