@@ -138,7 +138,8 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
     joins = sum(map(len, crowd.joined.values()))
     losses = sum(map(len, crowd.lost.values()))
     assert joins >= 1000 and losses >= 1000
-    checked = check_plans(list(watcher.plans), crowd, slack_s=1.0)
+    # a plan being solved when a loss arrives may leave up to its 2 s time limit later
+    checked = check_plans(list(watcher.plans), crowd, slack_s=2.5)
     # no agent holds two assignments: what each was last told is what the last plan says
     final = watcher.plans[-1][1]["assignments"]
     for aid in crowd.tokens:

@@ -58,7 +58,8 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
 
 def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     rng = np.random.default_rng([seed, 1])
-    sizes = dict(n_demos=30, n_teams=5, time_limit_s=0.5) if quick else {}
+    # 2 s: with less, a loaded machine can cut the strict solve short, and auto mode relaxes
+    sizes = dict(n_demos=30, n_teams=5, time_limit_s=2.0) if quick else {}
     _, summary = run_dataset(rng, out, "numerical", METHODS, meta={"seed": seed,
                                                                    "quick": quick}, **sizes)
     return summary
