@@ -2,7 +2,7 @@
 robot teams to tasks exactly (Srikanthan & Ravichandar, "Resource-Aware Adaptation of
 Heterogeneous Strategies for Coalition Formation")."""
 
-from .solver import Allocation, allocate, solve
+from .solver import Allocation, Incumbent, allocate, solve
 
-__all__ = ["Allocation", "allocate", "solve"]
+__all__ = ["Allocation", "Incumbent", "allocate", "solve"]
 __version__ = "0.1.0"

@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,7 +52,7 @@ _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child wit
 class Allocation:
     """What the solver found, in the problem's original units."""
 
-    status: str  # "optimal" | "infeasible" | "time_limit"
+    status: str  # "optimal" | "infeasible" | "time_limit" | "node_limit"
     relaxed: bool  # requirements (desired-task-req) dropped, per Algorithm 1
     X: np.ndarray | None  # M×S robot counts
     strategy: np.ndarray | None  # chosen strategy index per task
@@ -73,6 +74,43 @@ def _gap(ub: float, lb: float) -> float:
     if ub <= lb:
         return 0.0
     return (ub - lb) / max(abs(ub), 1e-12)
+
+
+@dataclass
+class Incumbent:
+    """An improving allocation, reported while the search goes on (`allocate(on_incumbent=)`).
+
+    Not proven optimal: a later one may be better, and the final `Allocation` says what was
+    proved.  `relaxed` says which program it is feasible for (Algorithm 1's relaxed one once
+    the strict program is found infeasible or given up).
+    """
+
+    X: np.ndarray  # M×S robot counts
+    strategy: np.ndarray  # chosen strategy per task
+    objective: float  # original units
+    relaxed: bool
+    nodes: int  # branch-and-bound nodes expanded so far (all trees)
+    elapsed_s: float
+
+
+class _Work:
+    """What one `allocate` call may spend: a wall-clock deadline and a budget of nodes.
+
+    Nodes are counted over every tree of the call (pairs and the joint tree), so a node limit
+    makes the result a function of the input alone, whatever the machine's load.
+    """
+
+    def __init__(self, deadline: float, node_limit: float) -> None:
+        self.deadline, self.node_limit = deadline, node_limit
+        self.nodes = 0
+
+    def spent(self, share: float = 1.0) -> bool:
+        """Out of time, or out of `share` of the node budget."""
+        return self.nodes >= share * self.node_limit or time.perf_counter() > self.deadline
+
+    @property
+    def out_of_nodes(self) -> bool:
+        return self.nodes >= self.node_limit
 
 
 @dataclass(order=True)
@@ -109,11 +147,17 @@ class _Tree:
 
     HULL_LIMIT = 40  # largest QP (variables) for which free tasks enter in hull form
 
-    def __init__(self, Q, N, Y, strict, ftol, deadline, pair_bounds=None, pair_x=None,
-                 enabled=None, incumbent=None, shared=None, strong=True):
+    def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
+                 pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
+                 on_improve=None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
-        self.deadline = deadline
-        self.give_up = deadline  # without any feasible point, stop here (auto mode: earlier)
+        self.work = work
+        self.deadline = work.deadline  # local search stops here too
+        # (seconds, nodes) at which the search stops; `give_up` is where it stops while it
+        # has no feasible point (auto mode: earlier, so that the relaxed program gets its turn)
+        self.stop = stop if stop is not None else (work.deadline, work.node_limit)
+        self.give_up = self.stop
+        self.on_improve = on_improve  # called with (X, value) for every better incumbent
         self.M, self.S = len(Y), Q.shape[0]
         self.ev = Evaluator(Q, Y, strict, ftol)
         self.pair = pair_bounds or [np.zeros(Ym.shape[0]) for Ym in Y]
@@ -149,7 +193,15 @@ class _Tree:
         if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
             X, value = local_search(X, self.N, self.ev, deadline=self.deadline)
         if value < self.best:
-            self.best_X, self.best = X.copy(), value
+            self._improve(X, value)
+
+    def _improve(self, X: np.ndarray, value: float) -> None:
+        self.best_X, self.best = X.copy(), value
+        if self.on_improve is not None:
+            self.on_improve(self.best_X, value)
+
+    def _past(self, limit: tuple[float, float]) -> bool:
+        return self.work.nodes >= limit[1] or time.perf_counter() > limit[0]
 
     def _tol(self) -> float:
         return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
@@ -241,13 +293,13 @@ class _Tree:
             if node.bound >= self.best - self._tol():
                 heapq.heappop(heap)
                 continue
-            now = time.perf_counter()
-            late = now > self.deadline or (self.best_X is None and now > self.give_up)
+            late = self._past(self.stop) or (self.best_X is None and self._past(self.give_up))
             if node.bound >= stop_at or nodes >= max_nodes or (late and not
                                                                  (force_root and self.nodes == 0)):
                 break
             heapq.heappop(heap)
             nodes += 1
+            self.work.nodes += 1
             for child in self._expand(node, self._counter):
                 heapq.heappush(heap, child)
         self.nodes += nodes
@@ -269,7 +321,7 @@ class _Tree:
         if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
             value = self.ev.total(lo)[0]
             if value < self.best:
-                self.best_X, self.best = lo.copy(), value
+                self._improve(lo, value)
             return []
         free = [m for m, r in enumerate(fixed) if r < 0]
         if free and np.prod([self.enabled[m].sum() for m in free]) <= LEAF_PATTERNS:
@@ -452,8 +504,12 @@ def _pareto_minimal(P: np.ndarray) -> np.ndarray:
     return P[~le.any(axis=0)]
 
 
-def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResult:
-    """Steps 1–3 of the module docstring for one mode, on scaled data."""
+def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
+                on_improve=None) -> _TreeResult:
+    """Steps 1–3 of the module docstring for one mode, on scaled data.
+
+    `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
+    """
     ftol = FEAS_TOL
     S = Q.shape[0]
     reach = N @ Q  # Q ≥ 0: what the whole team can supply
@@ -470,13 +526,14 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
     #    reaches what could still beat the incumbent built from the best pairs so far.
     pairs: dict[tuple[int, int], _Tree] = {}
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
-    stop = deadline if give_up is None else give_up  # pairs refine no later than this
+    full = (work.deadline, work.node_limit)
+    stop = full if give_up is None else give_up  # pairs refine no later than this
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, stop, incumbent=start,
+            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
                                 shared=pair_relaxations, strong=PAIR_STRONG)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
@@ -490,7 +547,7 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
-        if time.perf_counter() > deadline:  # out of time: the trivial bound, no point
+        if work.spent():  # out of time or nodes: the trivial bound, no point
             lb[key[0]][key[1]] = 0.0
             done[key[0]][key[1]] = False
             continue
@@ -500,12 +557,13 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
                            sum(t.qp_solves for t in pairs.values()), True)
     heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
-    tree = _Tree(Q, N, Y, strict, ftol, deadline, pair_bounds=lb, pair_x=pair_x)
+    tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
+                 on_improve=on_improve)
     tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
-        tree.offer(greedy(N, tree.ev, order, deadline if last else stop))
+        tree.offer(greedy(N, tree.ev, order, work.deadline if last else stop[0]))
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
@@ -520,7 +578,7 @@ def _solve_mode(Q, N, Y, strict, deadline, give_up=None, last=True) -> _TreeResu
         return [~d & ~b & (p + mins.sum() - mins[m] < cut) & (len(p) >= SCREEN_FROM)
                 for m, (p, d, b) in enumerate(zip(lb, done, spent))]
 
-    while time.perf_counter() < (deadline if tree.best_X is not None else stop):
+    while not tree._past(full if tree.best_X is not None else stop):
         todo = unsettled()
         if not any(t.any() for t in todo):
             break
@@ -561,15 +619,24 @@ def _scale(Q: np.ndarray, Y: list[np.ndarray]) -> float:
 
 
 def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
-             time_limit_s: float = 10.0) -> Allocation:
+             time_limit_s: float | None = 10.0, node_limit: int | None = None,
+             on_incumbent: Callable[[Incumbent], None] | None = None) -> Allocation:
     """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
 
     Q: S×U species-trait matrix (≥ 0); N: robots per species; Y: per task its P_m×U strategies.
+    `time_limit_s` (None: no limit) and `node_limit` (branch-and-bound nodes over all trees;
+    None: no limit) bound the search; a search bounded by nodes alone gives the same result
+    on any machine under any load.  At least one of them must be set.  `on_incumbent` is
+    called, on this thread, with every improving allocation as the search finds it.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if time_limit_s is None and node_limit is None:
+        raise ValueError("allocate needs a time limit or a node limit (or both)")
     t0 = time.perf_counter()
-    deadline = t0 + float(time_limit_s)
+    seconds = np.inf if time_limit_s is None else float(time_limit_s)
+    limit = np.inf if node_limit is None else int(node_limit)
+    work = _Work(t0 + seconds, limit)
     Q = np.asarray(Q, float)
     N = np.asarray(N, np.int64)
     Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
@@ -578,34 +645,48 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     notes: list[str] = []
     nodes = qps = 0
     relaxed = mode == "relaxed"
+    reporters = {False: None, True: None}
+    if on_incumbent is not None:
+        def reporter(strict: bool):
+            ev = Evaluator(Q, Y, strict, FEAS_TOL * sigma)
+
+            def report(X: np.ndarray, _value: float) -> None:
+                objective, strategy = ev.total(X)
+                on_incumbent(Incumbent(X.astype(np.int64), strategy, objective, not strict,
+                                       work.nodes, time.perf_counter() - t0))
+            return report
+        reporters = {s: reporter(s) for s in (False, True)}
     res = None
     if mode in ("auto", "strict"):
-        # In auto mode a strict search that has found nothing by half time yields to the
-        # relaxed program, which then has the other half.
-        give_up = t0 + time_limit_s / 2 if mode == "auto" else None
-        res = _solve_mode(Qs, N, Ys, True, deadline, give_up, last=mode == "strict")
+        # In auto mode a strict search that has found nothing by half its time or nodes
+        # yields to the relaxed program, which then has the rest.
+        give_up = (t0 + seconds / 2, limit / 2) if mode == "auto" else None
+        res = _solve_mode(Qs, N, Ys, True, work, give_up, last=mode == "strict",
+                          on_improve=reporters[True])
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
         if res.X is None and mode == "auto":
             if res.complete:
                 notes.append("requirements cannot all be met by this team: solved without them")
             else:
-                notes.append("no allocation meeting every requirement found within the time "
+                what = "node" if work.nodes >= limit / 2 else "time"
+                notes.append(f"no allocation meeting every requirement found within the {what} "
                              "limit: solved without them")
             relaxed = True
             res = None
     if res is None:
-        res = _solve_mode(Qs, N, Ys, False, deadline)
+        res = _solve_mode(Qs, N, Ys, False, work, on_improve=reporters[False])
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
     elapsed = time.perf_counter() - t0
+    stopped = "node_limit" if work.out_of_nodes else "time_limit"
     if res.X is None:
-        status = "infeasible" if res.complete else "time_limit"
+        status = "infeasible" if res.complete else stopped
         return Allocation(status, relaxed, None, None, None, res.bound * sigma**2, nodes, qps,
                           elapsed, notes)
     X = res.X.astype(np.int64)
     ev = Evaluator(Q, Y, not relaxed, FEAS_TOL * sigma)
     objective, strategy = ev.total(X)
     bound = min(res.bound * sigma**2, objective)
-    status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else "time_limit"
+    status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else stopped
     return Allocation(status, relaxed, X, strategy, objective, bound, nodes, qps, elapsed, notes)
 
 

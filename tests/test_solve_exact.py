@@ -130,3 +130,44 @@ def test_under_resourced_team_is_relaxed_and_says_so():
     assert res.relaxed and res.status == "optimal"
     assert "cannot all be met" in res.notes[0]
     assert allocate(Q, N, Y, mode="strict").status == "infeasible"
+
+
+def test_incumbents_are_reported_improving_and_end_at_the_result():
+    """Anytime use: every reported allocation fits the team, each is better than the last,
+    and the last one is what `allocate` returns."""
+    inst = numerical_design(np.random.default_rng(3), 1, S=6, U=4, M=4, P=3)[0]
+    seen = []
+    res = allocate(inst.Q, inst.N, inst.Y, mode="relaxed", node_limit=3000, time_limit_s=None,
+                   on_incumbent=seen.append)
+    assert seen, "no incumbent reported"
+    objectives = [s.objective for s in seen]
+    assert all(b < a for a, b in zip(objectives, objectives[1:]))
+    for s in seen:
+        assert (s.X >= 0).all() and (s.X.sum(axis=0) <= inst.N).all() and s.relaxed
+        mismatch = sum(min(float(((Ym - s.X[m] @ inst.Q) ** 2).sum(axis=1).min()), np.inf)
+                       for m, Ym in enumerate(inst.Y))
+        assert s.objective == pytest.approx(mismatch)
+    assert objectives[-1] == pytest.approx(res.objective)
+    assert [s.nodes for s in seen] == sorted(s.nodes for s in seen)
+
+
+def test_node_limit_gives_the_same_answer_every_time():
+    """Bounded by work, not by a clock: the same allocation and node count each run."""
+    inst = numerical_design(np.random.default_rng(7), 1, S=10, U=6, M=8, P=5, n_min=20,
+                            n_max=100)[0]
+    runs = [allocate(inst.Q, inst.N, inst.Y, mode="auto", node_limit=40, time_limit_s=None)
+            for _ in range(2)]
+    assert runs[0].status == "node_limit"
+    assert runs[0].nodes == runs[1].nodes
+    assert runs[0].objective == runs[1].objective
+    # ProxSuite's sums may differ in the last bits from one call to the next (Eigen's
+    # vectorisation depends on memory alignment): the bound is equal to its tolerance
+    assert runs[0].bound == pytest.approx(runs[1].bound, rel=1e-9)
+    assert np.array_equal(runs[0].X, runs[1].X)
+    assert runs[0].bound <= runs[0].objective
+
+
+def test_a_search_needs_some_limit():
+    inst = numerical_design(np.random.default_rng(0), 1)[0]
+    with pytest.raises(ValueError, match="time limit or a node limit"):
+        allocate(inst.Q, inst.N, inst.Y, time_limit_s=None)
