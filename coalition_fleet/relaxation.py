@@ -32,6 +32,9 @@ from scipy.optimize import linprog
 INF = 1e20  # ProxSuite's notion of an absent bound
 PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
 EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this is about speed)
+MAX_ITER, MAX_ITER_IN = 200, 100  # TraitRelaxation: ProxSuite's outer and inner iteration caps
+LP_FIRST_ABOVE = 0.3  # TraitRelaxation: the LP goes first once this share of its verdicts
+                      # were "infeasible"
 
 
 @dataclass
@@ -423,3 +426,159 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
     for k, (m, _) in enumerate(pairs):
         X[m] += res.x[w[k]]
     return X
+
+
+class TraitRelaxation:
+    """The node QP of tasks that each have one strategy, in trait space.
+
+    Variables x_m (counts) and y_m = Qᵀx_m (traits supplied) per task; the objective
+    Σ_m ‖y_m − ŷ_m‖² is diagonal in y and free of x, the tasks couple through Σ_m x_m ≤ N,
+    and the requirements (desired-task-req) become lower bounds on y, so the strict program
+    needs no inequality rows of its own.  Since Q ≥ 0 the box of x gives y's box,
+    Qᵀlo_m ≤ y_m ≤ Qᵀhi_m, which keeps the safeguarded bound finite and tight.
+
+    Measured on fleet-scale teams (8 tasks, 10 species, 6 traits): the hard-constraint
+    x-space form (`HullRelaxation`) needed its elastic fallback on most strict nodes, about
+    60–250 ms each; this form converges directly (docs/solver.md).
+    Same interface as `HullRelaxation` for single-strategy tasks: `retarget`, `solve`,
+    `solves`.
+    """
+
+    def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
+                 ftol: float = 0.0, eps: float | None = None) -> None:
+        assert all(Ym.shape[0] == 1 for Ym in candidates), "one strategy per task"
+        self.Q, self.N, self.strict, self.ftol = Q, N, strict, ftol
+        S, U = Q.shape
+        self.M = M = len(candidates)
+        self.S, self.U = S, U
+        self.nx, self.ny = M * S, M * U
+        n = self.n = self.nx + self.ny
+        self.H = np.zeros((n, n))
+        self.H[self.nx:, self.nx:] = 2.0 * np.eye(self.ny)
+        self.A = np.zeros((self.ny, n))  # Qᵀx_m − y_m = 0
+        for m in range(M):
+            self.A[m * U:(m + 1) * U, m * S:(m + 1) * S] = Q.T
+        self.A[:, self.nx:] = -np.eye(self.ny)
+        self.b = np.zeros(self.ny)
+        self.C = np.zeros((S if M > 1 else 0, n))  # Σ_m x_m ≤ N
+        for s in range(self.C.shape[0]):
+            self.C[s, s:self.nx:S] = 1.0
+        self.u_in = N.astype(float)[: self.C.shape[0]]
+        self.l_in = np.full(self.C.shape[0], -INF)
+        self.eps = EPS if eps is None else eps
+        self.solves = 0
+        self._qp: proxsuite.proxqp.dense.QP | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._decided = self._infeasible = 0  # LP verdicts so far, and how many infeasible
+        self.Y: list[np.ndarray] = []
+        self.retarget(candidates)
+
+    def retarget(self, targets: list[np.ndarray]) -> None:
+        """Give each task a new requirement vector: only g, the constant and y's box move."""
+        Yt = np.vstack([np.atleast_2d(t)[0] for t in targets])
+        if len(self.Y) and np.array_equal(Yt, self._yhat):
+            return
+        self.Y = [np.atleast_2d(t) for t in targets]
+        self._yhat = Yt
+        self.g = np.zeros(self.n)
+        self.g[self.nx:] = -2.0 * Yt.ravel()
+        self.const = float((Yt * Yt).sum())
+        self._retargeted = True
+
+    def _box(self, lo: np.ndarray, hi: np.ndarray):
+        lb = np.r_[lo.reshape(-1).astype(float), (lo @ self.Q).reshape(-1)]
+        ub = np.r_[hi.reshape(-1).astype(float), (hi @ self.Q).reshape(-1)]
+        if self.strict:
+            lb[self.nx:] = np.maximum(lb[self.nx:], self._yhat.ravel() - self.ftol)
+        return lb, ub
+
+    def solve(self, lo: np.ndarray, hi: np.ndarray, enabled=None,
+              warm: tuple[np.ndarray, np.ndarray] | None = None,
+              cutoff: float = np.inf) -> NodeSolution:
+        """Relax the node {lo ≤ x ≤ hi} (M×S each) and bound it from below."""
+        lb, ub = self._box(lo, hi)
+        if (lb > ub + 1e-12).any():  # strict: even hi_m cannot meet some requirement
+            return NodeSolution(np.inf, None, True, None)
+        ub = np.maximum(ub, lb)
+        coupled = self.strict and self.C.shape[0] > 0  # only then can a node be infeasible
+        # Where most nodes turn out infeasible (strict patterns at fleet scale that cannot be
+        # staffed together) HiGHS decides first, in ~5 ms where ProxSuite, which certifies no
+        # infeasibility, iterated 30–250 ms; where few do, the QP goes first (1 ms or less on
+        # the paper's design) and the LP only decides a QP that did not converge.
+        lp_first = coupled and (self._infeasible + 1) / (self._decided + 2) > LP_FIRST_ABOVE
+        if lp_first and self._certify(lb, ub):
+            return NodeSolution(np.inf, None, True, None)
+        C = self.C if self.C.shape[0] else None
+        l_in = self.l_in if C is not None else None
+        u_in = self.u_in if C is not None else None
+        qp = self._qp
+        if qp is None:
+            qp = self._qp = proxsuite.proxqp.dense.QP(self.n, self.ny, self.C.shape[0], True)
+            qp.settings.eps_abs = self.eps
+            qp.settings.eps_rel = 0.0
+            # an infeasible strict node otherwise iterates for minutes (seen: 215 s);
+            # a node that stops here unsolved still has a valid bound, and the LP decides it
+            qp.settings.max_iter = MAX_ITER
+            qp.settings.max_iter_in = MAX_ITER_IN
+            qp.init(self.H, self.g, self.A, self.b, C, l_in, u_in, lb, ub,
+                    compute_preconditioner=PRECONDITION)
+        else:
+            qp.update(g=self.g if self._retargeted else None, l_box=lb, u_box=ub,
+                      update_preconditioner=False)
+        self._retargeted = False
+        if warm is None:
+            warm = self._last
+        if warm is not None:
+            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+            qp.solve(np.clip(warm[0], lb, ub), warm[1], None)
+        else:
+            qp.settings.initial_guess = \
+                proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            qp.solve()
+        self.solves += 1
+        res = qp.results
+        bound, xhat = self._safeguarded_bound(res, lb, ub)
+        converged = res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        if not converged and coupled and not lp_first and self._certify(lb, ub):
+            return NodeSolution(np.inf, None, True, None)
+        if not converged and not np.isfinite(bound):
+            bound = 0.0  # nothing learnt; the node is branched on
+        self._last = (xhat, res.y.copy())
+        X = xhat[: self.nx].reshape(self.M, self.S)
+        return NodeSolution(max(bound, 0.0), X, False, self._last)
+
+    def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray):
+        """The Lagrangian at ProxSuite's duals, minimised over the (finite) box in closed form.
+
+        f is separable in y, so the linearisation of `HullRelaxation` is not needed: for
+        multipliers ν (equalities) and μ ≥ 0 (Σ_m x_m ≤ N) the dual function is
+        −μᵀN + Σ min over the box of (c_x)ᵀx + Σ min over y's box of ‖y‖² + (c_y)ᵀy,
+        a valid bound for any ν and μ ≥ 0.
+        """
+        xhat = np.clip(res.x, lb, ub)
+        nu = res.y
+        c = self.g + self.A.T @ nu
+        value = self.const
+        if self.C.shape[0]:
+            mu = np.maximum(res.z[: self.C.shape[0]], 0.0)
+            c = c + self.C.T @ mu
+            value -= float(mu @ self.u_in)
+        cx, cy = c[: self.nx], c[self.nx:]
+        value += float(np.minimum(cx * lb[: self.nx], cx * ub[: self.nx]).sum())
+        ystar = np.clip(-cy / 2.0, lb[self.nx:], ub[self.nx:])
+        value += float((ystar * ystar + cy * ystar).sum())
+        return value, xhat
+
+    def _certify(self, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """The LP's verdict, counted so that the next nodes know which test to run first."""
+        self._decided += 1
+        if self._lp_infeasible(lb, ub):
+            self._infeasible += 1
+            return True
+        return False
+
+    def _lp_infeasible(self, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """Certify by LP (HiGHS) that no point of the box meets the coupling rows."""
+        res = linprog(np.zeros(self.n), A_ub=self.C, b_ub=self.u_in, A_eq=self.A, b_eq=self.b,
+                      bounds=np.c_[lb, ub], method="highs")
+        return res.status == 2

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .incumbent import Evaluator, greedy, local_search, repair
-from .relaxation import HullRelaxation, NodeSolution, hull_lp
+from .relaxation import HullRelaxation, NodeSolution, TraitRelaxation, hull_lp
 
 MODES = ("auto", "strict", "relaxed")
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
@@ -45,6 +45,10 @@ LOOKAHEAD = 1  # strong branching stops after this many candidates without a bet
 STRONG_MAX = 8  # and after this many candidates in any case
 PAIR_STRONG = False  # pair trees are many and small: pseudo-costs alone
 LEAF_PATTERNS = 27  # at most this many patterns left: enumerate them instead of branching
+# Strict single-strategy nodes with at least this many counts are relaxed in trait space
+# (TraitRelaxation): at fleet scale (80 counts) 7 ms a node instead of 60–250 ms; on the
+# paper's design (12 counts) the x-space form converges in half the time with tighter bounds.
+TRAIT_FROM = 30
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -52,7 +56,7 @@ _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child wit
 class Allocation:
     """What the solver found, in the problem's original units."""
 
-    status: str  # "optimal" | "infeasible" | "time_limit" | "node_limit"
+    status: str  # "optimal" | "infeasible" | "time_limit" | "node_limit" | "cancelled"
     relaxed: bool  # requirements (desired-task-req) dropped, per Algorithm 1
     X: np.ndarray | None  # M×S robot counts
     strategy: np.ndarray | None  # chosen strategy index per task
@@ -100,13 +104,19 @@ class _Work:
     makes the result a function of the input alone, whatever the machine's load.
     """
 
-    def __init__(self, deadline: float, node_limit: float) -> None:
+    def __init__(self, deadline: float, node_limit: float,
+                 cancel: Callable[[], bool] | None = None) -> None:
         self.deadline, self.node_limit = deadline, node_limit
+        self.cancel = cancel
         self.nodes = 0
 
-    def spent(self, share: float = 1.0) -> bool:
-        """Out of time, or out of `share` of the node budget."""
-        return self.nodes >= share * self.node_limit or time.perf_counter() > self.deadline
+    def spent(self) -> bool:
+        """Out of time or nodes, or cancelled."""
+        return self.nodes >= self.node_limit or self.cancelled() or \
+            time.perf_counter() > self.deadline
+
+    def cancelled(self) -> bool:
+        return self.cancel is not None and self.cancel()
 
     @property
     def out_of_nodes(self) -> bool:
@@ -201,7 +211,8 @@ class _Tree:
             self.on_improve(self.best_X, value)
 
     def _past(self, limit: tuple[float, float]) -> bool:
-        return self.work.nodes >= limit[1] or time.perf_counter() > limit[0]
+        return self.work.nodes >= limit[1] or time.perf_counter() > limit[0] or \
+            self.work.cancelled()
 
     def _tol(self) -> float:
         return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
@@ -259,7 +270,9 @@ class _Tree:
                 targets = Yc
                 relax = self._shared.get(tuple(tasks))
                 if relax is None:
-                    relax = self._shared[tuple(tasks)] = HullRelaxation(
+                    trait_space = self.strict and len(tasks) * self.S >= TRAIT_FROM
+                    kind = TraitRelaxation if trait_space else HullRelaxation
+                    relax = self._shared[tuple(tasks)] = kind(
                         self.Q, self.N, Yc, self.strict, self.ftol)
                 relax.retarget(targets)
             else:
@@ -620,14 +633,17 @@ def _scale(Q: np.ndarray, Y: list[np.ndarray]) -> float:
 
 def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
              time_limit_s: float | None = 10.0, node_limit: int | None = None,
-             on_incumbent: Callable[[Incumbent], None] | None = None) -> Allocation:
+             on_incumbent: Callable[[Incumbent], None] | None = None,
+             cancel: Callable[[], bool] | None = None) -> Allocation:
     """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
 
     Q: S×U species-trait matrix (≥ 0); N: robots per species; Y: per task its P_m×U strategies.
     `time_limit_s` (None: no limit) and `node_limit` (branch-and-bound nodes over all trees;
     None: no limit) bound the search; a search bounded by nodes alone gives the same result
     on any machine under any load.  At least one of them must be set.  `on_incumbent` is
-    called, on this thread, with every improving allocation as the search finds it.
+    called, on this thread, with every improving allocation as the search finds it; `cancel`
+    is polled between nodes, and once it returns True the search stops as at a time limit
+    (status "cancelled").
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -636,7 +652,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     t0 = time.perf_counter()
     seconds = np.inf if time_limit_s is None else float(time_limit_s)
     limit = np.inf if node_limit is None else int(node_limit)
-    work = _Work(t0 + seconds, limit)
+    work = _Work(t0 + seconds, limit, cancel)
     Q = np.asarray(Q, float)
     N = np.asarray(N, np.int64)
     Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
@@ -677,7 +693,8 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
         res = _solve_mode(Qs, N, Ys, False, work, on_improve=reporters[False])
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
     elapsed = time.perf_counter() - t0
-    stopped = "node_limit" if work.out_of_nodes else "time_limit"
+    stopped = "cancelled" if work.cancelled() else \
+        "node_limit" if work.out_of_nodes else "time_limit"
     if res.X is None:
         status = "infeasible" if res.complete else stopped
         return Allocation(status, relaxed, None, None, None, res.bound * sigma**2, nodes, qps,
