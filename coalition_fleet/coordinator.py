@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from .anytime import AnytimeSolve
 from .assign import assign_agents
 from .bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
 from .documents import library_document
@@ -26,11 +27,13 @@ from .fleets import TaskSpec
 from .model import StrategyLibrary
 from .protocol import Keys, Rejections, decode, encode
 from .registry import Agent, Registry
-from .solver import FEAS_TOL, allocate
+from .solver import FEAS_TOL, REL_GAP, Allocation, Incumbent
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SOLVE_LIMIT_S = 10.0  # the most an ad-hoc solve query may take
 SETTLE_S = 3.0  # a new leader waits at most this for every present agent to advertise
+PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far if not proved
+IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 
 
@@ -59,12 +62,35 @@ class PlanRecord:
     at: float = 0.0
 
 
+@dataclass
+class _Context:
+    """What a plan was made for: the team, its agents, the tasks and their strategies."""
+
+    team: object
+    members: dict
+    tasks: list
+    Y: list
+    agents: list[str]
+    before: dict[str, str]  # assignments to keep where the allocation allows
+
+
+@dataclass
+class _Pending:
+    """An improving plan's search, still running, and the incumbent that was published."""
+
+    job: AnytimeSolve
+    context: _Context
+    published: Incumbent
+
+
 class Coordinator:
     """One fleet's coordinator (see module docstring)."""
 
     def __init__(self, fleet: str, tasks: Sequence[TaskSpec], library: StrategyLibrary,
                  config: zenoh.Config | None = None, *, grouping: str = "species",
                  debounce_s: float = 0.05, time_limit_s: float = 2.0,
+                 planning_budget_s: float = PLANNING_BUDGET_S,
+                 improve_threshold: float = IMPROVE_THRESHOLD,
                  explain_alternatives: bool = True,
                  mavlink_lost_after_s: float = LOST_AFTER_S,
                  refusal_retry_s: float = REFUSAL_RETRY_S,
@@ -81,6 +107,11 @@ class Coordinator:
         self.config = config or router_config()
         self.debounce_s = debounce_s
         self.time_limit_s = time_limit_s
+        # anytime plans: the best allocation found within the budget goes out at once, a
+        # better one found later (by more than the threshold, relative) replaces it
+        self.planning_budget_s = planning_budget_s
+        self.improve_threshold = improve_threshold
+        self._pending: _Pending | None = None  # the search behind the last, improving plan
         self.explain_alternatives = explain_alternatives
         self.rejections = Rejections()
         self.plan = PlanRecord()
@@ -212,6 +243,8 @@ class Coordinator:
     def close(self) -> None:
         self._stop.set()
         self._dirty.set()
+        if self._pending is not None:
+            self._pending.job.cancel()
         if getattr(self, "_planner", None) is not None:
             self._planner.join(timeout=5)
         self.bridge.close()
@@ -391,12 +424,24 @@ class Coordinator:
                 continue  # woken by a refusal's retry time: _retry_refused marks it
             if self._stop.is_set():
                 return
+            with self._lock:
+                news = bool(self._why)
+            if not news:  # woken by a search's end, not by the fleet
+                self._dirty.clear()
+                if self._pending is not None and self._pending.job.done:
+                    try:  # the search behind an improving plan has ended
+                        self._conclude()
+                    except Exception:
+                        log.exception("planning failed")
+                continue
+            self._drop_pending()  # the team or the tasks changed: that search is moot
             # An event after a quiet spell is planned at once; events that follow a plan
             # within `debounce_s` wait for the rest of that window, so a burst of joins or
             # losses costs one or two solves, not one per event.
             time.sleep(max(0.0, last + self.debounce_s - time.monotonic()))
             self._dirty.clear()
             if not self.leading:
+                self._drop_pending()
                 continue  # standing by: the registry follows the bus, nothing is published
             self._settle()
             try:
@@ -475,43 +520,117 @@ class Coordinator:
         else:
             team, members = reg.team()
             Y = [lib[t.name].requirements for t in tasks]
-            a = allocate(team.Q, team.N, Y, "auto", self.time_limit_s)
-            after = assign_agents(a.X, [t.name for t in tasks], list(team.species), members,
-                                  before) if a.X is not None else {}
-            coalitions = []
-            for m, t in enumerate(tasks):
-                members_m = sorted(x for x, task in after.items() if task == t.name)
-                if a.X is not None:
-                    r = int(a.strategy[m])
-                    req, got = Y[m][r], a.X[m] @ team.Q
-                    scale = max(1.0, float(np.abs(team.Q).max()), float(np.abs(req).max()))
-                    coalitions.append({
-                        "schema": "coalition/1", "plan": number, "task": t.name, "strategy": r,
-                        "members": members_m,
-                        "counts": {s: int(c) for s, c in zip(team.species, a.X[m]) if c},
-                        "required": dict(zip(self.traits, map(float, req))),
-                        "provided": dict(zip(self.traits, map(float, got))),
-                        "relaxed": bool(a.relaxed),
-                        "met": bool((got >= req - FEAS_TOL * scale).all())})
-                else:
-                    coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
-                                       "strategy": None, "members": [], "relaxed": a.relaxed})
-            def explainer(a=a, team=team, Y=Y, tasks=tasks):
-                return explain(team.Q, team.N, Y, a, [t.name for t in tasks],
-                               list(self.traits), list(team.species),
-                               max_alternatives=24 if self.explain_alternatives else 0)
-
-            msg.update(status=a.status, relaxed=bool(a.relaxed), objective=a.objective,
-                       assignments=after, idle=sorted(set(reg.agents) - set(after)),
-                       coalitions=coalitions,
-                       team={s: int(n) for s, n in zip(team.species, team.N)},
-                       team_traits={s: [float(v) for v in q]
-                                    for s, q in zip(team.species, team.Q)},
-                       traits=list(self.traits))
+            ctx = _Context(team, members, tasks, Y, list(reg.agents), before)
+            job = AnytimeSolve(team.Q, team.N, Y, "auto", self.time_limit_s,
+                               on_done=self._dirty.set)
+            job.start()
+            job.wait(self.planning_budget_s)
+            if not job.done:  # at least one allocation to publish, unless there is none
+                job.wait_first()
+            if job.error is not None:
+                raise job.error
+            if job.done:
+                after, explainer = self._fill(msg, ctx, job.result, job.result.status)
+            else:  # the best so far goes out now; the search goes on (_conclude)
+                inc = job.best
+                after, explainer = self._fill(msg, ctx, inc, "improving")
+                self._pending = _Pending(job, ctx, inc)
         msg["solve_time_s"] = time.perf_counter() - t0
         self._publish(number, sent_before, after, msg, resend | set(reg.agents) - self._told,
                       explainer)
         return msg
+
+    def _fill(self, msg: dict, ctx: _Context, a: Allocation | Incumbent, status: str):
+        """Complete a plan message from an allocation: (assignments, explainer or None).
+
+        `a` is the search's final `Allocation` or an `Incumbent` published while it goes on;
+        only a final one is explained (explaining re-solves alternatives).
+        """
+        team, tasks, Y = ctx.team, ctx.tasks, ctx.Y
+        number = msg["plan"]
+        after = assign_agents(a.X, [t.name for t in tasks], list(team.species), ctx.members,
+                              ctx.before) if a.X is not None else {}
+        coalitions = []
+        for m, t in enumerate(tasks):
+            members_m = sorted(x for x, task in after.items() if task == t.name)
+            if a.X is not None:
+                r = int(a.strategy[m])
+                req, got = Y[m][r], a.X[m] @ team.Q
+                scale = max(1.0, float(np.abs(team.Q).max()), float(np.abs(req).max()))
+                coalitions.append({
+                    "schema": "coalition/1", "plan": number, "task": t.name, "strategy": r,
+                    "members": members_m,
+                    "counts": {s: int(c) for s, c in zip(team.species, a.X[m]) if c},
+                    "required": dict(zip(self.traits, map(float, req))),
+                    "provided": dict(zip(self.traits, map(float, got))),
+                    "relaxed": bool(a.relaxed),
+                    "met": bool((got >= req - FEAS_TOL * scale).all())})
+            else:
+                coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
+                                   "strategy": None, "members": [], "relaxed": a.relaxed})
+        final = isinstance(a, Allocation)
+        explainer = None
+        if final:
+            def explainer(a=a, team=team, Y=Y, tasks=tasks):
+                return explain(team.Q, team.N, Y, a, [t.name for t in tasks],
+                               list(self.traits), list(team.species),
+                               max_alternatives=24 if self.explain_alternatives else 0)
+        else:
+            msg["explanation"] = {"summary": "the best allocation found within the planning "
+                                  "budget; the search goes on and a better plan may follow"}
+        bound = a.bound if final and np.isfinite(a.bound) else None
+        msg.update(status=status, relaxed=bool(a.relaxed), objective=a.objective,
+                   optimal=final and a.status == "optimal", improving=not final,
+                   bound=bound, gap=a.gap if final else None,
+                   assignments=after, idle=sorted(set(ctx.agents) - set(after)),
+                   coalitions=coalitions,
+                   team={s: int(n) for s, n in zip(team.species, team.N)},
+                   team_traits={s: [float(v) for v in q]
+                                for s, q in zip(team.species, team.Q)},
+                   traits=list(self.traits))
+        return after, explainer
+
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self._pending.job.cancel()
+            self._pending = None
+
+    def _conclude(self) -> None:
+        """The search behind an improving plan has ended: publish what it proved.
+
+        A better allocation moves robots only when it gains more than `improve_threshold`
+        (relative) over the published one; otherwise the published allocation is kept and
+        re-published as final, `optimal` if the proof covers it.
+        """
+        pending, self._pending = self._pending, None
+        job, ctx, shown = pending.job, pending.context, pending.published
+        if job.error is not None:
+            raise job.error
+        a = job.result
+        with self._lock:
+            number = self.plan.number + 1
+            sent_before = dict(self._sent)
+            ctx.before = dict(self.plan.assignments)
+        gain = shown.objective - a.objective if a.X is not None else 0.0
+        msg: dict = {"schema": "plan/1", "plan": number}
+        if gain > self.improve_threshold * max(abs(shown.objective), 1e-12):
+            msg["reason"] = (f"improved: objective {shown.objective:.6g} → {a.objective:.6g} "
+                             f"({a.status})")
+            after, explainer = self._fill(msg, ctx, a, a.status)
+        else:
+            kept = Allocation(a.status, shown.relaxed, shown.X, shown.strategy,
+                              shown.objective, min(a.bound, shown.objective), a.nodes,
+                              a.qp_solves, a.solve_time_s, list(a.notes))
+            # "kept": a better allocation may exist, by less than the threshold (bound, gap)
+            kept.status = "optimal" if kept.gap is not None and kept.gap <= REL_GAP else \
+                "kept" if a.status == "optimal" else a.status
+            msg["reason"] = (f"search ended ({a.status}); the published allocation is kept "
+                             f"(objective {shown.objective:.6g}, best {a.objective:.6g})"
+                             if a.objective is not None else
+                             f"search ended ({a.status}); the published allocation is kept")
+            after, explainer = self._fill(msg, ctx, kept, kept.status)
+        msg["solve_time_s"] = a.solve_time_s
+        self._publish(number, sent_before, after, msg, set(), explainer)
 
     def _pub(self, key: str) -> zenoh.Publisher:
         with self._lock:  # the planner and the MAVLink links both publish

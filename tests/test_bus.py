@@ -63,7 +63,8 @@ def start_agents(port, fleet="robotarium", spec=FLEET):
 def settled(c: Coordinator, agents) -> bool:
     """Every agent holds exactly what the last plan says (nothing for idle ones)."""
     plan = c.plan
-    if plan.message is None or plan.message.get("status") == "empty":
+    if plan.message is None or plan.message.get("status") == "empty" or \
+            plan.message.get("improving"):
         return False
     if sum(plan.message.get("team", {}).values()) != len(agents):
         return False

@@ -6,77 +6,16 @@ docs/reliability.md."""
 from __future__ import annotations
 
 import random
-import threading
 import time
 from collections import Counter
 
 import pytest
-import zenoh
-from coalition_agent import client_config
+from support.crowd import Crowd, Watcher
 from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.protocol import Keys, decode, encode
 
 SPECIES = {sp.name: sp.traits for sp in FLEET.species}
-
-
-class Crowd:
-    """Agents of one fleet, all in one client session: join, leave, advertise."""
-
-    def __init__(self, endpoint: str, fleet: str = "robotarium") -> None:
-        self.keys = Keys(fleet)
-        self.session = zenoh.open(client_config([endpoint]))
-        self.tokens: dict[str, zenoh.LivelinessToken] = {}
-        self.species: dict[str, str] = {}
-        self.joined: dict[str, list[float]] = {}  # agent → join times
-        self.lost: dict[str, list[float]] = {}  # agent → loss times
-
-    def advertise(self, aid: str) -> None:
-        self.session.put(self.keys.agent(aid, "advertisement"), encode(
-            {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
-             "traits": SPECIES[self.species[aid]], "session": "crowd"}))
-
-    def join(self, aid: str, species: str) -> None:
-        self.species[aid] = species
-        self.advertise(aid)
-        self.tokens[aid] = self.session.liveliness().declare_token(self.keys.agent(aid, "alive"))
-        self.joined.setdefault(aid, []).append(time.monotonic())
-
-    def leave(self, aid: str) -> None:
-        self.tokens.pop(aid).undeclare()
-        self.lost.setdefault(aid, []).append(time.monotonic())
-
-    def close(self) -> None:
-        self.session.close()
-
-
-class Watcher:
-    """Every plan as the bus carried it, with when it arrived."""
-
-    def __init__(self, endpoint: str, fleet: str = "robotarium") -> None:
-        self.session = zenoh.open(client_config([endpoint]))
-        self.plans: list[tuple[float, dict]] = []
-        self.holding: dict[str, dict] = {}
-        self._lock = threading.Lock()
-        k = Keys(fleet)
-        self.session.declare_subscriber(k.plan, self._on_plan)
-        self.session.declare_subscriber(k.agents("assignment"), self._on_assignment)
-
-    def _on_plan(self, sample) -> None:
-        msg = decode(sample.payload.to_bytes(), "plan/1")
-        with self._lock:
-            self.plans.append((time.monotonic(), msg))
-
-    def _on_assignment(self, sample) -> None:
-        msg = decode(sample.payload.to_bytes(), "assignment/1")
-        with self._lock:
-            old = self.holding.get(msg["agent"])
-            if old is None or (msg["epoch"], msg["plan"]) >= (old["epoch"], old["plan"]):
-                self.holding[msg["agent"]] = msg
-
-    def close(self) -> None:
-        self.session.close()
 
 
 def check_plans(plans, crowd: Crowd, slack_s: float) -> int:
@@ -103,7 +42,7 @@ def check_plans(plans, crowd: Crowd, slack_s: float) -> int:
 def bus():
     ep = f"tcp/127.0.0.1:{free_port()}"
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
-        crowd, watcher = Crowd(ep), Watcher(ep)
+        crowd, watcher = Crowd(ep, "robotarium", SPECIES), Watcher(ep, "robotarium")
         yield c, crowd, watcher
         crowd.close()
         watcher.close()
@@ -151,7 +90,7 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
 def crowd_process(endpoint: str, n: int, commands, replies) -> None:
     """In its own process, so that the coordinator's CPU is measured alone: n agents join,
     then follow commands ("advertise" one round, "leave <id>", "stop")."""
-    crowd = Crowd(endpoint)
+    crowd = Crowd(endpoint, "robotarium", SPECIES)
     names = list(SPECIES)
     for i in range(n):
         crowd.join(f"a{i}", names[i % len(names)])

@@ -1,0 +1,77 @@
+"""Many agents in one Zenoh session, and a watcher of every plan the bus carries.
+
+One client session stands in for many robots (a liveliness token and an advertisement per
+agent id), so a thousand agents cost one process.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+from coalition_agent import client_config
+
+from coalition_fleet.protocol import Keys, decode, encode
+
+
+class Crowd:
+    """Agents of one fleet, all in one client session: join, leave, advertise.
+
+    `species` maps each species name to its traits (name → value).
+    """
+
+    def __init__(self, endpoint: str, fleet: str, species: dict[str, dict[str, float]]) -> None:
+        self.keys = Keys(fleet)
+        self.traits = species
+        self.session = zenoh.open(client_config([endpoint]))
+        self.tokens: dict[str, zenoh.LivelinessToken] = {}
+        self.species: dict[str, str] = {}
+        self.joined: dict[str, list[float]] = {}  # agent → join times
+        self.lost: dict[str, list[float]] = {}  # agent → loss times
+
+    def advertise(self, aid: str) -> None:
+        self.session.put(self.keys.agent(aid, "advertisement"), encode(
+            {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
+             "traits": self.traits[self.species[aid]], "session": "crowd"}))
+
+    def join(self, aid: str, species: str) -> None:
+        self.species[aid] = species
+        self.advertise(aid)
+        self.tokens[aid] = self.session.liveliness().declare_token(self.keys.agent(aid, "alive"))
+        self.joined.setdefault(aid, []).append(time.monotonic())
+
+    def leave(self, aid: str) -> None:
+        self.tokens.pop(aid).undeclare()
+        self.lost.setdefault(aid, []).append(time.monotonic())
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class Watcher:
+    """Every plan as the bus carried it, with when it arrived."""
+
+    def __init__(self, endpoint: str, fleet: str) -> None:
+        self.session = zenoh.open(client_config([endpoint]))
+        self.plans: list[tuple[float, dict]] = []
+        self.holding: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        k = Keys(fleet)
+        self.session.declare_subscriber(k.plan, self._on_plan)
+        self.session.declare_subscriber(k.agents("assignment"), self._on_assignment)
+
+    def _on_plan(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), "plan/1")
+        with self._lock:
+            self.plans.append((time.monotonic(), msg))
+
+    def _on_assignment(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), "assignment/1")
+        with self._lock:
+            old = self.holding.get(msg["agent"])
+            if old is None or (msg["epoch"], msg["plan"]) >= (old["epoch"], old["plan"]):
+                self.holding[msg["agent"]] = msg
+
+    def close(self) -> None:
+        self.session.close()
