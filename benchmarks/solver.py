@@ -29,6 +29,7 @@ import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +44,13 @@ from coalition_fleet import allocate  # noqa: E402
 from coalition_fleet.instances import demonstration_strategies, numerical_design  # noqa: E402
 from coalition_fleet.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
 
-FAMILIES = ("paper", "na40", "na240", "scale", "growth")
+FAMILIES = ("paper", "na40", "na240", "scale", "growth", "big")
 FAMILY_IDS = {name: i + 1 for i, name in enumerate(FAMILIES)}  # seeds the family's generator
-COUNTS = {"paper": (60, 3), "na40": (20, 2), "na240": (10, 2), "scale": (10, 2)}  # full, quick
+COUNTS = {"paper": (60, 3), "na40": (20, 2), "na240": (10, 2), "scale": (10, 2),
+          "big": (10, 2)}  # full, quick
+# fleet scale, and a bigger fleet: (tasks, species, traits, strategies, robots per species)
+FLEETS = {"scale": dict(M=8, S=10, U=6, P=5, n_min=20, n_max=100),
+          "big": dict(M=12, S=16, U=8, P=5, n_min=50, n_max=500)}
 NA_STRATEGIES = {"na40": 40, "na240": 240}
 GROWTH: dict[str, tuple[float, ...]] = {  # one dimension varied around the paper's design
     "tasks": (2, 3, 4, 5, 6),
@@ -54,8 +59,11 @@ GROWTH: dict[str, tuple[float, ...]] = {  # one dimension varied around the pape
     "team size ×": (0.5, 1, 2, 4, 8),  # robots per species in [6, 33] scaled
 }
 GROWTH_COUNTS = (3, 1)  # instances per setting: full, quick
-PEERS = ("gurobi", "scip")
-PEER_NAMES = {"gurobi": "Gurobi", "scip": "SCIP"}
+PEERS = ("gurobi", "gurobi-default", "scip")
+PEER_NAMES = {"gurobi": "Gurobi 1 thread", "gurobi-default": "Gurobi defaults", "scip": "SCIP"}
+# Objectives agree within the peer's own optimality gap: Gurobi's default relative MIP gap is
+# 1e-4 (and it may use every core); "gurobi" runs single-threaded with the 1e-9 gaps ours proves.
+PEER_TOL = {"gurobi-default": 1e-4}
 DEFAULT_LIMIT, QUICK_LIMIT = 60.0, 2.0
 REL_TOL = 1e-6  # objectives agree within this, relative (floor 1)
 LIMIT_FRACTION = 0.9  # a phase stopped after this share of its limit ran out of time
@@ -160,8 +168,8 @@ def build_family(name: str, seed: int, quick: bool, cap: int | None = None) -> l
                 cases += [Case(name, i, t.Q, t.N, t.Y, (dim, value)) for i, t in enumerate(teams)]
         return cases
     n = min(COUNTS[name][quick], cap or COUNTS[name][quick])
-    if name == "scale":
-        teams = numerical_design(_rng(seed, fid), n, S=10, U=6, M=8, P=5, n_min=20, n_max=100)
+    if name in FLEETS:
+        teams = numerical_design(_rng(seed, fid), n, **FLEETS[name])
     else:
         teams = numerical_design(_rng(seed, fid), n)
     Y = teams[0].Y  # the team set shares one strategy library
@@ -247,8 +255,9 @@ def _normalise(res: PeerResult, limit: float, peer: str, notes: list[str]) -> Pe
 
 def run_peer(peer: str, case: Case, limit: float) -> Run:
     """Algorithm 1 with a general-purpose solver: strict, relaxed after an infeasible verdict."""
-    solve: Solve = {"gurobi": solve_gurobi, "scip": solve_scip}[peer]
-    forms = ("hull", "compact") if peer == "gurobi" else ("hull",)
+    solve: Solve = {"gurobi": solve_gurobi, "scip": solve_scip,
+                    "gurobi-default": partial(solve_gurobi, defaults=True)}[peer]
+    forms = ("hull", "compact") if peer.startswith("gurobi") else ("hull",)
     notes: list[str] = []
     res, form, seconds = _phase(solve, forms, case, True, limit)
     res = _normalise(res, limit, peer, notes)
@@ -268,25 +277,25 @@ def run_peer(peer: str, case: Case, limit: float) -> Run:
                seconds, form=form, notes=notes)
 
 
-def _close(a: float, b: float) -> bool:
-    return abs(a - b) <= REL_TOL * max(1.0, abs(a), abs(b))
+def _close(a: float, b: float, tol: float = REL_TOL) -> bool:
+    return abs(a - b) <= tol * max(1.0, abs(a), abs(b))
 
 
 def _values(run: Run) -> list[float]:
     return [v for v in (run.objective, run.evaluated) if v is not None and math.isfinite(v)]
 
 
-def _beats(a: Run, b: Run) -> bool:
+def _beats(a: Run, b: Run, tol: float = REL_TOL) -> bool:
     """Run a holds a solution strictly better than b's proven optimum, or b wrongly relaxed."""
     if b.status != "optimal" or a.value is None or not math.isfinite(a.value):
         return False
     if b.relaxed and not a.relaxed:  # a meets every requirement, b claimed nothing does
         return True
     return a.relaxed == b.relaxed and b.value is not None and a.value < b.value and not _close(
-        a.value, b.value)
+        a.value, b.value, tol)
 
 
-def verdict(ours: Run, peer: Run) -> str:
+def verdict(ours: Run, peer: Run, tol: float = REL_TOL) -> str:
     """agree | disagree | time limit[, ours/peer better] | size limit | error | unavailable."""
     if not peer.ran:
         return peer.status
@@ -295,13 +304,13 @@ def verdict(ours: Run, peer: Run) -> str:
             return "disagree"
         if ours.status == "infeasible":
             return "agree"
-        same = any(_close(a, b) for a in _values(ours) for b in _values(peer))
+        same = any(_close(a, b, tol) for a in _values(ours) for b in _values(peer))
         return "agree" if same else "disagree"
     # one of them stopped at its limit: only a contradiction of a proof counts against it
-    if _beats(peer, ours) or _beats(ours, peer):
+    if _beats(peer, ours, tol) or _beats(ours, peer, tol):
         return "disagree"
     a, b = ours.value, peer.value
-    if a is None or b is None or ours.relaxed != peer.relaxed or _close(a, b):
+    if a is None or b is None or ours.relaxed != peer.relaxed or _close(a, b, tol):
         return "time limit"
     return f"time limit, {'ours' if a < b else 'peer'} better"
 
@@ -309,7 +318,8 @@ def verdict(ours: Run, peer: Run) -> str:
 def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str, bool]) -> Result:
     ours = run_ours(case, limit)
     runs = {p: run_peer(p, case, limit) if available[p] else Run("unavailable") for p in peers}
-    return Result(case, ours, runs, {p: verdict(ours, r) for p, r in runs.items()})
+    return Result(case, ours, runs, {p: verdict(ours, r, PEER_TOL.get(p, REL_TOL))
+                                     for p, r in runs.items()})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -462,7 +472,7 @@ def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
     available, versions = {}, []
     for p in peers:
         try:
-            if p == "gurobi":
+            if p.startswith("gurobi"):
                 import gurobipy
 
                 versions.append("Gurobi " + ".".join(map(str, gurobipy.gurobi.version())))

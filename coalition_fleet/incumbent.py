@@ -171,3 +171,71 @@ def greedy(N: np.ndarray, ev: Evaluator, order: list[int], deadline: float = np.
         X[m] = x[0]
         left = left - x[0]
     return X
+
+
+def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
+               node_limit: int, time_limit_s: float, cuts: int = 6) -> np.ndarray | None:
+    """An allocation from a MILP (HiGHS) that approximates the program from below.
+
+    With one-hot z_m over task m's candidate strategies, e_m = Qᵀx_m − Ŷ_mᵀz_m is exactly the
+    mismatch of the strategy chosen, so Σ e² over linear constraints is the program itself;
+    each e_mu² is replaced by the largest of `cuts` tangents (at 0 and at geometrically spaced
+    points up to what the whole team could overshoot), which leaves a MILP.  Its best point
+    within `node_limit` nodes is a start for local search, not a bound.  Candidates are
+    typically the strategies the hull LP uses (`relaxation.hull_lp(weights=True)`): at fleet
+    scale (8 tasks, 10 species) this found allocations 10–20 % better in 2 s than Gurobi's
+    incumbents after 20 s (docs/solver.md).  Returns None when HiGHS found none.
+    """
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    S, U = Q.shape
+    M = len(candidates)
+    P = [Ym.shape[0] for Ym in candidates]
+    nx, nz, ne = M * S, int(sum(P)), M * U
+    zoff = np.cumsum([0, *P])
+    x = np.arange(nx).reshape(M, S)
+    z = [nx + zoff[m] + np.arange(P[m]) for m in range(M)]
+    e = nx + nz + np.arange(ne).reshape(M, U)
+    t = e + ne
+    rows, cols, vals, lo, hi = [], [], [], [], []
+    row = 0
+
+    def add(cs, vs, lower, upper):
+        nonlocal row
+        rows.extend([row] * len(cs))
+        cols.extend(cs)
+        vals.extend(vs)
+        lo.append(lower)
+        hi.append(upper)
+        row += 1
+
+    reach = N @ Q
+    for m in range(M):
+        for u in range(U):  # Qᵀx_m − Ŷ_mᵀz_m − e_m = 0
+            add([*x[m], *z[m], e[m, u]], [*Q[:, u], *(-candidates[m][:, u]), -1.0], 0.0, 0.0)
+        add(list(z[m]), [1.0] * P[m], 1.0, 1.0)  # one strategy
+    for s in range(S):  # Σ_m x_m ≤ N
+        add(list(x[:, s]), [1.0] * M, -np.inf, float(N[s]))
+    for m in range(M):
+        for u in range(U):
+            top = max(float(reach[u]), 1e-6)
+            points = [0.0, *np.geomspace(top * 1e-3, top, cuts - 1)]
+            if not strict:
+                low = max(float(candidates[m][:, u].max()), 1e-6)
+                points += list(-np.geomspace(low * 1e-3, low, cuts - 1))
+            for a in points:  # t ≥ 2a·e − a²
+                add([t[m, u], e[m, u]], [1.0, -2.0 * a], -a * a, np.inf)
+    n = nx + nz + 2 * ne
+    A = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
+    c = np.zeros(n)
+    c[t.ravel()] = 1.0
+    e_lo = 0.0 if strict else -np.inf
+    lb = np.r_[np.zeros(nx + nz), np.full(ne, e_lo), np.zeros(ne)]
+    ub = np.r_[np.tile(N.astype(float), M), np.ones(nz), np.full(2 * ne, np.inf)]
+    res = milp(c, constraints=LinearConstraint(A, lo, hi), bounds=Bounds(lb, ub),
+               integrality=np.r_[np.ones(nx + nz), np.zeros(2 * ne)],
+               options={"node_limit": int(node_limit), "time_limit": max(time_limit_s, 0.1)})
+    if res.x is None:
+        return None
+    return np.rint(res.x[:nx]).reshape(M, S).astype(np.int64)

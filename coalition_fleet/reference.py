@@ -93,7 +93,9 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
 
 
 def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
-                 form: str = "hull") -> PeerResult:
+                 form: str = "hull", defaults: bool = False) -> PeerResult:
+    """Gurobi single-threaded with the 1e-9 gaps `allocate` proves (like for like), or with
+    its own default settings (`defaults`: every core, relative MIP gap 1e-4)."""
     import gurobipy as gp
 
     S, U = Q.shape
@@ -104,9 +106,10 @@ def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
         env.start()
         model = gp.Model(env=env)
         model.Params.TimeLimit = float(time_limit_s)
-        model.Params.MIPGap = 1e-9
-        model.Params.MIPGapAbs = 1e-9
-        model.Params.Threads = 1
+        if not defaults:
+            model.Params.MIPGap = 1e-9
+            model.Params.MIPGapAbs = 1e-9
+            model.Params.Threads = 1
         model.Params.DualReductions = 0  # so that infeasible is reported as INFEASIBLE
         x = model.addVars(M, S, vtype=gp.GRB.INTEGER, lb=0, ub={(m, s): int(N[s]) for m in range(M)
                                                                  for s in range(S)})

@@ -373,9 +373,10 @@ def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray
 
 
 def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
-            ftol: float = 0.0) -> np.ndarray | None:
+            ftol: float = 0.0, weights: bool = False):
     """The strict program's hull LP: None if it has no point, else its counts per task (M×S)
-    at least total overshoot of the requirements, a start for rounding heuristics.
+    at least total overshoot of the requirements, a start for rounding heuristics; with
+    `weights`, (counts, per task the LP's weight z_m^r of each candidate).
 
     Variables w_m^r (S each) and z_m^r per (task, strategy): w_m^r ≤ N z_m^r,
     Qᵀw_m^r ≥ ŷ_m^(r) z_m^r, Σ_r z_m^r = 1, Σ_{m,r} w_m^r ≤ N.  Built sparse, so it stays
@@ -420,12 +421,13 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
                   bounds=np.c_[np.zeros(n), ub], method="highs")
     if res.status == 2:
         return None
-    if res.x is None:
-        return np.zeros((M, S))
     X = np.zeros((M, S))
-    for k, (m, _) in enumerate(pairs):
-        X[m] += res.x[w[k]]
-    return X
+    Z = [np.zeros(Ym.shape[0]) for Ym in candidates]
+    if res.x is not None:
+        for k, (m, r) in enumerate(pairs):
+            X[m] += res.x[w[k]]
+            Z[m][r] = res.x[z[k]]
+    return (X, Z) if weights else X
 
 
 class TraitRelaxation:

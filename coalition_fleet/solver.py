@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .incumbent import Evaluator, greedy, local_search, repair
+from .incumbent import Evaluator, greedy, local_search, milp_point, repair
 from .relaxation import HullRelaxation, NodeSolution, TraitRelaxation, hull_lp
 
 MODES = ("auto", "strict", "relaxed")
@@ -49,6 +49,10 @@ LEAF_PATTERNS = 27  # at most this many patterns left: enumerate them instead of
 # (TraitRelaxation): at fleet scale (80 counts) 7 ms a node instead of 60–250 ms; on the
 # paper's design (12 counts) the x-space form converges in half the time with tighter bounds.
 TRAIT_FROM = 30
+# Strict teams with at least this many counts get an incumbent from a MILP over the hull LP's
+# strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
+# found allocations 10–20 % better than Gurobi's after 20 s.
+MILP_FROM, MILP_NODES = 30, 200
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -201,7 +205,10 @@ class _Tree:
         value, merit = self.ev.score(X)
         # Descent pays off only from points near the incumbent; far ones are left as they are.
         if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
-            X, value = local_search(X, self.N, self.ev, deadline=self.deadline)
+            # the descent's merit prices unmet requirements, so it can end just short of one
+            Xp, vp = local_search(X, self.N, self.ev, deadline=self.deadline)
+            if vp <= value:
+                X, value = Xp, vp
         if value < self.best:
             self._improve(X, value)
 
@@ -531,9 +538,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
         if not all(len(c) for c in cands) or not _fits_together(cands, reach, ftol):
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
-        lp_point = hull_lp(Q, N, cands, ftol)
-        if lp_point is None:
+        lp = hull_lp(Q, N, cands, ftol, weights=True)
+        if lp is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+        lp_point, lp_weights = lp
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
@@ -580,6 +588,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
+        if len(Y) * S >= MILP_FROM and not tree._past(stop):
+            # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
+            support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
+            X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
+            if X is not None:
+                tree.offer(X)
 
     spent = [np.zeros(Ym.shape[0], bool) for Ym in Y]  # pairs that used their node budget
 
