@@ -23,6 +23,7 @@ class PeerResult:
     objective: float | None
     X: np.ndarray | None
     seconds: float
+    bound: float | None = None  # the solver's proven lower bound, where it reports one
 
 
 def _big_m(Q: np.ndarray, N: np.ndarray, y: np.ndarray) -> float:
@@ -89,7 +90,7 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
         return PeerResult(status, None, None, seconds)
     X = np.array([[round(model.getVal(x[m][s])) for s in range(S)] for m in range(M)])
     status = "optimal" if st == "optimal" else "time_limit"
-    return PeerResult(status, float(model.getObjVal()), X, seconds)
+    return PeerResult(status, float(model.getObjVal()), X, seconds, float(model.getDualbound()))
 
 
 def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
@@ -156,4 +157,4 @@ def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
         return PeerResult("time_limit", None, None, seconds)
     X = np.array([[round(x[m, s].X) for s in range(S)] for m in range(M)])
     status = "optimal" if model.Status == gp.GRB.OPTIMAL else "time_limit"
-    return PeerResult(status, float(model.ObjVal), X, seconds)
+    return PeerResult(status, float(model.ObjVal), X, seconds, float(model.ObjBound))

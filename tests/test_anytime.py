@@ -37,7 +37,7 @@ def run_fleet(threshold: float, time_limit_s: float = 4.0):
     size = int(inst.N.sum())
     with Coordinator(FLEET, tasks, library, router_config([ep]), debounce_s=0.05,
                      time_limit_s=time_limit_s, planning_budget_s=0.25,
-                     improve_threshold=threshold, explain_alternatives=False) as c:
+                     improve_threshold=threshold, explain_alternatives=False):
         crowd, watcher = Crowd(ep, FLEET, species), Watcher(ep, FLEET)
         try:
             for k, n in enumerate(inst.N):
