@@ -53,8 +53,8 @@ FLEETS = {"scale": dict(M=8, S=10, U=6, P=5, n_min=20, n_max=100),
           "big": dict(M=12, S=16, U=8, P=5, n_min=50, n_max=500)}
 NA_STRATEGIES = {"na40": 40, "na240": 240}
 GROWTH: dict[str, tuple[float, ...]] = {  # one dimension varied around the paper's design
-    "tasks": (2, 3, 4, 5, 6),
-    "species": (2, 4, 6, 8, 10),
+    "tasks": (3, 4, 6, 8, 12, 16),
+    "species": (4, 8, 16, 32),
     "strategies": (2, 5, 10, 15, 20),
     "team size ×": (0.5, 1, 2, 4, 8),  # robots per species in [6, 33] scaled
 }
@@ -155,12 +155,15 @@ def _growth_design(dim: str, value: float) -> dict[str, int]:
     return {"n_min": max(1, round(6 * value)), "n_max": max(1, round(33 * value))}
 
 
-def build_family(name: str, seed: int, quick: bool, cap: int | None = None) -> list[Case]:
+def build_family(name: str, seed: int, quick: bool, cap: int | None = None,
+                 dimensions: Sequence[str] | None = None) -> list[Case]:
     fid = FAMILY_IDS[name]
     if name == "growth":
         cases = []
         n = min(GROWTH_COUNTS[quick], cap or GROWTH_COUNTS[quick])
         for d, (dim, values) in enumerate(GROWTH.items()):
+            if dimensions is not None and dim not in dimensions:
+                continue
             for v, value in enumerate(values):
                 if quick and value not in (values[0], values[-1]):
                     continue
@@ -468,6 +471,52 @@ def disagreement_report(r: Result, peer: str, seed: int) -> str:
     return "\n".join(lines)
 
 
+def growth_plot(groups: dict[tuple[str, float], list[Result]], peers: Sequence[str],
+                limit: float, path: Path) -> None:
+    """Median wall seconds against each growth dimension, every solver on the same log axes;
+    a hollow marker where the median run stopped at the time limit."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dims = [d for d in GROWTH if any(k[0] == d for k in groups)]
+    fig, axes = plt.subplots(1, len(dims), figsize=(5.5 * len(dims), 4.2), squeeze=False)
+    solvers: list[tuple[str, Callable[[Result], Run]]] = [("ours", lambda r: r.ours)]
+    solvers += [(PEER_NAMES[p], lambda r, p=p: r.peers[p]) for p in peers]
+    for ax, dim in zip(axes[0], dims):
+        keys = sorted(k for k in groups if k[0] == dim)
+        for name, get in solvers:
+            xs, ys, capped = [], [], []
+            for k in keys:
+                runs = sorted((get(r) for r in groups[k] if get(r).ran),
+                              key=lambda run: run.seconds or 0.0)
+                if not runs:
+                    continue
+                mid = runs[len(runs) // 2]
+                xs.append(k[1])
+                ys.append(max(float(np.median([run.seconds or 0.0 for run in runs])), 1e-3))
+                capped.append(mid.status == "time limit")
+            if not xs:
+                continue
+            line, = ax.plot(xs, ys, marker="o", label=name)
+            hit = [i for i, c in enumerate(capped) if c]
+            ax.plot([xs[i] for i in hit], [ys[i] for i in hit], "o", markersize=11,
+                    markerfacecolor="none", color=line.get_color())
+        ax.axhline(limit, ls=":", color="grey", label=f"time limit ({limit:g} s)")
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks([k[1] for k in keys], [_num(k[1]) for k in keys])
+        ax.set_xlabel(dim)
+        ax.set_ylabel("median wall seconds (Algorithm 1)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("Growth around the paper's design (hollow: median run at its time limit)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
     available, versions = {}, []
     for p in peers:
@@ -475,7 +524,8 @@ def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
             if p.startswith("gurobi"):
                 import gurobipy
 
-                versions.append("Gurobi " + ".".join(map(str, gurobipy.gurobi.version())))
+                versions.append(f"{PEER_NAMES[p]}: Gurobi "
+                                + ".".join(map(str, gurobipy.gurobi.version())))
             else:
                 import pyscipopt
 
@@ -501,6 +551,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--peers", nargs="+", choices=PEERS, default=list(PEERS))
     ap.add_argument("--markdown", type=Path, default=None, help="write the summaries here")
+    ap.add_argument("--dimensions", nargs="+", choices=list(GROWTH), default=None,
+                    help="growth: only these dimensions (default all)")
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="growth: a log-scale plot of median time per setting, all solvers")
     args = ap.parse_args(argv)
     limit = args.time_limit or (QUICK_LIMIT if args.quick else DEFAULT_LIMIT)
     peers = [p for p in PEERS if p in args.peers]
@@ -515,7 +569,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     disagreements: list[str] = []
     t_start = time.perf_counter()
     for family in [f for f in FAMILIES if f in args.family]:
-        cases = build_family(family, args.seed, args.quick, args.instances)
+        cases = build_family(family, args.seed, args.quick, args.instances, args.dimensions)
         out: list[Result] = []
         with console.status("") as status:
             for k, case in enumerate(cases):
@@ -543,6 +597,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         tables.append(("Growth, one dimension varied around the paper's design: median wall "
                        "seconds", *time_rows(grow, peers, keys)))
         tables.append(("Growth: agreement", *agreement_rows(grow, peers, keys)))
+        if args.plot:
+            growth_plot(groups, peers, limit, args.plot)
+            console.print(f"wrote {args.plot}")
     for title, head, body in tables:
         console.print(rich_table(title, head, body))
     notes = sorted({n for rs in results.values() for r in rs for n in r.ours.notes

@@ -201,8 +201,14 @@ def cmd_coordinator(args) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the log as on Ctrl-C
     if args.mavlink_lost_after <= 1.0:
         raise UserError("--mavlink-lost-after must exceed the 1 s heartbeat period")
+    if not 0.0 < args.planning_budget <= 60.0:
+        raise UserError("--planning-budget must be in (0, 60] seconds")
+    if not 0.0 <= args.improve_threshold <= 1.0:
+        raise UserError("--improve-threshold must be in [0, 1]")
     with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping,
-                     mavlink_lost_after_s=args.mavlink_lost_after) as c:
+                     mavlink_lost_after_s=args.mavlink_lost_after,
+                     planning_budget_s=args.planning_budget,
+                     improve_threshold=args.improve_threshold) as c:
         rec = None
         if args.record:
             from .recorder import Recorder
@@ -490,6 +496,12 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--mavlink-lost-after", type=float, default=3.0, metavar="S",
                     help="an aerial unit whose autopilot sends no HEARTBEAT for this long is "
                          "planned around (default 3)")
+    co.add_argument("--planning-budget", type=float, default=0.25, metavar="S",
+                    help="a plan goes out within this, the best allocation found so far if "
+                         "the search is still running, marked improving (default 0.25)")
+    co.add_argument("--improve-threshold", type=float, default=0.01, metavar="F",
+                    help="a better allocation found later moves robots only if it lowers "
+                         "the objective by more than this fraction (default 0.01)")
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
     co.add_argument("--rotate-mb", type=float, metavar="MB")
     co.add_argument("--rotate-s", type=float, metavar="S")
