@@ -592,6 +592,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
             X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
+            if X is None and not tree._past(stop):  # the LP's strategies do not fit: all
+                X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
             if X is not None:
                 tree.offer(X)
 

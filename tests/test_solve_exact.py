@@ -171,3 +171,23 @@ def test_a_search_needs_some_limit():
     inst = numerical_design(np.random.default_rng(0), 1)[0]
     with pytest.raises(ValueError, match="time limit or a node limit"):
         allocate(inst.Q, inst.N, inst.Y, time_limit_s=None)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(2))
+def test_fleet_scale_bounds_hold_against_scip(seed):
+    """Fleet scale (8 tasks, 10 species, 6 traits, 5 strategies, 20–100 robots per species):
+    neither solver proves these teams within its budget (docs/solver.md), so what is checked
+    is that every proof holds: each solver's proven bound is below the other's allocation,
+    and our allocation meets the requirements and has the objective we claim."""
+    inst = numerical_design(np.random.default_rng(200 + seed), 1, S=10, U=6, M=8, P=5,
+                            n_min=20, n_max=100)[0]
+    ours = allocate(inst.Q, inst.N, inst.Y, mode="strict", node_limit=400, time_limit_s=None)
+    peer = solve_scip(inst.Q, inst.N, inst.Y, True, time_limit_s=20)
+    assert ours.X is not None and peer.X is not None, (ours.status, peer.status)
+    _check_allocation(ours, inst.Q, inst.N, inst.Y, strict=True)
+    slack = 1e-6 * max(1.0, abs(peer.objective))
+    assert ours.bound <= peer.objective + slack, (ours.bound, peer.objective)
+    assert peer.bound <= ours.objective + slack, (peer.bound, ours.objective)
+    if ours.status == "optimal":
+        assert ours.objective <= peer.objective + slack
