@@ -355,6 +355,10 @@ def _counts(verdicts: Sequence[str]) -> str:
     c = Counter(v.split(",")[0] for v in verdicts)
     rest = ", ".join(f"{c[v]} {'DISAGREE' if v == 'disagree' else v}" for v in VERDICTS[1:]
                      if c[v])
+    better = Counter(v.split(", ")[1] for v in verdicts if v.startswith("time limit, "))
+    if better:  # at a limit: who held the better allocation
+        rest += "; at the limit " + ", ".join(f"{k} {better[k]}" for k in
+                                              ("ours better", "peer better") if better[k])
     return f"{c['agree']}/{len(verdicts)}" + (f" ({rest})" if rest else "")
 
 
