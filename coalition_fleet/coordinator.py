@@ -112,6 +112,7 @@ class Coordinator:
         self.planning_budget_s = planning_budget_s
         self.improve_threshold = improve_threshold
         self._pending: _Pending | None = None  # the search behind the last, improving plan
+        self._solving: AnytimeSolve | None = None  # the newest search started
         self.explain_alternatives = explain_alternatives
         self.rejections = Rejections()
         self.plan = PlanRecord()
@@ -243,8 +244,9 @@ class Coordinator:
     def close(self) -> None:
         self._stop.set()
         self._dirty.set()
-        if self._pending is not None:
-            self._pending.job.cancel()
+        job = self._solving
+        if job is not None:  # a search still running stops at its next node
+            job.cancel()
         if getattr(self, "_planner", None) is not None:
             self._planner.join(timeout=5)
         self.bridge.close()
@@ -523,6 +525,9 @@ class Coordinator:
             ctx = _Context(team, members, tasks, Y, list(reg.agents), before)
             job = AnytimeSolve(team.Q, team.N, Y, "auto", self.time_limit_s,
                                on_done=self._dirty.set)
+            self._solving = job
+            if self._stop.is_set():
+                job.cancel()
             job.start()
             job.wait(self.planning_budget_s)
             if not job.done:  # at least one allocation to publish, unless there is none

@@ -97,15 +97,22 @@ def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447",
         # tear the live display
         logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
         with Live(render(c, page.url), console=out, refresh_per_second=4) as live:
-            _show(c, sim, live, page.url, seconds, kill_after_s, rng)
+            victim = _show(c, sim, live, page.url, seconds, kill_after_s, rng)
+        # the events panel keeps the last few lines only: tell the story once more at the end
+        story = [(ts, e) for ts, e in c.events  # replaced whole on each event: a snapshot
+                 if e.startswith("demo:") or (victim and f"agent {victim} " in e)]
+        for ts, e in story:
+            out.print(time.strftime("%H:%M:%S ", time.localtime(ts)) + e, highlight=False)
     return 0
 
 
 def _show(c: Coordinator, sim: SimulatedFleet, live: Live, url: str, seconds: float | None,
-          kill_after_s: float, rng: random.Random) -> None:
-    """Kill a robot, later silence an autopilot for a while, and show the fleet coping."""
+          kill_after_s: float, rng: random.Random) -> str | None:
+    """Kill a robot, later silence an autopilot for a while, and show the fleet coping;
+    returns the robot killed, if any."""
     t0 = time.monotonic()
     killed = False
+    victim = None
     silenced: str | None = None
     silence_at, revive_at = kill_after_s + 4.0, kill_after_s + 10.0
     try:
@@ -130,3 +137,4 @@ def _show(c: Coordinator, sim: SimulatedFleet, live: Live, url: str, seconds: fl
     except KeyboardInterrupt:
         pass
     live.update(render(c, url))
+    return victim
