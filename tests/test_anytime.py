@@ -29,7 +29,7 @@ def fleet_scale(seed: int = 0):
     return inst, species, library
 
 
-def run_fleet(threshold: float, time_limit_s: float = 4.0):
+def run_fleet(threshold: float, time_limit_s: float = 3.0):
     """The whole team joins; returns every plan for the whole team, in order."""
     inst, species, library = fleet_scale()
     ep = f"tcp/127.0.0.1:{free_port()}"
