@@ -430,7 +430,9 @@ class Coordinator:
                 news = bool(self._why)
             if not news:  # woken by a search's end, not by the fleet
                 self._dirty.clear()
-                if self._pending is not None and self._pending.job.done:
+                if not self.leading:  # stood down: a standby publishes nothing
+                    self._drop_pending()
+                elif self._pending is not None and self._pending.job.done:
                     try:  # the search behind an improving plan has ended
                         self._conclude()
                     except Exception:
