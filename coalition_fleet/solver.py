@@ -114,10 +114,10 @@ class _Work:
         self.cancel = cancel
         self.nodes = 0
 
-    def spent(self) -> bool:
-        """Out of time or nodes, or cancelled."""
-        return self.nodes >= self.node_limit or self.cancelled() or \
-            time.perf_counter() > self.deadline
+    def past(self, limit: tuple[float, float] | None = None) -> bool:
+        """Past `limit` (seconds, nodes; default the whole budget), or cancelled."""
+        seconds, nodes = limit or (self.deadline, self.node_limit)
+        return self.nodes >= nodes or self.cancelled() or time.perf_counter() > seconds
 
     def cancelled(self) -> bool:
         return self.cancel is not None and self.cancel()
@@ -217,10 +217,6 @@ class _Tree:
         if self.on_improve is not None:
             self.on_improve(self.best_X, value)
 
-    def _past(self, limit: tuple[float, float]) -> bool:
-        return self.work.nodes >= limit[1] or time.perf_counter() > limit[0] or \
-            self.work.cancelled()
-
     def _tol(self) -> float:
         return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
 
@@ -313,7 +309,8 @@ class _Tree:
             if node.bound >= self.best - self._tol():
                 heapq.heappop(heap)
                 continue
-            late = self._past(self.stop) or (self.best_X is None and self._past(self.give_up))
+            work = self.work
+            late = work.past(self.stop) or (self.best_X is None and work.past(self.give_up))
             if node.bound >= stop_at or nodes >= max_nodes or (late and not
                                                                  (force_root and self.nodes == 0)):
                 break
@@ -568,7 +565,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             pair_x[key[0]][key[1]] = res.X[0]
 
     for key in pairs:
-        if work.spent():  # out of time or nodes: the trivial bound, no point
+        if work.past():  # out of time or nodes: the trivial bound, no point
             lb[key[0]][key[1]] = 0.0
             done[key[0]][key[1]] = False
             continue
@@ -588,11 +585,11 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
-        if len(Y) * S >= MILP_FROM and not tree._past(stop):
+        if len(Y) * S >= MILP_FROM and not work.past(stop):
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
             X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
-            if X is None and not tree._past(stop):  # the LP's strategies do not fit: all
+            if X is None and not work.past(stop):  # the LP's strategies do not fit: all
                 X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
             if X is not None:
                 tree.offer(X)
@@ -607,7 +604,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         return [~d & ~b & (p + mins.sum() - mins[m] < cut) & (len(p) >= SCREEN_FROM)
                 for m, (p, d, b) in enumerate(zip(lb, done, spent))]
 
-    while not tree._past(full if tree.best_X is not None else stop):
+    while not work.past(full if tree.best_X is not None else stop):
         todo = unsettled()
         if not any(t.any() for t in todo):
             break
