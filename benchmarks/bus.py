@@ -101,8 +101,8 @@ def pct(xs, p):
 def start_fleet(n_agents: int, n_workers: int):
     """A coordinator (embedded router, default 50 ms debounce, no explanations of
     alternatives) and `n_agents` agents in `n_workers` processes, all registered."""
+    from coalition_fleet.allocation.documents import load_json, parse_problem
     from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.documents import load_json, parse_problem
     from coalition_fleet.fleets import TaskSpec
 
     _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))

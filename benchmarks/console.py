@@ -34,9 +34,9 @@ def main() -> None:
     from test_bus import FLEET, free_port
     from test_console import CHROMIUM, FLAGS, LIBRARY
 
-    from coalition_fleet.console import Console
+    from coalition_fleet.console.server import Console
     from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.simulation import SimulatedFleet
+    from coalition_fleet.simulation.fleet import SimulatedFleet
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     gone: dict[str, float] = {}

@@ -41,8 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--flood-s", type=float, default=3.0)
     args = ap.parse_args(argv)
 
-    from coalition_fleet import logs
-    from coalition_fleet.recorder import Recorder
+    from coalition_fleet.logs import reading as logs
+    from coalition_fleet.logs.recorder import Recorder
 
     c, pipes, _, _ = start_fleet(args.agents, args.workers)
     rate_off, cpu_off = flood(c, pipes, args.flood_s)

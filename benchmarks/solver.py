@@ -5,7 +5,7 @@
 
 Every solver runs Algorithm 1 ("auto"): the strict program (requirements Qᵀx_m ≥ ŷ_m^r) and,
 only if that is infeasible, the relaxed one.  Ours does this inside `allocate`; the peers
-(`coalition_fleet.reference`) are called strict first and relaxed after an infeasible
+(`coalition_fleet.allocation.reference`) are called strict first and relaxed after an infeasible
 verdict, and the wall time of the whole thing (model building included) is what is reported.
 All three run single-threaded in this process, one after the other, with the same time limit.
 
@@ -41,8 +41,8 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere, without installi
     sys.path.insert(0, str(ROOT))
 
 from coalition_fleet import allocate  # noqa: E402
-from coalition_fleet.instances import demonstration_strategies, numerical_design  # noqa: E402
-from coalition_fleet.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
+from coalition_fleet.allocation.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
+from coalition_fleet.paper.instances import demonstration_strategies, numerical_design  # noqa: E402
 
 FAMILIES = ("paper", "na40", "na240", "scale", "growth", "big")
 FAMILY_IDS = {name: i + 1 for i, name in enumerate(FAMILIES)}  # seeds the family's generator

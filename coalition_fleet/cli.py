@@ -16,10 +16,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from . import __version__
-from .documents import library_document, load_json
-from .experiments import EXPERIMENTS
-from .solver import MODES, solve
+from coalition_fleet import __version__
+from coalition_fleet.allocation.documents import library_document, load_json
+from coalition_fleet.allocation.solver import MODES, solve
+from coalition_fleet.paper.experiments import EXPERIMENTS
 
 EXIT_USAGE = 2
 
@@ -85,7 +85,7 @@ def cmd_solve(args) -> int:
     console = _console()
     library = None
     if args.strategies:
-        from .documents import parse_strategies
+        from coalition_fleet.allocation.documents import parse_strategies
 
         library = load_json(args.strategies)
         parse_strategies(library)
@@ -108,11 +108,11 @@ def cmd_solve(args) -> int:
 
 
 def cmd_learn(args) -> int:
-    from .documents import parse_demonstrations
-    from .learn import StrategyLearner
+    from coalition_fleet.allocation.documents import parse_demonstrations
+    from coalition_fleet.learning.learn import StrategyLearner
 
     if any(str(p).endswith(".mcap") for p in args.demos):  # recorded logs
-        from .logs import demonstrations_document
+        from coalition_fleet.logs.reading import demonstrations_document
 
         doc = demonstrations_document(args.demos, executed_plans=args.executed_plans)
     elif len(args.demos) == 1:
@@ -136,7 +136,7 @@ def cmd_learn(args) -> int:
         console.print(f"{t.name}: {t.n_strategies} strategies "
                       f"(support {list(t.support)}; {learner.criterion_[t.name]})")
     if args.plots:
-        from .dendrogram import plot_dendrograms
+        from coalition_fleet.learning.dendrogram import plot_dendrograms
 
         for p in plot_dendrograms(learner, args.plots):
             console.print(f"  dendrogram: {p}")
@@ -145,7 +145,7 @@ def cmd_learn(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from .experiments import run
+    from coalition_fleet.paper.experiments import run
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -175,7 +175,7 @@ def _run_until(seconds: float | None, close) -> int:
 def cmd_router(args) -> int:
     import zenoh
 
-    from .coordinator import router_config
+    from coalition_fleet.coordinator import router_config
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     config = router_config(listen, args.connect or [], args.zenoh_config)
@@ -189,9 +189,9 @@ def cmd_router(args) -> int:
 
 def cmd_coordinator(args) -> int:
 
-    from .coordinator import Coordinator, router_config
-    from .documents import parse_strategies
-    from .fleets import read_tasks
+    from coalition_fleet.allocation.documents import parse_strategies
+    from coalition_fleet.coordinator import Coordinator, router_config
+    from coalition_fleet.fleets import read_tasks
 
     tasks = read_tasks(args.tasks)
     library = parse_strategies(load_json(args.strategies))
@@ -211,7 +211,7 @@ def cmd_coordinator(args) -> int:
                      improve_threshold=args.improve_threshold) as c:
         rec = None
         if args.record:
-            from .recorder import Recorder
+            from coalition_fleet.logs.recorder import Recorder
 
             rec = Recorder(c.session, args.fleet, args.record,
                            rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
@@ -248,8 +248,8 @@ def cmd_coordinator(args) -> int:
 def cmd_agents(args) -> int:
     import random
 
-    from .fleets import read_fleet
-    from .simulation import SimulatedFleet
+    from coalition_fleet.fleets import read_fleet
+    from coalition_fleet.simulation.fleet import SimulatedFleet
 
     spec = read_fleet(args.fleet_file)
     rng = random.Random(args.seed)
@@ -278,7 +278,7 @@ def cmd_record(args) -> int:
     import zenoh
     from coalition_agent import client_config
 
-    from .recorder import Recorder
+    from coalition_fleet.logs.recorder import Recorder
 
     stop = {"now": False}
 
@@ -307,7 +307,7 @@ def cmd_record(args) -> int:
 
 
 def cmd_log(args) -> int:
-    from . import logs
+    from coalition_fleet.logs import reading as logs
 
     console = _console()
     if args.action == "info":
@@ -338,18 +338,20 @@ def cmd_replay(args) -> int:
     import zenoh
     from coalition_agent import client_config
 
-    from .replay import FLEET_SIDE, replay
+    from coalition_fleet.logs.replay import FLEET_SIDE, Replayer
 
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("now", True))
     types = tuple(args.types) if args.types else FLEET_SIDE
     with zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"])) as s:
         time.sleep(0.3)  # let subscriptions reach us
-        n = replay(s, args.log, args.speed, types, stop=lambda: stop["now"],
-                   topics=args.topics)
+        replayer = Replayer(s)
+        n = replayer.play(args.log, args.speed, types, stop=lambda: stop["now"],
+                          topics=args.topics)
         while args.hold and not stop["now"]:  # the recorded fleet stays until Ctrl-C
             time.sleep(0.1)
         time.sleep(0.3)
+        replayer.close()
     _console().print(f"replayed {n} messages from {args.log}", highlight=False)
     return 0
 
@@ -358,7 +360,7 @@ def cmd_console(args) -> int:
     import zenoh
     from coalition_agent import client_config
 
-    from .console import Console
+    from coalition_fleet.console.server import Console
 
     if not 0 <= args.port < 65536:
         raise UserError(f"--port {args.port} is not a port")
@@ -380,8 +382,8 @@ def cmd_operator(args) -> int:
     import zenoh
     from coalition_agent import client_config
 
-    from .demonstration import demonstration_message
-    from .protocol import Keys, encode
+    from coalition_fleet.console.demonstration import demonstration_message
+    from coalition_fleet.protocol import Keys, encode
 
     keys = Keys(args.fleet)
     try:
@@ -434,7 +436,7 @@ def _ask_assignment(status: dict) -> dict:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run
+    from coalition_fleet.demo import run
 
     return run(args.seconds, args.listen, console_port=args.console_port)
 

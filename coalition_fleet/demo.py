@@ -22,22 +22,22 @@ from rich.live import Live
 from rich.panel import Panel
 from rich.table import Table
 
-from .console import Console as OperatorConsole
-from .coordinator import Coordinator, router_config
-from .documents import parse_demonstrations
-from .fleets import read_fleet, read_tasks
-from .learn import learn_strategies
-from .simulation import SimulatedFleet
+from coalition_fleet.allocation.documents import parse_demonstrations
+from coalition_fleet.console.server import Console as OperatorConsole
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.fleets import read_fleet, read_tasks
+from coalition_fleet.learning.learn import learn_strategies
+from coalition_fleet.simulation.fleet import SimulatedFleet
 
 
 def _scenario(name: str) -> str:
-    return str(resources.files("coalition_fleet.scenarios") / name)
+    return str(resources.files("coalition_fleet.paper.scenarios") / name)
 
 
 def robotarium_library():
     """Strategies learned from the bundled Robotarium demonstration log (24 demonstrations,
     written by examples/make_demo_logs.py)."""
-    from .logs import demonstrations_document
+    from coalition_fleet.logs.reading import demonstrations_document
 
     doc = demonstrations_document([_scenario("robotarium-demos.mcap")])
     traits, tasks, demos = parse_demonstrations(doc)
@@ -121,17 +121,17 @@ def _show(c: Coordinator, sim: SimulatedFleet, live: Live, url: str, seconds: fl
             if not killed and time.monotonic() - t0 > kill_after_s and c.plan.assignments:
                 victim = rng.choice(sorted(c.plan.assignments))
                 sim.kill(victim)
-                c._event(f"demo: killed {victim}'s process (SIGKILL)")
+                c.note(f"demo: killed {victim}'s process (SIGKILL)")
                 killed = True
             now = time.monotonic() - t0
             flying = [a for a in sorted(sim.systems) if c.plan.assignments.get(a)]
             if silenced is None and killed and now > silence_at and flying:
                 silenced = rng.choice(flying)
                 sim.signal(silenced, signal.SIGUSR1)
-                c._event(f"demo: silenced {silenced}'s autopilot")
+                c.note(f"demo: silenced {silenced}'s autopilot")
             if silenced and now > revive_at and silenced in sim.procs:
                 sim.signal(silenced, signal.SIGUSR2)
-                c._event(f"demo: {silenced}'s autopilot speaks again")
+                c.note(f"demo: {silenced}'s autopilot speaks again")
                 silenced, revive_at = "", float("inf")
             live.update(render(c, url))
     except KeyboardInterrupt:

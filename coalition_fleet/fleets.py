@@ -22,8 +22,10 @@ from pathlib import Path
 
 from coalition_agent.keys import NAME
 
-from .documents import one_line
-from .protocol import check_name as _check_name
+from coalition_fleet.allocation.documents import one_line
+from coalition_fleet.protocol import check_name as _check_name
+
+MAX_ROBOTS = 10_000  # robots in one fleet file (a simulated fleet runs a process for each)
 
 
 @dataclass(frozen=True)
@@ -108,11 +110,16 @@ def read_fleet(path: str | Path) -> FleetSpec:
     doc = _read(path, "fleet file")
     fleet = check_name(doc.get("fleet", "demo"), "fleet name")
     out = []
+    total = 0
     for where, s, name in _named_tables(doc, "species", f"fleet file {path}"):
         count = s.get("count")
-        if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count < 2**63:
-            raise ValueError(one_line(f"{where}.count must be a whole number ≥ 0, got "
-                                      f"{count!r}"))
+        if isinstance(count, bool) or not isinstance(count, int) or \
+                not 0 <= count <= MAX_ROBOTS:
+            raise ValueError(one_line(f"{where}.count must be a whole number from 0 to "
+                                      f"{MAX_ROBOTS}, got {count!r}"))
+        total += count
+        if total > MAX_ROBOTS:  # one process per robot: more would not start anyway
+            raise ValueError(f"fleet file {path}: more than {MAX_ROBOTS} robots in all")
         traits = s.get("traits")
         if not isinstance(traits, dict) or not traits:
             raise ValueError(f"{where}.traits must be a table of named numbers")

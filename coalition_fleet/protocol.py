@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import msgpack
 from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key layout
 
-from .documents import one_line, validate
+from coalition_fleet.allocation.documents import one_line, validate
 
 MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
 MESSAGES = {  # schema tag → schema document kind
@@ -23,6 +23,7 @@ MESSAGES = {  # schema tag → schema document kind
     "task_status/1": "task-status",
     "coalition/1": "coalition",
     "plan/1": "plan",
+    "explanation/1": "explanation",
     "presence/1": "presence",  # written by the recorder from liveliness, never sent
     "demonstration/1": "demonstration",
     "task_set/1": "task-set",

@@ -1,9 +1,9 @@
 """Write the bundled demonstration logs (MCAP) that `demo` and `learn LOG.mcap` read.
 
-- coalition_fleet/scenarios/robotarium-demos.mcap: the 24 Robotarium demonstrations
-  (the generator of `coalition_fleet.experiments.robotarium`, seed 0).
-- coalition_fleet/scenarios/starcraft-demos.mcap: the nine StarCraft demonstrations of
-  `coalition_fleet.experiments.starcraft` (means = the paper's inferred strategies).
+- coalition_fleet/paper/scenarios/robotarium-demos.mcap: the 24 Robotarium demonstrations
+  (the generator of `coalition_fleet.paper.experiments.robotarium`, seed 0).
+- coalition_fleet/paper/scenarios/starcraft-demos.mcap: the nine StarCraft demonstrations of
+  `coalition_fleet.paper.experiments.starcraft` (means = the paper's inferred strategies).
 
 Each is a `demonstration/1` message on `coalition/<fleet>/operator/demonstration`, as an
 operator's `coalition-fleet operator demonstrate` would have logged it.
@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from coalition_fleet.experiments import starcraft
-from coalition_fleet.experiments.robotarium import demonstrations
+from coalition_fleet.logs.recorder import McapLog
+from coalition_fleet.paper.experiments import starcraft
+from coalition_fleet.paper.experiments.robotarium import demonstrations
+from coalition_fleet.paper.scenarios import load
 from coalition_fleet.protocol import Keys
-from coalition_fleet.recorder import McapLog
-from coalition_fleet.scenarios import load
 
-OUT = Path(__file__).resolve().parents[1] / "coalition_fleet" / "scenarios"
+OUT = Path(__file__).resolve().parents[1] / "coalition_fleet" / "paper" / "scenarios"
 T0 = 1_765_000_000_000_000_000  # fixed log times, so the files are reproducible
 
 

@@ -1,6 +1,6 @@
 """Write robotarium-demos.json: expert coalitions for the paper's emergency-response mission.
 
-The generator is `coalition_fleet.experiments.robotarium.demonstrations` (the robotarium
+The generator is `coalition_fleet.paper.experiments.robotarium.demonstrations` (the robotarium
 experiment draws its demonstrations the same way).
 Run: python examples/make_robotarium_demos.py [--n 24] [--seed 0]
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coalition_fleet.experiments.robotarium import demonstrations
+from coalition_fleet.paper.experiments.robotarium import demonstrations
 
 HERE = Path(__file__).resolve().parent
 

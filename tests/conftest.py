@@ -6,6 +6,8 @@ import itertools
 
 import numpy as np
 
+from coalition_fleet.allocation.requirements import tolerance
+
 
 def _splits(n: int, k: int):
     """All k-tuples of non-negative integers with sum ≤ n."""
@@ -17,11 +19,11 @@ def _splits(n: int, k: int):
             yield (a, *rest)
 
 
-def brute_force(Q, N, Y, strict: bool, ftol: float = 1e-9) -> tuple[float, np.ndarray | None]:
+def brute_force(Q, N, Y, strict: bool) -> tuple[float, np.ndarray | None]:
     """Enumerate every assignment X (Σ_m x_m ≤ N) and every strategy: the exact optimum."""
     Q = np.asarray(Q, float)
     M, S = len(Y), len(N)
-    scale = max(1.0, float(np.abs(Q).max()), max(float(np.abs(y).max()) for y in Y))
+    tol = tolerance(Q, [np.asarray(y, float) for y in Y])  # the shared rule for "met"
     best, arg = np.inf, None
     for cols in itertools.product(*[list(_splits(int(N[s]), M)) for s in range(S)]):
         X = np.array(cols, dtype=np.int64).T.reshape(M, S)
@@ -30,7 +32,7 @@ def brute_force(Q, N, Y, strict: bool, ftol: float = 1e-9) -> tuple[float, np.nd
             D = np.asarray(Y[m], float) - X[m] @ Q
             err = (D**2).sum(axis=1)
             if strict:
-                err = np.where((D <= ftol * scale).all(axis=1), err, np.inf)
+                err = np.where((D <= tol).all(axis=1), err, np.inf)
             total += err.min()
         if total < best:
             best, arg = total, X

@@ -12,17 +12,16 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from test_bus import FLEET, LIBRARY, ROOT, free_port, wait
+from support.fleet import FLEET, LIBRARY, SITED_TASKS, free_port, wait
 
-from coalition_fleet import logs
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.fleets import read_tasks
-from coalition_fleet.mavlink import mission_for
-from coalition_fleet.recorder import Recorder
-from coalition_fleet.simulation import SimulatedFleet
-from coalition_fleet.vehicle import SimulatedVehicle
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.logs.recorder import Recorder
+from coalition_fleet.mavlink.mission import mission_for
+from coalition_fleet.simulation.fleet import SimulatedFleet
+from coalition_fleet.simulation.vehicle import SimulatedVehicle
 
-TASKS = list(read_tasks(ROOT / "agents" / "fleets" / "robotarium-tasks.toml"))
+TASKS = SITED_TASKS
 WHERE = {t.name: t.location for t in TASKS}
 LOST_AFTER_S = 2.5  # two missed 1 Hz heartbeats, and half a period of slack
 
@@ -224,7 +223,7 @@ def test_a_busy_autopilot_is_asked_again_and_a_refusing_one_retried_only_now_and
 
 
 def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_one():
-    from coalition_fleet.bridge import MavlinkBridge
+    from coalition_fleet.mavlink.bridge import MavlinkBridge
 
     events = []
     bridge = MavlinkBridge(events.append, lost_after_s=LOST_AFTER_S)
@@ -257,7 +256,7 @@ def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_o
 def test_garbage_on_a_link_is_counted_and_the_vehicle_stays_online():
     import socket
 
-    from coalition_fleet.bridge import MavlinkBridge
+    from coalition_fleet.mavlink.bridge import MavlinkBridge
 
     vehicle = SimulatedVehicle(0, 5, 1).start()
     bridge = MavlinkBridge(lost_after_s=LOST_AFTER_S)

@@ -8,13 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from support.crowd import Crowd, Watcher
-from test_bus import free_port, wait
+from support.fleet import free_port, wait
 
-from coalition_fleet.anytime import AnytimeSolve
+from coalition_fleet.allocation.anytime import AnytimeSolve
+from coalition_fleet.allocation.model import StrategyLibrary, TaskStrategies
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.fleets import TaskSpec
-from coalition_fleet.instances import numerical_design
-from coalition_fleet.model import StrategyLibrary, TaskStrategies
+from coalition_fleet.paper.instances import numerical_design
 
 FLEET = "depot"
 

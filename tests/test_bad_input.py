@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from coalition_fleet import solve
-from coalition_fleet.documents import parse_demonstrations
+from coalition_fleet.allocation.documents import parse_demonstrations
 
 GOOD = {
     "traits": ["payload", "coverage"],

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coalition_fleet import baselines as B
-from coalition_fleet.experiments.combat import Army, fight
-from coalition_fleet.experiments.starcraft import model_traits
-from coalition_fleet.instances import numerical_design
-from coalition_fleet.scenarios import load
+from coalition_fleet.paper import baselines as B
+from coalition_fleet.paper.experiments.combat import Army, fight
+from coalition_fleet.paper.experiments.starcraft import model_traits
+from coalition_fleet.paper.instances import numerical_design
+from coalition_fleet.paper.scenarios import load
 
 TEAMS = numerical_design(np.random.default_rng(5), 6)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -13,34 +12,26 @@ import numpy as np
 import pytest
 import zenoh
 from coalition_agent import FleetAgent
+from support.fleet import (
+    FLEET,
+    LIBRARY,
+    ROOT,
+    TASKS,
+    explained,
+    free_port,
+    settled,
+    start_agents,
+    subscribed,
+    wait,
+)
 
-from coalition_fleet.assign import assign_agents, moved
+from coalition_fleet.allocation.documents import load_json
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.documents import load_json, parse_problem
-from coalition_fleet.fleets import FleetSpec, SpeciesSpec, TaskSpec, read_fleet
+from coalition_fleet.coordinator.assign import assign_agents, moved
+from coalition_fleet.coordinator.membership import Agent, Registry
+from coalition_fleet.fleets import FleetSpec, SpeciesSpec, TaskSpec
 from coalition_fleet.protocol import MAX_PAYLOAD, Keys, encode
-from coalition_fleet.registry import Agent, Registry
-from coalition_fleet.simulation import SimulatedFleet
-
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
-TEAM, LIBRARY, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
-TASKS = [TaskSpec(t) for t in LIBRARY.task_names]
-FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait(pred, timeout=5.0, step=0.01):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
+from coalition_fleet.simulation.fleet import SimulatedFleet
 
 
 @pytest.fixture
@@ -55,22 +46,6 @@ def coordinator(port):
         yield c
 
 
-def start_agents(port, fleet="robotarium", spec=FLEET):
-    return [FleetAgent(fleet, aid, sp.name, sp.traits, connect=[f"tcp/127.0.0.1:{port}"],
-                       advertise_every_s=0).start() for aid, sp in spec.agents()]
-
-
-def settled(c: Coordinator, agents) -> bool:
-    """Every agent holds exactly what the last plan says (nothing for idle ones)."""
-    plan = c.plan
-    if plan.message is None or plan.message.get("status") == "empty" or \
-            plan.message.get("improving"):
-        return False
-    if sum(plan.message.get("team", {}).values()) != len(agents):
-        return False
-    return all((a.assignment or {}).get("task") == plan.assignments.get(a.id) for a in agents)
-
-
 def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):
     agents = start_agents(port)
     try:
@@ -82,7 +57,8 @@ def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):
         assert len(members) == len(set(members)) == len(plan["assignments"])
         assert all(co["met"] for co in plan["coalitions"])
         assert plan["idle"] == ["mini_aerial-1"]
-        assert "binding" in plan["explanation"]["summary"]
+        assert wait(lambda: explained(coordinator))  # the explanation follows the plan
+        assert "binding" in coordinator.plan.message["explanation"]["summary"]
         assert wait(lambda: all(coordinator.acks.get(a.id) for a in agents
                                 if a.id in coordinator.plan.assignments))
     finally:
@@ -121,7 +97,8 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
         plan_no = coordinator.plan.number
         keys = Keys("robotarium")
         with zenoh.open(_client(port)) as s:
-            time.sleep(0.2)
+            assert subscribed(s, keys.agent("ground-1", "advertisement"))
+            assert subscribed(s, keys.agent("ground-1", "status"))
             s.put(keys.agent("ground-1", "advertisement"), b"\xc1not msgpack")
             s.put(keys.agent("ground-1", "advertisement"), b"\x00" * (MAX_PAYLOAD + 1))
             s.put(keys.agent("ground-1", "advertisement"),
@@ -133,7 +110,7 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
                 {"schema": "task_status/1", "agent": "ground-1", "task": "nope",
                  "state": "failed"}))
             assert wait(lambda: coordinator.rejections.total >= 5)
-        time.sleep(0.2)
+        # the event thread has applied all five (status is answered after them), in order
         assert coordinator.plan.number == plan_no
         status = coordinator.status()
         assert status["rejections"]["total"] == 5

@@ -11,7 +11,7 @@ from collections import Counter
 
 import pytest
 from support.crowd import Crowd, Watcher
-from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 

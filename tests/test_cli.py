@@ -10,7 +10,7 @@ from pathlib import Path
 import jsonschema
 
 from coalition_fleet import solve
-from coalition_fleet.documents import schema, validate
+from coalition_fleet.allocation.documents import schema, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "robotarium.json"
@@ -108,7 +108,7 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
     import socket
     import urllib.request
 
-    from test_bus import LIBRARY, free_port
+    from support.fleet import LIBRARY, free_port
 
     from coalition_fleet.coordinator import Coordinator, router_config
     from coalition_fleet.fleets import TaskSpec

@@ -11,15 +11,15 @@ import urllib.request
 import pytest
 import zenoh
 from coalition_agent import client_config
-from test_aerial import TASKS
-from test_bus import FLEET, free_port, wait
+from support.fleet import FLEET, free_port, wait
+from support.fleet import SITED_TASKS as TASKS
 
-from coalition_fleet import logs
-from coalition_fleet.console import Console
+from coalition_fleet.console.server import Console
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.demo import robotarium_library
-from coalition_fleet.recorder import Recorder
-from coalition_fleet.simulation import SimulatedFleet
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.logs.recorder import Recorder
+from coalition_fleet.simulation.fleet import SimulatedFleet
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 LIBRARY = robotarium_library()  # learned from the bundled log: it has dendrograms

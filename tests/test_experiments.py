@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from coalition_fleet.cli import main
-from coalition_fleet.experiments import EXPERIMENTS, run
+from coalition_fleet.paper.experiments import EXPERIMENTS, run
 
 pytestmark = pytest.mark.slow
 

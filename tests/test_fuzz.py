@@ -19,7 +19,10 @@ import msgpack
 import numpy as np
 import pytest
 from coalition_agent.keys import NAME
-from fuzz_helpers import (
+from hypothesis import HealthCheck, Phase, assume, given, settings
+from hypothesis import strategies as st
+from mcap.writer import CompressionType
+from support.fuzz import (
     JSON_VALUES,
     ODD_NUMBERS,
     ODD_TEXT,
@@ -34,13 +37,13 @@ from fuzz_helpers import (
     toml_document,
     write_log,
 )
-from hypothesis import HealthCheck, Phase, assume, given, settings
-from hypothesis import strategies as st
-from mcap.writer import CompressionType
 
-from coalition_fleet import documents, fleets, logs, protocol
-from coalition_fleet.bridge import MavlinkBridge
-from coalition_fleet.mavlink import (
+from coalition_fleet import fleets, protocol
+from coalition_fleet.allocation import documents
+from coalition_fleet.coordinator.membership import MAX_TRAIT, Agent, Registry
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.mavlink.bridge import MavlinkBridge
+from coalition_fleet.mavlink.mission import (
     ENDPOINT,
     GCS_COMPONENT,
     GCS_SYSTEM,
@@ -54,11 +57,10 @@ from coalition_fleet.mavlink import (
     upload,
     whole_datagrams,
 )
-from coalition_fleet.registry import MAX_TRAIT, Agent, Registry
-from coalition_fleet.vehicle import SimulatedVehicle
+from coalition_fleet.simulation.vehicle import SimulatedVehicle
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ROOT / "coalition_fleet" / "scenarios"
+SCENARIOS = ROOT / "coalition_fleet" / "paper" / "scenarios"
 PURE = settings(max_examples=300, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 FEW = settings(PURE, max_examples=80)
@@ -91,6 +93,9 @@ VALID = {
                "explanation": {}, "reason": "joined", "solve_time_s": 0.01,
                "team": {"ground": 1}, "team_traits": {"ground": [1.0, 2.0]},
                "traits": ["a", "b"]},
+    "explanation/1": {"schema": "explanation/1", "plan": 3,
+                      "explanation": {"summary": "all requirements met.", "tasks": [],
+                                      "idle": {"ground": 0}}},
     "presence/1": {"schema": "presence/1", "agent": "ground-1", "alive": True},
     "demonstration/1": {"schema": "demonstration/1", "traits": ["a", "b"], "tasks": ["t"],
                         "species": [{"name": "g", "count": 2, "traits": [1.0, 0.0]}],
@@ -789,7 +794,7 @@ class Bridge:
         self._thread.start()
         self.handler = logging.Handler(logging.WARNING)
         self.handler.emit = lambda r: self.warnings.append(r.getMessage())
-        logging.getLogger("coalition_fleet.bridge").addHandler(self.handler)
+        logging.getLogger("coalition_fleet.mavlink.bridge").addHandler(self.handler)
         self.bridge = MavlinkBridge(self.events.append, timeout_s=0.3, retries=10)
         self.endpoint = f"udpout:127.0.0.1:{self.relay.getsockname()[1]}"
         self.bridge.attach("aerial-1", 7, 1, self.endpoint)
@@ -830,7 +835,7 @@ class Bridge:
         self._thread.join(timeout=5)
         self.relay.close()
         self.vehicle.close()
-        logging.getLogger("coalition_fleet.bridge").removeHandler(self.handler)
+        logging.getLogger("coalition_fleet.mavlink.bridge").removeHandler(self.handler)
 
 
 def test_a_stray_byte_does_not_deafen_our_ground_station():

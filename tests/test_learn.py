@@ -10,9 +10,9 @@ from scipy.spatial.distance import pdist, squareform
 from sklearn.base import clone
 from sklearn.metrics import adjusted_rand_score, silhouette_score
 
-from coalition_fleet.dendrogram import plot_dendrograms
-from coalition_fleet.learn import StrategyLearner, _silhouette, learn_strategies
-from coalition_fleet.model import Demonstration, StrategyLibrary, Team
+from coalition_fleet.allocation.model import Demonstration, StrategyLibrary, Team
+from coalition_fleet.learning.dendrogram import plot_dendrograms
+from coalition_fleet.learning.learn import StrategyLearner, _silhouette, learn_strategies
 
 TRAITS = ("speed", "payload", "sensing")
 FAMILIES = (  # species -> trait vector (speed, payload, sensing); a team takes one of each

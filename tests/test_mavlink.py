@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from coalition_fleet.mavlink import (
+from coalition_fleet.mavlink.mission import (
     UploadError,
     check_endpoint,
     clear,
@@ -17,7 +17,7 @@ from coalition_fleet.mavlink import (
     mission_for,
     upload,
 )
-from coalition_fleet.vehicle import SimulatedVehicle
+from coalition_fleet.simulation.vehicle import SimulatedVehicle
 
 LOCATION = {"lat": 33.7756, "lon": -84.3963, "alt": 10.0}
 
@@ -108,7 +108,7 @@ def test_a_late_ack_of_an_earlier_upload_is_not_taken_for_this_one():
     """A scripted vehicle (real MAVLink on UDP) sends a stale MISSION_ACK first."""
     import threading
 
-    from coalition_fleet.mavlink import GCS_COMPONENT, GCS_SYSTEM, mavutil
+    from coalition_fleet.mavlink.mission import GCS_COMPONENT, GCS_SYSTEM, mavutil
 
     port = free_udp_port()
     vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=7,

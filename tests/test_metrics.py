@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from coalition_fleet.metrics import (
+from coalition_fleet.paper.metrics import (
     exact_mismatch,
     meets,
     min_mismatch,
@@ -15,7 +15,7 @@ from coalition_fleet.metrics import (
     success_rate,
     utilisation,
 )
-from coalition_fleet.stats import compare
+from coalition_fleet.paper.stats import compare
 
 Q = np.array([[1.0, 0.0], [0.0, 2.0]])  # species a: 1 of trait 0; species b: 2 of trait 1
 

@@ -11,14 +11,14 @@ import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
 from mcap.reader import make_reader
-from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, subscribed, wait
 
-from coalition_fleet import logs
+from coalition_fleet.allocation.documents import validate
 from coalition_fleet.cli import main
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.documents import validate
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.protocol import MESSAGES
-from coalition_fleet.recorder import Recorder
 
 
 @pytest.fixture
@@ -44,7 +44,7 @@ def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tm
         assert wait(lambda: len(c.plan.assignments) == 12)
         agents[0].close()
         assert wait(lambda: "ground-1" not in c.registry.agents)
-        time.sleep(0.3)
+        assert wait(lambda: rec.recorded.get("presence/1", 0) >= 14)  # 13 came, 1 left
     finally:
         rec.close()
         session.close()
@@ -75,7 +75,7 @@ def test_rotation_by_size(bus, tmp_path):
     agents = agents_on(port)
     try:
         assert wait(lambda: len(c.plan.assignments) == 12)
-        time.sleep(0.5)
+        assert wait(lambda: len(rec.files) >= 2)
     finally:
         rec.close()
         session.close()
@@ -84,6 +84,12 @@ def test_rotation_by_size(bus, tmp_path):
     assert len(rec.files) >= 2
     assert sum(logs.info(f).messages for f in rec.files) > 40
     assert all(logs.info(f).complete for f in rec.files)
+
+
+def recording(port) -> bool:
+    """The recorder process is subscribed (only it listens to agents' mission keys here)."""
+    with zenoh.open(client_config([f"tcp/127.0.0.1:{port}"])) as s:
+        return subscribed(s, "coalition/robotarium/agent/probe/mission", timeout=30)
 
 
 def _record(port, out, seconds=30):
@@ -98,7 +104,7 @@ def test_sigkill_leaves_what_was_written_readable_and_recover_finishes_it(bus, t
     port, c = bus
     out = tmp_path / "killed.mcap"
     p = _record(port, out)
-    time.sleep(2.0)  # let it subscribe
+    assert recording(port)
     agents = agents_on(port)
     try:
         assert wait(lambda: len(c.plan.assignments) == 12)
@@ -106,7 +112,7 @@ def test_sigkill_leaves_what_was_written_readable_and_recover_finishes_it(bus, t
             for a in agents:
                 a.update_traits(payload_lb=a.traits["payload_lb"])
             time.sleep(0.02)
-        time.sleep(0.5)
+        assert wait(lambda: out.stat().st_size > 0)  # a chunk or more on disk
         p.send_signal(signal.SIGKILL)
         p.wait()
     finally:
@@ -127,7 +133,7 @@ def test_sigint_finishes_the_file(bus, tmp_path):
     port, _ = bus
     out = tmp_path / "stopped.mcap"
     p = _record(port, out)
-    time.sleep(2.0)
+    assert recording(port)
     p.send_signal(signal.SIGINT)
     assert p.wait(timeout=10) == 0
     assert logs.info(out).complete
@@ -158,7 +164,7 @@ def test_corrupt_and_truncated_logs_give_one_line_errors(bus, tmp_path, capsys):
 
 
 def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
-    from coalition_fleet.replay import replay
+    from coalition_fleet.logs.replay import Replayer
 
     port, c = bus
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
@@ -166,7 +172,7 @@ def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
     agents = agents_on(port)
     try:
         assert wait(lambda: len(c.plan.assignments) == 12)
-        time.sleep(0.3)
+        assert wait(lambda: rec.recorded.get("ack/1", 0) >= 12)
         live = c.plan.message
     finally:
         rec.close()
@@ -175,8 +181,9 @@ def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port2}"]),
                      debounce_s=0.02) as fresh, \
             zenoh.open(client_config([f"tcp/127.0.0.1:{port2}"])) as s:
-        time.sleep(0.3)
-        assert replay(s, tmp_path / "live.mcap", speed=4.0) > 0
+        assert subscribed(s, "coalition/robotarium/agent/probe/advertisement")
+        replayer = Replayer(s)
+        assert replayer.play(tmp_path / "live.mcap", speed=4.0) > 0
         assert wait(lambda: fresh.plan.message is not None and
                     len(fresh.plan.assignments) == 12)
         again = fresh.plan.message
@@ -203,7 +210,7 @@ def test_an_operator_demonstration_is_logged_and_learned_from(bus, tmp_path, cap
         f.write_text('{"move_debris": {"ground": 9}}')  # more than the live team has
         assert main(args) == 2
         assert "but the team has 5" in capsys.readouterr().err
-        time.sleep(0.5)  # the demonstration reaches the recorder
+        assert wait(lambda: rec.recorded.get("demonstration/1", 0) >= 1)
     finally:
         rec.close()
         session.close()
@@ -229,9 +236,12 @@ def test_executed_plans_that_succeeded_count_as_demonstrations_when_asked(bus, t
         assert wait(lambda: len(c.plan.assignments) == 12)
         assert wait(lambda: all(a.assignment for a in agents if a.id in c.plan.assignments))
         done = next(a for a in agents if c.plan.assignments.get(a.id) == "search_urban")
+        plans = rec.recorded.get("plan/1", 0)
         done.report("completed")
         assert wait(lambda: c.finished.get("search_urban") == "completed")
-        time.sleep(0.3)
+        # the report and the plan that followed it are in the log
+        assert wait(lambda: rec.recorded.get("task_status/1", 0) >= 1 and
+                    rec.recorded.get("plan/1", 0) > plans)
     finally:
         rec.close()
         session.close()
@@ -261,7 +271,7 @@ def test_an_operator_can_demonstrate_interactively(bus, tmp_path):
                            capture_output=True, timeout=30)
         assert r.returncode == 0, r.stderr
         assert "live team" in r.stdout
-        time.sleep(0.5)
+        assert wait(lambda: rec.recorded.get("demonstration/1", 0) >= 1)
     finally:
         rec.close()
         session.close()

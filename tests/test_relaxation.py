@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coalition_fleet.instances import numerical_design
-from coalition_fleet.relaxation import HullRelaxation
+from coalition_fleet.allocation.relaxation import HullRelaxation
+from coalition_fleet.paper.instances import numerical_design
 
 
 def _scaled(seed: int):
@@ -76,7 +76,7 @@ def test_strict_infeasible_node_is_certified():
 
 
 def test_sparse_hull_lp_agrees_with_the_node_lp():
-    from coalition_fleet.relaxation import hull_lp_infeasible
+    from coalition_fleet.allocation.relaxation import hull_lp_infeasible
 
     for seed in range(12):
         Q, N, Y = _scaled(seed)

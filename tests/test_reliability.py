@@ -16,12 +16,12 @@ from collections import Counter
 import pytest
 import zenoh
 from coalition_agent import FleetAgent
-from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
 
+from coalition_fleet.allocation.documents import library_document
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.documents import library_document
 from coalition_fleet.fleets import FleetSpec
-from coalition_fleet.simulation import SimulatedFleet
+from coalition_fleet.simulation.fleet import SimulatedFleet
 
 
 @pytest.fixture

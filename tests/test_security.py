@@ -17,13 +17,13 @@ from pathlib import Path
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from test_bus import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
 
-from coalition_fleet import logs
-from coalition_fleet.console import Console
+from coalition_fleet.console.server import Console
 from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.protocol import Keys
-from coalition_fleet.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = ROOT / "examples" / "security"

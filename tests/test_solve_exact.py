@@ -9,8 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from coalition_fleet import allocate
-from coalition_fleet.instances import demonstration_strategies, numerical_design
-from coalition_fleet.reference import solve_scip
+from coalition_fleet.allocation.reference import solve_scip
+from coalition_fleet.paper.instances import demonstration_strategies, numerical_design
 
 
 @st.composite

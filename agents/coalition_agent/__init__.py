@@ -14,7 +14,9 @@ receives, acknowledges and releases assignments, and reports task status.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -25,6 +27,7 @@ import zenoh
 from .keys import Keys, check_name
 
 __all__ = ["FleetAgent", "Keys", "client_config"]
+log = logging.getLogger("coalition_agent")
 STATES = ("underway", "completed", "failed")
 
 
@@ -42,8 +45,11 @@ def client_config(connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
 class FleetAgent:
     """One robot on the bus.
 
-    `on_assignment(assignment)` is called (on a Zenoh thread) with each new assignment
-    message, a dict with at least "plan" and "task" (None when released).
+    `on_assignment(assignment)` is called with each new assignment message, a dict with at
+    least "plan" and "task" (None when released).  It runs on the agent's own thread, never
+    on Zenoh's: the Zenoh callbacks only put what arrives on a queue, so a slow callback
+    delays this robot's later assignments but never the bus.  The same thread advertises
+    every `advertise_every_s` seconds.
     """
 
     def __init__(self, fleet: str, agent_id: str, species: str, traits: dict[str, float], *,
@@ -64,6 +70,8 @@ class FleetAgent:
         self._lock = threading.RLock()
         self._nonce = f"{os.getpid()}-{time.monotonic_ns()}"  # tells a restart from a repeat
         self._stop = threading.Event()
+        self._inbox: queue.Queue = queue.Queue()
+        self._thread: threading.Thread | None = None
         self.assignment: dict | None = None
         self.session: zenoh.Session | None = None
 
@@ -78,20 +86,23 @@ class FleetAgent:
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         self._status = s.declare_publisher(self.keys.agent(self.id, "status"),
                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        inbox = self._inbox
         self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
-                                         self._on_assignment)
+                                         lambda sample: inbox.put(sample.payload.to_bytes()))
         # a coordinator (re)starting or taking over hears from us at once, not in 2 s
         self._coordinators = s.liveliness().declare_subscriber(
-            self.keys.coordinator("alive"), self._on_coordinator)
+            self.keys.coordinator("alive"),
+            lambda sample: inbox.put(None) if sample.kind == zenoh.SampleKind.PUT else None)
         self.advertise()
-        if self.advertise_every_s > 0:  # late coordinators learn of us without asking
-            self._ticker = threading.Thread(target=self._tick, daemon=True,
-                                            name=f"advertise-{self.id}")
-            self._ticker.start()
+        self._thread = threading.Thread(target=self._run, daemon=True, name=f"agent-{self.id}")
+        self._thread.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
+        self._inbox.put(b"")
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5)
         if self.session is not None:
             self.session.close()  # undeclares the token: the coordinator sees us leave
             self.session = None
@@ -102,11 +113,25 @@ class FleetAgent:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _tick(self) -> None:
-        while not self._stop.wait(self.advertise_every_s):
+    def _run(self) -> None:
+        """The agent's own thread: assignments, coordinators appearing, periodic adverts."""
+        every = self.advertise_every_s if self.advertise_every_s > 0 else None
+        due = time.monotonic() + every if every else None
+        while not self._stop.is_set():
             try:
-                self.advertise()
-            except Exception:  # the session closed under us: we are stopping
+                item = self._inbox.get(timeout=None if due is None
+                                       else max(0.0, due - time.monotonic()))
+            except queue.Empty:
+                item = b"" if self._stop.is_set() else None  # time to advertise
+                due = time.monotonic() + every
+            if self._stop.is_set():
+                return
+            try:
+                if item is None:  # a coordinator appeared, or our period is up
+                    self.advertise()
+                elif item:
+                    self._assigned(item)
+            except zenoh.ZError:  # the session closed under us: we are stopping
                 return
 
     # ------------------------------------------------------------------ what we say
@@ -159,15 +184,9 @@ class FleetAgent:
         self._put(self._status, msg)
 
     # ------------------------------------------------------------------ what we hear
-    def _on_coordinator(self, sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT and not self._stop.is_set():
-            try:
-                self.advertise()
-            except zenoh.ZError:
-                pass  # closing
-    def _on_assignment(self, sample) -> None:
+    def _assigned(self, payload: bytes) -> None:
         try:
-            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            msg = msgpack.unpackb(payload, raw=False)
         except Exception:
             return
         if not (isinstance(msg, dict) and msg.get("schema") == "assignment/1"
@@ -184,4 +203,7 @@ class FleetAgent:
             self.ack()
         self.advertise()  # what we hold now, for a coordinator that takes over
         if self.on_assignment is not None:
-            self.on_assignment(msg)
+            try:
+                self.on_assignment(msg)
+            except Exception:  # the robot's bug: logged, and the next assignment still comes
+                log.exception("agent %s: on_assignment failed", self.id)

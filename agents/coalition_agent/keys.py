@@ -52,6 +52,11 @@ class Keys:
         return f"{self.base}/plan"
 
     @property
+    def explanation(self) -> str:
+        """Why the plan is what it is, published after the plan it explains."""
+        return f"{self.base}/explanation"
+
+    @property
     def task_set(self) -> str:
         return f"{self.base}/tasks"
 
@@ -70,3 +75,26 @@ class Keys:
         if len(parts) >= 4 and parts[0] == ROOT and parts[1] == self.fleet and parts[2] == "agent":
             return parts[3]
         return None
+
+
+AGENT_LEAVES = {"advertisement": "advertisement/1", "assignment": "assignment/1", "ack": "ack/1",
+                "status": "task_status/1", "alive": "presence/1", "mission": "mission/1"}
+FLEET_LEAVES = {"plan": "plan/1", "explanation": "explanation/1", "tasks": "task_set/1"}
+
+
+def message_type(key: str) -> str | None:
+    """The message type a key carries (docs/protocol.md), or None for keys outside the
+    message layout (queryables, candidacy tokens).  The parser of the layout built above."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        return None
+    leaf = parts[-1]
+    if len(parts) == 5 and parts[2] == "agent":
+        return AGENT_LEAVES.get(leaf)
+    if len(parts) == 5 and parts[2] == "task" and leaf == "coalition":
+        return "coalition/1"
+    if len(parts) == 3:
+        return FLEET_LEAVES.get(leaf)
+    if len(parts) == 4 and parts[2] == "operator" and leaf == "demonstration":
+        return "demonstration/1"
+    return None

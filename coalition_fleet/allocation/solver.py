@@ -1,0 +1,773 @@
+"""Exact resource-aware coalition formation: the program (opt)–(desired-task-req) and Algorithm 1.
+
+    min_{x_m ∈ Z^S_+, z_m one-hot}  Σ_m ‖ŷ_m^(r_m) − Qᵀx_m‖²
+    s.t.  Σ_m x_m ≤ N,   (strict) Ŷ_m z_m ≤ Qᵀx_m.
+
+Solved by branch-and-bound whose node relaxations are the QPs of `relaxation.py` (ProxSuite).
+Search order (docs/solver.md has the details and the measurements):
+ 0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program.
+ 1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
+    search: its optimum v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the
+    program; if the best pairs fit the team together they are optimal.  Pairs are searched
+    only as far as the incumbent makes them matter, within a node budget.
+ 2. strategies whose v_m^r cannot beat the incumbent are dropped.
+ 3. the joint tree gives each task a strategy (one child per strategy), then branches on
+    counts (pseudo-costs).
+The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound,
+Σ_m v_m^r over its strategies and the shared-traits bound (`_Tree._shared_traits`).
+Optimality is proved, not assumed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
+from coalition_fleet.allocation.relaxation import (
+    HullRelaxation,
+    NodeSolution,
+    TraitRelaxation,
+    hull_lp,
+)
+from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
+
+MODES = ("auto", "strict", "relaxed")
+REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
+INT_TOL = 1e-6
+# Pair bounds only need to be good enough to prune strategies; when species outnumber traits
+# proving a pair's optimum can take thousands of nodes, which the joint tree does better.
+PAIR_NODES = 64
+SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
+POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
+RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
+LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
+STRONG_MAX = 8  # and after this many candidates in any case
+PAIR_STRONG = False  # pair trees are many and small: pseudo-costs alone
+LEAF_PATTERNS = 27  # at most this many patterns left: enumerate them instead of branching
+# Strict single-strategy nodes with at least this many counts are relaxed in trait space
+# (TraitRelaxation): at fleet scale (80 counts) 7 ms a node instead of 60–250 ms; on the
+# paper's design (12 counts) the x-space form converges in half the time with tighter bounds.
+TRAIT_FROM = 30
+# Strict teams with at least this many counts get an incumbent from a MILP over the hull LP's
+# strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
+# found allocations 10–20 % better than Gurobi's after 20 s.
+MILP_FROM, MILP_NODES = 30, 200
+_PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
+
+
+@dataclass
+class Allocation:
+    """What the solver found, in the problem's original units."""
+
+    status: str  # "optimal" | "infeasible" | "time_limit" | "node_limit" | "cancelled"
+    relaxed: bool  # requirements (desired-task-req) dropped, per Algorithm 1
+    X: np.ndarray | None  # M×S robot counts
+    strategy: np.ndarray | None  # chosen strategy index per task
+    objective: float | None
+    bound: float
+    nodes: int
+    qp_solves: int
+    solve_time_s: float
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def gap(self) -> float | None:
+        if self.objective is None:
+            return None
+        return _gap(self.objective, self.bound)
+
+
+def _gap(ub: float, lb: float) -> float:
+    if ub <= lb:
+        return 0.0
+    return (ub - lb) / max(abs(ub), 1e-12)
+
+
+@dataclass
+class Incumbent:
+    """An improving allocation, reported while the search goes on (`allocate(on_incumbent=)`).
+
+    Not proven optimal: a later one may be better, and the final `Allocation` says what was
+    proved.  `relaxed` says which program it is feasible for (Algorithm 1's relaxed one once
+    the strict program is found infeasible or given up).
+    """
+
+    X: np.ndarray  # M×S robot counts
+    strategy: np.ndarray  # chosen strategy per task
+    objective: float  # original units
+    relaxed: bool
+    nodes: int  # branch-and-bound nodes expanded so far (all trees)
+    elapsed_s: float
+
+
+class _Work:
+    """What one `allocate` call may spend: a wall-clock deadline and a budget of nodes.
+
+    Nodes are counted over every tree of the call (pairs and the joint tree), so a node limit
+    makes the result a function of the input alone, whatever the machine's load.
+    """
+
+    def __init__(self, deadline: float, node_limit: float,
+                 cancel: Callable[[], bool] | None = None) -> None:
+        self.deadline, self.node_limit = deadline, node_limit
+        self.cancel = cancel
+        self.nodes = 0
+
+    def past(self, limit: tuple[float, float] | None = None) -> bool:
+        """Past `limit` (seconds, nodes; default the whole budget), or cancelled."""
+        seconds, nodes = limit or (self.deadline, self.node_limit)
+        return self.nodes >= nodes or self.cancelled() or time.perf_counter() > seconds
+
+    def cancelled(self) -> bool:
+        return self.cancel is not None and self.cancel()
+
+    @property
+    def out_of_nodes(self) -> bool:
+        return self.nodes >= self.node_limit
+
+
+@dataclass(order=True)
+class _Node:
+    bound: float
+    neg_depth: int
+    tie: int
+    fixed: tuple = field(compare=False)  # chosen strategy per task, -1 while free
+    lo: np.ndarray = field(compare=False)
+    hi: np.ndarray = field(compare=False)
+    warm: tuple | None = field(compare=False, default=None)  # (pattern, primal, dual)
+    branch: tuple | None = field(compare=False, default=None)  # (up, m, s, distance)
+    solved: object = field(compare=False, default=None)  # its QP, solved by strong branching
+
+
+@dataclass
+class _TreeResult:
+    X: np.ndarray | None
+    value: float
+    bound: float
+    nodes: int
+    qp_solves: int
+    complete: bool  # False when stopped by the deadline
+
+
+class _Tree:
+    """One branch-and-bound over scaled data.
+
+    `pair_bounds[m][r]` is v_m^r (0 when unknown); `enabled[m]` the strategies still in play.
+    Tasks are first given a strategy each (P_m-way branching, children bounded by the v_m^r),
+    then counts are branched.  The QP of a node covers the tasks whose strategy is fixed and,
+    while small enough, the free tasks in hull form over their enabled strategies.
+    """
+
+    HULL_LIMIT = 40  # largest QP (variables) for which free tasks enter in hull form
+
+    def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
+                 pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
+                 on_improve=None):
+        self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
+        self.work = work
+        self.deadline = work.deadline  # local search stops here too
+        # (seconds, nodes) at which the search stops; `give_up` is where it stops while it
+        # has no feasible point (auto mode: earlier, so that the relaxed program gets its turn)
+        self.stop = stop if stop is not None else (work.deadline, work.node_limit)
+        self.give_up = self.stop
+        self.on_improve = on_improve  # called with (X, value) for every better incumbent
+        self.M, self.S = len(Y), Q.shape[0]
+        self.ev = Evaluator(Q, Y, strict, ftol)
+        self.pair = pair_bounds or [np.zeros(Ym.shape[0]) for Ym in Y]
+        self.pair_x = pair_x or [np.zeros((Ym.shape[0], self.S), np.int64) for Ym in Y]
+        self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
+        self.best_X, self.best = None, np.inf
+        self._relaxations: dict = {}
+        self._reach = N @ Q  # the whole team's traits
+        self._reach_bound = bool((Q >= 0).all())  # _shared_traits needs Q ≥ 0
+        # covered tasks → the single-strategy relaxation over them (trees may share these)
+        self._shared: dict = {} if shared is None else shared
+        self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self._tried: set[bytes] = set()
+        self._heap: list[_Node] | None = None
+        self._counter = itertools.count()
+        self.nodes = 0
+        # pseudo-costs: bound gain per unit of rounding distance, per direction and count
+        self._pc = np.zeros((2, self.M, self.S))
+        self._pc_n = np.zeros((2, self.M, self.S))
+        self.qp_solves = 0
+        if incumbent is not None:
+            self.offer(incumbent, polish=False)
+
+    def offer(self, X: np.ndarray, polish: bool = True) -> None:
+        """Try an integer point (repaired to fit the team, then locally improved) as incumbent."""
+        key = X.tobytes()
+        if key in self._tried:
+            return
+        self._tried.add(key)
+        X = repair(X, self.N, self.ev)
+        value, merit = self.ev.score(X)
+        # Descent pays off only from points near the incumbent; far ones are left as they are.
+        if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
+            # the descent's merit prices unmet requirements, so it can end just short of one
+            Xp, vp = local_search(X, self.N, self.ev, deadline=self.deadline)
+            if vp <= value:
+                X, value = Xp, vp
+        if value < self.best:
+            self._improve(X, value)
+
+    def _improve(self, X: np.ndarray, value: float) -> None:
+        self.best_X, self.best = X.copy(), value
+        if self.on_improve is not None:
+            self.on_improve(self.best_X, value)
+
+    def _tol(self) -> float:
+        return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
+
+    def _sep(self, fixed) -> float:
+        """Σ_m v_m^(r_m) over fixed tasks plus Σ_m min_r v_m^r over free ones."""
+        return float(sum(self.pair[m][r] if r >= 0 else self.pair[m][self.enabled[m]].min()
+                         for m, r in enumerate(fixed)))
+
+    def _shared_traits(self, fixed) -> float:
+        """A bound from the team's total traits, without a QP.
+
+        Since Q ≥ 0, the tasks' traits y_m = Qᵀx_m add up to at most R = QᵀN, so
+        Σ_m ‖y_m − ŷ_m‖² ≥ Σ_u max(Σ_m ŷ_mu − R_u, 0)² / M (the best the tasks can do is to
+        share each trait's shortfall equally).  Free tasks count with their smallest
+        requirement per trait, which keeps the bound valid for every strategy they may get.
+        """
+        if not self._reach_bound:
+            return 0.0
+        total = np.zeros(self.Q.shape[1])
+        for m, r in enumerate(fixed):
+            total += self.Y[m][r] if r >= 0 else self.Y[m][self.enabled[m]].min(axis=0)
+        short = np.maximum(total - self._reach, 0.0)
+        return float(short @ short) / self.M
+
+    def _cheap_bound(self, fixed) -> float:
+        return max(self._sep(fixed), self._shared_traits(fixed))
+
+    def _relaxation(self, fixed):
+        """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP).
+
+        Patterns that cover the same tasks, each with its single strategy, share one QP that
+        is retargeted to the pattern's requirements.
+        """
+        if fixed in self._relaxations:
+            tasks, cands, relax, targets = self._relaxations[fixed]
+            if targets is not None:
+                relax.retarget(targets)
+            return tasks, cands, relax
+        tasks = [m for m, r in enumerate(fixed) if r >= 0]
+        cands = {m: np.array([fixed[m]]) for m in tasks}
+        size = len(tasks) * self.S
+        for m, r in enumerate(fixed):  # free tasks join in hull form while the QP stays small
+            if r < 0:
+                idx = np.flatnonzero(self.enabled[m])
+                extra = (len(idx) + 1) * self.S + len(idx)
+                if size + extra <= self.HULL_LIMIT:
+                    cands[m] = idx
+                    size += extra
+        tasks = sorted(cands)
+        relax = targets = None
+        if tasks:
+            Yc = [self.Y[m][cands[m]] for m in tasks]
+            if all(len(cands[m]) == 1 for m in tasks):  # shared, retargeted per pattern
+                targets = Yc
+                relax = self._shared.get(tuple(tasks))
+                if relax is None:
+                    trait_space = self.strict and len(tasks) * self.S >= TRAIT_FROM
+                    kind = TraitRelaxation if trait_space else HullRelaxation
+                    relax = self._shared[tuple(tasks)] = kind(
+                        self.Q, self.N, Yc, self.strict, self.ftol)
+                relax.retarget(targets)
+            else:
+                relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol)
+        self._relaxations[fixed] = (tasks, cands, relax, targets)
+        return tasks, cands, relax
+
+    def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
+            force_root: bool = False) -> _TreeResult:
+        """Search until proved, or until every open node's bound reaches `stop_at`, or
+        `max_nodes` more nodes, or the deadline; a later call resumes where this one stopped.
+
+        `complete` says the tree is closed: `value` is then its optimum; otherwise `bound`
+        is a valid lower bound on it.  `force_root` expands the root even when late, so that
+        there is always a rounded, locally improved point to build an allocation from.
+        """
+        if self._heap is None:
+            if not all(en.any() for en in self.enabled):
+                self._heap = []
+            else:
+                fixed = tuple(int(np.flatnonzero(en)[0]) if en.sum() == 1 else -1
+                              for en in self.enabled)
+                lo = np.zeros((self.M, self.S), np.int64)
+                hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
+                self._heap = [_Node(self._cheap_bound(fixed), 0, next(self._counter), fixed,
+                                    lo, hi)]
+        heap = self._heap
+        nodes = 0
+        while heap:
+            node = heap[0]
+            if node.bound >= self.best - self._tol():
+                heapq.heappop(heap)
+                continue
+            work = self.work
+            late = work.past(self.stop) or (self.best_X is None and work.past(self.give_up))
+            if node.bound >= stop_at or nodes >= max_nodes or (late and not
+                                                                 (force_root and self.nodes == 0)):
+                break
+            heapq.heappop(heap)
+            nodes += 1
+            self.work.nodes += 1
+            for child in self._expand(node, self._counter):
+                heapq.heappush(heap, child)
+        self.nodes += nodes
+        complete = not heap
+        bound = self.best if complete else min(self.best, heap[0].bound)
+        return _TreeResult(self.best_X, self.best, bound, self.nodes, self.qp_solves, complete)
+
+    def _expand(self, node: _Node, counter):
+        lo, hi, fixed = node.lo, node.hi, node.fixed
+        if (lo.sum(axis=0) > self.N).any():
+            return []
+        if self.strict:  # Q ≥ 0: a fixed requirement beyond the node's upper counts is out
+            for m, r in enumerate(fixed):
+                if r >= 0 and not (self.Y[m][r] <= hi[m] @ self.Q + self.ftol).all():
+                    return []
+        sep = self._sep(fixed)
+        bound = max(node.bound, sep, self._shared_traits(fixed))
+        all_fixed = min(fixed) >= 0
+        if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
+            value = self.ev.total(lo)[0]
+            if value < self.best:
+                self._improve(lo, value)
+            return []
+        free = [m for m, r in enumerate(fixed) if r < 0]
+        if free and np.prod([self.enabled[m].sum() for m in free]) <= LEAF_PATTERNS:
+            # few patterns left: give every free task its strategy at once, each pattern
+            # bounded by its pairs, rather than a QP per partial pattern
+            depth = -node.neg_depth + 1
+            children = []
+            for combo in itertools.product(*[np.flatnonzero(self.enabled[m]) for m in free]):
+                f = list(fixed)
+                for m, r in zip(free, combo):
+                    f[m] = int(r)
+                b = max(bound, self._cheap_bound(tuple(f)))
+                if b < self.best - self._tol():
+                    children.append(_Node(b, -depth, next(counter), tuple(f), lo, hi))
+            return children
+        tasks, cands, relax = self._relaxation(fixed)
+        sol = None
+        if relax is not None:
+            sol = node.solved
+            if sol is None:
+                warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
+                sol = self._solve(relax, tasks, cands, lo, hi, warm)
+            if sol.infeasible:
+                return []
+            uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
+                            if r < 0 and m not in cands)
+            bound = max(bound, sol.bound + uncovered)
+            if node.branch is not None and node.solved is None:
+                up, bm, bs, dist = node.branch
+                self._pc[up, bm, bs] += max(bound - node.bound, 0.0) / max(dist, 1e-6)
+                self._pc_n[up, bm, bs] += 1
+        if bound >= self.best - self._tol():
+            return []
+        # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
+        if sol is not None:  # round the relaxation, and in strict mode also round it up
+            pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
+                np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
+            for rounding in (np.rint, np.ceil) if self.strict else (np.rint,):
+                X = pair_X.copy()
+                X[tasks] = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                self.offer(X)
+            if bound >= self.best - self._tol():
+                return []
+        depth = -node.neg_depth + 1
+        warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
+        if not all_fixed:
+            # give a strategy to the free task whose cheapest strategy costs most
+            m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
+            children = []
+            base = sep - self.pair[m][self.enabled[m]].min()
+            for r in np.flatnonzero(self.enabled[m]):
+                f = fixed[:m] + (int(r),) + fixed[m + 1:]
+                b = max(bound, base + self.pair[m][r], self._shared_traits(f))
+                if b < self.best - self._tol():
+                    children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
+            return children
+        x = sol.x
+        frac = np.abs(x - np.rint(x))
+        frac[lo == hi] = -1.0
+        solved: tuple = (None, None)
+        if frac.max() > INT_TOL:
+            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, cands,
+                                                    warm)
+            if m < 0:  # strong branching proved both children of some variable useless
+                return []
+            v = x[m, s]
+        else:
+            # Integral relaxation whose bound is not yet tight (QP tolerance): split the
+            # widest box so the search still terminates.
+            width = hi - lo
+            m, s = np.unravel_index(np.argmax(width), width.shape)
+            v = (lo[m, s] + hi[m, s]) / 2.0
+        down_hi = hi.copy()
+        down_hi[m, s] = int(np.floor(v))
+        up_lo = lo.copy()
+        up_lo[m, s] = int(np.floor(v)) + 1
+        f = v - np.floor(v)
+        children = []
+        for up, box, dist, pre in ((0, (lo, down_hi), f, solved[0]),
+                                   (1, (up_lo, hi), 1 - f, solved[1])):
+            b = bound if pre is None else max(bound, pre.bound)
+            if pre is not None and (pre.infeasible or b >= self.best - self._tol()):
+                continue
+            children.append(_Node(b, -depth, next(counter), fixed, *box, warm, (up, m, s, dist),
+                                  pre))
+        return children
+
+    def _solve(self, relax, tasks, cands, lo, hi, warm):
+        sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
+                          warm, cutoff=self.best - self._tol())
+        self.qp_solves += relax.solves
+        relax.solves = 0
+        return sol
+
+    def _branching_variable(self, x, frac, node, bound, relax, tasks, cands, warm):
+        """Reliability branching: pseudo-costs (product rule) where they rest on `RELIABLE`
+        observations per direction; otherwise both children's QPs are solved (strong
+        branching), which teaches the pseudo-costs and whose solutions the children keep.
+
+        Returns (m, s, (down solution, up solution)); m = -1 when strong branching found a
+        variable both of whose children can be pruned, so the node itself can.
+        """
+        seen = self._pc_n > 0
+        mean = self._pc[seen].sum() / self._pc_n[seen].sum() if seen.any() else 1.0
+        pc = np.where(seen, self._pc / np.maximum(self._pc_n, 1), mean)
+        f = x - np.floor(x)
+        score = np.maximum(pc[0] * f, 1e-12) * np.maximum(pc[1] * (1 - f), 1e-12)
+        score[frac <= INT_TOL] = -1.0
+        unreliable = (self._pc_n.min(axis=0) < RELIABLE) & (frac > INT_TOL)
+        if not self.strong:
+            unreliable[:] = False
+        best_ms = np.unravel_index(np.argmax(score), score.shape)
+        best, best_sols, quiet = -1.0, (None, None), 0
+        cut = self.best - self._tol()
+        for tried, k in enumerate(np.argsort(-np.where(unreliable, score, -1.0), axis=None)):
+            m, s = np.unravel_index(k, score.shape)
+            if not unreliable[m, s] or quiet >= LOOKAHEAD or tried >= STRONG_MAX:
+                break
+            v = np.floor(x[m, s])
+            gains, sols = [], []
+            for up in (0, 1):
+                lo, hi = node.lo, node.hi
+                if up:
+                    lo = lo.copy()
+                    lo[m, s] = v + 1
+                else:
+                    hi = hi.copy()
+                    hi[m, s] = v
+                if (lo.sum(axis=0) > self.N).any():
+                    sol, b = None, np.inf
+                else:
+                    sol = self._solve(relax, tasks, cands, lo, hi, warm[1:] if warm else None)
+                    b = np.inf if sol.infeasible else max(bound, sol.bound)
+                    if np.isfinite(min(b, cut)):
+                        dist = f[m, s] if not up else 1 - f[m, s]
+                        self._pc[up, m, s] += (min(b, cut) - bound) / max(dist, 1e-6)
+                        self._pc_n[up, m, s] += 1
+                gains.append(min(b, cut) - bound)
+                sols.append(sol if sol is not None else _PRUNED)
+            if min(gains) >= cut - bound:  # both children pruned: so is this node
+                return -1, -1, (None, None)
+            sc = max(gains[0], 1e-12) * max(gains[1], 1e-12)
+            if sc > best:
+                best, best_ms, best_sols, quiet = sc, (m, s), tuple(sols), 0
+            else:
+                quiet += 1
+        m, s = best_ms
+        if best < 0:
+            best_sols = (None, None)
+        return int(m), int(s), best_sols
+
+
+def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
+                   limit: int = 3000) -> bool:
+    """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
+    Σ_m Qᵀx_m ≤ QᵀN, the strict program is then infeasible.  A necessary condition only, and
+    cheap: as tasks are added, partial sums that exceed the team's reach are dropped, and so
+    are those another partial sum undercuts in every trait; past `limit` partial sums it
+    answers True and leaves the question to the hull LP.
+    """
+    sums = np.zeros((1, len(reach)))
+    for Ym in Y:
+        sums = (sums[:, None, :] + np.maximum(Ym - ftol, 0.0)[None, :, :]).reshape(-1, len(reach))
+        sums = sums[(sums <= reach + ftol).all(axis=1)]
+        if not len(sums):
+            return False
+        if len(sums) > limit:
+            return True
+        sums = _pareto_minimal(sums)
+    return True
+
+
+def _pareto_minimal(P: np.ndarray) -> np.ndarray:
+    """The rows of P that no other row is ≤ in every column (duplicates kept once)."""
+    P = np.unique(P, axis=0)
+    if len(P) < 2:
+        return P
+    le = (P[:, None, :] <= P[None, :, :]).all(axis=2)  # le[i, j]: row i ≤ row j everywhere
+    np.fill_diagonal(le, False)
+    return P[~le.any(axis=0)]
+
+
+def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
+                on_improve=None) -> _TreeResult:
+    """Steps 1–3 of the module docstring for one mode, on scaled data.
+
+    `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
+    """
+    ftol = FEAS_TOL
+    S = Q.shape[0]
+    reach = N @ Q  # Q ≥ 0: what the whole team can supply
+    lp_point = None
+    if strict:
+        cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
+        if not all(len(c) for c in cands) or not _fits_together(cands, reach, ftol):
+            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+        lp = hull_lp(Q, N, cands, ftol, weights=True)
+        if lp is None:
+            return _TreeResult(None, np.inf, np.inf, 0, 0, True)
+        lp_point, lp_weights = lp
+    # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
+    #    Each pair gets its root node first; then pairs are searched only until their bound
+    #    reaches what could still beat the incumbent built from the best pairs so far.
+    pairs: dict[tuple[int, int], _Tree] = {}
+    pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
+    full = (work.deadline, work.node_limit)
+    stop = full if give_up is None else give_up  # pairs refine no later than this
+    for m, Ym in enumerate(Y):
+        for r in range(Ym.shape[0]):
+            if strict and not (Ym[r] <= reach + ftol).all():
+                continue  # not even the whole team meets it
+            start = N[None, :] if strict else np.zeros((1, S), np.int64)
+            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
+                                shared=pair_relaxations, strong=PAIR_STRONG)
+    lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
+    pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
+    done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
+
+    def advance(key, **limits) -> None:
+        res = pairs[key].run(**limits)
+        lb[key[0]][key[1]] = res.bound
+        done[key[0]][key[1]] = res.complete
+        if res.X is not None:
+            pair_x[key[0]][key[1]] = res.X[0]
+
+    for key in pairs:
+        if work.past():  # out of time or nodes: the trivial bound, no point
+            lb[key[0]][key[1]] = 0.0
+            done[key[0]][key[1]] = False
+            continue
+        advance(key, max_nodes=1, force_root=last)
+    if not all(np.isfinite(p).any() for p in lb):
+        return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
+                           sum(t.qp_solves for t in pairs.values()), True)
+    heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
+                            for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
+    tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
+                 on_improve=on_improve)
+    tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
+        # the most demanding tasks first, staffed from what the others leave
+        order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
+        tree.offer(greedy(N, tree.ev, order, work.deadline if last else stop[0]))
+    if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
+        tree.offer(np.rint(lp_point).astype(np.int64))
+        tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
+        if len(Y) * S >= MILP_FROM and not work.past(stop):
+            # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
+            support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
+            X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
+            if X is None and not work.past(stop):  # the LP's strategies do not fit: all
+                X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
+            if X is not None:
+                tree.offer(X)
+
+    spent = [np.zeros(Ym.shape[0], bool) for Ym in Y]  # pairs that used their node budget
+
+    def unsettled() -> list[np.ndarray]:
+        """Per task, the pairs worth refining: not proved, within budget, and with a bound
+        that could still beat the incumbent."""
+        mins = np.array([p.min() for p in lb])
+        cut = tree.best - tree._tol()
+        return [~d & ~b & (p + mins.sum() - mins[m] < cut) & (len(p) >= SCREEN_FROM)
+                for m, (p, d, b) in enumerate(zip(lb, done, spent))]
+
+    while not work.past(full if tree.best_X is not None else stop):
+        todo = unsettled()
+        if not any(t.any() for t in todo):
+            break
+        # the unsettled pair with the lowest bound, searched until it could no longer matter
+        m = min((k for k in range(len(Y)) if todo[k].any()),
+                key=lambda k: lb[k][todo[k]].min())
+        r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
+        mins = np.array([p.min() for p in lb])
+        advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
+                max_nodes=PAIR_NODES)
+        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES
+        if done[m][r] or pairs[m, r].best < np.inf:
+            best_r = [int(np.argmin(p)) for p in lb]
+            tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
+    nodes = sum(t.nodes for t in pairs.values())
+    qps = sum(t.qp_solves for t in pairs.values())
+    pair = lb
+    root_bound = float(sum(p.min() for p in pair))
+    tol = tree._tol()
+    if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
+        return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
+    # 2. strategies that cannot be part of anything better than the incumbent are dropped
+    mins = np.array([p.min() for p in pair])
+    tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
+    if give_up is not None:
+        tree.give_up = give_up
+    res = tree.run()  # 3.
+    res.nodes += nodes
+    res.qp_solves += qps
+    res.bound = min(max(res.bound, root_bound), res.value)
+    return res
+
+
+
+def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
+             time_limit_s: float | None = 10.0, node_limit: int | None = None,
+             on_incumbent: Callable[[Incumbent], None] | None = None,
+             cancel: Callable[[], bool] | None = None) -> Allocation:
+    """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
+
+    Q: S×U species-trait matrix (≥ 0); N: robots per species; Y: per task its P_m×U strategies.
+    `time_limit_s` (None: no limit) and `node_limit` (branch-and-bound nodes over all trees;
+    None: no limit) bound the search; a search bounded by nodes alone gives the same result
+    on any machine under any load.  At least one of them must be set.  `on_incumbent` is
+    called, on this thread, with every improving allocation as the search finds it; `cancel`
+    is polled between nodes, and once it returns True the search stops as at a time limit
+    (status "cancelled").
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if time_limit_s is None and node_limit is None:
+        raise ValueError("allocate needs a time limit or a node limit (or both)")
+    t0 = time.perf_counter()
+    seconds = np.inf if time_limit_s is None else float(time_limit_s)
+    limit = np.inf if node_limit is None else int(node_limit)
+    work = _Work(t0 + seconds, limit, cancel)
+    Q = np.asarray(Q, float)
+    N = np.asarray(N, np.int64)
+    Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
+    sigma = unit(Q, Y)
+    Qs, Ys = Q / sigma, [Ym / sigma for Ym in Y]
+    notes: list[str] = []
+    nodes = qps = 0
+    relaxed = mode == "relaxed"
+    reporters = {False: None, True: None}
+    if on_incumbent is not None:
+        def reporter(strict: bool):
+            ev = Evaluator(Q, Y, strict, FEAS_TOL * sigma)
+
+            def report(X: np.ndarray, _value: float) -> None:
+                objective, strategy = ev.total(X)
+                on_incumbent(Incumbent(X.astype(np.int64), strategy, objective, not strict,
+                                       work.nodes, time.perf_counter() - t0))
+            return report
+        reporters = {s: reporter(s) for s in (False, True)}
+    res = None
+    if mode in ("auto", "strict"):
+        # In auto mode a strict search that has found nothing by half its time or nodes
+        # yields to the relaxed program, which then has the rest.
+        give_up = (t0 + seconds / 2, limit / 2) if mode == "auto" else None
+        res = _solve_mode(Qs, N, Ys, True, work, give_up, last=mode == "strict",
+                          on_improve=reporters[True])
+        nodes, qps = nodes + res.nodes, qps + res.qp_solves
+        if res.X is None and mode == "auto":
+            if res.complete:
+                notes.append("requirements cannot all be met by this team: solved without them")
+            else:
+                what = "node" if work.nodes >= limit / 2 else "time"
+                notes.append(f"no allocation meeting every requirement found within the {what} "
+                             "limit: solved without them")
+            relaxed = True
+            res = None
+    if res is None:
+        res = _solve_mode(Qs, N, Ys, False, work, on_improve=reporters[False])
+        nodes, qps = nodes + res.nodes, qps + res.qp_solves
+    elapsed = time.perf_counter() - t0
+    stopped = "cancelled" if work.cancelled() else \
+        "node_limit" if work.out_of_nodes else "time_limit"
+    if res.X is None:
+        status = "infeasible" if res.complete else stopped
+        return Allocation(status, relaxed, None, None, None, res.bound * sigma**2, nodes, qps,
+                          elapsed, notes)
+    X = res.X.astype(np.int64)
+    ev = Evaluator(Q, Y, not relaxed, FEAS_TOL * sigma)
+    objective, strategy = ev.total(X)
+    bound = min(res.bound * sigma**2, objective)
+    status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else stopped
+    return Allocation(status, relaxed, X, strategy, objective, bound, nodes, qps, elapsed, notes)
+
+
+def solve(problem: dict) -> dict:
+    """Solve a problem document (schemas/problem.schema.json) into a result document.
+
+    Raises ValueError with a one-line message for any invalid input.
+    """
+    from coalition_fleet.allocation.documents import parse_problem
+
+    team, library, mode, time_limit_s = parse_problem(problem)
+    if mode not in MODES:
+        raise ValueError(f"problem: mode must be one of {', '.join(MODES)}")
+    alloc = allocate(team.Q, team.N, library.requirements(), mode, time_limit_s)
+    return result_document(team, library, alloc, mode)
+
+
+def result_document(team, library, alloc: Allocation, mode: str) -> dict:
+    """The allocation in words of the problem: per task its strategy, robots and traits."""
+    tasks = []
+    if alloc.X is not None:
+        Y = alloc.X @ team.Q
+        scale = unit(team.Q, library.requirements())  # the solver's tolerance, as it used it
+        for m, t in enumerate(library.tasks):
+            r = int(alloc.strategy[m])
+            req = t.requirements[r]
+            tasks.append({
+                "name": t.name,
+                "strategy": r,
+                "assignment": {s: int(c) for s, c in zip(team.species, alloc.X[m])},
+                "traits": [float(v) for v in Y[m]],
+                "requirement": [float(v) for v in req],
+                "mismatch": float(np.sum((req - Y[m]) ** 2)),
+                "met": met(Y[m], req, FEAS_TOL * scale),
+            })
+        used = alloc.X.sum(axis=0)
+    else:
+        used = np.zeros(len(team.species), np.int64)
+    return {
+        "status": alloc.status,
+        "relaxed": alloc.relaxed,
+        "mode": mode,
+        "objective": alloc.objective,
+        "tasks": tasks,
+        "unassigned": {s: int(n - u) for s, n, u in zip(team.species, team.N, used)},
+        "stats": {
+            "nodes": alloc.nodes,
+            "qp_solves": alloc.qp_solves,
+            "bound": float(alloc.bound) if np.isfinite(alloc.bound) else None,
+            "gap": alloc.gap,
+            "solve_time_s": alloc.solve_time_s,
+        },
+        "notes": alloc.notes,
+    }

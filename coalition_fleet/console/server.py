@@ -1,0 +1,428 @@
+"""The operator console: a page on 127.0.0.1 that shows a fleet live from the bus, and takes
+demonstrations from the operator.
+
+A Zenoh client session follows the fleet (liveliness, advertisements, plans, coalitions, the
+task set, mission events, demonstrations) and asks the coordinator for its status and its
+strategy library; an HTTP server (stdlib, one thread per request) serves the page from
+`operator/` and pushes a fresh snapshot to every open page with server-sent events.
+No CDN, no build step: the page is plain HTML, CSS and JavaScript.
+
+    GET  /                  the page (operator/index.html, app.js, style.css)
+    GET  /api/state         the snapshot (JSON)
+    GET  /api/events        server-sent events: one `data:` snapshot per change
+    POST /api/demonstration {"assignment": {task: {species: count}}, "operator": "..."}
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from pathlib import Path
+
+import msgpack
+import scipy.cluster.hierarchy as sch
+import zenoh
+from coalition_agent import client_config
+from coalition_agent.keys import message_type
+
+from coalition_fleet.console.demonstration import demonstration_message
+from coalition_fleet.protocol import Keys, Rejections, decode, encode
+
+log = logging.getLogger("coalition_fleet.console.server")
+STATUS_EVERY_S = 1.0
+MAX_BODY = 64 * 1024
+CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
+
+
+def assets_dir() -> Path:
+    """operator/ (shipped inside the package as coalition_fleet/web)."""
+    return Path(str(resources.files("coalition_fleet.console") / "web"))
+
+
+def dendrogram_layout(info: dict | None) -> dict | None:
+    """scipy's dendrogram coordinates of one task's learning record (None: nothing to draw)."""
+    if not info or info.get("linkage") is None:
+        return None
+    labels = [str(i) for i in info.get("demonstrations", [])]
+    d = sch.dendrogram(info["linkage"], no_plot=True, labels=labels or None,
+                       color_threshold=info.get("cut", 0.0))
+    return {"icoord": d["icoord"], "dcoord": d["dcoord"], "labels": d["ivl"],
+            "cut": info.get("cut", 0.0)}
+
+
+class Console:
+    """One fleet's console (see the module docstring); `url` once started."""
+
+    def __init__(self, fleet: str, connect: Sequence[str] = ("tcp/127.0.0.1:7447",), *,
+                 host: str = "127.0.0.1", port: int = 0, config: zenoh.Config | None = None,
+                 assets: Path | None = None) -> None:
+        self.keys = Keys(fleet)
+        self.config = config or client_config(connect)
+        self.host, self.port = host, port
+        self.assets = Path(assets) if assets else assets_dir()
+        self.rejections = Rejections()
+        self._lock = threading.Condition()
+        self._stop = threading.Event()
+        self.version = 0
+        self.status: dict | None = None
+        self.status_at = 0.0
+        self.library: dict | None = None
+        self.agents: dict[str, dict] = {}
+        self.vehicles: dict[str, dict] = {}
+        self.plan: dict | None = None
+        self.task_set: dict | None = None
+        self.timeline: deque[dict] = deque(maxlen=300)
+        self.demonstrations = 0
+        self._inbox: queue.Queue = queue.Queue()  # what the Zenoh callbacks received
+        self.session: zenoh.Session | None = None
+        self.server: ThreadingHTTPServer | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def start(self) -> Console:
+        # the port first: a taken one must fail before a Zenoh session exists to be left open
+        self.server = ThreadingHTTPServer((self.host, self.port), _handler(self))
+        self.server.daemon_threads = True
+        self.port = self.server.server_address[1]
+        try:
+            s = self.session = zenoh.open(self.config)
+        except zenoh.ZError:
+            self.server.server_close()
+            raise
+        base, put = self.keys.base, self._inbox.put
+        # the callbacks only enqueue: the console's own thread decodes and applies (_run)
+        self._subs = [
+            s.declare_subscriber(f"{base}/**", lambda sample: put(
+                (self._on_sample, str(sample.key_expr), sample.payload.to_bytes(),
+                 sample.kind == zenoh.SampleKind.PUT))),
+            s.liveliness().declare_subscriber(self.keys.agents("alive"), lambda sample: put(
+                (self._on_alive, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)),
+                history=True)]
+        self._threads = [threading.Thread(target=self.server.serve_forever, daemon=True,
+                                          name="console-http"),
+                         threading.Thread(target=self._run, daemon=True, name="console"),
+                         threading.Thread(target=self._poll, daemon=True, name="console-poll")]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._inbox.put(None)
+        with self._lock:
+            self._lock.notify_all()  # event streams end
+        if self.server is not None:
+            self.server.shutdown()
+            self.server.server_close()
+        for t in getattr(self, "_threads", []):
+            t.join(timeout=5)
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> Console:
+        return self if self.session is not None else self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the bus
+    def _changed(self, kind: str | None = None, text: str = "") -> None:
+        with self._lock:
+            if kind:
+                self.timeline.append({"t": time.time(), "kind": kind, "text": text})
+            self.version += 1
+            self._lock.notify_all()
+
+    def _on_alive(self, key: str, online: bool) -> None:
+        aid = self.keys.agent_id(key)
+        if aid is None:
+            return
+        with self._lock:
+            a = self.agents.setdefault(aid, {"id": aid, "species": None, "traits": {}})
+            was = a.get("online")
+            a["online"], a["since"] = online, time.time()
+        if was != online:
+            self._changed("join" if online else "loss",
+                          f"{aid} {'joined' if online else 'lost'}")
+
+    def _on_sample(self, key: str, payload: bytes, put: bool) -> None:
+        tag = message_type(key)
+        if tag is None or tag == "presence/1" or not put:
+            return
+        try:
+            msg = decode(payload, tag)
+        except (ValueError, msgpack.ExtraData) as exc:
+            with self._lock:
+                self.rejections.add(key, str(exc))
+            return
+        handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
+                   "explanation/1": self._on_explanation,
+                   "task_set/1": self._on_tasks, "mission/1": self._on_mission,
+                   "demonstration/1": self._on_demonstration}.get(tag)
+        if handler is not None:
+            handler(msg)
+
+    def _on_advert(self, msg: dict) -> None:
+        aid = msg["id"]
+        with self._lock:
+            a = self.agents.setdefault(aid, {"id": aid, "online": None})
+            before = a.get("traits")
+            if a.get("species") == msg["species"] and before == msg["traits"]:
+                return  # the periodic repeat
+            a.update(species=msg["species"], traits=msg["traits"],
+                     aerial=msg.get("mavlink") is not None)
+        if before:
+            changes = ", ".join(f"{t} {before.get(t)}→{v}" for t, v in msg["traits"].items()
+                                if before.get(t) != v)
+            self._changed("traits", f"{aid} traits changed: {changes}")
+        else:
+            self._changed()
+
+    def _on_plan(self, msg: dict) -> None:
+        with self._lock:
+            self.plan = msg
+        relaxed = ", relaxed" if msg.get("relaxed") else ""
+        self._changed("replan", f"plan {msg['plan']}: {msg.get('status')}{relaxed}"
+                      + (f" ({msg['reason']})" if msg.get("reason") else ""))
+
+    def _on_explanation(self, msg: dict) -> None:
+        """The explanation of a plan follows the plan: shown with it if it is still shown."""
+        with self._lock:
+            if self.plan is None or self.plan.get("plan") != msg["plan"]:
+                return
+            self.plan = dict(self.plan, explanation=msg["explanation"])
+        self._changed()
+
+    def _on_tasks(self, msg: dict) -> None:
+        with self._lock:
+            self.task_set = msg
+        self._changed("tasks", "tasks: " + ", ".join(f"{t['name']} ({t['state']})"
+                                                      for t in msg["tasks"]))
+
+    def _on_mission(self, msg: dict) -> None:
+        aid, state = msg["agent"], msg["state"]
+        with self._lock:
+            v = self.vehicles.setdefault(aid, {})
+            if state in ("online", "lost"):
+                v["link"] = state
+            elif state in ("current", "reached"):
+                v[state] = msg.get("seq")
+            else:
+                v["mission"] = {"plan": msg.get("plan"), "task": msg.get("task"),
+                                "state": state, "result": msg.get("result"),
+                                "detail": msg.get("detail", "")}
+                if state in ("accepted", "cleared"):
+                    v["current"] = v["reached"] = None
+        if state in ("online", "lost"):
+            self._changed("mission", f"{aid}: vehicle {state}")
+        elif state in MISSION_EVENTS:
+            task = f" for {msg['task']}" if msg.get("task") else ""
+            why = msg.get("result") or msg.get("detail") or ""
+            why = f" ({why})" if why and state in ("refused", "failed") else ""
+            self._changed("mission", f"{aid}: mission{task} {state}{why}")
+        else:
+            self._changed()  # progress: shown in the fleet table, not the timeline
+
+    def _on_demonstration(self, msg: dict) -> None:
+        with self._lock:
+            self.demonstrations += 1
+        who = f" by {msg['operator']}" if msg.get("operator") else ""
+        self._changed("demonstration", f"demonstration{who} for "
+                      + ", ".join(sorted(msg["assignment"])))
+
+    def _ask(self, leaf: str, timeout: float = 2.0) -> dict | None:
+        if self.session is None:
+            return None
+        for r in self.session.get(self.keys.coordinator(leaf), timeout=timeout):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+        return None
+
+    def _run(self) -> None:
+        """The console's thread: applies what the bus delivered and what the poller asked."""
+        while (item := self._inbox.get()) is not None and not self._stop.is_set():
+            handler, *args = item
+            handler(*args)
+
+    def _poll(self) -> None:
+        """Every `STATUS_EVERY_S`, the coordinator's status (vehicles' link state, the team
+        as it groups it) and, once, its strategy library: asked on a thread of its own, so a
+        silent coordinator delays no bus news, and applied by `_run`."""
+        period = 0.0  # at once, then every period
+        while not self._stop.wait(period):
+            period = STATUS_EVERY_S
+            try:
+                status = self._ask("status")
+                library = self._ask("strategies") if self.library is None and status else None
+            except zenoh.ZError:  # closing
+                return
+            except ValueError as exc:
+                log.warning("coordinator reply: %s", exc)
+                continue
+            self._inbox.put((self._on_status, status, library))
+
+    def _on_status(self, status: dict | None, library: dict | None) -> None:
+        with self._lock:
+            if status is not None:
+                self.status, self.status_at = status, time.time()
+                for aid, v in status.get("vehicles", {}).items():
+                    self.vehicles.setdefault(aid, {}).update(
+                        link=v["link"], mission=v["mission"], current=v["current"],
+                        reached=v["reached"])
+            if library is not None:
+                library["dendrograms"] = {
+                    t: dendrogram_layout(d) for t, d in
+                    library.get("learning", {}).get("dendrograms", {}).items()}
+                self.library = library
+        self._changed()
+
+    # ------------------------------------------------------------------ what the page gets
+    def snapshot(self) -> dict:
+        with self._lock:
+            status = self.status or {}
+            agents = []
+            for aid in sorted(self.agents):
+                a = dict(self.agents[aid])
+                a["vehicle"] = self.vehicles.get(aid)
+                agents.append(a)
+            plan = self.plan or {}
+            return {
+                "fleet": self.keys.fleet, "version": self.version,
+                "coordinator": time.time() - self.status_at < 3 * STATUS_EVERY_S + 2,
+                "traits": status.get("traits", []), "team": status.get("team", []),
+                "tasks": (self.task_set or {}).get("tasks")
+                or [{"name": t, "state": "active", "location": {}}
+                    for t in status.get("tasks", [])],
+                "agents": agents,
+                "plan": {k: plan.get(k) for k in ("plan", "status", "relaxed", "objective",
+                                                  "reason", "solve_time_s", "idle")},
+                "coalitions": plan.get("coalitions", []),
+                "explanation": plan.get("explanation"),
+                "library": self.library,
+                "timeline": list(self.timeline)[-150:],
+                "demonstrations": self.demonstrations,
+                "rejections": self.rejections.total + status.get("rejections", {}).get(
+                    "total", 0),
+            }
+
+    def wait_change(self, seen: int, timeout: float) -> int:
+        with self._lock:
+            self._lock.wait_for(lambda: self.version != seen or self._stop.is_set(), timeout)
+            return self.version
+
+    def demonstrate(self, body: dict) -> dict:
+        """Publish the operator's demonstration for the live team; ValueError if it does not
+        fit (the team is asked for afresh, so the counts are checked against who is there)."""
+        if not isinstance(body, dict):
+            raise ValueError("expected a JSON object")
+        operator = body.get("operator") or None
+        if operator is not None and (not isinstance(operator, str) or len(operator) > 64):
+            raise ValueError("operator must be a name of at most 64 characters")
+        status = self._ask("status")
+        if status is None:
+            raise ValueError(f"no coordinator answers for fleet {self.keys.fleet!r}")
+        msg = demonstration_message(status, body.get("assignment"), operator)
+        self.session.put(self.keys.operator("demonstration"), encode(msg))
+        return {"ok": True, "tasks": sorted(msg["assignment"]),
+                "key": self.keys.operator("demonstration")}
+
+
+def _handler(console: Console):
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "coalition-fleet-console"
+
+        def log_message(self, fmt, *args) -> None:  # requests are not news
+            log.debug("%s " + fmt, self.address_string(), *args)
+
+        def _send(self, code: int, body: bytes, ctype: str) -> None:
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("X-Content-Type-Options", "nosniff")
+            self.send_header("Content-Security-Policy", "default-src 'self'")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _json(self, code: int, obj) -> None:
+            self._send(code, json.dumps(obj, default=float).encode(), "application/json")
+
+        def _foreign_host(self) -> bool:
+            """DNS rebinding: a page whose own name resolves to 127.0.0.1 names itself in
+            Host; only our own address (or localhost) is served."""
+            ok = {f"{console.host}:{console.port}", f"localhost:{console.port}"}
+            if self.headers.get("Host") in ok:
+                return False
+            self._json(403, {"error": "requests for another host are not accepted"})
+            return True
+
+        def do_GET(self) -> None:  # noqa: N802 (the stdlib's name)
+            if self._foreign_host():
+                return
+            path = self.path.split("?", 1)[0]
+            if path == "/api/state":
+                return self._json(200, console.snapshot())
+            if path == "/api/events":
+                return self._events()
+            name = "index.html" if path == "/" else path.lstrip("/")
+            served = {p.name for p in console.assets.iterdir() if p.suffix in CONTENT_TYPES}
+            if name not in served:  # only the page's own files, never a path
+                return self._json(404, {"error": f"no {path}"})
+            self._send(200, (console.assets / name).read_bytes(),
+                       CONTENT_TYPES[Path(name).suffix])
+
+        def _events(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            seen = -1
+            try:
+                while not console._stop.is_set():
+                    version = console.wait_change(seen, 15.0)
+                    if version == seen:
+                        self.wfile.write(b": still here\n\n")  # keeps proxies from timing out
+                    else:
+                        seen = version
+                        data = json.dumps(console.snapshot(), default=float)
+                        self.wfile.write(f"data: {data}\n\n".encode())
+                    self.wfile.flush()
+                    time.sleep(0.1)  # at most ten snapshots a second per page
+            except (BrokenPipeError, ConnectionResetError):
+                return  # the page went away
+
+        def do_POST(self) -> None:  # noqa: N802
+            if self._foreign_host():
+                return
+            if self.path != "/api/demonstration":
+                return self._json(404, {"error": f"no {self.path}"})
+            origin = self.headers.get("Origin")
+            if origin is not None and origin != console.url.rstrip("/"):
+                return self._json(403, {"error": f"requests from {origin} are not accepted"})
+            try:
+                n = int(self.headers.get("Content-Length", "0"))
+                if not 0 < n <= MAX_BODY:
+                    raise ValueError(f"a body of 1 to {MAX_BODY} bytes is needed")
+                body = json.loads(self.rfile.read(n))
+                reply = console.demonstrate(body)
+            except (ValueError, TypeError, KeyError) as exc:
+                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                with console._lock:
+                    console.rejections.add("console/demonstration", reason)
+                return self._json(400, {"error": reason})
+            self._json(200, reply)
+
+    return Handler

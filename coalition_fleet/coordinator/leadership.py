@@ -1,0 +1,61 @@
+"""Which coordinator leads: the oldest live candidate (docs/protocol.md, "Leadership").
+
+Every coordinator holds a liveliness token `coordinator/candidate/<epoch>-<pid>-<n>`.  The
+one whose epoch is smallest leads; the others stand by and publish nothing.  A leader that
+sees another candidate appear re-stamps its assignments with a fresh epoch, so that after a
+healed split agents follow the one leader left and never a stale one.  Plain state: the
+daemon tells it what the bus says and acts on its decisions.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+
+def seniority(name: str) -> tuple[int, str]:
+    """Sort key of a candidate name: its epoch first (unparseable names last)."""
+    head, _, rest = name.partition("-")
+    return (int(head) if head.isdigit() else 2**63, rest)
+
+
+@dataclass
+class Election:
+    """This coordinator's candidacy and the candidates it knows of."""
+
+    epoch: int = field(default_factory=time.time_ns)
+    candidates: set[str] = field(default_factory=set)
+    leading: bool = False
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            self.name = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
+
+    def seen(self, name: str, present: bool) -> None:
+        (self.candidates.add if present else self.candidates.discard)(name)
+
+    def decide(self, joined: bool = False) -> str | None:
+        """"lead", "stand by", "re-stamp" (we lead and another appeared) or None."""
+        lead = min(self.candidates | {self.name}, key=seniority) == self.name
+        if lead and not self.leading:
+            self.leading = True
+            self.restamp()
+            return "lead"
+        if not lead and self.leading:
+            self.leading = False
+            return "stand by"
+        if lead and joined:
+            self.restamp()
+            return "re-stamp"
+        return None
+
+    def restamp(self) -> None:
+        """A new epoch, later than any this coordinator used: its assignments come after."""
+        self.epoch = max(time.time_ns(), self.epoch + 1)
+
+    @property
+    def count(self) -> int:
+        return len(self.candidates | {self.name})

@@ -1,0 +1,203 @@
+"""The live team: agents as they advertise themselves, grouped into species (Q, N).
+
+Pure: it knows nothing of the bus.  The coordinator feeds it advertisements and losses and
+asks it for the current team.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coalition_fleet.allocation.model import Team
+
+GROUPINGS = ("species", "traits")
+MAX_TRAIT = 1e9  # larger values would swamp the solver's tolerances (schema maximum too)
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One robot as it advertised itself."""
+
+    id: str
+    species: str
+    traits: dict[str, float]
+    mavlink: dict | None = None  # {"system": int, "component": int, "endpoint": "udp:..."}
+
+
+@dataclass
+class Registry:
+    """Agents by id, grouped into species.
+
+    `grouping="species"`: by advertised species name.  An agent joining with traits that
+    disagree with its species' reference (the first member's) is rejected; a member whose
+    traits change at run time (a drained battery, a failed sensor) is kept, as a variant
+    species `<name>~<digest of its traits>` shared by members with the same change.
+    `grouping="traits"`: by identical trait vectors, whatever the names.
+    """
+
+    traits: tuple[str, ...]
+    grouping: str = "species"
+    rel_tol: float = 1e-9
+    agents: dict[str, Agent] = field(default_factory=dict)
+    reference: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.grouping not in GROUPINGS:
+            raise ValueError(f"grouping must be one of {', '.join(GROUPINGS)}")
+
+    def check(self, agent: Agent) -> None:
+        """Raise ValueError (one line) if this advertisement cannot join the team."""
+        missing = [t for t in self.traits if t not in agent.traits]
+        if missing:
+            raise ValueError(f"agent {agent.id!r} does not advertise traits {missing}")
+        for t in self.traits:
+            v = agent.traits[t]
+            if not isinstance(v, int | float) or isinstance(v, bool) or \
+                    (isinstance(v, float) and not math.isfinite(v)):  # huge ints: below
+                raise ValueError(f"agent {agent.id!r}: trait {t!r} is not a finite number")
+            if v < 0 or v > MAX_TRAIT:
+                raise ValueError(f"agent {agent.id!r}: trait {t!r} is outside [0, {MAX_TRAIT:g}]")
+        ref = self.reference.get(agent.species)
+        if self.grouping == "species" and agent.id not in self.agents and ref is not None \
+                and not self._same_traits(ref, agent.traits):
+            raise ValueError(f"agent {agent.id!r} joins species {agent.species!r} with traits "
+                             "that disagree with the species' reference")
+
+    def _same_traits(self, a: dict[str, float], b: dict[str, float]) -> bool:
+        return all(math.isclose(a[t], b[t], rel_tol=self.rel_tol, abs_tol=1e-12)
+                   for t in self.traits)
+
+    def _same(self, a: Agent, b: Agent) -> bool:
+        return self._same_traits(a.traits, b.traits)
+
+    def upsert(self, agent: Agent) -> bool:
+        """Add or update an agent; True if the team changed (new agent or new traits)."""
+        self.check(agent)
+        old = self.agents.get(agent.id)
+        self.agents[agent.id] = agent
+        self.reference.setdefault(agent.species, dict(agent.traits))
+        return old is None or old.species != agent.species or not self._same(old, agent)
+
+    def remove(self, agent_id: str) -> bool:
+        agent = self.agents.pop(agent_id, None)
+        if agent is not None and not any(a.species == agent.species
+                                         for a in self.agents.values()):
+            self.reference.pop(agent.species, None)  # the next member sets it afresh
+        return agent is not None
+
+    def species_of(self, agent: Agent) -> str:
+        vector = ",".join(f"{agent.traits[t]:.12g}" for t in self.traits)
+        if self.grouping == "traits":
+            return "traits:" + vector
+        ref = self.reference.get(agent.species)
+        if ref is None or self._same_traits(ref, agent.traits):
+            return agent.species
+        return f"{agent.species}~{hashlib.sha1(vector.encode()).hexdigest()[:6]}"
+
+    def members(self) -> dict[str, list[str]]:
+        """Species name → its agents' ids (sorted), species in order of first id."""
+        out: dict[str, list[str]] = {}
+        for aid in sorted(self.agents):
+            out.setdefault(self.species_of(self.agents[aid]), []).append(aid)
+        return out
+
+    def snapshot(self, ids) -> Registry:
+        """A copy holding only `ids` (same species references, so variants stay variants)."""
+        out = Registry(self.traits, self.grouping, self.rel_tol)
+        out.agents = {a: self.agents[a] for a in ids if a in self.agents}
+        out.reference = dict(self.reference)
+        return out
+
+    def team(self) -> tuple[Team, dict[str, list[str]]]:
+        """The species-trait matrix Q and counts N of the live team, and who is in each."""
+        members = self.members()
+        names = tuple(members)
+        Q = np.array([[self.agents[ids[0]].traits[t] for t in self.traits]
+                      for ids in members.values()], float).reshape(len(names), len(self.traits))
+        N = np.array([len(ids) for ids in members.values()], np.int64)
+        return Team(names, self.traits, Q, N), members
+
+
+@dataclass
+class Membership:
+    """Who is in the fleet and who can be planned for.
+
+    Plain state with no Zenoh and no lock: the coordinator's event thread owns it and feeds
+    it what the bus says (presence, advertisements, acknowledgements, vehicle news); other
+    threads read only what the coordinator publishes from it.
+    """
+
+    registry: Registry
+    alive: set[str] = field(default_factory=set)  # presence tokens seen
+    adverts: dict[str, Agent] = field(default_factory=dict)  # last valid advertisement
+    released: set[str] = field(default_factory=set)  # gave their assignment back
+    holds: dict[str, str | None] = field(default_factory=dict)  # the task each says it holds
+    sessions: dict[str, str] = field(default_factory=dict)  # each agent's session nonce
+    vehicle_lost: set[str] = field(default_factory=set)  # heartbeat stopped
+    mission_refused: dict[str, tuple[str, float]] = field(default_factory=dict)  # why, retry at
+    acks: dict[str, int] = field(default_factory=dict)  # plan number each acknowledged
+    last_advert: dict[str, bytes] = field(default_factory=dict)  # last accepted payload
+
+    @classmethod
+    def of(cls, traits: tuple[str, ...], grouping: str = "species") -> Membership:
+        return cls(Registry(traits, grouping))
+
+    def available(self, aid: str) -> bool:
+        """Present, admitted, holding on to its work, and (if aerial) with a working link."""
+        return aid in self.alive and aid in self.registry.agents and \
+            aid not in self.released and aid not in self.vehicle_lost and \
+            aid not in self.mission_refused
+
+    def planned(self) -> Registry:
+        """The team plans are made for: the available agents."""
+        return self.registry.snapshot(a for a in self.registry.agents if self.available(a))
+
+    def repeat(self, aid: str, payload: bytes) -> bool:
+        """Whether `payload` is the periodic repeat of an advertisement already applied."""
+        return self.last_advert.get(aid) == payload
+
+    def appeared(self, aid: str) -> Agent | None:
+        """A presence token appeared; returns its advertisement to admit, if one came first."""
+        self.alive.add(aid)
+        return self.adverts.get(aid)
+
+    def vanished(self, aid: str) -> bool:
+        """A presence token went away: forget the agent; True if the team changed."""
+        self.alive.discard(aid)
+        for table in (self.acks, self.sessions, self.adverts, self.holds, self.last_advert,
+                      self.mission_refused):
+            table.pop(aid, None)
+        self.released.discard(aid)
+        self.vehicle_lost.discard(aid)
+        return self.registry.remove(aid)
+
+    def restarted(self, aid: str, nonce: str | None) -> bool:
+        """Record the agent's session nonce; True if it is a new process under a known id."""
+        if nonce is None:
+            return False
+        again = self.sessions.get(aid, nonce) != nonce
+        self.sessions[aid] = nonce
+        if again:
+            self.mission_refused.pop(aid, None)
+        return again
+
+    def admit(self, agent: Agent) -> bool:
+        """Join or update the team; True if it changed.  ValueError (one line) if refused."""
+        changed = self.registry.upsert(agent)
+        if changed:
+            self.released.discard(agent.id)
+            self.mission_refused.pop(agent.id, None)
+        return changed
+
+    def team_document(self) -> list[dict]:
+        """The planned team as a demonstrations document's "species" (traits in order)."""
+        reg = self.planned()
+        if not reg.agents:
+            return []
+        team, _ = reg.team()
+        return [{"name": s, "count": int(n), "traits": [float(v) for v in q]}
+                for s, n, q in zip(team.species, team.N, team.Q)]

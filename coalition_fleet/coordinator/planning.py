@@ -1,0 +1,173 @@
+"""From the team, the tasks and the strategy library to a plan: pure, no bus.
+
+A plan is the allocation in the fleet's words: which agent joins which task's coalition,
+under which strategy, with what each coalition is required and given (the one rule for
+"met", `coalition_fleet.allocation.requirements`).  `plan` makes one in a single call;
+the coordinator uses the pieces (`context`, `fill`, `settle`) to publish the best
+allocation found within its planning budget first and a proven one later
+(docs/protocol.md, "Anytime plans").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coalition_fleet.allocation.model import StrategyLibrary, Team
+from coalition_fleet.allocation.requirements import met, tolerance
+from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent, allocate
+from coalition_fleet.coordinator.assign import assign_agents
+from coalition_fleet.coordinator.membership import Registry
+from coalition_fleet.fleets import TaskSpec
+
+Sent = tuple[str | None, int | None, tuple[str, ...], bool]  # task, strategy, coalition, relaxed
+
+
+@dataclass
+class PlanRecord:
+    """A published plan: its number, who does what, and the plan/1 message."""
+
+    number: int = 0
+    assignments: dict[str, str] = field(default_factory=dict)  # agent → task
+    message: dict | None = None
+    at: float = 0.0
+
+
+@dataclass
+class Context:
+    """What a plan is made for: the team, its agents, the tasks and their strategies."""
+
+    team: Team | None
+    members: dict[str, list[str]]
+    tasks: list[TaskSpec]
+    Y: list[np.ndarray]
+    agents: list[str]
+    before: dict[str, str]  # assignments to keep where the allocation allows
+    traits: tuple[str, ...]
+
+
+def context(team: Registry, tasks: Sequence[TaskSpec], library: StrategyLibrary,
+            before: dict[str, str]) -> Context:
+    """The problem a plan solves: `team` is the registry of the agents to plan for."""
+    lib = {t.name: t for t in library.tasks}
+    Y = [lib[t.name].requirements for t in tasks]
+    if not team.agents:
+        return Context(None, {}, list(tasks), Y, [], dict(before), tuple(library.traits))
+    q, members = team.team()
+    return Context(q, members, list(tasks), Y, list(team.agents), dict(before),
+                   tuple(library.traits))
+
+
+def empty(number: int, reason: str, ctx: Context) -> tuple[dict[str, str], dict]:
+    """The plan when there is nothing to allocate: no agents or no tasks."""
+    return {}, {"schema": "plan/1", "plan": number, "reason": reason[:2000], "status": "empty",
+                "relaxed": False, "objective": None, "optimal": False, "improving": False,
+                "bound": None, "gap": None, "assignments": {}, "idle": sorted(ctx.agents),
+                "coalitions": [],
+                "explanation": {"summary": "no agents" if not ctx.agents else "no tasks"}}
+
+
+def fill(number: int, reason: str, ctx: Context, a: Allocation | Incumbent,
+         status: str) -> tuple[dict[str, str], dict]:
+    """(agent → task, plan/1 message) for allocation `a`.
+
+    `a` is a search's final `Allocation`, or an `Incumbent` published while the search goes
+    on (then the plan says `improving`).  The explanation is not part of it: it follows in an
+    explanation/1 message, so that it never delays an assignment.
+    """
+    team, tasks, Y = ctx.team, ctx.tasks, ctx.Y
+    after = assign_agents(a.X, [t.name for t in tasks], list(team.species), ctx.members,
+                          ctx.before) if a.X is not None else {}
+    tol = tolerance(team.Q, Y)
+    coalitions = []
+    for m, t in enumerate(tasks):
+        members = sorted(x for x, task in after.items() if task == t.name)
+        if a.X is None:
+            coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
+                               "strategy": None, "members": [], "relaxed": a.relaxed})
+            continue
+        r = int(a.strategy[m])
+        req, got = Y[m][r], a.X[m] @ team.Q
+        coalitions.append({
+            "schema": "coalition/1", "plan": number, "task": t.name, "strategy": r,
+            "members": members,
+            "counts": {s: int(c) for s, c in zip(team.species, a.X[m]) if c},
+            "required": dict(zip(ctx.traits, map(float, req))),
+            "provided": dict(zip(ctx.traits, map(float, got))),
+            "relaxed": bool(a.relaxed), "met": met(got, req, tol)})
+    final = isinstance(a, Allocation)
+    msg = {"schema": "plan/1", "plan": number, "reason": reason[:2000], "status": status,
+           "relaxed": bool(a.relaxed), "objective": a.objective,
+           "optimal": final and a.status == "optimal", "improving": not final,
+           "bound": a.bound if final and np.isfinite(a.bound) else None,
+           "gap": a.gap if final else None,
+           "assignments": after, "idle": sorted(set(ctx.agents) - set(after)),
+           "coalitions": coalitions,
+           "team": {s: int(n) for s, n in zip(team.species, team.N)},
+           "team_traits": {s: [float(v) for v in q] for s, q in zip(team.species, team.Q)},
+           "traits": list(ctx.traits)}
+    msg["explanation"] = {"summary": "explanation follows" if final else
+                          "the best allocation found within the planning budget; the search "
+                          "goes on and a better plan may follow"}
+    return after, msg
+
+
+def plan(team: Registry, tasks: Sequence[TaskSpec], library: StrategyLibrary,
+         previous: PlanRecord, *, reason: str = "", time_limit_s: float | None = 2.0,
+         node_limit: int | None = None) -> tuple[PlanRecord, Allocation | None]:
+    """The next plan after `previous` for `team` (agents kept on their tasks where the
+    allocation allows), solved to the end of its limits; and the allocation behind it."""
+    ctx = context(team, tasks, library, previous.assignments)
+    number = previous.number + 1
+    if ctx.team is None or not tasks:
+        after, msg = empty(number, reason, ctx)
+        return PlanRecord(number, after, msg), None
+    a = allocate(ctx.team.Q, ctx.team.N, ctx.Y, "auto", time_limit_s, node_limit)
+    after, msg = fill(number, reason, ctx, a, a.status)
+    msg["solve_time_s"] = a.solve_time_s
+    return PlanRecord(number, after, msg), a
+
+
+def settle(shown: Incumbent, final: Allocation,
+           threshold: float) -> tuple[Allocation, str, bool]:
+    """The search behind an improving plan has ended: (allocation, status, moved).
+
+    A better allocation moves robots only when it gains more than `threshold` (relative)
+    over the published one; otherwise the published allocation is kept, `optimal` if the
+    proof covers it and `kept` if a better one exists by less than the threshold.
+    """
+    gain = shown.objective - final.objective if final.X is not None else 0.0
+    if gain > threshold * max(abs(shown.objective), 1e-12):
+        return final, final.status, True
+    kept = Allocation(final.status, shown.relaxed, shown.X, shown.strategy, shown.objective,
+                      min(final.bound, shown.objective), final.nodes, final.qp_solves,
+                      final.solve_time_s, list(final.notes))
+    kept.status = "optimal" if kept.gap is not None and kept.gap <= REL_GAP else \
+        "kept" if final.status == "optimal" else final.status
+    return kept, kept.status, False
+
+
+def dispatch(sent_before: dict[str, Sent], after: dict[str, str], msg: dict,
+             resend: set[str]) -> tuple[dict[str, Sent], dict[str, Sent]]:
+    """(what each assigned agent holds under the plan `msg`, what to tell whom): those whose
+    task, strategy, coalition or relaxation changed, and those in `resend`, are told."""
+    strategy = {c["task"]: c.get("strategy") for c in msg.get("coalitions", [])}
+    members = {c["task"]: c.get("members", []) for c in msg.get("coalitions", [])}
+    relaxed = bool(msg.get("relaxed"))
+    sent: dict[str, Sent] = {}
+    for aid in set(sent_before) | set(after) | resend:
+        task = after.get(aid)
+        sent[aid] = (task, strategy.get(task) if task else None,
+                     tuple(members.get(task, [])) if task else (), relaxed if task else False)
+    tell = {a: sent[a] for a in sorted(sent) if sent[a] != sent_before.get(a) or a in resend}
+    return {a: v for a, v in sent.items() if v[0] is not None}, tell
+
+
+def assignment(epoch: int, number: int, agent: str, held: Sent) -> dict:
+    """The assignment/1 message telling `agent` what it holds under plan `number`."""
+    task, strategy, coalition, relaxed = held
+    return {"schema": "assignment/1", "epoch": epoch, "plan": number, "agent": agent,
+            "task": task, "strategy": strategy, "coalition": list(coalition),
+            "relaxed": relaxed}

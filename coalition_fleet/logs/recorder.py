@@ -1,0 +1,199 @@
+"""Flight recorder: every message of a fleet's bus into MCAP files that open in Foxglove.
+
+One channel per key expression (topic = the key), the message type's JSON Schema registered
+with schema encoding `jsonschema`, messages re-encoded as `json`.  Presence changes
+(liveliness) are written as `presence/1` messages on the agent's `.../alive` key.  Files are
+chunked and zstd-compressed; they rotate by size or duration; metadata records name the
+fleet, the software version and whatever the caller adds (strategy library, task set).
+
+A file is finished (summary and index written) by `close()`.  If the process dies first,
+every chunk already written is still readable by the standard streaming readers, and
+`coalition_fleet.logs.reading.recover` rewrites what survived into a well-formed file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import zenoh
+from coalition_agent.keys import message_type
+from mcap.writer import CompressionType, Writer
+
+from coalition_fleet import __version__
+from coalition_fleet.allocation.documents import schema
+from coalition_fleet.protocol import MESSAGES, Keys, Rejections, decode
+
+log = logging.getLogger("coalition_fleet.logs.recorder")
+CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
+
+
+class McapLog:
+    """One MCAP file being written: schemas and channels registered on first use."""
+
+    def __init__(self, path: Path, metadata: dict[str, dict[str, str]]) -> None:
+        self.path = path
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"coalition-fleet {__version__}")
+        for name, data in metadata.items():
+            self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.messages = 0
+        self.bytes = 0
+        self.opened = time.monotonic()
+
+    def write(self, key: str, tag: str, message: dict, log_time_ns: int,
+              data: bytes | None = None) -> bytes:
+        """Log one message (or its already encoded JSON `data`); returns the JSON bytes."""
+        kind = MESSAGES[tag]
+        if kind not in self._schemas:
+            self._schemas[kind] = self._writer.register_schema(
+                name=kind, encoding="jsonschema", data=json.dumps(schema(kind)).encode())
+        if key not in self._channels:
+            self._channels[key] = self._writer.register_channel(
+                topic=key, message_encoding="json", schema_id=self._schemas[kind],
+                metadata={"message_type": tag})
+        if data is None:
+            data = json.dumps(message, separators=(",", ":")).encode()
+        self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data,
+                                 publish_time=log_time_ns)
+        self.messages += 1
+        self.bytes += len(data)
+        return data
+
+    def close(self) -> None:
+        self._writer.finish()
+        self._file.close()
+
+
+class Recorder:
+    """Subscribe to one fleet's keys and write them to MCAP (see module docstring)."""
+
+    def __init__(self, session: zenoh.Session, fleet: str, out: str | Path, *,
+                 rotate_bytes: int | None = None, rotate_s: float | None = None,
+                 metadata: dict[str, dict[str, str]] | None = None) -> None:
+        self.session = session
+        self.keys = Keys(fleet)
+        self.out = Path(out)
+        self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
+        self.metadata = {"fleet": {"name": fleet, "software": f"coalition-fleet {__version__}"},
+                         **(metadata or {})}
+        self.rejections = Rejections()
+        self.files: list[Path] = []
+        self._lock = threading.Lock()
+        self._log: McapLog | None = None
+        self._subs: list = []
+        self._last: dict[str, tuple[bytes, bytes]] = {}  # key → (last payload, its JSON)
+        self._inbox: queue.Queue = queue.Queue()  # what the callbacks received, in order
+        self.recorded: dict[str, int] = {}  # message type → messages written (all files)
+        self._writer: threading.Thread | None = None
+
+    def _path(self) -> Path:
+        if not self.rotate_bytes and not self.rotate_s:
+            return self.out
+        return self.out.with_name(f"{self.out.stem}-{len(self.files):04d}{self.out.suffix}")
+
+    def start(self) -> Recorder:
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self._open()
+        base, put = self.keys.base, self._inbox.put
+        # the callbacks only stamp the time and enqueue; the writer thread checks, encodes,
+        # compresses and writes
+        self._writer = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._writer.start()
+        self._subs = [
+            self.session.declare_subscriber(f"{base}/**", lambda sample: put(
+                (self._on_sample, str(sample.key_expr), sample.payload.to_bytes(),
+                 sample.kind == zenoh.SampleKind.PUT, time.time_ns()))),
+            self.session.liveliness().declare_subscriber(
+                self.keys.agents("alive"), lambda sample: put(
+                    (self._on_presence, str(sample.key_expr),
+                     sample.kind == zenoh.SampleKind.PUT, time.time_ns())), history=True),
+        ]
+        return self
+
+    def _run(self) -> None:
+        while (item := self._inbox.get()) is not None:
+            handler, *args = item
+            try:
+                handler(*args)
+            except Exception:  # one message must not stop the log
+                log.exception("recording failed")
+
+    def _open(self) -> None:
+        path = self._path()
+        self._log = McapLog(path, self.metadata)
+        self.files.append(path)
+
+    def _rotate_if_due(self) -> None:
+        lg = self._log
+        if (self.rotate_bytes and lg.bytes >= self.rotate_bytes) or \
+                (self.rotate_s and time.monotonic() - lg.opened >= self.rotate_s):
+            lg.close()
+            self._open()
+
+    def record(self, key: str, tag: str, message: dict | None, data: bytes | None = None,
+               at_ns: int | None = None) -> bytes | None:
+        """Write one message, logged at `at_ns` (when it was received; default now)."""
+        with self._lock:
+            if self._log is None:
+                return None
+            out = self._log.write(key, tag, message, at_ns or time.time_ns(), data)
+            self.recorded[tag] = self.recorded.get(tag, 0) + 1
+            self._rotate_if_due()
+            return out
+
+    def _on_sample(self, key: str, payload: bytes, put: bool, at_ns: int) -> None:
+        tag = message_type(key)
+        if tag is None or tag == "presence/1" or not put:
+            return
+        last = self._last.get(key)
+        if last is not None and last[0] == payload:  # a repeat: checked and encoded before
+            self.record(key, tag, None, last[1], at_ns)
+            return
+        try:
+            msg = decode(payload, tag)
+        except ValueError as exc:  # the log keeps what the bus meant, not its garbage
+            self.rejections.add(key, str(exc))
+            return
+        except msgpack.ExtraData as exc:
+            self.rejections.add(key, f"not msgpack: {exc}")
+            return
+        data = self.record(key, tag, msg, at_ns=at_ns)
+        if data is not None:
+            self._last[key] = (payload, data)
+
+    def _on_presence(self, key: str, alive: bool, at_ns: int) -> None:
+        aid = self.keys.agent_id(key)
+        if aid is None:
+            return
+        self.record(key, "presence/1", {"schema": "presence/1", "agent": aid, "alive": alive},
+                    at_ns=at_ns)
+
+    @property
+    def messages(self) -> int:
+        return self._log.messages if self._log else 0
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except zenoh.ZError:
+                pass
+        self._subs = []
+        if self._writer is not None:  # what was received is written before the file ends
+            self._inbox.put(None)
+            self._writer.join(timeout=30)
+            self._writer = None
+        with self._lock:
+            if self._log is not None:
+                self._log.close()
+                self._log = None

@@ -1,0 +1,160 @@
+"""Pieces the experiments share: expert demonstrations, and running the methods on teams."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from coalition_fleet.allocation.model import Demonstration, Team
+from coalition_fleet.allocation.solver import allocate
+from coalition_fleet.learning.learn import StrategyLearner
+from coalition_fleet.paper import baselines as B
+from coalition_fleet.paper.experiments.report import Row, measured, rows_for
+
+MEMORY_TEAMS = 2  # teams per method rerun under tracemalloc for the peak-memory figure
+
+
+@dataclass
+class Demonstrations:
+    """Expert assignments with the teams they were made for."""
+
+    species: tuple[str, ...]
+    traits: tuple[str, ...]
+    tasks: tuple[str, ...]
+    teams: list[tuple[np.ndarray, np.ndarray]]  # (Q, N) per demonstration
+    X: list[np.ndarray]  # M×S per demonstration
+    intended: list[np.ndarray]  # the strategy index the expert pursued, per task
+
+    def records(self) -> list[Demonstration]:
+        return [Demonstration(Team(self.species, self.traits, Q, N), X,
+                              np.ones(len(self.tasks), bool))
+                for (Q, N), X in zip(self.teams, self.X)]
+
+    def demonstrated(self) -> list[np.ndarray]:
+        """Per task, every demonstration's aggregated traits y_m^(i) = Q^(i)ᵀ x_m^(i)."""
+        return [np.array([X[m] @ Q for (Q, _), X in zip(self.teams, self.X)])
+                for m in range(len(self.tasks))]
+
+
+def expert_demonstrations(rng: np.random.Generator, draw_team: Callable[[], tuple],
+                          Y: list[np.ndarray], n: int, noise: float = 0.05,
+                          max_tries: int = 50, time_limit_s: float = 0.25
+                          ) -> tuple[list, list, list]:
+    """n successful expert assignments: for each team the expert picks one true strategy per
+    task, aims at it with a relative error of `noise` per trait (experts are not exact), and
+    solves the strict program (its best assignment within `time_limit_s`: experts are good,
+    not provably optimal); teams that cannot meet the aim are redrawn (demonstrations are
+    past successes)."""
+    teams, Xs, intended = [], [], []
+    tries = 0
+    while len(Xs) < n:
+        tries += 1
+        if tries > max_tries * n:
+            raise RuntimeError(f"only {len(Xs)} of {n} demonstrations found feasible teams")
+        Q, N = draw_team()
+        pick = np.array([rng.integers(len(Ym)) for Ym in Y])
+        aim = [np.clip(Ym[r] * rng.normal(1.0, noise, size=Ym.shape[1]), 0, None)[None, :]
+               for Ym, r in zip(Y, pick)]
+        a = allocate(Q, N, aim, "strict", time_limit_s)
+        if a.X is None:
+            continue
+        teams.append((Q, N))
+        Xs.append(a.X)
+        intended.append(pick)
+    return teams, Xs, intended
+
+
+def learned_strategies(demos: Demonstrations, **kwargs) -> tuple[list[np.ndarray], dict]:
+    """Our strategies from the demonstrations (the automatic criterion unless told)."""
+    learner = StrategyLearner(**kwargs).fit(demos.records(), demos.traits, demos.tasks)
+    return learner.strategies_.requirements(), dict(learner.n_strategies_)
+
+
+def progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), transient=True)
+
+
+@dataclass
+class Context:
+    """What the methods know besides the target team (picklable, for worker processes)."""
+
+    n_tasks: int
+    strategies: list[np.ndarray]  # learned (or given) strategies per task
+    demonstrated: list[np.ndarray]  # every demonstration's traits per task
+    time_limit_s: float
+    bc: B.BehaviouralCloning | None = None
+
+
+def call_method(method: str, Q, N, ctx: Context, seed: int) -> B.Outcome:
+    """One method on one team; random methods draw from their own seeded generator, so
+    results do not depend on which process ran them or in what order."""
+    rng = np.random.default_rng(seed)
+    if method == "ours":
+        return B.ours(Q, N, ctx.strategies, ctx.time_limit_s)
+    if method == "NH":
+        return B.no_heterogeneity(Q, N, ctx.demonstrated, ctx.time_limit_s)
+    if method == "NC":
+        return B.no_context(Q, N, ctx.strategies, rng, ctx.time_limit_s)
+    if method == "NA":
+        return B.no_abstraction(Q, N, ctx.demonstrated, ctx.time_limit_s)
+    if method == "RA":
+        return B.random_allocation(N, ctx.n_tasks, rng)
+    if method == "BC":
+        if ctx.bc is None:
+            raise ValueError("BC needs a fitted model")
+        return ctx.bc.predict(Q, N)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def _job(args) -> B.Outcome:
+    return call_method(*args)
+
+
+def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.ndarray]],
+                tasks: Sequence[str], reference: list[np.ndarray], strategies: list[np.ndarray],
+                demonstrated: list[np.ndarray], rng: np.random.Generator,
+                time_limit_s: float, bc: B.BehaviouralCloning | None = None,
+                judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
+                label: str = "", workers: int | None = None) -> list[Row]:
+    """Every method on every team; rows scored against the reference strategies.
+
+    Teams run in `workers` processes (default: one per CPU), each method call timed where it
+    runs; `judge(X, Q, N)` gives each task's success where the experiment has an outcome
+    model, and peak memory is traced in this process on the first teams.
+    """
+    ctx = Context(len(tasks), strategies, demonstrated, time_limit_s, bc)
+    seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
+    keys = [(m, j) for m in methods for j in range(len(teams))]
+    jobs = [(m, *teams[j], ctx, seeds[m, j]) for m, j in keys]
+    workers = workers or os.cpu_count() or 1
+    rows: list[Row] = []
+    with progress() as bar:
+        task = bar.add_task(f"{label} methods × teams", total=len(jobs))
+        if workers > 1 and len(jobs) > 1:
+            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            results = pool.map(_job, jobs, chunksize=1)
+        else:
+            pool, results = None, map(_job, jobs)
+        outcomes = []
+        for out in results:
+            outcomes.append(out)
+            bar.advance(task)
+        if pool is not None:
+            pool.shutdown()
+    # memory is traced on a rerun of the first teams only: tracing slows Python down several
+    # times, so the timed runs are untraced
+    peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,
+                                                                    seeds[m, j]))[1]
+                    for j, (Q, N) in enumerate(teams[:MEMORY_TEAMS])) for m in methods}
+    for (m, j), out in zip(keys, outcomes):
+        Q, N = teams[j]
+        success = judge(out.X, Q, N) if judge is not None else None
+        rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, success)
+    return rows

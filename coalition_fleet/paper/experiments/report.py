@@ -1,0 +1,218 @@
+"""What every experiment writes: per-instance rows (CSV), a summary (JSON and Markdown with
+medians, IQRs and BH-adjusted p-values), box plots (PNG), and each method's time and memory."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+import tracemalloc
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from coalition_fleet.paper.baselines import Outcome
+from coalition_fleet.paper.metrics import min_mismatch, score_tasks
+from coalition_fleet.paper.stats import compare
+
+METRICS = ("e_min", "e_exact", "ru")
+LABELS = {"e_min": "E_min (%)", "e_exact": "E_exact (%)", "ru": "RU (%)", "sr": "SR (%)"}
+
+
+@dataclass
+class Row:
+    """One task of one team under one method."""
+
+    team: int
+    method: str
+    task: str
+    e_min: float
+    e_exact: float
+    ru: float
+    met: bool
+    e_min_own: float  # E_min against the strategies the method itself pursued (NaN: none)
+    success: bool | None  # the task's outcome where the experiment has one (else None)
+    relaxed: bool
+    status: str
+    violations: int  # per team (BC), repeated on its tasks
+    seconds: float  # per team, repeated on its tasks
+    peak_mib: float  # per method: peak Python heap of one team's call (tracemalloc)
+
+
+def measured(call: Callable[[], Outcome]) -> tuple[Outcome, float]:
+    """Run a method, returning its outcome and the peak of Python heap it allocated (MiB).
+
+    tracemalloc sees Python allocations (numpy arrays included) but not native solver heaps.
+    """
+    tracemalloc.start()
+    try:
+        out = call()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return out, peak / 2**20
+
+
+def rows_for(team: int, method: str, tasks: Sequence[str], out: Outcome, peak_mib: float,
+             Q, N, reference: list[np.ndarray],
+             success: Sequence[bool] | None = None) -> list[Row]:
+    scores = score_tasks(out.X, Q, N, reference)
+    own = [min_mismatch(out.X[m], Q, out.requirements[m]) if out.requirements else float("nan")
+           for m in range(len(tasks))]
+    return [Row(team, method, t, s.e_min, s.e_exact, s.ru, s.met, own[m],
+                None if success is None else bool(success[m]), out.relaxed, out.status,
+                out.violations, out.seconds, peak_mib)
+            for m, (t, s) in enumerate(zip(tasks, scores))]
+
+
+def _q(xs: np.ndarray, p: float) -> float:
+    return float(np.percentile(xs, p)) if len(xs) else float("nan")
+
+
+def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
+    """Per method: median and IQR of each metric (in %), SR, time and memory per team; per
+    metric: Kruskal–Wallis and Dunn (BH) p-values between methods."""
+    out: dict = {"meta": meta, "methods": {}, "tests": {}}
+    for m in methods:
+        rs = [r for r in rows if r.method == m]
+        if not rs:
+            continue
+        per_team = {r.team: r for r in rs}  # time and memory are per team
+        entry: dict = {"tasks_scored": len(rs), "teams": len(per_team)}
+        for k in METRICS:
+            xs = 100.0 * np.array([getattr(r, k) for r in rs])
+            entry[k] = {"median": _q(xs, 50), "q25": _q(xs, 25), "q75": _q(xs, 75),
+                        "mean": float(xs.mean())}
+        if any(r.success is not None for r in rs):
+            wins = [r.success for r in rs if r.success is not None]
+            entry["sr"] = 100.0 * sum(wins) / len(wins)
+        entry["requirements_met_pct"] = 100.0 * np.mean([r.met for r in rs])
+        secs = np.array([r.seconds for r in per_team.values()])
+        entry["seconds"] = {"mean": float(secs.mean()), "sd": float(secs.std()),
+                            "median": _q(secs, 50), "max": float(secs.max())}
+        entry["peak_mib"] = float(max(r.peak_mib for r in per_team.values()))
+        entry["relaxed_teams"] = sum(r.relaxed for r in per_team.values())
+        entry["time_limit_teams"] = sum(r.status == "time_limit" for r in per_team.values())
+        entry["violations"] = int(sum(r.violations for r in per_team.values()))
+        out["methods"][m] = entry
+    present = [m for m in methods if m in out["methods"]]
+    if len(present) >= 2:
+        for k in METRICS:
+            c = compare(k, {m: np.array([getattr(r, k) for r in rows if r.method == m])
+                            for m in present})
+            out["tests"][k] = {
+                "kruskal_h": c.kruskal_h, "kruskal_p": c.kruskal_p,
+                "dunn_bh": {a: {b: (None if a == b or math.isnan(c.p(a, b)) else c.p(a, b))
+                                for b in present} for a in present}}
+    return out
+
+
+def _fmt(v: float, digits: int = 2) -> str:
+    return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _p(v) -> str:
+    return "—" if v is None else (f"{v:.1e}" if v < 1e-3 else f"{v:.3f}")
+
+
+def markdown(summary: dict, title: str) -> str:
+    meths = list(summary["methods"])
+    lines = [f"# {title}", ""]
+    meta = summary["meta"]
+    lines.append(", ".join(f"{k}: {v}" for k, v in meta.items() if not isinstance(v, dict | list)))
+    lines += ["", "Medians over (team, task) pairs, [IQR]; lower is better for E, RU is the "
+              "share of the team recruited.", ""]
+    head = ["method"] + [LABELS[k] for k in METRICS] + ["requirements met (%)"]
+    has_sr = any("sr" in e for e in summary["methods"].values())
+    if has_sr:
+        head.append("SR (%)")
+    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "time limits", "BC violations"]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    for m in meths:
+        e = summary["methods"][m]
+        cells = [m] + [f"{_fmt(e[k]['median'])} [{_fmt(e[k]['q25'])}, {_fmt(e[k]['q75'])}]"
+                       for k in METRICS]
+        cells.append(_fmt(e["requirements_met_pct"], 1))
+        if has_sr:
+            cells.append(_fmt(e.get("sr", float("nan")), 1))
+        cells += [f"{e['seconds']['mean']:.3g} ± {e['seconds']['sd']:.2g}",
+                  _fmt(e["peak_mib"], 1), str(e["relaxed_teams"]), str(e["time_limit_teams"]),
+                  str(e["violations"]) if m == "BC" else "—"]
+        lines.append("| " + " | ".join(cells) + " |")
+    if summary["tests"] and "ours" in meths:
+        lines += ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
+                  "adjustment: p-values of ours against each method.", ""]
+        others = [m for m in meths if m != "ours"]
+        lines.append("| metric | Kruskal–Wallis p | "
+                     + " | ".join(f"vs {m}" for m in others) + " |")
+        lines.append("|" + "---|" * (2 + len(others)))
+        for k, t in summary["tests"].items():
+            lines.append(f"| {LABELS[k]} | {_p(t['kruskal_p'])} | "
+                         + " | ".join(_p(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def box_plots(rows: Sequence[Row], methods: Sequence[str], path: Path, title: str) -> None:
+    """E_min, E_exact and RU per method, side by side, as in the paper's figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meths = [m for m in methods if any(r.method == m for r in rows)]
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.6))
+    for ax, k in zip(axes, METRICS):
+        data = [100.0 * np.array([getattr(r, k) for r in rows if r.method == m]) for m in meths]
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(meths) + 1), meths)
+        ax.set_title(LABELS[k])
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def success_plot(summary: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meths = [m for m, e in summary["methods"].items() if "sr" in e]
+    if not meths:
+        return
+    fig, ax = plt.subplots(figsize=(1.2 * len(meths) + 2, 3.4))
+    ax.bar(meths, [summary["methods"][m]["sr"] for m in meths], color="tab:blue")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def save_json(out: Path, summary: dict) -> None:
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def write(out: Path, name: str, rows: Sequence[Row], methods: Sequence[str], meta: dict
+          ) -> dict:
+    """Write rows.csv, summary.json, summary.md and the plots into `out`; return the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "rows.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([fl.name for fl in fields(Row)])
+        for r in rows:
+            w.writerow(list(asdict(r).values()))
+    summary = summarize(rows, methods, {"experiment": name, **meta,
+                                        "written": time.strftime("%Y-%m-%d %H:%M:%S")})
+    save_json(out, summary)
+    (out / "summary.md").write_text(markdown(summary, f"Experiment: {name}"))
+    box_plots(rows, methods, out / "metrics.png", name)
+    success_plot(summary, out / "success.png", name)
+    return summary

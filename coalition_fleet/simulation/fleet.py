@@ -1,0 +1,114 @@
+"""Simulated fleets: every agent a separate process
+(`python -m coalition_fleet.simulation.robot`), so each is a real Zenoh participant that can be
+killed like a crashed robot."""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from coalition_fleet.fleets import FleetSpec, SpeciesSpec
+
+
+@dataclass
+class SimulatedFleet:
+    """Start, kill and add agent processes of one fleet."""
+
+    spec: FleetSpec
+    connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    species: dict[str, SpeciesSpec] = field(default_factory=dict)
+    systems: dict[str, int] = field(default_factory=dict)  # aerial agent → MAVLink system id
+    wrap: Sequence[str] = ()  # a command prefix, e.g. ("ip", "netns", "exec", "robots")
+    logs: Path | None = None  # each robot's stderr goes to <logs>/<id>.log (default: a temp dir)
+    _next: dict[str, int] = field(default_factory=dict)
+
+    def log_of(self, agent_id: str) -> str:
+        """What the robot wrote on stderr (a file, so a chatty robot never blocks on a pipe)."""
+        path = self._log_path(agent_id)
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def _log_path(self, agent_id: str) -> Path:
+        if self.logs is None:
+            self.logs = Path(tempfile.mkdtemp(prefix="coalition-fleet-robots-"))
+        return Path(self.logs) / f"{agent_id}.log"
+
+    def start(self) -> SimulatedFleet:
+        for aid, sp in self.spec.agents():
+            self.spawn(aid, sp)
+        return self
+
+    def spawn(self, agent_id: str, sp: SpeciesSpec, *vehicle_options: str) -> subprocess.Popen:
+        """Start one agent; aerial species (`mavlink = true`) run a simulated MAVLink vehicle
+        too, with the next free system id (`vehicle_options`: e.g. "--vehicle-refuse")."""
+        cmd = [*self.wrap, sys.executable, "-m", "coalition_fleet.simulation.robot",
+               "--fleet", self.spec.fleet, "--id", agent_id, "--species", sp.name,
+               "--traits", json.dumps(sp.traits)]
+        for ep in self.connect:
+            cmd += ["--connect", ep]
+        if sp.mavlink:
+            used = set(self.systems.values())
+            system = next(i for i in range(1, 255) if i not in used)
+            self.systems[agent_id] = system
+            cmd += ["--vehicle", str(system), *vehicle_options]
+        with open(self._log_path(agent_id), "ab") as err:
+            p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        self.procs[agent_id] = p
+        self.species[agent_id] = sp
+        n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
+        self._next[sp.name] = max(self._next.get(sp.name, 0), n) + 1
+        return p
+
+    def add(self, rng: random.Random) -> str:
+        sp = rng.choice([s for s in self.spec.species])
+        aid = f"{sp.name}-{self._next.get(sp.name, 1)}"
+        self.spawn(aid, sp)
+        return aid
+
+    def kill(self, agent_id: str, sig: int = signal.SIGKILL) -> None:
+        p = self.procs.pop(agent_id)
+        self.systems.pop(agent_id, None)
+        p.send_signal(sig)
+        p.wait(timeout=10)
+
+    def signal(self, agent_id: str, sig: int) -> None:
+        """Signal an agent process without stopping it (SIGUSR1/2: silence/revive its
+        vehicle)."""
+        self.procs[agent_id].send_signal(sig)
+
+    def kill_random(self, rng: random.Random) -> str | None:
+        if not self.procs:
+            return None
+        aid = rng.choice(sorted(self.procs))
+        self.kill(aid)
+        return aid
+
+    def alive(self) -> list[str]:
+        return sorted(a for a, p in self.procs.items() if p.poll() is None)
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self.procs.clear()
+
+    def __enter__(self) -> SimulatedFleet:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,188 @@
+"""A simulated MAVLink vehicle (pymavlink, MAVLink 2, UDP), standing in for an autopilot:
+it sends HEARTBEAT at 1 Hz, serves the mission protocol as an autopilot's mission server does
+(upload, MISSION_CLEAR_ALL), flies an accepted mission item by item reporting MISSION_CURRENT
+and MISSION_ITEM_REACHED, and can be told to drop packets, go silent or refuse missions."""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+
+from coalition_fleet.mavlink.mission import MISSION, Item, mav, mavutil, whole_datagrams
+
+
+class SimulatedVehicle:
+    """Listens on `udpin:127.0.0.1:<port>` (0: any free port, see `port`).
+
+    `mission` is the last accepted mission; `current` the item being flown (-1: none);
+    `reached` the items reached, in order.  `silent`, `drop` and `refuse` may be changed at
+    any time; `legacy` asks for items with the deprecated MISSION_REQUEST; `busy` answers
+    that many uploads with MAV_MISSION_ERROR first, as PX4 does while it is busy.
+    """
+
+    def __init__(self, port: int = 0, system: int = 1, component: int = 1, *,
+                 drop: float = 0.0, refuse: bool = False, legacy: bool = False, busy: int = 0,
+                 seed: int = 0,
+                 request_timeout_s: float = 0.3, item_s: float = 1.0) -> None:
+        self.conn = whole_datagrams(mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=system, source_component=component,
+            dialect="common"))
+        self.port = self.conn.port.getsockname()[1]
+        self.system, self.component = system, component
+        self.drop, self.refuse, self.legacy, self.silent = drop, refuse, legacy, False
+        self.busy = busy
+        self.rng = random.Random(seed)
+        self.request_timeout_s = request_timeout_s
+        self.item_s = item_s  # flight time per mission item
+        self.mission: list[Item] = []
+        self.uploads = self.clears = 0
+        self.current, self.reached = -1, []
+        self.gcs_heartbeats = 0
+        self._heard = 0  # ground stations heard from
+        self._started = 0.0  # when the current item began
+        self._last_beat = self._last_current = 0.0
+        self._done: tuple[int, int, int] | None = None  # (gcs sys, comp, count) last accepted
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name=f"vehicle-{system}")
+
+    @property
+    def endpoint(self) -> str:
+        """What this vehicle advertises: where a ground station reaches it."""
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def start(self) -> SimulatedVehicle:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.conn.close()
+
+    # ------------------------------------------------------------------ the link
+    def _send(self, fn, *args) -> None:
+        if self.silent or (self.drop and self.rng.random() < self.drop):
+            return  # lost on the way
+        fn(*args)  # to every ground station that has spoken to us (none yet: nowhere)
+
+    def _recv(self, timeout: float):
+        msg = self.conn.recv_match(blocking=True, timeout=timeout)
+        if msg is None or self.silent or msg.get_type() == "BAD_DATA":
+            return None
+        if self.drop and self.rng.random() < self.drop:
+            return None  # lost on the way in
+        if msg.get_type() == "HEARTBEAT":
+            self.gcs_heartbeats += 1
+        return msg
+
+    def _for_us(self, msg) -> bool:
+        return getattr(msg, "target_system", None) == self.system and \
+            getattr(msg, "target_component", 0) in (0, self.component) and \
+            getattr(msg, "mission_type", MISSION) == MISSION
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._tick()
+            msg = self._recv(0.05)
+            if msg is None or not self._for_us(msg):
+                continue
+            kind = msg.get_type()
+            if kind == "MISSION_COUNT":
+                self._download(msg)
+            elif kind == "MISSION_CLEAR_ALL":
+                self._set_mission([])
+                self.clears += 1
+                self._send(self.conn.mav.mission_ack_send, msg.get_srcSystem(),
+                           msg.get_srcComponent(), mav.MAV_MISSION_ACCEPTED, MISSION)
+            elif kind == "MISSION_ITEM_INT" and self._done is not None and \
+                    (msg.get_srcSystem(), msg.get_srcComponent()) == self._done[:2] and \
+                    int(msg.seq) == self._done[2] - 1:
+                # the uploader missed our ACK and resent the last item: acknowledge again
+                self._send(self.conn.mav.mission_ack_send, msg.get_srcSystem(),
+                           msg.get_srcComponent(), mav.MAV_MISSION_ACCEPTED, MISSION)
+
+    def _tick(self) -> None:
+        """Heartbeat at 1 Hz; fly the mission; MISSION_CURRENT at 1 Hz and on each change."""
+        now = time.monotonic()
+        flying = 0 <= self.current < len(self.mission)
+        if now - self._last_beat >= 1.0 or len(self.conn.clients) > self._heard:
+            self._heard = len(self.conn.clients)  # a new ground station: greet it at once
+            self._send(self.conn.mav.heartbeat_send, mav.MAV_TYPE_QUADROTOR,
+                       mav.MAV_AUTOPILOT_GENERIC, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                       mav.MAV_STATE_ACTIVE if flying else mav.MAV_STATE_STANDBY)
+            self._last_beat = now
+        changed = False
+        if flying and now - self._started >= self.item_s:
+            self.reached.append(self.current)
+            self._send(self.conn.mav.mission_item_reached_send, self.current)
+            if self.current + 1 < len(self.mission):  # the last item (loiter) is held
+                self.current, self._started, changed = self.current + 1, now, True
+            else:
+                self._started = float("inf")
+        if changed or now - self._last_current >= 1.0:
+            if self.mission:
+                done = self.current == len(self.mission) - 1 and self._started == float("inf")
+                self._send(self.conn.mav.mission_current_send, max(self.current, 0),
+                           len(self.mission),
+                           mav.MISSION_STATE_COMPLETE if done else mav.MISSION_STATE_ACTIVE)
+            self._last_current = now
+
+    def _set_mission(self, items: list[Item]) -> None:
+        self.mission = items
+        self.current = 0 if items else -1
+        self._started = time.monotonic()
+        self._last_current = 0.0  # announce the new mission's current item at once
+
+    # ------------------------------------------------------------------ mission upload
+    def _download(self, count_msg) -> None:
+        """Ask for every item in turn (re-asking on timeouts), then acknowledge; a new
+        MISSION_COUNT restarts the transfer, as the protocol says."""
+        while count_msg is not None and not self._stop.is_set():
+            count_msg = self._transfer(count_msg)
+
+    def _transfer(self, count_msg):
+        gcs = (count_msg.get_srcSystem(), count_msg.get_srcComponent())
+        n = int(count_msg.count)
+        ack = self.conn.mav.mission_ack_send
+        if self.refuse:
+            self._send(ack, *gcs, mav.MAV_MISSION_DENIED, MISSION)
+            return None
+        if self.busy > 0:
+            self.busy -= 1
+            self._send(ack, *gcs, mav.MAV_MISSION_ERROR, MISSION)
+            return None
+        request = self.conn.mav.mission_request_send if self.legacy else \
+            self.conn.mav.mission_request_int_send
+        items: list[Item] = []
+        tries = 0
+        while len(items) < n and not self._stop.is_set():
+            self._send(request, *gcs, len(items), MISSION)
+            deadline = time.monotonic() + self.request_timeout_s
+            got = None
+            while got is None and time.monotonic() < deadline:
+                self._tick()
+                m = self._recv(min(max(deadline - time.monotonic(), 0.01), 0.05))
+                if m is None or not self._for_us(m):
+                    continue
+                if m.get_type() == "MISSION_COUNT":
+                    return m  # the ground station started over
+                if m.get_type() == "MISSION_ACK":  # cancelled
+                    return None
+                if m.get_type() == "MISSION_ITEM_INT" and int(m.seq) == len(items):
+                    got = m
+            if got is None:
+                tries += 1
+                if tries > 10:
+                    self._send(ack, *gcs, mav.MAV_MISSION_OPERATION_CANCELLED, MISSION)
+                    return None  # the uploader gave up
+                continue
+            items.append(Item(int(got.command), got.x / 1e7, got.y / 1e7, float(got.z),
+                              float(got.param1), int(got.frame)))
+            tries = 0
+        if len(items) == n:
+            self._set_mission(items)
+            self.uploads += 1
+            self._done = (*gcs, n)
+            self._send(ack, *gcs, mav.MAV_MISSION_ACCEPTED, MISSION)
+        return None

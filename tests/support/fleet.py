@@ -1,0 +1,72 @@
+"""The Robotarium team and mission the fleet tests run, and how they wait for it.
+
+Tests wait for readiness (a predicate over what the bus has delivered), never for a fixed
+time; the timeout is only how long to keep looking on a loaded machine.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+from coalition_agent import FleetAgent
+
+from coalition_fleet.allocation.documents import load_json, parse_problem
+from coalition_fleet.fleets import TaskSpec, read_fleet, read_tasks
+
+ROOT = Path(__file__).resolve().parents[2]
+TEAM, LIBRARY, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
+TASKS = [TaskSpec(t) for t in LIBRARY.task_names]  # no locations
+SITED_TASKS = list(read_tasks(ROOT / "agents" / "fleets" / "robotarium-tasks.toml"))
+FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait(pred, timeout: float = 15.0, step: float = 0.01) -> bool:
+    """Whether `pred()` became true within `timeout` seconds (checked every `step`)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if pred():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(step)
+
+
+def start_agents(port: int, fleet: str = "robotarium", spec=FLEET) -> list[FleetAgent]:
+    return [FleetAgent(fleet, aid, sp.name, sp.traits, connect=[f"tcp/127.0.0.1:{port}"],
+                       advertise_every_s=0).start() for aid, sp in spec.agents()]
+
+
+def settled(c, agents) -> bool:
+    """Every agent holds exactly what the coordinator's last, final plan says (nothing for
+    idle ones)."""
+    plan = c.plan
+    if plan.message is None or plan.message.get("status") == "empty" or \
+            plan.message.get("improving"):
+        return False
+    if sum(plan.message.get("team", {}).values()) != len(agents):
+        return False
+    return all((a.assignment or {}).get("task") == plan.assignments.get(a.id) for a in agents)
+
+
+def explained(c) -> bool:
+    """The coordinator's current plan has its explanation (it follows the plan)."""
+    msg = c.plan.message or {}
+    return (msg.get("explanation") or {}).get("summary") not in (None, "explanation follows")
+
+
+def subscribed(session, key: str, timeout: float = 15.0) -> bool:
+    """Whether a subscriber matching `key` is visible to `session` (Zenoh's matching status):
+    the readiness signal that what is put on `key` from now on reaches it."""
+    publisher = session.declare_publisher(key)
+    try:
+        return wait(lambda: publisher.matching_status.matching, timeout)
+    finally:
+        publisher.undeclare()

@@ -1,0 +1,80 @@
+"""The folders are the architecture (docs/architecture.md): what each part may import."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+
+from support.fleet import ROOT
+
+PKG = ROOT / "coalition_fleet"
+# part → the parts of coalition_fleet it may import ("" is the package face: __version__)
+ALLOWED = {
+    "allocation": {"allocation"},
+    "learning": {"allocation", "learning"},
+    "protocol": {"allocation"},
+    "fleets": {"allocation", "protocol"},
+    "mavlink": {"mavlink"},
+    "coordinator": {"allocation", "protocol", "fleets", "mavlink", "coordinator"},
+    "logs": {"", "allocation", "protocol", "logs"},
+    "console": {"allocation", "protocol", "console"},
+    "simulation": {"fleets", "mavlink", "simulation"},
+    "paper": {"allocation", "learning", "paper"},
+}
+NO_IO = {"zenoh", "mcap", "pymavlink", "msgpack", "socket", "http", "rich", "coalition_agent"}
+SDK_MAY = {"zenoh", "msgpack"}
+
+
+def imports(path):
+    """Top-level names and coalition_fleet parts a file imports (at any depth)."""
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module == "coalition_fleet":  # from coalition_fleet import x
+                yield from (f"coalition_fleet.{a.name}" for a in node.names)
+            else:
+                yield node.module
+
+
+def part_of(path) -> str:
+    rel = path.relative_to(PKG)
+    return rel.parts[0].removesuffix(".py") if len(rel.parts) > 1 else rel.stem
+
+
+def test_each_part_imports_only_what_the_architecture_allows():
+    wrong = []
+    for path in sorted(PKG.rglob("*.py")):
+        part = part_of(path)
+        if part not in ALLOWED:  # cli, demo and the package face may use everything
+            continue
+        for name in imports(path):
+            top = name.split(".")[0]
+            if top == "coalition_fleet":
+                used = name.split(".")[1] if name.count(".") else ""
+                if used == "__version__":
+                    used = ""
+                if used not in ALLOWED[part] and used != part:
+                    wrong.append(f"{path.relative_to(ROOT)} imports {name}")
+            elif part == "allocation" and top in NO_IO:
+                wrong.append(f"{path.relative_to(ROOT)} (the core) imports {name}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_robot_sdk_imports_zenoh_msgpack_and_the_standard_library_only():
+    stdlib = set(sys.stdlib_module_names)
+    wrong = [f"{p.name}: {n}" for p in (ROOT / "agents" / "coalition_agent").glob("*.py")
+             for n in imports(p)
+             if n.split(".")[0] not in stdlib | SDK_MAY | {"coalition_agent", "__future__"}]
+    assert not wrong, wrong
+
+
+def test_a_simulated_robot_loads_neither_the_solver_nor_numpy():
+    code = ("import sys, coalition_fleet.simulation.robot; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'proxsuite', 'sklearn', "
+            "'coalition_fleet.allocation') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"

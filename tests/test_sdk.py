@@ -1,0 +1,59 @@
+"""The robot SDK is its own distribution: installed alone, it brings Zenoh and msgpack and
+nothing of the solver's stack, and a robot built on it joins a real fleet."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from support.fleet import FLEET, LIBRARY, ROOT, TASKS, free_port, wait
+
+from coalition_fleet.coordinator import Coordinator, router_config
+
+HEAVY = ("numpy", "scipy", "sklearn", "proxsuite", "matplotlib", "pymavlink", "mcap", "rich",
+         "jsonschema", "coalition_fleet")
+ROBOT = """
+import json, sys, threading
+from coalition_agent import FleetAgent
+got = threading.Event()
+box = {}
+def on_assignment(a):
+    box.update(a)
+    got.set()
+port, species, traits = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+with FleetAgent("robotarium", "sdk-robot-1", species, traits,
+                connect=[f"tcp/127.0.0.1:{port}"], on_assignment=on_assignment):
+    if not got.wait(120):
+        sys.exit("no assignment")
+    print(json.dumps(box))
+"""
+
+
+@pytest.mark.slow
+def test_the_sdk_installs_alone_and_its_robot_is_assigned(tmp_path):
+    venv = tmp_path / "robot"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    py = str(venv / "bin" / "python")
+    subprocess.run([py, "-m", "pip", "install", "-q", str(ROOT / "agents")], check=True,
+                   timeout=900)
+    found = subprocess.run(
+        [py, "-c", "import importlib.util as u, sys; "
+                   f"print([m for m in {HEAVY!r} if u.find_spec(m)])"],
+        capture_output=True, text=True, check=True, cwd=tmp_path).stdout.strip()
+    assert found == "[]", f"installed with the SDK: {found}"
+    species = next(sp for _, sp in FLEET.agents())
+    port = free_port()
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                     debounce_s=0.02) as c:
+        robot = subprocess.run([py, "-c", ROBOT, str(port), species.name,
+                                json.dumps(species.traits)],
+                               capture_output=True, text=True, timeout=180, cwd=tmp_path)
+        assert robot.returncode == 0, robot.stderr[-2000:]
+        assignment = json.loads(robot.stdout)
+        assert assignment["agent"] == "sdk-robot-1" and assignment["plan"] >= 1
+        # alone, it is the whole team: the coordinator put it on a task's coalition
+        assert assignment["task"] in {t.name for t in TASKS}
+        assert assignment["coalition"] == ["sdk-robot-1"]
+        assert wait(lambda: c.plan.number >= assignment["plan"])
