@@ -60,6 +60,7 @@ def run_fleet(threshold: float, time_limit_s: float = 3.0):
             watcher.close()
 
 
+@pytest.mark.slow
 def test_a_fleet_scale_team_gets_an_improving_plan_then_a_final_one():
     plans = run_fleet(threshold=0.0)
     first, last = plans[0], plans[-1]
@@ -76,6 +77,7 @@ def test_a_fleet_scale_team_gets_an_improving_plan_then_a_final_one():
         assert "kept" in last["reason"] and last["assignments"] == first["assignments"]
 
 
+@pytest.mark.slow
 def test_an_improvement_below_the_threshold_moves_no_robot():
     plans = run_fleet(threshold=1.0)  # no improvement can gain 100 %
     first, last = plans[0], plans[-1]

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from functools import partial
 
 import msgpack
 import numpy as np
@@ -66,17 +67,16 @@ def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):
             a.close()
 
 
-def test_a_killed_agent_process_is_planned_around_within_a_second(coordinator, port):
+def test_a_killed_agent_process_is_planned_around(coordinator, port):
+    # how fast: benchmarks/bus.py (loss → new assignments), not a wall-clock bound here
     spec = FleetSpec("robotarium", FLEET.species)
     with SimulatedFleet(spec, [f"tcp/127.0.0.1:{port}"]) as sim:
         assert wait(lambda: len(coordinator.plan.assignments) == 12, timeout=20)
         victim = sorted(coordinator.plan.assignments)[0]
         n = coordinator.plan.number
-        t0 = time.monotonic()
         sim.kill(victim)
         assert wait(lambda: coordinator.plan.number > n and victim not in
-                    coordinator.plan.assignments, timeout=1.0)
-        assert time.monotonic() - t0 < 1.0
+                    coordinator.plan.assignments)
         assert victim not in coordinator.registry.agents
 
 
@@ -99,14 +99,17 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
         with zenoh.open(_client(port)) as s:
             assert subscribed(s, keys.agent("ground-1", "advertisement"))
             assert subscribed(s, keys.agent("ground-1", "status"))
-            s.put(keys.agent("ground-1", "advertisement"), b"\xc1not msgpack")
-            s.put(keys.agent("ground-1", "advertisement"), b"\x00" * (MAX_PAYLOAD + 1))
-            s.put(keys.agent("ground-1", "advertisement"),
-                  msgpack.packb({"schema": "advertisement/1", "id": "ground-1"}))
-            s.put(keys.agent("ground-1", "advertisement"),  # someone else's key
-                  msgpack.packb({"schema": "advertisement/1", "id": "aerial-1",
-                                 "species": "aerial", "traits": {"aerial": 1.0}}))
-            s.put(keys.agent("ground-1", "status"), encode(
+            # BLOCK: the default (drop when the queue is full) may drop the small messages
+            # behind the oversized one on a busy machine, and this test counts every one
+            put = partial(s.put, congestion_control=zenoh.CongestionControl.BLOCK)
+            put(keys.agent("ground-1", "advertisement"), b"\xc1not msgpack")
+            put(keys.agent("ground-1", "advertisement"), b"\x00" * (MAX_PAYLOAD + 1))
+            put(keys.agent("ground-1", "advertisement"),
+                msgpack.packb({"schema": "advertisement/1", "id": "ground-1"}))
+            put(keys.agent("ground-1", "advertisement"),  # someone else's key
+                msgpack.packb({"schema": "advertisement/1", "id": "aerial-1",
+                               "species": "aerial", "traits": {"aerial": 1.0}}))
+            put(keys.agent("ground-1", "status"), encode(
                 {"schema": "task_status/1", "agent": "ground-1", "task": "nope",
                  "state": "failed"}))
             assert wait(lambda: coordinator.rejections.total >= 5)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import jsonschema
+import pytest
 
 from coalition_fleet import solve
 from coalition_fleet.allocation.documents import schema, validate
@@ -104,6 +105,7 @@ def test_example_demonstrations_are_reproducible(tmp_path):
         (ROOT / "examples" / "robotarium-demos.json").read_text())
 
 
+@pytest.mark.slow
 def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_error():
     import socket
     import urllib.request

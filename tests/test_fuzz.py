@@ -883,6 +883,7 @@ def vehicle_link():
     assert not v._thread.is_alive()
 
 
+@pytest.mark.slow
 @NETWORK
 @given(data=st.data(), location=LOCATIONS)
 def test_a_vehicle_fed_garbage_still_takes_its_mission(vehicle_link, data, location):
@@ -909,6 +910,7 @@ def bridge_link():
     assert not b.vehicle._thread.is_alive()
 
 
+@pytest.mark.slow
 @NETWORK
 @given(data=st.data(), location=LOCATIONS, during=st.booleans())
 def test_the_bridge_fed_garbage_still_uploads_and_stays_online(bridge_link, data, location,

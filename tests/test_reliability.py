@@ -76,6 +76,7 @@ def fleet(router):
         a.close()
 
 
+@pytest.mark.slow
 def test_a_second_coordinator_stands_by_then_takes_over_a_sigkilled_leader_keeping_the_plan(
         router, files, fleet):
     first = coordinator_process(files, router)

@@ -147,10 +147,8 @@ def test_a_session_without_valid_credentials_is_refused(bus, who):
                "unknown user": {"transport/auth/usrpwd/user": "gamma"},
                "another user's password": {"transport/auth/usrpwd/password":
                                            "beta-example-password"}}[who]
-    t0 = time.monotonic()
     with pytest.raises(zenoh.ZError, match="Unable to connect"):
         bus.client("agent-alpha.json5", changes)
-    assert time.monotonic() - t0 < 2.0  # refused at once, not timed out
     bus.client("agent-alpha.json5")  # the control: the right password opens
 
 

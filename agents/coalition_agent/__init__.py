@@ -114,21 +114,22 @@ class FleetAgent:
         self.close()
 
     def _run(self) -> None:
-        """The agent's own thread: assignments, coordinators appearing, periodic adverts."""
+        """The agent's own thread: assignments, advertisements asked for, coordinators
+        appearing and the periodic advertisement, in order; what was asked for before
+        `close()` is still sent."""
         every = self.advertise_every_s if self.advertise_every_s > 0 else None
         due = time.monotonic() + every if every else None
-        while not self._stop.is_set():
+        while True:
             try:
                 item = self._inbox.get(timeout=None if due is None
                                        else max(0.0, due - time.monotonic()))
             except queue.Empty:
-                item = b"" if self._stop.is_set() else None  # time to advertise
-                due = time.monotonic() + every
-            if self._stop.is_set():
+                item, due = None, time.monotonic() + every  # time to advertise
+            if item == b"" and self._stop.is_set():  # close(): everything before is done
                 return
             try:
-                if item is None:  # a coordinator appeared, or our period is up
-                    self.advertise()
+                if item is None:
+                    self._advertise_now()
                 elif item:
                     self._assigned(item)
             except zenoh.ZError:  # the session closed under us: we are stopping
@@ -143,7 +144,12 @@ class FleetAgent:
                 raise
 
     def advertise(self) -> None:
-        with self._lock:  # a snapshot taken and sent in one piece: never an older one last
+        """Advertise now (on the agent's thread, which sends every advertisement, so they
+        leave in the order they were asked for and never an older one last)."""
+        self._inbox.put(None)
+
+    def _advertise_now(self) -> None:
+        with self._lock:  # a consistent snapshot; sent outside the lock
             msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
                    "traits": dict(self.traits), "session": self._nonce}
             if self.mavlink:
@@ -152,13 +158,13 @@ class FleetAgent:
             if a is not None:  # what we hold: a new coordinator keeps us on it if it can
                 msg["holds"] = {"epoch": int(a.get("epoch", 0)), "plan": int(a["plan"]),
                                 "task": a.get("task")}
-            self._put(self._advert, msg)
+        self._put(self._advert, msg)
 
     def update_traits(self, **traits: float) -> None:
         """Change traits at run time (a drained battery, a failed sensor) and re-advertise."""
         with self._lock:
             self.traits.update({k: float(v) for k, v in traits.items()})
-            self.advertise()
+        self.advertise()
 
     def ack(self, state: str = "accepted") -> None:
         a = self.assignment
@@ -201,7 +207,7 @@ class FleetAgent:
         self.assigned_at = time.monotonic()
         if self.auto_ack:
             self.ack()
-        self.advertise()  # what we hold now, for a coordinator that takes over
+        self._advertise_now()  # what we hold now, for a coordinator that takes over
         if self.on_assignment is not None:
             try:
                 self.on_assignment(msg)

@@ -226,13 +226,6 @@ class Coordinator:
         """Role, team, agents, vehicles, rejections and recent events (coordinator/status)."""
         return self._call(self._status)
 
-    def team_snapshot(self) -> list[dict]:
-        """The team plans are made for, as a demonstrations document's "species"."""
-        return self._call(self.members.team_document)
-
-    def task_set(self) -> dict:
-        return self._call(lambda: queries.task_set(self.tasks, self.finished))
-
     def set_tasks(self, tasks: Sequence[TaskSpec]) -> None:
         """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies."""
         tasks = self._checked(tasks)
@@ -612,10 +605,6 @@ class Coordinator:
         log.warning("fleet %s: another coordinator leads; standing by", self.keys.fleet)
 
     # ------------------------------------------------------------------ planning
-    def replan(self) -> dict:
-        """Plan now for the live team and publish what changed; returns the plan message."""
-        return self._call(self._replan)
-
     def _replan(self) -> dict:
         why, self._why = self._why, []
         m = self.members

@@ -206,12 +206,12 @@ class _Link:
         b = self.bridge
         events: list[MissionEvent] = []
         kind = msg.get_type() if msg is not None else None
+        now = time.monotonic()
+        if self.conn is not None and now - self._last_beat >= b.heartbeat_s:  # no lock held
+            self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         mav.MAV_STATE_ACTIVE)
+            self._last_beat = now
         with b.lock:
-            now = time.monotonic()
-            if self.conn is not None and now - self._last_beat >= b.heartbeat_s:
-                self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
-                                             mav.MAV_STATE_ACTIVE)
-                self._last_beat = now
             for v in self.vehicles.values():
                 if msg is not None and msg.get_srcSystem() == v.system and \
                         v.component in (0, msg.get_srcComponent()):

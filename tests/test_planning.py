@@ -1,0 +1,91 @@
+"""The coordinator's collaborators without Zenoh: membership, election and planning are
+plain objects and functions, tested here on their own."""
+
+from __future__ import annotations
+
+import numpy as np
+from support.fleet import FLEET, LIBRARY, TASKS
+
+from coalition_fleet.allocation.requirements import met, tolerance
+from coalition_fleet.allocation.solver import allocate
+from coalition_fleet.coordinator import planning
+from coalition_fleet.coordinator.leadership import Election, seniority
+from coalition_fleet.coordinator.membership import Agent, Membership
+
+
+def robotarium_members() -> Membership:
+    m = Membership.of(tuple(LIBRARY.traits))
+    for aid, sp in FLEET.agents():
+        m.appeared(aid)
+        m.admit(Agent(aid, sp.name, dict(sp.traits)))
+    return m
+
+
+def test_membership_plans_only_for_available_agents():
+    m = robotarium_members()
+    assert len(m.planned().agents) == 13
+    m.released.add("ground-1")
+    m.vehicle_lost.add("aerial-1")
+    m.mission_refused["aerial-2"] = ("refused", 0.0)
+    assert {"ground-1", "aerial-1", "aerial-2"}.isdisjoint(m.planned().agents)
+    assert m.vanished("ground-2") and "ground-2" not in m.registry.agents
+    assert not m.vanished("nobody")
+    assert sum(s["count"] for s in m.team_document()) == 9
+    # a new process under a known id is told again; the same process is not
+    assert not m.restarted("ground-3", "p1") and not m.restarted("ground-3", "p1")
+    assert m.restarted("ground-3", "p2")
+
+
+def test_the_oldest_candidate_leads_and_a_newcomer_restamps_the_epoch():
+    old, young = Election(epoch=100), Election(epoch=200)
+    assert seniority(old.name) < seniority(young.name)
+    for e in (old, young):
+        e.seen(old.name, True)
+        e.seen(young.name, True)
+    assert old.decide() == "lead" and old.leading
+    assert young.decide() is None and not young.leading
+    epoch = old.epoch
+    assert old.decide(joined=True) == "re-stamp" and old.epoch > epoch
+    young.seen(old.name, False)  # the leader is gone
+    assert young.decide() == "lead"
+    old.seen("1-0-0", True)  # an even older candidate appears
+    assert old.decide() == "stand by" and not old.leading
+
+
+def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():
+    m = robotarium_members()
+    record, a = planning.plan(m.planned(), TASKS, LIBRARY, planning.PlanRecord(),
+                              reason="test", node_limit=10_000, time_limit_s=None)
+    msg = record.message
+    assert record.number == 1 and msg["status"] == a.status == "optimal"
+    assert set(record.assignments) | set(msg["idle"]) == set(m.registry.agents)
+    team, _ = m.planned().team()
+    Y = LIBRARY.requirements()
+    tol = tolerance(team.Q, Y)
+    for k, c in enumerate(msg["coalitions"]):
+        provided = np.array([c["provided"][t] for t in LIBRARY.traits])
+        required = Y[k][c["strategy"]]
+        assert c["met"] == met(provided, required, tol)
+        assert len(c["members"]) == sum(c["counts"].values())
+    # the next plan keeps agents where the allocation allows: nobody moves for nothing
+    again, _ = planning.plan(m.planned(), TASKS, LIBRARY, record, node_limit=10_000,
+                             time_limit_s=None)
+    assert again.number == 2 and again.assignments == record.assignments
+    held, tell = planning.dispatch({}, record.assignments, msg, set())
+    assert set(held) == set(record.assignments) and set(tell) == set(record.assignments)
+    held2, tell2 = planning.dispatch(held, again.assignments, again.message, set())
+    assert held2 == held and not tell2
+
+
+def test_an_improvement_moves_robots_only_past_the_threshold():
+    m = robotarium_members()
+    team, _ = m.planned().team()
+    final = allocate(team.Q, team.N, LIBRARY.requirements(), "auto", None, node_limit=10_000)
+    from coalition_fleet.allocation.solver import Incumbent
+
+    worse = Incumbent(final.X, final.strategy, final.objective * 1.005 + 1e-3, final.relaxed,
+                      1, 0.0)
+    kept, status, moved = planning.settle(worse, final, threshold=0.5)
+    assert not moved and kept.objective == worse.objective and status in ("kept", "optimal")
+    better, status, moved = planning.settle(worse, final, threshold=1e-6)
+    assert moved and better is final and status == "optimal"
