@@ -108,6 +108,7 @@ def test_each_aerial_unit_flies_exactly_the_mission_for_its_task_and_reassignmen
             assert a.vehicles[aid].clears >= 1 and after[aid] == []
 
 
+@pytest.mark.slow
 def test_a_silent_vehicle_is_detected_and_planned_around_then_taken_back(air):
     a = air()
     assert wait(lambda: len(a.c.plan.assignments) == 12 and a.all_fly_their_tasks(), 10)
@@ -253,6 +254,7 @@ def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_o
         healthy.close()
 
 
+@pytest.mark.slow
 def test_garbage_on_a_link_is_counted_and_the_vehicle_stays_online():
     import socket
 

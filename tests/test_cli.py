@@ -70,6 +70,7 @@ def test_team_file_with_strategy_library(tmp_path):
     assert out.returncode == 2 and "differ" in out.stderr
 
 
+@pytest.mark.slow
 def test_learn_then_solve_end_to_end(tmp_path):
     """Bundled Robotarium demonstrations → learned library (the paper's two strategies per
     task) → the paper's test team meets a learned strategy for every task."""

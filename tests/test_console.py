@@ -57,6 +57,7 @@ def live(tmp_path):
             session.close()
 
 
+@pytest.mark.slow
 def test_the_page_shows_the_live_team_follows_a_kill_and_records_a_demonstration(
         browser, live, tmp_path):
     c, console, fleet, rec = live

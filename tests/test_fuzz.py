@@ -331,6 +331,7 @@ def test_random_documents(kind, doc):
     parsed(kind, doc)
 
 
+@pytest.mark.slow
 @settings(PURE, max_examples=500)
 @given(kind=st.sampled_from(sorted(KINDS)), data=st.data())
 def test_mutated_shipped_documents(kind, data):
@@ -509,6 +510,7 @@ def salvage(path: Path, out: Path):
     return got
 
 
+@pytest.mark.slow
 @settings(PURE, max_examples=500)
 @given(variant=st.sampled_from(["zstd", "chunks", "plain", "executed"]), data=st.data())
 def test_damaged_logs(base_logs, tmp_path_factory, variant, data):

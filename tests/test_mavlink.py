@@ -58,6 +58,7 @@ def test_a_unit_receives_exactly_the_mission_for_its_task(link):
     assert vehicle.mission == []
 
 
+@pytest.mark.slow
 def test_dropped_packets_are_recovered_by_re_requests(link):
     vehicle, conn = link(drop=0.3, seed=3)
     for _ in range(3):  # a lost final ACK is recovered too (the vehicle acknowledges again)

@@ -120,6 +120,7 @@ def test_a_second_coordinator_stands_by_then_takes_over_a_sigkilled_leader_keepi
             first.wait()
 
 
+@pytest.mark.slow
 def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_plan(
         router, files, fleet):
     first = coordinator_process(files, router)
@@ -152,6 +153,7 @@ def router_process(endpoint: str) -> subprocess.Popen:
     return p
 
 
+@pytest.mark.slow
 def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
     ep = f"tcp/127.0.0.1:{free_port()}"
     r = router_process(ep)
@@ -170,7 +172,9 @@ def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
         r = router_process(ep)
         assert wait(lambda: len(c.alive) == 13 and settled(agents)
                     and c.plan.number > 0 and set(c.plan.assignments) <= c.alive
-                    and sum(c.plan.message.get("team", {}).values()) == 13, 30)
+                    and sum(c.plan.message.get("team", {}).values()) == 13
+                    and held(agents) == {a.id: c.plan.assignments.get(a.id)
+                                         for a in agents}, 30)
         converged = time.monotonic() - t0
         print(f"\nrouter restart to a converged fleet: {converged:.2f} s")
         # converged: every agent holds what the coordinator's plan says, and the plan has
