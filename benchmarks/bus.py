@@ -65,11 +65,22 @@ def worker(port: int, ids: list[str], conn) -> None:
             agents.pop(arg).close()
             conn.send(t)
         elif cmd == "flood":  # re-advertise as fast as possible for arg seconds
+            import msgpack
+            import zenoh
+            from coalition_agent import Keys, client_config
+            s = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+            keys = Keys("bench")
+            # each agent's own advertisement, repeated on its key, as the agent itself would
+            pubs = [(s.declare_publisher(keys.agent(a.id, "advertisement"),
+                                         congestion_control=zenoh.CongestionControl.BLOCK),
+                     msgpack.packb(a.advertisement(), use_bin_type=True))
+                    for a in agents.values()]
             n, t_end = 0, time.monotonic() + arg
             while time.monotonic() < t_end:
-                for a in agents.values():
-                    a.advertise()
+                for pub, payload in pubs:
+                    pub.put(payload)
                     n += 1
+            s.close()
             conn.send(n)
         elif cmd == "raw":  # the same payloads, put on a key only a counter listens to
             import msgpack

@@ -148,8 +148,9 @@ class FleetAgent:
         leave in the order they were asked for and never an older one last)."""
         self._inbox.put(None)
 
-    def _advertise_now(self) -> None:
-        with self._lock:  # a consistent snapshot; sent outside the lock
+    def advertisement(self) -> dict:
+        """The advertisement/1 message this agent sends now (traits, what it holds)."""
+        with self._lock:  # a consistent snapshot
             msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
                    "traits": dict(self.traits), "session": self._nonce}
             if self.mavlink:
@@ -158,7 +159,10 @@ class FleetAgent:
             if a is not None:  # what we hold: a new coordinator keeps us on it if it can
                 msg["holds"] = {"epoch": int(a.get("epoch", 0)), "plan": int(a["plan"]),
                                 "task": a.get("task")}
-        self._put(self._advert, msg)
+        return msg
+
+    def _advertise_now(self) -> None:
+        self._put(self._advert, self.advertisement())  # no lock held while sending
 
     def update_traits(self, **traits: float) -> None:
         """Change traits at run time (a drained battery, a failed sensor) and re-advertise."""

@@ -47,6 +47,7 @@ PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far i
 IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 KEEP_REASONS = 50  # reasons kept for the next plan (a standby hears events but never plans)
+MAX_QUEUED = 100_000  # events waiting for the event thread; more advertisements are dropped
 __all__ = ["Coordinator", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
 
 
@@ -63,6 +64,18 @@ def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     return c
+
+
+class Tally:
+    """A counter that Zenoh's callback threads may add to."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.value = 0
+
+    def add(self) -> None:
+        with self._lock:
+            self.value += 1
 
 
 @dataclass
@@ -112,7 +125,9 @@ class Coordinator:
         self._rejections = Rejections()
         self.finished: dict[str, str] = {}  # task → completed | failed (out of the task set)
         self.mission_errors = 0
-        self.adverts_seen = 0  # advertisements taken off the bus (load measurements)
+        self._applied_adverts = 0  # advertisements the event thread took (load measures)
+        self._repeats = Tally()  # periodic repeats dropped in the callback
+        self._dropped = Tally()  # advertisements dropped in a flood
         self.plans_made = 0
         self._led_plans = 0  # plans published since this coordinator last took the lead
         self.led_at: float | None = None
@@ -148,6 +163,20 @@ class Coordinator:
         def on_sample(kind: str) -> Callable:
             return lambda sample: put((kind, str(sample.key_expr), sample.payload.to_bytes()))
 
+        applied = self.members.last_advert  # written by the event thread only
+
+        def on_advert(sample) -> None:
+            """Periodic repeats of an applied advertisement stop here (a byte comparison);
+            past MAX_QUEUED events an advertisement is dropped and counted: a flood costs
+            bounded memory, and the agent's next repeat brings it back."""
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if applied.get(k.agent_id(key)) == payload:
+                self._repeats.add()
+            elif self._events.qsize() >= MAX_QUEUED:
+                self._dropped.add()
+            else:
+                put(("advert", key, payload))
+
         def on_token(kind: str) -> Callable:
             return lambda sample: put((kind, str(sample.key_expr),
                                        sample.kind == zenoh.SampleKind.PUT))
@@ -155,7 +184,7 @@ class Coordinator:
         self._subs = [
             s.liveliness().declare_subscriber(k.agents("alive"), on_token("alive"),
                                               history=True),
-            s.declare_subscriber(k.agents("advertisement"), on_sample("advert")),
+            s.declare_subscriber(k.agents("advertisement"), on_advert),
             s.declare_subscriber(k.agents("ack"), on_sample("ack")),
             s.declare_subscriber(k.agents("status"), on_sample("status")),
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
@@ -252,6 +281,11 @@ class Coordinator:
     def rejections(self) -> Rejections:
         return self._call(lambda: Rejections(dict(self._rejections.counts),
                                              list(self._rejections.recent)))
+
+    @property
+    def adverts_seen(self) -> int:
+        """Advertisements taken off the bus: applied, or recognised as repeats."""
+        return self._applied_adverts + self._repeats.value
 
     @property
     def leading(self) -> bool:
@@ -383,7 +417,7 @@ class Coordinator:
 
     def _on_advert(self, key: str, payload: bytes) -> None:
         aid = self.keys.agent_id(key)
-        self.adverts_seen += 1
+        self._applied_adverts += 1
         m = self.members
         if m.repeat(aid, payload):  # the periodic repeat: already applied
             return
@@ -560,10 +594,13 @@ class Coordinator:
             self._mark(f"task set changed: {', '.join(t.name for t in tasks)}")
 
     def _status(self) -> dict:
-        return queries.status(self.keys.fleet, self.election, self.members, self.plan,
-                              self.traits, self.tasks, self.finished, self.bridge.states(),
-                              self.bridge.link_stats(), self.mission_errors,
-                              self._rejections, self.plans_made, self.events)
+        out = queries.status(self.keys.fleet, self.election, self.members, self.plan,
+                             self.traits, self.tasks, self.finished, self.bridge.states(),
+                             self.bridge.link_stats(), self.mission_errors,
+                             self._rejections, self.plans_made, self.events)
+        out["adverts"] = {"applied": self._applied_adverts, "repeats": self._repeats.value,
+                          "dropped_in_floods": self._dropped.value}
+        return out
 
     # ------------------------------------------------------------------ leadership
     def _elect(self, joined: bool = False) -> None:
