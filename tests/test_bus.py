@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 from coalition_agent import FleetAgent
+from coalition_agent.keys import message_type
 from support.fleet import (
     FLEET,
     LIBRARY,
@@ -162,6 +163,58 @@ def test_queryables_answer_status_plan_tasks_and_solve(coordinator, port):
     finally:
         for a in agents:
             a.close()
+
+
+def test_a_plan_is_published_before_its_assignments_and_explained_after(coordinator, port):
+    seen: list[tuple[str, int]] = []  # (message type, plan number), in arrival order
+    with zenoh.open(_client(port)) as s:
+        def on_sample(sample):
+            tag = message_type(str(sample.key_expr))
+            if tag in ("plan/1", "assignment/1", "explanation/1"):
+                seen.append((tag, msgpack.unpackb(sample.payload.to_bytes())["plan"]))
+        sub = s.declare_subscriber("coalition/robotarium/**", on_sample)
+        assert subscribed(s, "coalition/robotarium/plan")
+        agents = start_agents(port)
+        try:
+            assert wait(lambda: settled(coordinator, agents) and explained(coordinator))
+            agents[0].close()  # one more plan, for a fleet already assigned
+            assert wait(lambda: ("explanation/1", coordinator.plan.number) in seen)
+        finally:
+            for a in agents[1:]:
+                a.close()
+            sub.undeclare()
+    plans = [n for tag, n in seen if tag == "plan/1"]
+    assert len(plans) >= 2 and any(tag == "assignment/1" for tag, _ in seen)
+    for i, (tag, n) in enumerate(seen):  # one publisher, one link: arrival order is send order
+        if tag != "plan/1":
+            assert ("plan/1", n) in seen[:i], f"{tag} of plan {n} came before its plan"
+
+
+@pytest.mark.slow
+def test_a_full_solve_worker_refuses_with_a_reason_and_the_coordinator_goes_on(coordinator,
+                                                                              port):
+    from coalition_fleet.paper.instances import numerical_design
+
+    inst = numerical_design(np.random.default_rng(1), 1, S=10, U=6, M=8, P=5, n_min=20,
+                            n_max=100)[0]  # fleet scale: each solve runs to its 1 s limit
+    problem = {"traits": [f"t{u}" for u in range(6)], "time_limit_s": 1.0,
+               "species": [{"name": f"s{k}", "count": int(n), "traits": q.tolist()}
+                           for k, (q, n) in enumerate(zip(inst.Q, inst.N))],
+               "tasks": [{"name": f"task{m}", "strategies": Ym.tolist()}
+                         for m, Ym in enumerate(inst.Y)]}
+    keys = Keys("robotarium")
+    with zenoh.open(_client(port)) as s:
+        pending = [s.get(keys.coordinator("solve"), payload=json.dumps(problem).encode(),
+                         timeout=30) for _ in range(6)]  # one solving, two waiting, 3 more
+        replies = [r for handler in pending for r in handler]
+        busy = [r.err.payload.to_bytes().decode() for r in replies if r.err is not None]
+        solved = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+        assert busy and all(b.startswith("busy:") and "\n" not in b for b in busy)
+        assert 1 <= len(solved) <= 3 and len(busy) + len(solved) == 6
+        assert all(r["status"] in ("optimal", "time_limit") for r in solved)
+        status = json.loads(next(iter(s.get(keys.coordinator("status"), timeout=10)))
+                            .ok.payload.to_bytes())
+    assert status["rejections"]["total"] == len(busy)
 
 
 def _client(port) -> zenoh.Config:
