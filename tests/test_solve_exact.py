@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import brute_force
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support.brute_force import brute_force
 
 from coalition_fleet import allocate
 from coalition_fleet.allocation.reference import solve_scip
@@ -63,6 +63,23 @@ def test_matches_brute_force(inst, mode):
     assert _close(res.objective, expected), (res.objective, expected)
     assert res.bound <= res.objective + 1e-9 and res.gap <= 1e-6
     _check_allocation(res, Q, N, Y, strict)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances(), st.sampled_from(["strict", "relaxed"]))
+def test_two_cores_race_to_the_same_optimum(inst, mode):
+    """The raced search (a second process, tasks and species permuted) maps its allocation
+    back to the problem's own order: the same optimum as brute force."""
+    from coalition_fleet.allocation.race import allocate_raced
+
+    Q, N, Y = inst
+    res = allocate_raced(Q, N, Y, mode=mode, time_limit_s=60)
+    expected, _ = brute_force(Q, N, Y, mode == "strict")
+    if np.isinf(expected):
+        assert res.status == "infeasible" and res.X is None
+        return
+    assert res.status == "optimal" and _close(res.objective, expected)
+    _check_allocation(res, Q, N, Y, mode == "strict")
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -1,4 +1,4 @@
-"""Shared helpers: an independent brute-force solver for tiny instances."""
+"""An independent brute-force solver for tiny instances: the exact solver is checked on it."""
 
 from __future__ import annotations
 
