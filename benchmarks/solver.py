@@ -41,6 +41,7 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere, without installi
     sys.path.insert(0, str(ROOT))
 
 from coalition_fleet import allocate  # noqa: E402
+from coalition_fleet.allocation.race import allocate_raced  # noqa: E402
 from coalition_fleet.allocation.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design  # noqa: E402
 
@@ -59,8 +60,10 @@ GROWTH: dict[str, tuple[float, ...]] = {  # one dimension varied around the pape
     "team size ×": (0.5, 1, 2, 4, 8),  # robots per species in [6, 33] scaled
 }
 GROWTH_COUNTS = (3, 1)  # instances per setting: full, quick
-PEERS = ("gurobi", "gurobi-default", "scip")
-PEER_NAMES = {"gurobi": "Gurobi 1 thread", "gurobi-default": "Gurobi defaults", "scip": "SCIP"}
+PEERS = ("gurobi", "gurobi-default", "scip", "ours-2cores")
+DEFAULT_PEERS = ("gurobi", "gurobi-default", "scip")
+PEER_NAMES = {"gurobi": "Gurobi 1 thread", "gurobi-default": "Gurobi defaults", "scip": "SCIP",
+              "ours-2cores": "ours raced on 2 cores"}
 # Objectives agree within the peer's own optimality gap: Gurobi's default relative MIP gap is
 # 1e-4 (and it may use every core); "gurobi" runs single-threaded with the 1e-9 gaps ours proves.
 PEER_TOL = {"gurobi-default": 1e-4}
@@ -203,11 +206,11 @@ def evaluate(case: Case, X: np.ndarray | None, strict: bool) -> float | None:
     return total
 
 
-def run_ours(case: Case, limit: float) -> Run:
+def run_ours(case: Case, limit: float, solver=allocate) -> Run:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         t0 = time.perf_counter()
-        a = allocate(case.Q, case.N, case.Y, mode="auto", time_limit_s=limit)
+        a = solver(case.Q, case.N, case.Y, mode="auto", time_limit_s=limit)
         seconds = time.perf_counter() - t0
     notes = list(a.notes)
     notes += sorted({f"{w.category.__name__}: {w.message} ({Path(w.filename).name}:{w.lineno})"
@@ -257,7 +260,10 @@ def _normalise(res: PeerResult, limit: float, peer: str, notes: list[str]) -> Pe
 
 
 def run_peer(peer: str, case: Case, limit: float) -> Run:
-    """Algorithm 1 with a general-purpose solver: strict, relaxed after an infeasible verdict."""
+    """Algorithm 1 with a general-purpose solver: strict, relaxed after an infeasible verdict
+    (or ours on two cores, `allocate_raced`, as a peer of ours on one)."""
+    if peer == "ours-2cores":
+        return run_ours(case, limit, allocate_raced)
     solve: Solve = {"gurobi": solve_gurobi, "scip": solve_scip,
                     "gurobi-default": partial(solve_gurobi, defaults=True)}[peer]
     forms = ("hull", "compact") if peer.startswith("gurobi") else ("hull",)
@@ -525,7 +531,9 @@ def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
     available, versions = {}, []
     for p in peers:
         try:
-            if p.startswith("gurobi"):
+            if p == "ours-2cores":
+                pass
+            elif p.startswith("gurobi"):
                 import gurobipy
 
                 versions.append(f"{PEER_NAMES[p]}: Gurobi "
@@ -553,7 +561,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--time-limit", type=float, default=None,
                     help=f"per solver and instance, seconds (default {DEFAULT_LIMIT:g})")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--peers", nargs="+", choices=PEERS, default=list(PEERS))
+    ap.add_argument("--peers", nargs="+", choices=PEERS, default=list(DEFAULT_PEERS),
+                    help="ours-2cores: ours raced on two cores (allocate_raced), as a peer")
     ap.add_argument("--markdown", type=Path, default=None, help="write the summaries here")
     ap.add_argument("--dimensions", nargs="+", choices=list(GROWTH), default=None,
                     help="growth: only these dimensions (default all)")
