@@ -53,9 +53,32 @@ def decode(payload: bytes, expect: str) -> dict:
         raise ValueError(f"not msgpack: {type(exc).__name__}") from None
     if not isinstance(msg, dict):
         raise ValueError("payload is not a map")
+    _check_json_like(msg)
     if msg.get("schema") != expect:
         raise ValueError(one_line(f"expected schema {expect!r}, got {msg.get('schema')!r}"))
     return decode_checked(msg)
+
+
+MAX_DEPTH = 32  # nesting of maps and arrays in a message
+
+
+def _check_json_like(msg: dict) -> None:
+    """What JSON could carry, and only that: maps with string keys, arrays, strings, numbers,
+    booleans and null, nested at most MAX_DEPTH deep (the schemas speak of nothing else, and
+    the validator cannot even sort the errors of a map keyed by both text and bytes)."""
+    stack = [(msg, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ValueError(f"message nested deeper than {MAX_DEPTH}")
+        if isinstance(value, dict):
+            if not all(isinstance(k, str) for k in value):
+                raise ValueError("message map with a key that is not a string")
+            stack.extend((v, depth + 1) for v in value.values())
+        elif isinstance(value, list | tuple):
+            stack.extend((v, depth + 1) for v in value)
+        elif not (value is None or isinstance(value, str | int | float | bool)):
+            raise ValueError(f"message holds {type(value).__name__}, which JSON has no word for")
 
 
 def decode_checked(msg: dict) -> dict:

@@ -146,3 +146,20 @@ def test_cli_keeps_going_after_a_bad_file(tmp_path):
     assert out.returncode == 2
     rows = [json.loads(line) for line in out.stdout.splitlines()]
     assert [r["file"] for r in rows] == [str(good)] and rows[0]["status"] == "optimal"
+
+
+@pytest.mark.parametrize("traits, reason", [
+    ({"": None, b"": None}, "not a string"),  # found by hypothesis: crashed the validator
+    ({"a": b"\x00"}, "bytes"),
+    ({"a": [[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[1.0]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]}, "nested"),
+])
+def test_bus_messages_carry_what_json_carries_and_nothing_else(traits, reason):
+    import msgpack
+
+    from coalition_fleet.protocol import decode
+
+    payload = msgpack.packb({"schema": "advertisement/1", "id": "a", "species": "s",
+                             "traits": traits}, use_bin_type=True)
+    with pytest.raises(ValueError, match=reason) as err:
+        decode(payload, "advertisement/1")
+    assert "\n" not in str(err.value)
