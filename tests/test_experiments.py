@@ -69,3 +69,20 @@ def test_cli_runs_an_experiment_and_refuses_a_file_as_out(tmp_path, capsys):
     f.write_text("x")
     assert main(["experiment", "robotarium", "--out", str(f), "--quick"]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_the_numerical_experiment_gives_the_same_rows_on_a_loaded_machine(results, tmp_path):
+    """Every solve is bounded by nodes, not seconds: the same seed gives the same rows.csv
+    byte for byte, with a CPU-bound process beside the second run (issue 17)."""
+    import subprocess
+    import sys
+
+    first, _ = results["numerical"]
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        run("numerical", tmp_path, seed=0, quick=True)
+    finally:
+        hog.kill()
+        hog.wait()
+    assert (tmp_path / "rows.csv").read_bytes() == (first / "rows.csv").read_bytes()
+    assert (tmp_path / "measures.csv").exists()

@@ -618,9 +618,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
+        before = pairs[m, r].nodes
         advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
                 max_nodes=PAIR_NODES)
-        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES
+        # a pair that expanded nothing (past its own budget, which in auto mode ends at the
+        # give-up point) cannot move now: without this the loop spun until the deadline
+        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES or pairs[m, r].nodes == before
         if done[m][r] or pairs[m, r].best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))

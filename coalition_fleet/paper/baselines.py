@@ -13,7 +13,8 @@
   on the demonstrations; its output is rounded, clipped at zero and cut down to the team, and
   the robots it asked for beyond the team are counted as violations.
 
-All program-based methods run the same exact solver with the same time limit, so they differ
+All program-based methods run the same exact solver with the same node limit (work, not wall
+clock: the same seed gives the same rows on any machine), so they differ
 only in the strategies they give it.
 """
 
@@ -26,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from coalition_fleet.allocation.solver import allocate
+
+NODE_LIMIT = 20_000  # branch-and-bound nodes per solve unless an experiment says otherwise
 
 METHODS = ("ours", "NH", "NC", "NA", "RA", "BC")
 
@@ -43,40 +46,40 @@ class Outcome:
     requirements: list[np.ndarray] | None = None  # the strategies the method gave the program
 
 
-def _program(Q, N, Y, time_limit_s: float) -> Outcome:
+def _program(Q, N, Y, node_limit: int) -> Outcome:
     t0 = time.perf_counter()
-    a = allocate(Q, N, Y, "auto", time_limit_s)
+    a = allocate(Q, N, Y, "auto", None, node_limit)
     seconds = time.perf_counter() - t0
     X = a.X if a.X is not None else np.zeros((len(Y), len(N)), np.int64)
     return Outcome(X, seconds, a.status, a.relaxed, strategy=a.strategy,
                    requirements=[np.atleast_2d(Ym) for Ym in Y])
 
 
-def ours(Q, N, strategies: list[np.ndarray], time_limit_s: float = 10.0) -> Outcome:
+def ours(Q, N, strategies: list[np.ndarray], node_limit: int = NODE_LIMIT) -> Outcome:
     """The learned strategies and the exact program."""
-    return _program(Q, N, strategies, time_limit_s)
+    return _program(Q, N, strategies, node_limit)
 
 
-def no_heterogeneity(Q, N, demonstrated: list[np.ndarray], time_limit_s: float = 10.0
+def no_heterogeneity(Q, N, demonstrated: list[np.ndarray], node_limit: int = NODE_LIMIT
                      ) -> Outcome:
     """NH: the mean of each task's demonstrated trait vectors as its only strategy."""
     return _program(Q, N, [np.nanmean(y, axis=0, keepdims=True) for y in demonstrated],
-                    time_limit_s)
+                    node_limit)
 
 
 def no_context(Q, N, strategies: list[np.ndarray], rng: np.random.Generator,
-               time_limit_s: float = 10.0) -> Outcome:
+               node_limit: int = NODE_LIMIT) -> Outcome:
     """NC: one learned strategy per task, chosen at random."""
     pick = [int(rng.integers(len(Ym))) for Ym in strategies]
-    out = _program(Q, N, [Ym[r:r + 1] for Ym, r in zip(strategies, pick)], time_limit_s)
+    out = _program(Q, N, [Ym[r:r + 1] for Ym, r in zip(strategies, pick)], node_limit)
     out.strategy = np.array(pick)
     return out
 
 
-def no_abstraction(Q, N, demonstrated: list[np.ndarray], time_limit_s: float = 10.0
+def no_abstraction(Q, N, demonstrated: list[np.ndarray], node_limit: int = NODE_LIMIT
                    ) -> Outcome:
     """NA: every demonstration a strategy of its own."""
-    return _program(Q, N, [y[~np.isnan(y).any(axis=1)] for y in demonstrated], time_limit_s)
+    return _program(Q, N, [y[~np.isnan(y).any(axis=1)] for y in demonstrated], node_limit)
 
 
 def random_allocation(N, n_tasks: int, rng: np.random.Generator) -> Outcome:

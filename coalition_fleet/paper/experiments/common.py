@@ -44,13 +44,13 @@ class Demonstrations:
 
 def expert_demonstrations(rng: np.random.Generator, draw_team: Callable[[], tuple],
                           Y: list[np.ndarray], n: int, noise: float = 0.05,
-                          max_tries: int = 50, time_limit_s: float = 0.25
+                          max_tries: int = 50, node_limit: int = 200
                           ) -> tuple[list, list, list]:
     """n successful expert assignments: for each team the expert picks one true strategy per
     task, aims at it with a relative error of `noise` per trait (experts are not exact), and
-    solves the strict program (its best assignment within `time_limit_s`: experts are good,
-    not provably optimal); teams that cannot meet the aim are redrawn (demonstrations are
-    past successes)."""
+    solves the strict program (its best assignment within `node_limit` nodes: experts are
+    good, not provably optimal, and the same seed gives the same experts on any machine);
+    teams that cannot meet the aim are redrawn (demonstrations are past successes)."""
     teams, Xs, intended = [], [], []
     tries = 0
     while len(Xs) < n:
@@ -61,7 +61,7 @@ def expert_demonstrations(rng: np.random.Generator, draw_team: Callable[[], tupl
         pick = np.array([rng.integers(len(Ym)) for Ym in Y])
         aim = [np.clip(Ym[r] * rng.normal(1.0, noise, size=Ym.shape[1]), 0, None)[None, :]
                for Ym, r in zip(Y, pick)]
-        a = allocate(Q, N, aim, "strict", time_limit_s)
+        a = allocate(Q, N, aim, "strict", None, node_limit)
         if a.X is None:
             continue
         teams.append((Q, N))
@@ -88,7 +88,7 @@ class Context:
     n_tasks: int
     strategies: list[np.ndarray]  # learned (or given) strategies per task
     demonstrated: list[np.ndarray]  # every demonstration's traits per task
-    time_limit_s: float
+    node_limit: int
     bc: B.BehaviouralCloning | None = None
 
 
@@ -97,13 +97,13 @@ def call_method(method: str, Q, N, ctx: Context, seed: int) -> B.Outcome:
     results do not depend on which process ran them or in what order."""
     rng = np.random.default_rng(seed)
     if method == "ours":
-        return B.ours(Q, N, ctx.strategies, ctx.time_limit_s)
+        return B.ours(Q, N, ctx.strategies, ctx.node_limit)
     if method == "NH":
-        return B.no_heterogeneity(Q, N, ctx.demonstrated, ctx.time_limit_s)
+        return B.no_heterogeneity(Q, N, ctx.demonstrated, ctx.node_limit)
     if method == "NC":
-        return B.no_context(Q, N, ctx.strategies, rng, ctx.time_limit_s)
+        return B.no_context(Q, N, ctx.strategies, rng, ctx.node_limit)
     if method == "NA":
-        return B.no_abstraction(Q, N, ctx.demonstrated, ctx.time_limit_s)
+        return B.no_abstraction(Q, N, ctx.demonstrated, ctx.node_limit)
     if method == "RA":
         return B.random_allocation(N, ctx.n_tasks, rng)
     if method == "BC":
@@ -120,7 +120,7 @@ def _job(args) -> B.Outcome:
 def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.ndarray]],
                 tasks: Sequence[str], reference: list[np.ndarray], strategies: list[np.ndarray],
                 demonstrated: list[np.ndarray], rng: np.random.Generator,
-                time_limit_s: float, bc: B.BehaviouralCloning | None = None,
+                node_limit: int, bc: B.BehaviouralCloning | None = None,
                 judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
                 label: str = "", workers: int | None = None) -> list[Row]:
     """Every method on every team; rows scored against the reference strategies.
@@ -129,7 +129,7 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     runs; `judge(X, Q, N)` gives each task's success where the experiment has an outcome
     model, and peak memory is traced in this process on the first teams.
     """
-    ctx = Context(len(tasks), strategies, demonstrated, time_limit_s, bc)
+    ctx = Context(len(tasks), strategies, demonstrated, node_limit, bc)
     seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
     keys = [(m, j) for m in methods for j in range(len(teams))]
     jobs = [(m, *teams[j], ctx, seeds[m, j]) for m, j in keys]

@@ -18,8 +18,8 @@ TASKS = (2, 3, 4, 5)
 
 def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     species, tasks = ((2, 4), (2, 3)) if quick else (SPECIES, TASKS)
-    sizes = (dict(n_demos=24, n_teams=4, time_limit_s=0.5) if quick
-             else dict(n_demos=60, n_teams=12, time_limit_s=2.0))
+    sizes = (dict(n_demos=24, n_teams=4, node_limit=500) if quick
+             else dict(n_demos=60, n_teams=12, node_limit=2000))
     datasets = {}
     all_rows = []
     for S in species:

@@ -36,7 +36,7 @@ def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int 
 
 
 def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, *,
-                S=4, U=3, M=3, P=3, n_demos=240, n_teams=60, time_limit_s=1.0,
+                S=4, U=3, M=3, P=3, n_demos=240, n_teams=60, node_limit=2000,
                 meta: dict | None = None) -> tuple[list, dict]:
     """One dataset: demonstrations, learning, every method on the target teams."""
     base, Y, draw_team = design(rng, S, U, M, P)
@@ -47,15 +47,15 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     demos = Demonstrations(species, traits, tasks, teams, Xs, intended)
     strategies, k = learned_strategies(demos)
     targets = [draw_team() for _ in range(n_teams)]
-    under = sum(allocate(Q, N, Y, "strict", time_limit_s).X is None for Q, N in targets)
+    under = sum(allocate(Q, N, Y, "strict", None, node_limit).X is None for Q, N in targets)
     bc = None
     if "BC" in methods:
         bc = BehaviouralCloning(random_state=int(rng.integers(2**31))).fit(teams, Xs)
     rows = run_methods(methods, targets, tasks, Y, strategies, demos.demonstrated(), rng,
-                       time_limit_s, bc=bc, label=name)
+                       node_limit, bc=bc, label=name)
     info = {"species": S, "traits": U, "tasks": M, "strategies_per_task": P,
             "demonstrations": n_demos, "target_teams": n_teams,
-            "under_resourced_teams": int(under), "time_limit_s": time_limit_s,
+            "under_resourced_teams": int(under), "node_limit": node_limit,
             "learned_strategies": k, **(meta or {})}
     summary = report.write(out, name, rows, methods, info) if out is not None else {}
     return rows, summary
@@ -64,7 +64,7 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
 def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     rng = np.random.default_rng([seed, 1])
     # 2 s: with less, a loaded machine can cut the strict solve short, and auto mode relaxes
-    sizes = dict(n_demos=30, n_teams=5, time_limit_s=2.0) if quick else {}
+    sizes = dict(n_demos=30, n_teams=5, node_limit=2000) if quick else {}
     _, summary = run_dataset(rng, out, "numerical", METHODS, meta={"seed": seed,
                                                                    "quick": quick}, **sizes)
     return summary

@@ -95,7 +95,8 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
                             "median": _q(secs, 50), "max": float(secs.max())}
         entry["peak_mib"] = float(max(r.peak_mib for r in per_team.values()))
         entry["relaxed_teams"] = sum(r.relaxed for r in per_team.values())
-        entry["time_limit_teams"] = sum(r.status == "time_limit" for r in per_team.values())
+        entry["limit_teams"] = sum(r.status in ("node_limit", "time_limit")
+                                   for r in per_team.values())
         entry["violations"] = int(sum(r.violations for r in per_team.values()))
         out["methods"][m] = entry
     present = [m for m in methods if m in out["methods"]]
@@ -129,7 +130,8 @@ def markdown(summary: dict, title: str) -> str:
     has_sr = any("sr" in e for e in summary["methods"].values())
     if has_sr:
         head.append("SR (%)")
-    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "time limits", "BC violations"]
+    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "stopped at the limit",
+             "BC violations"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for m in meths:
@@ -140,7 +142,7 @@ def markdown(summary: dict, title: str) -> str:
         if has_sr:
             cells.append(_fmt(e.get("sr", float("nan")), 1))
         cells += [f"{e['seconds']['mean']:.3g} ± {e['seconds']['sd']:.2g}",
-                  _fmt(e["peak_mib"], 1), str(e["relaxed_teams"]), str(e["time_limit_teams"]),
+                  _fmt(e["peak_mib"], 1), str(e["relaxed_teams"]), str(e["limit_teams"]),
                   str(e["violations"]) if m == "BC" else "—"]
         lines.append("| " + " | ".join(cells) + " |")
     if summary["tests"] and "ours" in meths:
@@ -202,13 +204,22 @@ def save_json(out: Path, summary: dict) -> None:
 
 def write(out: Path, name: str, rows: Sequence[Row], methods: Sequence[str], meta: dict
           ) -> dict:
-    """Write rows.csv, summary.json, summary.md and the plots into `out`; return the summary."""
+    """Write rows.csv, measures.csv, summary.json, summary.md and the plots into `out`; return
+    the summary."""
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "rows.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow([fl.name for fl in fields(Row)])
+    # rows.csv holds the results, a function of the seed alone (every solve is bounded by
+    # nodes); times and memory, which depend on the machine, go to measures.csv
+    measures = ("seconds", "peak_mib")
+    names = [fl.name for fl in fields(Row)]
+    with open(out / "rows.csv", "w", newline="") as f, \
+            open(out / "measures.csv", "w", newline="") as g:
+        w, m = csv.writer(f), csv.writer(g)
+        w.writerow([n for n in names if n not in measures])
+        m.writerow(["team", "method", "task", *measures])
         for r in rows:
-            w.writerow(list(asdict(r).values()))
+            d = asdict(r)
+            w.writerow([d[n] for n in names if n not in measures])
+            m.writerow([r.team, r.method, r.task, *(d[n] for n in measures)])
     summary = summarize(rows, methods, {"experiment": name, **meta,
                                         "written": time.strftime("%Y-%m-%d %H:%M:%S")})
     save_json(out, summary)

@@ -74,7 +74,7 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
         return [meets(X[m], Q_, table[m]) for m in range(len(tasks))]
 
     rows = run_methods(METHODS, [(Q, N)] * runs, tasks, table, table, demonstrated, rng,
-                       time_limit_s=10.0, judge=judge, label="robotarium")
+                       node_limit=20_000, judge=judge, label="robotarium")
     meta = {"runs_per_method": runs, "team": dict(zip([s["name"] for s in mission["species"]],
                                                       N.tolist())),
             "demonstrations": len(demos), "seed": seed, "quick": quick}

@@ -87,7 +87,7 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
         return wins
 
     rows = run_methods(METHODS, targets, tasks, reference, strategies, demonstrated, rng,
-                       time_limit_s=1.0 if quick else 10.0, judge=judge, label="starcraft")
+                       node_limit=2000 if quick else 20_000, judge=judge, label="starcraft")
     learned_vs_table = [float(np.min(np.linalg.norm(table - y, axis=1) / np.linalg.norm(y)))
                         for y in learned[0]]
     meta = {"battles": BATTLES, "target_teams": n_teams, "demonstrations": len(DEMONSTRATED),
