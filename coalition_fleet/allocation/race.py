@@ -24,6 +24,16 @@ from coalition_fleet.allocation.solver import REL_GAP, Allocation, allocate
 PROVED = ("optimal", "infeasible")
 
 
+def _context():
+    """Processes forked from a server that has loaded the solver and started nothing: a
+    plain fork of this process would inherit the solver libraries' thread pools without
+    their threads (HiGHS then waits forever in the child), and spawning reimports
+    everything on every call."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["coalition_fleet.allocation.solver"])
+    return ctx
+
+
 def _permutation(n: int, seed: int) -> np.ndarray:
     p = np.random.default_rng(seed).permutation(n)
     return p if n < 2 or (p != np.arange(n)).any() else np.roll(p, 1)
@@ -53,12 +63,16 @@ def allocate_raced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str 
                    time_limit_s: float | None = 10.0, node_limit: int | None = None,
                    seed: int = 1) -> Allocation:
     """`allocate(Q, N, Y, mode, time_limit_s, node_limit)` raced on two cores (see module
-    docstring).  `seed` picks the second process's order of tasks and species."""
+    docstring).  `seed` picks the second process's order of tasks and species.
+
+    The second process comes from multiprocessing's fork server, so a script that calls this
+    needs the usual `if __name__ == "__main__":` guard.
+    """
     Q, N = np.asarray(Q, float), np.asarray(N, np.int64)
     Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
     t0 = time.perf_counter()
     tasks, species = _permutation(len(Y), seed), _permutation(len(N), seed + 1)
-    ctx = mp.get_context("fork")  # the solver is loaded already: nothing to import again
+    ctx = _context()
     proved = ctx.Event()
     receive, send = ctx.Pipe(duplex=False)
     other = ctx.Process(target=_second, daemon=True,
@@ -69,8 +83,12 @@ def allocate_raced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str 
     mine = allocate(Q, N, Y, mode, time_limit_s, node_limit, cancel=proved.is_set)
     if mine.status in PROVED:
         proved.set()  # the second process stops at its next node
-    theirs = _back(receive.recv(), tasks, species) if receive.poll(
-        None if time_limit_s is None else time_limit_s + 30) else None
+    theirs = None
+    try:
+        if receive.poll(None if time_limit_s is None else time_limit_s + 30):
+            theirs = _back(receive.recv(), tasks, species)
+    except (EOFError, OSError):  # the second process died: this one's answer stands
+        theirs = None
     other.join(timeout=10)
     if other.is_alive():
         other.kill()
