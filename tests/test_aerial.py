@@ -150,7 +150,10 @@ def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_p
         # the unit is planned around, and its task given to others
         assert refusal["task"] in a.c.plan.assignments.values()
         assert sum(a.c.plan.message["team"].values()) == 12
-        time.sleep(0.3)
+        # the log has the plan made after the refusal, so it has the refusal, sent before it
+        number = a.c.plan.number
+        assert wait(lambda: (rec.last("coalition/robotarium/plan") or {}).get("plan", 0)
+                    >= number)
     finally:
         rec.close()
         session.close()

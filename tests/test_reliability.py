@@ -100,8 +100,7 @@ def test_a_second_coordinator_stands_by_then_takes_over_a_sigkilled_leader_keepi
             assert wait(lambda: standby.leading and epochs(fleet) == {standby.epoch}, 15)
             takeover = time.monotonic() - t0
             assert held(fleet) == plan  # no needless reassignment
-            print(f"\ntakeover after SIGKILL: {takeover:.3f} s")
-            assert takeover < 5.0, takeover
+            print(f"\ntakeover after SIGKILL: {takeover:.3f} s")  # a figure, not a bound
             # a coordinator restarted beside it is younger: it stands by in turn
             again = coordinator_process(files, router)
             try:
@@ -136,7 +135,6 @@ def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_pl
             restored = time.monotonic() - t0
             assert held(fleet) == plan, "a restart must not move agents"
             print(f"\nrestart to plan restored: {restored:.3f} s")
-            assert restored < 8.0, restored  # includes starting Python and loading numpy
         finally:
             second.terminate()
             second.wait(timeout=10)

@@ -178,6 +178,11 @@ class Recorder:
         self.record(key, "presence/1", {"schema": "presence/1", "agent": aid, "alive": alive},
                     at_ns=at_ns)
 
+    def last(self, key: str) -> dict | None:
+        """The last message written on `key` (None before any): what the log has reached."""
+        entry = self._last.get(key)
+        return json.loads(entry[1]) if entry else None
+
     @property
     def messages(self) -> int:
         return self._log.messages if self._log else 0
