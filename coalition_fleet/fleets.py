@@ -26,6 +26,9 @@ from coalition_fleet.allocation.documents import one_line
 from coalition_fleet.protocol import check_name as _check_name
 
 MAX_ROBOTS = 10_000  # robots in one fleet file (a simulated fleet runs a process for each)
+# a task's location, degrees and metres above the home altitude (MAVLink's int32 fields hold
+# degrees × 1e7, so nothing outside these ranges could be flown)
+LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
 
 
 @dataclass(frozen=True)
@@ -136,10 +139,22 @@ def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:
         loc = t.get("location", {})
         if not isinstance(loc, dict):
             raise ValueError(f"{where}.location must be a table")
-        out.append(TaskSpec(name, {k: _number(v, f"{where}.location.{_key(k)}") if k == "alt"
-                                   else _finite(v, f"{where}.location.{_key(k)}")
+        unknown = sorted(_key(k) for k in loc if k not in LOCATION)
+        if unknown:
+            raise ValueError(one_line(f"{where}.location has {', '.join(unknown)}: only lat, "
+                                      "lon and alt"))
+        if loc and not {"lat", "lon"} <= set(loc):
+            raise ValueError(f"{where}.location needs both lat and lon")
+        out.append(TaskSpec(name, {k: _within(v, f"{where}.location.{k}", *LOCATION[k])
                                    for k, v in loc.items()}))
     return tuple(out)
+
+
+def _within(v, where: str, lo: float, hi: float) -> float:
+    v = _finite(v, where)
+    if not lo <= v <= hi:
+        raise ValueError(f"{where} must be within [{lo:g}, {hi:g}], got {v:g}")
+    return v
 
 
 def _finite(v, where: str) -> float:

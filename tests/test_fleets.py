@@ -25,6 +25,10 @@ def test_shipped_fleets_and_tasks_read(tmp_path):
     ('[[species]]\nname = "a b"\ncount = 1\ntraits = {p = 1}\n', "must be 1"),
     ('[[species]]\nname = "a"\ncount = 1\ntraits = {p = 1}\n'
      '[[species]]\nname = "a"\ncount = 1\ntraits = {p = 1}\n', "duplicate"),
+    ('[[species]]\nname = "a"\ncount = 9223372036854775807\ntraits = {p = 1}\n',
+     "from 0 to 10000"),  # agents would fork without end
+    ('[[species]]\nname = "a"\ncount = 6000\ntraits = {p = 1}\n'
+     '[[species]]\nname = "b"\ncount = 6000\ntraits = {p = 1}\n', "10000 robots in all"),
 ])
 def test_bad_fleet_files_are_refused(tmp_path, capsys, text, message):
     f = tmp_path / "fleet.toml"
@@ -38,6 +42,20 @@ def test_bad_fleet_files_are_refused(tmp_path, capsys, text, message):
 
 def test_bad_tasks_file_is_refused_by_the_coordinator_command(tmp_path, capsys):
     f = tmp_path / "tasks.toml"
-    f.write_text('[[task]]\nname = "a"\nlocation = {lat = "north"}\n')
+    f.write_text('[[task]]\nname = "a"\nlocation = {lat = "north", lon = 0}\n')
     assert main(["coordinator", "--tasks", str(f), "--strategies", "nope.json"]) == 2
     assert "finite number" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("location, message", [
+    ("{lat = 999, lon = 0}", "lat must be within [-90, 90]"),
+    ("{lat = 1, lon = 1e20}", "lon must be within [-180, 180]"),
+    ("{lat = 1, lon = 2, alt = 20000}", "alt must be within [0, 10000]"),
+    ("{lat = 1}", "needs both lat and lon"),
+    ("{lat = 1, lon = 2, x = 3}", "only lat, lon and alt"),
+])
+def test_task_locations_outside_what_can_be_flown_are_refused(tmp_path, location, message):
+    f = tmp_path / "tasks.toml"
+    f.write_text(f'[[task]]\nname = "t"\nlocation = {location}\n')
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        read_tasks(f)
