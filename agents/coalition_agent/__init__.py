@@ -174,8 +174,11 @@ class FleetAgent:
         a = self.assignment
         if a is None:
             return
-        self._put(self._ack, {"schema": "ack/1", "plan": int(a["plan"]), "agent": self.id,
-                              "task": a.get("task"), "state": state})
+        msg = {"schema": "ack/1", "plan": int(a["plan"]), "agent": self.id,
+               "task": a.get("task"), "state": state}
+        if isinstance(a.get("epoch"), int):  # whose assignment: (epoch, plan) names it
+            msg["epoch"] = a["epoch"]
+        self._put(self._ack, msg)
 
     def release(self) -> None:
         """Give the assignment back (the robot cannot do it)."""

@@ -468,6 +468,9 @@ class Coordinator:
         if got is None:
             return
         aid, msg = got
+        if msg.get("epoch", self.election.epoch) != self.election.epoch:
+            log.debug("ack from %s for another coordinator's epoch", aid)
+            return  # about an earlier coordinator's (or leader's) assignment
         held = self._sent.get(aid, (None,))[0]
         if msg.get("task") != held:  # about an assignment since replaced: nothing to do
             log.debug("stale ack from %s for %r (holds %r)", aid, msg.get("task"), held)
@@ -515,7 +518,11 @@ class Coordinator:
                   "strategies": lambda: queries.strategies(self.library)}[leaf]
         with query:
             try:
-                reply_json(query, answer())
+                doc = answer()
+                if doc is None:
+                    query.reply_err(b"no plan yet")
+                else:
+                    reply_json(query, doc)
             except zenoh.ZError as exc:  # the querier left, or we are closing
                 log.debug("reply to %s not sent: %s", leaf, exc)
 

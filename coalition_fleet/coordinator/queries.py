@@ -22,9 +22,10 @@ def task_set(tasks: list[TaskSpec], finished: dict[str, str]) -> dict:
                        "state": finished.get(t.name, "active")} for t in tasks]}
 
 
-def plan(record: PlanRecord) -> dict:
-    """The current plan (plan/1), with its explanation once it has been made."""
-    return record.message or {"plan": 0, "status": "none"}
+def plan(record: PlanRecord) -> dict | None:
+    """The current plan (plan/1), with its explanation once it has been made; None before
+    the first plan (the query is then answered with an error: there is no plan/1 to give)."""
+    return record.message
 
 
 def strategies(library: StrategyLibrary) -> dict:
