@@ -268,11 +268,17 @@ def test_garbage_on_a_link_is_counted_and_the_vehicle_stays_online():
     try:
         bridge.attach("x", 5, 1, vehicle.endpoint)
         assert wait(lambda: bridge.online("x"))
-        port = bridge.links[vehicle.endpoint].conn.port.getsockname()[1]
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for _ in range(20):  # frames that start well and fail their CRC
-                s.sendto(bytes([0xFD, 9, 0, 0, 0, 5, 1, 0, 0, 0]) + bytes(11), ("127.0.0.1", port))
+        gcs = bridge.links[vehicle.endpoint].conn.port.getsockname()
+        assert gcs[0] == "127.0.0.1"  # bound to loopback: nothing off-host reaches it
+        bad = bytes([0xFD, 9, 0, 0, 0, 5, 1, 0, 0, 0]) + bytes(11)  # starts well, bad CRC
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            for _ in range(20):  # not the vehicle's address: the kernel drops them
+                stranger.sendto(bad, gcs)
+        for _ in range(20):  # from the vehicle's own socket: parsed, and counted
+            vehicle.conn.port.sendto(bad, gcs)
         assert wait(lambda: bridge.link_stats()[vehicle.endpoint]["receive_errors"] >= 20)
+        time.sleep(0.5)  # a window for the stranger's frames, had they got through
+        assert bridge.link_stats()[vehicle.endpoint]["receive_errors"] == 20
         time.sleep(LOST_AFTER_S + 0.5)
         assert bridge.online("x") is True
     finally:

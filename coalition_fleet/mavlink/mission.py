@@ -79,10 +79,21 @@ def check_endpoint(endpoint: str) -> str:
 
 def connect(endpoint: str, source_system: int = GCS_SYSTEM,
             source_component: int = GCS_COMPONENT):
-    """A MAVLink 2 connection, e.g. "udpout:127.0.0.1:14550"."""
-    return whole_datagrams(mavutil.mavlink_connection(
-        check_endpoint(endpoint), source_system=source_system,
-        source_component=source_component, dialect="common"))
+    """A MAVLink 2 connection, e.g. "udpout:127.0.0.1:14550".
+
+    A `udpout:` socket is connected to the vehicle's address: it is bound to the interface
+    that reaches the vehicle (loopback for a local one, so nothing off-host can reach it),
+    and the kernel drops datagrams from anyone but the vehicle.
+    """
+    conn = mavutil.mavlink_connection(check_endpoint(endpoint), source_system=source_system,
+                                      source_component=source_component, dialect="common")
+    if isinstance(conn, mavutil.mavudp) and not conn.udp_server:
+        try:
+            conn.port.connect(conn.destination_addr)
+        except OSError:
+            conn.close()
+            raise
+    return whole_datagrams(conn)
 
 
 def whole_datagrams(conn):
