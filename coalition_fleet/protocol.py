@@ -16,6 +16,7 @@ from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key 
 from coalition_fleet.allocation.documents import one_line, validate
 
 MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
+MAX_CLASSES = 64  # classes of rejection reasons counted apart; the rest count as "other"
 MESSAGES = {  # schema tag → schema document kind
     "advertisement/1": "advertisement",
     "assignment/1": "assignment",
@@ -101,11 +102,15 @@ class Rejections:
     keep: int = 20
 
     def add(self, key: str, reason: str) -> None:
-        # the class of a reason: its words without numbers and quoted names, so that what
-        # peers send cannot grow the table
-        kind = re.sub(r"'[^']*'|\"[^\"]*\"|\d+(\.\d+)?", "_", reason.split(":")[0])[:40]
+        # the class of a reason: its words up to the first quote, digit or colon (our own
+        # wording, never a peer's names or numbers), and at most MAX_CLASSES classes, so
+        # that nothing a peer sends can grow the table
+        kind = re.split(r"['\"\d:]", reason, maxsplit=1)[0].strip()[:40] or "other"
+        if kind not in self.counts and \
+                len(self.counts) >= MAX_CLASSES - ("other" not in self.counts):
+            kind = "other"  # the last slot
         self.counts[kind] = self.counts.get(kind, 0) + 1
-        self.recent = (self.recent + [f"{key}: {reason}"])[-self.keep:]
+        self.recent = (self.recent + [f"{key}: {reason[:300]}"])[-self.keep:]
 
     @property
     def total(self) -> int:

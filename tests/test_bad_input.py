@@ -163,3 +163,17 @@ def test_bus_messages_carry_what_json_carries_and_nothing_else(traits, reason):
     with pytest.raises(ValueError, match=reason) as err:
         decode(payload, "advertisement/1")
     assert "\n" not in str(err.value)
+
+
+def test_rejection_classes_are_bounded_whatever_the_names_in_them():
+    """A task name holding both quote marks once made every bad status its own class
+    (267,553 classes in 30 s from one robot); classes are now our wording, at most 64."""
+    from coalition_fleet.protocol import MAX_CLASSES, Rejections
+
+    r = Rejections()
+    for i in range(5000):
+        r.add("k", f"status for unknown task {'a' + chr(39) * (i % 3) + chr(34) + str(i)!r}")
+        r.add("k", f"free text {chr(97 + i % 26) * (1 + i % 40)} without quotes")
+    assert r.total == 10_000 and len(r.counts) <= MAX_CLASSES
+    assert r.counts["status for unknown task"] == 5000
+    assert len(r.recent) == r.keep
