@@ -217,6 +217,37 @@ def test_a_full_solve_worker_refuses_with_a_reason_and_the_coordinator_goes_on(c
     assert status["rejections"]["total"] == len(busy)
 
 
+def test_a_robot_obeys_no_forged_epoch_and_its_thread_survives_any_message(coordinator,
+                                                                          port):
+    """A forged epoch of 2**64-1 was adopted and outranked every coordinator for good, and
+    an epoch of NaN stopped the SDK's thread (issue 15): both are ignored now."""
+    agents = start_agents(port)
+    try:
+        assert wait(lambda: settled(coordinator, agents))
+        crew = next(c["members"] for c in coordinator.plan.message["coalitions"]
+                    if len(c["members"]) >= 2)  # the robot, and a teammate to lose
+        robot, mate = (next(a for a in agents if a.id == i) for i in crew[:2])
+        held = dict(robot.assignment)
+        key = Keys("robotarium").agent(robot.id, "assignment")
+        forged = {**held, "task": None, "plan": held["plan"] + 1}
+        with zenoh.open(_client(port)) as s:
+            assert subscribed(s, key)
+            put = partial(s.put, congestion_control=zenoh.CongestionControl.BLOCK)
+            for bad in ({**forged, "epoch": 2**64 - 1}, {**forged, "epoch": float("nan")},
+                        {**forged, "epoch": time.time_ns() + 10**15}, {**forged, "plan": -1},
+                        {**forged, "coalition": "everyone"}, [1, 2], b"\xc1"):
+                put(key, bad if isinstance(bad, bytes) else msgpack.packb(bad))
+            # the real coordinator's next plan still reaches it: its thread lives on
+            n = coordinator.plan.number
+            mate.close()  # its coalition changes: the robot is told
+            assert wait(lambda: coordinator.plan.number > n and robot.assignment["plan"] > n)
+        assert robot.assignment["epoch"] == coordinator.epoch
+        assert robot._thread.is_alive()
+    finally:
+        for a in agents:
+            a.close()
+
+
 def _client(port) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
