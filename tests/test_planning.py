@@ -3,6 +3,8 @@ plain objects and functions, tested here on their own."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from support.fleet import FLEET, LIBRARY, TASKS
 
@@ -37,7 +39,8 @@ def test_membership_plans_only_for_available_agents():
 
 
 def test_the_oldest_candidate_leads_and_a_newcomer_restamps_the_epoch():
-    old, young = Election(epoch=100), Election(epoch=200)
+    now = time.time_ns()
+    old, young = Election(epoch=now - 2000), Election(epoch=now - 1000)
     assert seniority(old.name) < seniority(young.name)
     for e in (old, young):
         e.seen(old.name, True)
@@ -48,8 +51,16 @@ def test_the_oldest_candidate_leads_and_a_newcomer_restamps_the_epoch():
     assert old.decide(joined=True) == "re-stamp" and old.epoch > epoch
     young.seen(old.name, False)  # the leader is gone
     assert young.decide() == "lead"
-    old.seen("1-0-0", True)  # an even older candidate appears
+    old.seen(f"{now - 5000}-1-1", True)  # an even older candidate appears
     assert old.decide() == "stand by" and not old.leading
+
+
+def test_a_stray_candidate_token_cannot_take_the_lead():
+    """`coordinator/candidate/0-0-0` once silenced the leader for good (issue 15)."""
+    e = Election()
+    for stray in ("0-0-0", "1-0-0", "abc", f"{time.time_ns() + 10**15}-1-1", "9" * 40 + "-1"):
+        e.seen(stray, True)
+    assert e.decide() == "lead" and e.ignored == 5 and not e.candidates
 
 
 def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():

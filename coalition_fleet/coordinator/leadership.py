@@ -14,6 +14,20 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+EARLIEST_NS = 1_577_836_800 * 10**9  # 2020-01-01: no coordinator started before
+AHEAD_NS = 24 * 3600 * 10**9  # a candidate's clock may run at most a day ahead of ours
+
+
+def plausible(name: str, now_ns: int | None = None) -> bool:
+    """Whether a candidate name could be a coordinator's: `<start ns>-<pid>-<n>` with a start
+    time after 2020 and at most a day ahead of this clock.  A stray token such as
+    `0-0-0` would otherwise be the oldest candidate, and the leader would stand down for a
+    candidate that never leads."""
+    head, _, rest = name.partition("-")
+    now = time.time_ns() if now_ns is None else now_ns
+    return head.isdigit() and len(head) <= 20 and bool(rest) and \
+        EARLIEST_NS <= int(head) <= now + AHEAD_NS
+
 
 def seniority(name: str) -> tuple[int, str]:
     """Sort key of a candidate name: its epoch first (unparseable names last)."""
@@ -34,7 +48,12 @@ class Election:
         if not self.name:
             self.name = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
 
+    ignored: int = 0  # implausible candidate tokens seen (and not counted as candidates)
+
     def seen(self, name: str, present: bool) -> None:
+        if present and not plausible(name):
+            self.ignored += 1
+            return
         (self.candidates.add if present else self.candidates.discard)(name)
 
     def decide(self, joined: bool = False) -> str | None:

@@ -39,7 +39,7 @@ def status(fleet: str, election: Election, members: Membership, record: PlanReco
     """The coordinator's status: role, team, agents, vehicles, rejections, recent events."""
     return {"fleet": fleet, "plan": record.number,
             "role": "leader" if election.leading else "standby", "epoch": election.epoch,
-            "coordinators": election.count,
+            "coordinators": election.count, "ignored_candidates": election.ignored,
             "traits": list(traits), "tasks": [t.name for t in tasks],
             "team": members.team_document(),
             "agents": sorted(members.registry.agents), "alive": sorted(members.alive),
