@@ -11,7 +11,7 @@ import urllib.request
 import pytest
 import zenoh
 from coalition_agent import client_config
-from support.fleet import FLEET, free_port, wait
+from support.fleet import FLEET, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
 
 from coalition_fleet.console.server import Console
@@ -157,3 +157,25 @@ def test_the_console_serves_only_its_own_files_and_refuses_foreign_posts(live):
     code, reply = post(b'{"assignment": {"move_debris": {"ground": 1}}, "operator": 5}')
     assert code == 400 and "operator" in reply["error"]
     assert console.rejections.total == 2
+
+
+def test_the_console_takes_a_robot_s_identity_from_its_key(tmp_path):
+    """One robot could add ghost rows by naming other ids in its advertisements (issue 15):
+    the key says who speaks, and a payload naming anyone else is refused and counted."""
+    import msgpack
+
+    from coalition_fleet.protocol import Keys
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys("robotarium")
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02), \
+            Console("robotarium", [ep]) as console, zenoh.open(client_config([ep])) as s:
+        assert subscribed(s, keys.agent("ground-1", "advertisement"))
+        for i in range(50):
+            s.put(keys.agent("ground-1", "advertisement"), msgpack.packb(
+                {"schema": "advertisement/1", "id": f"ghost-{i}", "species": "ground",
+                 "traits": {"payload_lb": 10.0}}),
+                congestion_control=zenoh.CongestionControl.BLOCK)
+        assert wait(lambda: console.rejections.total >= 50)
+        assert not [a for a in console.agents if a.startswith("ghost")]

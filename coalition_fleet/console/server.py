@@ -41,6 +41,7 @@ MAX_BODY = 64 * 1024
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
+SUBJECTS = ("advertisement/1", "mission/1")  # about one agent, named by the key it came on
 
 
 def assets_dir() -> Path:
@@ -167,6 +168,11 @@ class Console:
         except (ValueError, msgpack.ExtraData) as exc:
             with self._lock:
                 self.rejections.add(key, str(exc))
+            return
+        subject = msg.get("id", msg.get("agent")) if tag in SUBJECTS else None
+        if tag in SUBJECTS and subject != self.keys.agent_id(key):  # the key says who
+            with self._lock:
+                self.rejections.add(key, f"{tag} names {subject!r}, not its key's agent")
             return
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,
