@@ -91,8 +91,11 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
         for a in agents:
             if a.species == "ground":
                 a.update_traits(payload_lb=0.0)
-        assert wait(lambda: coordinator.plan.number > n and coordinator.plan.message[
-            "coalitions"][0]["strategy"] == 0 and settled(coordinator, agents), timeout=5)
+        def all_updated() -> bool:  # a plan made after all five updates (one variant of 5)
+            team = coordinator.plan.message.get("team", {})
+            return any(s.startswith("ground~") and k == 5 for s, k in team.items())
+        assert wait(lambda: coordinator.plan.number > n and all_updated() and coordinator.plan
+                    .message["coalitions"][0]["strategy"] == 0 and settled(coordinator, agents))
         assert coordinator.plan.assignments != before
         # malformed, oversized and wrong-schema payloads: rejected, counted, plan untouched
         plan_no = coordinator.plan.number
