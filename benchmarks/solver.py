@@ -531,14 +531,12 @@ def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
     available, versions = {}, []
     for p in peers:
         try:
-            if p == "ours-2cores":
-                pass
-            elif p.startswith("gurobi"):
+            if p.startswith("gurobi"):
                 import gurobipy
 
                 versions.append(f"{PEER_NAMES[p]}: Gurobi "
                                 + ".".join(map(str, gurobipy.gurobi.version())))
-            else:
+            elif p == "scip":
                 import pyscipopt
 
                 versions.append(f"SCIP {pyscipopt.Model().version()} "
