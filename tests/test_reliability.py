@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import time
-from collections import Counter
 
 import pytest
 import zenoh
@@ -161,8 +160,10 @@ def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
     agents = [FleetAgent("robotarium", aid, sp.name, sp.traits, connect=[ep]).start()
               for aid, sp in FLEET.agents()]
     try:
-        assert wait(lambda: settled(agents) and len(c.registry.agents) == 13, 20)
-        plan = held(agents)
+        assert wait(lambda: settled(agents) and len(c.registry.agents) == 13
+                    and not c.plan.message.get("improving")
+                    and sum(c.plan.message.get("team", {}).values()) == 13, 20)
+        objective = c.plan.message["objective"]
         r.send_signal(signal.SIGKILL)
         r.wait(timeout=10)
         assert wait(lambda: not c.alive, 10)  # the coordinator sees the fleet go
@@ -171,15 +172,18 @@ def test_the_fleet_reconnects_and_converges_after_its_router_restarts(files):
         assert wait(lambda: len(c.alive) == 13 and settled(agents)
                     and c.plan.number > 0 and set(c.plan.assignments) <= c.alive
                     and sum(c.plan.message.get("team", {}).values()) == 13
+                    and not c.plan.message.get("improving")
                     and held(agents) == {a.id: c.plan.assignments.get(a.id)
                                          for a in agents}, 30)
         converged = time.monotonic() - t0
         print(f"\nrouter restart to a converged fleet: {converged:.2f} s")
-        # converged: every agent holds what the coordinator's plan says, and the plan has
-        # the same coalition sizes as before the router went away
+        # converged: every agent holds what the coordinator's plan says, and the plan is as
+        # good as the one before the router went away. Not necessarily the same coalitions:
+        # a plan within the improve threshold (1 %) of the optimum may be kept, and this
+        # team has allocations 0.2 % from it (a loaded machine found one first)
         assert held(agents) == {a.id: c.plan.assignments.get(a.id) for a in agents}
-        assert sorted(Counter(plan.values()).items(), key=str) == \
-            sorted(Counter(held(agents).values()).items(), key=str)
+        after = c.plan.message["objective"]
+        assert abs(after - objective) <= 0.01 * max(objective, after)
     finally:
         for a in agents:
             a.close()
