@@ -360,10 +360,12 @@ def cmd_console(args) -> int:
     import zenoh
     from coalition_agent import client_config
 
+    from coalition_fleet.console.http_api import raise_descriptor_limit
     from coalition_fleet.console.server import Console
 
     if not 0 <= args.port < 65536:
         raise UserError(f"--port {args.port} is not a port")
+    raise_descriptor_limit()  # the console holds up to half of them as connections
     try:
         config = client_config(args.connect or ["tcp/127.0.0.1:7447"], args.zenoh_config)
         console = Console(args.fleet, port=args.port, config=config).start()

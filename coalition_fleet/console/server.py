@@ -3,8 +3,9 @@ demonstrations from the operator.
 
 A Zenoh client session follows the fleet (liveliness, advertisements, plans, coalitions, the
 task set, mission events, demonstrations) and asks the coordinator for its status and its
-strategy library; an HTTP server (stdlib, one thread per request) serves the page from
-`operator/` and pushes a fresh snapshot to every open page with server-sent events.
+strategy library; an HTTP server (aiohttp on one event loop, `http_api`, with bounded
+connections, bodies and streams) serves the page from `operator/` and pushes a fresh snapshot
+to every open page with server-sent events.
 No CDN, no build step: the page is plain HTML, CSS and JavaScript.
 
     GET  /                  the page (operator/index.html, app.js, style.css)
@@ -22,7 +23,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 
@@ -33,13 +33,11 @@ from coalition_agent import client_config
 from coalition_agent.keys import message_type
 
 from coalition_fleet.console.demonstration import demonstration_message
+from coalition_fleet.console.http_api import HttpApi, HttpLimits
 from coalition_fleet.protocol import Keys, Rejections, decode, encode
 
 log = logging.getLogger("coalition_fleet.console.server")
 STATUS_EVERY_S = 1.0
-MAX_BODY = 64 * 1024
-CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
 SUBJECTS = ("advertisement/1", "mission/1")  # about one agent, named by the key it came on
 
@@ -65,13 +63,14 @@ class Console:
 
     def __init__(self, fleet: str, connect: Sequence[str] = ("tcp/127.0.0.1:7447",), *,
                  host: str = "127.0.0.1", port: int = 0, config: zenoh.Config | None = None,
-                 assets: Path | None = None) -> None:
+                 assets: Path | None = None, limits: HttpLimits | None = None) -> None:
         self.keys = Keys(fleet)
+        self.limits = limits
         self.config = config or client_config(connect)
         self.host, self.port = host, port
         self.assets = Path(assets) if assets else assets_dir()
         self.rejections = Rejections()
-        self._lock = threading.Condition()
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self.version = 0
         self.status: dict | None = None
@@ -85,7 +84,7 @@ class Console:
         self.demonstrations = 0
         self._inbox: queue.Queue = queue.Queue()  # what the Zenoh callbacks received
         self.session: zenoh.Session | None = None
-        self.server: ThreadingHTTPServer | None = None
+        self.http: HttpApi | None = None
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -94,13 +93,12 @@ class Console:
 
     def start(self) -> Console:
         # the port first: a taken one must fail before a Zenoh session exists to be left open
-        self.server = ThreadingHTTPServer((self.host, self.port), _handler(self))
-        self.server.daemon_threads = True
-        self.port = self.server.server_address[1]
+        self.http = HttpApi(self, self.host, self.port, self.limits)
+        self.port = self.http.bind()
         try:
             s = self.session = zenoh.open(self.config)
         except zenoh.ZError:
-            self.server.server_close()
+            self.http.close()
             raise
         base, put = self.keys.base, self._inbox.put
         # the callbacks only enqueue: the console's own thread decodes and applies (_run)
@@ -111,9 +109,8 @@ class Console:
             s.liveliness().declare_subscriber(self.keys.agents("alive"), lambda sample: put(
                 (self._on_alive, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)),
                 history=True)]
-        self._threads = [threading.Thread(target=self.server.serve_forever, daemon=True,
-                                          name="console-http"),
-                         threading.Thread(target=self._run, daemon=True, name="console"),
+        self.http.start()
+        self._threads = [threading.Thread(target=self._run, daemon=True, name="console"),
                          threading.Thread(target=self._poll, daemon=True, name="console-poll")]
         for t in self._threads:
             t.start()
@@ -122,16 +119,17 @@ class Console:
     def close(self) -> None:
         self._stop.set()
         self._inbox.put(None)
-        with self._lock:
-            self._lock.notify_all()  # event streams end
-        if self.server is not None:
-            self.server.shutdown()
-            self.server.server_close()
+        if self.http is not None:
+            self.http.close()  # event streams end
         for t in getattr(self, "_threads", []):
             t.join(timeout=5)
         if self.session is not None:
             self.session.close()
             self.session = None
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
 
     def __enter__(self) -> Console:
         return self if self.session is not None else self.start()
@@ -145,7 +143,8 @@ class Console:
             if kind:
                 self.timeline.append({"t": time.time(), "kind": kind, "text": text})
             self.version += 1
-            self._lock.notify_all()
+        if self.http is not None:
+            self.http.changed()
 
     def _on_alive(self, key: str, online: bool) -> None:
         aid = self.keys.agent_id(key)
@@ -324,10 +323,10 @@ class Console:
                     "total", 0),
             }
 
-    def wait_change(self, seen: int, timeout: float) -> int:
+    def refuse(self, key: str, reason: str) -> None:
+        """Count a refused input (shown in the snapshot's `rejections`)."""
         with self._lock:
-            self._lock.wait_for(lambda: self.version != seen or self._stop.is_set(), timeout)
-            return self.version
+            self.rejections.add(key, reason)
 
     def demonstrate(self, body: dict) -> dict:
         """Publish the operator's demonstration for the live team; ValueError if it does not
@@ -345,90 +344,3 @@ class Console:
         return {"ok": True, "tasks": sorted(msg["assignment"]),
                 "key": self.keys.operator("demonstration")}
 
-
-def _handler(console: Console):
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "coalition-fleet-console"
-
-        def log_message(self, fmt, *args) -> None:  # requests are not news
-            log.debug("%s " + fmt, self.address_string(), *args)
-
-        def _send(self, code: int, body: bytes, ctype: str) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("X-Content-Type-Options", "nosniff")
-            self.send_header("Content-Security-Policy", "default-src 'self'")
-            self.end_headers()
-            self.wfile.write(body)
-
-        def _json(self, code: int, obj) -> None:
-            self._send(code, json.dumps(obj, default=float).encode(), "application/json")
-
-        def _foreign_host(self) -> bool:
-            """DNS rebinding: a page whose own name resolves to 127.0.0.1 names itself in
-            Host; only our own address (or localhost) is served."""
-            ok = {f"{console.host}:{console.port}", f"localhost:{console.port}"}
-            if self.headers.get("Host") in ok:
-                return False
-            self._json(403, {"error": "requests for another host are not accepted"})
-            return True
-
-        def do_GET(self) -> None:  # noqa: N802 (the stdlib's name)
-            if self._foreign_host():
-                return
-            path = self.path.split("?", 1)[0]
-            if path == "/api/state":
-                return self._json(200, console.snapshot())
-            if path == "/api/events":
-                return self._events()
-            name = "index.html" if path == "/" else path.lstrip("/")
-            served = {p.name for p in console.assets.iterdir() if p.suffix in CONTENT_TYPES}
-            if name not in served:  # only the page's own files, never a path
-                return self._json(404, {"error": f"no {path}"})
-            self._send(200, (console.assets / name).read_bytes(),
-                       CONTENT_TYPES[Path(name).suffix])
-
-        def _events(self) -> None:
-            self.send_response(200)
-            self.send_header("Content-Type", "text/event-stream")
-            self.send_header("Cache-Control", "no-store")
-            self.end_headers()
-            seen = -1
-            try:
-                while not console._stop.is_set():
-                    version = console.wait_change(seen, 15.0)
-                    if version == seen:
-                        self.wfile.write(b": still here\n\n")  # keeps proxies from timing out
-                    else:
-                        seen = version
-                        data = json.dumps(console.snapshot(), default=float)
-                        self.wfile.write(f"data: {data}\n\n".encode())
-                    self.wfile.flush()
-                    time.sleep(0.1)  # at most ten snapshots a second per page
-            except (BrokenPipeError, ConnectionResetError):
-                return  # the page went away
-
-        def do_POST(self) -> None:  # noqa: N802
-            if self._foreign_host():
-                return
-            if self.path != "/api/demonstration":
-                return self._json(404, {"error": f"no {self.path}"})
-            origin = self.headers.get("Origin")
-            if origin is not None and origin != console.url.rstrip("/"):
-                return self._json(403, {"error": f"requests from {origin} are not accepted"})
-            try:
-                n = int(self.headers.get("Content-Length", "0"))
-                if not 0 < n <= MAX_BODY:
-                    raise ValueError(f"a body of 1 to {MAX_BODY} bytes is needed")
-                body = json.loads(self.rfile.read(n))
-                reply = console.demonstrate(body)
-            except (ValueError, TypeError, KeyError) as exc:
-                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                with console._lock:
-                    console.rejections.add("console/demonstration", reason)
-                return self._json(400, {"error": reason})
-            self._json(200, reply)
-
-    return Handler
