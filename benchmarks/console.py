@@ -1,18 +1,22 @@
 """The operator console's latency, beside raw Zenoh in the same run.
 
-    .venv/bin/python benchmarks/console.py [--kills 5]
+    .venv/bin/python benchmarks/console.py [--kills 5] [--streams N]
 
 A live Robotarium fleet (coordinator, 13 robot processes, the aerial ones with simulated
 autopilots), its console, and the page in Debian's headless Chromium (Playwright).  Each
 kill SIGKILLs one robot's process and times (1) until a plain Zenoh liveliness subscriber in
 this process sees the DELETE (the raw peer), (2) until the page shows the robot lost, and
-(3) until the page shows the new plan.
+(3) until the page shows the new plan.  With --streams N, another process holds N more
+event streams on the console throughout (tests/support/event_streams.py), and the CPU this
+process (router, coordinator and console) spent during the kills is printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -25,7 +29,10 @@ sys.path.insert(0, str(ROOT / "tests"))
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kills", type=int, default=5)
+    ap.add_argument("--streams", type=int, default=0, help="event streams held meanwhile")
     args = ap.parse_args()
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 3 * args.streams + 4096), hard))
 
     import zenoh
     from coalition_agent import client_config
@@ -58,8 +65,16 @@ def main() -> None:
         page.goto(console.url)
         for aid, _ in FLEET.agents():
             page.wait_for_selector(f'tr[data-agent="{aid}"] .state.online', timeout=30_000)
+        crowd = None
+        if args.streams:
+            crowd = subprocess.Popen(
+                [sys.executable, str(ROOT / "tests/support/event_streams.py"), "127.0.0.1",
+                 str(console.port), str(args.streams)], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, text=True)
+            assert crowd.stdout.readline().strip() == "min 1", "the streams did not all open"
         victims = [a for a, _ in FLEET.agents()][: args.kills]
         rows = []
+        cpu, wall = time.process_time(), time.perf_counter()
         for aid in victims:
             n = c.plan.number
             t0 = time.perf_counter()
@@ -74,6 +89,10 @@ def main() -> None:
                 seen.wait_for(lambda aid=aid: aid in gone, 5)
             rows.append((gone[aid] - t0, t_lost, t_plan))
             time.sleep(0.5)
+        cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+        if crowd is not None:
+            crowd.kill()
+            crowd.wait()
         browser.close()
     med = [statistics.median(r[i] for r in rows) * 1e3 for i in range(3)]
     print(f"{'kill →':<34}{'median ms':>10}  runs (ms)")
@@ -81,6 +100,8 @@ def main() -> None:
                      ("page shows the new plan", 2)):
         print(f"{label:<34}{med[i]:>10.0f}  {[round(r[i] * 1e3) for r in rows]}")
     print(f"page lost / raw DELETE: {med[1] / med[0]:.1f}×")
+    print(f"this process (router, coordinator, console) during the kills: {cpu:.2f} s CPU in "
+          f"{wall:.2f} s ({100 * cpu / wall:.0f} % of one core), {args.streams} extra streams")
 
 
 if __name__ == "__main__":
