@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 SHORTFALL_PRICE = 1e4  # per squared unit of unmet requirement, in the solver's scaled units
+CHUNK = 1 << 20  # numbers in one batch of differences (8 MiB): bounds the heuristics' memory
 
 
 class Evaluator:
@@ -21,13 +22,24 @@ class Evaluator:
     def __init__(self, Q: np.ndarray, Y: list[np.ndarray], strict: bool, ftol: float) -> None:
         self.Q, self.Y, self.strict, self.ftol = Q, Y, strict, ftol
 
+    def _rows(self, m: int, xs: np.ndarray):
+        """xs (K×S) in chunks whose K×P×U differences stay within CHUNK numbers: a
+        neighbourhood at 64 species and 256 strategies is otherwise a 277 MB temporary."""
+        xs = np.atleast_2d(xs)
+        step = max(1, CHUNK // max(1, self.Y[m].size))
+        for i in range(0, len(xs), step):
+            traits = xs[i:i + step] @ self.Q  # K×U
+            yield self.Y[m][None, :, :] - traits[:, None, :]  # K×P×U
+
     def costs(self, m: int, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cost and best strategy of task m for each row of xs (K×S); inf where none is met."""
-        traits = np.atleast_2d(xs) @ self.Q  # K×U
-        D = self.Y[m][None, :, :] - traits[:, None, :]  # K×P×U
-        err = np.einsum("kpu,kpu->kp", D, D)
-        if self.strict:
-            err = np.where((D <= self.ftol).all(axis=2), err, np.inf)
+        out = []
+        for D in self._rows(m, xs):
+            err = np.einsum("kpu,kpu->kp", D, D)
+            if self.strict:
+                err = np.where((D <= self.ftol).all(axis=2), err, np.inf)
+            out.append(err)
+        err = np.concatenate(out)
         r = err.argmin(axis=1)
         return err[np.arange(len(r)), r], r
 
@@ -37,13 +49,14 @@ class Evaluator:
         Finite everywhere, so a search that starts from an allocation missing requirements
         (strict mode) is led towards one meeting them instead of being stuck at inf.
         """
-        traits = np.atleast_2d(xs) @ self.Q
-        D = self.Y[m][None, :, :] - traits[:, None, :]
-        err = np.einsum("kpu,kpu->kp", D, D)
-        if self.strict:
-            short = np.maximum(D - self.ftol, 0.0)
-            err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
-        return err.min(axis=1)
+        out = []
+        for D in self._rows(m, xs):
+            err = np.einsum("kpu,kpu->kp", D, D)
+            if self.strict:
+                short = np.maximum(D - self.ftol, 0.0)
+                err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
+            out.append(err.min(axis=1))
+        return np.concatenate(out)
 
     def total(self, X: np.ndarray) -> tuple[float, np.ndarray]:
         out = [self.costs(m, X[m]) for m in range(X.shape[0])]
@@ -105,6 +118,8 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     step costs one or two batches whatever the number of tasks.
     """
     X = X.copy()
+    if time.perf_counter() > deadline:  # even the first neighbourhoods cost: at 32 tasks ×
+        return X, ev.total(X)[0]  # 64 species they are 135,000 evaluations
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
     swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b

@@ -23,6 +23,7 @@ primal-dual point, which is valid whatever the QP tolerance ("safeguarded bound"
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -373,10 +374,12 @@ def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray
 
 
 def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
-            ftol: float = 0.0, weights: bool = False):
+            ftol: float = 0.0, weights: bool = False, deadline: float | None = None):
     """The strict program's hull LP: None if it has no point, else its counts per task (M×S)
     at least total overshoot of the requirements, a start for rounding heuristics; with
-    `weights`, (counts, per task the LP's weight z_m^r of each candidate).
+    `weights`, (counts, per task the LP's weight z_m^r of each candidate).  HiGHS stops at
+    `deadline` (time.perf_counter), so that a large LP cannot overrun the caller's limit; the
+    answer is then undecided, (None, None), which only a caller asking for `weights` may get.
 
     Variables w_m^r (S each) and z_m^r per (task, strategy): w_m^r ≤ N z_m^r,
     Qᵀw_m^r ≥ ŷ_m^(r) z_m^r, Σ_r z_m^r = 1, Σ_{m,r} w_m^r ≤ N.  Built sparse, so it stays
@@ -390,26 +393,25 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
     n = K * (S + 1)  # w blocks first, then the z's
     w = np.arange(K * S).reshape(K, S)
     z = K * S + np.arange(K)
-    rows, cols, vals = [], [], []
-    row = 0
-    for k in range(K):  # w − N z ≤ 0
-        rows += list(range(row, row + S)) * 2
-        cols += list(w[k]) + [z[k]] * S
-        vals += [1.0] * S + list(-N.astype(float))
-        row += S
     y = np.array([np.maximum(candidates[m][r] - ftol, 0.0) for m, r in pairs])
-    for k in range(K):  # −Qᵀw + ŷ z ≤ 0
-        for u in range(U):
-            rows += [row] * (S + 1)
-            cols += list(w[k]) + [z[k]]
-            vals += list(-Q[:, u]) + [float(y[k, u])]
-            row += 1
-    for s in range(S):  # Σ w_s ≤ N_s
-        rows += [row] * K
-        cols += list(w[:, s])
-        vals += [1.0] * K
-        row += 1
-    b_ub = np.r_[np.zeros(row - S), N.astype(float)]
+    Nf = N.astype(float)
+    # rows k·S + s: w_ks − N_s z_k ≤ 0
+    cap = np.arange(K * S).reshape(K, S)
+    # rows K·S + k·U + u: −Σ_s Q_su w_ks + ŷ_ku z_k ≤ 0
+    req = K * S + np.arange(K * U).reshape(K, U)
+    # rows K·S + K·U + s: Σ_k w_ks ≤ N_s
+    team = K * S + K * U + np.arange(S)
+    rows = np.concatenate([cap.ravel(), cap.ravel(),
+                           np.repeat(req, S, axis=1).ravel(), req.ravel(),
+                           np.broadcast_to(team, (K, S)).ravel()])
+    cols = np.concatenate([w.ravel(), np.repeat(z, S),
+                           np.repeat(w, U, axis=0).reshape(K, U, S).ravel(), np.repeat(z, U),
+                           w.ravel()])
+    vals = np.concatenate([np.ones(K * S), -np.tile(Nf, K),
+                           np.broadcast_to(-Q.T, (K, U, S)).ravel(), y.ravel(),
+                           np.ones(K * S)])
+    row = K * S + K * U + S
+    b_ub = np.r_[np.zeros(row - S), Nf]
     A_ub = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
     M = len(candidates)
     eq_rows = [m for m, _ in pairs]
@@ -417,10 +419,15 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
     ub = np.r_[np.tile(N.astype(float), K), np.ones(K)]
     # least total overshoot: a point near the requirements, for rounding heuristics
     c = np.r_[np.tile(Q.sum(axis=1), K), -y.sum(axis=1)]
+    options = {} if deadline is None else \
+        {"time_limit": max(deadline - time.perf_counter(), 1e-3)}
     res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.ones(M),
-                  bounds=np.c_[np.zeros(n), ub], method="highs")
+                  bounds=np.c_[np.zeros(n), ub], method="highs", options=options)
     if res.status == 2:
         return None
+    if res.status == 1:  # the time limit: feasibility undecided
+        assert weights, "an undecided LP cannot answer `infeasible`"
+        return None, None
     X = np.zeros((M, S))
     Z = [np.zeros(Ym.shape[0]) for Ym in candidates]
     if res.x is not None:

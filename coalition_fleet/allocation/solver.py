@@ -497,15 +497,18 @@ class _Tree:
 
 
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
-                   limit: int = 3000) -> bool:
+                   limit: int = 1000, expand: int = 50_000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
     Σ_m Qᵀx_m ≤ QᵀN, the strict program is then infeasible.  A necessary condition only, and
     cheap: as tasks are added, partial sums that exceed the team's reach are dropped, and so
-    are those another partial sum undercuts in every trait; past `limit` partial sums it
-    answers True and leaves the question to the hull LP.
+    are those another partial sum undercuts in every trait; past `limit` partial sums, or
+    when the next task would make more than `expand` (memory: the Pareto filter holds
+    limit² × traits booleans), it answers True and leaves the question to the hull LP.
     """
     sums = np.zeros((1, len(reach)))
     for Ym in Y:
+        if len(sums) * len(Ym) > expand:
+            return True
         sums = (sums[:, None, :] + np.maximum(Ym - ftol, 0.0)[None, :, :]).reshape(-1, len(reach))
         sums = sums[(sums <= reach + ftol).all(axis=1)]
         if not len(sums):
@@ -540,7 +543,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         cands = [Ym[(Ym <= reach + ftol).all(axis=1)] for Ym in Y]
         if not all(len(c) for c in cands) or not _fits_together(cands, reach, ftol):
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
-        lp = hull_lp(Q, N, cands, ftol, weights=True)
+        # at most half of strict's share of the time: HiGHS can overrun its limit by a second
+        # on the largest LPs, and the search still needs the rest
+        now = time.perf_counter()
+        until = now + ((give_up or (work.deadline,))[0] - now) / 2
+        lp = hull_lp(Q, N, cands, ftol, weights=True,
+                     deadline=until if np.isfinite(until) else None)
         if lp is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
         lp_point, lp_weights = lp
