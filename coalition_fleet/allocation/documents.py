@@ -56,6 +56,7 @@ def _validator(kind: str):
 
 
 MAX_REASON = 300  # characters: a reason quotes what was sent, it does not repeat it
+MAX_DOCUMENT_BYTES = 16 * 1024 * 1024  # a JSON file (docs/limits.md); the bus caps at 64 KiB
 
 
 def one_line(reason: str) -> str:
@@ -80,6 +81,7 @@ def validate(doc: Any, kind: str) -> None:
     integers beyond 64 bits)."""
     if not isinstance(doc, dict):
         raise ValueError(f"{kind}: expected a JSON object, got {type(doc).__name__}")
+    _sizes_first(doc, kind)
     try:
         _finite(doc, kind, [])
         error = jsonschema.exceptions.best_match(_validator(kind).iter_errors(doc))
@@ -88,6 +90,16 @@ def validate(doc: Any, kind: str) -> None:
     if error is not None:
         where = _path(error.absolute_path)
         raise ValueError(one_line(f"{kind}: {where + ': ' if where else ''}{error.message}"))
+
+
+def _sizes_first(doc: dict, kind: str) -> None:
+    """The schema's maxItems on top-level arrays, checked before anything walks them: a
+    million tasks took 14 s of schema validation to end in a 10 MB error line."""
+    for key, sub in schema(kind).get("properties", {}).items():
+        limit, value = sub.get("maxItems"), doc.get(key)
+        if limit is not None and isinstance(value, list) and len(value) > limit:
+            raise ValueError(f"{kind}: {key}: {len(value)} items, at most {limit} are allowed "
+                             "(docs/limits.md)")
 
 
 def _finite(value: Any, kind: str, at: list) -> None:
@@ -107,6 +119,10 @@ def _finite(value: Any, kind: str, at: list) -> None:
 def load_json(path: str | Path) -> Any:
     """Read a JSON file; unreadable or malformed files become one-line ValueErrors."""
     try:
+        size = Path(path).stat().st_size
+        if size > MAX_DOCUMENT_BYTES:
+            raise ValueError(f"{path}: {size} bytes, at most {MAX_DOCUMENT_BYTES} are allowed "
+                             "(docs/limits.md)")
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)

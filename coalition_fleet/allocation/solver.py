@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
+from coalition_fleet.allocation.limits import check_problem
 from coalition_fleet.allocation.relaxation import (
     HullRelaxation,
     NodeSolution,
@@ -673,6 +674,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if time_limit_s is None and node_limit is None:
         raise ValueError("allocate needs a time limit or a node limit (or both)")
+    check_problem(Q, N, Y)  # sizes and ranges, before any work
     t0 = time.perf_counter()
     seconds = np.inf if time_limit_s is None else float(time_limit_s)
     limit = np.inf if node_limit is None else int(node_limit)

@@ -62,6 +62,7 @@ import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import pdist, squareform
 from sklearn.base import BaseEstimator
 
+from coalition_fleet.allocation.limits import MAX_DEMONSTRATIONS
 from coalition_fleet.allocation.model import Demonstration, StrategyLibrary, TaskStrategies
 
 LINKAGES = ("ward", "average", "complete", "single")
@@ -147,6 +148,9 @@ class StrategyLearner(BaseEstimator):
     ) -> StrategyLearner:
         """Cluster every task's aggregated traits y_m^(i) (eq. demo_trait_agg) into strategies."""
         self._check_params()
+        if len(demonstrations) > MAX_DEMONSTRATIONS:
+            raise ValueError(f"{len(demonstrations)} demonstrations: at most "
+                             f"{MAX_DEMONSTRATIONS} are allowed (docs/limits.md)")
         traits, tasks = tuple(traits), tuple(tasks)
         fixed = self.n_strategies
         if isinstance(fixed, dict) and (unknown := sorted(set(fixed) - set(tasks))):

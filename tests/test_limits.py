@@ -1,0 +1,142 @@
+"""Documented limits (docs/limits.md), checked before any work, with one-line refusals; and
+the largest problem allowed solves within a memory cap (issue 15, finding 1)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import zenoh
+from coalition_agent import client_config
+from support.fleet import ROOT, TASKS, free_port, subscribed
+
+from coalition_fleet import allocate
+from coalition_fleet.allocation import limits
+from coalition_fleet.allocation.documents import schema
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.demo import robotarium_library
+from coalition_fleet.protocol import Keys
+
+
+def test_the_schemas_carry_the_same_limits_as_the_code():
+    problem = schema("problem")
+    props, defs = problem["properties"], problem["$defs"]
+    assert props["tasks"]["maxItems"] == limits.MAX_TASKS
+    assert props["species"]["maxItems"] == limits.MAX_SPECIES
+    assert props["traits"]["maxItems"] == limits.MAX_TRAITS
+    assert defs["vector"]["maxItems"] == limits.MAX_TRAITS
+    assert defs["vector"]["items"]["maximum"] == limits.MAX_VALUE
+    assert defs["species"]["properties"]["count"]["maximum"] == limits.MAX_COUNT
+    assert defs["task"]["properties"]["strategies"]["maxItems"] == limits.MAX_STRATEGIES
+    strategies = schema("strategies")["properties"]
+    assert strategies["tasks"]["maxItems"] == limits.MAX_TASKS
+    assert strategies["traits"]["maxItems"] == limits.MAX_TRAITS
+    demos = schema("demonstrations")["properties"]["demonstrations"]
+    assert demos["maxItems"] == limits.MAX_DEMONSTRATIONS
+    assert demos["items"]["properties"]["species"]["maxItems"] == limits.MAX_SPECIES
+
+
+def _problem(M, S, U, P, value=1.0, count=5):
+    return np.full((S, U), value), np.full(S, count), [np.full((P, U), value)] * M
+
+
+@pytest.mark.parametrize(("shape", "named"), [
+    (dict(M=33, S=2, U=2, P=1), "33 tasks: at most 32"),
+    (dict(M=1, S=800, U=2, P=1), "800 species: at most 64"),
+    (dict(M=1, S=2, U=33, P=1), "33 traits: at most 32"),
+    (dict(M=1, S=2, U=2, P=257), "257 strategies of task 0: at most 256"),
+    (dict(M=5, S=2, U=2, P=256), "1280 strategies in all: at most 1024"),
+    (dict(M=1, S=2, U=2, P=1, count=10_001), "within [0, 10000]"),
+    (dict(M=1, S=2, U=2, P=1, count=-1), "within [0, 10000]"),
+    (dict(M=1, S=2, U=2, P=1, value=1e300), "within [0, 1e+09]"),
+    (dict(M=1, S=2, U=2, P=1, value=np.nan), "finite"),
+])
+def test_allocate_refuses_what_is_beyond_its_limits_in_one_line(shape, named):
+    with pytest.raises(ValueError) as err:
+        allocate(*_problem(**shape), time_limit_s=1.0)
+    assert named in str(err.value) and "\n" not in str(err.value)
+
+
+def _document(S, M=1):
+    return {"traits": ["payload"],
+            "species": [{"name": f"s{k}", "count": 1, "traits": [1.0]} for k in range(S)],
+            "tasks": [{"name": f"t{m}", "strategies": [[1.0]]} for m in range(M)]}
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "coalition_fleet.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize(("doc", "named"), [
+    (_document(800), "species: 800 items, at most 64"),
+    (_document(1, M=300_000), "tasks: 300000 items, at most 32"),  # before the schema walks them
+    ({**_document(2), "species": [{"name": "a", "count": 1, "traits": [1e300]}]},
+     "greater than the maximum of 1000000000"),
+])
+def test_the_cli_refuses_oversized_problems_with_exit_2_and_one_line(tmp_path, doc, named):
+    f = tmp_path / "problem.json"
+    f.write_text(json.dumps(doc))
+    out = _cli("solve", str(f))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0], out.stderr
+
+
+def test_the_cli_refuses_a_file_over_16_mib_unread(tmp_path):
+    f = tmp_path / "problem.json"
+    with f.open("wb") as out:
+        out.truncate(16 * 1024 * 1024 + 1)  # sparse: nothing to parse, nothing read
+    out = _cli("solve", str(f))
+    assert out.returncode == 2 and "at most 16777216" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_the_solve_query_refuses_800_species_and_the_coordinator_answers_on():
+    """The 57 KB query that once took the coordinator to 3 GiB and a kill."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("robotarium")
+    doc = _document(800)
+    doc["species"] = [{"name": f"s{k}", "count": 3, "traits": [float(k % 7)]}
+                      for k in range(800)]
+    with Coordinator("robotarium", TASKS, robotarium_library(), router_config([ep])), \
+            zenoh.open(client_config([ep])) as s:
+        assert subscribed(s, keys.agent("x", "advertisement"))
+        reply = next(iter(s.get(keys.coordinator("solve"), payload=json.dumps(doc).encode(),
+                                timeout=30)))
+        assert reply.err is not None
+        reason = reply.err.payload.to_bytes().decode()
+        assert "800 items, at most 64" in reason and "\n" not in reason
+        status = json.loads(next(iter(s.get(keys.coordinator("status"), timeout=10)))
+                            .ok.payload.to_bytes())
+        assert status["rejections"]["total"] >= 1
+
+
+MAX_SIZE = """
+import resource, sys
+import numpy as np
+resource.setrlimit(resource.RLIMIT_AS, (CAP, CAP))
+from coalition_fleet import allocate
+from coalition_fleet.paper.instances import numerical_design
+M, S, U, P = SHAPE
+inst = numerical_design(np.random.default_rng(0), 1, S=S, U=U, M=M, P=P)[0]
+a = allocate(inst.Q, inst.N, inst.Y, time_limit_s=10.0)
+print(a.status, a.objective is not None)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", [(4, 64, 32, 256), (32, 64, 32, 32)])
+def test_the_largest_problems_allowed_solve_within_a_1_2_gib_address_space(shape):
+    """Address space, not resident memory, is what RLIMIT_AS caps: a 10 s solve of the
+    largest problems peaked at 0.96 GB of it (0.5 GB resident); with the heuristics' batches
+    unchunked, (4, 64, 32, 256) peaked at 1.39 GB (1.13 GB resident) and fails here."""
+    code = MAX_SIZE.replace("CAP", str(int(1.2 * 2**30))).replace("SHAPE", repr(shape))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    status, found = out.stdout.split()
+    assert status in ("optimal", "time_limit") and found == "True"
