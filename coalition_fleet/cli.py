@@ -191,10 +191,13 @@ def cmd_coordinator(args) -> int:
 
     from coalition_fleet.allocation.documents import parse_strategies
     from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.fleets import read_tasks
+    from coalition_fleet.fleets import read_fleet, read_tasks
 
     tasks = read_tasks(args.tasks)
     library = parse_strategies(load_json(args.strategies))
+    species = None
+    if args.species:  # the fleet's species and their reference traits; counts unused
+        species = {s.name: s.traits for s in read_fleet(args.species).species}
     config = router_config(args.listen or ["tcp/127.0.0.1:7447"], args.connect or [],
                            args.zenoh_config)
     console = _console()
@@ -206,7 +209,7 @@ def cmd_coordinator(args) -> int:
     if not 0.0 <= args.improve_threshold <= 1.0:
         raise UserError("--improve-threshold must be in [0, 1]")
     with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping,
-                     mavlink_lost_after_s=args.mavlink_lost_after,
+                     species=species, mavlink_lost_after_s=args.mavlink_lost_after,
                      planning_budget_s=args.planning_budget,
                      improve_threshold=args.improve_threshold) as c:
         rec = None
@@ -497,6 +500,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=("species", "traits"), default="species")
+    co.add_argument("--species", metavar="FLEET.toml",
+                    help="the fleet's species and their reference traits (counts unused): "
+                         "robots naming another species, or joining with other traits, are "
+                         "refused (default: each species' first member sets its traits)")
     co.add_argument("--mavlink-lost-after", type=float, default=3.0, metavar="S",
                     help="an aerial unit whose autopilot sends no HEARTBEAT for this long is "
                          "planned around (default 3)")

@@ -100,3 +100,65 @@ def test_an_improvement_moves_robots_only_past_the_threshold():
     assert not moved and kept.objective == worse.objective and status in ("kept", "optimal")
     better, status, moved = planning.settle(worse, final, threshold=1e-6)
     assert moved and better is final and status == "optimal"
+
+
+def test_configured_species_cannot_be_taken_over_by_a_first_member_with_false_traits():
+    """Issue 15, finding 3: a species' reference came from its first member, so an attacker
+    joining first with fake traits got the real robots refused, again after a restart."""
+    species = {sp.name: dict(sp.traits) for sp in FLEET.species}
+    for _restart in range(2):  # a restarted coordinator loads the same configuration
+        m = Membership.of(tuple(LIBRARY.traits), species=species)
+        fake = {t: 2 * v + 1 for t, v in species["ground"].items()}
+        m.appeared("ground-x")
+        try:
+            m.admit(Agent("ground-x", "ground", fake))
+            raise AssertionError("a member with false traits was admitted")
+        except ValueError as exc:
+            assert "disagree with the species' reference" in str(exc)
+        try:
+            m.admit(Agent("ghost-1", "ghost", species["ground"]))
+            raise AssertionError("an unconfigured species was admitted")
+        except ValueError as exc:
+            assert "not configured" in str(exc)
+        for aid, sp in FLEET.agents():  # every real member is admitted
+            m.appeared(aid)
+            assert m.admit(Agent(aid, sp.name, dict(sp.traits)))
+        assert len(m.planned().agents) == 13
+        # the species' reference stays the configured one when all its members leave
+        for aid, sp in FLEET.agents():
+            if sp.name == "ground":
+                m.vanished(aid)
+        m.appeared("ground-y")
+        try:
+            m.admit(Agent("ground-y", "ground", fake))
+            raise AssertionError("an emptied species took a false reference")
+        except ValueError:
+            pass
+
+
+def test_variant_species_are_capped_and_a_member_beyond_the_cap_leaves_the_team():
+    """Issue 15, finding 1: 1,000 robots with distinct drifting traits, each its own variant,
+    took the coordinator to 23 GB; variants are capped at MAX_VARIANTS now."""
+    from coalition_fleet.coordinator.membership import MAX_VARIANTS
+
+    traits = tuple(LIBRARY.traits)
+    base = dict(FLEET.species[0].traits)
+    m = Membership.of(traits)
+    n = MAX_VARIANTS + 5
+    for i in range(n + 1):
+        m.appeared(f"r-{i}")
+        assert m.admit(Agent(f"r-{i}", "ground", base))
+    refused = 0
+    for i in range(1, n + 1):  # each member drifts to traits of its own
+        drifted = {t: v * (1 + 0.01 * i) for t, v in base.items()}
+        try:
+            m.admit(Agent(f"r-{i}", "ground", drifted))
+        except ValueError as exc:
+            refused += 1
+            assert f"at most {MAX_VARIANTS} are allowed" in str(exc)
+            assert f"r-{i}" not in m.registry.agents  # planned without it
+    assert refused == n - MAX_VARIANTS
+    team, members = m.planned().team()
+    assert len(team.species) == MAX_VARIANTS + 1 and sum(team.N) == MAX_VARIANTS + 1
+    # back to its species' traits, a refused robot is admitted again
+    assert m.admit(Agent(f"r-{n}", "ground", base))

@@ -364,6 +364,36 @@ def test_the_coordinator_and_an_agent_work_end_to_end_under_access_control(bus, 
         assert wait(lambda: "alpha" not in c.registry.agents)  # its leaving passed too
 
 
+def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
+    """Issue 15, finding 3: a species' reference came from its first member, so a robot
+    that joined first with fake traits got its species' real robots refused, and could race
+    to be first again after a coordinator restart.  With the species configured it is the
+    one refused, before and after the restart."""
+    bus.router()
+    species = {name: dict(sp.traits) for name, sp in SPECIES.items()}
+    real = SPECIES["ground"].traits
+    fake = {t: 10 * v + 1 for t, v in real.items()}
+
+    def agent(aid, traits):
+        return FleetAgent("robotarium", aid, "ground", traits, advertise_every_s=0,
+                          config=client_config(config_file=str(
+                              configure(bus.tmp, f"agent-{aid}.json5", bus.port))))
+
+    for _start in ("first", "after a restart"):
+        config = router_config(config_file=str(configure(bus.tmp, "coordinator.json5",
+                                                         bus.port)))
+        with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02,
+                         species=species) as c, agent("beta", fake):
+            assert wait(lambda: c.rejections.total >= 1), c.status()
+            with agent("alpha", real) as alpha:
+                assert wait(lambda: alpha.assignment is not None
+                            and "alpha" in c.plan.assignments, timeout=10), c.status()
+                assert "beta" not in c.registry.agents
+                reasons = c.status()["rejections"]
+                assert any("disagree with the species' reference" in r
+                           for r in reasons["recent"]), reasons
+
+
 def test_the_console_and_the_recorder_work_with_the_operator_and_recorder_users(bus, tmp_path):
     config = router_config(config_file=str(configure(bus.tmp, "router.json5", bus.port)))
     with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02) as c:

@@ -101,7 +101,8 @@ class Coordinator:
                  explain_alternatives: bool = True,
                  mavlink_lost_after_s: float = LOST_AFTER_S,
                  refusal_retry_s: float = REFUSAL_RETRY_S,
-                 settle_s: float = SETTLE_S) -> None:
+                 settle_s: float = SETTLE_S,
+                 species: dict[str, dict[str, float]] | None = None) -> None:
         self.keys = Keys(fleet)
         self.library = library
         self.traits = tuple(library.traits)
@@ -115,7 +116,9 @@ class Coordinator:
         self.refusal_retry_s = refusal_retry_s
         self.settle_s = settle_s
         # collaborators
-        self.members = Membership.of(self.traits, grouping)
+        # species: name → reference traits, from configuration (None: each species' first
+        # member sets its reference)
+        self.members = Membership.of(self.traits, grouping, species)
         self.election = Election()
         self.bridge = MavlinkBridge(lambda e: self._events.put(("vehicle", e)),
                                     lost_after_s=mavlink_lost_after_s)
@@ -391,10 +394,13 @@ class Coordinator:
             self._mark(f"agent {aid} lost")
 
     def _admit(self, agent: Agent, why: str) -> None:
+        member = agent.id in self.members.registry.agents
         try:
             changed = self.members.admit(agent)
         except ValueError as exc:
             self._reject(self.keys.agent(agent.id, "advertisement"), str(exc))
+            if member:  # its changed traits no longer fit: it left the team
+                self._mark(f"agent {agent.id} refused")
             return
         if changed:
             self._mark(why)

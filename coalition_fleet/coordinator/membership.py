@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_VALUE
 from coalition_fleet.allocation.model import Team
 
 GROUPINGS = ("species", "traits")
-MAX_TRAIT = 1e9  # larger values would swamp the solver's tolerances (schema maximum too)
+MAX_TRAIT = MAX_VALUE  # larger values would swamp the solver's tolerances (schema maximum too)
+MAX_VARIANTS = 16  # variant species (members whose traits changed) in the whole team
 
 
 @dataclass(frozen=True)
@@ -32,11 +35,17 @@ class Agent:
 class Registry:
     """Agents by id, grouped into species.
 
-    `grouping="species"`: by advertised species name.  An agent joining with traits that
-    disagree with its species' reference (the first member's) is rejected; a member whose
-    traits change at run time (a drained battery, a failed sensor) is kept, as a variant
-    species `<name>~<digest of its traits>` shared by members with the same change.
-    `grouping="traits"`: by identical trait vectors, whatever the names.
+    `grouping="species"`: by advertised species name.  A species' reference traits come
+    from configuration (`configure`, e.g. the coordinator's `--species FLEET.toml`) or, where
+    none is given, from its first member.  An agent joining with traits that disagree with
+    the reference is refused; with a configuration, so is one naming a species it lacks, and
+    a first member cannot set a false reference for the real ones.  A member whose traits
+    change at run time (a drained battery, a failed sensor) is kept, as a variant species
+    `<name>~<digest of its traits>` shared by members with the same change; at most
+    MAX_VARIANTS of them, and MAX_SPECIES species in all, so drifting traits cannot grow the
+    problem without bound (200 distinct variants once took a re-plan to 9 s, and 1,000 the
+    coordinator to 23 GB).  A member refused for that leaves the team until its traits fit.
+    `grouping="traits"`: by identical trait vectors, whatever the names (MAX_SPECIES).
     """
 
     traits: tuple[str, ...]
@@ -44,10 +53,26 @@ class Registry:
     rel_tol: float = 1e-9
     agents: dict[str, Agent] = field(default_factory=dict)
     reference: dict[str, dict[str, float]] = field(default_factory=dict)
+    configured: bool = False  # references are fixed by configuration, not by first members
+    # each member's species and how many members each species has, kept as they join and
+    # leave (a species' name depends only on its reference, fixed while it has members)
+    _names: dict[str, str] = field(default_factory=dict, repr=False)
+    _sizes: Counter = field(default_factory=Counter, repr=False)
 
     def __post_init__(self) -> None:
         if self.grouping not in GROUPINGS:
             raise ValueError(f"grouping must be one of {', '.join(GROUPINGS)}")
+
+    def configure(self, species: dict[str, dict[str, float]]) -> None:
+        """Fix every species and its reference traits (all of `traits` each)."""
+        if len(species) > MAX_SPECIES:
+            raise ValueError(f"{len(species)} species configured: at most {MAX_SPECIES}")
+        for name, traits in species.items():
+            missing = [t for t in self.traits if t not in traits]
+            if missing:
+                raise ValueError(f"configured species {name!r} lacks traits {missing}")
+        self.reference = {n: {t: float(v[t]) for t in self.traits} for n, v in species.items()}
+        self.configured = True
 
     def check(self, agent: Agent) -> None:
         """Raise ValueError (one line) if this advertisement cannot join the team."""
@@ -62,10 +87,31 @@ class Registry:
             if v < 0 or v > MAX_TRAIT:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is outside [0, {MAX_TRAIT:g}]")
         ref = self.reference.get(agent.species)
+        if self.grouping == "species" and self.configured and ref is None:
+            raise ValueError(f"agent {agent.id!r} names species {agent.species!r}, which is "
+                             "not configured")
         if self.grouping == "species" and agent.id not in self.agents and ref is not None \
                 and not self._same_traits(ref, agent.traits):
             raise ValueError(f"agent {agent.id!r} joins species {agent.species!r} with traits "
                              "that disagree with the species' reference")
+        self._check_room(agent)
+
+    def _check_room(self, agent: Agent) -> None:
+        """The species this agent would make (a variant, or a trait vector) must fit."""
+        name = self._species_name(agent)
+        sizes = Counter(self._sizes)
+        if agent.id in self._names:
+            sizes[self._names[agent.id]] -= 1
+        if sizes[name] > 0:
+            return
+        others = [n for n, k in sizes.items() if k > 0]
+        if len(others) >= MAX_SPECIES:
+            raise ValueError(f"agent {agent.id!r} would make species {len(others) + 1}: at "
+                             f"most {MAX_SPECIES} are allowed")
+        if self.grouping == "species" and "~" in name and \
+                sum("~" in o for o in others) >= MAX_VARIANTS:
+            raise ValueError(f"agent {agent.id!r}'s changed traits would make variant species "
+                             f"{MAX_VARIANTS + 1}: at most {MAX_VARIANTS} are allowed")
 
     def _same_traits(self, a: dict[str, float], b: dict[str, float]) -> bool:
         return all(math.isclose(a[t], b[t], rel_tol=self.rel_tol, abs_tol=1e-12)
@@ -78,18 +124,33 @@ class Registry:
         """Add or update an agent; True if the team changed (new agent or new traits)."""
         self.check(agent)
         old = self.agents.get(agent.id)
+        self._forget(agent.id)
         self.agents[agent.id] = agent
         self.reference.setdefault(agent.species, dict(agent.traits))
+        self._names[agent.id] = name = self._species_name(agent)
+        self._sizes[name] += 1
         return old is None or old.species != agent.species or not self._same(old, agent)
 
+    def _forget(self, agent_id: str) -> None:
+        name = self._names.pop(agent_id, None)
+        if name is not None:
+            self._sizes[name] -= 1
+            if not self._sizes[name]:
+                del self._sizes[name]
+
     def remove(self, agent_id: str) -> bool:
+        self._forget(agent_id)
         agent = self.agents.pop(agent_id, None)
-        if agent is not None and not any(a.species == agent.species
-                                         for a in self.agents.values()):
+        if agent is not None and not self.configured and \
+                not any(a.species == agent.species for a in self.agents.values()):
             self.reference.pop(agent.species, None)  # the next member sets it afresh
         return agent is not None
 
     def species_of(self, agent: Agent) -> str:
+        return self._species_name(agent)
+
+    def _species_name(self, agent: Agent) -> str:
+        """The species `agent` belongs to, as it advertises itself now."""
         vector = ",".join(f"{agent.traits[t]:.12g}" for t in self.traits)
         if self.grouping == "traits":
             return "traits:" + vector
@@ -107,9 +168,11 @@ class Registry:
 
     def snapshot(self, ids) -> Registry:
         """A copy holding only `ids` (same species references, so variants stay variants)."""
-        out = Registry(self.traits, self.grouping, self.rel_tol)
+        out = Registry(self.traits, self.grouping, self.rel_tol, configured=self.configured)
         out.agents = {a: self.agents[a] for a in ids if a in self.agents}
         out.reference = dict(self.reference)
+        out._names = {a: self._names[a] for a in out.agents if a in self._names}
+        out._sizes = Counter(out._names.values())
         return out
 
     def team(self) -> tuple[Team, dict[str, list[str]]]:
@@ -143,8 +206,12 @@ class Membership:
     last_advert: dict[str, bytes] = field(default_factory=dict)  # last accepted payload
 
     @classmethod
-    def of(cls, traits: tuple[str, ...], grouping: str = "species") -> Membership:
-        return cls(Registry(traits, grouping))
+    def of(cls, traits: tuple[str, ...], grouping: str = "species",
+           species: dict[str, dict[str, float]] | None = None) -> Membership:
+        registry = Registry(traits, grouping)
+        if species is not None:
+            registry.configure(species)
+        return cls(registry)
 
     def available(self, aid: str) -> bool:
         """Present, admitted, holding on to its work, and (if aerial) with a working link."""
@@ -186,8 +253,13 @@ class Membership:
         return again
 
     def admit(self, agent: Agent) -> bool:
-        """Join or update the team; True if it changed.  ValueError (one line) if refused."""
-        changed = self.registry.upsert(agent)
+        """Join or update the team; True if it changed.  ValueError (one line) if refused:
+        a member refused (its changed traits no longer fit) leaves the team."""
+        try:
+            changed = self.registry.upsert(agent)
+        except ValueError:
+            self.registry.remove(agent.id)
+            raise
         if changed:
             self.released.discard(agent.id)
             self.mission_refused.pop(agent.id, None)
