@@ -162,3 +162,21 @@ def test_variant_species_are_capped_and_a_member_beyond_the_cap_leaves_the_team(
     assert len(team.species) == MAX_VARIANTS + 1 and sum(team.N) == MAX_VARIANTS + 1
     # back to its species' traits, a refused robot is admitted again
     assert m.admit(Agent(f"r-{n}", "ground", base))
+
+
+def test_advertisements_without_presence_expire_and_stay_bounded():
+    """Issue 15, finding 9: advertisements without a liveliness token were never freed (1M
+    of them held 97 MiB); they wait at most WAITING_S, and at most MAX_WAITING of them."""
+    from coalition_fleet.coordinator.membership import MAX_WAITING, WAITING_S
+
+    m = Membership.of(tuple(LIBRARY.traits))
+    sp = FLEET.species[0]
+    m.advertised(Agent("late", sp.name, dict(sp.traits)), None, now=0.0)
+    assert m.appeared("late") is not None  # its presence came in time: admitted as usual
+    for i in range(MAX_WAITING + 500):
+        m.advertised(Agent(f"ghost-{i}", sp.name, dict(sp.traits)), None, now=1.0)
+    assert len(m.waiting) == MAX_WAITING and m.expired == 500
+    assert len(m.adverts) == MAX_WAITING + 1 and len(m.holds) == MAX_WAITING + 1
+    m.advertised(Agent("fresh", sp.name, dict(sp.traits)), "t", now=2.0 + WAITING_S)
+    assert list(m.waiting) == ["fresh"] and set(m.adverts) == {"late", "fresh"}
+    assert m.appeared("ghost-3") is None  # too late: it must advertise again

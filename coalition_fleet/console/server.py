@@ -38,6 +38,7 @@ from coalition_fleet.protocol import Keys, Rejections, decode, encode
 
 log = logging.getLogger("coalition_fleet.console.server")
 STATUS_EVERY_S = 1.0
+MAX_AGENTS = 10_000  # rows in the fleet table (a fleet file's most); newcomers beyond: refused
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
 SUBJECTS = ("advertisement/1", "mission/1")  # about one agent, named by the key it came on
 
@@ -151,6 +152,9 @@ class Console:
         if aid is None:
             return
         with self._lock:
+            if aid not in self.agents and len(self.agents) >= MAX_AGENTS:
+                self.rejections.add(self.keys.agent(aid, "alive"), f"more than {MAX_AGENTS} agents")
+                return
             a = self.agents.setdefault(aid, {"id": aid, "species": None, "traits": {}})
             was = a.get("online")
             a["online"], a["since"] = online, time.time()
@@ -183,6 +187,10 @@ class Console:
     def _on_advert(self, msg: dict) -> None:
         aid = msg["id"]
         with self._lock:
+            if aid not in self.agents and len(self.agents) >= MAX_AGENTS:
+                self.rejections.add(self.keys.agent(aid, "advertisement"),
+                                    f"more than {MAX_AGENTS} agents")
+                return
             a = self.agents.setdefault(aid, {"id": aid, "online": None})
             before = a.get("traits")
             if a.get("species") == msg["species"] and before == msg["traits"]:

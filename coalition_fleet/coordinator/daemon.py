@@ -448,8 +448,7 @@ class Coordinator:
             self._mark(f"agent {aid} restarted")
         known = aid in m.registry.agents
         held = msg.get("holds")
-        m.adverts[aid] = agent
-        m.holds[aid] = held.get("task") if held else None
+        m.advertised(agent, held.get("task") if held else None, time.monotonic())
         if aid in m.alive:
             self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
         if m.registry.agents.get(aid) == agent:
@@ -612,7 +611,9 @@ class Coordinator:
                              self.bridge.link_stats(), self.mission_errors,
                              self._rejections, self.plans_made, self.events)
         out["adverts"] = {"applied": self._applied_adverts, "repeats": self._repeats.value,
-                          "dropped_in_floods": self._dropped.value}
+                          "dropped_in_floods": self._dropped.value,
+                          "waiting": len(self.members.waiting),
+                          "expired_unpresent": self.members.expired}
         return out
 
     # ------------------------------------------------------------------ leadership

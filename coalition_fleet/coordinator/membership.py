@@ -19,6 +19,8 @@ from coalition_fleet.allocation.model import Team
 GROUPINGS = ("species", "traits")
 MAX_TRAIT = MAX_VALUE  # larger values would swamp the solver's tolerances (schema maximum too)
 MAX_VARIANTS = 16  # variant species (members whose traits changed) in the whole team
+MAX_WAITING = 10_000  # advertisements kept for agents whose presence has not come (yet)
+WAITING_S = 10.0  # ... and for at most this long: a live agent re-advertises every 2 s
 
 
 @dataclass(frozen=True)
@@ -204,6 +206,10 @@ class Membership:
     mission_refused: dict[str, tuple[str, float]] = field(default_factory=dict)  # why, retry at
     acks: dict[str, int] = field(default_factory=dict)  # plan number each acknowledged
     last_advert: dict[str, bytes] = field(default_factory=dict)  # last accepted payload
+    # agents that advertised without presence, oldest first, with when: bounded, so that
+    # advertisements nobody stands behind cannot pile up (1M of them once held 97 MiB)
+    waiting: dict[str, float] = field(default_factory=dict)
+    expired: int = 0  # advertisements dropped from `waiting`
 
     @classmethod
     def of(cls, traits: tuple[str, ...], grouping: str = "species",
@@ -227,16 +233,35 @@ class Membership:
         """Whether `payload` is the periodic repeat of an advertisement already applied."""
         return self.last_advert.get(aid) == payload
 
+    def advertised(self, agent: Agent, holds: str | None, now: float) -> None:
+        """Keep an agent's latest valid advertisement (and the task it says it holds); one
+        without presence waits for it, at most WAITING_S and MAX_WAITING of them."""
+        self.adverts[agent.id] = agent
+        self.holds[agent.id] = holds
+        if agent.id in self.alive:
+            return
+        self.waiting.pop(agent.id, None)
+        self.waiting[agent.id] = now
+        while self.waiting:
+            aid, since = next(iter(self.waiting.items()))
+            if len(self.waiting) <= MAX_WAITING and now - since <= WAITING_S:
+                break
+            del self.waiting[aid]
+            self.adverts.pop(aid, None)
+            self.holds.pop(aid, None)
+            self.expired += 1
+
     def appeared(self, aid: str) -> Agent | None:
         """A presence token appeared; returns its advertisement to admit, if one came first."""
         self.alive.add(aid)
+        self.waiting.pop(aid, None)
         return self.adverts.get(aid)
 
     def vanished(self, aid: str) -> bool:
         """A presence token went away: forget the agent; True if the team changed."""
         self.alive.discard(aid)
         for table in (self.acks, self.sessions, self.adverts, self.holds, self.last_advert,
-                      self.mission_refused):
+                      self.mission_refused, self.waiting):
             table.pop(aid, None)
         self.released.discard(aid)
         self.vehicle_lost.discard(aid)
