@@ -16,6 +16,11 @@ from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key 
 from coalition_fleet.allocation.documents import one_line, validate
 
 MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
+# ... except the coordinator's fleet-wide messages, which grow with the fleet: a plan names
+# every robot, up to three times (10,000 robots, the most a coordinator admits, with ids of
+# 64 characters, the longest allowed, make at most about 2.1 MB)
+MAX_FLEET_PAYLOAD = 4 * 1024 * 1024
+FLEET_WIDE = frozenset({"plan/1", "explanation/1", "task_set/1"})
 MAX_CLASSES = 64  # classes of rejection reasons counted apart; the rest count as "other"
 MESSAGES = {  # schema tag → schema document kind
     "advertisement/1": "advertisement",
@@ -30,14 +35,24 @@ MESSAGES = {  # schema tag → schema document kind
     "task_set/1": "task-set",
     "mission/1": "mission",
 }
-__all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MESSAGES", "encode", "decode",
-           "Rejections"]
+__all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD", "MESSAGES",
+           "encode", "decode", "payload_limit", "Rejections"]
+
+
+def payload_limit(tag: str) -> int:
+    """The largest payload of message type `tag` that peers accept (docs/limits.md)."""
+    return MAX_FLEET_PAYLOAD if tag in FLEET_WIDE else MAX_PAYLOAD
 
 
 def encode(message: dict) -> bytes:
-    """msgpack bytes of a message, validated first (a bug here is ours, not the peer's)."""
+    """msgpack bytes of a message, validated first (a bug here is ours, not the peer's),
+    and never larger than its receivers accept."""
     decode_checked(message)
-    return msgpack.packb(message, use_bin_type=True)
+    payload = msgpack.packb(message, use_bin_type=True)
+    if len(payload) > payload_limit(message["schema"]):
+        raise ValueError(f"{message['schema']} of {len(payload)} bytes exceeds "
+                         f"{payload_limit(message['schema'])}")
+    return payload
 
 
 def decode(payload: bytes, expect: str) -> dict:
@@ -46,8 +61,8 @@ def decode(payload: bytes, expect: str) -> dict:
     Raises ValueError with a one-line reason for anything malformed, oversized, of another
     type or against its schema.
     """
-    if len(payload) > MAX_PAYLOAD:
-        raise ValueError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    if len(payload) > payload_limit(expect):
+        raise ValueError(f"payload of {len(payload)} bytes exceeds {payload_limit(expect)}")
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types

@@ -222,7 +222,7 @@ def test_deep_nesting(tag, depth, as_map, field):
 
 @pytest.mark.parametrize("tag", TAGS)
 def test_oversized_and_foreign_payloads(tag):
-    _, reason = decoded(b"\x90" * (protocol.MAX_PAYLOAD + 1), tag)
+    _, reason = decoded(b"\x90" * (protocol.payload_limit(tag) + 1), tag)
     assert "exceeds" in reason
     other = next(t for t in TAGS if t != tag)
     _, reason = decoded(protocol.encode(VALID[other]), tag)

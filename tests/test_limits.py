@@ -140,3 +140,57 @@ def test_the_largest_problems_allowed_solve_within_a_1_2_gib_address_space(shape
     assert out.returncode == 0, out.stderr[-2000:]
     status, found = out.stdout.split()
     assert status in ("optimal", "time_limit") and found == "True"
+
+
+@pytest.mark.slow
+def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_path):
+    """Issue 15, finding 9: from about 6,500 robots the plan exceeded 64 KiB and the
+    recorder and the console dropped every plan.  Fleet-wide messages may be 4 MiB now, and
+    a coordinator admits at most 10,000 robots (ids of at most 64 characters), so a plan
+    always fits.  2,500 robots with 40-character ids make a plan over 64 KiB here: one
+    Zenoh session declaring 10,000 liveliness tokens took 75 s on this machine."""
+    from support.crowd import Crowd, Watcher
+    from support.fleet import FLEET, wait
+
+    from coalition_fleet.console.server import Console
+    from coalition_fleet.logs.recorder import Recorder
+    from coalition_fleet.protocol import MAX_PAYLOAD, encode
+
+    species = {sp.name: dict(sp.traits) for sp in FLEET.species}
+    names = list(species)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    n = 2_500
+    ids = [f"robot-of-a-large-fleet-at-the-site-{i:05d}" for i in range(n)]  # 40 characters
+    router = zenoh.open(router_config([ep]))
+    crowd, watcher = Crowd(ep, "robotarium", species), Watcher(ep, "robotarium")
+    session = zenoh.open(client_config([ep]))
+    rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
+    try:
+        for i, aid in enumerate(ids):  # present before the coordinator starts: one plan
+            crowd.join(aid, names[i % len(names)])
+        with Console("robotarium", [ep]) as console, \
+                Coordinator("robotarium", TASKS, robotarium_library(),
+                            router_config([f"tcp/127.0.0.1:{free_port()}"], [ep]),
+                            explain_alternatives=False) as c:
+            assert subscribed(crowd.session, c.keys.agent(ids[0], "advertisement"))
+            for aid in ids:
+                crowd.advertise(aid)
+
+            def full() -> bool:
+                m = c.plan.message
+                return bool(m) and sum(m.get("team", {}).values()) == n
+
+            assert wait(full, timeout=120), c.status()["adverts"]
+            number = c.plan.number
+            size = len(encode(c.plan.message))
+            assert size > MAX_PAYLOAD  # what was dropped before
+            assert wait(lambda: any(p["plan"] >= number for _, p in watcher.plans), 30)
+            assert wait(lambda: (console.plan or {}).get("plan", -1) >= number, 30)
+            assert wait(lambda: (rec.last(c.keys.plan) or {}).get("plan", -1) >= number, 30)
+            print(f"plan for {n} robots: {size} bytes")
+    finally:
+        crowd.close()
+        watcher.close()
+        rec.close()
+        session.close()
+        router.close()

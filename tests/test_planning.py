@@ -180,3 +180,18 @@ def test_advertisements_without_presence_expire_and_stay_bounded():
     m.advertised(Agent("fresh", sp.name, dict(sp.traits)), "t", now=2.0 + WAITING_S)
     assert list(m.waiting) == ["fresh"] and set(m.adverts) == {"late", "fresh"}
     assert m.appeared("ghost-3") is None  # too late: it must advertise again
+
+
+def test_a_team_holds_at_most_ten_thousand_agents():
+    from coalition_fleet.coordinator.membership import MAX_AGENTS
+
+    m = Membership.of(tuple(LIBRARY.traits))
+    sp = FLEET.species[0]
+    for i in range(MAX_AGENTS):
+        m.registry.upsert(Agent(f"r{i}", sp.name, dict(sp.traits)))
+    try:
+        m.admit(Agent("one-too-many", sp.name, dict(sp.traits)))
+        raise AssertionError("agent 10,001 was admitted")
+    except ValueError as exc:
+        assert "at most 10000 are allowed" in str(exc)
+    assert m.admit(Agent("r0", sp.name, {t: v + 1 for t, v in sp.traits.items()}))  # members

@@ -200,7 +200,8 @@ def test_fleet_scale_bounds_hold_against_scip(seed):
     inst = numerical_design(np.random.default_rng(200 + seed), 1, S=10, U=6, M=8, P=5,
                             n_min=20, n_max=100)[0]
     ours = allocate(inst.Q, inst.N, inst.Y, mode="strict", node_limit=300, time_limit_s=None)
-    peer = solve_scip(inst.Q, inst.N, inst.Y, True, time_limit_s=20)  # 10 s: often none
+    # bounded by nodes, not the clock: at 20 s SCIP found no allocation on a loaded machine
+    peer = solve_scip(inst.Q, inst.N, inst.Y, True, time_limit_s=600, node_limit=200)
     assert ours.X is not None and peer.X is not None, (ours.status, peer.status)
     _check_allocation(ours, inst.Q, inst.N, inst.Y, strict=True)
     slack = 1e-6 * max(1.0, abs(peer.objective))

@@ -31,7 +31,10 @@ def _big_m(Q: np.ndarray, N: np.ndarray, y: np.ndarray) -> float:
     return float(np.sum(np.maximum(top, y) ** 2)) + 1.0
 
 
-def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "hull") -> PeerResult:
+def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "hull",
+               node_limit: int | None = None) -> PeerResult:
+    """SCIP on the same program; `node_limit` (SCIP's limits/totalnodes) bounds it by work,
+    so a test's verdict does not depend on the machine's load."""
     import pyscipopt
 
     S, U = Q.shape
@@ -39,6 +42,8 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
     model = pyscipopt.Model()
     model.hideOutput()
     model.setParam("limits/time", float(time_limit_s))
+    if node_limit is not None:
+        model.setParam("limits/totalnodes", int(node_limit))
     model.setParam("limits/gap", 1e-9)
     model.setParam("limits/absgap", 1e-9)
     x = [[model.addVar(vtype="I", lb=0, ub=int(N[s])) for s in range(S)] for m in range(M)]

@@ -15,9 +15,11 @@ import numpy as np
 
 from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_VALUE
 from coalition_fleet.allocation.model import Team
+from coalition_fleet.fleets import MAX_ROBOTS
 
 GROUPINGS = ("species", "traits")
 MAX_TRAIT = MAX_VALUE  # larger values would swamp the solver's tolerances (schema maximum too)
+MAX_AGENTS = MAX_ROBOTS  # 10,000 in one team: a plan then fits its 4 MiB message
 MAX_VARIANTS = 16  # variant species (members whose traits changed) in the whole team
 MAX_WAITING = 10_000  # advertisements kept for agents whose presence has not come (yet)
 WAITING_S = 10.0  # ... and for at most this long: a live agent re-advertises every 2 s
@@ -88,6 +90,9 @@ class Registry:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is not a finite number")
             if v < 0 or v > MAX_TRAIT:
                 raise ValueError(f"agent {agent.id!r}: trait {t!r} is outside [0, {MAX_TRAIT:g}]")
+        if agent.id not in self.agents and len(self.agents) >= MAX_AGENTS:
+            raise ValueError(f"agent {agent.id!r} would be agent {len(self.agents) + 1}: at "
+                             f"most {MAX_AGENTS} are allowed")
         ref = self.reference.get(agent.species)
         if self.grouping == "species" and self.configured and ref is None:
             raise ValueError(f"agent {agent.id!r} names species {agent.species!r}, which is "
