@@ -10,7 +10,7 @@ import time
 from collections import Counter
 
 import pytest
-from support.crowd import Crowd, Watcher
+from support.crowd import Crowd, Watcher, crowd_process
 from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -86,24 +86,6 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
           f"checked; coordinator made {c.plans_made} plans")
 
 
-def crowd_process(endpoint: str, n: int, commands, replies) -> None:
-    """In its own process, so that the coordinator's CPU is measured alone: n agents join,
-    then follow commands ("advertise" one round, "leave <id>", "stop")."""
-    crowd = Crowd(endpoint, "robotarium", SPECIES)
-    names = list(SPECIES)
-    for i in range(n):
-        crowd.join(f"a{i}", names[i % len(names)])
-    replies.put("joined")
-    while (cmd := commands.get()) != "stop":
-        if cmd == "advertise":
-            for aid in list(crowd.tokens):
-                crowd.advertise(aid)
-        elif cmd.startswith("leave "):
-            crowd.leave(cmd.split()[1])
-        replies.put(cmd)
-    crowd.close()
-
-
 def rss_mib() -> float:
     with open("/proc/self/status") as f:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
@@ -118,7 +100,8 @@ def test_a_thousand_agents_advertising_at_one_hertz():
     commands, replies = ctx.Queue(), ctx.Queue()
     rss0 = rss_mib()
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
-        proc = ctx.Process(target=crowd_process, args=(ep, 1000, commands, replies))
+        proc = ctx.Process(target=crowd_process, args=(
+            ep, "robotarium", SPECIES, [f"a{i}" for i in range(1000)], commands, replies))
         proc.start()
         try:
             assert replies.get(timeout=60) == "joined"

@@ -147,9 +147,11 @@ def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_pat
     """Issue 15, finding 9: from about 6,500 robots the plan exceeded 64 KiB and the
     recorder and the console dropped every plan.  Fleet-wide messages may be 4 MiB now, and
     a coordinator admits at most 10,000 robots (ids of at most 64 characters), so a plan
-    always fits.  2,500 robots with 40-character ids make a plan over 64 KiB here: one
-    Zenoh session declaring 10,000 liveliness tokens took 75 s on this machine."""
-    from support.crowd import Crowd, Watcher
+    always fits.  1,200 robots with ids of the longest length, 64 characters, make a plan
+    over 64 KiB here (one Zenoh session declaring 10,000 liveliness tokens took 75 s)."""
+    import multiprocessing as mp
+
+    from support.crowd import Watcher, crowd_process
     from support.fleet import FLEET, wait
 
     from coalition_fleet.console.server import Console
@@ -157,24 +159,29 @@ def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_pat
     from coalition_fleet.protocol import MAX_PAYLOAD, encode
 
     species = {sp.name: dict(sp.traits) for sp in FLEET.species}
-    names = list(species)
     ep = f"tcp/127.0.0.1:{free_port()}"
-    n = 2_500
-    ids = [f"robot-of-a-large-fleet-at-the-site-{i:05d}" for i in range(n)]  # 40 characters
+    n = 1_200
+    ids = [f"robot-{i:05d}-".ljust(64, "x") for i in range(n)]
+    ctx = mp.get_context("spawn")
+    commands, replies = ctx.Queue(), ctx.Queue()
     router = zenoh.open(router_config([ep]))
-    crowd, watcher = Crowd(ep, "robotarium", species), Watcher(ep, "robotarium")
+    crowd = ctx.Process(target=crowd_process,
+                        args=(ep, "robotarium", species, ids, commands, replies))
+    crowd.start()
+    watcher = Watcher(ep, "robotarium")
     session = zenoh.open(client_config([ep]))
     rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
     try:
-        for i, aid in enumerate(ids):  # present before the coordinator starts: one plan
-            crowd.join(aid, names[i % len(names)])
+        assert replies.get(timeout=120) == "joined"  # present before the coordinator starts
         with Console("robotarium", [ep]) as console, \
                 Coordinator("robotarium", TASKS, robotarium_library(),
                             router_config([f"tcp/127.0.0.1:{free_port()}"], [ep]),
-                            explain_alternatives=False) as c:
-            assert subscribed(crowd.session, c.keys.agent(ids[0], "advertisement"))
-            for aid in ids:
-                crowd.advertise(aid)
+                            explain_alternatives=False, debounce_s=1.0) as c:
+            # (a second's debounce: the advertisements trickle in for seconds, and each
+            # plan for the whole fleet would otherwise be followed by another)
+            assert subscribed(session, c.keys.agent(ids[0], "advertisement"))
+            commands.put("advertise")
+            assert replies.get(timeout=120) == "advertise"
 
             def full() -> bool:
                 m = c.plan.message
@@ -188,8 +195,11 @@ def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_pat
             assert wait(lambda: (console.plan or {}).get("plan", -1) >= number, 30)
             assert wait(lambda: (rec.last(c.keys.plan) or {}).get("plan", -1) >= number, 30)
             print(f"plan for {n} robots: {size} bytes")
+            commands.put("stop")
+            crowd.join(timeout=60)
     finally:
-        crowd.close()
+        if crowd.is_alive():
+            crowd.kill()
         watcher.close()
         rec.close()
         session.close()

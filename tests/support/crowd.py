@@ -49,6 +49,27 @@ class Crowd:
         self.session.close()
 
 
+def crowd_process(endpoint: str, fleet: str, species: dict[str, dict[str, float]],
+                  ids: list[str], commands, replies) -> None:
+    """A Crowd in a process of its own (multiprocessing's spawn), so that what is measured
+    or tested in the caller's process is not slowed by it: `ids` join (species in turn),
+    "joined" is replied, then commands are followed and echoed: "advertise" (one round),
+    "leave <id>", "stop"."""
+    crowd = Crowd(endpoint, fleet, species)
+    names = list(species)
+    for i, aid in enumerate(ids):
+        crowd.join(aid, names[i % len(names)])
+    replies.put("joined")
+    while (cmd := commands.get()) != "stop":
+        if cmd == "advertise":
+            for aid in list(crowd.tokens):
+                crowd.advertise(aid)
+        elif cmd.startswith("leave "):
+            crowd.leave(cmd.split()[1])
+        replies.put(cmd)
+    crowd.close()
+
+
 class Watcher:
     """Every plan as the bus carried it, with when it arrived."""
 
