@@ -220,7 +220,9 @@ def cmd_coordinator(args) -> int:
                            rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
                            rotate_s=args.rotate_s, metadata={
                                "strategies": {"library": json.dumps(library_document(library))},
-                               "tasks": {t.name: json.dumps(t.location) for t in tasks}}).start()
+                               "tasks": {t.name: json.dumps(t.location) for t in tasks}},
+                           on_error=lambda why: (c.note(why), console.print(
+                               f"[red]{why}[/red]"))).start()  # in the status; plans go on
         console.print(f"coordinator for fleet {args.fleet!r}: {len(tasks)} tasks; Ctrl-C stops")
         seen, t0 = 0, time.monotonic()
         stamp = Path(args.tasks).stat().st_mtime_ns
@@ -294,16 +296,19 @@ def cmd_record(args) -> int:
                                        args.zenoh_config))
     rec = Recorder(session, args.fleet, args.out,
                    rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
-                   rotate_s=args.rotate_s).start()
+                   rotate_s=args.rotate_s, on_error=lambda _: None).start()  # said on exit
     console = _console()
     console.print(f"recording fleet {args.fleet!r} to {args.out}; Ctrl-C stops", highlight=False)
     t0 = time.monotonic()
     try:
-        while not stop["now"] and (args.seconds is None or time.monotonic() - t0 < args.seconds):
+        while not stop["now"] and rec.error is None and \
+                (args.seconds is None or time.monotonic() - t0 < args.seconds):
             time.sleep(0.1)
     finally:
         rec.close()
         session.close()
+    if rec.error is not None:  # e.g. a full disk: what was written stays readable
+        raise UserError(f"{rec.error}; {rec.dropped} dropped")
     console.print(f"wrote {', '.join(map(str, rec.files))}; {rec.rejections.total} bad "
                   "messages left out", highlight=False)
     return 0

@@ -282,3 +282,60 @@ def test_an_operator_can_demonstrate_interactively(bus, tmp_path):
     assert demos and demos[0]["assignment"] == {"move_debris": {"ground": 5},
                                                 "search_urban": {"aerial": 4},
                                                 "retrieve_narrow": {"mini_ground": 3}}
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real file system of 192 KiB (tmpfs), mounted for the test: a disk that fills."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"this machine does not let the tests mount a tmpfs: {done.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_the_recording_in_one_line_and_keeps_what_was_written(
+        bus, tmp_path, small_disk):
+    """Issue 15, finding 10: a full disk brought ~135 tracebacks, nothing in the status and
+    an exit 1 with a traceback.  Now: one line, exit 2, and the chunks written stay readable;
+    the coordinator recording in-process notes it in its status and plans on."""
+    port, c = bus
+    out = small_disk / "full.mcap"
+    p = _record(port, out, seconds=120)
+    assert recording(port)
+    agents = agents_on(port)
+    try:
+        assert wait(lambda: len(c.plan.assignments) == 12)
+        # an in-process recorder on the same full disk, as `coordinator --record` runs it
+        session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+        rec = Recorder(session, "robotarium", small_disk / "coordinator.mcap",
+                       on_error=c.note).start()
+        filler = b"x" * 4096
+        while p.poll() is None:  # traffic until the recorder process gives up
+            for a in agents:
+                a.update_traits(payload_lb=a.traits["payload_lb"])
+            session.put("coalition/robotarium/agent/ground-1/mission", filler)  # rejected
+            time.sleep(0.01)
+        assert p.returncode == 2
+        err = p.stderr.read()
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert "recording stopped" in err and "No space left on device" in err
+        assert wait(lambda: rec.error is not None)
+        assert "No space left on device" in rec.error
+        assert any("recording stopped" in e["event"] for e in c.status()["events"])
+        before = c.plan.number
+        agents[0].close()  # the coordinator plans on
+        assert wait(lambda: c.plan.number > before and "ground-1" not in c.plan.assignments)
+        rec.close()  # closing a stopped recorder raises nothing
+        session.close()
+    finally:
+        for a in agents:
+            a.close()
+    kept = logs.info(out)  # read as it is, or recovered whole
+    assert kept.messages > 0

@@ -9,6 +9,12 @@ fleet, the software version and whatever the caller adds (strategy library, task
 A file is finished (summary and index written) by `close()`.  If the process dies first,
 every chunk already written is still readable by the standard streaming readers, and
 `coalition_fleet.logs.reading.recover` rewrites what survived into a well-formed file.
+
+A write that fails (a full disk, a quota, a file too large) stops the recording: the error
+is handed once to `on_error` (or logged, without one), `error` holds it as one line, later
+messages are counted in `dropped` and not written, and what the file already holds stays
+readable (`recover` rewrites it whole).  The CLI's `record` then exits 2; a coordinator that records
+notes it in its status and plans on.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -73,13 +80,21 @@ class McapLog:
         self._writer.finish()
         self._file.close()
 
+    def abandon(self) -> None:
+        """Close the file as it is, after a failed write (no summary: it may not fit)."""
+        try:
+            self._file.close()
+        except OSError:
+            pass  # the buffered tail cannot be written either
+
 
 class Recorder:
     """Subscribe to one fleet's keys and write them to MCAP (see module docstring)."""
 
     def __init__(self, session: zenoh.Session, fleet: str, out: str | Path, *,
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
-                 metadata: dict[str, dict[str, str]] | None = None) -> None:
+                 metadata: dict[str, dict[str, str]] | None = None,
+                 on_error: Callable[[str], None] | None = None) -> None:
         self.session = session
         self.keys = Keys(fleet)
         self.out = Path(out)
@@ -95,6 +110,9 @@ class Recorder:
         self._inbox: queue.Queue = queue.Queue()  # what the callbacks received, in order
         self.recorded: dict[str, int] = {}  # message type → messages written (all files)
         self._writer: threading.Thread | None = None
+        self.on_error = on_error
+        self.error: str | None = None  # why recording stopped (one line), None while it runs
+        self.dropped = 0  # messages received after it stopped
 
     def _path(self) -> Path:
         if not self.rotate_bytes and not self.rotate_s:
@@ -144,12 +162,34 @@ class Recorder:
                at_ns: int | None = None) -> bytes | None:
         """Write one message, logged at `at_ns` (when it was received; default now)."""
         with self._lock:
+            if self.error is not None:
+                self.dropped += 1
+                return None
             if self._log is None:
                 return None
-            out = self._log.write(key, tag, message, at_ns or time.time_ns(), data)
-            self.recorded[tag] = self.recorded.get(tag, 0) + 1
-            self._rotate_if_due()
+            try:
+                out = self._log.write(key, tag, message, at_ns or time.time_ns(), data)
+                self.recorded[tag] = self.recorded.get(tag, 0) + 1
+                self._rotate_if_due()
+            except OSError as exc:
+                self._stopped(exc)
+                return None
             return out
+
+    def _stopped(self, exc: OSError) -> None:
+        """A write failed: stop, once, keeping what the file holds (module docstring)."""
+        where = self._log.path if self._log is not None else self.out
+        kept = sum(self.recorded.values())
+        self.error = (f"recording stopped: cannot write {where}: {exc.strerror or exc} "
+                      f"({kept} messages recorded before)")
+        self.dropped += 1
+        if self._log is not None:
+            self._log.abandon()
+            self._log = None
+        if self.on_error is not None:  # the owner reports it (once)
+            self.on_error(self.error)
+        else:
+            log.error("%s", self.error)
 
     def _on_sample(self, key: str, payload: bytes, put: bool, at_ns: int) -> None:
         tag = message_type(key)
@@ -200,5 +240,8 @@ class Recorder:
             self._writer = None
         with self._lock:
             if self._log is not None:
-                self._log.close()
+                try:
+                    self._log.close()
+                except OSError as exc:  # the summary did not fit: the chunks stay readable
+                    self._stopped(exc)
                 self._log = None
