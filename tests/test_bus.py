@@ -180,8 +180,10 @@ def test_a_plan_is_published_before_its_assignments_and_explained_after(coordina
         agents = start_agents(port)
         try:
             assert wait(lambda: settled(coordinator, agents) and explained(coordinator))
+            before = coordinator.plan.number
             agents[0].close()  # one more plan, for a fleet already assigned
-            assert wait(lambda: ("explanation/1", coordinator.plan.number) in seen)
+            assert wait(lambda: coordinator.plan.number > before
+                        and ("explanation/1", coordinator.plan.number) in seen)
         finally:
             for a in agents[1:]:
                 a.close()

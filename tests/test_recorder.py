@@ -75,7 +75,7 @@ def test_rotation_by_size(bus, tmp_path):
     agents = agents_on(port)
     try:
         assert wait(lambda: len(c.plan.assignments) == 12)
-        assert wait(lambda: len(rec.files) >= 2)
+        assert wait(lambda: len(rec.files) >= 2 and sum(rec.recorded.values()) > 40)
     finally:
         rec.close()
         session.close()

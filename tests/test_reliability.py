@@ -10,12 +10,13 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
 import zenoh
 from coalition_agent import FleetAgent
-from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, listening, wait
 
 from coalition_fleet.allocation.documents import library_document
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -141,6 +142,57 @@ def test_a_sigkilled_coordinator_restarted_rebuilds_the_team_and_restores_the_pl
         if first.poll() is None:
             first.kill()
             first.wait()
+
+
+@pytest.mark.slow
+def test_a_restarted_coordinator_with_its_own_router_plans_first_for_the_whole_fleet(files):
+    """Issue 15, finding 8: with the embedded router, robots reconnect one by one after a
+    restart, the "everyone present has advertised" check passed early, first plans covered
+    1-4 of 10-12 robots, and robots were sent one task and then another 0.1-0.3 s later."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+
+    def coordinator() -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "coalition_fleet.cli", "coordinator", "--fleet",
+             "robotarium", "--tasks", str(files / "tasks.toml"), "--strategies",
+             str(files / "strategies.json"), "--listen", ep],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    told: dict[str, list[tuple[float, int, str | None]]] = {}  # agent → (when, epoch, task)
+    lock = threading.Lock()
+
+    def on_assignment(aid):
+        def record(msg):
+            with lock:
+                told.setdefault(aid, []).append((time.monotonic(), msg["epoch"], msg["task"]))
+        return record
+
+    first = coordinator()
+    assert listening(ep)
+    agents = [FleetAgent("robotarium", aid, sp.name, sp.traits, connect=[ep],
+                         on_assignment=on_assignment(aid)).start()
+              for aid, sp in FLEET.agents()]
+    second = None
+    try:
+        assert wait(lambda: planned(agents), 30)
+        old = epochs(agents)
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        second = coordinator()
+        assert wait(lambda: planned(agents) and epochs(agents) != old, 30)
+        new = next(iter(epochs(agents)))
+        for aid, seen in told.items():
+            mine = [(t, task) for t, epoch, task in seen if epoch == new]
+            for (t0, a), (t1, b) in zip(mine, mine[1:]):
+                assert a == b or t1 - t0 >= 1.0, f"{aid} was sent {a} then {b} " \
+                    f"{t1 - t0:.2f} s later"
+    finally:
+        for a in agents:
+            a.close()
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def router_process(endpoint: str) -> subprocess.Popen:

@@ -43,6 +43,7 @@ from coalition_fleet.protocol import Keys, Rejections, decode, encode
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SETTLE_S = 3.0  # a new leader waits at most this for every present agent to advertise
+SETTLE_QUIET_S = 1.0  # ... and for this long without a newcomer (robots reconnect one by one)
 PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far if not proved
 IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
@@ -134,6 +135,7 @@ class Coordinator:
         self.plans_made = 0
         self._led_plans = 0  # plans published since this coordinator last took the lead
         self.led_at: float | None = None
+        self._last_arrival = 0.0  # when an agent's presence last appeared (monotonic)
         self._last_plan = -np.inf
         self._pending: _Pending | None = None  # the search behind the last, improving plan
         self._solving: AnytimeSolve | None = None  # the newest search started
@@ -338,8 +340,10 @@ class Coordinator:
         due = [at - now for _, at in self.members.mission_refused.values()]
         if self._why and self.election.leading:
             due.append(self._last_plan + self.debounce_s - now)
-            if not self._led_plans:
-                due.append((self.led_at or now) + self.settle_s - now)
+            if not self._led_plans:  # the settle bound, or the quiet time if still to come
+                quiet = self._last_arrival + SETTLE_QUIET_S
+                bound = (self.led_at or now) + self.settle_s
+                due.append((min(quiet, bound) if quiet > now else bound) - now)
         return max(0.0, min(due)) if due else None
 
     def _step(self) -> None:
@@ -359,12 +363,17 @@ class Coordinator:
             self._conclude()
 
     def _settled(self, now: float) -> bool:
-        """A new leader's first plan waits (at most `settle_s`) until every agent present
-        has advertised, so it is made for the whole team and keeps agents where they are."""
-        if self._led_plans:
+        """A new leader's first plan waits (at most `settle_s`) until every agent present has
+        advertised and none has come for SETTLE_QUIET_S, so it is made for the whole team
+        and keeps agents where they are.  The quiet time matters after a restart with the
+        embedded router: robots reconnect one by one, and each had advertised by the time
+        the next came, so first plans covered 1-4 of 10-12 robots (issue 15)."""
+        if self._led_plans or now >= (self.led_at or now) + self.settle_s:
             return True
         m = self.members
-        return m.alive <= set(m.adverts) or now >= (self.led_at or now) + self.settle_s
+        if not m.alive:  # nobody yet: an empty first plan would end the wait for the fleet
+            return False
+        return m.alive <= set(m.adverts) and now >= self._last_arrival + SETTLE_QUIET_S
 
     # ------------------------------------------------------------------ events
     def _reject(self, key: str, reason: str) -> None:
@@ -385,6 +394,7 @@ class Coordinator:
         if aid is None:
             return
         if present:
+            self._last_arrival = time.monotonic()
             agent = self.members.appeared(aid)
             if agent is not None:
                 self._admit(agent, f"agent {aid} joined")
@@ -631,7 +641,7 @@ class Coordinator:
 
     def _take_lead(self) -> None:
         s, k = self.session, self.keys
-        self.led_at = time.monotonic()
+        self.led_at = self._last_arrival = time.monotonic()
         self._told, self._sent = set(), {}  # everyone hears this leader's plan
         self._led_plans = 0
         self._published_tasks = None

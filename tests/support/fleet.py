@@ -70,3 +70,19 @@ def subscribed(session, key: str, timeout: float = 15.0) -> bool:
         return wait(lambda: publisher.matching_status.matching, timeout)
     finally:
         publisher.undeclare()
+
+
+def listening(endpoint: str, timeout: float = 30.0) -> bool:
+    """Whether something accepts TCP connections at `endpoint` ("tcp/host:port"): the
+    readiness signal of a router started in another process."""
+    import socket
+
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+
+    def accepts() -> bool:
+        try:
+            socket.create_connection((host, int(port)), timeout=1).close()
+            return True
+        except OSError:
+            return False
+    return wait(accepts, timeout, step=0.05)
