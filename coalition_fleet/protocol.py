@@ -36,12 +36,30 @@ MESSAGES = {  # schema tag → schema document kind
     "mission/1": "mission",
 }
 __all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD", "MESSAGES",
-           "encode", "decode", "payload_limit", "Rejections"]
+           "encode", "decode", "payload_limit", "check_subject", "Rejections"]
 
 
 def payload_limit(tag: str) -> int:
     """The largest payload of message type `tag` that peers accept (docs/limits.md)."""
     return MAX_FLEET_PAYLOAD if tag in FLEET_WIDE else MAX_PAYLOAD
+
+
+SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
+    "advertisement/1": "id", "ack/1": "agent", "task_status/1": "agent",
+    "assignment/1": "agent", "mission/1": "agent",
+}
+
+
+def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
+    """ValueError unless a message about one agent names the agent of the key it came on:
+    identity comes from the key (access control ties keys to credentials), never from the
+    payload."""
+    field_ = SUBJECT_FIELD.get(tag)
+    if field_ is None:
+        return
+    subject, owner = msg.get(field_), keys.agent_id(key)
+    if subject != owner:
+        raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
 
 
 def encode(message: dict) -> bytes:

@@ -339,3 +339,32 @@ def test_a_full_disk_stops_the_recording_in_one_line_and_keeps_what_was_written(
             a.close()
     kept = logs.info(out)  # read as it is, or recovered whole
     assert kept.messages > 0
+
+
+def test_the_recorder_takes_a_message_s_subject_from_its_key(bus, tmp_path):
+    """Issue 15, item 4: a payload naming another agent than its key's is refused and
+    counted, in the recorder as in the coordinator and the console."""
+    import msgpack
+
+    from coalition_fleet.protocol import Keys
+
+    port, _ = bus
+    keys = Keys("robotarium")
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
+    try:
+        assert subscribed(session, keys.agent("ground-1", "mission"))
+        for i in range(5):
+            session.put(keys.agent("ground-1", "advertisement"), msgpack.packb(
+                {"schema": "advertisement/1", "id": f"ghost-{i}", "species": "ground",
+                 "traits": {"payload_lb": 10.0}}))
+            session.put(keys.agent("ground-1", "mission"), msgpack.packb(
+                {"schema": "mission/1", "agent": "aerial-1", "state": "online"}))
+        assert wait(lambda: rec.rejections.total == 10)
+        assert "names 'ghost-0', not its key's agent 'ground-1'" in " ".join(
+            rec.rejections.recent)
+    finally:
+        rec.close()
+        session.close()
+    assert not [m for m in logs.read(tmp_path / "log.mcap")
+                if m.message_type in ("advertisement/1", "mission/1")]

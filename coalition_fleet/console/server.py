@@ -34,13 +34,12 @@ from coalition_agent.keys import message_type
 
 from coalition_fleet.console.demonstration import demonstration_message
 from coalition_fleet.console.http_api import HttpApi, HttpLimits
-from coalition_fleet.protocol import Keys, Rejections, decode, encode
+from coalition_fleet.protocol import Keys, Rejections, check_subject, decode, encode
 
 log = logging.getLogger("coalition_fleet.console.server")
 STATUS_EVERY_S = 1.0
 MAX_AGENTS = 10_000  # rows in the fleet table (a fleet file's most); newcomers beyond: refused
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
-SUBJECTS = ("advertisement/1", "mission/1")  # about one agent, named by the key it came on
 
 
 def assets_dir() -> Path:
@@ -172,10 +171,11 @@ class Console:
             with self._lock:
                 self.rejections.add(key, str(exc))
             return
-        subject = msg.get("id", msg.get("agent")) if tag in SUBJECTS else None
-        if tag in SUBJECTS and subject != self.keys.agent_id(key):  # the key says who
+        try:
+            check_subject(self.keys, key, tag, msg)  # the key says who
+        except ValueError as exc:
             with self._lock:
-                self.rejections.add(key, f"{tag} names {subject!r}, not its key's agent")
+                self.rejections.add(key, str(exc))
             return
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,

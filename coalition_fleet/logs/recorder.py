@@ -34,7 +34,7 @@ from mcap.writer import CompressionType, Writer
 
 from coalition_fleet import __version__
 from coalition_fleet.allocation.documents import schema
-from coalition_fleet.protocol import MESSAGES, Keys, Rejections, decode
+from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, decode
 
 log = logging.getLogger("coalition_fleet.logs.recorder")
 CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
@@ -201,6 +201,7 @@ class Recorder:
             return
         try:
             msg = decode(payload, tag)
+            check_subject(self.keys, key, tag, msg)  # the key says who speaks
         except ValueError as exc:  # the log keeps what the bus meant, not its garbage
             self.rejections.add(key, str(exc))
             return
