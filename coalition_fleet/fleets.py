@@ -23,9 +23,12 @@ from pathlib import Path
 from coalition_agent.keys import NAME
 
 from coalition_fleet.allocation.documents import one_line
+from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS
 from coalition_fleet.protocol import check_name as _check_name
 
 MAX_ROBOTS = 10_000  # robots in one fleet file (a simulated fleet runs a process for each)
+MAX_FILE_BYTES = 1024 * 1024  # a FLEET.toml or TASKS.toml
+MAX_TABLES = {"species": MAX_SPECIES, "task": MAX_TASKS}  # the allocator's own limits
 # a task's location, degrees and metres above the home altitude (MAVLink's int32 fields hold
 # degrees × 1e7, so nothing outside these ranges could be flown)
 LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
@@ -56,6 +59,13 @@ class TaskSpec:
 
 
 def _read(path: str | Path, what: str) -> dict:
+    try:
+        size = Path(path).stat().st_size
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: {exc.strerror or exc}") from None
+    if size > MAX_FILE_BYTES:  # a million species once took 33 s to parse
+        raise ValueError(f"{what} {path}: {size} bytes, at most {MAX_FILE_BYTES} are allowed "
+                         "(docs/limits.md)")
     try:
         return tomllib.loads(Path(path).read_text())
     except OSError as exc:
@@ -97,6 +107,10 @@ def _named_tables(doc: dict, table: str, what: str):
     raw = doc.get(table)
     if not isinstance(raw, list) or not raw:
         raise ValueError(f"{what}: needs at least one [[{table}]]")
+    limit = MAX_TABLES[table]
+    if len(raw) > limit:
+        raise ValueError(f"{what}: {len(raw)} [[{table}]] tables, at most {limit} are allowed "
+                         "(docs/limits.md)")
     names = set()
     for i, entry in enumerate(raw):
         where = f"{what}: {table}[{i}]"

@@ -29,6 +29,9 @@ def test_shipped_fleets_and_tasks_read(tmp_path):
      "from 0 to 10000"),  # agents would fork without end
     ('[[species]]\nname = "a"\ncount = 6000\ntraits = {p = 1}\n'
      '[[species]]\nname = "b"\ncount = 6000\ntraits = {p = 1}\n', "10000 robots in all"),
+    ("".join(f'[[species]]\nname = "s{i}"\ncount = 0\ntraits = {{p = 1}}\n' for i in range(65)),
+     "65 [[species]] tables, at most 64"),  # the allocator's limit
+    ("# " + "x" * (1024 * 1024) + "\n", "bytes, at most 1048576"),  # refused unparsed
 ])
 def test_bad_fleet_files_are_refused(tmp_path, capsys, text, message):
     f = tmp_path / "fleet.toml"
