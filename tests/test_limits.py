@@ -204,3 +204,18 @@ def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_pat
         rec.close()
         session.close()
         router.close()
+
+
+def test_more_demonstrations_than_learning_takes_are_refused_before_any_clustering():
+    from coalition_fleet.allocation.documents import parse_demonstrations
+    from coalition_fleet.learning.learn import StrategyLearner
+
+    demo = {"species": [{"name": "g", "count": 3, "traits": [1.0]}],
+            "assignment": {"t": {"g": 1}}}
+    doc = {"traits": ["payload"], "tasks": ["t"],
+           "demonstrations": [demo] * (limits.MAX_DEMONSTRATIONS + 1)}
+    with pytest.raises(ValueError, match="demonstrations: 5001 items, at most 5000"):
+        parse_demonstrations(doc)
+    ok = parse_demonstrations({**doc, "demonstrations": [demo] * 3})
+    with pytest.raises(ValueError, match="5001 demonstrations: at most 5000"):
+        StrategyLearner().fit(list(ok) * 1667, ["payload"], ["t"])
