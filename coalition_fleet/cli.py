@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import signal
 import sys
 import time
@@ -451,6 +453,26 @@ def cmd_demo(args) -> int:
     return run(args.seconds, args.listen, console_port=args.console_port)
 
 
+def _at_least(low: float, kind=float, strict: bool = False):
+    """An argparse type: a number ≥ low (> low if strict), so a bad value is refused in one
+    line that names its flag (argparse's own "argument --x: …", exit 2)."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not math.isfinite(value) or value < low or (strict and value == low):
+            raise argparse.ArgumentTypeError(
+                f"must be {'more than' if strict else 'at least'} {low:g}, got {text}")
+        return value
+    return parse
+
+
+DURATION = _at_least(0.0)  # seconds to run: 0 is at once
+POSITIVE = _at_least(0.0, strict=True)  # a period, a size, a limit
+COUNT = _at_least(0, int)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -463,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a learned library; each FILE then only needs 'species'")
     s.add_argument("--json", action="store_true", help="print one JSON result per line")
     s.add_argument("--mode", choices=MODES, help="override the problem's mode")
-    s.add_argument("--time-limit", type=float, metavar="S", help="override time_limit_s")
+    s.add_argument("--time-limit", type=POSITIVE, metavar="S", help="override time_limit_s")
     s.set_defaults(func=cmd_solve)
 
     c = sub.add_parser("learn", help="learn strategies from demonstrations")
@@ -472,9 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--plots", metavar="DIR", help="write one dendrogram PNG per task here")
     c.add_argument("--executed-plans", action="store_true",
                    help="from logs: coalitions whose task reported completed count too")
-    c.add_argument("--strategies", dest="n_strategies", type=int, metavar="K",
+    c.add_argument("--strategies", dest="n_strategies", type=_at_least(1, int), metavar="K",
                    help="fix the number of strategies per task (default: automatic)")
-    c.add_argument("--distance-threshold", type=float, metavar="D",
+    c.add_argument("--distance-threshold", type=POSITIVE, metavar="D",
                    help="cut every dendrogram at this height instead")
     c.add_argument("--linkage", default="ward", choices=("ward", "average", "complete", "single"))
     c.add_argument("--standardize", action="store_true",
@@ -484,12 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="run one of the paper's experiments")
     e.add_argument("name", choices=EXPERIMENTS)
     e.add_argument("--out", required=True, metavar="DIR", help="where its files go")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=COUNT, default=0)
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
     e.set_defaults(func=cmd_experiment)
 
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
-    d.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    d.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
     d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
                    help="the operator console's port on 127.0.0.1 (taken: any free one)")
@@ -519,9 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a better allocation found later moves robots only if it lowers "
                          "the objective by more than this fraction (default 0.01)")
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
-    co.add_argument("--rotate-mb", type=float, metavar="MB")
-    co.add_argument("--rotate-s", type=float, metavar="S")
-    co.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    co.add_argument("--rotate-mb", type=POSITIVE, metavar="MB")
+    co.add_argument("--rotate-s", type=POSITIVE, metavar="S")
+    co.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
 
     ro = sub.add_parser("router", help="a plain Zenoh router (coordinators and agents meet "
@@ -530,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default tcp/127.0.0.1:7447; repeatable")
     ro.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers")
     ro.add_argument("--zenoh-config", metavar="FILE")
-    ro.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    ro.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     ro.set_defaults(func=cmd_router)
 
     rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
@@ -538,9 +560,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--out", required=True, metavar="LOG.mcap")
     rc.add_argument("--connect", action="append", metavar="ENDPOINT")
     rc.add_argument("--zenoh-config", metavar="FILE")
-    rc.add_argument("--rotate-mb", type=float, metavar="MB", help="start a new file past this")
-    rc.add_argument("--rotate-s", type=float, metavar="S", help="start a new file this often")
-    rc.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    rc.add_argument("--rotate-mb", type=POSITIVE, metavar="MB", help="start a new file past this")
+    rc.add_argument("--rotate-s", type=POSITIVE, metavar="S", help="start a new file this often")
+    rc.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     rc.set_defaults(func=cmd_record)
 
     lg = sub.add_parser("log", help="inspect or salvage a recorded log")
@@ -551,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="republish a recorded log with its original timing")
     rp.add_argument("log", metavar="LOG.mcap")
-    rp.add_argument("--speed", type=float, default=1.0, help="2 = twice as fast, 0 = at once")
+    rp.add_argument("--speed", type=DURATION, default=1.0, help="2 = twice as fast, 0 = at once")
     rp.add_argument("--types", nargs="+", metavar="TYPE",
                     help="message types to replay (default: what the fleet said: presence/1 "
                          "advertisement/1 ack/1 task_status/1 demonstration/1)")
@@ -568,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "console on 127.0.0.1")
     op.add_argument("--fleet", default="demo")
     op.add_argument("--port", type=int, default=8765, help="console: its port (0: any free)")
-    op.add_argument("--seconds", type=float, default=None, help="console: stop after this long")
+    op.add_argument("--seconds", type=DURATION, default=None, help="console: stop after this long")
     op.add_argument("--assignment", metavar="ASSIGNMENT.json",
                     help='{"task": {"species": count, ...}, ...} for the live team '
                          "(without it: asked task by task)")
@@ -581,10 +603,10 @@ def build_parser() -> argparse.ArgumentParser:
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")
     ag.add_argument("--connect", action="append", metavar="ENDPOINT")
-    ag.add_argument("--kill-every", type=float, metavar="S", help="SIGKILL a random agent")
-    ag.add_argument("--add-every", type=float, metavar="S", help="start another agent")
-    ag.add_argument("--seed", type=int, default=0)
-    ag.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    ag.add_argument("--kill-every", type=POSITIVE, metavar="S", help="SIGKILL a random agent")
+    ag.add_argument("--add-every", type=POSITIVE, metavar="S", help="start another agent")
+    ag.add_argument("--seed", type=COUNT, default=0)
+    ag.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     ag.set_defaults(func=cmd_agents)
     return p
 
@@ -595,6 +617,17 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (ValueError, UserError) as exc:
         print(f"coalition-fleet: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # a file or a port: named, in one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"coalition-fleet: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:
+        if type(exc).__module__.split(".")[0] != "zenoh":
+            raise  # a bug of ours: its traceback is wanted
+        # zenoh's messages end with the path of its Rust source: not the user's business
+        why = re.sub(r"\s+at /\S+\.rs:\d+\.?$", "", str(exc).strip())
+        print(f"coalition-fleet: cannot reach the fleet's router: {why}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130

@@ -137,3 +137,27 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
                      "--seconds", "1")
         assert r.returncode == 2 and "cannot serve on 127.0.0.1" in r.stderr
         assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["record", "--fleet", "x", "--out", "{tmp}/r.mcap", "--connect", "tcp/127.0.0.1:1",
+      "--seconds", "1"], "cannot reach the fleet's router"),
+    (["replay", str(ROOT / "coalition_fleet/paper/scenarios/robotarium-demos.mcap"), "--connect",
+      "tcp/127.0.0.1:1"], "cannot reach the fleet's router"),
+    (["demo", "--seconds", "-5"], "argument --seconds: must be at least 0"),
+    (["solve", str(EXAMPLE), "--time-limit", "-1"], "argument --time-limit: must be more than 0"),
+    (["learn", str(ROOT / "examples/robotarium-demos.json"), "--out", "{tmp}/s.json",
+      "--strategies", "-2"], "argument --strategies: must be at least 1"),
+    (["learn", str(ROOT / "examples/robotarium-demos.json"), "--out", "{tmp}/s.json",
+      "--plots", "{tmp}/taken"], "taken: File exists"),
+    (["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--seed", "-1"],
+     "argument --seed: must be at least 0"),
+])
+def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, named):
+    """Issue 16: these printed tracebacks (zenoh.ZError, FileExistsError), did not name
+    their flag, or exited 0 at once on a negative duration."""
+    (tmp_path / "taken").write_text("a file where the plots' folder should go")
+    out = _cli(*(a.replace("{tmp}", str(tmp_path)) for a in args))
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    last = out.stderr.strip().splitlines()[-1]
+    assert named in last and ".rs:" not in last, out.stderr
