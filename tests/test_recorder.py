@@ -29,6 +29,22 @@ def bus():
         yield port, c
 
 
+def valid_by_the_log_alone(path) -> int:
+    """Validate every message of an MCAP log with only the schemas stored in it (no file of
+    schemas/ at hand, no registry: an external $ref would not resolve); returns the count."""
+    import json
+
+    import jsonschema
+
+    n = 0
+    with open(path, "rb") as f:
+        for schema, _, message in make_reader(f).iter_messages():
+            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(
+                json.loads(message.data))
+            n += 1
+    return n
+
+
 def agents_on(port):
     return [FleetAgent("robotarium", aid, sp.name, sp.traits,
                        connect=[f"tcp/127.0.0.1:{port}"]).start() for aid, sp in FLEET.agents()]
@@ -58,6 +74,7 @@ def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tm
     assert info.metadata["fleet"]["name"] == "robotarium" and "tasks" in info.metadata
     for m in logs.read(tmp_path / "log.mcap"):
         validate(m.data, MESSAGES[m.message_type])
+    assert valid_by_the_log_alone(tmp_path / "log.mcap") == info.messages
     presence = [m.data for m in logs.read(tmp_path / "log.mcap") if m.message_type == "presence/1"]
     assert {"schema": "presence/1", "agent": "ground-1", "alive": False} in presence
     with open(tmp_path / "log.mcap", "rb") as f:  # what Foxglove needs: jsonschema + json
@@ -219,6 +236,8 @@ def test_an_operator_demonstration_is_logged_and_learned_from(bus, tmp_path, cap
     demos = [m.data for m in logs.read(tmp_path / "demo.mcap")
              if m.message_type == "demonstration/1"]
     assert len(demos) == 1 and demos[0]["operator"] == "ada"
+    # the demonstration's schema refers to two other files: bundled, it stands alone
+    assert valid_by_the_log_alone(tmp_path / "demo.mcap") > 0
     assert {s["name"]: s["count"] for s in demos[0]["species"]} == {
         "aerial": 4, "ground": 5, "mini_aerial": 1, "mini_ground": 3}
     out = tmp_path / "lib.json"

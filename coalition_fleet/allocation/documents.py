@@ -7,6 +7,7 @@ minimum of 0"), so the CLI can print it and exit with status 2.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import re
@@ -38,6 +39,45 @@ def _registry() -> Registry:
 @cache
 def schema(kind: str) -> dict:
     return json.loads((SCHEMA_DIR / f"{kind}.schema.json").read_text())
+
+
+def bundled(kind: str) -> dict:
+    """The schema of `kind` with every `$ref` into another schema file copied into its own
+    `$defs` (named `<file kind>.<last pointer segment>`), so that it validates with nothing
+    else at hand: what an MCAP log stores beside each channel, for readers that have only
+    the log (a `demonstration/1` message once needed two other files)."""
+    root = copy.deepcopy(schema(kind))
+    defs: dict[str, Any] = {}  # what other files lend
+
+    def resolve(of: str, pointer: str) -> Any:
+        node: Any = schema(of)
+        for part in [p for p in pointer.split("/") if p]:
+            node = node[part.replace("~1", "/").replace("~0", "~")]
+        return {k: v for k, v in node.items() if k not in ("$id", "$schema")}
+
+    def rewrite(node: Any, within: str) -> Any:
+        if isinstance(node, list):
+            return [rewrite(v, within) for v in node]
+        if not isinstance(node, dict):
+            return node
+        out = {k: rewrite(v, within) for k, v in node.items() if k != "$ref"}
+        ref = node.get("$ref")
+        if isinstance(ref, str):
+            file, _, pointer = ref.partition("#")
+            target = file.removesuffix(".schema.json") if file else within
+            if target == kind:
+                out["$ref"] = "#" + pointer  # the root's own definitions stay where they are
+            else:
+                name = f"{target}.{pointer.rstrip('/').split('/')[-1] or target}"
+                if name not in defs:
+                    defs[name] = {}  # taken before the copy: a cycle ends here
+                    defs[name] = rewrite(resolve(target, pointer), target)
+                out["$ref"] = f"#/$defs/{name}"
+        return out
+
+    body = rewrite({k: v for k, v in root.items() if k != "$defs"}, kind)
+    own = {k: rewrite(v, kind) for k, v in schema(kind).get("$defs", {}).items()}
+    return {**body, "$defs": {**own, **defs}}
 
 
 def _pattern(validator, pattern: str, instance, schema):

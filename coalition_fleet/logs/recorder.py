@@ -33,7 +33,7 @@ from coalition_agent.keys import message_type
 from mcap.writer import CompressionType, Writer
 
 from coalition_fleet import __version__
-from coalition_fleet.allocation.documents import schema
+from coalition_fleet.allocation.documents import bundled
 from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, decode
 
 log = logging.getLogger("coalition_fleet.logs.recorder")
@@ -63,7 +63,8 @@ class McapLog:
         kind = MESSAGES[tag]
         if kind not in self._schemas:
             self._schemas[kind] = self._writer.register_schema(
-                name=kind, encoding="jsonschema", data=json.dumps(schema(kind)).encode())
+                name=kind, encoding="jsonschema",
+                data=json.dumps(bundled(kind)).encode())  # self-contained: no file beside
         if key not in self._channels:
             self._channels[key] = self._writer.register_channel(
                 topic=key, message_encoding="json", schema_id=self._schemas[kind],
