@@ -394,3 +394,40 @@ def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_ta
     finally:
         for a in agents:
             a.close()
+
+
+def test_every_queryable_reply_validates_at_start_up_during_plans_and_after_a_restart(port):
+    """Issue 16, item 3: the status reply had no schema, and before the first plan the plan
+    reply broke plan.schema.json.  Each answer validates now (or is an error reply)."""
+    from coalition_fleet.allocation.documents import validate
+
+    keys = Keys("robotarium")
+    kinds = {"status": "status", "plan": "plan", "tasks": "task-set",
+             "strategies": "strategies"}
+
+    def check_all(s) -> dict[str, bool]:
+        answered = {}
+        for leaf, kind in kinds.items():
+            reply = next(iter(s.get(keys.coordinator(leaf), timeout=10)))
+            if reply.ok is None:  # only the plan, before there is one
+                assert leaf == "plan" and "no plan yet" in reply.err.payload.to_bytes().decode()
+                answered[leaf] = False
+                continue
+            validate(json.loads(reply.ok.payload.to_bytes()), kind)
+            answered[leaf] = True
+        return answered
+
+    for _restart in range(2):
+        with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                         debounce_s=0.02) as c, zenoh.open(_client(port)) as s:
+            assert wait(lambda: bool(list(s.get(keys.coordinator("status"), timeout=2))))
+            check_all(s)  # at start-up
+            agents = start_agents(port)
+            try:
+                assert wait(lambda c=c: c.plan.number > 0)
+                check_all(s)  # while plans are made
+                assert wait(lambda c=c, agents=agents: settled(c, agents))
+                assert all(check_all(s).values())
+            finally:
+                for a in agents:
+                    a.close()
