@@ -139,6 +139,7 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
         assert "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("args", "named"), [
     (["record", "--fleet", "x", "--out", "{tmp}/r.mcap", "--connect", "tcp/127.0.0.1:1",
       "--seconds", "1"], "cannot reach the fleet's router"),

@@ -71,6 +71,7 @@ def _cli(*args):
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("doc", "named"), [
     (_document(800), "species: 800 items, at most 64"),
     (_document(1, M=300_000), "tasks: 300000 items, at most 32"),  # before the schema walks them
