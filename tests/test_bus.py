@@ -431,3 +431,16 @@ def test_every_queryable_reply_validates_at_start_up_during_plans_and_after_a_re
             finally:
                 for a in agents:
                     a.close()
+
+
+def test_a_stray_plausible_candidate_token_does_not_silence_the_leader(coordinator, port):
+    """Issue 15, finding 5: a liveliness token on `coordinator/candidate/<older name>`
+    silenced the leader.  Only a candidate whose own session answers for it counts."""
+    keys = Keys("robotarium")
+    assert wait(lambda: coordinator.leading)
+    forged = f"{coordinator.epoch - 10**9}-{'ab' * 16}-0"  # older, plausible, and hollow
+    with zenoh.open(_client(port)) as s:
+        token = s.liveliness().declare_token(keys.coordinator(f"candidate/{forged}"))
+        assert wait(lambda: coordinator.status()["ignored_candidates"] >= 1, 10)
+        assert coordinator.leading and forged not in coordinator.candidates
+        token.undeclare()

@@ -11,7 +11,7 @@ from support.fleet import FLEET, LIBRARY, TASKS
 from coalition_fleet.allocation.requirements import met, tolerance
 from coalition_fleet.allocation.solver import allocate
 from coalition_fleet.coordinator import planning
-from coalition_fleet.coordinator.leadership import Election, seniority
+from coalition_fleet.coordinator.leadership import Election, candidate_session, seniority
 from coalition_fleet.coordinator.membership import Agent, Membership
 
 
@@ -43,15 +43,18 @@ def test_the_oldest_candidate_leads_and_a_newcomer_restamps_the_epoch():
     old, young = Election(epoch=now - 2000), Election(epoch=now - 1000)
     assert seniority(old.name) < seniority(young.name)
     for e in (old, young):
-        e.seen(old.name, True)
-        e.seen(young.name, True)
+        for name in (old.name, young.name):
+            if e.seen(name, True):  # the other one: verified by its session's answer
+                e.verified(name, candidate_session(name))
     assert old.decide() == "lead" and old.leading
     assert young.decide() is None and not young.leading
     epoch = old.epoch
     assert old.decide(joined=True) == "re-stamp" and old.epoch > epoch
     young.seen(old.name, False)  # the leader is gone
     assert young.decide() == "lead"
-    old.seen(f"{now - 5000}-1-1", True)  # an even older candidate appears
+    elder = f"{now - 5000}-1-1"  # an even older candidate appears
+    assert old.seen(elder, True) and old.decide() is None and old.leading  # not yet verified
+    old.verified(elder, "1")
     assert old.decide() == "stand by" and not old.leading
 
 
@@ -61,6 +64,24 @@ def test_a_stray_candidate_token_cannot_take_the_lead():
     for stray in ("0-0-0", "1-0-0", "abc", f"{time.time_ns() + 10**15}-1-1", "9" * 40 + "-1"):
         e.seen(stray, True)
     assert e.decide() == "lead" and e.ignored == 5 and not e.candidates
+
+
+def test_a_plausible_token_counts_only_if_its_own_session_answers_for_it():
+    """A stray token with a plausible, older name (nothing stands behind a token) must not
+    silence the leader either: a candidate counts once a query on its key is answered by
+    the session its name names."""
+    now = time.time_ns()
+    leader, newcomer = Election(epoch=now - 1000), Election(epoch=now)
+    assert leader.decide() == "lead"
+    forged = f"{now - 10**9}-4242-0"
+    for e in (leader, newcomer):
+        assert e.seen(forged, True)
+    assert leader.decide() is None and leader.leading  # a leader leads on while it asks
+    assert newcomer.decide() is None and not newcomer.leading  # a newcomer waits to know
+    leader.verified(forged, None)  # nobody answered
+    newcomer.verified(forged, "another-session")  # someone else answered for it
+    assert leader.leading and leader.ignored == 1 and forged not in leader.candidates
+    assert newcomer.ignored == 1 and newcomer.decide() == "lead"  # it is alone after all
 
 
 def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():

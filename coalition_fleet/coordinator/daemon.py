@@ -43,6 +43,8 @@ from coalition_fleet.protocol import Keys, Rejections, decode, encode
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SETTLE_S = 3.0  # a new leader waits at most this for every present agent to advertise
+VERIFY_S = 2.0  # a candidate's key must answer within this to count (leadership.py)
+MAX_PENDING_CANDIDATES = 16  # verifications in flight; more tokens at once are not asked
 SETTLE_QUIET_S = 1.0  # ... and for this long without a newcomer (robots reconnect one by one)
 PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far if not proved
 IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
@@ -195,14 +197,22 @@ class Coordinator:
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
         ]
-        self._candidacy = s.liveliness().declare_token(
-            k.coordinator(f"candidate/{self.election.name}"))
+        e = self.election
+        e.name = f"{e.epoch}-{s.zid()}-{threading.get_ident() % 10**6}"
+        mine = k.coordinator(f"candidate/{e.name}")
+        # the answer that verifies this candidacy (leadership.py): a constant, given in the
+        # callback itself, so that two coordinators starting at once verify each other
+        self._candidate_queryable = s.declare_queryable(
+            mine, lambda query: query.reply(query.key_expr, b""))
+        self._candidacy = s.liveliness().declare_token(mine)
         self._token = s.liveliness().declare_token(k.coordinator("alive"))  # agents re-advertise
         # who else is standing, asked outright: the subscriber's history may come later,
         # and a younger coordinator must not lead (and publish) even for a moment
         for reply in s.liveliness().get(k.coordinator("candidate/*"), timeout=2.0):
             if reply.ok is not None:
-                self.election.seen(str(reply.ok.key_expr).rsplit("/", 1)[-1], True)
+                name = str(reply.ok.key_expr).rsplit("/", 1)[-1]
+                if self.election.seen(name, True):
+                    self.election.verified(name, self._verify(name))
         self._solver = SolveWorker(lambda key, why: put(("reject", key, why)))
         self._explainer = Explainer(lambda n, e: put(("explained", n, e)))
         self._mark("coordinator started")
@@ -517,8 +527,32 @@ class Coordinator:
 
     def _on_candidate(self, key: str, present: bool) -> None:
         name = key.rsplit("/", 1)[-1]
-        self.election.seen(name, present)
+        if self.election.seen(name, present):  # asked on a thread of its own: one RTT
+            if len(self.election.pending) > MAX_PENDING_CANDIDATES:
+                self.election.verified(name, None)  # a flood of tokens: not worth asking
+            else:
+                threading.Thread(target=lambda: self._events.put(
+                    ("verified", name, self._verify(name))), daemon=True,
+                    name="verify-candidate").start()
         self._elect(joined=present and name != self.election.name)
+
+    def _on_verified(self, name: str, replier: str | None) -> None:
+        self.election.verified(name, replier)
+        self._elect(joined=name in self.election.candidates)
+
+    def _verify(self, name: str) -> str | None:
+        """The session id that answers a query on candidate `name`'s key, or None."""
+        session = self.session
+        if session is None:
+            return None
+        try:
+            for reply in session.get(self.keys.coordinator(f"candidate/{name}"),
+                                     timeout=VERIFY_S):
+                if reply.ok is not None and reply.replier_id is not None:
+                    return str(getattr(reply.replier_id, "zid", reply.replier_id))
+        except zenoh.ZError:  # closing
+            pass
+        return None
 
     def _on_query(self, leaf: str, query) -> None:
         if leaf == "solve":  # slow: on the solve worker, which replies
@@ -591,7 +625,8 @@ class Coordinator:
 
     _handlers: dict[str, Callable] = {
         "alive": _on_alive, "advert": _on_advert, "ack": _on_ack, "status": _on_status,
-        "candidate": _on_candidate, "query": _on_query, "explained": _on_explained,
+        "candidate": _on_candidate, "verified": _on_verified, "query": _on_query,
+        "explained": _on_explained,
         "vehicle": _on_vehicle,
         "reject": _reject,
         "wake": lambda self: None,  # a search found something or ended: look at planning

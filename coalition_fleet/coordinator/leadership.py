@@ -1,10 +1,13 @@
 """Which coordinator leads: the oldest live candidate (docs/protocol.md, "Leadership").
 
-Every coordinator holds a liveliness token `coordinator/candidate/<epoch>-<pid>-<n>`.  The
-one whose epoch is smallest leads; the others stand by and publish nothing.  A leader that
-sees another candidate appear re-stamps its assignments with a fresh epoch, so that after a
-healed split agents follow the one leader left and never a stale one.  Plain state: the
-daemon tells it what the bus says and acts on its decisions.
+Every coordinator holds a liveliness token `coordinator/candidate/<epoch>-<zid>-<n>` (its start
+time in ns and its Zenoh session id), and answers queries on that same key.  A candidate
+counts once it is verified: its name is plausible and a query on its key is answered by the
+session its name names, so a stray token cannot silence the leader (a token is not a
+session).  The one whose epoch is smallest leads; the others stand by and publish nothing.
+A leader that sees another candidate appear re-stamps its assignments with a fresh epoch,
+so that after a healed split agents follow the one leader left and never a stale one.
+Plain state: the daemon tells it what the bus says and acts on its decisions.
 """
 
 from __future__ import annotations
@@ -29,6 +32,12 @@ def plausible(name: str, now_ns: int | None = None) -> bool:
         EARLIEST_NS <= int(head) <= now + AHEAD_NS
 
 
+def candidate_session(name: str) -> str:
+    """The Zenoh session id a candidate name names (`<epoch>-<zid>-<n>`)."""
+    parts = name.split("-")
+    return parts[1] if len(parts) >= 3 else ""
+
+
 def seniority(name: str) -> tuple[int, str]:
     """Sort key of a candidate name: its epoch first (unparseable names last)."""
     head, _, rest = name.partition("-")
@@ -48,16 +57,40 @@ class Election:
         if not self.name:
             self.name = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
 
-    ignored: int = 0  # implausible candidate tokens seen (and not counted as candidates)
+    ignored: int = 0  # candidate tokens seen and not counted: implausible or unverified
+    pending: set[str] = field(default_factory=set)  # plausible, awaiting verification
 
-    def seen(self, name: str, present: bool) -> None:
-        if present and not plausible(name):
+    def seen(self, name: str, present: bool) -> bool:
+        """A candidate token came or went; True if it must now be verified (`verified`)."""
+        if not present:
+            self.candidates.discard(name)
+            self.pending.discard(name)
+            return False
+        if name == self.name or name in self.candidates:
+            self.candidates.add(name)
+            return False
+        if not plausible(name):
             self.ignored += 1
-            return
-        (self.candidates.add if present else self.candidates.discard)(name)
+            return False
+        self.pending.add(name)
+        return True
+
+    def verified(self, name: str, replier: str | None) -> None:
+        """The answer to a query on a pending candidate's key: `replier` is the session id
+        that answered (None: nobody did).  It counts only if it is the one its name names."""
+        if name not in self.pending:
+            return  # gone meanwhile
+        self.pending.discard(name)
+        if replier is not None and candidate_session(name) == replier:
+            self.candidates.add(name)
+        else:
+            self.ignored += 1
 
     def decide(self, joined: bool = False) -> str | None:
-        """"lead", "stand by", "re-stamp" (we lead and another appeared) or None."""
+        """"lead", "stand by", "re-stamp" (we lead and another appeared) or None.  While an
+        older candidate awaits verification, a coordinator that does not lead waits."""
+        if not self.leading and any(seniority(p) < seniority(self.name) for p in self.pending):
+            return None
         lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:
             self.leading = True
