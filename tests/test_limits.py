@@ -130,11 +130,12 @@ print(a.status, a.objective is not None)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("shape", [(4, 64, 32, 256), (32, 64, 32, 32)])
-def test_the_largest_problems_allowed_solve_within_a_1_2_gib_address_space(shape):
-    """Address space, not resident memory, is what RLIMIT_AS caps: a 10 s solve of the
-    largest problems peaked at 0.96 GB of it (0.5 GB resident); with the heuristics' batches
-    unchunked, (4, 64, 32, 256) peaked at 1.39 GB (1.13 GB resident) and fails here."""
+def test_the_largest_problem_allowed_solves_within_a_1_2_gib_address_space():
+    """Address space, not resident memory, is what RLIMIT_AS caps: a 10 s solve of this
+    problem peaked at 0.96 GB of it (0.5 GB resident); with the heuristics' batches
+    unchunked it peaked at 1.39 GB (1.13 GB resident) and fails here.  (32 × 64 × 32 × 32,
+    the other largest shape, peaked at 0.49 GB resident: docs/limits.md.)"""
+    shape = (4, 64, 32, 256)  # the hungriest of the largest shapes (docs/limits.md)
     code = MAX_SIZE.replace("CAP", str(int(1.2 * 2**30))).replace("SHAPE", repr(shape))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
