@@ -396,6 +396,7 @@ def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_ta
             a.close()
 
 
+@pytest.mark.slow
 def test_every_queryable_reply_validates_at_start_up_during_plans_and_after_a_restart(port):
     """Issue 16, item 3: the status reply had no schema, and before the first plan the plan
     reply broke plan.schema.json.  Each answer validates now (or is an error reply)."""

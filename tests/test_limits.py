@@ -87,6 +87,7 @@ def test_the_cli_refuses_oversized_problems_with_exit_2_and_one_line(tmp_path, d
     assert len(lines) == 1 and named in lines[0], out.stderr
 
 
+@pytest.mark.slow
 def test_the_cli_refuses_a_file_over_16_mib_unread(tmp_path):
     f = tmp_path / "problem.json"
     with f.open("wb") as out:
