@@ -77,7 +77,10 @@ def test_slow_clients_lost_bodies_and_deep_json_leave_the_console_and_router_ser
             loris.append(s)
         status, state = http(console, "GET", "/api/state")
         assert status == 200 and state["fleet"] == "robotarium"
-        assert wait(lambda: console.http.evicted_connections >= 300 - 64)
+        # the limit held: newcomers took the places of connections in no request (how many
+        # depends on how many the 1 s header timeout had closed first)
+        assert console.http.evicted_connections >= 1
+        assert len(console.http._idle) + len(console.http._busy) <= 64
         # the newest of them are closed by the header timeout, not left open
         for s in loris[-10:]:
             s.settimeout(30)
