@@ -210,10 +210,13 @@ def cmd_coordinator(args) -> int:
         raise UserError("--planning-budget must be in (0, 60] seconds")
     if not 0.0 <= args.improve_threshold <= 1.0:
         raise UserError("--improve-threshold must be in [0, 1]")
+    if args.settle > 60.0 or args.settle_quiet > args.settle:
+        raise UserError("--settle must be at most 60 s and --settle-quiet at most --settle")
     with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping,
                      species=species, mavlink_lost_after_s=args.mavlink_lost_after,
                      planning_budget_s=args.planning_budget,
-                     improve_threshold=args.improve_threshold) as c:
+                     improve_threshold=args.improve_threshold, settle_s=args.settle,
+                     settle_quiet_s=args.settle_quiet) as c:
         rec = None
         if args.record:
             from coalition_fleet.logs.recorder import Recorder
@@ -540,6 +543,11 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--improve-threshold", type=float, default=0.01, metavar="F",
                     help="a better allocation found later moves robots only if it lowers "
                          "the objective by more than this fraction (default 0.01)")
+    co.add_argument("--settle", type=DURATION, default=3.0, metavar="S",
+                    help="on taking the lead, wait at most this for the present robots to "
+                         "advertise before the first plan (default 3)")
+    co.add_argument("--settle-quiet", type=DURATION, default=1.0, metavar="S",
+                    help="... and until no robot has arrived for this long (default 1)")
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
     co.add_argument("--rotate-mb", type=POSITIVE, metavar="MB")
     co.add_argument("--rotate-s", type=POSITIVE, metavar="S")

@@ -12,7 +12,7 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from support.fleet import FLEET, LIBRARY, SITED_TASKS, free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.logs import reading as logs
@@ -35,7 +35,8 @@ class Air:
         self.c = Coordinator("robotarium", TASKS, LIBRARY,
                              router_config([f"tcp/127.0.0.1:{self.port}"]), debounce_s=0.02,
                              mavlink_lost_after_s=LOST_AFTER_S,
-                             refusal_retry_s=refusal_retry_s).start()
+                             refusal_retry_s=refusal_retry_s,
+                             settle_quiet_s=ARRIVAL_QUIET_S).start()
         self.vehicles: dict[str, SimulatedVehicle] = {}
         self.agents: dict[str, FleetAgent] = {}
         self.events: list[dict] = []
@@ -194,7 +195,7 @@ def test_simulated_aerial_agent_processes_speak_mavlink_and_a_silenced_one_is_re
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
-                     mavlink_lost_after_s=LOST_AFTER_S) as c, \
+                     mavlink_lost_after_s=LOST_AFTER_S, settle_quiet_s=ARRIVAL_QUIET_S) as c, \
             SimulatedFleet(FLEET, connect=[ep]) as fleet:
         def missions_accepted() -> bool:  # each holds, acknowledged, its task's mission
             vs = c.status()["vehicles"]

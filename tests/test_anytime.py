@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from support.crowd import Crowd, Watcher
-from support.fleet import free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, free_port, wait
 
 from coalition_fleet.allocation.anytime import AnytimeSolve
 from coalition_fleet.allocation.model import StrategyLibrary, TaskStrategies
@@ -37,7 +37,8 @@ def run_fleet(threshold: float, time_limit_s: float = 3.0):
     size = int(inst.N.sum())
     with Coordinator(FLEET, tasks, library, router_config([ep]), debounce_s=0.05,
                      time_limit_s=time_limit_s, planning_budget_s=0.25,
-                     improve_threshold=threshold, explain_alternatives=False):
+                     improve_threshold=threshold, explain_alternatives=False,
+                     settle_quiet_s=ARRIVAL_QUIET_S):
         crowd, watcher = Crowd(ep, FLEET, species), Watcher(ep, FLEET)
         try:
             for k, n in enumerate(inst.N):

@@ -15,6 +15,7 @@ import zenoh
 from coalition_agent import FleetAgent
 from coalition_agent.keys import message_type
 from support.fleet import (
+    ARRIVAL_QUIET_S,
     FLEET,
     LIBRARY,
     ROOT,
@@ -44,7 +45,7 @@ def port():
 @pytest.fixture
 def coordinator(port):
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02) as c:
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
         yield c
 
 
@@ -128,7 +129,8 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
 
 
 def test_two_fleets_on_one_router_stay_apart(coordinator, port):
-    other = Coordinator("second", TASKS, LIBRARY, _client(port)).start()
+    other = Coordinator("second", TASKS, LIBRARY, _client(port),
+                        settle_quiet_s=ARRIVAL_QUIET_S).start()
     small = FleetSpec("second", (SpeciesSpec("ground", 5, FLEET.species[0].traits),))
     ours = start_agents(port)
     theirs = start_agents(port, "second", small)
@@ -363,7 +365,8 @@ def test_one_member_whose_traits_change_is_planned_as_its_own_variant(coordinato
 
 def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_task(port):
     cfg = router_config([f"tcp/127.0.0.1:{port}"])
-    first = Coordinator("robotarium", TASKS, LIBRARY, cfg, debounce_s=0.02).start()
+    first = Coordinator("robotarium", TASKS, LIBRARY, cfg, debounce_s=0.02,
+                        settle_quiet_s=ARRIVAL_QUIET_S).start()
     agents = []
     try:
         agents = start_agents(port)
@@ -371,7 +374,8 @@ def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_ta
         first.close()
         # agents reconnect to the new router on the same port by themselves
         second = Coordinator("robotarium", [TaskSpec("search_urban")], LIBRARY,
-                             router_config([f"tcp/127.0.0.1:{port}"]), debounce_s=0.02).start()
+                             router_config([f"tcp/127.0.0.1:{port}"]), debounce_s=0.02,
+                             settle_quiet_s=ARRIVAL_QUIET_S).start()
         try:
             def readvertise():  # what the periodic advertisement does, once reconnected
                 for a in agents:
@@ -420,7 +424,8 @@ def test_every_queryable_reply_validates_at_start_up_during_plans_and_after_a_re
 
     for _restart in range(2):
         with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                         debounce_s=0.02) as c, zenoh.open(_client(port)) as s:
+                         debounce_s=0.02,
+                         settle_quiet_s=ARRIVAL_QUIET_S) as c, zenoh.open(_client(port)) as s:
             assert wait(lambda: bool(list(s.get(keys.coordinator("status"), timeout=2))))
             check_all(s)  # at start-up
             agents = start_agents(port)

@@ -11,7 +11,7 @@ from collections import Counter
 
 import pytest
 from support.crowd import Crowd, Watcher, crowd_process
-from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 
@@ -41,7 +41,8 @@ def check_plans(plans, crowd: Crowd, slack_s: float) -> int:
 @pytest.fixture
 def bus():
     ep = f"tcp/127.0.0.1:{free_port()}"
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05,
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c:
         crowd, watcher = Crowd(ep, "robotarium", SPECIES), Watcher(ep, "robotarium")
         yield c, crowd, watcher
         crowd.close()
@@ -99,7 +100,8 @@ def test_a_thousand_agents_advertising_at_one_hertz():
     ctx = mp.get_context("spawn")
     commands, replies = ctx.Queue(), ctx.Queue()
     rss0 = rss_mib()
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05) as c:
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.05,
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c:
         proc = ctx.Process(target=crowd_process, args=(
             ep, "robotarium", SPECIES, [f"a{i}" for i in range(1000)], commands, replies))
         proc.start()

@@ -111,7 +111,7 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
     import socket
     import urllib.request
 
-    from support.fleet import LIBRARY, free_port
+    from support.fleet import ARRIVAL_QUIET_S, LIBRARY, free_port
 
     from coalition_fleet.coordinator import Coordinator, router_config
     from coalition_fleet.fleets import TaskSpec
@@ -119,7 +119,7 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
     zport, web = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     with Coordinator("robotarium", [TaskSpec(t) for t in LIBRARY.task_names], LIBRARY,
-                     router_config([ep])):
+                     router_config([ep]), settle_quiet_s=ARRIVAL_QUIET_S):
         proc = subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "operator",
                                  "console", "--fleet", "robotarium", "--connect", ep,
                                  "--port", str(web), "--seconds", "6"],

@@ -11,7 +11,7 @@ import urllib.request
 import pytest
 import zenoh
 from coalition_agent import client_config
-from support.fleet import FLEET, free_port, subscribed, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
 
 from coalition_fleet.console.server import Console
@@ -45,7 +45,8 @@ def live(tmp_path):
     """A fleet on the bus, recorded, with its console."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02) as c:
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c:
         session = zenoh.open(client_config([ep]))
         rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
         try:
@@ -169,7 +170,8 @@ def test_the_console_takes_a_robot_s_identity_from_its_key(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     keys = Keys("robotarium")
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02), \
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
+                     settle_quiet_s=ARRIVAL_QUIET_S), \
             Console("robotarium", [ep]) as console, zenoh.open(client_config([ep])) as s:
         assert subscribed(s, keys.agent("ground-1", "advertisement"))
         for i in range(50):

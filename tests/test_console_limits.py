@@ -16,7 +16,7 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import client_config
-from support.fleet import ROOT, free_port, subscribed, wait
+from support.fleet import ARRIVAL_QUIET_S, ROOT, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
 
 from coalition_fleet.console.http_api import HttpLimits
@@ -33,7 +33,8 @@ KEYS = Keys("robotarium")
 def bus():
     """A coordinator with its embedded router, in this process like the console."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02):
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
+                     settle_quiet_s=ARRIVAL_QUIET_S):
         yield ep
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 from coalition_agent import client_config
-from support.fleet import ROOT, TASKS, free_port, subscribed
+from support.fleet import ARRIVAL_QUIET_S, ROOT, TASKS, free_port, subscribed
 
 from coalition_fleet import allocate
 from coalition_fleet.allocation import limits
@@ -104,7 +104,8 @@ def test_the_solve_query_refuses_800_species_and_the_coordinator_answers_on():
     doc = _document(800)
     doc["species"] = [{"name": f"s{k}", "count": 3, "traits": [float(k % 7)]}
                       for k in range(800)]
-    with Coordinator("robotarium", TASKS, robotarium_library(), router_config([ep])), \
+    with Coordinator("robotarium", TASKS, robotarium_library(), router_config([ep]),
+                     settle_quiet_s=ARRIVAL_QUIET_S), \
             zenoh.open(client_config([ep])) as s:
         assert subscribed(s, keys.agent("x", "advertisement"))
         reply = next(iter(s.get(keys.coordinator("solve"), payload=json.dumps(doc).encode(),
@@ -179,7 +180,8 @@ def test_a_plan_over_64_kib_reaches_the_recorder_the_console_and_a_robot(tmp_pat
         with Console("robotarium", [ep]) as console, \
                 Coordinator("robotarium", TASKS, robotarium_library(),
                             router_config([f"tcp/127.0.0.1:{free_port()}"], [ep]),
-                            explain_alternatives=False, debounce_s=1.0) as c:
+                            explain_alternatives=False, debounce_s=1.0,
+                            settle_quiet_s=ARRIVAL_QUIET_S) as c:
             # (a second's debounce: the advertisements trickle in for seconds, and each
             # plan for the whole fleet would otherwise be followed by another)
             assert subscribed(session, c.keys.agent(ids[0], "advertisement"))

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
 from mcap.reader import make_reader
-from support.fleet import FLEET, LIBRARY, TASKS, free_port, subscribed, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, subscribed, wait
 
 from coalition_fleet.allocation.documents import validate
 from coalition_fleet.cli import main
@@ -25,7 +25,7 @@ from coalition_fleet.protocol import MESSAGES
 def bus():
     port = free_port()
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02) as c:
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
         yield port, c
 
 
@@ -196,7 +196,7 @@ def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
         session.close()
     port2 = free_port()
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port2}"]),
-                     debounce_s=0.02) as fresh, \
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as fresh, \
             zenoh.open(client_config([f"tcp/127.0.0.1:{port2}"])) as s:
         assert subscribed(s, "coalition/robotarium/agent/probe/advertisement")
         replayer = Replayer(s)

@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import pytest
-from support.fleet import FLEET, LIBRARY, ROOT, TASKS, free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, ROOT, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 
@@ -46,7 +46,7 @@ def test_the_sdk_installs_alone_and_its_robot_is_assigned(tmp_path):
     species = next(sp for _, sp in FLEET.agents())
     port = free_port()
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02) as c:
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
         robot = subprocess.run([py, "-c", ROBOT, str(port), species.name,
                                 json.dumps(species.traits)],
                                capture_output=True, text=True, timeout=180, cwd=tmp_path)

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from support.fleet import FLEET, LIBRARY, TASKS, free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.console.server import Console
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -341,7 +341,8 @@ def test_the_coordinator_and_an_agent_work_end_to_end_under_access_control(bus, 
         config = router_config(config_file=str(configure(bus.tmp, "coordinator.json5",
                                                          bus.port)))
     sp = SPECIES["ground"]
-    with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02) as c:
+    with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02,
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c:
         agent = FleetAgent("robotarium", "alpha", sp.name, sp.traits, advertise_every_s=0,
                            config=client_config(config_file=str(
                                configure(bus.tmp, "agent-alpha.json5", bus.port))))
@@ -383,7 +384,7 @@ def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
         config = router_config(config_file=str(configure(bus.tmp, "coordinator.json5",
                                                          bus.port)))
         with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02,
-                         species=species) as c, agent("beta", fake):
+                         species=species, settle_quiet_s=ARRIVAL_QUIET_S) as c, agent("beta", fake):
             assert wait(lambda: c.rejections.total >= 1), c.status()
             with agent("alpha", real) as alpha:
                 assert wait(lambda: alpha.assignment is not None
@@ -396,7 +397,8 @@ def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
 
 def test_the_console_and_the_recorder_work_with_the_operator_and_recorder_users(bus, tmp_path):
     config = router_config(config_file=str(configure(bus.tmp, "router.json5", bus.port)))
-    with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02) as c:
+    with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02,
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c:
         rec = Recorder(bus.client("recorder.json5"), "robotarium", tmp_path / "log.mcap").start()
         try:
             with Console("robotarium", config=bus.config("operator.json5")) as console, \

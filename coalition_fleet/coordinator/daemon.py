@@ -104,7 +104,7 @@ class Coordinator:
                  explain_alternatives: bool = True,
                  mavlink_lost_after_s: float = LOST_AFTER_S,
                  refusal_retry_s: float = REFUSAL_RETRY_S,
-                 settle_s: float = SETTLE_S,
+                 settle_s: float = SETTLE_S, settle_quiet_s: float = SETTLE_QUIET_S,
                  species: dict[str, dict[str, float]] | None = None) -> None:
         self.keys = Keys(fleet)
         self.library = library
@@ -118,6 +118,7 @@ class Coordinator:
         self.explain_alternatives = explain_alternatives
         self.refusal_retry_s = refusal_retry_s
         self.settle_s = settle_s
+        self.settle_quiet_s = settle_quiet_s
         # collaborators
         # species: name → reference traits, from configuration (None: each species' first
         # member sets its reference)
@@ -351,7 +352,7 @@ class Coordinator:
         if self._why and self.election.leading:
             due.append(self._last_plan + self.debounce_s - now)
             if not self._led_plans:  # the settle bound, or the quiet time if still to come
-                quiet = self._last_arrival + SETTLE_QUIET_S
+                quiet = self._last_arrival + self.settle_quiet_s
                 bound = (self.led_at or now) + self.settle_s
                 due.append((min(quiet, bound) if quiet > now else bound) - now)
         return max(0.0, min(due)) if due else None
@@ -374,7 +375,7 @@ class Coordinator:
 
     def _settled(self, now: float) -> bool:
         """A new leader's first plan waits (at most `settle_s`) until every agent present has
-        advertised and none has come for SETTLE_QUIET_S, so it is made for the whole team
+        advertised and none has come for `settle_quiet_s`, so it is made for the whole team
         and keeps agents where they are.  The quiet time matters after a restart with the
         embedded router: robots reconnect one by one, and each had advertised by the time
         the next came, so first plans covered 1-4 of 10-12 robots (issue 15)."""
@@ -383,7 +384,7 @@ class Coordinator:
         m = self.members
         if not m.alive:  # nobody yet: an empty first plan would end the wait for the fleet
             return False
-        return m.alive <= set(m.adverts) and now >= self._last_arrival + SETTLE_QUIET_S
+        return m.alive <= set(m.adverts) and now >= self._last_arrival + self.settle_quiet_s
 
     # ------------------------------------------------------------------ events
     def _reject(self, key: str, reason: str) -> None:

@@ -20,6 +20,10 @@ TEAM, LIBRARY, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.js
 TASKS = [TaskSpec(t) for t in LIBRARY.task_names]  # no locations
 SITED_TASKS = list(read_tasks(ROOT / "agents" / "fleets" / "robotarium-tasks.toml"))
 FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
+# A coordinator's first plan waits for the team to stop arriving (1 s quiet by default, for
+# robots reconnecting one by one to a restarted router).  Tests start their in-process agents
+# at once, so they wait less; the tests of the settle rule itself keep the default.
+ARRIVAL_QUIET_S = 0.2
 
 
 def free_port() -> int:
