@@ -223,7 +223,7 @@ def cmd_coordinator(args) -> int:
 
             rec = Recorder(c.session, args.fleet, args.record,
                            rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
-                           rotate_s=args.rotate_s, metadata={
+                           rotate_s=args.rotate_s, flush_s=args.flush_s, metadata={
                                "strategies": {"library": json.dumps(library_document(library))},
                                "tasks": {t.name: json.dumps(t.location) for t in tasks}},
                            on_error=lambda why: (c.note(why), console.print(
@@ -301,7 +301,8 @@ def cmd_record(args) -> int:
                                        args.zenoh_config))
     rec = Recorder(session, args.fleet, args.out,
                    rotate_bytes=int(args.rotate_mb * 2**20) if args.rotate_mb else None,
-                   rotate_s=args.rotate_s, on_error=lambda _: None).start()  # said on exit
+                   rotate_s=args.rotate_s, flush_s=args.flush_s,
+                   on_error=lambda _: None).start()  # said on exit
     console = _console()
     console.print(f"recording fleet {args.fleet!r} to {args.out}; Ctrl-C stops", highlight=False)
     t0 = time.monotonic()
@@ -476,6 +477,14 @@ POSITIVE = _at_least(0.0, strict=True)  # a period, a size, a limit
 COUNT = _at_least(0, int)
 
 
+def FLUSH(text: str) -> float:  # noqa: N802 (an argparse type, named like the others)
+    """A flush period: more than 0, at most an hour."""
+    value = POSITIVE(text)
+    if value > 3600:
+        raise argparse.ArgumentTypeError(f"must be at most 3600, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -551,6 +560,8 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
     co.add_argument("--rotate-mb", type=POSITIVE, metavar="MB")
     co.add_argument("--rotate-s", type=POSITIVE, metavar="S")
+    co.add_argument("--flush-s", type=FLUSH, default=1.0, metavar="S",
+                    help="the recording's flush period, as for `record` (default 1)")
     co.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
 
@@ -570,6 +581,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--zenoh-config", metavar="FILE")
     rc.add_argument("--rotate-mb", type=POSITIVE, metavar="MB", help="start a new file past this")
     rc.add_argument("--rotate-s", type=POSITIVE, metavar="S", help="start a new file this often")
+    rc.add_argument("--flush-s", type=FLUSH, default=1.0, metavar="S",
+                    help="write and fsync the chunk in progress at most this long after its "
+                         "first message, so a killed recorder loses at most this (default 1)")
     rc.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     rc.set_defaults(func=cmd_record)
 

@@ -11,7 +11,16 @@ import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
 from mcap.reader import make_reader
-from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, subscribed, wait
+from support.fleet import (
+    ARRIVAL_QUIET_S,
+    FLEET,
+    LIBRARY,
+    TASKS,
+    free_port,
+    settled,
+    subscribed,
+    wait,
+)
 
 from coalition_fleet.allocation.documents import validate
 from coalition_fleet.cli import main
@@ -109,11 +118,58 @@ def recording(port) -> bool:
         return subscribed(s, "coalition/robotarium/agent/probe/mission", timeout=30)
 
 
-def _record(port, out, seconds=30):
+def _record(port, out, seconds=30, *extra: str):
     return subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "record",
                              "--fleet", "robotarium", "--out", str(out), "--seconds", str(seconds),
-                             "--connect", f"tcp/127.0.0.1:{port}"],
+                             "--connect", f"tcp/127.0.0.1:{port}", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_killed_recorder_loses_nothing_that_was_flushed(bus, tmp_path):
+    """Issue 16: nothing reached disk until a 64 KiB chunk filled (36 s with 8 quiet robots),
+    so a SIGKILL left a 0-byte file.  Now the header is on disk once the recorder runs, and
+    every message is within `--flush-s` of being on disk: with the bus quiet, the unfinished
+    file catches up with what a raw subscriber saw (the recorder still running, nothing
+    closed), and the file a SIGKILL leaves holds all of it."""
+    port, c = bus
+    out = tmp_path / "live.mcap"
+    p = _record(port, out, 60, "--flush-s", "0.2")
+    try:
+        assert recording(port)
+        header = logs.info(out)  # readable before any message: header and metadata
+        assert header.messages == 0 and header.metadata["fleet"]["name"] == "robotarium"
+        seen: dict[str, int] = {}
+        with zenoh.open(client_config([f"tcp/127.0.0.1:{port}"])) as raw:
+            raw.declare_subscriber("coalition/robotarium/agent/**", lambda s: seen.__setitem__(
+                str(s.key_expr), seen.get(str(s.key_expr), 0) + 1))
+            assert subscribed(raw, "coalition/robotarium/agent/probe/mission")
+            agents = [FleetAgent("robotarium", aid, sp.name, sp.traits,  # a few quiet robots:
+                                 connect=[f"tcp/127.0.0.1:{port}"],  # no full chunk
+                                 advertise_every_s=0).start()
+                      for aid, sp in list(FLEET.agents())[:4]]
+            try:
+                assert wait(lambda: settled(c, agents))
+
+                def logged() -> dict[str, int]:
+                    counts = logs.info(out).channels
+                    return {k: n for k, n in counts.items()
+                            if "/agent/" in k and not k.endswith("/alive")}
+
+                assert wait(lambda: seen and logged() == seen, timeout=30), \
+                    sorted(set(logged().items()) ^ set(seen.items()))
+                on_disk = logged()
+                p.send_signal(signal.SIGKILL)
+                p.wait()
+            finally:
+                for a in agents:
+                    a.close()
+        after = logged()  # the killed file still holds all of it (later messages may follow)
+        assert all(after.get(k, 0) >= n for k, n in on_disk.items()), (on_disk, after)
+        assert not logs.info(out).complete
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 @pytest.mark.slow

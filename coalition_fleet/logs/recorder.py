@@ -9,6 +9,10 @@ fleet, the software version and whatever the caller adds (strategy library, task
 A file is finished (summary and index written) by `close()`.  If the process dies first,
 every chunk already written is still readable by the standard streaming readers, and
 `coalition_fleet.logs.reading.recover` rewrites what survived into a well-formed file.
+Durability: the header and metadata are written and fsynced when a file opens, and the
+chunk in progress is closed, written and fsynced at most `flush_s` (default 1 s) after its
+first message, or when it reaches CHUNK_BYTES.  A killed recorder (SIGKILL, power loss once
+the fsync returned) loses at most the last `flush_s` of messages (issue 16).
 
 A write that fails (a full disk, a quota, a file too large) stops the recording: the error
 is handed once to `on_error` (or logged, without one), `error` holds it as one line, later
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -38,6 +43,7 @@ from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, 
 
 log = logging.getLogger("coalition_fleet.logs.recorder")
 CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
+FLUSH_S = 1.0  # ... and it is closed this long after its first message at the latest
 
 
 class McapLog:
@@ -56,6 +62,16 @@ class McapLog:
         self.messages = 0
         self.bytes = 0
         self.opened = time.monotonic()
+        self.unflushed = 0  # messages written since the last flush
+        self.first_unflushed = 0.0  # when the first of them was written (monotonic)
+        self.flush()  # the header and metadata are on disk before the first message
+
+    def flush(self) -> None:
+        """Close the chunk in progress and put everything written so far on disk: a reader
+        (or `recover`) of a killed recorder's file gets every message up to here."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+        self.unflushed = 0
 
     def write(self, key: str, tag: str, message: dict, log_time_ns: int,
               data: bytes | None = None) -> bytes:
@@ -73,6 +89,9 @@ class McapLog:
             data = json.dumps(message, separators=(",", ":")).encode()
         self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns)
+        if not self.unflushed:
+            self.first_unflushed = time.monotonic()
+        self.unflushed += 1
         self.messages += 1
         self.bytes += len(data)
         return data
@@ -95,8 +114,12 @@ class Recorder:
     def __init__(self, session: zenoh.Session, fleet: str, out: str | Path, *,
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
                  metadata: dict[str, dict[str, str]] | None = None,
-                 on_error: Callable[[str], None] | None = None) -> None:
+                 on_error: Callable[[str], None] | None = None,
+                 flush_s: float = FLUSH_S) -> None:
+        if not 0.0 < flush_s <= 3600.0:
+            raise ValueError(f"flush period must be in (0, 3600] s, got {flush_s:g}")
         self.session = session
+        self.flush_s = flush_s
         self.keys = Keys(fleet)
         self.out = Path(out)
         self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
@@ -140,12 +163,38 @@ class Recorder:
         return self
 
     def _run(self) -> None:
-        while (item := self._inbox.get()) is not None:
-            handler, *args = item
+        while True:
             try:
-                handler(*args)
-            except Exception:  # one message must not stop the log
-                log.exception("recording failed")
+                item = self._inbox.get(timeout=self._until_flush())
+            except queue.Empty:
+                item = ()
+            if item is None:
+                return
+            if item:
+                handler, *args = item
+                try:
+                    handler(*args)
+                except Exception:  # one message must not stop the log
+                    log.exception("recording failed")
+            self._flush_if_due()
+
+    def _until_flush(self) -> float | None:
+        """How long the writer may wait for the next message (None: until one comes)."""
+        lg = self._log
+        if lg is None or not lg.unflushed:
+            return None
+        return max(0.0, lg.first_unflushed + self.flush_s - time.monotonic())
+
+    def _flush_if_due(self) -> None:
+        with self._lock:
+            lg = self._log
+            if lg is None or not lg.unflushed or \
+                    time.monotonic() < lg.first_unflushed + self.flush_s:
+                return
+            try:
+                lg.flush()
+            except OSError as exc:
+                self._stopped(exc)
 
     def _open(self) -> None:
         path = self._path()
