@@ -429,8 +429,8 @@ def _ask_assignment(status: dict) -> dict:
     t = Table(title=f"live team of fleet {status['fleet']!r}")
     for col in ("species", "count", *status["traits"]):
         t.add_column(col)
-    for sp in status["team"]:
-        t.add_row(sp["name"], str(sp["count"]), *(f"{v:g}" for v in sp["traits"]))
+    for name, count in status["team"].items():
+        t.add_row(name, str(count), *(f"{v:g}" for v in status["team_traits"][name]))
     console.print(t)
     console.print("for each task, the robots that join it as species=count, ... (empty: none)")
     out: dict = {}

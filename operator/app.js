@@ -192,17 +192,18 @@ function renderTimeline(s) {
 let gridKey = "";
 
 function renderDemoGrid(s) {
-  const species = s.team.map((t) => `${t.name}:${t.count}`).join(",");
+  const team = Object.entries(s.team).map(([name, count]) => ({ name, count }));
+  const species = team.map((t) => `${t.name}:${t.count}`).join(",");
   const key = species + "|" + s.tasks.map((t) => t.name).join(",");
   if (key === gridKey) return; // keep what the operator typed while the team holds
   gridKey = key;
   const grid = $("demo-grid");
   grid.tHead.replaceChildren(el("tr", {}, el("th", { text: "task" }),
-    ...s.team.map((t) => el("th", { text: `${t.name} (${t.count})` }))));
+    ...team.map((t) => el("th", { text: `${t.name} (${t.count})` }))));
   const body = grid.tBodies[0];
   body.replaceChildren();
   for (const task of s.tasks) {
-    body.append(el("tr", {}, el("td", { text: task.name }), ...s.team.map((t) => el("td", {},
+    body.append(el("tr", {}, el("td", { text: task.name }), ...team.map((t) => el("td", {},
       el("input", { type: "number", min: "0", max: String(t.count), value: "0",
         "data-task": task.name, "data-species": t.name, "aria-label": `${task.name} ${t.name}` })))));
   }

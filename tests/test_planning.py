@@ -32,7 +32,8 @@ def test_membership_plans_only_for_available_agents():
     assert {"ground-1", "aerial-1", "aerial-2"}.isdisjoint(m.planned().agents)
     assert m.vanished("ground-2") and "ground-2" not in m.registry.agents
     assert not m.vanished("nobody")
-    assert sum(s["count"] for s in m.team_document()) == 9
+    counts, traits = m.team_maps()
+    assert sum(counts.values()) == 9 and set(traits) == set(counts)
     # a new process under a known id is told again; the same process is not
     assert not m.restarted("ground-3", "p1") and not m.restarted("ground-3", "p1")
     assert m.restarted("ground-3", "p2")

@@ -19,7 +19,9 @@ def demonstration_message(status: dict, assignment: dict, operator: str | None =
     assignment = {t: {s: n for s, n in c.items() if n} for t, c in assignment.items()
                   if isinstance(c, dict) and any(c.values())}
     msg = {"schema": "demonstration/1", "traits": status["traits"], "tasks": status["tasks"],
-           "species": status["team"], "assignment": assignment, "source": source}
+           "species": [{"name": s, "count": n, "traits": status["team_traits"][s]}
+                       for s, n in status["team"].items()],
+           "assignment": assignment, "source": source}
     if operator:
         msg["operator"] = operator
     parse_demonstrations({"traits": msg["traits"], "tasks": msg["tasks"],  # checks the counts

@@ -315,7 +315,8 @@ class Console:
             return {
                 "fleet": self.keys.fleet, "version": self.version,
                 "coordinator": time.time() - self.status_at < 3 * STATUS_EVERY_S + 2,
-                "traits": status.get("traits", []), "team": status.get("team", []),
+                "traits": status.get("traits", []), "team": status.get("team", {}),
+                "team_traits": status.get("team_traits", {}),
                 "tasks": (self.task_set or {}).get("tasks")
                 or [{"name": t, "state": "active", "location": {}}
                     for t in status.get("tasks", [])],

@@ -295,11 +295,12 @@ class Membership:
             self.mission_refused.pop(agent.id, None)
         return changed
 
-    def team_document(self) -> list[dict]:
-        """The planned team as a demonstrations document's "species" (traits in order)."""
+    def team_maps(self) -> tuple[dict[str, int], dict[str, list[float]]]:
+        """The planned team as plan/1 gives it: species → count, and species → traits (in
+        the order of the library's traits); one shape wherever a team is published."""
         reg = self.planned()
         if not reg.agents:
-            return []
+            return {}, {}
         team, _ = reg.team()
-        return [{"name": s, "count": int(n), "traits": [float(v) for v in q]}
-                for s, n, q in zip(team.species, team.N, team.Q)]
+        return ({s: int(n) for s, n in zip(team.species, team.N)},
+                {s: [float(v) for v in q] for s, q in zip(team.species, team.Q)})

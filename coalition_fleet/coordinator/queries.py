@@ -37,11 +37,12 @@ def status(fleet: str, election: Election, members: Membership, record: PlanReco
            bridge_states: dict, link_stats: dict, mission_errors: int,
            rejections: Rejections, plans_made: int, events: list[tuple[float, str]]) -> dict:
     """The coordinator's status: role, team, agents, vehicles, rejections, recent events."""
+    team, team_traits = members.team_maps()
     return {"fleet": fleet, "plan": record.number,
             "role": "leader" if election.leading else "standby", "epoch": election.epoch,
             "coordinators": election.count, "ignored_candidates": election.ignored,
             "traits": list(traits), "tasks": [t.name for t in tasks],
-            "team": members.team_document(),
+            "team": team, "team_traits": team_traits,
             "agents": sorted(members.registry.agents), "alive": sorted(members.alive),
             "released": sorted(members.released), "finished": dict(finished),
             "vehicles": bridge_states, "mavlink_links": link_stats,
