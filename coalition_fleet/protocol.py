@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass, field
 
 import msgpack
-from coalition_agent.keys import ROOT, Keys, check_name  # the SDK owns the key layout
+from coalition_agent.keys import ROOT, Keys, check_name, message_type  # the SDK owns keys
 
 from coalition_fleet.allocation.documents import one_line, validate
 
@@ -34,9 +34,10 @@ MESSAGES = {  # schema tag → schema document kind
     "demonstration/1": "demonstration",
     "task_set/1": "task-set",
     "mission/1": "mission",
+    "refusal/1": "refusal",
 }
-__all__ = ["ROOT", "Keys", "check_name", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD", "MESSAGES",
-           "encode", "decode", "payload_limit", "check_subject", "Rejections"]
+__all__ = ["ROOT", "Keys", "check_name", "message_type", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD",
+           "MESSAGES", "encode", "decode", "payload_limit", "check_subject", "Rejections"]
 
 
 def payload_limit(tag: str) -> int:
@@ -46,7 +47,7 @@ def payload_limit(tag: str) -> int:
 
 SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
     "advertisement/1": "id", "ack/1": "agent", "task_status/1": "agent",
-    "assignment/1": "agent", "mission/1": "agent",
+    "assignment/1": "agent", "mission/1": "agent", "refusal/1": "agent",
 }
 
 

@@ -28,7 +28,7 @@ from support.fleet import (
     wait,
 )
 
-from coalition_fleet.allocation.documents import load_json
+from coalition_fleet.allocation.documents import load_json, validate
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.coordinator.assign import assign_agents, moved
 from coalition_fleet.coordinator.membership import Agent, Registry
@@ -126,6 +126,45 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
     finally:
         for a in agents:
             a.close()
+
+
+def test_a_refused_robot_hears_why_and_what_an_advertisement_needs(coordinator, port):
+    """Issue 16, item 4: a robot whose advertisement lacked a library trait heard nothing;
+    the reason was only in the coordinator's status.  Now it gets refusal/1 on its own key
+    (the SDK's `refusal` and `on_refusal`), joins once it advertises what is needed, and a
+    flood of bad advertisements is answered at most once a second."""
+    sp = FLEET.species[0]
+    lacking = {t: v for t, v in sp.traits.items() if t != "payload_lb"}
+    heard: list[dict] = []
+    keys = Keys("robotarium")
+    with zenoh.open(_client(port)) as raw:
+        on_wire: list[dict] = []
+        raw.declare_subscriber(keys.agents("refusal"), lambda s: on_wire.append(
+            msgpack.unpackb(s.payload.to_bytes())))
+        assert subscribed(raw, keys.agent("probe", "refusal"))
+        robot = FleetAgent("robotarium", "lacking-1", sp.name, lacking, advertise_every_s=0,
+                           connect=[f"tcp/127.0.0.1:{port}"], on_refusal=heard.append).start()
+        try:
+            assert wait(lambda: heard), coordinator.status()["rejections"]
+            r = heard[0]
+            validate(r, "refusal")
+            assert r["agent"] == "lacking-1" and "payload_lb" in r["reason"]
+            assert r["traits"] == list(LIBRARY.traits) and robot.refusal == r
+            assert r["epoch"] == coordinator.election.epoch
+            robot.update_traits(payload_lb=sp.traits["payload_lb"])  # now it gives them all
+            assert wait(lambda: robot.assignment is not None and robot.refusal is None)
+            assert coordinator.plan.message["team"] == {sp.name: 1}
+            # someone floods a key with bad advertisements: the coordinator rations replies
+            n_before = len(on_wire)
+            put = partial(raw.put, congestion_control=zenoh.CongestionControl.BLOCK)
+            for i in range(200):
+                put(keys.agent("flooder", "advertisement"), b"\xc1garbage %d" % i)
+            assert wait(lambda: coordinator.rejections.total >= 201)
+            told = [m for m in on_wire[n_before:] if m["agent"] == "flooder"]
+            assert 1 <= len(told) <= 10, told  # one a second while the flood lasts, not 200
+            assert all("not msgpack" in m["reason"] for m in told)
+        finally:
+            robot.close()
 
 
 def test_two_fleets_on_one_router_stay_apart(coordinator, port):

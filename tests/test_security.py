@@ -369,7 +369,7 @@ def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
     """Issue 15, finding 3: a species' reference came from its first member, so a robot
     that joined first with fake traits got its species' real robots refused, and could race
     to be first again after a coordinator restart.  With the species configured it is the
-    one refused, before and after the restart."""
+    one refused, before and after the restart, and it is told so (issue 16)."""
     bus.router()
     species = {name: dict(sp.traits) for name, sp in SPECIES.items()}
     real = SPECIES["ground"].traits
@@ -384,8 +384,13 @@ def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
         config = router_config(config_file=str(configure(bus.tmp, "coordinator.json5",
                                                          bus.port)))
         with Coordinator("robotarium", TASKS, LIBRARY, config, debounce_s=0.02,
-                         species=species, settle_quiet_s=ARRIVAL_QUIET_S) as c, agent("beta", fake):
+                         species=species, settle_quiet_s=ARRIVAL_QUIET_S) as c, \
+                agent("beta", fake) as beta:
             assert wait(lambda: c.rejections.total >= 1), c.status()
+            # it hears why, through the access control (its own refusal key only)
+            assert wait(lambda: beta.refusal is not None), c.status()
+            assert "reference" in beta.refusal["reason"]
+            assert beta.refusal["species"] == sorted(species)
             with agent("alpha", real) as alpha:
                 assert wait(lambda: alpha.assignment is not None
                             and "alpha" in c.plan.assignments, timeout=10), c.status()

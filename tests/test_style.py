@@ -11,3 +11,27 @@ def test_ruff_clean():
     out = subprocess.run([sys.executable, "-m", "ruff", "check", str(ROOT)], capture_output=True,
                          text=True, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_protocol_md_names_every_message_type_as_the_code_does():
+    """docs/protocol.md's "Message types" table is the contract a third party reads: every
+    tag the code knows, its schema file (which exists) and its MCAP schema name, once."""
+    import re
+
+    from coalition_agent.keys import AGENT_LEAVES, FLEET_LEAVES
+
+    from coalition_fleet.protocol import MESSAGES
+
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    section = text.split("## Message types", 1)[1].split("\n## ", 1)[0]
+    rows = re.findall(r"^\| `([a-z_]+/\d+)` \| `([a-z-]+)\.schema\.json` \| `([a-z-]+)` \| "
+                      r"`([^`]+)` \|", section, flags=re.M)
+    table = {tag: (schema, mcap, key) for tag, schema, mcap, key in rows}
+    assert len(rows) == len(table) == len(MESSAGES), sorted(table)
+    for tag, kind in MESSAGES.items():
+        schema, mcap, key = table[tag]
+        assert schema == mcap == kind, tag
+        assert (ROOT / "schemas" / f"{kind}.schema.json").is_file(), kind
+        leaf = key.rsplit("/", 1)[-1]
+        assert AGENT_LEAVES.get(leaf) == tag or FLEET_LEAVES.get(leaf) == tag or \
+            tag in ("coalition/1", "demonstration/1"), (tag, key)

@@ -29,6 +29,7 @@ from .keys import Keys, check_name
 __all__ = ["FleetAgent", "Keys", "client_config"]
 log = logging.getLogger("coalition_agent")
 STATES = ("underway", "completed", "failed")
+MAX_REFUSAL_BYTES = 64 * 1024  # a refusal/1 is small; anything bigger is not read
 
 
 def client_config(connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
@@ -82,10 +83,13 @@ class FleetAgent:
     """One robot on the bus.
 
     `on_assignment(assignment)` is called with each new assignment message, a dict with at
-    least "plan" and "task" (None when released).  It runs on the agent's own thread, never
+    least "plan" and "task" (None when released).  `on_refusal(refusal)` is called when the
+    coordinator refuses this robot's advertisement (a refusal/1 message: "reason", and the
+    "traits" an advertisement must give); the last one is also in `refusal` (None once an
+    assignment arrives) and logged as a warning.  Both run on the agent's own thread, never
     on Zenoh's: the Zenoh callbacks only put what arrives on a queue, so a slow callback
-    delays this robot's later assignments but never the bus.  The same thread advertises
-    every `advertise_every_s` seconds.
+    delays this robot's later messages but never the bus.  The same thread advertises every
+    `advertise_every_s` seconds.
     """
 
     def __init__(self, fleet: str, agent_id: str, species: str, traits: dict[str, float], *,
@@ -93,6 +97,7 @@ class FleetAgent:
                  config: zenoh.Config | None = None,
                  mavlink: dict | None = None,
                  on_assignment: Callable[[dict], None] | None = None,
+                 on_refusal: Callable[[dict], None] | None = None,
                  advertise_every_s: float = 2.0, auto_ack: bool = True) -> None:
         self.keys = Keys(fleet)
         self.id = check_name(agent_id, "agent id")
@@ -100,6 +105,7 @@ class FleetAgent:
         self.traits = {k: float(v) for k, v in traits.items()}
         self.mavlink = mavlink
         self.on_assignment = on_assignment
+        self.on_refusal = on_refusal
         self.advertise_every_s = advertise_every_s
         self.auto_ack = auto_ack
         self._config = config or client_config(connect)
@@ -109,6 +115,7 @@ class FleetAgent:
         self._inbox: queue.Queue = queue.Queue()
         self._thread: threading.Thread | None = None
         self.assignment: dict | None = None
+        self.refusal: dict | None = None  # why the coordinator last refused us (module doc)
         self.session: zenoh.Session | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -125,6 +132,9 @@ class FleetAgent:
         inbox = self._inbox
         self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
                                          lambda sample: inbox.put(sample.payload.to_bytes()))
+        self._refusals = s.declare_subscriber(
+            self.keys.agent(self.id, "refusal"),
+            lambda sample: inbox.put(("refusal", sample.payload.to_bytes())))
         # a coordinator (re)starting or taking over hears from us at once, not in 2 s
         self._coordinators = s.liveliness().declare_subscriber(
             self.keys.coordinator("alive"),
@@ -166,6 +176,8 @@ class FleetAgent:
             try:
                 if item is None:
                     self._advertise_now()
+                elif isinstance(item, tuple):
+                    self._refused(item[1])
                 elif item:
                     self._assigned(item)
             except zenoh.ZError:  # the session closed under us: we are stopping
@@ -250,6 +262,7 @@ class FleetAgent:
                                                         self.assignment["plan"]):
                 return  # older than what we hold: delivered late
             self.assignment = msg
+            self.refusal = None  # on the team after all
         self.assigned_at = time.monotonic()
         if self.auto_ack:
             self.ack()
@@ -259,3 +272,24 @@ class FleetAgent:
                 self.on_assignment(msg)
             except Exception:  # the robot's bug: logged, and the next assignment still comes
                 log.exception("agent %s: on_assignment failed", self.id)
+
+    def _refused(self, payload: bytes) -> None:
+        if len(payload) > MAX_REFUSAL_BYTES:
+            return
+        try:
+            msg = msgpack.unpackb(payload, raw=False)
+        except Exception:
+            return
+        if not (isinstance(msg, dict) and msg.get("schema") == "refusal/1"
+                and msg.get("agent") == self.id and isinstance(msg.get("reason"), str)):
+            log.warning("agent %s: malformed refusal ignored", self.id)
+            return
+        self.refusal = msg
+        log.warning("agent %s: advertisement refused by the coordinator: %s (an "
+                    "advertisement must give the traits %s)", self.id, msg["reason"][:300],
+                    ", ".join(map(str, msg.get("traits", [])))[:600])
+        if self.on_refusal is not None:
+            try:
+                self.on_refusal(msg)
+            except Exception:  # the robot's bug: logged, like on_assignment's
+                log.exception("agent %s: on_refusal failed", self.id)

@@ -34,12 +34,13 @@ from coalition_fleet.allocation.model import StrategyLibrary
 from coalition_fleet.allocation.solver import Incumbent
 from coalition_fleet.coordinator import planning, queries
 from coalition_fleet.coordinator.leadership import Election
-from coalition_fleet.coordinator.membership import Agent, Membership, Registry
+from coalition_fleet.coordinator.membership import MAX_TRAIT, Agent, Membership, Registry
 from coalition_fleet.coordinator.planning import Context, PlanRecord
+from coalition_fleet.coordinator.refusals import Refusals, refusal_message
 from coalition_fleet.coordinator.workers import SOLVE_LIMIT_S, Explainer, SolveWorker, reply_json
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
-from coalition_fleet.protocol import Keys, Rejections, decode, encode
+from coalition_fleet.protocol import Keys, Rejections, decode, encode, message_type
 
 log = logging.getLogger("coalition_fleet.coordinator")
 SETTLE_S = 3.0  # a new leader waits at most this for every present agent to advertise
@@ -130,6 +131,7 @@ class Coordinator:
         self._events: queue.Queue = queue.Queue()
         self._why: list[str] = []  # what changed since the last plan
         self._rejections = Rejections()
+        self._refusals = Refusals()  # which refused robots to tell, and when
         self.finished: dict[str, str] = {}  # task → completed | failed (out of the task set)
         self.mission_errors = 0
         self._applied_adverts = 0  # advertisements the event thread took (load measures)
@@ -390,6 +392,23 @@ class Coordinator:
     def _reject(self, key: str, reason: str) -> None:
         self._rejections.add(str(key), reason)
         log.warning("rejected %s: %s", key, reason)
+        if message_type(key) == "advertisement/1":
+            self._refuse(self.keys.agent_id(key), reason)
+
+    def _refuse(self, aid: str, reason: str) -> None:
+        """Tell a robot that its advertisement was refused, and what one must contain, on
+        its own key (the key's agent: identity is the key's, never the payload's)."""
+        if not self.election.leading or self.session is None or \
+                not self._refusals.due(aid, reason, time.monotonic()):
+            return
+        m = self.members.registry
+        msg = refusal_message(aid, self.election.epoch, reason, self.traits, MAX_TRAIT,
+                              sorted(m.reference) if m.configured else None)
+        try:  # not a cached publisher: made-up ids must not grow the coordinator
+            self.session.put(self.keys.agent(aid, "refusal"), encode(msg),
+                             congestion_control=zenoh.CongestionControl.DROP)
+        except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
+            log.debug("refusal to %s not sent: %s", aid, exc)
 
     def _event(self, text: str) -> None:
         with self._lock:
@@ -474,6 +493,7 @@ class Coordinator:
             self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
         if m.registry.agents.get(aid) == agent:
             m.last_advert[aid] = payload  # accepted: repeats of it can skip checks
+            self._refusals.accepted(aid)
 
     def _from_agent(self, key: str, payload: bytes, tag: str) -> tuple[str, dict] | None:
         """(agent id, message) of an agent's own message; None (rejected, counted) for a

@@ -54,7 +54,7 @@ def access_control(fleet: str, agents: list[str]) -> dict:
     """Default deny; the coordinator may do anything in the fleet; observers (operator,
     recorder) may follow it; the operator may ask the coordinator and demonstrate; each
     agent may say only its own advertisement, ack, status and liveliness, and hear only its
-    own assignment (and whether a coordinator is alive)."""
+    own assignment and refusals (and whether a coordinator is alive)."""
     p = f"coalition/{fleet}"
     rules = [
         rule("coordinator: anything in the fleet", ["ingress", "egress"], MESSAGES, [f"{p}/**"]),
@@ -89,8 +89,8 @@ def access_control(fleet: str, agents: list[str]) -> dict:
                     [f"{k}/advertisement", f"{k}/ack", f"{k}/status"]),
                rule(f"agent {a}: alive", ["ingress"], ["liveliness_token"], [f"{k}/alive"]),
                rule(f"agent {a}: subscribe", ["ingress"], ["declare_subscriber"],
-                    [f"{k}/assignment"]),
-               rule(f"agent {a}: hear", ["egress"], ["put"], [f"{k}/assignment"])]
+                    [f"{k}/assignment", f"{k}/refusal"]),
+               rule(f"agent {a}: hear", ["egress"], ["put"], [f"{k}/assignment", f"{k}/refusal"])]
         rules += own
         subjects.append({"id": f"agent {a}", "usernames": [a]})
         policies.append({"subjects": [f"agent {a}"],
