@@ -106,6 +106,10 @@ VALID = {
     "mission/1": {"schema": "mission/1", "agent": "aerial-1", "state": "current", "plan": 2,
                   "task": "move_debris", "seq": 1, "result": None, "system": 7,
                   "component": 1, "detail": ""},
+    "refusal/1": {"schema": "refusal/1", "agent": "aerial-1", "epoch": 5,
+                  "reason": "agent 'aerial-1' does not advertise traits ['payload_lb']",
+                  "traits": ["coverage_m2", "payload_lb"], "max_trait": 1e9,
+                  "accepted_species": ["aerial", "ground"]},
 }
 TAGS = sorted(protocol.MESSAGES)
 MSGPACK_SCALARS = st.one_of(SCALARS.filter(lambda v: not (isinstance(v, int) and not

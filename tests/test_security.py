@@ -390,7 +390,7 @@ def test_a_compromised_robot_joining_first_cannot_shut_its_species_out(bus):
             # it hears why, through the access control (its own refusal key only)
             assert wait(lambda: beta.refusal is not None), c.status()
             assert "reference" in beta.refusal["reason"]
-            assert beta.refusal["species"] == sorted(species)
+            assert beta.refusal["accepted_species"] == sorted(species)
             with agent("alpha", real) as alpha:
                 assert wait(lambda: alpha.assignment is not None
                             and "alpha" in c.plan.assignments, timeout=10), c.status()

@@ -58,5 +58,5 @@ def refusal_message(agent: str, epoch: int, reason: str, traits: tuple[str, ...]
     msg = {"schema": "refusal/1", "agent": agent, "epoch": int(epoch),
            "reason": one_line(reason), "traits": list(traits), "max_trait": float(max_trait)}
     if species is not None:
-        msg["species"] = sorted(species)
+        msg["accepted_species"] = sorted(species)
     return msg
