@@ -57,3 +57,25 @@ def test_the_sdk_installs_alone_and_its_robot_is_assigned(tmp_path):
         assert assignment["task"] in {t.name for t in TASKS}
         assert assignment["coalition"] == ["sdk-robot-1"]
         assert wait(lambda: c.plan.number >= assignment["plan"])
+
+
+def test_the_minimal_robot_of_docs_sdk_md_runs_as_written(tmp_path):
+    """docs/sdk.md's minimal robot is the contract's example: it is extracted from the page
+    and run as its own process against a live coordinator.  It is given a task, reports it
+    underway and completed, and the coordinator takes the task out of the set."""
+    text = (ROOT / "docs" / "sdk.md").read_text()
+    block = text.split("## A complete minimal robot", 1)[1].split("```python\n", 1)[1]
+    script = tmp_path / "minimal_robot.py"
+    script.write_text(block.split("\n```", 1)[0] + "\n")
+    port = free_port()
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
+        robot = subprocess.run([sys.executable, str(script), "robotarium",
+                                f"tcp/127.0.0.1:{port}", "doc-robot", "--tasks", "1"],
+                               capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert robot.returncode == 0, robot.stderr[-2000:]
+        done = robot.stdout.strip().splitlines()[-1]
+        assert done.startswith("completed "), robot.stdout
+        task = done.split()[1]
+        assert task in {t.name for t in TASKS}
+        assert wait(lambda: c.finished.get(task) == "completed"), c.status()["events"]

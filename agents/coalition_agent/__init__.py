@@ -2,7 +2,8 @@
 
 Depends only on eclipse-zenoh and msgpack.  An agent declares its presence (a Zenoh
 liveliness token), advertises its id, species and named traits, updates them at run time,
-receives, acknowledges and releases assignments, and reports task status.
+receives, acknowledges and releases assignments, reports task status, and hears why its
+advertisement was refused if it was.  The reference is docs/sdk.md.
 
     with FleetAgent("demo", "ground-1", "ground", {"payload_lb": 10.0, "ground": 1.0},
                     on_assignment=print) as robot:
