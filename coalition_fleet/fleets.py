@@ -6,6 +6,8 @@ FLEET.toml:
     name = "ground"
     count = 5
     traits = { coverage_m2 = 2.0, ground = 1.0, payload_lb = 10.0 }
+    mavlink = true              # optional: simulated autopilots, or instead
+    autopilots = [{ endpoint = "udpout:10.0.0.7:14550", system = 1 }]   # real ones, one a robot
 
 TASKS.toml:
     [[task]]
@@ -34,12 +36,29 @@ MAX_TABLES = {"species": MAX_SPECIES, "task": MAX_TASKS}  # the allocator's own 
 LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
 
 
+MAX_ENDPOINT = 128  # characters of a MAVLink endpoint (advertisement/1's limit)
+
+
+@dataclass(frozen=True)
+class Autopilot:
+    """An autopilot the robot does not simulate: where the coordinator reaches it over
+    MAVLink (advertised as the robot's `mavlink`; docs/files.md)."""
+
+    endpoint: str  # udpout|udpin|udp|tcp:host:port, checked where MAVLink is spoken
+    system: int  # 1-254 (255 is the ground station's)
+    component: int = 1  # MAV_COMP_ID_AUTOPILOT1
+
+    def advertised(self) -> dict:
+        return {"system": self.system, "component": self.component, "endpoint": self.endpoint}
+
+
 @dataclass(frozen=True)
 class SpeciesSpec:
     name: str
     count: int
     traits: dict[str, float]
     mavlink: bool = False  # simulated as a MAVLink vehicle (aerial units)
+    autopilots: tuple[Autopilot, ...] = ()  # or real ones: robot <name>-<n> has the n-th
 
 
 @dataclass(frozen=True)
@@ -128,6 +147,7 @@ def read_fleet(path: str | Path) -> FleetSpec:
     fleet = check_name(doc.get("fleet", "demo"), "fleet name")
     out = []
     total = 0
+    taken: set[tuple[str, int, int]] = set()  # (endpoint, system, component) of autopilots
     for where, s, name in _named_tables(doc, "species", f"fleet file {path}"):
         count = s.get("count")
         if isinstance(count, bool) or not isinstance(count, int) or \
@@ -140,10 +160,52 @@ def read_fleet(path: str | Path) -> FleetSpec:
         traits = s.get("traits")
         if not isinstance(traits, dict) or not traits:
             raise ValueError(f"{where}.traits must be a table of named numbers")
+        mavlink = s.get("mavlink", False)
+        if not isinstance(mavlink, bool):
+            raise ValueError(one_line(f"{where}.mavlink must be true or false, got {mavlink!r}"))
+        autopilots = _autopilots(s, where, count, mavlink, taken)
         out.append(SpeciesSpec(name, count, {k: _number(v, f"{where}.traits.{_key(k)}")
                                              for k, v in traits.items()},
-                               bool(s.get("mavlink", False))))
+                               mavlink, autopilots))
     return FleetSpec(fleet, tuple(out))
+
+
+def _autopilots(s: dict, where: str, count: int, simulated: bool,
+                taken: set[tuple[str, int, int]]) -> tuple[Autopilot, ...]:
+    """A species' `autopilots`: one per robot, none shared (a vehicle is one robot's)."""
+    raw = s.get("autopilots")
+    if raw is None:
+        return ()
+    if simulated:
+        raise ValueError(f"{where}: mavlink = true (simulated autopilots) and autopilots "
+                         "(real ones) exclude each other")
+    if not isinstance(raw, list) or len(raw) != count:
+        raise ValueError(one_line(f"{where}.autopilots must be a list of {count} tables, one "
+                                  f"per robot, got {raw!r}"))
+    out = []
+    for i, a in enumerate(raw):
+        at = f"{where}.autopilots[{i}]"
+        if not isinstance(a, dict):
+            raise ValueError(f"{at} is not a table")
+        unknown = sorted(_key(k) for k in a if k not in ("endpoint", "system", "component"))
+        if unknown:
+            raise ValueError(one_line(f"{at} has {', '.join(unknown)}: only endpoint, system "
+                                      "and component"))
+        endpoint, system, component = a.get("endpoint"), a.get("system"), a.get("component", 1)
+        if not isinstance(endpoint, str) or not 0 < len(endpoint) <= MAX_ENDPOINT:
+            raise ValueError(one_line(f"{at}.endpoint must be a string of 1-{MAX_ENDPOINT} "
+                                      f"characters, got {endpoint!r}"))
+        for field_, value, low, high in (("system", system, 1, 254),
+                                         ("component", component, 0, 255)):
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ValueError(one_line(f"{at}.{field_} must be a whole number from {low} to "
+                                          f"{high}, got {value!r}"))
+        if (endpoint, system, component) in taken:
+            raise ValueError(one_line(f"{at}: vehicle {system}:{component} at {endpoint} is "
+                                      "already another robot's"))
+        taken.add((endpoint, system, component))
+        out.append(Autopilot(endpoint, system, component))
+    return tuple(out)
 
 
 def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:

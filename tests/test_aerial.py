@@ -15,6 +15,7 @@ from coalition_agent import FleetAgent, client_config
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.fleets import read_fleet
 from coalition_fleet.logs import reading as logs
 from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.mavlink.mission import mission_for
@@ -285,3 +286,38 @@ def test_garbage_on_a_link_is_counted_and_the_vehicle_stays_online():
     finally:
         bridge.close()
         vehicle.close()
+
+
+def test_a_fleet_file_points_robots_at_external_autopilots(tmp_path):
+    """Issue 16: a FLEET.toml robot could not be pointed at an autopilot it does not
+    simulate.  `autopilots` gives each robot of a species its own (endpoint, system,
+    component); here two independent autopilots, started apart from the robots, get the
+    missions of the tasks their robots are given."""
+    air = next(sp for sp in FLEET.species if sp.name == "aerial")
+    pilots = [SimulatedVehicle(0, 40 + i, 1, item_s=0.1).start() for i in range(2)]
+    rows = ", ".join(f'{{ endpoint = "{v.endpoint}", system = {v.system} }}' for v in pilots)
+    traits = ", ".join(f"{k} = {v!r}" for k, v in air.traits.items())
+    f = tmp_path / "fleet.toml"
+    f.write_text(f'fleet = "robotarium"\n[[species]]\nname = "aerial"\ncount = 2\n'
+                 f"traits = {{ {traits} }}\nautopilots = [ {rows} ]\n")
+    spec = read_fleet(f)
+    assert [p.system for p in spec.species[0].autopilots] == [40, 41]
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    try:
+        with Coordinator("robotarium", TASKS, LIBRARY, router_config([ep]), debounce_s=0.02,
+                         mavlink_lost_after_s=LOST_AFTER_S,
+                         settle_quiet_s=ARRIVAL_QUIET_S) as c, \
+                SimulatedFleet(spec, connect=[ep]):
+            def flying() -> bool:
+                held = {a: c.plan.assignments.get(a) for a in ("aerial-1", "aerial-2")}
+                return c.plan.number > 0 and any(held.values()) and all(
+                    v.mission == mission_for(WHERE[held[a]] if held[a] else None)
+                    for a, v in zip(("aerial-1", "aerial-2"), pilots))
+            assert wait(flying, 30), c.status()["vehicles"]
+            vehicles = c.status()["vehicles"]
+            assert {a: (v["system"], v["endpoint"]) for a, v in vehicles.items()} == {
+                f"aerial-{i + 1}": (p.system, p.endpoint) for i, p in enumerate(pilots)}
+    finally:
+        for v in pilots:
+            v.close()

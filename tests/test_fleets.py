@@ -17,6 +17,9 @@ def test_shipped_fleets_and_tasks_read(tmp_path):
         "move_debris", "search_urban", "retrieve_narrow"]
 
 
+AIR = '[[species]]\nname = "air"\ncount = 2\ntraits = {p = 1}\n'
+
+
 @pytest.mark.parametrize("text, message", [
     ("not = [toml", "not TOML"),
     ('fleet = "x"\n', "needs at least one [[species]]"),
@@ -32,6 +35,15 @@ def test_shipped_fleets_and_tasks_read(tmp_path):
     ("".join(f'[[species]]\nname = "s{i}"\ncount = 0\ntraits = {{p = 1}}\n' for i in range(65)),
      "65 [[species]] tables, at most 64"),  # the allocator's limit
     ("# " + "x" * (1024 * 1024) + "\n", "bytes, at most 1048576"),  # refused unparsed
+    (AIR + 'autopilots = [{endpoint = "udpout:h:1", system = 1}]\n', "a list of 2 tables"),
+    (AIR + 'mavlink = true\nautopilots = []\n', "exclude each other"),
+    (AIR + 'autopilots = [{endpoint = "udpout:h:1", system = 255}, '
+     '{endpoint = "udpout:h:2", system = 1}]\n', "system must be a whole number from 1 to 254"),
+    (AIR + 'autopilots = [{endpoint = "udpout:h:1", system = 1}, '
+     '{endpoint = "udpout:h:1", system = 1}]\n', "already another robot's"),
+    (AIR + 'autopilots = [{endpoint = "udpout:h:1", system = 1, port = 3}, '
+     '{endpoint = "udpout:h:2", system = 1}]\n', "only endpoint, system and component"),
+    (AIR + 'mavlink = "yes"\n', "mavlink must be true or false"),
 ])
 def test_bad_fleet_files_are_refused(tmp_path, capsys, text, message):
     f = tmp_path / "fleet.toml"
@@ -62,3 +74,14 @@ def test_task_locations_outside_what_can_be_flown_are_refused(tmp_path, location
     f.write_text(f'[[task]]\nname = "t"\nlocation = {location}\n')
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         read_tasks(f)
+
+
+def test_an_endpoint_no_mavlink_link_can_open_is_refused_before_any_robot_starts(tmp_path,
+                                                                                  capsys):
+    f = tmp_path / "fleet.toml"
+    f.write_text(AIR + 'autopilots = [{endpoint = "udpout:h:1", system = 1}, '
+                 '{endpoint = "serial:/dev/ttyUSB0", system = 2}]\n')
+    assert main(["agents", str(f), "--seconds", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "species 'air', autopilots[1]: MAVLink endpoint 'serial:/dev/ttyUSB0'" in err
+    assert len(err.strip().splitlines()) == 1

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from coalition_fleet.fleets import FleetSpec, SpeciesSpec
+from coalition_fleet.mavlink.mission import check_endpoint
 
 
 @dataclass
@@ -42,19 +43,34 @@ class SimulatedFleet:
         return Path(self.logs) / f"{agent_id}.log"
 
     def start(self) -> SimulatedFleet:
+        for sp in self.spec.species:  # every endpoint checked before any robot starts
+            for i, pilot in enumerate(sp.autopilots):
+                try:
+                    check_endpoint(pilot.endpoint)
+                except ValueError as exc:
+                    raise ValueError(f"species {sp.name!r}, autopilots[{i}]: {exc}") from None
         for aid, sp in self.spec.agents():
             self.spawn(aid, sp)
         return self
 
     def spawn(self, agent_id: str, sp: SpeciesSpec, *vehicle_options: str) -> subprocess.Popen:
         """Start one agent; aerial species (`mavlink = true`) run a simulated MAVLink vehicle
-        too, with the next free system id (`vehicle_options`: e.g. "--vehicle-refuse")."""
+        too, with the next free system id (`vehicle_options`: e.g. "--vehicle-refuse"); a
+        species with `autopilots` advertises robot n's, the n-th (a real autopilot)."""
         cmd = [*self.wrap, sys.executable, "-m", "coalition_fleet.simulation.robot",
                "--fleet", self.spec.fleet, "--id", agent_id, "--species", sp.name,
                "--traits", json.dumps(sp.traits)]
         for ep in self.connect:
             cmd += ["--connect", ep]
-        if sp.mavlink:
+        n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
+        if sp.autopilots:
+            if not 0 < n <= len(sp.autopilots):
+                raise ValueError(f"{agent_id}: species {sp.name!r} has autopilots for robots "
+                                 f"1-{len(sp.autopilots)} only")
+            pilot = sp.autopilots[n - 1]
+            check_endpoint(pilot.endpoint)  # ValueError (one line) before a process starts
+            cmd += ["--mavlink", json.dumps(pilot.advertised())]
+        elif sp.mavlink:
             used = set(self.systems.values())
             system = next(i for i in range(1, 255) if i not in used)
             self.systems[agent_id] = system
@@ -63,12 +79,14 @@ class SimulatedFleet:
             p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
         self.procs[agent_id] = p
         self.species[agent_id] = sp
-        n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
         self._next[sp.name] = max(self._next.get(sp.name, 0), n) + 1
         return p
 
     def add(self, rng: random.Random) -> str:
-        sp = rng.choice([s for s in self.spec.species])
+        spare = [s for s in self.spec.species if not s.autopilots]  # no spare autopilots
+        if not spare:
+            raise ValueError("every species has one autopilot per robot: none can be added")
+        sp = rng.choice(spare)
         aid = f"{sp.name}-{self._next.get(sp.name, 1)}"
         self.spawn(aid, sp)
         return aid
