@@ -177,3 +177,18 @@ def test_rejection_classes_are_bounded_whatever_the_names_in_them():
     assert r.total == 10_000 and len(r.counts) <= MAX_CLASSES
     assert r.counts["status for unknown task"] == 5000
     assert len(r.recent) == r.keep
+
+
+def test_a_zenoh_configuration_nested_deeply_is_refused_not_a_crash(tmp_path):
+    """Found by tests/test_cli_fuzz.py: zenoh's parser overflows its stack (SIGSEGV) on a
+    configuration nested 100,000 deep, so `--zenoh-config` crashed whatever read it.  Now
+    the file is checked first (coalition_agent.load_config)."""
+    deep = tmp_path / "deep.json5"
+    deep.write_text("{a: " * 100_000 + "1" + "}" * 100_000)
+    for args in (["router", "--zenoh-config", str(deep), "--seconds", "0"],
+                 ["record", "--out", str(tmp_path / "r.mcap"), "--zenoh-config", str(deep),
+                  "--seconds", "0"]):
+        out = _cli(*args)
+        assert out.returncode == 2, (args, out.returncode, out.stderr[-500:])
+        assert out.stderr.strip() == f"coalition-fleet: zenoh configuration {deep}: nested " \
+                                     "100000 deep, at most 64", out.stderr

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+from coalition_agent import load_config
 
 from coalition_fleet.allocation.anytime import AnytimeSolve
 from coalition_fleet.allocation.explain import explain
@@ -60,7 +61,7 @@ def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
     """The coordinator's session: by default an embedded router on `listen`, so nothing else
     has to run; `connect` joins other routers; a zenoh JSON5 file overrides everything."""
     if config_file:
-        return zenoh.Config.from_file(config_file)
+        return load_config(config_file)  # checked first: zenoh's parser can crash
     c = zenoh.Config()
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
