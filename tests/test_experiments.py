@@ -12,7 +12,8 @@ import pytest
 from coalition_fleet.cli import main
 from coalition_fleet.paper.experiments import EXPERIMENTS, run
 
-pytestmark = pytest.mark.slow
+# one worker runs them all, so the quick runs of `results` are made once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("experiments")]
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,9 @@ time; the timeout is only how long to keep looking on a loaded machine.
 
 from __future__ import annotations
 
+import itertools
+import os
+import random
 import socket
 import time
 from pathlib import Path
@@ -26,10 +29,27 @@ FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
 ARRIVAL_QUIET_S = 0.2
 
 
+PORTS_PER_WORKER = 4000  # below Linux's ephemeral range (32768-60999), which the kernel
+PORT_BASE = 16000  # hands out for bind(0) and outgoing connections, so never to others here
+_ports = itertools.count(random.Random().randrange(PORTS_PER_WORKER))
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing holds now, and that no other test process of
+    this run will pick: each pytest-xdist worker (`PYTEST_XDIST_WORKER`, gw0, gw1, ...)
+    takes its ports from its own range, in turn.  bind(0) gave two workers the same port."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    n = int(worker[2:]) if worker[2:].isdigit() else 0
+    base = PORT_BASE + (n % 4) * PORTS_PER_WORKER
+    for _ in range(PORTS_PER_WORKER):
+        port = base + next(_ports) % PORTS_PER_WORKER
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:  # held, or lingering from an earlier test
+                continue
+            return port
+    raise RuntimeError(f"no free port in {base}-{base + PORTS_PER_WORKER - 1}")
 
 
 def wait(pred, timeout: float = 15.0, step: float = 0.01) -> bool:
