@@ -147,16 +147,24 @@ def cmd_learn(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from coalition_fleet.paper.experiments import run
+    from coalition_fleet.paper.experiments import run_many
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")
-    summary = run(args.name, out, seed=args.seed, quick=args.quick)
+    seeds = args.seeds if args.seeds is not None else (1 if args.quick else FULL_SEEDS)
+    if seeds > MAX_SEEDS:
+        raise UserError(f"--seeds {seeds}: at most {MAX_SEEDS}")
+    summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick)
     console = _console()
-    console.print((out / "summary.md").read_text(), markup=False, highlight=False)
-    console.print(f"wrote {out}/rows.csv, summary.json, summary.md and plots "
-                  f"({len(summary.get('methods', {}))} methods)")
+    if seeds == 1:
+        console.print((out / "summary.md").read_text(), markup=False, highlight=False)
+        console.print(f"wrote {out}/rows.csv, summary.json, summary.md and plots "
+                      f"({len(summary.get('methods', {}))} methods)")
+    else:
+        console.print((out / "seeds.md").read_text(), markup=False, highlight=False)
+        console.print(f"wrote {out}/seed-<k>/ for seeds {args.seed}–{args.seed + seeds - 1}, "
+                      "and seeds.json, seeds.md across them")
     return 0
 
 
@@ -475,6 +483,9 @@ def _at_least(low: float, kind=float, strict: bool = False):
 DURATION = _at_least(0.0)  # seconds to run: 0 is at once
 POSITIVE = _at_least(0.0, strict=True)  # a period, a size, a limit
 COUNT = _at_least(0, int)
+SEEDS = _at_least(1, int)
+FULL_SEEDS = 5  # a full experiment's seeds: a verdict from one draw is one draw's
+MAX_SEEDS = 1000
 
 
 def FLUSH(text: str) -> float:  # noqa: N802 (an argparse type, named like the others)
@@ -518,7 +529,10 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="run one of the paper's experiments")
     e.add_argument("name", choices=EXPERIMENTS)
     e.add_argument("--out", required=True, metavar="DIR", help="where its files go")
-    e.add_argument("--seed", type=COUNT, default=0)
+    e.add_argument("--seed", type=COUNT, default=0, help="the first seed (default 0)")
+    e.add_argument("--seeds", type=SEEDS, default=None, metavar="N",
+                   help=f"run under N seeds from --seed, and summarise across them (default "
+                        f"{FULL_SEEDS}; 1 with --quick)")
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
     e.set_defaults(func=cmd_experiment)
 

@@ -38,6 +38,9 @@ def test_quick_run_writes_rows_summary_and_plots(results, name):
         assert all(np.isfinite(float(r[k])) for k in ("e_min", "e_exact", "ru"))
     md = (d / "summary.md").read_text()
     assert "Kruskal–Wallis" in md and "ours" in md
+    assert "## Against the inferred strategies" in md  # both references (issue 17, item 3)
+    for r in rows:
+        assert all(np.isfinite(float(r[k])) for k in ("e_min_inferred", "e_exact_inferred"))
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
@@ -87,3 +90,28 @@ def test_the_numerical_experiment_gives_the_same_rows_on_a_loaded_machine(result
         hog.wait()
     assert (tmp_path / "rows.csv").read_bytes() == (first / "rows.csv").read_bytes()
     assert (tmp_path / "measures.csv").exists()
+
+
+def test_several_seeds_are_summarised_and_each_is_its_single_run(results, tmp_path):
+    """Issue 17, item 2: a verdict from one seed is one draw's.  `--seeds N` runs N seeds,
+    each as the single run of that seed would (seed 0 here: byte-identical rows), and says
+    what holds across them: per-seed medians and their range, p-value ranges."""
+    assert main(["experiment", "robotarium", "--out", str(tmp_path), "--quick",
+                 "--seeds", "2"]) == 0
+    single, _ = results["robotarium"]
+    assert (tmp_path / "seed-0" / "rows.csv").read_bytes() == (single / "rows.csv").read_bytes()
+    agg = json.loads((tmp_path / "seeds.json").read_text())
+    assert agg["seeds"] == [0, 1]
+    for m, e in agg["methods"].items():
+        for k in ("e_min", "e_exact", "ru", "e_min_inferred", "e_exact_inferred"):
+            per = e[k]["per_seed"]
+            assert len(per) == 2 and e[k]["min"] == min(per) and e[k]["max"] == max(per), (m, k)
+            summary = json.loads((tmp_path / "seed-1" / "summary.json").read_text())
+            assert per[1] == summary["methods"][m][k]["median"]
+    for other, per in agg["ours_vs"].items():
+        assert 0 <= per["e_min"]["significant"] <= per["e_min"]["of"] <= 2, other
+    md = (tmp_path / "seeds.md").read_text()
+    assert "2 seeds (0–1)" in md and "Against the inferred (learned) strategies" in md
+    with pytest.raises(SystemExit) as refused:  # argparse: at least 1
+        main(["experiment", "robotarium", "--out", str(tmp_path / "x"), "--seeds", "0"])
+    assert refused.value.code == 2

@@ -123,7 +123,8 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                 node_limit: int, bc: B.BehaviouralCloning | None = None,
                 judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
                 label: str = "", workers: int | None = None) -> list[Row]:
-    """Every method on every team; rows scored against the reference strategies.
+    """Every method on every team; rows scored against the reference strategies, and
+    against `strategies` (the learned ones, the paper's reference).
 
     Teams run in `workers` processes (default: one per CPU), each method call timed where it
     runs; `judge(X, Q, N)` gives each task's success where the experiment has an outcome
@@ -156,5 +157,5 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     for (m, j), out in zip(keys, outcomes):
         Q, N = teams[j]
         success = judge(out.X, Q, N) if judge is not None else None
-        rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, success)
+        rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, strategies, success)
     return rows

@@ -19,7 +19,9 @@ from coalition_fleet.paper.metrics import min_mismatch, score_tasks
 from coalition_fleet.paper.stats import compare
 
 METRICS = ("e_min", "e_exact", "ru")
-LABELS = {"e_min": "E_min (%)", "e_exact": "E_exact (%)", "ru": "RU (%)", "sr": "SR (%)"}
+INFERRED = ("e_min_inferred", "e_exact_inferred")  # the same, against the learned strategies
+LABELS = {"e_min": "E_min (%)", "e_exact": "E_exact (%)", "ru": "RU (%)", "sr": "SR (%)",
+          "e_min_inferred": "E_min (%)", "e_exact_inferred": "E_exact (%)"}
 
 
 @dataclass
@@ -34,6 +36,11 @@ class Row:
     ru: float
     met: bool
     e_min_own: float  # E_min against the strategies the method itself pursued (NaN: none)
+    # against the strategies learned from the demonstrations (the paper's reference, which
+    # ours optimises against: circular for ours; see docs/results.md)
+    e_min_inferred: float
+    e_exact_inferred: float
+    met_inferred: bool
     success: bool | None  # the task's outcome where the experiment has one (else None)
     relaxed: bool
     status: str
@@ -57,12 +64,16 @@ def measured(call: Callable[[], Outcome]) -> tuple[Outcome, float]:
 
 
 def rows_for(team: int, method: str, tasks: Sequence[str], out: Outcome, peak_mib: float,
-             Q, N, reference: list[np.ndarray],
+             Q, N, reference: list[np.ndarray], inferred: list[np.ndarray],
              success: Sequence[bool] | None = None) -> list[Row]:
+    """One row per task, scored against `reference` (the planted or known strategies) and
+    against `inferred` (the strategies learned from the demonstrations)."""
     scores = score_tasks(out.X, Q, N, reference)
+    by_inferred = score_tasks(out.X, Q, N, inferred)
     own = [min_mismatch(out.X[m], Q, out.requirements[m]) if out.requirements else float("nan")
            for m in range(len(tasks))]
     return [Row(team, method, t, s.e_min, s.e_exact, s.ru, s.met, own[m],
+                by_inferred[m].e_min, by_inferred[m].e_exact, by_inferred[m].met,
                 None if success is None else bool(success[m]), out.relaxed, out.status,
                 out.violations, out.seconds, peak_mib)
             for m, (t, s) in enumerate(zip(tasks, scores))]
@@ -82,7 +93,7 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
             continue
         per_team = {r.team: r for r in rs}  # time and memory are per team
         entry: dict = {"tasks_scored": len(rs), "teams": len(per_team)}
-        for k in METRICS:
+        for k in METRICS + INFERRED:
             xs = 100.0 * np.array([getattr(r, k) for r in rs])
             entry[k] = {"median": _q(xs, 50), "q25": _q(xs, 25), "q75": _q(xs, 75),
                         "mean": float(xs.mean())}
@@ -90,6 +101,7 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
             wins = [r.success for r in rs if r.success is not None]
             entry["sr"] = 100.0 * sum(wins) / len(wins)
         entry["requirements_met_pct"] = 100.0 * np.mean([r.met for r in rs])
+        entry["inferred_met_pct"] = 100.0 * np.mean([r.met_inferred for r in rs])
         secs = np.array([r.seconds for r in per_team.values()])
         entry["seconds"] = {"mean": float(secs.mean()), "sd": float(secs.std()),
                             "median": _q(secs, 50), "max": float(secs.max())}
@@ -101,7 +113,7 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
         out["methods"][m] = entry
     present = [m for m in methods if m in out["methods"]]
     if len(present) >= 2:
-        for k in METRICS:
+        for k in METRICS + INFERRED:
             c = compare(k, {m: np.array([getattr(r, k) for r in rows if r.method == m])
                             for m in present})
             out["tests"][k] = {
@@ -145,17 +157,39 @@ def markdown(summary: dict, title: str) -> str:
                   _fmt(e["peak_mib"], 1), str(e["relaxed_teams"]), str(e["limit_teams"]),
                   str(e["violations"]) if m == "BC" else "—"]
         lines.append("| " + " | ".join(cells) + " |")
-    if summary["tests"] and "ours" in meths:
-        lines += ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
-                  "adjustment: p-values of ours against each method.", ""]
-        others = [m for m in meths if m != "ours"]
-        lines.append("| metric | Kruskal–Wallis p | "
-                     + " | ".join(f"vs {m}" for m in others) + " |")
-        lines.append("|" + "---|" * (2 + len(others)))
-        for k, t in summary["tests"].items():
-            lines.append(f"| {LABELS[k]} | {_p(t['kruskal_p'])} | "
-                         + " | ".join(_p(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+    lines += _tests(summary, METRICS, meths)
+    lines += ["", "## Against the inferred strategies", "",
+              "The same errors scored against the strategies learned from the "
+              "demonstrations, as the paper's formulas score them. Ours optimises against "
+              "exactly these strategies, so this reference favours it by construction; the "
+              "table above scores every method against the planted (true) strategies "
+              "instead (docs/results.md, \"Two references\").", ""]
+    head = ["method"] + [LABELS[k] for k in INFERRED] + ["requirements met (%)"]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    for m in meths:
+        e = summary["methods"][m]
+        cells = [m] + [f"{_fmt(e[k]['median'])} [{_fmt(e[k]['q25'])}, {_fmt(e[k]['q75'])}]"
+                       for k in INFERRED] + [_fmt(e["inferred_met_pct"], 1)]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += _tests(summary, INFERRED, meths)
     return "\n".join(lines) + "\n"
+
+
+def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]:
+    """The p-values of ours against each method, for `metrics`."""
+    if not summary["tests"] or "ours" not in meths:
+        return []
+    lines = ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
+             "adjustment: p-values of ours against each method.", ""]
+    others = [m for m in meths if m != "ours"]
+    lines.append("| metric | Kruskal–Wallis p | " + " | ".join(f"vs {m}" for m in others) + " |")
+    lines.append("|" + "---|" * (2 + len(others)))
+    for k in metrics:
+        t = summary["tests"][k]
+        lines.append(f"| {LABELS[k]} | {_p(t['kruskal_p'])} | "
+                     + " | ".join(_p(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+    return lines
 
 
 def box_plots(rows: Sequence[Row], methods: Sequence[str], path: Path, title: str) -> None:

@@ -1,0 +1,93 @@
+"""One experiment under several seeds, and what holds across them (issue 17, item 2).
+
+A verdict drawn from one seed rests on one draw of the planted strategies, the expert
+demonstrations and the target teams.  `run_seeds` runs the experiment once per seed, each
+into `<out>/seed-<k>/` (every file a single run writes), then summarises across the seeds in
+`<out>/seeds.json` and `<out>/seeds.md`: per method and metric, the median of the per-seed
+medians with their range; per comparison of ours against another method, the range of the
+p-values and on how many seeds it was significant (p < 0.05).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from coalition_fleet.paper.experiments.report import INFERRED, LABELS, METRICS
+
+ALPHA = 0.05  # the significance level the counts use
+
+
+def across(summaries: dict[int, dict]) -> dict:
+    """What holds across seeds, from each seed's summary (report.summarize)."""
+    seeds = sorted(summaries)
+    methods = [m for m in summaries[seeds[0]]["methods"]
+               if all(m in summaries[s]["methods"] for s in seeds)]
+    out: dict = {"seeds": seeds, "alpha": ALPHA, "methods": {}, "ours_vs": {}}
+    for m in methods:
+        entry = {}
+        for k in METRICS + INFERRED:
+            meds = np.array([summaries[s]["methods"][m][k]["median"] for s in seeds])
+            entry[k] = {"median": float(np.median(meds)), "min": float(meds.min()),
+                        "max": float(meds.max()), "per_seed": meds.tolist()}
+        entry["limit_teams"] = [summaries[s]["methods"][m]["limit_teams"] for s in seeds]
+        out["methods"][m] = entry
+    if "ours" in methods:
+        for other in (m for m in methods if m != "ours"):
+            per = {}
+            for k in METRICS + INFERRED:
+                ps = [summaries[s]["tests"].get(k, {}).get("dunn_bh", {}).get("ours", {})
+                      .get(other) for s in seeds]
+                got = [p for p in ps if p is not None]
+                per[k] = {"min": min(got) if got else None, "max": max(got) if got else None,
+                          "significant": sum(p < ALPHA for p in got), "of": len(got),
+                          "per_seed": ps}
+            out["ours_vs"][other] = per
+    return out
+
+
+def markdown(name: str, agg: dict) -> str:
+    seeds = agg["seeds"]
+    lines = [f"# Experiment: {name}, {len(seeds)} seeds ({seeds[0]}–{seeds[-1]})", "",
+             "Each cell: the median over seeds of the per-seed medians (%), and their range. "
+             "Each seed's own tables are in `seed-<k>/summary.md`.", ""]
+    for title, keys in (("Against the planted (true) strategies", METRICS),
+                        ("Against the inferred (learned) strategies", INFERRED)):
+        lines += [f"## {title}", "", "| method | " + " | ".join(LABELS[k] for k in keys)
+                  + " | teams stopped at the limit, per seed |", "|" + "---|" * (len(keys) + 2)]
+        for m, e in agg["methods"].items():
+            lines.append(f"| {m} | " + " | ".join(
+                f"{e[k]['median']:.2f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]" for k in keys)
+                + f" | {', '.join(map(str, e['limit_teams']))} |")
+        if agg["ours_vs"]:
+            lines += ["", f"Ours against each method (Dunn, BH-adjusted): the range of p over "
+                      f"the seeds, and on how many seeds p < {agg['alpha']}.", "",
+                      "| metric | " + " | ".join(f"vs {m}" for m in agg["ours_vs"]) + " |",
+                      "|" + "---|" * (len(agg["ours_vs"]) + 1)]
+            for k in keys:
+                cells = []
+                for per in agg["ours_vs"].values():
+                    c = per[k]
+                    cells.append("—" if c["min"] is None else
+                                 f"{_p(c['min'])}–{_p(c['max'])} ({c['significant']}/{c['of']})")
+                lines.append(f"| {LABELS[k]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _p(v: float) -> str:
+    return f"{v:.1e}" if v < 1e-3 else f"{v:.3f}"
+
+
+def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
+              seeds: Sequence[int]) -> dict:
+    """Run `run_one(dir, seed)` for each seed into `out/seed-<k>`, then summarise across."""
+    summaries = {s: run_one(out / f"seed-{s}", s) for s in seeds}
+    agg = across(summaries)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "seeds.json").write_text(json.dumps({"experiment": name, **agg}, indent=2) + "\n")
+    (out / "seeds.md").write_text(markdown(name, agg))
+    return agg
