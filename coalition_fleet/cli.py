@@ -147,7 +147,7 @@ def cmd_learn(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from coalition_fleet.paper.experiments import run_many
+    from coalition_fleet.paper.experiments import engine, run_many
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -155,7 +155,8 @@ def cmd_experiment(args) -> int:
     seeds = args.seeds if args.seeds is not None else (1 if args.quick else FULL_SEEDS)
     if seeds > MAX_SEEDS:
         raise UserError(f"--seeds {seeds}: at most {MAX_SEEDS}")
-    summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick)
+    with engine.use(args.scheduler):
+        summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick)
     console = _console()
     if seeds == 1:
         console.print((out / "summary.md").read_text(), markup=False, highlight=False)
@@ -534,6 +535,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"run under N seeds from --seed, and summarise across them (default "
                         f"{FULL_SEEDS}; 1 with --quick)")
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
+    e.add_argument("--scheduler", default="local", metavar="ADDRESS",
+                   help="where the (method, team) runs go: local (a process per CPU, the "
+                        "default), serial, or a Dask scheduler, e.g. tcp://10.0.0.5:8786")
     e.set_defaults(func=cmd_experiment)
 
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")

@@ -115,3 +115,22 @@ def test_several_seeds_are_summarised_and_each_is_its_single_run(results, tmp_pa
     with pytest.raises(SystemExit) as refused:  # argparse: at least 1
         main(["experiment", "robotarium", "--out", str(tmp_path / "x"), "--seeds", "0"])
     assert refused.value.code == 2
+
+
+def test_the_quick_grid_on_a_dask_cluster_gives_the_rows_of_a_local_run(results, tmp_path):
+    """Issue 17, item 8: work items run on an existing engine.  The quick grid's (method,
+    team) runs go to a local Dask cluster of two worker processes; the rows are those of
+    the default run (a local process pool), byte for byte."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        assert main(["experiment", "grid", "--out", str(tmp_path), "--quick",
+                     "--scheduler", cluster.scheduler_address]) == 0
+    local, _ = results["grid"]
+    assert (tmp_path / "rows.csv").read_bytes() == (local / "rows.csv").read_bytes()
+    for cell in ("S2_M2", "S4_M3"):
+        assert (tmp_path / cell / "rows.csv").read_bytes() == \
+            (local / cell / "rows.csv").read_bytes()
+    assert main(["experiment", "grid", "--out", str(tmp_path / "x"), "--quick",
+                 "--scheduler", "nowhere"]) == 2  # one line: not an address

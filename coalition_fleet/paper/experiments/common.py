@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +12,7 @@ from coalition_fleet.allocation.model import Demonstration, Team
 from coalition_fleet.allocation.solver import allocate
 from coalition_fleet.learning.learn import StrategyLearner
 from coalition_fleet.paper import baselines as B
+from coalition_fleet.paper.experiments import engine
 from coalition_fleet.paper.experiments.report import Row, measured, rows_for
 
 MEMORY_TEAMS = 2  # teams per method rerun under tracemalloc for the peak-memory figure
@@ -122,33 +120,23 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                 demonstrated: list[np.ndarray], rng: np.random.Generator,
                 node_limit: int, bc: B.BehaviouralCloning | None = None,
                 judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
-                label: str = "", workers: int | None = None) -> list[Row]:
+                label: str = "") -> list[Row]:
     """Every method on every team; rows scored against the reference strategies, and
     against `strategies` (the learned ones, the paper's reference).
 
-    Teams run in `workers` processes (default: one per CPU), each method call timed where it
-    runs; `judge(X, Q, N)` gives each task's success where the experiment has an outcome
-    model, and peak memory is traced in this process on the first teams.
+    The (method, team) calls run where `engine` says (a process per CPU by default, a Dask
+    cluster if given), each timed where it runs; `judge(X, Q, N)` gives each task's success
+    where the experiment has an outcome model, and peak memory is traced in this process on
+    the first teams.
     """
     ctx = Context(len(tasks), strategies, demonstrated, node_limit, bc)
     seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
     keys = [(m, j) for m in methods for j in range(len(teams))]
     jobs = [(m, *teams[j], ctx, seeds[m, j]) for m, j in keys]
-    workers = workers or os.cpu_count() or 1
     rows: list[Row] = []
     with progress() as bar:
         task = bar.add_task(f"{label} methods × teams", total=len(jobs))
-        if workers > 1 and len(jobs) > 1:
-            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-            results = pool.map(_job, jobs, chunksize=1)
-        else:
-            pool, results = None, map(_job, jobs)
-        outcomes = []
-        for out in results:
-            outcomes.append(out)
-            bar.advance(task)
-        if pool is not None:
-            pool.shutdown()
+        outcomes = list(engine.map_ordered(_job, jobs, lambda: bar.advance(task)))
     # memory is traced on a rerun of the first teams only: tracing slows Python down several
     # times, so the timed runs are untraced
     peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,
