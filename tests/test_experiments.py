@@ -134,3 +134,17 @@ def test_the_quick_grid_on_a_dask_cluster_gives_the_rows_of_a_local_run(results,
             (local / cell / "rows.csv").read_bytes()
     assert main(["experiment", "grid", "--out", str(tmp_path / "x"), "--quick",
                  "--scheduler", "nowhere"]) == 2  # one line: not an address
+
+
+def test_the_numerical_world_is_drawn_in_the_papers_regime_and_recovery_is_reported(results):
+    """Issue 17, item 4: planted strategies apart, a mix of under-resourced teams (a third,
+    our reading of "a mix of under-, sufficiently-, and over-resourced teams"), and how well
+    learning found the planted strategies in the summary."""
+    _, summary = results["numerical"]
+    meta = summary["meta"]
+    assert meta["regime"]["name"] == "paper"
+    assert meta["under_resourced_teams"] == round(meta["target_teams"] / 3)
+    for task in meta["recovery"]:
+        assert task["planted"] == 3 and 1 <= task["learned"] <= 6
+        assert task["planted_separation"] >= meta["regime"]["separation"]
+        assert len(task["relative_distance"]) == 3

@@ -16,7 +16,7 @@ SPECIES = (2, 4, 6, 8, 10)
 TASKS = (2, 3, 4, 5)
 
 
-def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
+def run(out: Path, seed: int = 0, quick: bool = False, regime: str = "paper") -> dict:
     species, tasks = ((2, 4), (2, 3)) if quick else (SPECIES, TASKS)
     sizes = (dict(n_demos=24, n_teams=4, node_limit=500) if quick
              else dict(n_demos=60, n_teams=12, node_limit=2000))
@@ -27,12 +27,14 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
             rng = np.random.default_rng([seed, 2, S, M])
             name = f"S{S}_M{M}"
             rows, summary = run_dataset(rng, out / name, f"grid {name}", METHODS, S=S, M=M,
-                                        meta={"seed": seed, "quick": quick}, **sizes)
+                                        regime=regime, meta={"seed": seed, "quick": quick},
+                                        **sizes)
             datasets[name] = summary
             all_rows += [report.Row(**{**r.__dict__, "team": 1000 * len(datasets) + r.team})
                          for r in rows]
     summary = report.write(out, "grid (all datasets pooled)", all_rows, METHODS,
-                           {"datasets": len(datasets), "seed": seed, "quick": quick, **sizes})
+                           {"datasets": len(datasets), "seed": seed, "quick": quick,
+                            "regime": regime, **sizes})
     summary["datasets"] = {k: {m: {key: v[key]["median"] for key in report.METRICS}
                                for m, v in s["methods"].items()} for k, s in datasets.items()}
     report.save_json(out, summary)

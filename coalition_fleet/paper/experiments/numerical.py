@@ -4,6 +4,7 @@ demonstrations, 60 unseen target teams from under- to over-resourced; all six me
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +23,60 @@ from coalition_fleet.paper.instances import mixture_strategies, species_traits
 METHODS = ("ours", "NH", "NC", "NA", "RA", "BC")
 
 
+@dataclass(frozen=True)
+class Regime:
+    """How the world of the experiment is drawn (issue 17, item 4).
+
+    The paper: "We generate teams and strategies such that our data contains a mix of
+    under-, sufficiently-, and over-resourced teams", and its strategies are the means of a
+    3-component Gaussian mixture, which clustering can only recover if the components are
+    apart.  Our reading, the `paper` regime: a task's planted strategies differ pairwise by
+    at least `separation` of the larger one's norm (several times the experts' relative aim
+    noise of 5 %, and the spread that integer coalitions add), and a share `under` of the
+    target teams (a third: one kind of three) cannot meet the planted strategies, the rest
+    can.  Strategies ask for `demand` times what they asked for before (0.7: about 70 % of
+    random teams can then staff some choice of strategies, where 12-33 % could, so experts
+    find demonstrations without most teams being redrawn).  `audit` is the setting before
+    2026-12-18, kept to show how the verdict depends on the regime: strategies unchecked
+    (two once 15 apart where demonstrations spread 16–21), and teams as drawn (70–80 %
+    under-resourced).
+    """
+
+    name: str
+    separation: float | None  # least relative distance between a task's strategies
+    under: float | None  # share of under-resourced target teams (None: as drawn)
+    demand: float = 1.0  # strategies scaled by this
+
+
+REGIMES = {"paper": Regime("paper", 0.5, 1 / 3, 0.7), "audit": Regime("audit", None, None)}
+MAX_DRAWS = 200  # per strategy or team wanted, before the regime is declared unreachable
+
+
+def separated(Ym: np.ndarray) -> float:
+    """The least pairwise distance of a task's strategies, relative to the larger norm."""
+    norms = np.linalg.norm(Ym, axis=1)
+    best = np.inf
+    for a in range(len(Ym)):
+        for b in range(a + 1, len(Ym)):
+            best = min(best, np.linalg.norm(Ym[a] - Ym[b]) / max(norms[a], norms[b], 1e-12))
+    return float(best)
+
+
 def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int = 3,
-           n_min: int = 6, n_max: int = 33):
+           n_min: int = 6, n_max: int = 33, regime: Regime = REGIMES["audit"]):
     """Base traits, the true strategies, and a team generator around the base."""
     base = species_traits(rng, S, U)
     Y = mixture_strategies(rng, base, M, P, (n_min + n_max) / 2)
+    if regime.separation is not None:  # redraw a task's strategies until they are apart
+        for m in range(M):
+            for _ in range(MAX_DRAWS):  # ... and each asks for something (no empty strategy)
+                if separated(Y[m]) >= regime.separation and Y[m].any(axis=1).all():
+                    break
+                Y[m] = mixture_strategies(rng, base, 1, P, (n_min + n_max) / 2)[0]
+            else:
+                raise RuntimeError(f"task {m}: no strategies {regime.separation} apart drawn")
+    if regime.demand != 1.0:
+        Y = [np.round(Ym * regime.demand, 2) for Ym in Y]
 
     def draw_team():
         Q = np.round(np.clip(base * rng.uniform(0.7, 1.3, size=base.shape), 0, None), 2)
@@ -35,18 +85,53 @@ def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int 
     return base, Y, draw_team
 
 
+def target_teams(draw_team, Y, n: int, regime: Regime, node_limit: int) -> list[tuple]:
+    """n target teams: as drawn, or with round(regime.under × n) of them under-resourced
+    (the strict program is infeasible for the planted strategies) and the rest not, in the
+    order drawn.  A team the search cannot classify within `node_limit` nodes, or of a kind
+    already complete, is passed over."""
+    if regime.under is None:
+        return [draw_team() for _ in range(n)]
+    room = {True: round(regime.under * n), False: n - round(regime.under * n)}
+    teams = []
+    for _ in range(MAX_DRAWS * n):
+        if len(teams) == n:
+            return teams
+        Q, N = draw_team()
+        a = allocate(Q, N, Y, "strict", None, node_limit)
+        kind = True if a.status == "infeasible" else False if a.X is not None else None
+        if kind is not None and room[kind]:
+            room[kind] -= 1
+            teams.append((Q, N))
+    raise RuntimeError(f"{len(teams)} of {n} target teams drawn in the {regime.name} regime")
+
+
+def recovery(Y: list[np.ndarray], learned: list[np.ndarray]) -> list[dict]:
+    """How well learning found the planted strategies, per task: how many it found, and each
+    planted strategy's distance to the nearest learned one (relative to its norm)."""
+    out = []
+    for Ym, Lm in zip(Y, learned):
+        d = [float(np.linalg.norm(Lm - y, axis=1).min() / max(np.linalg.norm(y), 1e-12))
+             for y in Ym]
+        out.append({"planted": len(Ym), "learned": len(Lm),
+                    "relative_distance": [round(x, 4) for x in d],
+                    "planted_separation": round(separated(Ym), 4)})
+    return out
+
+
 def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, *,
                 S=4, U=3, M=3, P=3, n_demos=240, n_teams=60, node_limit=2000,
-                meta: dict | None = None) -> tuple[list, dict]:
+                meta: dict | None = None, regime: str = "paper") -> tuple[list, dict]:
     """One dataset: demonstrations, learning, every method on the target teams."""
-    base, Y, draw_team = design(rng, S, U, M, P)
+    world = REGIMES[regime]
+    base, Y, draw_team = design(rng, S, U, M, P, regime=world)
     species = tuple(f"species_{s}" for s in range(S))
     traits = tuple(f"trait_{u}" for u in range(U))
     tasks = tuple(f"task_{m}" for m in range(M))
     teams, Xs, intended = expert_demonstrations(rng, draw_team, Y, n_demos)
     demos = Demonstrations(species, traits, tasks, teams, Xs, intended)
     strategies, k = learned_strategies(demos)
-    targets = [draw_team() for _ in range(n_teams)]
+    targets = target_teams(draw_team, Y, n_teams, world, node_limit)
     under = sum(allocate(Q, N, Y, "strict", None, node_limit).X is None for Q, N in targets)
     bc = None
     if "BC" in methods:
@@ -56,15 +141,15 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     info = {"species": S, "traits": U, "tasks": M, "strategies_per_task": P,
             "demonstrations": n_demos, "target_teams": n_teams,
             "under_resourced_teams": int(under), "node_limit": node_limit,
-            "learned_strategies": k, **(meta or {})}
+            "learned_strategies": k, "regime": asdict(world),
+            "recovery": recovery(Y, strategies), **(meta or {})}
     summary = report.write(out, name, rows, methods, info) if out is not None else {}
     return rows, summary
 
 
-def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
+def run(out: Path, seed: int = 0, quick: bool = False, regime: str = "paper") -> dict:
     rng = np.random.default_rng([seed, 1])
-    # 2 s: with less, a loaded machine can cut the strict solve short, and auto mode relaxes
-    sizes = dict(n_demos=30, n_teams=5, node_limit=2000) if quick else {}
-    _, summary = run_dataset(rng, out, "numerical", METHODS, meta={"seed": seed,
-                                                                   "quick": quick}, **sizes)
+    sizes = dict(n_demos=30, n_teams=6, node_limit=2000) if quick else {}
+    _, summary = run_dataset(rng, out, "numerical", METHODS, regime=regime,
+                             meta={"seed": seed, "quick": quick}, **sizes)
     return summary
