@@ -156,7 +156,8 @@ def cmd_experiment(args) -> int:
     if seeds > MAX_SEEDS:
         raise UserError(f"--seeds {seeds}: at most {MAX_SEEDS}")
     with engine.use(args.scheduler):
-        summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick)
+        summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick,
+                           regime=args.regime)
     console = _console()
     if seeds == 1:
         console.print((out / "summary.md").read_text(), markup=False, highlight=False)
@@ -535,6 +536,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"run under N seeds from --seed, and summarise across them (default "
                         f"{FULL_SEEDS}; 1 with --quick)")
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
+    e.add_argument("--regime", choices=("paper", "audit"), default=None,
+                   help="numerical and grid: how the world is drawn (default paper: strategies "
+                        "apart, a third of the teams under-resourced; audit: as before "
+                        "2026-12-18)")
     e.add_argument("--scheduler", default="local", metavar="ADDRESS",
                    help="where the (method, team) runs go: local (a process per CPU, the "
                         "default), serial, or a Dask scheduler, e.g. tcp://10.0.0.5:8786")

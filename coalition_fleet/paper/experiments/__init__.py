@@ -12,21 +12,33 @@ from pathlib import Path
 EXPERIMENTS = ("numerical", "grid", "starcraft", "robotarium")
 
 
-def run(name: str, out: Path, seed: int = 0, quick: bool = False) -> dict:
-    """Run one experiment and return its summary."""
+REGIME_OF = ("numerical", "grid")  # the experiments whose world is drawn (numerical.Regime)
+
+
+def run(name: str, out: Path, seed: int = 0, quick: bool = False,
+        regime: str | None = None) -> dict:
+    """Run one experiment and return its summary (`regime`: numerical.REGIMES' names)."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}")
-    return import_module(f".{name}", __name__).run(Path(out), seed=seed, quick=quick)
+    kw = {}
+    if regime is not None:
+        from coalition_fleet.paper.experiments.numerical import REGIMES
+
+        if name not in REGIME_OF or regime not in REGIMES:
+            raise ValueError(f"regime {regime!r}: one of {', '.join(REGIMES)}, for "
+                             f"{' and '.join(REGIME_OF)} only")
+        kw["regime"] = regime
+    return import_module(f".{name}", __name__).run(Path(out), seed=seed, quick=quick, **kw)
 
 
 def run_many(name: str, out: Path, seeds: int, first_seed: int = 0,
-             quick: bool = False) -> dict:
+             quick: bool = False, regime: str | None = None) -> dict:
     """Run one experiment under `seeds` seeds from `first_seed` (seeds.run_seeds); one seed
     writes into `out` itself, as `run` does.  Returns the summary across seeds (or the
     single run's summary)."""
     if seeds == 1:
-        return run(name, out, first_seed, quick)
+        return run(name, out, first_seed, quick, regime)
     from coalition_fleet.paper.experiments.seeds import run_seeds
 
-    return run_seeds(lambda d, s: run(name, d, s, quick), name, Path(out),
+    return run_seeds(lambda d, s: run(name, d, s, quick, regime), name, Path(out),
                      range(first_seed, first_seed + seeds))
