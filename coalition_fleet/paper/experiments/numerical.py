@@ -34,9 +34,7 @@ class Regime:
     at least `separation` of the larger one's norm (several times the experts' relative aim
     noise of 5 %, and the spread that integer coalitions add), and a share `under` of the
     target teams (a third: one kind of three) cannot meet the planted strategies, the rest
-    can.  Strategies ask for `demand` times what they asked for before (0.7: about 70 % of
-    random teams can then staff some choice of strategies, where 12-33 % could, so experts
-    find demonstrations without most teams being redrawn).  `audit` is the setting before
+    can.  `audit` is the setting before
     2026-12-18, kept to show how the verdict depends on the regime: strategies unchecked
     (two once 15 apart where demonstrations spread 16–21), and teams as drawn (70–80 %
     under-resourced).
@@ -45,10 +43,9 @@ class Regime:
     name: str
     separation: float | None  # least relative distance between a task's strategies
     under: float | None  # share of under-resourced target teams (None: as drawn)
-    demand: float = 1.0  # strategies scaled by this
 
 
-REGIMES = {"paper": Regime("paper", 0.5, 1 / 3, 0.7), "audit": Regime("audit", None, None)}
+REGIMES = {"paper": Regime("paper", 0.5, 1 / 3), "audit": Regime("audit", None, None)}
 MAX_DRAWS = 200  # per strategy or team wanted, before the regime is declared unreachable
 
 
@@ -67,20 +64,20 @@ def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int 
     """Base traits, the true strategies, and a team generator around the base."""
     base = species_traits(rng, S, U)
     Y = mixture_strategies(rng, base, M, P, (n_min + n_max) / 2)
+
+    def draw_team():
+        Q = np.round(np.clip(base * rng.uniform(0.7, 1.3, size=base.shape), 0, None), 2)
+        return Q, rng.integers(n_min, n_max + 1, size=S)
+
     if regime.separation is not None:  # redraw a task's strategies until they are apart
         for m in range(M):
             for _ in range(MAX_DRAWS):  # ... and each asks for something (no empty strategy)
                 if separated(Y[m]) >= regime.separation and Y[m].any(axis=1).all():
                     break
-                Y[m] = mixture_strategies(rng, base, 1, P, (n_min + n_max) / 2)[0]
+                # one task's strategies, scaled as one of M tasks' (its share of the team)
+                Y[m] = mixture_strategies(rng, base, 1, P, (n_min + n_max) / 2 / M)[0]
             else:
                 raise RuntimeError(f"task {m}: no strategies {regime.separation} apart drawn")
-    if regime.demand != 1.0:
-        Y = [np.round(Ym * regime.demand, 2) for Ym in Y]
-
-    def draw_team():
-        Q = np.round(np.clip(base * rng.uniform(0.7, 1.3, size=base.shape), 0, None), 2)
-        return Q, rng.integers(n_min, n_max + 1, size=S)
 
     return base, Y, draw_team
 
