@@ -1,4 +1,5 @@
-"""`coalition-fleet` command line: solve problem files, learn strategy libraries, and run the
+"""`coalition-fleet` command line: run a robot fleet (demo, coordinator, router, agents,
+record, replay, log, operator), solve problem files, learn strategy libraries, and run the
 paper's experiments.
 
 User errors (bad files, bad values) print one line on stderr and exit with status 2.
@@ -499,7 +500,8 @@ def FLUSH(text: str) -> float:  # noqa: N802 (an argparse type, named like the o
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="coalition-fleet", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="coalition-fleet",
+                                description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
