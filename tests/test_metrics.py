@@ -68,3 +68,26 @@ def test_kruskal_and_dunn_separate_shifted_samples_and_not_equal_ones():
     assert math.isnan(res.p("a", "a"))
     same = compare("e", {"a": np.zeros(5), "b": np.zeros(5)})
     assert same.kruskal_p == 1.0
+
+
+def test_no_headline_number_comes_from_an_unfinished_search():
+    """Issue 17, item 5: NA stopped at its limit on every team and its errors were its
+    unfinished searches'.  Rows of stopped searches are left out of medians and tests, and
+    summarised apart."""
+    from coalition_fleet.paper.experiments.report import Row, markdown, summarize
+
+    def row(team, method, status, e):
+        return Row(team, method, "t", e, e, 0.1, e == 0, e, e, e, e == 0, None, False, status,
+                   0, 1.0, 1.0)
+
+    rows = [row(j, "ours", "optimal", 0.0) for j in range(4)] + \
+        [row(j, "NA", "node_limit", 0.5) for j in range(3)] + [row(3, "NA", "optimal", 0.1)]
+    s = summarize(rows, ("ours", "NA"), {})
+    na = s["methods"]["NA"]
+    assert na["teams"] == 1 and na["e_min"]["median"] == pytest.approx(10.0)
+    assert na["stopped"]["teams"] == 3 and na["stopped"]["e_min"]["median"] == 50.0
+    assert "## Runs stopped at their limit" in markdown(s, "x")
+    rows = [r for r in rows if r.status != "optimal" or r.method == "ours"]  # NA never ends
+    s = summarize(rows, ("ours", "NA"), {})
+    assert s["methods"]["NA"]["teams"] == 0 and not s["tests"]  # nothing to compare
+    assert "| NA | 3 |" in markdown(s, "x")

@@ -36,7 +36,8 @@ def run(out: Path, seed: int = 0, quick: bool = False, regime: str = "paper") ->
                            {"datasets": len(datasets), "seed": seed, "quick": quick,
                             "regime": regime, **sizes})
     summary["datasets"] = {k: {m: {key: v[key]["median"] for key in report.METRICS}
-                               for m, v in s["methods"].items()} for k, s in datasets.items()}
+                               for m, v in s["methods"].items() if v.get("teams")}
+                           for k, s in datasets.items()}
     report.save_json(out, summary)
     lines = ["", "## Per dataset: median E_min / E_exact / RU (%)", "",
              "| dataset | " + " | ".join(METHODS) + " |", "|" + "---|" * (1 + len(METHODS))]

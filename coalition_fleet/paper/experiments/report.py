@@ -83,13 +83,26 @@ def _q(xs: np.ndarray, p: float) -> float:
     return float(np.percentile(xs, p)) if len(xs) else float("nan")
 
 
+LIMITS = ("node_limit", "time_limit")  # a search that stopped before its proof
+
+
 def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
     """Per method: median and IQR of each metric (in %), SR, time and memory per team; per
-    metric: Kruskal–Wallis and Dunn (BH) p-values between methods."""
+    metric: Kruskal–Wallis and Dunn (BH) p-values between methods.
+
+    No headline number is built from unfinished searches (issue 17, item 5): a method's
+    rows on teams where its search stopped at a limit are left out of its medians and of
+    the tests, and summarised apart ("stopped": how many, and their errors)."""
     out: dict = {"meta": meta, "methods": {}, "tests": {}}
+    every = rows
+    rows = [r for r in every if r.status not in LIMITS]
     for m in methods:
+        stopped = [r for r in every if r.method == m and r.status in LIMITS]
         rs = [r for r in rows if r.method == m]
-        if not rs:
+        if not rs and not stopped:
+            continue
+        if not rs:  # every search of this method stopped: nothing to headline
+            out["methods"][m] = {"teams": 0, "stopped": _stopped(stopped)}
             continue
         per_team = {r.team: r for r in rs}  # time and memory are per team
         entry: dict = {"tasks_scored": len(rs), "teams": len(per_team)}
@@ -107,11 +120,11 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
                             "median": _q(secs, 50), "max": float(secs.max())}
         entry["peak_mib"] = float(max(r.peak_mib for r in per_team.values()))
         entry["relaxed_teams"] = sum(r.relaxed for r in per_team.values())
-        entry["limit_teams"] = sum(r.status in ("node_limit", "time_limit")
-                                   for r in per_team.values())
         entry["violations"] = int(sum(r.violations for r in per_team.values()))
+        entry["stopped"] = _stopped(stopped)
+        entry["limit_teams"] = entry["stopped"]["teams"]
         out["methods"][m] = entry
-    present = [m for m in methods if m in out["methods"]]
+    present = [m for m in methods if out["methods"].get(m, {}).get("teams")]
     if len(present) >= 2:
         for k in METRICS + INFERRED:
             c = compare(k, {m: np.array([getattr(r, k) for r in rows if r.method == m])
@@ -123,6 +136,15 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
     return out
 
 
+def _stopped(rs: Sequence[Row]) -> dict:
+    """The runs that stopped at their limit: how many teams, and their errors (%)."""
+    entry: dict = {"teams": len({r.team for r in rs})}
+    for k in ("e_min", "e_exact"):
+        xs = 100.0 * np.array([getattr(r, k) for r in rs])
+        entry[k] = {"median": _q(xs, 50), "q25": _q(xs, 25), "q75": _q(xs, 75)}
+    return entry
+
+
 def _fmt(v: float, digits: int = 2) -> str:
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
@@ -132,7 +154,7 @@ def _p(v) -> str:
 
 
 def markdown(summary: dict, title: str) -> str:
-    meths = list(summary["methods"])
+    meths = [m for m, e in summary["methods"].items() if e.get("teams")]
     lines = [f"# {title}", ""]
     meta = summary["meta"]
     lines.append(", ".join(f"{k}: {v}" for k, v in meta.items() if not isinstance(v, dict | list)))
@@ -142,7 +164,7 @@ def markdown(summary: dict, title: str) -> str:
     has_sr = any("sr" in e for e in summary["methods"].values())
     if has_sr:
         head.append("SR (%)")
-    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "stopped at the limit",
+    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "stopped (left out)",
              "BC violations"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -158,6 +180,17 @@ def markdown(summary: dict, title: str) -> str:
                   str(e["violations"]) if m == "BC" else "—"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += _tests(summary, METRICS, meths)
+    stopped = {m: e["stopped"] for m, e in summary["methods"].items() if e["stopped"]["teams"]}
+    if stopped:
+        lines += ["", "## Runs stopped at their limit", "",
+                  "Left out of every figure above and below (no headline number comes from an "
+                  "unfinished search): how many teams, and their errors against the planted "
+                  "strategies, median [IQR] (%).", "",
+                  "| method | teams | E_min (%) | E_exact (%) |", "|---|---|---|---|"]
+        for m, e in stopped.items():
+            lines.append(f"| {m} | {e['teams']} | " + " | ".join(
+                f"{_fmt(e[k]['median'])} [{_fmt(e[k]['q25'])}, {_fmt(e[k]['q75'])}]"
+                for k in ("e_min", "e_exact")) + " |")
     lines += ["", "## Against the inferred strategies", "",
               "The same errors scored against the strategies learned from the "
               "demonstrations, as the paper's formulas score them. Ours optimises against "

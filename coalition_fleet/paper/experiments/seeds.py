@@ -24,8 +24,8 @@ ALPHA = 0.05  # the significance level the counts use
 def across(summaries: dict[int, dict]) -> dict:
     """What holds across seeds, from each seed's summary (report.summarize)."""
     seeds = sorted(summaries)
-    methods = [m for m in summaries[seeds[0]]["methods"]
-               if all(m in summaries[s]["methods"] for s in seeds)]
+    methods = [m for m in summaries[seeds[0]]["methods"]  # those with finished runs throughout
+               if all(summaries[s]["methods"].get(m, {}).get("teams") for s in seeds)]
     out: dict = {"seeds": seeds, "alpha": ALPHA, "methods": {}, "ours_vs": {}}
     for m in methods:
         entry = {}
