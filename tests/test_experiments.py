@@ -55,10 +55,11 @@ def test_ours_meets_every_requirement_when_the_program_is_strictly_feasible(resu
         assert float(r["e_min_own"]) == 0.0
 
 
-def test_robotarium_ours_succeeds_everywhere(results):
+def test_robotarium_success_is_simulated_and_ours_succeeds_most(results):
     _, summary = results["robotarium"]
-    assert summary["methods"]["ours"]["sr"] == 100.0
-    assert summary["methods"]["RA"]["sr"] < 100.0
+    sr = {m: e["sr"] for m, e in summary["methods"].items()}
+    assert sr["ours"] >= 80.0 and sr["ours"] >= max(sr["NH"], sr["NC"], sr["RA"]), sr
+    assert "simulated execution" in summary["meta"]["success"]
 
 
 def test_starcraft_learning_recovers_the_papers_strategies(results):

@@ -119,13 +119,14 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                 tasks: Sequence[str], reference: list[np.ndarray], strategies: list[np.ndarray],
                 demonstrated: list[np.ndarray], rng: np.random.Generator,
                 node_limit: int, bc: B.BehaviouralCloning | None = None,
-                judge: Callable[[np.ndarray, np.ndarray, np.ndarray], list[bool]] | None = None,
+                judge: Callable[[np.ndarray, np.ndarray, np.ndarray, int], list[bool]] | None
+                = None,
                 label: str = "") -> list[Row]:
     """Every method on every team; rows scored against the reference strategies, and
     against `strategies` (the learned ones, the paper's reference).
 
     The (method, team) calls run where `engine` says (a process per CPU by default, a Dask
-    cluster if given), each timed where it runs; `judge(X, Q, N)` gives each task's success
+    cluster if given), each timed where it runs; `judge(X, Q, N, j)` gives each task's success
     where the experiment has an outcome model, and peak memory is traced in this process on
     the first teams.
     """
@@ -144,6 +145,6 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                     for j, (Q, N) in enumerate(teams[:MEMORY_TEAMS])) for m in methods}
     for (m, j), out in zip(keys, outcomes):
         Q, N = teams[j]
-        success = judge(out.X, Q, N) if judge is not None else None
+        success = judge(out.X, Q, N, j) if judge is not None else None
         rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, strategies, success)
     return rows

@@ -1,8 +1,11 @@
 """The paper's "Evaluation on Robotarium": the emergency-response mission (move debris, search
 an urban area, retrieve from a narrow passage) with the strategies of its table, the test
-team of 5 ground, 4 aerial, 3 miniature ground and 1 miniature aerial robots, 100
-coalition–task pairs per task per method; a coalition succeeds when it meets one strategy's
-requirements.  BC is left out, as in the paper (it cannot respect the team's counts)."""
+team of 5 ground, 4 aerial, 3 miniature ground and 1 miniature aerial robots, 100 trials per
+method.  A coalition succeeds when its robots do the task in a simulated arena
+(`arena.py`: unicycle robots of the Robotarium's scale, speed and sensing drawn per trial);
+until 2026-12-18 success was a trait check against the table, so the trials were 100
+repeats of one question.  BC is left out, as in the paper (it cannot respect the team's
+counts)."""
 
 from __future__ import annotations
 
@@ -11,9 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from coalition_fleet.allocation.documents import parse_demonstrations
-from coalition_fleet.paper.experiments import report
+from coalition_fleet.paper.experiments import arena, report
 from coalition_fleet.paper.experiments.common import run_methods
-from coalition_fleet.paper.metrics import meets
 from coalition_fleet.paper.scenarios import load
 
 METHODS = ("ours", "NH", "NC", "NA", "RA")
@@ -70,14 +72,22 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     demonstrated = [np.array([d.aggregated_traits()[m] for d in demos]) for m in range(len(tasks))]
     runs = 10 if quick else 100
 
-    def judge(X, Q_, N_):
-        return [meets(X[m], Q_, table[m]) for m in range(len(tasks))]
+    names = [s["name"] for s in mission["species"]]
+    traits = {s["name"]: dict(zip(mission["traits"], s["traits"])) for s in mission["species"]}
+    trial_seed = int(rng.integers(2**63))  # trial j of every method: the same robots
+
+    def judge(X, Q_, N_, j):
+        return arena.trial(X, names, traits, tasks, seed=trial_seed + j)
 
     rows = run_methods(METHODS, [(Q, N)] * runs, tasks, table, table, demonstrated, rng,
                        node_limit=20_000, judge=judge, label="robotarium")
     meta = {"runs_per_method": runs, "team": dict(zip([s["name"] for s in mission["species"]],
                                                       N.tolist())),
-            "demonstrations": len(demos), "seed": seed, "quick": quick}
+            "demonstrations": len(demos), "seed": seed, "quick": quick,
+            "success": "simulated execution in the arena (arena.py), per trial",
+            "arena": {"deadline_s": arena.DEADLINE_S, "sweep_s": arena.SWEEP_S,
+                      "speed_spread": arena.SPEED_SPREAD,
+                      "sensing_spread": arena.SENSING_SPREAD}}
     summary = report.write(out, "robotarium", rows, METHODS, meta)
     per_task = {m: {t: 100.0 * np.mean([r.success for r in rows if r.method == m and r.task == t])
                     for t in tasks} for m in METHODS}

@@ -77,7 +77,7 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
                         rng.integers(10, 51, size=len(present)).astype(np.int64)))
     member_of = {id(Q): present for (Q, _), present in zip(targets, members)}
 
-    def judge(X, Q, N):
+    def judge(X, Q, N, _team):
         present = member_of[id(Q)]
         wins = []
         for m in range(len(tasks)):
