@@ -114,8 +114,10 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     """Best-improvement descent on the merit over add, remove, swap-species and
     move-between-tasks steps; returns the point and its exact objective.
 
-    Each task's neighbourhood is evaluated in one batch and kept until the task changes, so a
-    step costs one or two batches whatever the number of tasks.
+    Each task's neighbourhood is evaluated in one batch and kept (as rows of arrays over all
+    tasks) until the task changes, so a step costs one or two batches and a few array
+    reductions whatever the number of tasks: a step of the earlier loop over tasks cost
+    about 0.2 ms on the paper's design, most of it Python.
     """
     X = X.copy()
     if time.perf_counter() > deadline:  # even the first neighbourhoods cost: at 32 tasks ×
@@ -123,49 +125,56 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
     swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b
-    no_swap = np.eye(S, dtype=bool)
+    off_diagonal = ~np.eye(S, dtype=bool)
+    cur = np.empty(M)
+    add = np.empty((M, S))  # merit after adding one robot of species s to task m
+    rem = np.empty((M, S))  # after removing one (inf where the task has none)
+    swap = np.empty((M, S, S))  # after replacing one robot of species a by one of b
 
-    def neighbourhood(m: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def neighbourhood(m: int) -> None:
         x = X[m]
         rows = np.vstack([x[None, :], x + eye, np.maximum(x - eye, 0), x + swap_shift])
         v = ev.merit(m, rows)
-        remove = np.where(x > 0, v[1 + S:1 + 2 * S], np.inf)
-        swap = v[1 + 2 * S:].reshape(S, S)
-        swap = np.where((x[:, None] > 0) & ~no_swap, swap, np.inf)
-        return float(v[0]), v[1:1 + S], remove, swap
+        cur[m] = v[0]
+        add[m] = v[1:1 + S]
+        has = x > 0
+        rem[m] = np.where(has, v[1 + S:1 + 2 * S], np.inf)
+        swap[m] = np.where(has[:, None] & off_diagonal, v[1 + 2 * S:].reshape(S, S), np.inf)
 
-    hood = [neighbourhood(m) for m in range(M)]
+    for m in range(M):
+        neighbourhood(m)
     for _ in range(max_moves):
         if time.perf_counter() > deadline:
             break
-        free = N - X.sum(axis=0)
-        cur = np.array([h[0] for h in hood])
-        add = np.array([h[1] for h in hood]) - cur[:, None]
-        rem = np.array([h[2] for h in hood]) - cur[:, None]
+        room = (N - X.sum(axis=0)) > 0
+        gain_add = np.where(room[None, :], add - cur[:, None], np.inf)
+        gain_rem = rem - cur[:, None]
         best, step = -tol * (1.0 + float(np.abs(cur).sum())), None
-        add_ok = np.where(free[None, :] > 0, add, np.inf)
-        m, s = np.unravel_index(np.argmin(add_ok), add_ok.shape)
-        if add_ok[m, s] < best:
-            best, step = add_ok[m, s], [(m, eye[s])]
-        m, s = np.unravel_index(np.argmin(rem), rem.shape)
-        if rem[m, s] < best:
-            best, step = rem[m, s], [(m, -eye[s])]
-        for m in range(M):
-            sw = np.where(free[None, :] > 0, hood[m][3] - cur[m], np.inf)
-            a, b = np.unravel_index(np.argmin(sw), sw.shape)
-            if sw[a, b] < best:
-                best, step = sw[a, b], [(m, eye[b] - eye[a])]
+        # the same candidates, in the same order of preference, as a loop over the moves:
+        # add, remove, swap (task by task), move; a later kind wins only if strictly better
+        k = int(np.argmin(gain_add))
+        if gain_add.flat[k] < best:
+            best, step = gain_add.flat[k], [(k // S, eye[k % S])]
+        k = int(np.argmin(gain_rem))
+        if gain_rem.flat[k] < best:
+            best, step = gain_rem.flat[k], [(k // S, -eye[k % S])]
+        gain_swap = np.where(room[None, None, :], swap - cur[:, None, None], np.inf)
+        k = int(np.argmin(gain_swap))
+        if gain_swap.flat[k] < best:
+            m, a, b = np.unravel_index(k, gain_swap.shape)
+            best, step = gain_swap.flat[k], [(int(m), eye[b] - eye[a])]
         if M > 1:  # move one robot of species s from task a to task b
-            move = rem[:, None, :] + add[None, :, :]
+            move = gain_rem[:, None, :] + (add - cur[:, None])[None, :, :]
             move[np.arange(M), np.arange(M), :] = np.inf
-            a, b, s = np.unravel_index(np.argmin(move), move.shape)
-            if move[a, b, s] < best:
-                best, step = move[a, b, s], [(a, -eye[s]), (b, eye[s])]
+            k = int(np.argmin(move))
+            if move.flat[k] < best:
+                a, b, s = np.unravel_index(k, move.shape)
+                best, step = move.flat[k], [(int(a), -eye[s]), (int(b), eye[s])]
         if step is None:
             break
         for m, d in step:
             X[m] += d
-            hood[m] = neighbourhood(m)
+            neighbourhood(m)
     return X, ev.total(X)[0]
 
 

@@ -169,7 +169,7 @@ class _Tree:
 
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
-                 on_improve=None):
+                 on_improve=None, polish=True):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.work = work
         self.deadline = work.deadline  # local search stops here too
@@ -190,6 +190,7 @@ class _Tree:
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self.polish = polish  # local search from rounded points (`offer`)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -210,7 +211,8 @@ class _Tree:
         X = repair(X, self.N, self.ev)
         value, merit = self.ev.score(X)
         # Descent pays off only from points near the incumbent; far ones are left as they are.
-        if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
+        if polish and self.polish and (not np.isfinite(self.best) or
+                                       merit < self.best * POLISH_WITHIN):
             # the descent's merit prices unmet requirements, so it can end just short of one
             Xp, vp = local_search(X, self.N, self.ev, deadline=self.deadline)
             if vp <= value:
@@ -565,8 +567,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
+            # Local search in a pair tree only improves the pair's point, not its bound, and
+            # a pair that is never refined (fewer than SCREEN_FROM strategies) cannot use it
+            # to close its tree: on the paper's design it was a fifth of the pairs' time.
             pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
-                                shared=pair_relaxations, strong=PAIR_STRONG)
+                                shared=pair_relaxations, strong=PAIR_STRONG,
+                                polish=Ym.shape[0] >= SCREEN_FROM)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
