@@ -34,6 +34,9 @@ INF = 1e20  # ProxSuite's notion of an absent bound
 PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
 EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this is about speed)
 MAX_ITER, MAX_ITER_IN = 200, 100  # TraitRelaxation: ProxSuite's outer and inner iteration caps
+_WARM_START = proxsuite.proxqp.InitialGuess.WARM_START
+_EQUALITY_GUESS = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 LP_FIRST_ABOVE = 0.3  # TraitRelaxation: the LP goes first once this share of its verdicts
                       # were "infeasible"
 
@@ -190,6 +193,16 @@ class HullRelaxation:
         self._s_all = np.concatenate([L.s.ravel() for L in layouts if L.s is not None]
                                      or [np.zeros(0, int)])
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last node's solution
+        # Per-node work is a few small array operations, so their Python overhead counts
+        # (about half of a node's time on the paper's design): what does not change between
+        # nodes is prepared once.
+        self._plain = not self._hull and not elastic  # the box is x's box and nothing else
+        self._x_identity = self._plain and n == M * S  # x_m are the only variables, in order
+        self._A_arg = self.A if self.A.shape[0] else None
+        self._b_arg = self.b if self.A.shape[0] else None
+        self._AT = np.ascontiguousarray(self.A.T)
+        self._CT = np.ascontiguousarray(self.C.T)
+        self._hu, self._hl = self._has_u.astype(float), self._has_l.astype(float)
 
     def retarget(self, targets: list[np.ndarray]) -> None:
         """Give each task (all with a single strategy) a new requirement vector.
@@ -222,10 +235,12 @@ class HullRelaxation:
 
     # ------------------------------------------------------------------ bounds of a node
     def _node_bounds(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]):
+        if self._x_identity:
+            return lo.astype(float).reshape(-1), hi.astype(float).reshape(-1), self.C
         n = self.n
         lb, ub = np.zeros(n), np.zeros(n)
         lb[self._x_all], ub[self._x_all] = lo.reshape(-1), hi.reshape(-1)
-        if not self._hull and not self.elastic:
+        if self._plain:
             return lb, ub, self.C
         C = self.C.copy() if self._hull else self.C
         for m, L in enumerate(self.layouts):
@@ -265,8 +280,7 @@ class HullRelaxation:
         together with box constraints crashes it, so only x and y are carried over.
         """
         lb, ub, C = self._node_bounds(lo, hi, enabled)
-        A = self.A if self.A.shape[0] else None
-        b = self.b if self.A.shape[0] else None
+        A, b = self._A_arg, self._b_arg
         Cn = C if C.shape[0] else None
         ln = self.l_in if Cn is not None else None
         un = self.u_in if Cn is not None else None
@@ -281,18 +295,16 @@ class HullRelaxation:
                       l=ln if self._retargeted and self.strict else None,
                       l_box=lb, u_box=ub, update_preconditioner=False)
         self._retargeted = False
-        guess = proxsuite.proxqp.InitialGuess
         if warm is None:  # any point is a start; the last node's is usually close
             warm = self._last
         if warm is not None:
-            qp.settings.initial_guess = guess.WARM_START
+            qp.settings.initial_guess = _WARM_START
             qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
         else:  # ProxSuite's own start, which converges more reliably than any fixed point
-            qp.settings.initial_guess = guess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+            qp.settings.initial_guess = _EQUALITY_GUESS
             qp.solve()
         self.solves += 1
-        if self.strict and not self.elastic and \
-                qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        if self.strict and not self.elastic and qp.results.info.status != _SOLVED:
             if self._twin is None:
                 self._twin = HullRelaxation(*self._args)
             sol = self._twin.solve(lo, hi, enabled, None, cutoff, suspect=True)
@@ -309,8 +321,8 @@ class HullRelaxation:
             bound2, xhat2, _ = self._safeguarded_bound(qp.results, lb, ub, C)
             if bound2 > bound:
                 bound, xhat = bound2, xhat2
-        X = xhat[self._x_all].reshape(self.M, -1)
-        violation = float(xhat[self._s_all].sum())
+        X = xhat.reshape(self.M, -1) if self._x_identity else xhat[self._x_all].reshape(self.M, -1)
+        violation = float(xhat[self._s_all].sum()) if len(self._s_all) else 0.0
         # The LP decides when slacks stay positive, or when the hard form already failed.
         infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
             self._lp_infeasible(lb, ub, C)
@@ -327,21 +339,23 @@ class HullRelaxation:
         """
         xhat = np.clip(res.x, lb, ub)
         Hx = self.H @ xhat
-        objective = float(0.5 * xhat @ Hx + self.g @ xhat + self.const)
-        value = self.const - 0.5 * float(xhat @ Hx)  # f(x̂) − ∇f(x̂)ᵀx̂
+        xHx = float(xhat @ Hx)
+        objective = 0.5 * xHx + float(self.g @ xhat) + self.const
+        value = self.const - 0.5 * xHx  # f(x̂) − ∇f(x̂)ᵀx̂
         c = Hx + self.g
-        if self.A.shape[0]:
+        if self._A_arg is not None:
             y = res.y
-            c += self.A.T @ y
-            value -= y @ self.b
+            c += self._AT @ y
+            value -= float(y @ self.b)
         if C.shape[0]:
+            # zz = z⁺ − z⁻, each side kept only where its bound exists; the rows add
+            # zzᵀC x and subtract z⁺ᵀu − z⁻ᵀl
             zin = res.z[: C.shape[0]]
-            zp = np.where(self._has_u, np.maximum(zin, 0.0), 0.0)
-            zm = np.where(self._has_l, np.maximum(-zin, 0.0), 0.0)
-            c += C.T @ (zp - zm)
-            value += zm @ self._l_fin - zp @ self._u_fin
-        value += np.minimum(c * lb, c * ub).sum()
-        return float(value), xhat, objective
+            zz = np.where(zin > 0, zin * self._hu, zin * self._hl)
+            c += (C.T if self._hull else self._CT) @ zz
+            value -= float(zz @ np.where(zz > 0, self._u_fin, self._l_fin))
+        value += float(c @ np.where(c > 0, lb, ub))  # min over the box of cᵀx
+        return value, xhat, objective
 
     def infeasible(self, lo: np.ndarray, hi: np.ndarray, enabled: list[np.ndarray]) -> bool:
         """Certify by LP that the node has no point meeting the constraints (strict mode)."""

@@ -169,7 +169,7 @@ class _Tree:
 
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
-                 on_improve=None, polish=True):
+                 on_improve=None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.work = work
         self.deadline = work.deadline  # local search stops here too
@@ -190,7 +190,6 @@ class _Tree:
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
-        self.polish = polish  # local search from rounded points (`offer`)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -211,8 +210,7 @@ class _Tree:
         X = repair(X, self.N, self.ev)
         value, merit = self.ev.score(X)
         # Descent pays off only from points near the incumbent; far ones are left as they are.
-        if polish and self.polish and (not np.isfinite(self.best) or
-                                       merit < self.best * POLISH_WITHIN):
+        if polish and (not np.isfinite(self.best) or merit < self.best * POLISH_WITHIN):
             # the descent's merit prices unmet requirements, so it can end just short of one
             Xp, vp = local_search(X, self.N, self.ev, deadline=self.deadline)
             if vp <= value:
@@ -499,6 +497,66 @@ class _Tree:
         return int(m), int(s), best_sols
 
 
+class _PairRoot:
+    """The root node of one (task, strategy) pair that will never be refined, without a tree.
+
+    A task with fewer than `SCREEN_FROM` strategies gets only its pairs' root nodes (step 1
+    of the module docstring), so the tree's branching, children and heap were built for
+    nothing: a pair root cost 0.5 ms on the paper's design, a third of it the QP.  This is the
+    same computation as `_Tree.run(max_nodes=1)` on the pair: the QP bound (with the
+    shared-traits bound), the rounded QP point (and, strict, the point rounded up) against the
+    start point, the pair closed when the bound meets the best point.  Same interface as the
+    part of `_Tree` that `_solve_mode` uses for pairs: `run`, `best`, `nodes`, `qp_solves`.
+    """
+
+    def __init__(self, Q, N, y: np.ndarray, strict: bool, ftol: float, work: _Work, stop,
+                 start: np.ndarray, shared: dict) -> None:
+        self.Q, self.N, self.y, self.strict, self.ftol = Q, N, y, strict, ftol
+        self.work, self.stop, self.shared = work, stop, shared
+        self.ev = Evaluator(Q, [y], strict, ftol)
+        self.best_X = start.copy()
+        self.best = self.ev.score(start)[0]
+        short = np.maximum(y[0] - N @ Q, 0.0) if (Q >= 0).all() else np.zeros(len(y[0]))
+        self.cheap = float(short @ short)  # `_Tree._shared_traits` with one task
+        self.nodes = self.qp_solves = 0
+
+    def _tol(self) -> float:
+        return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
+
+    def run(self, max_nodes: float = 1, force_root: bool = False) -> _TreeResult:
+        if self.nodes or (self.work.past(self.stop) and not force_root):
+            return _TreeResult(self.best_X, self.best, min(self.best, self.cheap), self.nodes,
+                               self.qp_solves, False)
+        self.nodes = 1
+        self.work.nodes += 1
+        bound = self.cheap
+        relax = self.shared.get((0,))
+        if relax is None:
+            kind = TraitRelaxation if self.strict and self.Q.shape[0] >= TRAIT_FROM \
+                else HullRelaxation
+            relax = self.shared[(0,)] = kind(self.Q, self.N, [self.y], self.strict, self.ftol)
+        relax.retarget([self.y])
+        lo = np.zeros((1, self.Q.shape[0]), np.int64)
+        sol = relax.solve(lo, self.N[None, :], [np.ones(1, bool)], None,
+                          cutoff=self.best - self._tol())
+        self.qp_solves += relax.solves
+        relax.solves = 0
+        complete = sol.infeasible
+        if not complete:
+            bound = max(bound, sol.bound)
+            complete = bound >= self.best - self._tol()
+        if not complete:
+            for up in (False, True) if self.strict else (False,):
+                X = np.ceil(sol.x - INT_TOL) if up else np.rint(sol.x)
+                X = np.clip(X, 0, self.N[None, :]).astype(np.int64)
+                value = self.ev.score(X)[0]
+                if value < self.best:
+                    self.best_X, self.best = X, value
+            complete = bound >= self.best - self._tol()
+        bound = self.best if complete else min(self.best, bound)
+        return _TreeResult(self.best_X, self.best, bound, 1, self.qp_solves, complete)
+
+
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
                    limit: int = 1000, expand: int = 50_000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
@@ -558,7 +616,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
-    pairs: dict[tuple[int, int], _Tree] = {}
+    pairs: dict[tuple[int, int], _Tree | _PairRoot] = {}
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     full = (work.deadline, work.node_limit)
     stop = full if give_up is None else give_up  # pairs refine no later than this
@@ -567,12 +625,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            # Local search in a pair tree only improves the pair's point, not its bound, and
-            # a pair that is never refined (fewer than SCREEN_FROM strategies) cannot use it
-            # to close its tree: on the paper's design it was a fifth of the pairs' time.
+            if Ym.shape[0] < SCREEN_FROM:  # never refined: its root alone, without a tree
+                pairs[m, r] = _PairRoot(Q, N, Ym[r:r + 1], strict, ftol, work, stop, start,
+                                        pair_relaxations)
+                continue
             pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
-                                shared=pair_relaxations, strong=PAIR_STRONG,
-                                polish=Ym.shape[0] >= SCREEN_FROM)
+                                shared=pair_relaxations, strong=PAIR_STRONG)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
