@@ -21,12 +21,22 @@ class Evaluator:
 
     def __init__(self, Q: np.ndarray, Y: list[np.ndarray], strict: bool, ftol: float) -> None:
         self.Q, self.Y, self.strict, self.ftol = Q, Y, strict, ftol
+        # Every task's strategies in one M×P×U block, short ones padded with rows at +inf
+        # (never the best, never met), so that a whole allocation is scored in one batch:
+        # the solver scores one or two points per node, and a loop over tasks was most of it.
+        P = max((Ym.shape[0] for Ym in Y), default=0)
+        self._Y = np.full((len(Y), P, Q.shape[1]), np.inf)
+        for m, Ym in enumerate(Y):
+            self._Y[m, :Ym.shape[0]] = Ym
 
     def _rows(self, m: int, xs: np.ndarray):
         """xs (K×S) in chunks whose K×P×U differences stay within CHUNK numbers: a
         neighbourhood at 64 species and 256 strategies is otherwise a 277 MB temporary."""
         xs = np.atleast_2d(xs)
         step = max(1, CHUNK // max(1, self.Y[m].size))
+        if len(xs) <= step:  # one batch (the usual case): no slicing
+            yield self.Y[m][None, :, :] - (xs @ self.Q)[:, None, :]
+            return
         for i in range(0, len(xs), step):
             traits = xs[i:i + step] @ self.Q  # K×U
             yield self.Y[m][None, :, :] - traits[:, None, :]  # K×P×U
@@ -56,27 +66,30 @@ class Evaluator:
                 short = np.maximum(D - self.ftol, 0.0)
                 err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
             out.append(err.min(axis=1))
-        return np.concatenate(out)
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def total(self, X: np.ndarray) -> tuple[float, np.ndarray]:
-        out = [self.costs(m, X[m]) for m in range(X.shape[0])]
-        return float(sum(c[0] for c, _ in out)), np.array([r[0] for _, r in out])
+        """The objective at X (M×S) and the best strategy of each task (inf if one has none)."""
+        D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
+        err = np.einsum("mpu,mpu->mp", D, D)
+        if self.strict:
+            err = np.where((D <= self.ftol).all(axis=2), err, np.inf)
+        r = err.argmin(axis=1)
+        return float(err[np.arange(len(r)), r].sum()), r
 
     def score(self, X: np.ndarray) -> tuple[float, float]:
-        """(objective, merit) of one allocation X (M×S), in one pass over the tasks."""
-        T = X @ self.Q
-        value = merit = 0.0
-        for m, Ym in enumerate(self.Y):
-            D = Ym - T[m]
-            err = np.einsum("pu,pu->p", D, D)
-            if self.strict:
-                short = np.maximum(D - self.ftol, 0.0)
-                met = ~(short > 0).any(axis=1)
-                value += float(err[met].min()) if met.any() else np.inf
-                merit += float((err + SHORTFALL_PRICE * np.einsum("pu,pu->p", short, short)).min())
-            else:
-                value += float(err.min())
-        return value, (merit if self.strict else value)
+        """(objective, merit) of one allocation X (M×S), in one batch over the tasks."""
+        D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
+        err = np.einsum("mpu,mpu->mp", D, D)
+        if not self.strict:
+            value = float(err.min(axis=1).sum())
+            return value, value
+        short = np.maximum(D - self.ftol, 0.0)
+        met = ~(short > 0).any(axis=2)
+        value = float(np.where(met, err, np.inf).min(axis=1).sum())
+        merit = float((err + SHORTFALL_PRICE * np.einsum("mpu,mpu->mp", short, short))
+                      .min(axis=1).sum())
+        return value, merit
 
 
 def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:

@@ -184,6 +184,9 @@ class _Tree:
         self.pair_x = pair_x or [np.zeros((Ym.shape[0], self.S), np.int64) for Ym in Y]
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
+        self.cut = np.inf  # best − tolerance: a node whose bound reaches it is pruned
+        self._by_pattern: dict = {}  # `_pattern_bounds`
+        self._requirements: dict = {}  # `_fixed_requirements`
         self._relaxations: dict = {}
         self._reach = N @ Q  # the whole team's traits
         self._reach_bound = bool((Q >= 0).all())  # _shared_traits needs Q ≥ 0
@@ -220,6 +223,7 @@ class _Tree:
 
     def _improve(self, X: np.ndarray, value: float) -> None:
         self.best_X, self.best = X.copy(), value
+        self.cut = value - self._tol()
         if self.on_improve is not None:
             self.on_improve(self.best_X, value)
 
@@ -247,8 +251,27 @@ class _Tree:
         short = np.maximum(total - self._reach, 0.0)
         return float(short @ short) / self.M
 
+    def _pattern_bounds(self, fixed) -> tuple[float, float]:
+        """(`_sep`, `_shared_traits`) of a pattern, computed once per `run`: every count node
+        of a pattern asks again, and pair bounds and enabled strategies only change between
+        runs."""
+        got = self._by_pattern.get(fixed)
+        if got is None:
+            got = self._by_pattern[fixed] = (self._sep(fixed), self._shared_traits(fixed))
+        return got
+
+    def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
+        """The tasks of a pattern that have a strategy, and their requirements (rows)."""
+        got = self._requirements.get(fixed)
+        if got is None:
+            rows = np.array([m for m, r in enumerate(fixed) if r >= 0], np.int64)
+            req = np.array([self.Y[m][fixed[m]] for m in rows]).reshape(len(rows),
+                                                                        self.Q.shape[1])
+            got = self._requirements[fixed] = (rows, req)
+        return got
+
     def _cheap_bound(self, fixed) -> float:
-        return max(self._sep(fixed), self._shared_traits(fixed))
+        return max(self._pattern_bounds(fixed))
 
     def _relaxation(self, fixed):
         """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP).
@@ -257,10 +280,10 @@ class _Tree:
         is retargeted to the pattern's requirements.
         """
         if fixed in self._relaxations:
-            tasks, cands, relax, targets = self._relaxations[fixed]
+            tasks, cands, relax, targets, ones = self._relaxations[fixed]
             if targets is not None:
                 relax.retarget(targets)
-            return tasks, cands, relax
+            return tasks, cands, relax, ones
         tasks = [m for m, r in enumerate(fixed) if r >= 0]
         cands = {m: np.array([fixed[m]]) for m in tasks}
         size = len(tasks) * self.S
@@ -286,8 +309,9 @@ class _Tree:
                 relax.retarget(targets)
             else:
                 relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol)
-        self._relaxations[fixed] = (tasks, cands, relax, targets)
-        return tasks, cands, relax
+        ones = [np.ones(len(cands[m]), bool) for m in tasks]  # every candidate enabled
+        self._relaxations[fixed] = (tasks, cands, relax, targets, ones)
+        return tasks, cands, relax, ones
 
     def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
             force_root: bool = False) -> _TreeResult:
@@ -298,6 +322,7 @@ class _Tree:
         is a valid lower bound on it.  `force_root` expands the root even when late, so that
         there is always a rounded, locally improved point to build an allocation from.
         """
+        self._by_pattern = {}
         if self._heap is None:
             if not all(en.any() for en in self.enabled):
                 self._heap = []
@@ -312,7 +337,7 @@ class _Tree:
         nodes = 0
         while heap:
             node = heap[0]
-            if node.bound >= self.best - self._tol():
+            if node.bound >= self.cut:
                 heapq.heappop(heap)
                 continue
             work = self.work
@@ -335,11 +360,11 @@ class _Tree:
         if (lo.sum(axis=0) > self.N).any():
             return []
         if self.strict:  # Q ≥ 0: a fixed requirement beyond the node's upper counts is out
-            for m, r in enumerate(fixed):
-                if r >= 0 and not (self.Y[m][r] <= hi[m] @ self.Q + self.ftol).all():
-                    return []
-        sep = self._sep(fixed)
-        bound = max(node.bound, sep, self._shared_traits(fixed))
+            rows, req = self._fixed_requirements(fixed)
+            if len(rows) and not (req <= hi[rows] @ self.Q + self.ftol).all():
+                return []
+        sep, shared = self._pattern_bounds(fixed)
+        bound = max(node.bound, sep, shared)
         all_fixed = min(fixed) >= 0
         if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
             value = self.ev.total(lo)[0]
@@ -357,16 +382,16 @@ class _Tree:
                 for m, r in zip(free, combo):
                     f[m] = int(r)
                 b = max(bound, self._cheap_bound(tuple(f)))
-                if b < self.best - self._tol():
+                if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), tuple(f), lo, hi))
             return children
-        tasks, cands, relax = self._relaxation(fixed)
+        tasks, cands, relax, ones = self._relaxation(fixed)
         sol = None
         if relax is not None:
             sol = node.solved
             if sol is None:
                 warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
-                sol = self._solve(relax, tasks, cands, lo, hi, warm)
+                sol = self._solve(relax, tasks, ones, lo, hi, warm)
             if sol.infeasible:
                 return []
             uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
@@ -376,17 +401,23 @@ class _Tree:
                 up, bm, bs, dist = node.branch
                 self._pc[up, bm, bs] += max(bound - node.bound, 0.0) / max(dist, 1e-6)
                 self._pc_n[up, bm, bs] += 1
-        if bound >= self.best - self._tol():
+        if bound >= self.cut:
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
         if sol is not None:  # round the relaxation, and in strict mode also round it up
-            pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
-                np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
+            covered = len(tasks) == self.M  # then no pair optimum is needed
+            pair_X = None if covered else np.array([self.pair_x[m][r if r >= 0 else int(
+                np.argmin(np.where(self.enabled[m], self.pair[m], np.inf)))]
+                for m, r in enumerate(fixed)])
             for rounding in (np.rint, np.ceil) if self.strict else (np.rint,):
-                X = pair_X.copy()
-                X[tasks] = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                point = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                if covered:
+                    X = point.astype(np.int64)
+                else:
+                    X = pair_X.copy()
+                    X[tasks] = point
                 self.offer(X)
-            if bound >= self.best - self._tol():
+            if bound >= self.cut:
                 return []
         depth = -node.neg_depth + 1
         warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
@@ -397,8 +428,8 @@ class _Tree:
             base = sep - self.pair[m][self.enabled[m]].min()
             for r in np.flatnonzero(self.enabled[m]):
                 f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, base + self.pair[m][r], self._shared_traits(f))
-                if b < self.best - self._tol():
+                b = max(bound, base + self.pair[m][r], self._pattern_bounds(f)[1])
+                if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
         x = sol.x
@@ -406,7 +437,7 @@ class _Tree:
         frac[lo == hi] = -1.0
         solved: tuple = (None, None)
         if frac.max() > INT_TOL:
-            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, cands,
+            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, ones,
                                                     warm)
             if m < 0:  # strong branching proved both children of some variable useless
                 return []
@@ -426,20 +457,20 @@ class _Tree:
         for up, box, dist, pre in ((0, (lo, down_hi), f, solved[0]),
                                    (1, (up_lo, hi), 1 - f, solved[1])):
             b = bound if pre is None else max(bound, pre.bound)
-            if pre is not None and (pre.infeasible or b >= self.best - self._tol()):
+            if pre is not None and (pre.infeasible or b >= self.cut):
                 continue
             children.append(_Node(b, -depth, next(counter), fixed, *box, warm, (up, m, s, dist),
                                   pre))
         return children
 
-    def _solve(self, relax, tasks, cands, lo, hi, warm):
-        sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
-                          warm, cutoff=self.best - self._tol())
+    def _solve(self, relax, tasks, ones, lo, hi, warm):
+        sol = relax.solve(lo[tasks], hi[tasks], ones,
+                          warm, cutoff=self.cut)
         self.qp_solves += relax.solves
         relax.solves = 0
         return sol
 
-    def _branching_variable(self, x, frac, node, bound, relax, tasks, cands, warm):
+    def _branching_variable(self, x, frac, node, bound, relax, tasks, ones, warm):
         """Reliability branching: pseudo-costs (product rule) where they rest on `RELIABLE`
         observations per direction; otherwise both children's QPs are solved (strong
         branching), which teaches the pseudo-costs and whose solutions the children keep.
@@ -458,7 +489,7 @@ class _Tree:
             unreliable[:] = False
         best_ms = np.unravel_index(np.argmax(score), score.shape)
         best, best_sols, quiet = -1.0, (None, None), 0
-        cut = self.best - self._tol()
+        cut = self.cut
         for tried, k in enumerate(np.argsort(-np.where(unreliable, score, -1.0), axis=None)):
             m, s = np.unravel_index(k, score.shape)
             if not unreliable[m, s] or quiet >= LOOKAHEAD or tried >= STRONG_MAX:
@@ -476,7 +507,7 @@ class _Tree:
                 if (lo.sum(axis=0) > self.N).any():
                     sol, b = None, np.inf
                 else:
-                    sol = self._solve(relax, tasks, cands, lo, hi, warm[1:] if warm else None)
+                    sol = self._solve(relax, tasks, ones, lo, hi, warm[1:] if warm else None)
                     b = np.inf if sol.infeasible else max(bound, sol.bound)
                     if np.isfinite(min(b, cut)):
                         dist = f[m, s] if not up else 1 - f[m, s]
