@@ -221,6 +221,20 @@ class _Tree:
         if value < self.best:
             self._improve(X, value)
 
+    def pattern_point(self, fixed: tuple) -> np.ndarray:
+        """The relaxation of a pattern (every task with its strategy) over the whole box,
+        rounded: a start for local search that already shares the team out between the tasks.
+
+        Relaxed, the pair optima together ask for more than an under-resourced team has;
+        repaired and descended from, they took about 25 moves (2 ms on the paper's design,
+        a tenth of a search) where the rounded relaxation takes one or two.
+        """
+        tasks, _, relax, ones = self._relaxation(fixed)
+        lo = np.zeros((self.M, self.S), np.int64)
+        hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
+        sol = self._solve(relax, tasks, ones, lo, hi, None)
+        return np.rint(sol.x).astype(np.int64)
+
     def _improve(self, X: np.ndarray, value: float) -> None:
         self.best_X, self.best = X.copy(), value
         self.cut = value - self._tol()
@@ -686,7 +700,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
                  on_improve=on_improve)
-    tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    if strict:
+        tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    else:
+        tree.offer(tree.pattern_point(tuple(heads)))
     if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
