@@ -169,7 +169,7 @@ class _Tree:
 
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
-                 on_improve=None):
+                 on_improve=None, root_solution: NodeSolution | None = None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.work = work
         self.deadline = work.deadline  # local search stops here too
@@ -193,6 +193,7 @@ class _Tree:
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self._root_solution = root_solution  # the root's QP, when already solved (a pair's)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -346,7 +347,7 @@ class _Tree:
                 lo = np.zeros((self.M, self.S), np.int64)
                 hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
                 self._heap = [_Node(self._cheap_bound(fixed), 0, next(self._counter), fixed,
-                                    lo, hi)]
+                                    lo, hi, solved=self._root_solution)]
         heap = self._heap
         nodes = 0
         while heap:
@@ -564,6 +565,7 @@ class _PairRoot:
         short = np.maximum(y[0] - N @ Q, 0.0) if (Q >= 0).all() else np.zeros(len(y[0]))
         self.cheap = float(short @ short)  # `_Tree._shared_traits` with one task
         self.nodes = self.qp_solves = 0
+        self.solution: NodeSolution | None = None  # the root's QP, for a tree that refines it
 
     def _tol(self) -> float:
         return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
@@ -586,6 +588,7 @@ class _PairRoot:
                           cutoff=self.best - self._tol())
         self.qp_solves += relax.solves
         relax.solves = 0
+        self.solution = sol
         complete = sol.infeasible
         if not complete:
             bound = max(bound, sol.bound)
@@ -661,7 +664,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
-    pairs: dict[tuple[int, int], _Tree | _PairRoot] = {}
+    # Every pair's root is a _PairRoot; a pair gets a tree (`trees`) only when it is refined,
+    # which starts from the root's solution: at 240 strategies a task most pairs never are.
+    pairs: dict[tuple[int, int], _PairRoot] = {}
+    trees: dict[tuple[int, int], _Tree] = {}
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     full = (work.deadline, work.node_limit)
     stop = full if give_up is None else give_up  # pairs refine no later than this
@@ -670,19 +676,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            if Ym.shape[0] < SCREEN_FROM:  # never refined: its root alone, without a tree
-                pairs[m, r] = _PairRoot(Q, N, Ym[r:r + 1], strict, ftol, work, stop, start,
-                                        pair_relaxations)
-                continue
-            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
-                                shared=pair_relaxations, strong=PAIR_STRONG)
+            pairs[m, r] = _PairRoot(Q, N, Ym[r:r + 1], strict, ftol, work, stop, start,
+                                    pair_relaxations)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
 
     def advance(key, **limits) -> None:
-        res = pairs[key].run(**limits)
-        lb[key[0]][key[1]] = res.bound
+        res = (trees[key] if key in trees else pairs[key]).run(**limits)
+        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if key in trees else res.bound
         done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
@@ -696,6 +698,16 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
                            sum(t.qp_solves for t in pairs.values()), True)
+
+    def pair_tree(key) -> _Tree:
+        """The pair's tree, built on its first refinement from its root's point and QP."""
+        if key not in trees:
+            root = pairs[key]
+            trees[key] = _Tree(Q, N, [Y[key[0]][key[1]:key[1] + 1]], strict, ftol, work, stop,
+                               incumbent=root.best_X, shared=pair_relaxations,
+                               strong=PAIR_STRONG, root_solution=root.solution)
+        return trees[key]
+
     heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
@@ -739,17 +751,18 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
-        before = pairs[m, r].nodes
+        refined = pair_tree((m, r))
+        before = refined.nodes
         advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
                 max_nodes=PAIR_NODES)
         # a pair that expanded nothing (past its own budget, which in auto mode ends at the
         # give-up point) cannot move now: without this the loop spun until the deadline
-        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES or pairs[m, r].nodes == before
-        if done[m][r] or pairs[m, r].best < np.inf:
+        spent[m][r] = refined.nodes >= PAIR_NODES or refined.nodes == before
+        if done[m][r] or refined.best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
-    nodes = sum(t.nodes for t in pairs.values())
-    qps = sum(t.qp_solves for t in pairs.values())
+    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values()])
+    qps = sum(t.qp_solves for t in [*pairs.values(), *trees.values()])
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
