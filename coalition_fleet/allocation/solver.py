@@ -656,8 +656,13 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         # on the largest LPs, and the search still needs the rest
         now = time.perf_counter()
         until = now + ((give_up or (work.deadline,))[0] - now) / 2
-        lp = hull_lp(Q, N, cands, ftol, weights=True,
-                     deadline=until if np.isfinite(until) else None)
+        # Whether the LP has a point does not change when a strategy that asks for at least
+        # as much as another of its task, in every trait, is left out (the other serves in its
+        # place): at 240 strategies a task 6-16 remain and the LP took 11 ms instead of 95.
+        # Large teams keep every strategy: the MILP below searches those the LP uses.
+        milp = len(Y) * S >= MILP_FROM
+        lp = hull_lp(Q, N, cands if milp else [_pareto_minimal(c) for c in cands], ftol,
+                     weights=True, deadline=until if np.isfinite(until) else None)
         if lp is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
         lp_point, lp_weights = lp
@@ -723,7 +728,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
-        if len(Y) * S >= MILP_FROM and not work.past(stop):
+        if milp and not work.past(stop):
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
             X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
