@@ -59,14 +59,15 @@ class Evaluator:
         Finite everywhere, so a search that starts from an allocation missing requirements
         (strict mode) is led towards one meeting them instead of being stuck at inf.
         """
-        out = []
-        for D in self._rows(m, xs):
-            err = np.einsum("kpu,kpu->kp", D, D)
-            if self.strict:
-                short = np.maximum(D - self.ftol, 0.0)
-                err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
-            out.append(err.min(axis=1))
+        out = [self._merit(D) for D in self._rows(m, xs)]
         return out[0] if len(out) == 1 else np.concatenate(out)
+
+    def _merit(self, D: np.ndarray) -> np.ndarray:
+        err = np.einsum("kpu,kpu->kp", D, D)
+        if self.strict:
+            short = np.maximum(D - self.ftol, 0.0)
+            err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
+        return err.min(axis=1)
 
     def total(self, X: np.ndarray) -> tuple[float, np.ndarray]:
         """The objective at X (M×S) and the best strategy of each task (inf if one has none)."""
@@ -138,6 +139,9 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
     swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b
+    # the neighbours of x are x + shifts: itself, one more, one less, one swapped; rows that
+    # take a robot the task does not have are evaluated but never chosen (masked below)
+    shifts = np.vstack([np.zeros((1, S), np.int64), eye, -eye, swap_shift])
     off_diagonal = ~np.eye(S, dtype=bool)
     cur = np.empty(M)
     add = np.empty((M, S))  # merit after adding one robot of species s to task m
@@ -146,8 +150,7 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
 
     def neighbourhood(m: int) -> None:
         x = X[m]
-        rows = np.vstack([x[None, :], x + eye, np.maximum(x - eye, 0), x + swap_shift])
-        v = ev.merit(m, rows)
+        v = ev.merit(m, x + shifts)
         cur[m] = v[0]
         add[m] = v[1:1 + S]
         has = x > 0
