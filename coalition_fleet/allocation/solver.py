@@ -544,28 +544,37 @@ class _Tree:
 
 
 class _PairRoot:
-    """The root node of one (task, strategy) pair that will never be refined, without a tree.
+    """The root node of one (task, strategy) pair, without a tree.
 
-    A task with fewer than `SCREEN_FROM` strategies gets only its pairs' root nodes (step 1
-    of the module docstring), so the tree's branching, children and heap were built for
-    nothing: a pair root cost 0.5 ms on the paper's design, a third of it the QP.  This is the
-    same computation as `_Tree.run(max_nodes=1)` on the pair: the QP bound (with the
-    shared-traits bound), the rounded QP point (and, strict, the point rounded up) against the
-    start point, the pair closed when the bound meets the best point.  Same interface as the
-    part of `_Tree` that `_solve_mode` uses for pairs: `run`, `best`, `nodes`, `qp_solves`.
+    Every pair gets its root (step 1 of the module docstring), and most are never refined (a
+    task with fewer than `SCREEN_FROM` strategies never is; at 240 strategies about a tenth
+    are), so a tree's branching, children and heap were mostly built for nothing: a pair
+    root in a tree cost 0.5 ms on the paper's design, a third of it the QP.  This is the same
+    computation as `_Tree.run(max_nodes=1)` on the pair: the QP bound (with the shared-traits
+    bound), the rounded QP point (and, strict, the point rounded up) against the start point,
+    the pair closed when the bound meets the best point.  A pair that is refined gets a tree
+    seeded with `best_X` and `solution`.  Same interface as the part of `_Tree` that
+    `_solve_mode` uses for pairs: `run`, `best`, `best_X`, `nodes`, `qp_solves`.
     """
 
     def __init__(self, Q, N, y: np.ndarray, strict: bool, ftol: float, work: _Work, stop,
                  start: np.ndarray, shared: dict) -> None:
         self.Q, self.N, self.y, self.strict, self.ftol = Q, N, y, strict, ftol
         self.work, self.stop, self.shared = work, stop, shared
-        self.ev = Evaluator(Q, [y], strict, ftol)
         self.best_X = start.copy()
-        self.best = self.ev.score(start)[0]
+        self.best = self._value(start)
         short = np.maximum(y[0] - N @ Q, 0.0) if (Q >= 0).all() else np.zeros(len(y[0]))
         self.cheap = float(short @ short)  # `_Tree._shared_traits` with one task
         self.nodes = self.qp_solves = 0
         self.solution: NodeSolution | None = None  # the root's QP, for a tree that refines it
+
+    def _value(self, X: np.ndarray) -> float:
+        """The pair's objective at X (1×S): `Evaluator.score` for one strategy, without
+        building an evaluator (720 pairs at 240 strategies a task)."""
+        d = self.y[0] - X[0] @ self.Q
+        if self.strict and (d > self.ftol).any():
+            return np.inf
+        return float(d @ d)
 
     def _tol(self) -> float:
         return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
@@ -597,7 +606,7 @@ class _PairRoot:
             for up in (False, True) if self.strict else (False,):
                 X = np.ceil(sol.x - INT_TOL) if up else np.rint(sol.x)
                 X = np.clip(X, 0, self.N[None, :]).astype(np.int64)
-                value = self.ev.score(X)[0]
+                value = self._value(X)
                 if value < self.best:
                     self.best_X, self.best = X, value
             complete = bound >= self.best - self._tol()
