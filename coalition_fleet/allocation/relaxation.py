@@ -299,7 +299,8 @@ class HullRelaxation:
             warm = self._last
         if warm is not None:
             qp.settings.initial_guess = _WARM_START
-            qp.solve(np.clip(warm[0], lb, ub), warm[1] if A is not None else None, None)
+            qp.solve(np.minimum(np.maximum(warm[0], lb), ub), warm[1] if A is not None else None,
+                     None)
         else:  # ProxSuite's own start, which converges more reliably than any fixed point
             qp.settings.initial_guess = _EQUALITY_GUESS
             qp.solve()
@@ -337,23 +338,24 @@ class HullRelaxation:
         remaining linear function is minimised over the box in closed form.
         Returns (bound, x̂, f(x̂)).
         """
-        xhat = np.clip(res.x, lb, ub)
+        xhat = np.minimum(np.maximum(res.x, lb), ub)  # np.clip, at a third of its overhead
         Hx = self.H @ xhat
         xHx = float(xhat @ Hx)
-        objective = 0.5 * xHx + float(self.g @ xhat) + self.const
-        value = self.const - 0.5 * xHx  # f(x̂) − ∇f(x̂)ᵀx̂
         c = Hx + self.g
+        objective = float(c @ xhat) - 0.5 * xHx + self.const
+        value = self.const - 0.5 * xHx  # f(x̂) − ∇f(x̂)ᵀx̂
         if self._A_arg is not None:
             y = res.y
             c += self._AT @ y
             value -= float(y @ self.b)
         if C.shape[0]:
-            # zz = z⁺ − z⁻, each side kept only where its bound exists; the rows add
-            # zzᵀC x and subtract z⁺ᵀu − z⁻ᵀl
+            # z⁺ where the row has an upper bound, z⁻ where it has a lower one: the rows add
+            # (z⁺ − z⁻)ᵀC x and subtract z⁺ᵀu − z⁻ᵀl
             zin = res.z[: C.shape[0]]
-            zz = np.where(zin > 0, zin * self._hu, zin * self._hl)
-            c += (C.T if self._hull else self._CT) @ zz
-            value -= float(zz @ np.where(zz > 0, self._u_fin, self._l_fin))
+            zp = np.maximum(zin, 0.0) * self._hu
+            zm = np.minimum(zin, 0.0) * self._hl
+            c += (C.T if self._hull else self._CT) @ (zp + zm)
+            value -= float(zp @ self._u_fin + zm @ self._l_fin)
         value += float(c @ np.where(c > 0, lb, ub))  # min over the box of cᵀx
         return value, xhat, objective
 
