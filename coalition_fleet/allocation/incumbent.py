@@ -28,6 +28,8 @@ class Evaluator:
         self._Y = np.full((len(Y), P, Q.shape[1]), np.inf)
         for m, Ym in enumerate(Y):
             self._Y[m, :Ym.shape[0]] = Ym
+        # one task with one strategy (a pair's tree, which scores a point or two a node)
+        self._pair = Y[0][0] if len(Y) == 1 and Y[0].shape[0] == 1 else None
 
     def _rows(self, m: int, xs: np.ndarray):
         """xs (K×S) in chunks whose K×P×U differences stay within CHUNK numbers: a
@@ -80,6 +82,14 @@ class Evaluator:
 
     def score(self, X: np.ndarray) -> tuple[float, float]:
         """(objective, merit) of one allocation X (M×S), in one batch over the tasks."""
+        if self._pair is not None:
+            d = self._pair - X[0] @ self.Q
+            err = float(d @ d)
+            if not self.strict:
+                return err, err
+            short = np.maximum(d - self.ftol, 0.0)
+            value = np.inf if (d > self.ftol).any() else err
+            return value, err + SHORTFALL_PRICE * float(short @ short)
         D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
         err = np.einsum("mpu,mpu->mp", D, D)
         if not self.strict:

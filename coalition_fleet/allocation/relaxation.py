@@ -213,7 +213,9 @@ class HullRelaxation:
         if all(t is y for t, y in zip(targets, self.Y)):
             return
         targets = [np.atleast_2d(t) for t in targets]
-        if all(np.array_equal(t, y) for t, y in zip(targets, self.Y)):
+        # byte equality: np.array_equal costs several times more, once per pair and pattern
+        if all(t.shape == y.shape and t.tobytes() == y.tobytes()
+               for t, y in zip(targets, self.Y)):
             return
         assert all(L.w is None for L in self.layouts), "only single-strategy tasks retarget"
         self.Y = targets
