@@ -21,12 +21,24 @@ class Evaluator:
 
     def __init__(self, Q: np.ndarray, Y: list[np.ndarray], strict: bool, ftol: float) -> None:
         self.Q, self.Y, self.strict, self.ftol = Q, Y, strict, ftol
+        # Every task's strategies in one M×P×U block, short ones padded with rows at +inf
+        # (never the best, never met), so that a whole allocation is scored in one batch:
+        # the solver scores one or two points per node, and a loop over tasks was most of it.
+        P = max((Ym.shape[0] for Ym in Y), default=0)
+        self._Y = np.full((len(Y), P, Q.shape[1]), np.inf)
+        for m, Ym in enumerate(Y):
+            self._Y[m, :Ym.shape[0]] = Ym
+        # one task with one strategy (a pair's tree, which scores a point or two a node)
+        self._pair = Y[0][0] if len(Y) == 1 and Y[0].shape[0] == 1 else None
 
     def _rows(self, m: int, xs: np.ndarray):
         """xs (K×S) in chunks whose K×P×U differences stay within CHUNK numbers: a
         neighbourhood at 64 species and 256 strategies is otherwise a 277 MB temporary."""
         xs = np.atleast_2d(xs)
         step = max(1, CHUNK // max(1, self.Y[m].size))
+        if len(xs) <= step:  # one batch (the usual case): no slicing
+            yield self.Y[m][None, :, :] - (xs @ self.Q)[:, None, :]
+            return
         for i in range(0, len(xs), step):
             traits = xs[i:i + step] @ self.Q  # K×U
             yield self.Y[m][None, :, :] - traits[:, None, :]  # K×P×U
@@ -49,34 +61,46 @@ class Evaluator:
         Finite everywhere, so a search that starts from an allocation missing requirements
         (strict mode) is led towards one meeting them instead of being stuck at inf.
         """
-        out = []
-        for D in self._rows(m, xs):
-            err = np.einsum("kpu,kpu->kp", D, D)
-            if self.strict:
-                short = np.maximum(D - self.ftol, 0.0)
-                err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
-            out.append(err.min(axis=1))
-        return np.concatenate(out)
+        out = [self._merit(D) for D in self._rows(m, xs)]
+        return out[0] if len(out) == 1 else np.concatenate(out)
+
+    def _merit(self, D: np.ndarray) -> np.ndarray:
+        err = np.einsum("kpu,kpu->kp", D, D)
+        if self.strict:
+            short = np.maximum(D - self.ftol, 0.0)
+            err = err + SHORTFALL_PRICE * np.einsum("kpu,kpu->kp", short, short)
+        return err.min(axis=1)
 
     def total(self, X: np.ndarray) -> tuple[float, np.ndarray]:
-        out = [self.costs(m, X[m]) for m in range(X.shape[0])]
-        return float(sum(c[0] for c, _ in out)), np.array([r[0] for _, r in out])
+        """The objective at X (M×S) and the best strategy of each task (inf if one has none)."""
+        D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
+        err = np.einsum("mpu,mpu->mp", D, D)
+        if self.strict:
+            err = np.where((D <= self.ftol).all(axis=2), err, np.inf)
+        r = err.argmin(axis=1)
+        return float(err[np.arange(len(r)), r].sum()), r
 
     def score(self, X: np.ndarray) -> tuple[float, float]:
-        """(objective, merit) of one allocation X (M×S), in one pass over the tasks."""
-        T = X @ self.Q
-        value = merit = 0.0
-        for m, Ym in enumerate(self.Y):
-            D = Ym - T[m]
-            err = np.einsum("pu,pu->p", D, D)
-            if self.strict:
-                short = np.maximum(D - self.ftol, 0.0)
-                met = ~(short > 0).any(axis=1)
-                value += float(err[met].min()) if met.any() else np.inf
-                merit += float((err + SHORTFALL_PRICE * np.einsum("pu,pu->p", short, short)).min())
-            else:
-                value += float(err.min())
-        return value, (merit if self.strict else value)
+        """(objective, merit) of one allocation X (M×S), in one batch over the tasks."""
+        if self._pair is not None:
+            d = self._pair - X[0] @ self.Q
+            err = float(d @ d)
+            if not self.strict:
+                return err, err
+            short = np.maximum(d - self.ftol, 0.0)
+            value = np.inf if (d > self.ftol).any() else err
+            return value, err + SHORTFALL_PRICE * float(short @ short)
+        D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
+        err = np.einsum("mpu,mpu->mp", D, D)
+        if not self.strict:
+            value = float(err.min(axis=1).sum())
+            return value, value
+        short = np.maximum(D - self.ftol, 0.0)
+        met = ~(short > 0).any(axis=2)
+        value = float(np.where(met, err, np.inf).min(axis=1).sum())
+        merit = float((err + SHORTFALL_PRICE * np.einsum("mpu,mpu->mp", short, short))
+                      .min(axis=1).sum())
+        return value, merit
 
 
 def repair(X: np.ndarray, N: np.ndarray, ev: Evaluator) -> np.ndarray:
@@ -114,8 +138,10 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     """Best-improvement descent on the merit over add, remove, swap-species and
     move-between-tasks steps; returns the point and its exact objective.
 
-    Each task's neighbourhood is evaluated in one batch and kept until the task changes, so a
-    step costs one or two batches whatever the number of tasks.
+    Each task's neighbourhood is evaluated in one batch and kept (as rows of arrays over all
+    tasks) until the task changes, so a step costs one or two batches and a few array
+    reductions whatever the number of tasks: a step of the earlier loop over tasks cost
+    about 0.2 ms on the paper's design, most of it Python.
     """
     X = X.copy()
     if time.perf_counter() > deadline:  # even the first neighbourhoods cost: at 32 tasks ×
@@ -123,49 +149,58 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
     swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b
-    no_swap = np.eye(S, dtype=bool)
+    # the neighbours of x are x + shifts: itself, one more, one less, one swapped; rows that
+    # take a robot the task does not have are evaluated but never chosen (masked below)
+    shifts = np.vstack([np.zeros((1, S), np.int64), eye, -eye, swap_shift])
+    off_diagonal = ~np.eye(S, dtype=bool)
+    cur = np.empty(M)
+    add = np.empty((M, S))  # merit after adding one robot of species s to task m
+    rem = np.empty((M, S))  # after removing one (inf where the task has none)
+    swap = np.empty((M, S, S))  # after replacing one robot of species a by one of b
 
-    def neighbourhood(m: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def neighbourhood(m: int) -> None:
         x = X[m]
-        rows = np.vstack([x[None, :], x + eye, np.maximum(x - eye, 0), x + swap_shift])
-        v = ev.merit(m, rows)
-        remove = np.where(x > 0, v[1 + S:1 + 2 * S], np.inf)
-        swap = v[1 + 2 * S:].reshape(S, S)
-        swap = np.where((x[:, None] > 0) & ~no_swap, swap, np.inf)
-        return float(v[0]), v[1:1 + S], remove, swap
+        v = ev.merit(m, x + shifts)
+        cur[m] = v[0]
+        add[m] = v[1:1 + S]
+        has = x > 0
+        rem[m] = np.where(has, v[1 + S:1 + 2 * S], np.inf)
+        swap[m] = np.where(has[:, None] & off_diagonal, v[1 + 2 * S:].reshape(S, S), np.inf)
 
-    hood = [neighbourhood(m) for m in range(M)]
+    for m in range(M):
+        neighbourhood(m)
     for _ in range(max_moves):
         if time.perf_counter() > deadline:
             break
-        free = N - X.sum(axis=0)
-        cur = np.array([h[0] for h in hood])
-        add = np.array([h[1] for h in hood]) - cur[:, None]
-        rem = np.array([h[2] for h in hood]) - cur[:, None]
+        room = (N - X.sum(axis=0)) > 0
+        gain_add = np.where(room[None, :], add - cur[:, None], np.inf)
+        gain_rem = rem - cur[:, None]
         best, step = -tol * (1.0 + float(np.abs(cur).sum())), None
-        add_ok = np.where(free[None, :] > 0, add, np.inf)
-        m, s = np.unravel_index(np.argmin(add_ok), add_ok.shape)
-        if add_ok[m, s] < best:
-            best, step = add_ok[m, s], [(m, eye[s])]
-        m, s = np.unravel_index(np.argmin(rem), rem.shape)
-        if rem[m, s] < best:
-            best, step = rem[m, s], [(m, -eye[s])]
-        for m in range(M):
-            sw = np.where(free[None, :] > 0, hood[m][3] - cur[m], np.inf)
-            a, b = np.unravel_index(np.argmin(sw), sw.shape)
-            if sw[a, b] < best:
-                best, step = sw[a, b], [(m, eye[b] - eye[a])]
+        # the same candidates, in the same order of preference, as a loop over the moves:
+        # add, remove, swap (task by task), move; a later kind wins only if strictly better
+        k = int(np.argmin(gain_add))
+        if gain_add.flat[k] < best:
+            best, step = gain_add.flat[k], [(k // S, eye[k % S])]
+        k = int(np.argmin(gain_rem))
+        if gain_rem.flat[k] < best:
+            best, step = gain_rem.flat[k], [(k // S, -eye[k % S])]
+        gain_swap = np.where(room[None, None, :], swap - cur[:, None, None], np.inf)
+        k = int(np.argmin(gain_swap))
+        if gain_swap.flat[k] < best:
+            m, a, b = np.unravel_index(k, gain_swap.shape)
+            best, step = gain_swap.flat[k], [(int(m), eye[b] - eye[a])]
         if M > 1:  # move one robot of species s from task a to task b
-            move = rem[:, None, :] + add[None, :, :]
+            move = gain_rem[:, None, :] + (add - cur[:, None])[None, :, :]
             move[np.arange(M), np.arange(M), :] = np.inf
-            a, b, s = np.unravel_index(np.argmin(move), move.shape)
-            if move[a, b, s] < best:
-                best, step = move[a, b, s], [(a, -eye[s]), (b, eye[s])]
+            k = int(np.argmin(move))
+            if move.flat[k] < best:
+                a, b, s = np.unravel_index(k, move.shape)
+                best, step = move.flat[k], [(int(a), -eye[s]), (int(b), eye[s])]
         if step is None:
             break
         for m, d in step:
             X[m] += d
-            hood[m] = neighbourhood(m)
+            neighbourhood(m)
     return X, ev.total(X)[0]
 
 

@@ -169,7 +169,7 @@ class _Tree:
 
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
-                 on_improve=None):
+                 on_improve=None, root_solution: NodeSolution | None = None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
         self.work = work
         self.deadline = work.deadline  # local search stops here too
@@ -184,12 +184,16 @@ class _Tree:
         self.pair_x = pair_x or [np.zeros((Ym.shape[0], self.S), np.int64) for Ym in Y]
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
         self.best_X, self.best = None, np.inf
+        self.cut = np.inf  # best − tolerance: a node whose bound reaches it is pruned
+        self._by_pattern: dict = {}  # `_pattern_bounds`
+        self._requirements: dict = {}  # `_fixed_requirements`
         self._relaxations: dict = {}
         self._reach = N @ Q  # the whole team's traits
         self._reach_bound = bool((Q >= 0).all())  # _shared_traits needs Q ≥ 0
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self._root_solution = root_solution  # the root's QP, when already solved (a pair's)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
         self._counter = itertools.count()
@@ -218,8 +222,23 @@ class _Tree:
         if value < self.best:
             self._improve(X, value)
 
+    def pattern_point(self, fixed: tuple) -> np.ndarray:
+        """The relaxation of a pattern (every task with its strategy) over the whole box,
+        rounded: a start for local search that already shares the team out between the tasks.
+
+        Relaxed, the pair optima together ask for more than an under-resourced team has;
+        repaired and descended from, they took about 25 moves (2 ms on the paper's design,
+        a tenth of a search) where the rounded relaxation takes one or two.
+        """
+        tasks, _, relax, ones = self._relaxation(fixed)
+        lo = np.zeros((self.M, self.S), np.int64)
+        hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
+        sol = self._solve(relax, tasks, ones, lo, hi, None)
+        return np.rint(sol.x).astype(np.int64)
+
     def _improve(self, X: np.ndarray, value: float) -> None:
         self.best_X, self.best = X.copy(), value
+        self.cut = value - self._tol()
         if self.on_improve is not None:
             self.on_improve(self.best_X, value)
 
@@ -247,8 +266,27 @@ class _Tree:
         short = np.maximum(total - self._reach, 0.0)
         return float(short @ short) / self.M
 
+    def _pattern_bounds(self, fixed) -> tuple[float, float]:
+        """(`_sep`, `_shared_traits`) of a pattern, computed once per `run`: every count node
+        of a pattern asks again, and pair bounds and enabled strategies only change between
+        runs."""
+        got = self._by_pattern.get(fixed)
+        if got is None:
+            got = self._by_pattern[fixed] = (self._sep(fixed), self._shared_traits(fixed))
+        return got
+
+    def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
+        """The tasks of a pattern that have a strategy, and their requirements (rows)."""
+        got = self._requirements.get(fixed)
+        if got is None:
+            rows = np.array([m for m, r in enumerate(fixed) if r >= 0], np.int64)
+            req = np.array([self.Y[m][fixed[m]] for m in rows]).reshape(len(rows),
+                                                                        self.Q.shape[1])
+            got = self._requirements[fixed] = (rows, req)
+        return got
+
     def _cheap_bound(self, fixed) -> float:
-        return max(self._sep(fixed), self._shared_traits(fixed))
+        return max(self._pattern_bounds(fixed))
 
     def _relaxation(self, fixed):
         """The QP of a pattern of fixed strategies, built once: (tasks covered, candidates, QP).
@@ -257,10 +295,10 @@ class _Tree:
         is retargeted to the pattern's requirements.
         """
         if fixed in self._relaxations:
-            tasks, cands, relax, targets = self._relaxations[fixed]
+            tasks, cands, relax, targets, ones = self._relaxations[fixed]
             if targets is not None:
                 relax.retarget(targets)
-            return tasks, cands, relax
+            return tasks, cands, relax, ones
         tasks = [m for m, r in enumerate(fixed) if r >= 0]
         cands = {m: np.array([fixed[m]]) for m in tasks}
         size = len(tasks) * self.S
@@ -286,8 +324,9 @@ class _Tree:
                 relax.retarget(targets)
             else:
                 relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol)
-        self._relaxations[fixed] = (tasks, cands, relax, targets)
-        return tasks, cands, relax
+        ones = [np.ones(len(cands[m]), bool) for m in tasks]  # every candidate enabled
+        self._relaxations[fixed] = (tasks, cands, relax, targets, ones)
+        return tasks, cands, relax, ones
 
     def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
             force_root: bool = False) -> _TreeResult:
@@ -298,6 +337,7 @@ class _Tree:
         is a valid lower bound on it.  `force_root` expands the root even when late, so that
         there is always a rounded, locally improved point to build an allocation from.
         """
+        self._by_pattern = {}
         if self._heap is None:
             if not all(en.any() for en in self.enabled):
                 self._heap = []
@@ -307,12 +347,12 @@ class _Tree:
                 lo = np.zeros((self.M, self.S), np.int64)
                 hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
                 self._heap = [_Node(self._cheap_bound(fixed), 0, next(self._counter), fixed,
-                                    lo, hi)]
+                                    lo, hi, solved=self._root_solution)]
         heap = self._heap
         nodes = 0
         while heap:
             node = heap[0]
-            if node.bound >= self.best - self._tol():
+            if node.bound >= self.cut:
                 heapq.heappop(heap)
                 continue
             work = self.work
@@ -335,11 +375,11 @@ class _Tree:
         if (lo.sum(axis=0) > self.N).any():
             return []
         if self.strict:  # Q ≥ 0: a fixed requirement beyond the node's upper counts is out
-            for m, r in enumerate(fixed):
-                if r >= 0 and not (self.Y[m][r] <= hi[m] @ self.Q + self.ftol).all():
-                    return []
-        sep = self._sep(fixed)
-        bound = max(node.bound, sep, self._shared_traits(fixed))
+            rows, req = self._fixed_requirements(fixed)
+            if len(rows) and not (req <= hi[rows] @ self.Q + self.ftol).all():
+                return []
+        sep, shared = self._pattern_bounds(fixed)
+        bound = max(node.bound, sep, shared)
         all_fixed = min(fixed) >= 0
         if all_fixed and (lo == hi).all():  # a single point: evaluate exactly
             value = self.ev.total(lo)[0]
@@ -357,16 +397,16 @@ class _Tree:
                 for m, r in zip(free, combo):
                     f[m] = int(r)
                 b = max(bound, self._cheap_bound(tuple(f)))
-                if b < self.best - self._tol():
+                if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), tuple(f), lo, hi))
             return children
-        tasks, cands, relax = self._relaxation(fixed)
+        tasks, cands, relax, ones = self._relaxation(fixed)
         sol = None
         if relax is not None:
             sol = node.solved
             if sol is None:
                 warm = node.warm[1:] if node.warm is not None and node.warm[0] == fixed else None
-                sol = self._solve(relax, tasks, cands, lo, hi, warm)
+                sol = self._solve(relax, tasks, ones, lo, hi, warm)
             if sol.infeasible:
                 return []
             uncovered = sum(self.pair[m][self.enabled[m]].min() for m, r in enumerate(fixed)
@@ -376,17 +416,23 @@ class _Tree:
                 up, bm, bs, dist = node.branch
                 self._pc[up, bm, bs] += max(bound - node.bound, 0.0) / max(dist, 1e-6)
                 self._pc_n[up, bm, bs] += 1
-        if bound >= self.best - self._tol():
+        if bound >= self.cut:
             return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
         if sol is not None:  # round the relaxation, and in strict mode also round it up
-            pair_X = np.array([self.pair_x[m][r if r >= 0 else int(np.argmin(
-                np.where(self.enabled[m], self.pair[m], np.inf)))] for m, r in enumerate(fixed)])
+            covered = len(tasks) == self.M  # then no pair optimum is needed
+            pair_X = None if covered else np.array([self.pair_x[m][r if r >= 0 else int(
+                np.argmin(np.where(self.enabled[m], self.pair[m], np.inf)))]
+                for m, r in enumerate(fixed)])
             for rounding in (np.rint, np.ceil) if self.strict else (np.rint,):
-                X = pair_X.copy()
-                X[tasks] = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                point = rounding(sol.x - (INT_TOL if rounding is np.ceil else 0.0))
+                if covered:
+                    X = point.astype(np.int64)
+                else:
+                    X = pair_X.copy()
+                    X[tasks] = point
                 self.offer(X)
-            if bound >= self.best - self._tol():
+            if bound >= self.cut:
                 return []
         depth = -node.neg_depth + 1
         warm = (fixed, *sol.warm) if sol is not None and sol.warm is not None else None
@@ -397,8 +443,8 @@ class _Tree:
             base = sep - self.pair[m][self.enabled[m]].min()
             for r in np.flatnonzero(self.enabled[m]):
                 f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, base + self.pair[m][r], self._shared_traits(f))
-                if b < self.best - self._tol():
+                b = max(bound, base + self.pair[m][r], self._pattern_bounds(f)[1])
+                if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
         x = sol.x
@@ -406,7 +452,7 @@ class _Tree:
         frac[lo == hi] = -1.0
         solved: tuple = (None, None)
         if frac.max() > INT_TOL:
-            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, cands,
+            m, s, solved = self._branching_variable(x, frac, node, bound, relax, tasks, ones,
                                                     warm)
             if m < 0:  # strong branching proved both children of some variable useless
                 return []
@@ -426,20 +472,20 @@ class _Tree:
         for up, box, dist, pre in ((0, (lo, down_hi), f, solved[0]),
                                    (1, (up_lo, hi), 1 - f, solved[1])):
             b = bound if pre is None else max(bound, pre.bound)
-            if pre is not None and (pre.infeasible or b >= self.best - self._tol()):
+            if pre is not None and (pre.infeasible or b >= self.cut):
                 continue
             children.append(_Node(b, -depth, next(counter), fixed, *box, warm, (up, m, s, dist),
                                   pre))
         return children
 
-    def _solve(self, relax, tasks, cands, lo, hi, warm):
-        sol = relax.solve(lo[tasks], hi[tasks], [np.ones(len(cands[m]), bool) for m in tasks],
-                          warm, cutoff=self.best - self._tol())
+    def _solve(self, relax, tasks, ones, lo, hi, warm):
+        sol = relax.solve(lo[tasks], hi[tasks], ones,
+                          warm, cutoff=self.cut)
         self.qp_solves += relax.solves
         relax.solves = 0
         return sol
 
-    def _branching_variable(self, x, frac, node, bound, relax, tasks, cands, warm):
+    def _branching_variable(self, x, frac, node, bound, relax, tasks, ones, warm):
         """Reliability branching: pseudo-costs (product rule) where they rest on `RELIABLE`
         observations per direction; otherwise both children's QPs are solved (strong
         branching), which teaches the pseudo-costs and whose solutions the children keep.
@@ -458,7 +504,7 @@ class _Tree:
             unreliable[:] = False
         best_ms = np.unravel_index(np.argmax(score), score.shape)
         best, best_sols, quiet = -1.0, (None, None), 0
-        cut = self.best - self._tol()
+        cut = self.cut
         for tried, k in enumerate(np.argsort(-np.where(unreliable, score, -1.0), axis=None)):
             m, s = np.unravel_index(k, score.shape)
             if not unreliable[m, s] or quiet >= LOOKAHEAD or tried >= STRONG_MAX:
@@ -476,7 +522,7 @@ class _Tree:
                 if (lo.sum(axis=0) > self.N).any():
                     sol, b = None, np.inf
                 else:
-                    sol = self._solve(relax, tasks, cands, lo, hi, warm[1:] if warm else None)
+                    sol = self._solve(relax, tasks, ones, lo, hi, warm[1:] if warm else None)
                     b = np.inf if sol.infeasible else max(bound, sol.bound)
                     if np.isfinite(min(b, cut)):
                         dist = f[m, s] if not up else 1 - f[m, s]
@@ -495,6 +541,77 @@ class _Tree:
         if best < 0:
             best_sols = (None, None)
         return int(m), int(s), best_sols
+
+
+class _PairRoot:
+    """The root node of one (task, strategy) pair, without a tree.
+
+    Every pair gets its root (step 1 of the module docstring), and most are never refined (a
+    task with fewer than `SCREEN_FROM` strategies never is; at 240 strategies about a tenth
+    are), so a tree's branching, children and heap were mostly built for nothing: a pair
+    root in a tree cost 0.5 ms on the paper's design, a third of it the QP.  This is the same
+    computation as `_Tree.run(max_nodes=1)` on the pair: the QP bound (with the shared-traits
+    bound), the rounded QP point (and, strict, the point rounded up) against the start point,
+    the pair closed when the bound meets the best point.  A pair that is refined gets a tree
+    seeded with `best_X` and `solution`.  Same interface as the part of `_Tree` that
+    `_solve_mode` uses for pairs: `run`, `best`, `best_X`, `nodes`, `qp_solves`.
+    """
+
+    def __init__(self, Q, N, y: np.ndarray, strict: bool, ftol: float, work: _Work, stop,
+                 start: np.ndarray, shared: dict) -> None:
+        self.Q, self.N, self.y, self.strict, self.ftol = Q, N, y, strict, ftol
+        self.work, self.stop, self.shared = work, stop, shared
+        self.best_X = start.copy()
+        self.best = self._value(start)
+        short = np.maximum(y[0] - N @ Q, 0.0) if (Q >= 0).all() else np.zeros(len(y[0]))
+        self.cheap = float(short @ short)  # `_Tree._shared_traits` with one task
+        self.nodes = self.qp_solves = 0
+        self.solution: NodeSolution | None = None  # the root's QP, for a tree that refines it
+
+    def _value(self, X: np.ndarray) -> float:
+        """The pair's objective at X (1×S): `Evaluator.score` for one strategy, without
+        building an evaluator (720 pairs at 240 strategies a task)."""
+        d = self.y[0] - X[0] @ self.Q
+        if self.strict and (d > self.ftol).any():
+            return np.inf
+        return float(d @ d)
+
+    def _tol(self) -> float:
+        return REL_GAP * max(1.0, abs(self.best)) if np.isfinite(self.best) else 0.0
+
+    def run(self, max_nodes: float = 1, force_root: bool = False) -> _TreeResult:
+        if self.nodes or (self.work.past(self.stop) and not force_root):
+            return _TreeResult(self.best_X, self.best, min(self.best, self.cheap), self.nodes,
+                               self.qp_solves, False)
+        self.nodes = 1
+        self.work.nodes += 1
+        bound = self.cheap
+        relax = self.shared.get((0,))
+        if relax is None:
+            kind = TraitRelaxation if self.strict and self.Q.shape[0] >= TRAIT_FROM \
+                else HullRelaxation
+            relax = self.shared[(0,)] = kind(self.Q, self.N, [self.y], self.strict, self.ftol)
+        relax.retarget([self.y])
+        lo = np.zeros((1, self.Q.shape[0]), np.int64)
+        sol = relax.solve(lo, self.N[None, :], [np.ones(1, bool)], None,
+                          cutoff=self.best - self._tol())
+        self.qp_solves += relax.solves
+        relax.solves = 0
+        self.solution = sol
+        complete = sol.infeasible
+        if not complete:
+            bound = max(bound, sol.bound)
+            complete = bound >= self.best - self._tol()
+        if not complete:
+            for up in (False, True) if self.strict else (False,):
+                X = np.ceil(sol.x - INT_TOL) if up else np.rint(sol.x)
+                X = np.clip(X, 0, self.N[None, :]).astype(np.int64)
+                value = self._value(X)
+                if value < self.best:
+                    self.best_X, self.best = X, value
+            complete = bound >= self.best - self._tol()
+        bound = self.best if complete else min(self.best, bound)
+        return _TreeResult(self.best_X, self.best, bound, 1, self.qp_solves, complete)
 
 
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
@@ -548,15 +665,23 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         # on the largest LPs, and the search still needs the rest
         now = time.perf_counter()
         until = now + ((give_up or (work.deadline,))[0] - now) / 2
-        lp = hull_lp(Q, N, cands, ftol, weights=True,
-                     deadline=until if np.isfinite(until) else None)
+        # Whether the LP has a point does not change when a strategy that asks for at least
+        # as much as another of its task, in every trait, is left out (the other serves in its
+        # place): at 240 strategies a task 6-16 remain and the LP took 11 ms instead of 95.
+        # Large teams keep every strategy: the MILP below searches those the LP uses.
+        milp = len(Y) * S >= MILP_FROM
+        lp = hull_lp(Q, N, cands if milp else [_pareto_minimal(c) for c in cands], ftol,
+                     weights=True, deadline=until if np.isfinite(until) else None)
         if lp is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
         lp_point, lp_weights = lp
     # 1. every (task, strategy) pair alone: a lower bound on v_m^r, exact where it matters.
     #    Each pair gets its root node first; then pairs are searched only until their bound
     #    reaches what could still beat the incumbent built from the best pairs so far.
-    pairs: dict[tuple[int, int], _Tree] = {}
+    # Every pair's root is a _PairRoot; a pair gets a tree (`trees`) only when it is refined,
+    # which starts from the root's solution: at 240 strategies a task most pairs never are.
+    pairs: dict[tuple[int, int], _PairRoot] = {}
+    trees: dict[tuple[int, int], _Tree] = {}
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     full = (work.deadline, work.node_limit)
     stop = full if give_up is None else give_up  # pairs refine no later than this
@@ -565,15 +690,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             if strict and not (Ym[r] <= reach + ftol).all():
                 continue  # not even the whole team meets it
             start = N[None, :] if strict else np.zeros((1, S), np.int64)
-            pairs[m, r] = _Tree(Q, N, [Ym[r:r + 1]], strict, ftol, work, stop, incumbent=start,
-                                shared=pair_relaxations, strong=PAIR_STRONG)
+            pairs[m, r] = _PairRoot(Q, N, Ym[r:r + 1], strict, ftol, work, stop, start,
+                                    pair_relaxations)
     lb = [np.full(Ym.shape[0], np.inf) for Ym in Y]
     pair_x = [np.zeros((Ym.shape[0], S), np.int64) for Ym in Y]
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
 
     def advance(key, **limits) -> None:
-        res = pairs[key].run(**limits)
-        lb[key[0]][key[1]] = res.bound
+        res = (trees[key] if key in trees else pairs[key]).run(**limits)
+        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if key in trees else res.bound
         done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
@@ -587,11 +712,24 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if not all(np.isfinite(p).any() for p in lb):
         return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
                            sum(t.qp_solves for t in pairs.values()), True)
+
+    def pair_tree(key) -> _Tree:
+        """The pair's tree, built on its first refinement from its root's point and QP."""
+        if key not in trees:
+            root = pairs[key]
+            trees[key] = _Tree(Q, N, [Y[key[0]][key[1]:key[1] + 1]], strict, ftol, work, stop,
+                               incumbent=root.best_X, shared=pair_relaxations,
+                               strong=PAIR_STRONG, root_solution=root.solution)
+        return trees[key]
+
     heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
                  on_improve=on_improve)
-    tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    if strict:
+        tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
+    else:
+        tree.offer(tree.pattern_point(tuple(heads)))
     if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
@@ -599,7 +737,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
-        if len(Y) * S >= MILP_FROM and not work.past(stop):
+        if milp and not work.past(stop):
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
             X = milp_point(Q, N, support, True, MILP_NODES, stop[0] - time.perf_counter())
@@ -627,17 +765,18 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
-        before = pairs[m, r].nodes
+        refined = pair_tree((m, r))
+        before = refined.nodes
         advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
                 max_nodes=PAIR_NODES)
         # a pair that expanded nothing (past its own budget, which in auto mode ends at the
         # give-up point) cannot move now: without this the loop spun until the deadline
-        spent[m][r] = pairs[m, r].nodes >= PAIR_NODES or pairs[m, r].nodes == before
-        if done[m][r] or pairs[m, r].best < np.inf:
+        spent[m][r] = refined.nodes >= PAIR_NODES or refined.nodes == before
+        if done[m][r] or refined.best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
-    nodes = sum(t.nodes for t in pairs.values())
-    qps = sum(t.qp_solves for t in pairs.values())
+    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values()])
+    qps = sum(t.qp_solves for t in [*pairs.values(), *trees.values()])
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
