@@ -146,7 +146,9 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
 
 def run(out: Path, seed: int = 0, quick: bool = False, regime: str = "paper") -> dict:
     rng = np.random.default_rng([seed, 1])
-    sizes = dict(n_demos=30, n_teams=6, node_limit=2000) if quick else {}
+    # NA searches 240 strategies a task: at 2,000 nodes it stopped on 59 of 60 teams; at
+    # 20,000 on about a quarter (reported apart), and 100,000 took 23 s a team
+    sizes = dict(n_demos=30, n_teams=6, node_limit=2000) if quick else {"node_limit": 20_000}
     _, summary = run_dataset(rng, out, "numerical", METHODS, regime=regime,
                              meta={"seed": seed, "quick": quick}, **sizes)
     return summary
