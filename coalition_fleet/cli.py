@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import signal
 import sys
@@ -50,14 +51,26 @@ def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> 
         console.print(f"  note: {note}")
     if not res["tasks"]:
         return
-    table = Table(show_header=True, header_style="bold")
-    for col in ("task", "strategy", "robots", *traits, "mismatch", "met"):
-        table.add_column(col, justify="left" if col in ("task", "robots") else "right")
+    rows = []
     for t in res["tasks"]:
         robots = ", ".join(f"{c} {s}" for s, c in t["assignment"].items() if c) or "-"
         cells = [f"{_fmt(p)} / {_fmt(r)}" for p, r in zip(t["traits"], t["requirement"])]
-        table.add_row(t["name"], str(t["strategy"]), robots, *cells, _fmt(t["mismatch"]),
-                      "yes" if t["met"] else "[red]no[/red]")
+        rows.append([t["name"], str(t["strategy"]), robots, *cells, _fmt(t["mismatch"]),
+                     "yes" if t["met"] else "[red]no[/red]"])
+    names = ["task", "strategy", "robots", *traits, "mismatch", "met"]
+    table = Table(show_header=True, header_style="bold")
+    for col in names:
+        table.add_column(col, justify="left" if col in ("task", "robots") else "right")
+    for row in rows:
+        table.add_row(*row)
+    wide = console.options.update_width(10**4)  # its natural width, not squeezed to fit
+    if console.measure(table, options=wide).maximum > console.width:  # tasks as columns
+        table = Table(show_header=True, header_style="bold")
+        table.add_column("")
+        for row in rows:
+            table.add_column(row[0], justify="right", overflow="fold")
+        for i, name in enumerate(names[1:], start=1):
+            table.add_row(name, *(row[i] for row in rows))
     console.print(table)
     idle = ", ".join(f"{c} {s}" for s, c in res["unassigned"].items() if c) or "none"
     console.print(f"  traits shown as provided / required; idle robots: {idle}")
@@ -81,7 +94,10 @@ def _problem_from(path: str, library: dict | None, args) -> dict:
 
 
 def _console() -> Console:
-    return Console() if sys.stdout.isatty() else Console(width=140)
+    """The terminal's width, or COLUMNS; 140 when piped without COLUMNS (logs keep rows)."""
+    if sys.stdout.isatty() or os.environ.get("COLUMNS"):
+        return Console()
+    return Console(width=140)
 
 
 def cmd_solve(args) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -54,6 +55,18 @@ def test_solve_table(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "optimal" in out.stdout and "move_debris" in out.stdout
     assert "idle robots: 1 mini_aerial" in out.stdout
+
+
+def test_solve_table_fits_80_columns(tmp_path):
+    """Issue 18: at 80 columns every header and name was cut ("move…", "stra…").  A table
+    wider than the terminal turns round: tasks as columns, one row per field."""
+    out = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "solve", str(EXAMPLE)],
+                         capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "COLUMNS": "80"})
+    assert out.returncode == 0, out.stderr
+    assert "…" not in out.stdout and max(map(len, out.stdout.splitlines())) <= 80
+    for name in ("move_debris", "search_urban", "retrieve_narrow", "payload_lb", "strategy"):
+        assert name in out.stdout
 
 
 def test_team_file_with_strategy_library(tmp_path):
