@@ -47,6 +47,7 @@ class Regime:
 
 REGIMES = {"paper": Regime("paper", 0.5, 1 / 3), "audit": Regime("audit", None, None)}
 MAX_DRAWS = 200  # per strategy or team wanted, before the regime is declared unreachable
+CLASSIFY_NODES = 2000  # a target team is classified (under-resourced or not) within this
 
 
 def separated(Ym: np.ndarray) -> float:
@@ -128,8 +129,11 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     teams, Xs, intended = expert_demonstrations(rng, draw_team, Y, n_demos)
     demos = Demonstrations(species, traits, tasks, teams, Xs, intended)
     strategies, k = learned_strategies(demos)
-    targets = target_teams(draw_team, Y, n_teams, world, node_limit)
-    under = sum(allocate(Q, N, Y, "strict", None, node_limit).X is None for Q, N in targets)
+    # classifying is not a method's search: a team unsettled within CLASSIFY_NODES is passed
+    # over (a larger bound made one seed's classification take 7 minutes)
+    classify = min(node_limit, CLASSIFY_NODES)
+    targets = target_teams(draw_team, Y, n_teams, world, classify)
+    under = sum(allocate(Q, N, Y, "strict", None, classify).X is None for Q, N in targets)
     bc = None
     if "BC" in methods:
         bc = BehaviouralCloning(random_state=int(rng.integers(2**31))).fit(teams, Xs)
