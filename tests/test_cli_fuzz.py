@@ -32,7 +32,6 @@ HOSTILE_NUMBERS = ["0", "-1", "-0", "nan", "inf", "-inf", "1e999", "abc", "", "1
 NUMBERS = HOSTILE_NUMBERS + ["1", "2.5", "0.5", "3", "10", "2"] * 4
 BAD_NUMBERS = ["-1", "nan", "inf", "abc", "", "-inf"]
 NAMES = ["robotarium", "demo", "a b", "x" * 65, "é", "", "-", "fleet/evil", "ground-1"]
-CLOSED = None  # filled in per module: an endpoint nobody listens on
 ENDPOINTS = ["garbage", "tcp/", "tcp/127.0.0.1:0", "udp/127.0.0.1:1", "tcp/[::1", ""]
 
 

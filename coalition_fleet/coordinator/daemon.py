@@ -572,8 +572,8 @@ class Coordinator:
                                      timeout=VERIFY_S):
                 if reply.ok is not None and reply.replier_id is not None:
                     return str(getattr(reply.replier_id, "zid", reply.replier_id))
-        except zenoh.ZError:  # closing
-            pass
+        except zenoh.ZError:  # the session is closing: nobody verified
+            return None
         return None
 
     def _on_query(self, leaf: str, query) -> None:

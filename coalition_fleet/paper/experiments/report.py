@@ -149,7 +149,8 @@ def _fmt(v: float, digits: int = 2) -> str:
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def _p(v) -> str:
+def p_text(v) -> str:
+    """A p-value as the tables print it (— for none)."""
     return "—" if v is None else (f"{v:.1e}" if v < 1e-3 else f"{v:.3f}")
 
 
@@ -220,8 +221,8 @@ def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]
     lines.append("|" + "---|" * (2 + len(others)))
     for k in metrics:
         t = summary["tests"][k]
-        lines.append(f"| {LABELS[k]} | {_p(t['kruskal_p'])} | "
-                     + " | ".join(_p(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+        lines.append(f"| {LABELS[k]} | {p_text(t['kruskal_p'])} | "
+                     + " | ".join(p_text(t["dunn_bh"]["ours"][m]) for m in others) + " |")
     return lines
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coalition_fleet.paper.experiments.report import INFERRED, LABELS, METRICS
+from coalition_fleet.paper.experiments.report import INFERRED, LABELS, METRICS, p_text
 
 ALPHA = 0.05  # the significance level the counts use
 
@@ -71,15 +71,12 @@ def markdown(name: str, agg: dict) -> str:
                 cells = []
                 for per in agg["ours_vs"].values():
                     c = per[k]
+                    span = f"{p_text(c['min'])}–{p_text(c['max'])}"
                     cells.append("—" if c["min"] is None else
-                                 f"{_p(c['min'])}–{_p(c['max'])} ({c['significant']}/{c['of']})")
+                                 f"{span} ({c['significant']}/{c['of']})")
                 lines.append(f"| {LABELS[k]} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
-
-
-def _p(v: float) -> str:
-    return f"{v:.1e}" if v < 1e-3 else f"{v:.3f}"
 
 
 def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
