@@ -36,6 +36,7 @@ MAX_TABLES = {"species": MAX_SPECIES, "task": MAX_TASKS}  # the allocator's own 
 LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
 
 
+MAX_SPEED_M_S = 100.0  # a simulated robot's speed
 MAX_ENDPOINT = 128  # characters of a MAVLink endpoint (advertisement/1's limit)
 
 
@@ -59,12 +60,14 @@ class SpeciesSpec:
     traits: dict[str, float]
     mavlink: bool = False  # simulated as a MAVLink vehicle (aerial units)
     autopilots: tuple[Autopilot, ...] = ()  # or real ones: robot <name>-<n> has the n-th
+    speed_m_s: float | None = None  # a simulated robot's speed (None: its kind's default)
 
 
 @dataclass(frozen=True)
 class FleetSpec:
     fleet: str
     species: tuple[SpeciesSpec, ...]
+    depot: dict[str, float] | None = None  # where simulated robots start: lat, lon degrees
 
     def agents(self) -> list[tuple[str, SpeciesSpec]]:
         """(agent id, species) for every robot: ids are `<species>-<n>`."""
@@ -164,10 +167,19 @@ def read_fleet(path: str | Path) -> FleetSpec:
         if not isinstance(mavlink, bool):
             raise ValueError(one_line(f"{where}.mavlink must be true or false, got {mavlink!r}"))
         autopilots = _autopilots(s, where, count, mavlink, taken)
+        speed = s.get("speed_m_s")
+        if speed is not None:
+            speed = _within(speed, f"{where}.speed_m_s", 0.1, MAX_SPEED_M_S)
         out.append(SpeciesSpec(name, count, {k: _number(v, f"{where}.traits.{_key(k)}")
                                              for k, v in traits.items()},
-                               mavlink, autopilots))
-    return FleetSpec(fleet, tuple(out))
+                               mavlink, autopilots, speed))
+    depot = doc.get("depot")
+    if depot is not None:
+        if not isinstance(depot, dict) or set(depot) != {"lat", "lon"}:
+            raise ValueError(f"fleet file {path}: depot must be a table of lat and lon only")
+        depot = {k: _within(depot[k], f"fleet file {path}: depot.{k}", *LOCATION[k])
+                 for k in ("lat", "lon")}
+    return FleetSpec(fleet, tuple(out), depot)
 
 
 def _autopilots(s: dict, where: str, count: int, simulated: bool,

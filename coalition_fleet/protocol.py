@@ -35,6 +35,7 @@ MESSAGES = {  # schema tag → schema document kind
     "task_set/1": "task-set",
     "mission/1": "mission",
     "refusal/1": "refusal",
+    "pose/1": "pose",
 }
 __all__ = ["ROOT", "Keys", "check_name", "message_type", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD",
            "MESSAGES", "encode", "decode", "payload_limit", "check_subject", "Rejections"]
@@ -48,6 +49,7 @@ def payload_limit(tag: str) -> int:
 SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
     "advertisement/1": "id", "ack/1": "agent", "task_status/1": "agent",
     "assignment/1": "agent", "mission/1": "agent", "refusal/1": "agent",
+    "pose/1": "agent",
 }
 
 

@@ -2,8 +2,9 @@
 
 Depends only on eclipse-zenoh and msgpack.  An agent declares its presence (a Zenoh
 liveliness token), advertises its id, species and named traits, updates them at run time,
-receives, acknowledges and releases assignments, reports task status, and hears why its
-advertisement was refused if it was.  The reference is docs/sdk.md.
+receives, acknowledges and releases assignments, reports task status and progress and where
+it is (`report_pose`, at most twice a second), and hears why its advertisement was refused if
+it was.  The reference is docs/sdk.md.
 
     with FleetAgent("demo", "ground-1", "ground", {"payload_lb": 10.0, "ground": 1.0},
                     on_assignment=print) as robot:
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -31,6 +33,7 @@ __all__ = ["FleetAgent", "Keys", "client_config", "load_config"]
 log = logging.getLogger("coalition_agent")
 STATES = ("underway", "completed", "failed")
 MAX_REFUSAL_BYTES = 64 * 1024  # a refusal/1 is small; anything bigger is not read
+POSE_PERIOD_S = 0.5  # poses leave at most twice a second; a faster caller's latest one wins
 
 
 MAX_CONFIG_BYTES = 1024 * 1024  # a zenoh configuration file
@@ -88,6 +91,13 @@ def _nesting(text: str) -> int:
             depth -= 1
         i += 1
     return deepest
+
+
+def _within(value: float, name: str, lo: float, hi: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}], got {value!r:.40}")
+    return v
 
 
 def client_config(connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
@@ -173,6 +183,8 @@ class FleetAgent:
         self._stop = threading.Event()
         self._inbox: queue.Queue = queue.Queue()
         self._thread: threading.Thread | None = None
+        self._pose: dict | None = None  # the latest pose asked for, not yet sent
+        self._pose_sent = -math.inf  # when the last pose left (monotonic)
         self.assignment: dict | None = None
         self.refusal: dict | None = None  # why the coordinator last refused us (module doc)
         self.session: zenoh.Session | None = None
@@ -188,6 +200,9 @@ class FleetAgent:
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         self._status = s.declare_publisher(self.keys.agent(self.id, "status"),
                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        # a pose is soon outdated by the next: never worth blocking for
+        self._pose_pub = s.declare_publisher(self.keys.agent(self.id, "pose"),
+                                             congestion_control=zenoh.CongestionControl.DROP)
         inbox = self._inbox
         self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
                                          lambda sample: inbox.put(sample.payload.to_bytes()))
@@ -225,19 +240,26 @@ class FleetAgent:
         every = self.advertise_every_s if self.advertise_every_s > 0 else None
         due = time.monotonic() + every if every else None
         while True:
+            pose_due = self._pose_sent + POSE_PERIOD_S if self._pose is not None else None
+            wake = min((t for t in (due, pose_due) if t is not None), default=None)
             try:
-                item = self._inbox.get(timeout=None if due is None
-                                       else max(0.0, due - time.monotonic()))
+                item = self._inbox.get(timeout=None if wake is None
+                                       else max(0.0, wake - time.monotonic()))
             except queue.Empty:
-                item, due = None, time.monotonic() + every  # time to advertise
+                item = "tick"
             if item == b"" and self._stop.is_set():  # close(): everything before is done
                 return
             try:
+                now = time.monotonic()
+                if item == "tick" and due is not None and now >= due:
+                    item, due = None, now + every  # time to advertise
+                if self._pose is not None and now >= self._pose_sent + POSE_PERIOD_S:
+                    self._send_pose(now)
                 if item is None:
                     self._advertise_now()
                 elif isinstance(item, tuple):
                     self._refused(item[1])
-                elif item:
+                elif isinstance(item, bytes) and item:
                     self._assigned(item)
             except zenoh.ZError:  # the session closed under us: we are stopping
                 return
@@ -293,19 +315,52 @@ class FleetAgent:
         """Give the assignment back (the robot cannot do it)."""
         self.ack("released")
 
-    def report(self, state: str, detail: str = "") -> None:
-        """Report the assigned task's status: underway, completed or failed."""
+    def report(self, state: str, detail: str = "", progress: float | None = None) -> None:
+        """Report the assigned task's status: underway, completed or failed; `progress`
+        (0 to 1) is how much of its own share of the task this robot has done, given once it
+        is on site: the coordinator shows a task's progress when its whole coalition gives
+        one."""
         if state not in STATES:
             raise ValueError(f"state must be one of {', '.join(STATES)}")
+        if progress is not None:
+            progress = _within(progress, "progress", 0.0, 1.0)
         a = self.assignment
         if a is None or a.get("task") is None:
             raise ValueError("no task assigned")
         msg = {"schema": "task_status/1", "agent": self.id, "task": a["task"], "state": state}
         if detail:
             msg["detail"] = detail[:1024]
+        if progress is not None:
+            msg["progress"] = progress
         self._put(self._status, msg)
 
     # ------------------------------------------------------------------ what we hear
+    def report_pose(self, lat: float, lon: float, alt: float = 0.0, *,
+                    heading_deg: float | None = None, speed_m_s: float | None = None) -> None:
+        """Say where the robot is: WGS 84 degrees, metres above home, heading clockwise from
+        north, ground speed (a `pose/1` on `agent/<id>/pose`).  Call it as often as the
+        robot's localisation updates: poses leave at most every POSE_PERIOD_S, the latest one
+        when it is due, so a 100 Hz loop costs the bus 2 Hz.  ValueError out of range."""
+        msg = {"schema": "pose/1", "agent": self.id,
+               "lat": _within(lat, "lat", -90.0, 90.0), "lon": _within(lon, "lon", -180.0, 180.0),
+               "alt": _within(alt, "alt", -1000.0, 100000.0)}
+        if heading_deg is not None:
+            msg["heading_deg"] = _within(heading_deg, "heading_deg", 0.0, 360.0) % 360.0
+        if speed_m_s is not None:
+            msg["speed_m_s"] = _within(speed_m_s, "speed_m_s", 0.0, 1000.0)
+        with self._lock:
+            first = self._pose is None
+            self._pose = msg
+        if first:
+            self._inbox.put("tick")  # the agent's thread sends it, now or when due
+
+    def _send_pose(self, now: float) -> None:
+        with self._lock:
+            msg, self._pose = self._pose, None
+        self._pose_sent = now
+        if msg is not None:
+            self._put(self._pose_pub, msg)
+
     def _assigned(self, payload: bytes) -> None:
         try:
             msg = msgpack.unpackb(payload, raw=False)

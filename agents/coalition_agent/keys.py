@@ -34,7 +34,7 @@ class Keys:
 
     def agent(self, agent_id: str, leaf: str) -> str:
         """`coalition/<fleet>/agent/<id>/<leaf>`; leaf: alive, advertisement, assignment, ack,
-        status, mission, refusal."""
+        status, mission, refusal, pose."""
         return f"{self.base}/agent/{check_name(agent_id, 'agent id')}/{leaf}"
 
     def agents(self, leaf: str) -> str:
@@ -79,7 +79,7 @@ class Keys:
 
 AGENT_LEAVES = {"advertisement": "advertisement/1", "assignment": "assignment/1", "ack": "ack/1",
                 "status": "task_status/1", "alive": "presence/1", "mission": "mission/1",
-                "refusal": "refusal/1"}
+                "refusal": "refusal/1", "pose": "pose/1"}
 FLEET_LEAVES = {"plan": "plan/1", "explanation": "explanation/1", "tasks": "task_set/1"}
 
 

@@ -24,7 +24,7 @@ from coalition_fleet.allocation.model import Demonstration, StrategyLibrary, Tas
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"  # the package copy of schemas/
 KINDS = ("problem", "strategies", "demonstrations", "result",  # files
          "advertisement", "assignment", "ack", "task-status", "coalition", "plan",  # the bus
-         "presence", "demonstration", "task-set", "mission", "explanation",
+         "presence", "demonstration", "task-set", "mission", "explanation", "pose",
          "status")  # a reply
 
 

@@ -133,6 +133,7 @@ class Coordinator:
         self._why: list[str] = []  # what changed since the last plan
         self._rejections = Rejections()
         self._refusals = Refusals()  # which refused robots to tell, and when
+        self._progress: dict[str, tuple[str, float]] = {}  # agent → (task, progress reported)
         self.finished: dict[str, str] = {}  # task → completed | failed (out of the task set)
         self.mission_errors = 0
         self._applied_adverts = 0  # advertisements the event thread took (load measures)
@@ -543,6 +544,8 @@ class Coordinator:
                 return
             self._reject(key, f"status for task {task!r}, which {aid!r} is not assigned to")
             return
+        if msg.get("progress") is not None:
+            self._progress[aid] = (task, float(msg["progress"]))
         if msg["state"] in ("completed", "failed") and task not in self.finished:
             self.finished[task] = msg["state"]
             self._mark(f"task {task} {msg['state']} (reported by {msg['agent']})")
@@ -681,6 +684,7 @@ class Coordinator:
                           "dropped_in_floods": self._dropped.value,
                           "waiting": len(self.members.waiting),
                           "expired_unpresent": self.members.expired}
+        out["progress"] = planning.task_progress(self.plan.assignments, self._progress)
         return out
 
     # ------------------------------------------------------------------ leadership
@@ -829,9 +833,11 @@ class Coordinator:
             self.plan = PlanRecord(number, after, msg, time.time())
         self._put(self.keys.plan, msg)
         epoch = self.election.epoch
+        where = {t.name: t.location for t in self.tasks}
         for aid, held in tell.items():
+            self._progress.pop(aid, None)  # what it reported was for the task it held
             self._put(self.keys.agent(aid, "assignment"),
-                      planning.assignment(epoch, number, aid, held))
+                      planning.assignment(epoch, number, aid, held, where.get(held[0])))
         for c in msg.get("coalitions", []):
             self._put(self.keys.task(c["task"]), c)
         self._send_missions(number, after)

@@ -165,9 +165,30 @@ def dispatch(sent_before: dict[str, Sent], after: dict[str, str], msg: dict,
     return {a: v for a, v in sent.items() if v[0] is not None}, tell
 
 
-def assignment(epoch: int, number: int, agent: str, held: Sent) -> dict:
-    """The assignment/1 message telling `agent` what it holds under plan `number`."""
+def assignment(epoch: int, number: int, agent: str, held: Sent,
+               site: dict[str, float] | None = None) -> dict:
+    """The assignment/1 message telling `agent` what it holds under plan `number`, with
+    where its task is (`site`, the task's location) so that a robot can go there."""
     task, strategy, coalition, relaxed = held
-    return {"schema": "assignment/1", "epoch": epoch, "plan": number, "agent": agent,
-            "task": task, "strategy": strategy, "coalition": list(coalition),
-            "relaxed": relaxed}
+    msg = {"schema": "assignment/1", "epoch": epoch, "plan": number, "agent": agent,
+           "task": task, "strategy": strategy, "coalition": list(coalition),
+           "relaxed": relaxed}
+    if task is not None and site:
+        msg["site"] = dict(site)
+    return msg
+
+
+def task_progress(assigned: dict[str, str], reported: dict[str, tuple[str, float]]
+                  ) -> dict[str, float]:
+    """Each task's progress: the least its coalition's members report for it, given once
+    every member has reported (robots report progress once on site, so a task whose
+    coalition is still on its way has none)."""
+    members: dict[str, list[str]] = {}
+    for aid, task in assigned.items():
+        members.setdefault(task, []).append(aid)
+    out = {}
+    for task, ids in members.items():
+        got = [reported[a][1] for a in ids if a in reported and reported[a][0] == task]
+        if len(got) == len(ids):
+            out[task] = min(got)
+    return out

@@ -6,10 +6,11 @@ it (a MAVLink router may serve many system ids on one port); a link whose last v
 is closed.  The thread opens the connection itself (a slow `tcp:` connect never holds up the
 caller), sends the ground station's HEARTBEAT at 1 Hz, watches each vehicle's autopilot
 heartbeat (silent for `lost_after_s`, judged only when the socket has nothing more to read,
-is lost), uploads the latest wanted mission of each online vehicle (the newest wins; one the
-vehicle already holds is not sent again; busy answers are retried) and reports
-MISSION_CURRENT and MISSION_ITEM_REACHED.  What happens is told through `on_event`, from one
-dispatcher thread, so a slow handler never delays a link.  No Zenoh here.
+is lost) and its GLOBAL_POSITION_INT (the unit's position in `states()`), uploads the latest
+wanted mission of each online vehicle (the newest wins; one the vehicle already holds is not
+sent again; busy answers are retried) and reports MISSION_CURRENT and MISSION_ITEM_REACHED.
+What happens is told through `on_event`, from one dispatcher thread, so a slow handler never
+delays a link.  No Zenoh here.
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ class _Vehicle:
     reached: int | None = None
     leaving: bool = False
     hold_until: float = 0.0
+    position: dict | None = None  # its GLOBAL_POSITION_INT: lat, lon (deg), alt (m, relative)
 
     def summary(self) -> dict:
         now = time.monotonic()
@@ -79,7 +81,8 @@ class _Vehicle:
                 "wanted_task": self.wanted[1] if self.wanted else None,
                 "mission": {"plan": tried[0], "task": tried[1], "state": self.state,
                             "result": self.result, "detail": self.detail},
-                "holds_task": holds[1], "current": self.current, "reached": self.reached}
+                "holds_task": holds[1], "current": self.current, "reached": self.reached,
+                "position": self.position}
 
 
 class _Abort(Exception):
@@ -223,6 +226,11 @@ class _Link:
                                 v.tried, v.hold_until = None, now + REPLAN_GRACE_S
                             v.online = True
                             events.append(MissionEvent(v.agent, "online"))
+                    elif kind == "GLOBAL_POSITION_INT":  # where the autopilot says it is
+                        v.position = {"lat": msg.lat / 1e7, "lon": msg.lon / 1e7,
+                                      "alt": msg.relative_alt / 1000.0,
+                                      "heading_deg": None if msg.hdg == 65535
+                                      else msg.hdg / 100.0}
                     elif kind in ("MISSION_CURRENT", "MISSION_ITEM_REACHED") and v.holds and \
                             v.holds[2]:
                         offset = 1 if v.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA else 0

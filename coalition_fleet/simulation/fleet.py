@@ -17,6 +17,16 @@ from pathlib import Path
 
 from coalition_fleet.fleets import FleetSpec, SpeciesSpec
 from coalition_fleet.mavlink.mission import check_endpoint
+from coalition_fleet.simulation.motion import shifted
+
+SPACING_M = 4.0  # robots wait at the depot in rows of ROW, this far apart
+ROW = 8
+
+
+def depot_slot(depot: dict[str, float], n: int) -> tuple[float, float]:
+    """The n-th parking place at the depot (lat, lon): rows of ROW robots, SPACING_M apart."""
+    return shifted((depot["lat"], depot["lon"]), (n % ROW) * SPACING_M,
+                   -(n // ROW) * SPACING_M)
 
 
 @dataclass
@@ -31,6 +41,7 @@ class SimulatedFleet:
     wrap: Sequence[str] = ()  # a command prefix, e.g. ("ip", "netns", "exec", "robots")
     logs: Path | None = None  # each robot's stderr goes to <logs>/<id>.log (default: a temp dir)
     _next: dict[str, int] = field(default_factory=dict)
+    _slots: dict[str, int] = field(default_factory=dict)  # agent → its place at the depot
 
     def log_of(self, agent_id: str) -> str:
         """What the robot wrote on stderr (a file, so a chatty robot never blocks on a pipe)."""
@@ -63,6 +74,11 @@ class SimulatedFleet:
         for ep in self.connect:
             cmd += ["--connect", ep]
         n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
+        if self.spec.depot is not None:  # it starts at the depot, and drives or flies
+            slot = self._slots.setdefault(agent_id, len(self._slots))
+            cmd += ["--home", "{:.7f},{:.7f}".format(*depot_slot(self.spec.depot, slot))]
+        if sp.speed_m_s is not None:
+            cmd += ["--speed", repr(sp.speed_m_s)]
         if sp.autopilots:
             if not 0 < n <= len(sp.autopilots):
                 raise ValueError(f"{agent_id}: species {sp.name!r} has autopilots for robots "

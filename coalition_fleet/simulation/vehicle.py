@@ -1,15 +1,26 @@
 """A simulated MAVLink vehicle (pymavlink, MAVLink 2, UDP), standing in for an autopilot:
 it sends HEARTBEAT at 1 Hz, serves the mission protocol as an autopilot's mission server does
 (upload, MISSION_CLEAR_ALL), flies an accepted mission item by item reporting MISSION_CURRENT
-and MISSION_ITEM_REACHED, and can be told to drop packets, go silent or refuse missions."""
+and MISSION_ITEM_REACHED, reports where it is with GLOBAL_POSITION_INT at 2 Hz, and can be
+told to drop packets, go silent or refuse missions.
+
+Flight is kinematic: from `home` the vehicle climbs (takeoff) and flies straight to each
+item at `speed_m_s`; an item is reached once the vehicle is there and has spent at least
+`item_s` on it.  Without a home it starts where its first mission begins, so its items are
+reached `item_s` apart, as a test wants."""
 
 from __future__ import annotations
 
+import math
 import random
 import threading
 import time
 
 from coalition_fleet.mavlink.mission import MISSION, Item, mav, mavutil, whole_datagrams
+from coalition_fleet.simulation.motion import heading_deg, moved
+
+CLIMB_M_S = 3.0
+POSITION_S = 0.5  # GLOBAL_POSITION_INT twice a second
 
 
 class SimulatedVehicle:
@@ -23,7 +34,8 @@ class SimulatedVehicle:
 
     def __init__(self, port: int = 0, system: int = 1, component: int = 1, *,
                  drop: float = 0.0, refuse: bool = False, legacy: bool = False, busy: int = 0,
-                 seed: int = 0,
+                 seed: int = 0, home: tuple[float, float] | None = None,
+                 speed_m_s: float = 8.0,
                  request_timeout_s: float = 0.3, item_s: float = 1.0) -> None:
         self.conn = whole_datagrams(mavutil.mavlink_connection(
             f"udpin:127.0.0.1:{port}", source_system=system, source_component=component,
@@ -34,7 +46,15 @@ class SimulatedVehicle:
         self.busy = busy
         self.rng = random.Random(seed)
         self.request_timeout_s = request_timeout_s
-        self.item_s = item_s  # flight time per mission item
+        self.item_s = item_s  # least time spent on a mission item
+        self.speed_m_s = speed_m_s
+        # where it is: (lat, lon) degrees and metres above home (None: nowhere yet)
+        self.position: tuple[float, float] | None = home
+        self.alt = 0.0
+        self.heading_deg = 0.0
+        self._booted = self._moved_at = time.monotonic()
+        self._last_position = 0.0
+        self._there = False  # at the current item's target
         self.mission: list[Item] = []
         self.uploads = self.clears = 0
         self.current, self.reached = -1, []
@@ -112,8 +132,9 @@ class SimulatedVehicle:
                        mav.MAV_AUTOPILOT_GENERIC, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
                        mav.MAV_STATE_ACTIVE if flying else mav.MAV_STATE_STANDBY)
             self._last_beat = now
+        self._fly(now, flying)
         changed = False
-        if flying and now - self._started >= self.item_s:
+        if flying and self._there and now - self._started >= self.item_s:
             self.reached.append(self.current)
             self._send(self.conn.mav.mission_item_reached_send, self.current)
             if self.current + 1 < len(self.mission):  # the last item (loiter) is held
@@ -128,7 +149,34 @@ class SimulatedVehicle:
                            mav.MISSION_STATE_COMPLETE if done else mav.MISSION_STATE_ACTIVE)
             self._last_current = now
 
+    def _fly(self, now: float, flying: bool) -> None:
+        """Move towards the current item (takeoff: straight up) and report the position."""
+        dt, self._moved_at = now - self._moved_at, now
+        if flying and self.position is not None:
+            item = self.mission[self.current]
+            target = self.position if item.command == mav.MAV_CMD_NAV_TAKEOFF else \
+                (item.lat, item.lon)
+            self.heading_deg = heading_deg(self.position, target, self.heading_deg)
+            self.position, flat = moved(self.position, target, self.speed_m_s * dt)
+            climb = max(-CLIMB_M_S * dt, min(CLIMB_M_S * dt, item.alt - self.alt))
+            self.alt += climb
+            self._there = flat and abs(item.alt - self.alt) < 1e-6
+        else:
+            self._there = False
+        if self.position is not None and now - self._last_position >= POSITION_S:
+            self._last_position = now
+            speed = self.speed_m_s if flying and not self._there else 0.0
+            rad = math.radians(self.heading_deg)
+            self._send(self.conn.mav.global_position_int_send,
+                       int((now - self._booted) * 1000) & 0xFFFFFFFF,
+                       round(self.position[0] * 1e7), round(self.position[1] * 1e7),
+                       round(self.alt * 1000), round(self.alt * 1000),
+                       round(speed * math.cos(rad) * 100), round(speed * math.sin(rad) * 100), 0,
+                       round(self.heading_deg * 100) % 36000)
+
     def _set_mission(self, items: list[Item]) -> None:
+        if items and self.position is None:  # no home: it starts where the mission does
+            self.position, self.alt = (items[0].lat, items[0].lon), items[0].alt
         self.mission = items
         self.current = 0 if items else -1
         self._started = time.monotonic()

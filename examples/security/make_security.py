@@ -53,7 +53,7 @@ def rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> di
 def access_control(fleet: str, agents: list[str]) -> dict:
     """Default deny; the coordinator may do anything in the fleet; observers (operator,
     recorder) may follow it; the operator may ask the coordinator and demonstrate; each
-    agent may say only its own advertisement, ack, status and liveliness, and hear only its
+    agent may say only its own advertisement, ack, status, pose and liveliness, and hear only its
     own assignment and refusals (and whether a coordinator is alive)."""
     p = f"coalition/{fleet}"
     rules = [
@@ -73,7 +73,8 @@ def access_control(fleet: str, agents: list[str]) -> dict:
         # a client's declared publisher sends only once the router told it of a matching
         # subscriber, and a subscriber is told only if its own key expression is allowed
         rule("agents: see the coordinator listen", ["egress"], ["declare_subscriber"],
-             [f"{p}/agent/*/advertisement", f"{p}/agent/*/ack", f"{p}/agent/*/status"]),
+             [f"{p}/agent/*/advertisement", f"{p}/agent/*/ack", f"{p}/agent/*/status",
+              f"{p}/agent/*/pose"]),
     ]
     subjects = [{"id": role, "usernames": [role]} for role in ROLES]
     policies = [
@@ -86,7 +87,7 @@ def access_control(fleet: str, agents: list[str]) -> dict:
     for a in agents:
         k = f"{p}/agent/{a}"
         own = [rule(f"agent {a}: say", ["ingress"], ["put"],
-                    [f"{k}/advertisement", f"{k}/ack", f"{k}/status"]),
+                    [f"{k}/advertisement", f"{k}/ack", f"{k}/status", f"{k}/pose"]),
                rule(f"agent {a}: alive", ["ingress"], ["liveliness_token"], [f"{k}/alive"]),
                rule(f"agent {a}: subscribe", ["ingress"], ["declare_subscriber"],
                     [f"{k}/assignment", f"{k}/refusal"]),
@@ -114,13 +115,17 @@ def flood_limits(fleet: str) -> dict:
     """Per client session (measured: one flooding session does not starve another): at most
     10 advertisements a second (state, repeated every 2 s, so a dropped one is healed), and
     no agent message or demonstration over the 64 KiB the coordinator accepts; both dropped
-    at the router before anyone decodes them. Acks and statuses are events, not state: a
-    dropped one would be lost, so their rate is not limited."""
+    at the router before anyone decodes them; poses at most 4 a second (the SDK sends 2; each
+    replaces the last, so a dropped one is healed by the next). Acks and statuses are events,
+    not state: a dropped one would be lost, so their rate is not limited."""
     a = f"coalition/{fleet}/agent/*"
     return {"downsampling": [{"id": "advertisements", "flows": ["ingress"], "messages": ["put"],
-                              "rules": [{"key_expr": f"{a}/advertisement", "freq": 10.0}]}],
+                              "rules": [{"key_expr": f"{a}/advertisement", "freq": 10.0}]},
+                             {"id": "poses", "flows": ["ingress"], "messages": ["put"],
+                              "rules": [{"key_expr": f"{a}/pose", "freq": 4.0}]}],
             "low_pass_filter": [{"id": "64 KiB", "flows": ["ingress"], "messages": ["put"],
                                  "key_exprs": [f"{a}/advertisement", f"{a}/ack", f"{a}/status",
+                                               f"{a}/pose",
                                                f"coalition/{fleet}/operator/demonstration"],
                                  "size_limit": 65536}]}
 
