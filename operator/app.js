@@ -1,5 +1,6 @@
-// The operator console's page: renders the snapshots the console pushes (server-sent
-// events from /api/events) and posts demonstrations to /api/demonstration.
+// The operator console's page: renders the state the console pushes (server-sent events from
+// /api/events: a snapshot, then deltas, coalition_fleet/console/deltas.py) and posts
+// demonstrations to /api/demonstration.
 // Everything that came from the bus is inserted as text, never as markup.
 "use strict";
 
@@ -87,7 +88,10 @@ function renderTasks(s) {
     if (task.state && task.state !== "active") head += ` (${task.state})`;
     const badges = el("span");
     if (c && c.strategy !== null && c.strategy !== undefined) {
-      badges.append(el("span", { class: "badge", text: `strategy ${c.strategy}` }));
+      const needs = Object.entries(c.required || {}).filter(([, v]) => v > 0).map(([k, v]) => `${k} ${fmt(v)}`).join(" · ");
+      badges.append(el("span", { class: "badge", text: `strategy ${c.strategy}`, title: `needs ${needs}` }));
+      const p = (s.progress || {})[task.name];
+      if (p !== undefined) badges.append(el("span", { class: "badge", "data-progress": String(p), text: `${Math.round(100 * p)} % done` }));
       badges.append(el("span", { class: "badge " + (c.met ? "ok" : "warn"),
         text: c.met ? "requirements met" : "relaxed" }));
     }
@@ -236,9 +240,119 @@ async function saveDemonstration(ev) {
   }
 }
 
+// ------------------------------------------------------------------ map
+// Robots by species (lost ones grey), task sites with their coalitions, aerial missions'
+// waypoints with the item being flown; plain SVG, projected equirectangularly (a site is a
+// few hundred metres across).
+const PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2"];
+
+function where(a) {
+  if (a.pose) return a.pose;
+  const p = a.vehicle && a.vehicle.position;
+  return p || null;
+}
+
+function renderMap(s) {
+  const box = $("map");
+  const sites = s.tasks.filter((t) => t.location && t.location.lat !== undefined);
+  const robots = s.agents.map((a) => [a, where(a)]).filter(([, p]) => p);
+  const pts = [...sites.map((t) => t.location), ...robots.map(([, p]) => p)];
+  for (const [a] of robots) for (const it of (a.vehicle && a.vehicle.items) || []) pts.push({ lat: it[0], lon: it[1] });
+  if (!pts.length) {
+    box.replaceChildren(el("p", { class: "muted", text: "no positions yet: tasks without locations, robots without poses" }));
+    return;
+  }
+  const W = 600, H = 360, pad = 28;
+  const lat0 = pts.reduce((m, p) => m + p.lat, 0) / pts.length;
+  const k = Math.cos((lat0 * Math.PI) / 180);
+  const xs = pts.map((p) => p.lon * k), ys = pts.map((p) => p.lat);
+  const x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
+  const span = Math.max(x1 - x0, y1 - y0, 2e-4); // degrees (of latitude), at least ~20 m
+  const scale = Math.min(W - 2 * pad, H - 2 * pad) / span;
+  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  const X = (p) => W / 2 + (p.lon * k - cx) * scale;
+  const Y = (p) => H / 2 - (p.lat - cy) * scale;
+  const m = svg("svg", { class: "map", viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": "map of the fleet" });
+  // a scale bar: the largest round length under a fifth of the width
+  const mPerPx = 110540 / scale;
+  const bar = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].filter((d) => d / mPerPx < W / 5).pop() || 1;
+  m.append(svg("line", { class: "scale", x1: 10, x2: 10 + bar / mPerPx, y1: H - 10, y2: H - 10 }));
+  const st = svg("text", { x: 12 + bar / mPerPx, y: H - 6, class: "scale-label" });
+  st.textContent = `${bar} m`;
+  m.append(st);
+  const species = [...new Set(s.agents.map((a) => a.species || "?"))].sort();
+  const colour = (sp) => PALETTE[species.indexOf(sp) % PALETTE.length];
+  const siteOf = new Map(sites.map((t) => [t.name, t.location]));
+  const taskOf = new Map();
+  for (const c of s.coalitions || []) for (const id of c.members || []) taskOf.set(id, c.task);
+  // coalitions: a thin line from each member to its task's site
+  for (const [a, p] of robots) {
+    const site = siteOf.get(taskOf.get(a.id));
+    if (site) m.append(svg("line", { class: "assigned", x1: X(p), y1: Y(p), x2: X(site), y2: Y(site), "data-link": a.id }));
+  }
+  // aerial missions: their waypoints, the current item ringed
+  for (const [a, p] of robots) {
+    const v = a.vehicle;
+    if (!v || !(v.items || []).length) continue;
+    const items = v.items.map((it) => ({ lat: it[0], lon: it[1] }));
+    m.append(svg("polyline", { class: "mission", points: [p, ...items].map((q) => `${X(q)},${Y(q)}`).join(" ") }));
+    items.forEach((q, i) => {
+      const current = v.current === i;
+      m.append(svg("circle", { class: "waypoint" + (current ? " current" : ""), cx: X(q), cy: Y(q), r: current ? 7 : 3,
+        "data-waypoint": `${a.id}:${i}`, ...(current ? { "data-current": "true" } : {}) }));
+    });
+  }
+  for (const t of sites) {
+    const p = t.location, c = (s.coalitions || []).find((x) => x.task === t.name);
+    const g = svg("g", { class: "site", "data-site": t.name });
+    g.append(svg("rect", { x: X(p) - 7, y: Y(p) - 7, width: 14, height: 14, class: c && c.met ? "met" : c ? "short" : "" }));
+    const label = svg("text", { x: X(p) + 10, y: Y(p) - 8 });
+    const prog = (s.progress || {})[t.name];
+    label.textContent = `${t.name}` + (c ? ` · ${(c.members || []).length} robots` : "") + (prog !== undefined ? ` · ${Math.round(100 * prog)} %` : "");
+    g.append(label);
+    m.append(g);
+  }
+  const labelled = robots.length <= 40;
+  for (const [a, p] of robots) {
+    const state = a.online ? "online" : "lost";
+    const dot = svg("circle", { cx: X(p), cy: Y(p), r: 5, class: "robot " + state, fill: a.online ? colour(a.species || "?") : "#aab",
+      "data-robot": a.id, "data-state": state });
+    const tip = svg("title");
+    tip.textContent = `${a.id} (${a.species}) ${state}` + (taskOf.has(a.id) ? `, on ${taskOf.get(a.id)}` : "");
+    dot.append(tip);
+    m.append(dot);
+    if (labelled) {
+      const t = svg("text", { x: X(p) + 6, y: Y(p) + 12, class: "robot-label" });
+      t.textContent = a.id;
+      m.append(t);
+    }
+  }
+  const swatch = (c) => { const i = el("i"); i.style.background = c; return i; }; // CSSOM: the CSP forbids style attributes
+  const legend = el("p", { class: "legend" }, ...species.map((sp) => el("span", {}, swatch(colour(sp)), document.createTextNode(sp))),
+    el("span", {}, swatch("#aab"), document.createTextNode("lost")));
+  box.replaceChildren(m, legend);
+}
+
+// ------------------------------------------------------------------ deltas
+function applyDelta(s, d) {
+  const out = { ...s, ...d.set, version: d.version };
+  if (d.agents) {
+    const rows = new Map(s.agents.map((a) => [a.id, a]));
+    for (const id of d.agents.drop) rows.delete(id);
+    for (const a of d.agents.put) rows.set(a.id, a);
+    out.agents = [...rows.keys()].sort().map((id) => rows.get(id));
+  }
+  if (d.timeline) out.timeline = [...s.timeline, ...d.timeline].slice(-150);
+  return out;
+}
+
 // ------------------------------------------------------------------ wiring
+let state = null;
+
 function render(s) {
+  state = s;
   renderHeader(s);
+  renderMap(s);
   renderAgents(s);
   renderTasks(s);
   renderLibrary(s);
@@ -251,7 +365,12 @@ function connect() {
   const bus = $("bus");
   const events = new EventSource("/api/events");
   events.onopen = () => { bus.textContent = "live"; bus.className = "badge ok"; };
-  events.onmessage = (m) => render(JSON.parse(m.data));
+  events.addEventListener("snapshot", (m) => render(JSON.parse(m.data)));
+  events.addEventListener("delta", (m) => {
+    const d = JSON.parse(m.data);
+    if (state && state.version === d.from) render(applyDelta(state, d));
+    else fetch("/api/state").then((r) => r.json()).then(render); // cannot happen: resync
+  });
   events.onerror = () => { bus.textContent = "reconnecting…"; bus.className = "badge bad"; };
 }
 

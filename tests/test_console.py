@@ -85,6 +85,15 @@ def test_the_page_shows_the_live_team_follows_a_kill_and_records_a_demonstration
         text = card.inner_text()
         assert all(m in text for m in members) and "strategy" in text
         assert card.locator(".bar").count() == len(LIBRARY.traits)
+    # the map: every robot by species, every task's site, the aerial units' waypoints
+    for aid, _ in FLEET.agents():
+        page.wait_for_selector(f'#map [data-robot="{aid}"][data-state="online"]',
+                               timeout=20_000)
+    for task in LIBRARY.task_names:
+        page.wait_for_selector(f'#map [data-site="{task}"]')
+    flying = next(a for a, t in c.plan.assignments.items() if a.startswith("aerial"))
+    page.wait_for_selector(f'#map [data-waypoint="{flying}:2"]', timeout=20_000)
+    page.wait_for_selector(f'#map [data-waypoint^="{flying}:"][data-current]', timeout=20_000)
     page.wait_for_selector("#library svg.dendrogram")
     assert page.locator("#library [data-library-task]").count() == len(LIBRARY.tasks)
     assert page.locator("#timeline li[data-kind=join]").count() >= 13
@@ -93,6 +102,7 @@ def test_the_page_shows_the_live_team_follows_a_kill_and_records_a_demonstration
     fleet.kill("ground-3")
     page.wait_for_selector('tr[data-agent="ground-3"] .state.lost', timeout=10_000)
     page.wait_for_selector("#timeline li[data-kind=loss]:has-text('ground-3 lost')")
+    page.wait_for_selector('#map [data-robot="ground-3"][data-state="lost"]')  # greyed
     assert wait(lambda: c.plan.number > before and "ground-3" not in c.plan.assignments)
     page.wait_for_function(f"() => document.querySelector('#plan').textContent.includes("
                            f"'plan {c.plan.number}')", timeout=10_000)
@@ -124,6 +134,40 @@ def test_the_page_shows_the_live_team_follows_a_kill_and_records_a_demonstration
     assert demos[0]["assignment"] == chosen and demos[0]["operator"] == "alice"
     team = {s["name"]: s["count"] for s in demos[0]["species"]}
     assert team["ground"] == 4 and team["aerial"] == 4
+
+
+@pytest.mark.slow
+def test_a_page_gets_a_snapshot_then_deltas_that_rebuild_it(live):
+    """The event stream: one whole snapshot, then deltas only; applied in order they give
+    exactly the snapshots the console made (poses keep it changing)."""
+    from coalition_fleet.console import deltas
+
+    c, console, fleet, _ = live
+    kept = console.http._history
+    got: list[tuple[str, dict]] = []
+    checked, mismatched = [], []
+    state = None
+    with urllib.request.urlopen(console.url + "api/events", timeout=30) as stream:
+        kind = None
+        for raw in stream:
+            line = raw.decode().rstrip("\n")
+            if line.startswith("event: "):
+                kind = line[7:]
+            elif line.startswith("data: "):
+                msg = json.loads(line[6:])
+                got.append((kind, msg))
+                state = msg if kind == "snapshot" else deltas.apply(state, msg)
+                expected = kept.get(state["version"])
+                if expected is not None:
+                    same = json.loads(json.dumps(expected, default=float)) == state
+                    (checked if same else mismatched).append(state["version"])
+                if len(checked) >= 20 or len(got) >= 400:
+                    break
+    assert [k for k, _ in got[:1]] == ["snapshot"]
+    assert {k for k, _ in got[1:]} == {"delta"}, [k for k, _ in got]
+    assert mismatched == [] and len(checked) >= 20
+    sizes = [len(json.dumps(m)) for _, m in got]
+    assert max(sizes[1:]) < sizes[0]  # a delta is smaller than the whole
 
 
 def test_the_console_serves_only_its_own_files_and_refuses_foreign_posts(live):

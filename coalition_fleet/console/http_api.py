@@ -15,7 +15,8 @@ Limits (`HttpLimits`, docs/console.md "Limits"):
   idle kept-alive one is closed after it too (aiohttp's keep-alive timer, armed at accept);
 - a POST body: at most `max_body` bytes, read within `body_timeout_s`;
 - event streams: at most `max_streams`, and three quarters of the connections; all share one
-  encoded snapshot per version;
+  encoded snapshot per version, and one encoded delta per pair of versions (the last
+  HISTORY snapshots are kept for them);
 - demonstrations: `demonstrations_at_once` in flight (each asks the coordinator), others 503.
 """
 
@@ -27,17 +28,21 @@ import logging
 import resource
 import socket
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from aiohttp import web
 
+from coalition_fleet.console import deltas
+
 if TYPE_CHECKING:
     from coalition_fleet.console.server import Console
 
 log = logging.getLogger("coalition_fleet.console.http_api")
-STREAM_EVERY_S = 0.1  # at most ten snapshots a second per page
+STREAM_EVERY_S = 0.1  # at most ten updates a second per page
+HISTORY = 16  # snapshots kept for deltas; a page further behind gets a whole snapshot
 KEEPALIVE_COMMENT_S = 15.0  # a comment on an idle stream keeps proxies from timing it out
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
@@ -134,6 +139,8 @@ class HttpApi:
         self._changed: asyncio.Event | None = None
         self._wake_pending = False
         self._encoded: tuple[int, bytes] = (-1, b"")
+        self._history: OrderedDict[int, dict] = OrderedDict()  # version → snapshot
+        self._deltas: dict[tuple[int, int], bytes] = {}  # (from, to) → encoded delta
         self._failure: BaseException | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -281,12 +288,32 @@ class HttpApi:
                             content_type="application/json", headers=HEADERS)
 
     def _snapshot(self) -> tuple[int, bytes]:
-        """The snapshot, encoded once per version for every page that asks."""
+        """The snapshot, encoded once per version for every page that asks (and kept, the
+        last HISTORY of them, for the deltas of pages that have an older one)."""
         version = self.console.version
         if self._encoded[0] != version:
             snap = self.console.snapshot()
             self._encoded = (snap["version"], json.dumps(snap, default=float).encode())
+            self._history[snap["version"]] = snap
+            while len(self._history) > HISTORY:
+                gone, _ = self._history.popitem(last=False)
+                for pair in [p for p in self._deltas if p[0] == gone]:
+                    del self._deltas[pair]
         return self._encoded
+
+    def _delta(self, since: int) -> tuple[int, bytes, bool]:
+        """(version, data, whole) for a page that has version `since`: the delta from it, or
+        the whole snapshot when `since` is no longer kept.  Each delta is computed once for
+        every page at the same version.  A delta with nothing in it is still sent (some
+        forty bytes): the page's next delta starts from its version."""
+        version, data = self._snapshot()
+        if since not in self._history:
+            return version, data, True
+        pair = (since, version)
+        if pair not in self._deltas:
+            d = deltas.diff(self._history[since], self._history[version])
+            self._deltas[pair] = json.dumps(d, default=float).encode()
+        return version, self._deltas[pair], False
 
     async def _state(self, request: web.Request) -> web.Response:
         return web.Response(body=self._snapshot()[1], content_type="application/json")
@@ -318,8 +345,9 @@ class HttpApi:
                     except TimeoutError:
                         await response.write(b": still here\n\n")
                     continue
-                seen, data = self._snapshot()
-                await response.write(b"data: " + data + b"\n\n")
+                seen, data, whole = self._delta(seen)
+                await response.write((b"event: snapshot\ndata: " if whole
+                                      else b"event: delta\ndata: ") + data + b"\n\n")
                 await asyncio.sleep(STREAM_EVERY_S)
             return response
         except ConnectionResetError:  # the page went away

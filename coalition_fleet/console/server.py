@@ -4,13 +4,14 @@ demonstrations from the operator.
 A Zenoh client session follows the fleet (liveliness, advertisements, plans, coalitions, the
 task set, mission events, demonstrations) and asks the coordinator for its status and its
 strategy library; an HTTP server (aiohttp on one event loop, `http_api`, with bounded
-connections, bodies and streams) serves the page from `operator/` and pushes a fresh snapshot
-to every open page with server-sent events.
+connections, bodies and streams) serves the page from `operator/` and pushes a snapshot to
+every page that opens, then only what changes, with server-sent events.
 No CDN, no build step: the page is plain HTML, CSS and JavaScript.
 
     GET  /                  the page (operator/index.html, app.js, style.css)
     GET  /api/state         the snapshot (JSON)
-    GET  /api/events        server-sent events: one `data:` snapshot per change
+    GET  /api/events        server-sent events: a `snapshot` event, then `delta` events
+                            (console/deltas.py), at most ten a second
     POST /api/demonstration {"assignment": {task: {species: count}}, "operator": "..."}
 """
 
@@ -32,6 +33,7 @@ import zenoh
 from coalition_agent import client_config
 from coalition_agent.keys import message_type
 
+from coalition_fleet.console.deltas import TIMELINE
 from coalition_fleet.console.demonstration import demonstration_message
 from coalition_fleet.console.http_api import HttpApi, HttpLimits
 from coalition_fleet.protocol import Keys, Rejections, check_subject, decode, encode
@@ -80,7 +82,9 @@ class Console:
         self.vehicles: dict[str, dict] = {}
         self.plan: dict | None = None
         self.task_set: dict | None = None
-        self.timeline: deque[dict] = deque(maxlen=300)
+        self.timeline: deque[dict] = deque(maxlen=TIMELINE)
+        self._seq = 0  # the timeline's entries are numbered, so a page can be sent new ones
+        self.progress: dict[str, float] = {}  # task → progress (the coordinator's status)
         self.demonstrations = 0
         self._inbox: queue.Queue = queue.Queue()  # what the Zenoh callbacks received
         self.session: zenoh.Session | None = None
@@ -141,7 +145,9 @@ class Console:
     def _changed(self, kind: str | None = None, text: str = "") -> None:
         with self._lock:
             if kind:
-                self.timeline.append({"t": time.time(), "kind": kind, "text": text})
+                self._seq += 1
+                self.timeline.append({"seq": self._seq, "t": time.time(), "kind": kind,
+                                      "text": text})
             self.version += 1
         if self.http is not None:
             self.http.changed()
@@ -180,6 +186,7 @@ class Console:
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,
                    "task_set/1": self._on_tasks, "mission/1": self._on_mission,
+                   "pose/1": self._on_pose,
                    "demonstration/1": self._on_demonstration}.get(tag)
         if handler is not None:
             handler(msg)
@@ -203,6 +210,16 @@ class Console:
             self._changed("traits", f"{aid} traits changed: {changes}")
         else:
             self._changed()
+
+    def _on_pose(self, msg: dict) -> None:
+        """Where a known agent is (an unknown one shows up by its presence first)."""
+        with self._lock:
+            a = self.agents.get(msg["agent"])
+            if a is None:
+                return
+            a["pose"] = {k: msg[k] for k in ("lat", "lon", "alt", "heading_deg", "speed_m_s")
+                         if k in msg}
+        self._changed()
 
     def _on_plan(self, msg: dict) -> None:
         with self._lock:
@@ -294,7 +311,9 @@ class Console:
                 for aid, v in status.get("vehicles", {}).items():
                     self.vehicles.setdefault(aid, {}).update(
                         link=v["link"], mission=v["mission"], current=v["current"],
-                        reached=v["reached"])
+                        reached=v["reached"], position=v.get("position"),
+                        items=v.get("items", []))
+                self.progress = dict(status.get("progress", {}))
             if library is not None:
                 library["dendrograms"] = {
                     t: dendrogram_layout(d) for t, d in
@@ -309,7 +328,8 @@ class Console:
             agents = []
             for aid in sorted(self.agents):
                 a = dict(self.agents[aid])
-                a["vehicle"] = self.vehicles.get(aid)
+                v = self.vehicles.get(aid)  # copied: a kept snapshot must never change
+                a["vehicle"] = dict(v) if v is not None else None
                 agents.append(a)
             plan = self.plan or {}
             return {
@@ -326,7 +346,8 @@ class Console:
                 "coalitions": plan.get("coalitions", []),
                 "explanation": plan.get("explanation"),
                 "library": self.library,
-                "timeline": list(self.timeline)[-150:],
+                "progress": dict(self.progress),
+                "timeline": list(self.timeline),
                 "demonstrations": self.demonstrations,
                 "rejections": self.rejections.total + status.get("rejections", {}).get(
                     "total", 0),

@@ -82,7 +82,9 @@ class _Vehicle:
                 "mission": {"plan": tried[0], "task": tried[1], "state": self.state,
                             "result": self.result, "detail": self.detail},
                 "holds_task": holds[1], "current": self.current, "reached": self.reached,
-                "position": self.position}
+                "position": self.position,
+                # the mission it holds, for a map: each item's lat, lon and alt
+                "items": [[i.lat, i.lon, i.alt] for i in holds[2]]}
 
 
 class _Abort(Exception):
