@@ -564,7 +564,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_experiment)
 
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
-    d.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
+    d.add_argument("--seconds", type=DURATION, default=None,
+                   help="stop after this long (default: when the story ends, about 1 min)")
     d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
     d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
                    help="the operator console's port on 127.0.0.1 (taken: any free one)")
