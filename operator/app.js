@@ -48,7 +48,13 @@ function vehicleText(v) {
   return t;
 }
 
+let agentsShown = "";
+
 function renderAgents(s) {
+  // the table leaves poses out: a fleet on the move changes its map, not its rows
+  const key = JSON.stringify(s.agents, (k, v) => (k === "pose" || k === "position" ? undefined : v));
+  if (key === agentsShown) return;
+  agentsShown = key;
   const body = $("agents").tBodies[0];
   body.replaceChildren();
   const bySpecies = new Map();
@@ -340,6 +346,7 @@ function applyDelta(s, d) {
     const rows = new Map(s.agents.map((a) => [a.id, a]));
     for (const id of d.agents.drop) rows.delete(id);
     for (const a of d.agents.put) rows.set(a.id, a);
+    for (const [id, fields] of Object.entries(d.agents.patch)) rows.set(id, { ...rows.get(id), ...fields });
     out.agents = [...rows.keys()].sort().map((id) => rows.get(id));
   }
   if (d.timeline) out.timeline = [...s.timeline, ...d.timeline].slice(-150);
@@ -348,6 +355,15 @@ function applyDelta(s, d) {
 
 // ------------------------------------------------------------------ wiring
 let state = null;
+let drawing = false;
+
+function later(s) {
+  // deltas that arrive before the next frame are drawn once, in that frame
+  state = s;
+  if (drawing) return;
+  drawing = true;
+  requestAnimationFrame(() => { drawing = false; render(state); });
+}
 
 function render(s) {
   state = s;
@@ -368,7 +384,7 @@ function connect() {
   events.addEventListener("snapshot", (m) => render(JSON.parse(m.data)));
   events.addEventListener("delta", (m) => {
     const d = JSON.parse(m.data);
-    if (state && state.version === d.from) render(applyDelta(state, d));
+    if (state && state.version === d.from) later(applyDelta(state, d));
     else fetch("/api/state").then((r) => r.json()).then(render); // cannot happen: resync
   });
   events.onerror = () => { bus.textContent = "reconnecting…"; bus.className = "badge bad"; };

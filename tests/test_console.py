@@ -225,3 +225,42 @@ def test_the_console_takes_a_robot_s_identity_from_its_key(tmp_path):
                 congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait(lambda: console.rejections.total >= 50)
         assert not [a for a in console.agents if a.startswith("ghost")]
+
+
+def test_deltas_rebuild_every_snapshot_whatever_changes():
+    """diff/apply over 400 random steps: rows moved, added, dropped, shrunk; the timeline
+    growing past its cut; top-level values changing; through JSON, as a page gets them."""
+    import random
+
+    from coalition_fleet.console import deltas
+
+    rng = random.Random(1)
+    agents = sorted(({"id": f"a{i}", "online": True, "pose": {"lat": 1.0, "lon": 2.0}}
+                     for i in range(20)), key=lambda a: a["id"])
+    prev = {"version": 0, "fleet": "f", "plan": {"plan": 0}, "agents": agents, "timeline": []}
+    seq, kinds = 0, set()
+    for v in range(1, 400):
+        agents = [dict(a) for a in prev["agents"]]
+        for _ in range(rng.randrange(5)):
+            k = rng.randrange(len(agents))
+            agents[k] = {**agents[k], "pose": {"lat": rng.random(), "lon": 2.0}}
+        if rng.random() < 0.1 and agents:
+            agents.pop(rng.randrange(len(agents)))
+        if rng.random() < 0.1:
+            agents = sorted(agents + [{"id": f"b{v}", "online": False}], key=lambda a: a["id"])
+        if rng.random() < 0.05 and agents:
+            k = rng.randrange(len(agents))
+            agents[k] = {"id": agents[k]["id"]}  # a row that lost fields
+        timeline = prev["timeline"]
+        if rng.random() < 0.5:
+            seq += 1
+            timeline = (timeline + [{"seq": seq, "text": str(v)}])[-deltas.TIMELINE:]
+        new = {"version": v, "fleet": "f", "plan": {"plan": v // 3}, "agents": agents,
+               "timeline": timeline}
+        d = json.loads(json.dumps(deltas.diff(prev, new)))
+        kinds |= {k for k in ("put", "patch", "drop") if d.get("agents", {}).get(k)}
+        assert deltas.apply(prev, d) == new, v
+        prev = new
+    assert kinds == {"put", "patch", "drop"} and seq > deltas.TIMELINE
+    with pytest.raises(ValueError, match="cannot apply"):
+        deltas.apply(prev, {"version": 5, "from": 3, "set": {}})

@@ -6,7 +6,9 @@ A delta is a JSON object:
 
     {"version": new version, "from": the version it applies to,
      "set": {key: value, ...},                  top-level keys whose value changed
-     "agents": {"put": [agent, ...], "drop": [id, ...]},   rows changed, added or gone
+     "agents": {"put": [agent, ...],            rows added or replaced (whole)
+                "patch": {id: {field: value}},  rows changed: their changed fields
+                "drop": [id, ...]},             rows gone
      "timeline": [entry, ...]}                  entries newer than the old snapshot's last
 
 `apply(snapshot, delta)` gives the new snapshot again (agents sorted by id, the timeline
@@ -32,7 +34,7 @@ def diff(old: dict, new: dict) -> dict:
             continue
         if key in BY_ROW:
             rows = _rows(old.get(key, []), value, BY_ROW[key])
-            if rows["put"] or rows["drop"]:
+            if rows["put"] or rows["patch"] or rows["drop"]:
                 out[key] = rows
         elif key in APPENDED:
             field = APPENDED[key]
@@ -46,10 +48,18 @@ def diff(old: dict, new: dict) -> dict:
 
 
 def _rows(old: list[dict], new: list[dict], field: str) -> dict:
+    """Rows added, changed (only their changed fields: a robot that moved costs its pose,
+    not its row) and gone.  A row that lost a field is sent whole, under "put"."""
     before = {r[field]: r for r in old}
     after = {r[field]: r for r in new}
-    return {"put": [r for k, r in after.items() if before.get(k) != r],
-            "drop": sorted(k for k in before if k not in after)}
+    put, patch = [], {}
+    for k, r in after.items():
+        b = before.get(k)
+        if b is None or not set(b) <= set(r):
+            put.append(r)
+        elif b != r:
+            patch[k] = {f: r.get(f) for f in set(r) | set(b) if r.get(f) != b.get(f)}
+    return {"put": put, "patch": patch, "drop": sorted(k for k in before if k not in after)}
 
 
 def apply(snapshot: dict, delta: dict) -> dict:
@@ -67,6 +77,8 @@ def apply(snapshot: dict, delta: dict) -> dict:
             for k in delta[key]["drop"]:
                 rows.pop(k, None)
             rows.update({r[field]: copy.deepcopy(r) for r in delta[key]["put"]})
+            for k, fields in delta[key]["patch"].items():
+                rows[k] = {**rows[k], **copy.deepcopy(fields)}
             out[key] = [rows[k] for k in sorted(rows)]
     for key in APPENDED:
         if key in delta:

@@ -41,6 +41,7 @@ from coalition_fleet.protocol import Keys, Rejections, check_subject, decode, en
 log = logging.getLogger("coalition_fleet.console.server")
 STATUS_EVERY_S = 1.0
 MAX_AGENTS = 10_000  # rows in the fleet table (a fleet file's most); newcomers beyond: refused
+POSE_FIELDS = ("lat", "lon", "alt", "heading_deg", "speed_m_s")
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
 
 
@@ -87,6 +88,8 @@ class Console:
         self.progress: dict[str, float] = {}  # task → progress (the coordinator's status)
         self.demonstrations = 0
         self._inbox: queue.Queue = queue.Queue()  # what the Zenoh callbacks received
+        self._poses: dict[str, bytes] = {}  # key → its latest pose, not yet applied
+        self._poses_lock = threading.Lock()
         self.session: zenoh.Session | None = None
         self.http: HttpApi | None = None
 
@@ -105,11 +108,18 @@ class Console:
             self.http.close()
             raise
         base, put = self.keys.base, self._inbox.put
+
+        def on_sample(sample) -> None:
+            key = str(sample.key_expr)
+            if key.endswith("/pose"):  # many, and each replaces the last: a mailbox
+                self._post_pose(key, sample.payload.to_bytes())
+            else:
+                put((self._on_sample, key, sample.payload.to_bytes(),
+                     sample.kind == zenoh.SampleKind.PUT))
+
         # the callbacks only enqueue: the console's own thread decodes and applies (_run)
         self._subs = [
-            s.declare_subscriber(f"{base}/**", lambda sample: put(
-                (self._on_sample, str(sample.key_expr), sample.payload.to_bytes(),
-                 sample.kind == zenoh.SampleKind.PUT))),
+            s.declare_subscriber(f"{base}/**", on_sample),
             s.liveliness().declare_subscriber(self.keys.agents("alive"), lambda sample: put(
                 (self._on_alive, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)),
                 history=True)]
@@ -186,7 +196,6 @@ class Console:
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,
                    "task_set/1": self._on_tasks, "mission/1": self._on_mission,
-                   "pose/1": self._on_pose,
                    "demonstration/1": self._on_demonstration}.get(tag)
         if handler is not None:
             handler(msg)
@@ -211,15 +220,37 @@ class Console:
         else:
             self._changed()
 
-    def _on_pose(self, msg: dict) -> None:
-        """Where a known agent is (an unknown one shows up by its presence first)."""
-        with self._lock:
-            a = self.agents.get(msg["agent"])
-            if a is None:
-                return
-            a["pose"] = {k: msg[k] for k in ("lat", "lon", "alt", "heading_deg", "speed_m_s")
-                         if k in msg}
-        self._changed()
+    def _post_pose(self, key: str, payload: bytes) -> None:
+        """A Zenoh callback: keep the latest pose per key (at most MAX_AGENTS keys), and
+        wake the console's thread when the mailbox was empty.  So poses never queue up
+        behind each other, nor delay a robot's loss or a plan, however many robots move."""
+        with self._poses_lock:
+            wake = not self._poses
+            if key not in self._poses and len(self._poses) >= MAX_AGENTS:
+                return  # more keys than agents at once: dropped (the next pose heals it)
+            self._poses[key] = payload
+        if wake:
+            self._inbox.put((self._apply_poses,))
+
+    def _apply_poses(self) -> None:
+        with self._poses_lock:
+            poses, self._poses = self._poses, {}
+        changed = False
+        for key, payload in poses.items():
+            try:
+                msg = decode(payload, "pose/1")
+                check_subject(self.keys, key, "pose/1", msg)
+            except (ValueError, msgpack.ExtraData) as exc:
+                with self._lock:
+                    self.rejections.add(key, str(exc))
+                continue
+            with self._lock:
+                a = self.agents.get(msg["agent"])  # an unknown one shows up by presence first
+                if a is not None:
+                    a["pose"] = {k: msg[k] for k in POSE_FIELDS if k in msg}
+                    changed = True
+        if changed:
+            self._changed()
 
     def _on_plan(self, msg: dict) -> None:
         with self._lock:

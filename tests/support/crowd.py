@@ -6,6 +6,7 @@ agent id), so a thousand agents cost one process.
 
 from __future__ import annotations
 
+import random
 import threading
 import time
 
@@ -41,6 +42,10 @@ class Crowd:
         self.tokens[aid] = self.session.liveliness().declare_token(self.keys.agent(aid, "alive"))
         self.joined.setdefault(aid, []).append(time.monotonic())
 
+    def pose(self, aid: str, lat: float, lon: float) -> None:
+        self.session.put(self.keys.agent(aid, "pose"), encode(
+            {"schema": "pose/1", "agent": aid, "lat": lat, "lon": lon, "alt": 0.0}))
+
     def leave(self, aid: str) -> None:
         self.tokens.pop(aid).undeclare()
         self.lost.setdefault(aid, []).append(time.monotonic())
@@ -54,19 +59,46 @@ def crowd_process(endpoint: str, fleet: str, species: dict[str, dict[str, float]
     """A Crowd in a process of its own (multiprocessing's spawn), so that what is measured
     or tested in the caller's process is not slowed by it: `ids` join (species in turn),
     "joined" is replied, then commands are followed and echoed: "advertise" (one round),
-    "leave <id>", "stop"."""
+    "leave <id>", "poses <hz>" (from now on every agent present says where it is, `hz`
+    times a second, wandering around a point, as robots at work do; 0 stops), "stop"."""
     crowd = Crowd(endpoint, fleet, species)
     names = list(species)
     for i, aid in enumerate(ids):
         crowd.join(aid, names[i % len(names)])
     replies.put("joined")
+    period = [0.0]
+    stop = threading.Event()
+    lock = threading.Lock()
+
+    def wander() -> None:
+        rng = random.Random(0)
+        at = {aid: (33.7758 + rng.uniform(-1e-3, 1e-3), -84.3964 + rng.uniform(-1e-3, 1e-3))
+              for aid in ids}
+        while not stop.wait(period[0] or 0.1):
+            if not period[0]:
+                continue
+            with lock:
+                present = list(crowd.tokens)
+            for aid in present:
+                lat, lon = at[aid]
+                at[aid] = (lat + rng.uniform(-2e-6, 2e-6), lon + rng.uniform(-2e-6, 2e-6))
+                crowd.pose(aid, *at[aid])
+
+    walker = threading.Thread(target=wander, daemon=True)
+    walker.start()
     while (cmd := commands.get()) != "stop":
         if cmd == "advertise":
             for aid in list(crowd.tokens):
                 crowd.advertise(aid)
         elif cmd.startswith("leave "):
-            crowd.leave(cmd.split()[1])
+            with lock:
+                crowd.leave(cmd.split()[1])
+        elif cmd.startswith("poses "):
+            hz = float(cmd.split()[1])
+            period[0] = 1.0 / hz if hz > 0 else 0.0
         replies.put(cmd)
+    stop.set()
+    walker.join()
     crowd.close()
 
 
