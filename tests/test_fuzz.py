@@ -110,6 +110,8 @@ VALID = {
                   "reason": "agent 'aerial-1' does not advertise traits ['payload_lb']",
                   "traits": ["coverage_m2", "payload_lb"], "max_trait": 1e9,
                   "accepted_species": ["aerial", "ground"]},
+    "pose/1": {"schema": "pose/1", "agent": "ground-1", "lat": 33.7756, "lon": -84.3963,
+               "alt": 0.0, "heading_deg": 90.0, "speed_m_s": 3.0},
 }
 TAGS = sorted(protocol.MESSAGES)
 MSGPACK_SCALARS = st.one_of(SCALARS.filter(lambda v: not (isinstance(v, int) and not
