@@ -1,6 +1,6 @@
 """`coalition-fleet` command line: run a robot fleet (demo, coordinator, router, agents,
-record, replay, log, operator), solve problem files, learn strategy libraries, and run the
-paper's experiments.
+record, replay, log, operator, foxglove), solve problem files, learn strategy libraries, and
+run the paper's experiments.
 
 User errors (bad files, bad values) print one line on stderr and exit with status 2.
 """
@@ -419,6 +419,35 @@ def cmd_console(args) -> int:
     return _run_until(args.seconds, console.close)
 
 
+def cmd_foxglove(args) -> int:
+    import zenoh
+    from coalition_agent import client_config
+
+    from coalition_fleet.console.foxglove_bridge import FoxgloveBridge
+
+    if not 0 <= args.port < 65536:
+        raise UserError(f"--port {args.port} is not a port")
+    config = client_config(args.connect or ["tcp/127.0.0.1:7447"], args.zenoh_config)
+    try:
+        bridge = FoxgloveBridge(args.fleet, host=args.host, port=args.port,
+                                config=config).start()
+    except OSError as exc:
+        raise UserError(str(exc)) from None
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    console = _console()
+    console.print(f"Foxglove live for fleet {args.fleet!r}: {bridge.url} (in Foxglove: Open "
+                  "connection, Foxglove WebSocket)", highlight=False)
+
+    def close() -> None:
+        bridge.close()
+        c = bridge.counts
+        console.print(f"served {c.messages} messages ({c.located} locations); "
+                      f"{bridge.rejections.total} bad messages left out, {c.dropped} dropped",
+                      highlight=False)
+    return _run_until(args.seconds, close)
+
+
 def cmd_operator(args) -> int:
     if args.action == "console":
         return cmd_console(args)
@@ -662,6 +691,18 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration (e.g. examples/security/operator.json5)")
     op.set_defaults(func=cmd_operator)
+
+    fx = sub.add_parser("foxglove", help="serve a fleet's live bus to Foxglove (its WebSocket "
+                                         "protocol; robots and task sites on the Map panel)")
+    fx.add_argument("--fleet", required=True)
+    fx.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="the fleet's router (default tcp/127.0.0.1:7447); repeatable")
+    fx.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
+    fx.add_argument("--host", default="127.0.0.1",
+                    help="the address to serve on (default 127.0.0.1: this machine only)")
+    fx.add_argument("--port", type=int, default=8766, help="default 8766 (0: any free one)")
+    fx.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
+    fx.set_defaults(func=cmd_foxglove)
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")

@@ -17,8 +17,9 @@ ALLOWED = {
     "fleets": {"allocation", "protocol"},
     "mavlink": {"mavlink"},
     "coordinator": {"allocation", "protocol", "fleets", "mavlink", "coordinator"},
-    "logs": {"", "allocation", "protocol", "logs"},
-    "console": {"allocation", "protocol", "console"},
+    "location_fix": set(),  # pure: poses and task sites → LocationFix, for logs and console
+    "logs": {"", "allocation", "protocol", "location_fix", "logs"},
+    "console": {"allocation", "protocol", "location_fix", "console"},
     "simulation": {"fleets", "mavlink", "simulation"},
     "paper": {"allocation", "learning", "paper"},
 }
@@ -58,8 +59,8 @@ def test_each_part_imports_only_what_the_architecture_allows():
                     used = ""
                 if used not in ALLOWED[part] and used != part:
                     wrong.append(f"{path.relative_to(ROOT)} imports {name}")
-            elif part == "allocation" and top in NO_IO:
-                wrong.append(f"{path.relative_to(ROOT)} (the core) imports {name}")
+            elif part in ("allocation", "location_fix") and top in NO_IO:
+                wrong.append(f"{path.relative_to(ROOT)} (pure) imports {name}")
     assert not wrong, "\n".join(wrong)
 
 

@@ -25,7 +25,8 @@ SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"  # the package copy
 KINDS = ("problem", "strategies", "demonstrations", "result",  # files
          "advertisement", "assignment", "ack", "task-status", "coalition", "plan",  # the bus
          "presence", "demonstration", "task-set", "mission", "explanation",
-         "status")  # a reply
+         "status",  # a reply
+         "location-fix")  # derived from poses and task sites for Foxglove's Map panel
 
 
 @cache

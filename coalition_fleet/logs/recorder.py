@@ -2,7 +2,11 @@
 
 One channel per key expression (topic = the key), the message type's JSON Schema registered
 with schema encoding `jsonschema`, messages re-encoded as `json`.  Presence changes
-(liveliness) are written as `presence/1` messages on the agent's `.../alive` key.  Files are
+(liveliness) are written as `presence/1` messages on the agent's `.../alive` key.  Every
+robot's `pose/1` and every task site of a `task_set/1` is also written as a
+`foxglove.LocationFix` on `/fleet/<fleet>/robot/<id>/location` or
+`/fleet/<fleet>/task/<name>/location` (`coalition_fleet.location_fix`, the same messages the
+live Foxglove server sends), so the log draws on Foxglove's Map panel.  Files are
 chunked and zstd-compressed; they rotate by size or duration; metadata records name the
 fleet, the software version and whatever the caller adds (strategy library, task set).
 
@@ -37,13 +41,15 @@ import zenoh
 from coalition_agent.keys import message_type
 from mcap.writer import CompressionType, Writer
 
-from coalition_fleet import __version__
+from coalition_fleet import __version__, location_fix
 from coalition_fleet.allocation.documents import bundled
+from coalition_fleet.location_fix import Located
 from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, decode
 
 log = logging.getLogger("coalition_fleet.logs.recorder")
 CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
 FLUSH_S = 1.0  # ... and it is closed this long after its first message at the latest
+LOCATED = frozenset({"pose/1", "task_set/1"})  # messages that also say where things are
 
 
 class McapLog:
@@ -77,17 +83,28 @@ class McapLog:
               data: bytes | None = None) -> bytes:
         """Log one message (or its already encoded JSON `data`); returns the JSON bytes."""
         kind = MESSAGES[tag]
-        if kind not in self._schemas:
-            self._schemas[kind] = self._writer.register_schema(
-                name=kind, encoding="jsonschema",
+        return self._write(key, kind, kind, {"message_type": tag}, message, log_time_ns, data)
+
+    def write_located(self, located: Located, log_time_ns: int) -> bytes:
+        """Log one LocationFix on its own topic (`coalition_fleet.location_fix`), under the
+        schema name Foxglove's Map panel looks for."""
+        return self._write(located.topic, location_fix.SCHEMA_NAME, location_fix.KIND,
+                           {"message_type": location_fix.SCHEMA_NAME,
+                            "source": located.source}, located.message, log_time_ns)
+
+    def _write(self, topic: str, schema_name: str, kind: str, metadata: dict[str, str],
+               message: dict, log_time_ns: int, data: bytes | None = None) -> bytes:
+        if schema_name not in self._schemas:
+            self._schemas[schema_name] = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema",
                 data=json.dumps(bundled(kind)).encode())  # self-contained: no file beside
-        if key not in self._channels:
-            self._channels[key] = self._writer.register_channel(
-                topic=key, message_encoding="json", schema_id=self._schemas[kind],
-                metadata={"message_type": tag})
+        if topic not in self._channels:
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schemas[schema_name],
+                metadata=metadata)
         if data is None:
             data = json.dumps(message, separators=(",", ":")).encode()
-        self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data,
+        self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=data,
                                  publish_time=log_time_ns)
         if not self.unflushed:
             self.first_unflushed = time.monotonic()
@@ -226,6 +243,43 @@ class Recorder:
                 return None
             return out
 
+    def record_located(self, located: list[Located], at_ns: int) -> None:
+        """Write LocationFix messages (a robot's, or a task set's sites), logged at `at_ns`."""
+        with self._lock:
+            if self.error is not None:
+                self.dropped += len(located)
+                return
+            for one in located:
+                if self._log is None:
+                    return
+                try:
+                    self._log.write_located(one, at_ns)
+                    self.recorded[location_fix.SCHEMA_NAME] = \
+                        self.recorded.get(location_fix.SCHEMA_NAME, 0) + 1
+                    self._rotate_if_due()
+                except OSError as exc:
+                    self._stopped(exc)
+                    return
+
+    def _locate(self, key: str, tag: str, msg: dict, at_ns: int) -> list[Located]:
+        """The LocationFix messages a pose or a task set implies (others: none); a task site
+        the map cannot place is left out, counted as a rejection."""
+        if tag == "pose/1":
+            agent = self.keys.agent_id(key)
+            return [location_fix.from_pose(self.keys.fleet, agent, msg, at_ns, key)]
+        if tag != "task_set/1":
+            return []
+        out = []
+        for task in msg["tasks"]:
+            try:
+                one = location_fix.site(self.keys.fleet, task, at_ns, key)
+            except ValueError as exc:
+                self.rejections.add(key, str(exc))
+                continue
+            if one is not None:
+                out.append(one)
+        return out
+
     def _stopped(self, exc: OSError) -> None:
         """A write failed: stop, once, keeping what the file holds (module docstring)."""
         where = self._log.path if self._log is not None else self.out
@@ -247,7 +301,8 @@ class Recorder:
             return
         last = self._last.get(key)
         if last is not None and last[0] == payload:  # a repeat: checked and encoded before
-            self.record(key, tag, None, last[1], at_ns)
+            if self.record(key, tag, None, last[1], at_ns) is not None and tag in LOCATED:
+                self.record_located(self._locate(key, tag, json.loads(last[1]), at_ns), at_ns)
             return
         try:
             msg = decode(payload, tag)
@@ -261,6 +316,8 @@ class Recorder:
         data = self.record(key, tag, msg, at_ns=at_ns)
         if data is not None:
             self._last[key] = (payload, data)
+            if tag in LOCATED:
+                self.record_located(self._locate(key, tag, msg, at_ns), at_ns)
 
     def _on_presence(self, key: str, alive: bool, at_ns: int) -> None:
         aid = self.keys.agent_id(key)

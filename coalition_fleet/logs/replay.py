@@ -4,6 +4,8 @@ By default only what the fleet said is replayed (presence, advertisements, ackno
 task status, operator demonstrations), so a fresh coordinator can be rerun against a
 recorded fleet; the recorded coordinator's own output (assignments, coalitions, plans) is
 left out unless asked for.  Presence is replayed as real liveliness tokens, one per agent.
+The recorder's `foxglove.LocationFix` channels (the map) were derived from poses and task
+sets, which replay themselves; they are never put on the bus.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from collections.abc import Sequence
 import zenoh
 
 from coalition_fleet.logs.reading import read
-from coalition_fleet.protocol import encode
+from coalition_fleet.protocol import MESSAGES, encode
 
 FLEET_SIDE = ("presence/1", "advertisement/1", "ack/1", "task_status/1", "demonstration/1")
 
@@ -40,6 +42,10 @@ class Replayer:
         """
         if speed < 0:
             raise ValueError("speed must be ≥ 0")
+        derived = [t for t in types if t not in MESSAGES]
+        if derived:  # LocationFix channels were made from poses and task sets: not the bus's
+            raise ValueError(f"cannot replay {', '.join(derived)}: only bus message types "
+                             f"replay ({', '.join(MESSAGES)})")
         patterns = [zenoh.KeyExpr(t) for t in topics] if topics else None
         sent = 0
         t_wall = time.monotonic()
