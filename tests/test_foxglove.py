@@ -23,7 +23,6 @@ from coalition_fleet.allocation.documents import validate
 from coalition_fleet.cli import main
 from coalition_fleet.console.foxglove_bridge import FoxgloveBridge
 from coalition_fleet.coordinator import Coordinator, router_config
-from coalition_fleet.fleets import FleetSpec
 from coalition_fleet.logs import reading as logs
 from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.logs.replay import Replayer
@@ -31,11 +30,13 @@ from coalition_fleet.protocol import MESSAGES
 from coalition_fleet.simulation.fleet import SimulatedFleet
 
 pytestmark = pytest.mark.xdist_group("foxglove")  # one live fleet for the module
-FEW = FleetSpec(FLEET.fleet, tuple(replace(sp, count=1) for sp in FLEET.species))  # one each
+FEW = replace(FLEET, species=tuple(replace(sp, count=1) for sp in FLEET.species))  # 1 each
 ROBOTS = [aid for aid, _ in FEW.agents()]
 SITES = {location_fix.site_topic("robotarium", t.name): t for t in SITED_TASKS}
 ROBOT_TOPICS = {location_fix.robot_topic("robotarium", aid): aid for aid in ROBOTS}
-BUS_TYPES = ("advertisement/1", "assignment/1", "plan/1", "task_set/1", "presence/1")
+# what a client that connects after the first plan must get: repeated (advertisements, poses),
+# from liveliness history (presence), or asked of the coordinator (plan, task set)
+BUS_TYPES = ("advertisement/1", "pose/1", "plan/1", "task_set/1", "presence/1")
 
 
 @pytest.fixture(scope="module")
@@ -67,12 +68,10 @@ def test_a_foxglove_client_sees_the_bus_and_the_fleet_on_the_map(live):
         assert fox.protocol in SUBPROTOCOLS
         assert fox.server_info["op"] == "serverInfo" and "robotarium" in fox.server_info["name"]
 
-        def arrived() -> bool:
-            topics = fox.topics()
+        def missing() -> set[str]:
             kinds = {m.channel["metadata"].get("message_type") for m in fox.messages()}
-            return set(SITES) <= topics and set(ROBOT_TOPICS) <= topics and \
-                set(BUS_TYPES) <= kinds
-        assert wait(arrived, 90), (sorted(fox.topics()), bridge.rejections.recent)
+            return (set(SITES) | set(ROBOT_TOPICS) | set(BUS_TYPES)) - fox.topics() - kinds
+        assert wait(lambda: not missing(), 90), (missing(), bridge.rejections.recent)
         assert bridge.rejections.total == 0, bridge.rejections.recent
         assert fox.errors == []
         for m in fox.messages():  # each against the schema its channel was advertised with
