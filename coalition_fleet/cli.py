@@ -420,7 +420,6 @@ def cmd_console(args) -> int:
 
 
 def cmd_foxglove(args) -> int:
-    import zenoh
     from coalition_agent import client_config
 
     from coalition_fleet.console.foxglove_bridge import FoxgloveBridge
@@ -428,13 +427,11 @@ def cmd_foxglove(args) -> int:
     if not 0 <= args.port < 65536:
         raise UserError(f"--port {args.port} is not a port")
     config = client_config(args.connect or ["tcp/127.0.0.1:7447"], args.zenoh_config)
-    try:
+    try:  # a zenoh error (no router) is main's to word
         bridge = FoxgloveBridge(args.fleet, host=args.host, port=args.port,
                                 config=config).start()
     except OSError as exc:
         raise UserError(str(exc)) from None
-    except zenoh.ZError as exc:
-        raise UserError(f"cannot reach the fleet's router: {exc}") from None
     console = _console()
     console.print(f"Foxglove live for fleet {args.fleet!r}: {bridge.url} (in Foxglove: Open "
                   "connection, Foxglove WebSocket)", highlight=False)

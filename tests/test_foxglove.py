@@ -169,7 +169,7 @@ def test_location_fixes_from_a_pose_and_a_task_set():
                                              "location": where}, 0, "k")
 
 
-def test_the_command_reports_a_taken_port_in_one_line(capsys):
+def test_the_command_reports_a_taken_port_a_bad_fleet_and_no_router_in_one_line(capsys):
     with socket.socket() as held:
         held.bind(("127.0.0.1", 0))
         held.listen()
@@ -180,3 +180,7 @@ def test_the_command_reports_a_taken_port_in_one_line(capsys):
     assert err.count("\n") == 1 and f"127.0.0.1:{port}" in err and "Traceback" not in err
     assert main(["foxglove", "--fleet", "no/such fleet"]) == 2
     assert "fleet name" in capsys.readouterr().err
+    assert main(["foxglove", "--fleet", "robotarium", "--port", "0",
+                 "--connect", "tcp/127.0.0.1:1"]) == 2  # no router there
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot reach the fleet's router" in err and ".rs" not in err
