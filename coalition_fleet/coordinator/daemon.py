@@ -698,6 +698,10 @@ class Coordinator:
             self._stand_by()
         elif decision == "re-stamp":
             self._resend |= set(self.members.registry.agents)
+            # and whoever joins later (after a healed split, robots come back one by one):
+            # every agent hears the new epoch once, idle ones too, so none is left holding
+            # another coordinator's assignment
+            self._told.clear()
             self._mark("another coordinator appeared: assignments re-stamped")
 
     def _take_lead(self) -> None:

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Bring the four-site deployment of docs/deployment.md up or down (needs root and iproute2).
+#
+#   examples/deployment/sites.sh up [PREFIX]     network namespaces and links
+#   examples/deployment/sites.sh down [PREFIX]   remove them (and every process in them)
+#   examples/deployment/sites.sh cut|heal SITE [PREFIX]   take a site's links down or up
+#
+# Sites are network namespaces PREFIX-depot, PREFIX-field, PREFIX-control and PREFIX-relay
+# (PREFIX defaults to "cf", at most 8 characters), joined in a ring by veth pairs:
+#
+#   depot  10.78.1.1 ---- 10.78.1.2  relay  10.78.2.1 ---- 10.78.2.2  control
+#   depot  10.78.3.1 ---- 10.78.3.2  field  10.78.4.1 ---- 10.78.4.2  control
+#
+# so depot and control are joined by two paths: through the relay, and through the field.
+# Each site reaches only its neighbours; nothing is routed between links but by Zenoh.
+set -euo pipefail
+action=${1:?usage: sites.sh up|down [PREFIX] or sites.sh cut|heal SITE [PREFIX]}
+if [[ $action == cut || $action == heal ]]; then
+  site=${2:?which site}; p=${3:-cf}
+else
+  p=${2:-cf}
+fi
+[[ ${#p} -le 8 && $p =~ ^[a-z0-9]+$ ]] || { echo "sites.sh: PREFIX must be 1-8 of a-z 0-9" >&2; exit 2; }
+# link: name "<a-site><b-site>" ends, subnet
+LINKS=("depot relay 1" "relay control 2" "depot field 3" "field control 4")
+
+ns() { echo "$p-$1"; }
+ifname() { echo "$p${1:0:1}${2:0:1}"; }  # e.g. cfdr: depot's end of depot-relay
+
+up() {
+  for s in depot field control relay; do
+    ip netns add "$(ns $s)"
+    ip -n "$(ns $s)" link set lo up
+  done
+  for l in "${LINKS[@]}"; do
+    read -r a b n <<<"$l"
+    ip link add "$(ifname $a $b)" netns "$(ns $a)" type veth peer name "$(ifname $b $a)" netns "$(ns $b)"
+    ip -n "$(ns $a)" addr add "10.78.$n.1/24" dev "$(ifname $a $b)"
+    ip -n "$(ns $b)" addr add "10.78.$n.2/24" dev "$(ifname $b $a)"
+    ip -n "$(ns $a)" link set "$(ifname $a $b)" up
+    ip -n "$(ns $b)" link set "$(ifname $b $a)" up
+  done
+}
+
+down() {
+  for s in depot field control relay; do
+    if ip netns pids "$(ns $s)" >/dev/null 2>&1; then
+      ip netns pids "$(ns $s)" | xargs -r kill -9 2>/dev/null || true
+    fi
+    ip netns del "$(ns $s)" 2>/dev/null || true  # its veth ends go with it
+  done
+}
+
+links_of() {  # the interfaces of site $1's links, in its namespace
+  for l in "${LINKS[@]}"; do
+    read -r a b n <<<"$l"
+    [[ $a == "$1" ]] && echo "$(ifname $a $b)"
+    [[ $b == "$1" ]] && echo "$(ifname $b $a)"
+  done
+}
+
+case $action in
+  up) up ;;
+  down) down ;;
+  cut) for i in $(links_of "$site"); do ip -n "$(ns $site)" link set "$i" down; done ;;
+  heal) for i in $(links_of "$site"); do ip -n "$(ns $site)" link set "$i" up; done ;;
+  *) echo "sites.sh: unknown action $action" >&2; exit 2 ;;
+esac

@@ -1,0 +1,239 @@
+"""A fleet across four sites (docs/deployment.md): network namespaces joined in a ring by
+veth pairs, a Zenoh router per site, robots at the depot and the field, the leading
+coordinator in the control room, a standby at the field, the recorder at the depot, and a
+raw subscriber at every site.  Real routers, real processes, real links cut and healed.
+
+The tests share one deployment and run in order; each leaves it converged.  Each prints its
+figures (docs/deployment.md quotes them)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import time
+
+import pytest
+from support.fleet import FLEET, ROOT
+from support.sites import CLIENT, Mesh, settled, wait
+
+from coalition_fleet.allocation.documents import library_document
+from coalition_fleet.demo import paper_library
+from coalition_fleet.fleets import FleetSpec
+from coalition_fleet.logs import reading as logs
+from coalition_fleet.simulation.fleet import SimulatedFleet
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("sites")]
+LEASE_S = 3.0  # the routers' lease (examples/deployment/router-*.json5)
+DEPOT_SPECIES = ("ground", "mini_ground")  # the rest are at the field
+GROUND_ONLY = {s.name: dataclasses.replace(s, mavlink=False) for s in FLEET.species}
+
+
+def spec_of(species: tuple[str, ...]) -> FleetSpec:
+    return FleetSpec(FLEET.fleet, tuple(GROUND_ONLY[s] for s in species), FLEET.depot)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("network namespaces need root and iproute2")
+    tmp = tmp_path_factory.mktemp("sites")
+    (tmp / "strategies.json").write_text(json.dumps(library_document(paper_library())))
+    mesh = Mesh(f"cft{os.getpid() % 1000}", tmp)
+    try:
+        mesh.up()
+    except Exception as exc:
+        mesh.down()
+        pytest.skip(f"this machine does not allow network namespaces: {exc}")
+    fleets = []
+    try:
+        watch = {s: mesh.watch(s, "robotarium") for s in ("depot", "field", "control")}
+        tasks = str(ROOT / "agents" / "fleets" / "robotarium-tasks.toml")
+        coordinator = ["coordinator", "--fleet", "robotarium", "--tasks", tasks,
+                       "--strategies", str(tmp / "strategies.json"), "--zenoh-config", CLIENT]
+        recorder = mesh.start("depot", "record", "--fleet", "robotarium", "--out",
+                              str(tmp / "log.mcap"), "--zenoh-config", CLIENT, "--flush-s", "0.2",
+                              log="recorder.log", ready=True)
+        t0 = time.time()
+        leader = mesh.start("control", *coordinator, log="leader.log")
+        # the leader first: it is the older candidate, so it leads
+        assert wait(lambda: watch["control"].of("plan"), 60)
+        standby = mesh.start("field", *coordinator, log="standby.log")
+        depot = SimulatedFleet(spec_of(DEPOT_SPECIES), ["tcp/127.0.0.1:7447"],
+                               wrap=mesh.wrap("depot"), logs=tmp).start()
+        fleets.append(depot)
+        field = SimulatedFleet(spec_of(tuple(s for s in GROUND_ONLY if s not in DEPOT_SPECIES)),
+                               ["tcp/127.0.0.1:7447"], wrap=mesh.wrap("field"), logs=tmp).start()
+        fleets.append(field)
+        yield {"mesh": mesh, "watch": watch, "leader": leader, "standby": standby,
+               "recorder": recorder, "depot": set(depot.procs), "field": set(field.procs),
+               "robots": set(depot.procs) | set(field.procs), "t0": t0, "tmp": tmp,
+               "cuts": []}
+    finally:
+        for f in fleets:
+            f.stop()
+        mesh.down()
+
+
+def state(world) -> str:
+    """What each site sees, for a failure's message."""
+    out = []
+    for site, w in world["watch"].items():
+        plan = w.last_plan() or {}
+        epochs = sorted({m["epoch"] for m in w.holding().values()})
+        out.append(f"{site}: plan {plan.get('plan')} team {plan.get('team')} "
+                   f"improving {plan.get('improving')} epochs {epochs}")
+    return "; ".join(out)
+
+
+def converged(world, epoch: int | None = None) -> bool:
+    """Every site's watcher sees every robot hold an assignment of one epoch, and the last
+    plan is for the whole team of 13."""
+    robots = world["robots"]
+    epochs = set()
+    for w in world["watch"].values():
+        plan = w.last_plan()
+        if not plan or sum(plan.get("team", {}).values()) != len(robots) or \
+                plan.get("improving") or not settled(w, robots, epoch):
+            return False
+        epochs.add(leader_epoch_at(w))
+    return len(epochs) == 1  # every site sees the same leader's assignments
+
+
+def longest_gap(w, robots: set[str], start: float, end: float) -> float:
+    """The longest time between two advertisements of one of `robots` heard at a site."""
+    heard: dict[str, list[float]] = {a: [start] for a in robots}
+    for e in w.of("advert", start):
+        if e["agent"] in heard and e["t"] <= end:
+            heard[e["agent"]].append(e["t"])
+    return max(max(b - a for a, b in zip(ts, ts[1:] + [end])) for ts in heard.values())
+
+
+def leader_epoch(world) -> int:
+    return next(iter(world["watch"]["depot"].holding().values()))["epoch"]
+
+
+def test_the_fleet_converges_across_the_mesh(world):
+    assert wait(lambda: converged(world), 90)
+    took = time.time() - world["t0"]
+    plan = world["watch"]["control"].last_plan()
+    assert all(c["met"] for c in plan["coalitions"])  # 13 robots meet the paper's table
+    epochs = {leader_epoch(world)}
+    print(f"\nconverged across 4 sites in {took:.1f} s from the leader's start: plan "
+          f"{plan['plan']}, {len(world['robots'])} robots, one epoch {epochs}")
+
+
+def test_a_router_on_one_path_dies_and_traffic_takes_the_other(world):
+    mesh, control = world["mesh"], world["watch"]["control"]
+    assert wait(lambda: converged(world), 60)
+    for down, how in (("relay", "the relay's router SIGKILLed"),
+                      ("field-link", "the depot-field link cut")):
+        t0 = time.time()
+        if down == "relay":
+            mesh.kill_router("relay")
+        else:
+            mesh.cut_link("depot", "field")
+        # a lease and more: what would be lost is lost by then
+        fresh = lambda: {e["agent"] for e in control.of("advert", t0 + LEASE_S + 1)}  # noqa: E731
+        assert wait(lambda: world["depot"] <= fresh(), 30), \
+            f"{how}: the depot's advertisements stopped reaching the control room"
+        gone = {e["agent"] for e in control.of("gone", t0)}
+        lost_plans = [p for p in control.of("plan", t0)
+                      if sum(p["msg"].get("team", {}).values()) < len(world["robots"])]
+        print(f"\n{how}: the longest silence of a depot robot in the control room "
+              f"{longest_gap(control, world['depot'], t0 - 3, time.time()):.1f} s (they "
+              f"advertise every 2 s); robots lost: {sorted(gone)}; plans without a robot: "
+              f"{len(lost_plans)}")
+        assert gone == set() and lost_plans == []
+        if down == "relay":
+            mesh.start_router("relay")
+        else:
+            mesh.cut_link("depot", "field", up=True)
+        assert wait(lambda: converged(world), 60)
+
+
+def test_a_site_cut_off_is_seen_within_the_lease_and_heals(world):
+    mesh, control = world["mesh"], world["watch"]["control"]
+    assert wait(lambda: converged(world), 60)
+    t0 = time.time()
+    mesh.cut("depot")
+    assert wait(lambda: world["depot"] <= {e["agent"] for e in control.of("gone", t0)}, 60)
+    gone = [e["t"] - t0 for e in control.of("gone", t0) if e["agent"] in world["depot"]]
+    assert wait(lambda: (control.last_plan() or {}).get("team") and
+                sum(control.last_plan()["team"].values()) == len(world["field"]), 30)
+    planned = control.of("plan", t0)[-1]["t"] - t0
+    t1 = time.time()
+    mesh.heal("depot")
+    world["cuts"].append((t0, t1))
+    assert wait(lambda: converged(world), 90)
+    healed = time.time() - t1
+    print(f"\ndepot cut off: its {len(world['depot'])} robots seen gone after "
+          f"{min(gone):.1f}-{max(gone):.1f} s (lease {LEASE_S:g} s; Zenoh's default is 10 s), "
+          f"planned around after {planned:.1f} s; healed, converged in {healed:.1f} s")
+    assert max(gone) < 4 * LEASE_S  # the lease, not the 10 s default, bounds detection
+
+
+def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world):
+    mesh, watch = world["mesh"], world["watch"]
+    assert wait(lambda: converged(world), 60)
+    before = leader_epoch(world)
+    t0 = time.time()
+    mesh.cut("control")
+    # the standby at the field takes over: every robot, at the depot and the field, follows
+    # one new epoch
+    assert wait(lambda: all(settled(watch[s], world["robots"]) and
+                            leader_epoch_at(watch[s]) != before for s in ("depot", "field")), 60)
+    took = time.time() - t0
+    standby_epoch = leader_epoch_at(watch["field"])
+    t1 = time.time()
+    mesh.heal("control")
+    world["cuts"].append((t0, t1))  # the recorder at the depot could not hear the control room
+    assert wait(lambda: converged(world), 90), state(world)
+    healed = time.time() - t1
+    after = leader_epoch(world)
+    # no robot acts on conflicting assignments: at every site, one assignment per robot and
+    # (epoch, plan), and everything a robot would obey after the heal is one epoch's
+    conflicts = []
+    for site, w in watch.items():
+        seen: dict[tuple, dict] = {}
+        for e in w.of("assignment"):
+            m = e["msg"]
+            k = (e["agent"], m["epoch"], m["plan"])
+            if k in seen and seen[k] != m:
+                conflicts.append((site, k))
+            seen[k] = m
+    late = [e for e in watch["depot"].of("assignment", time.time() - 1)
+            if e["msg"]["epoch"] != after]
+    print(f"\ncontrol room cut off: the standby led every robot after {took:.1f} s (epoch "
+          f"{before} → {standby_epoch}); healed, one leader again after {healed:.1f} s (epoch "
+          f"{after}); conflicting assignments: {len(conflicts)}")
+    assert conflicts == [] and standby_epoch != before and after not in (before, standby_epoch)
+    assert late == [], late[:3]
+
+
+def leader_epoch_at(w) -> int | None:
+    held = w.holding()
+    epochs = {m["epoch"] for m in held.values()}
+    return epochs.pop() if len(epochs) == 1 else None
+
+
+def test_the_recorders_log_is_complete_while_its_site_was_connected(world):
+    mesh, control = world["mesh"], world["watch"]["control"]
+    assert wait(lambda: converged(world), 60)
+    time.sleep(0.5)  # the last plan's flush (--flush-s 0.2)
+    world["recorder"].send_signal(signal.SIGINT)
+    world["recorder"].wait(timeout=30)
+    logged = [m.data for m in logs.read(world["tmp"] / "log.mcap")
+              if m.message_type == "plan/1"]
+    cut = world["cuts"]
+
+    def connected(t: float) -> bool:  # the depot and the control room were joined
+        return all(not (a - 1.0 <= t <= b + LEASE_S + 5.0) for a, b in cut)
+
+    wanted = [e["msg"] for e in control.of("plan") if connected(e["t"])]
+    missing = [p["plan"] for p in wanted if p not in logged]
+    print(f"\nrecorder at the depot: {len(logged)} plans logged; {len(wanted)} seen in the "
+          f"control room while the depot was connected, {len(missing)} of them missing")
+    assert wanted and missing == []
