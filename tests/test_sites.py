@@ -136,8 +136,10 @@ def test_a_router_on_one_path_dies_and_traffic_takes_the_other(world):
         else:
             mesh.cut_link("depot", "field")
         # a lease and more: what would be lost is lost by then
-        fresh = lambda: {e["agent"] for e in control.of("advert", t0 + LEASE_S + 1)}  # noqa: E731
-        assert wait(lambda: world["depot"] <= fresh(), 30), \
+        def fresh(since: float = t0 + LEASE_S + 1) -> set[str]:
+            return {e["agent"] for e in control.of("advert", since)}
+
+        assert wait(lambda f=fresh: world["depot"] <= f(), 30), \
             f"{how}: the depot's advertisements stopped reaching the control room"
         gone = {e["agent"] for e in control.of("gone", t0)}
         lost_plans = [p for p in control.of("plan", t0)
