@@ -222,9 +222,10 @@ def leader_epoch_at(w) -> int | None:
 
 
 def test_the_recorders_log_is_complete_while_its_site_was_connected(world):
-    mesh, control = world["mesh"], world["watch"]["control"]
+    control, depot = world["watch"]["control"], world["watch"]["depot"]
     assert wait(lambda: converged(world), 60)
-    time.sleep(0.5)  # the last plan's flush (--flush-s 0.2)
+    # the control room's last plan has reached the depot, where the recorder is
+    assert wait(lambda: control.last_plan() in [e["msg"] for e in depot.of("plan")], 30)
     world["recorder"].send_signal(signal.SIGINT)
     world["recorder"].wait(timeout=30)
     logged = [m.data for m in logs.read(world["tmp"] / "log.mcap")
