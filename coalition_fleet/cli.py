@@ -212,7 +212,8 @@ def cmd_router(args) -> int:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
         raise UserError(f"cannot start the router: {exc}") from None
-    _console().print(f"zenoh router {session.zid()} on {', '.join(listen)}", highlight=False)
+    where = f"the endpoints of {args.zenoh_config}" if args.zenoh_config else ", ".join(listen)
+    _console().print(f"zenoh router {session.zid()} on {where}", highlight=False)
     return _run_until(args.seconds, session.close)
 
 

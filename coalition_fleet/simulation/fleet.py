@@ -40,6 +40,7 @@ class SimulatedFleet:
     systems: dict[str, int] = field(default_factory=dict)  # aerial agent → MAVLink system id
     wrap: Sequence[str] = ()  # a command prefix, e.g. ("ip", "netns", "exec", "robots")
     logs: Path | None = None  # each robot's stderr goes to <logs>/<id>.log (default: a temp dir)
+    zenoh_config: str | None = None  # a zenoh configuration file for every robot, not `connect`
     _next: dict[str, int] = field(default_factory=dict)
     _slots: dict[str, int] = field(default_factory=dict)  # agent → its place at the depot
 
@@ -71,8 +72,11 @@ class SimulatedFleet:
         cmd = [*self.wrap, sys.executable, "-m", "coalition_fleet.simulation.robot",
                "--fleet", self.spec.fleet, "--id", agent_id, "--species", sp.name,
                "--traits", json.dumps(sp.traits)]
-        for ep in self.connect:
-            cmd += ["--connect", ep]
+        if self.zenoh_config:
+            cmd += ["--zenoh-config", self.zenoh_config]
+        else:
+            for ep in self.connect:
+                cmd += ["--connect", ep]
         n = int(agent_id.rsplit("-", 1)[-1]) if agent_id.rsplit("-", 1)[-1].isdigit() else 0
         if self.spec.depot is not None:  # it starts at the depot, and drives or flies
             slot = self._slots.setdefault(agent_id, len(self._slots))

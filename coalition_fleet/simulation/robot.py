@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 
-from coalition_agent import FleetAgent
+from coalition_agent import FleetAgent, client_config
 
 from coalition_fleet.simulation.motion import heading_deg, moved
 
@@ -100,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--species", required=True)
     p.add_argument("--traits", required=True, help="JSON object of trait name → value")
     p.add_argument("--connect", action="append", default=None)
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a zenoh configuration instead of --connect (a namespace, credentials)")
     p.add_argument("--mavlink", default=None, help="JSON object: system, component, endpoint")
     p.add_argument("--vehicle", type=int, default=None, metavar="SYSTEM",
                    help="simulate a MAVLink vehicle with this system id (1-254)")
@@ -145,8 +147,12 @@ def main(argv: list[str] | None = None) -> int:
         if msg.get("task") is not None and robot is not None:
             robot.report("underway")
 
-    robot = FleetAgent(a.fleet, a.id, a.species, json.loads(a.traits),
-                       connect=a.connect or ["tcp/127.0.0.1:7447"],
+    try:
+        config = client_config(a.connect or ["tcp/127.0.0.1:7447"], a.zenoh_config)
+    except ValueError as exc:
+        print(f"{a.id}: {exc}", file=sys.stderr)
+        return 2
+    robot = FleetAgent(a.fleet, a.id, a.species, json.loads(a.traits), config=config,
                        mavlink=mavlink,
                        on_assignment=on_assignment)
     try:
