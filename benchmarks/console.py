@@ -168,7 +168,7 @@ def run(robots: int, args) -> dict:
         if commands is not None:
             commands.put("poses 0")
             assert replies.get(timeout=30) == "poses 0"
-            time.sleep(1.0)
+            time.sleep(3.0)  # poses already sent drain first
             stream.take()
             time.sleep(args.window)
             still = stream.take()[0] / args.window
