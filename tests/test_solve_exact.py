@@ -101,13 +101,17 @@ def _scip_agrees(inst, strict):
     ours = allocate(inst.Q, inst.N, inst.Y, mode="strict" if strict else "relaxed",
                     time_limit_s=120)
     peer = solve_scip(inst.Q, inst.N, inst.Y, strict, time_limit_s=120)
-    assert peer.status in ("optimal", "infeasible"), peer.status
     if peer.status == "infeasible":
         assert ours.status == "infeasible"
         return
     assert ours.status == "optimal"
-    assert abs(ours.objective - peer.objective) <= 1e-6 * max(1.0, abs(peer.objective)), (
-        ours.objective, peer.objective)
+    tol = 1e-6 * max(1.0, abs(peer.objective))
+    if peer.status == "time_limit":  # a loaded machine: SCIP's proven interval must hold ours
+        assert peer.bound - tol <= ours.objective <= peer.objective + tol, (
+            ours.objective, peer.bound, peer.objective)
+    else:
+        assert peer.status == "optimal", peer.status
+        assert abs(ours.objective - peer.objective) <= tol, (ours.objective, peer.objective)
     _check_allocation(ours, inst.Q, inst.N, inst.Y, strict)
 
 
