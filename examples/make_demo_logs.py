@@ -2,8 +2,9 @@
 
 - coalition_fleet/paper/scenarios/robotarium-demos.mcap: the 24 Robotarium demonstrations
   (the generator of `coalition_fleet.paper.experiments.robotarium`, seed 0).
-- coalition_fleet/paper/scenarios/starcraft-demos.mcap: the nine StarCraft demonstrations of
-  `coalition_fleet.paper.experiments.starcraft` (means = the paper's inferred strategies).
+- coalition_fleet/paper/scenarios/starcraft-demos.mcap: the paper's nine StarCraft
+  demonstrations (`coalition_fleet.paper.experiments.starcraft.PAPER_COALITIONS`, means =
+  the paper's inferred strategies; the experiment itself searches its own in the simulator).
 
 Each is a `demonstration/1` message on `coalition/<fleet>/operator/demonstration`, as an
 operator's `coalition-fleet operator demonstrate` would have logged it.
@@ -47,7 +48,7 @@ def starcraft_document() -> dict:
     traits = [f"{t}_per_s" if t == "cooldown_s" else ("fast" if t == "speed" else t)
               for t in sc["traits"]]
     demos = []
-    for coalition in starcraft.DEMONSTRATED:
+    for coalition in starcraft.PAPER_COALITIONS:
         species = [{"name": s, "count": max(coalition.get(s, 0), 1),
                     "traits": [float(v) for v in Q[k]]}
                    for k, s in enumerate(starcraft.DEMO_SPECIES)]

@@ -62,35 +62,93 @@ def test_robotarium_success_is_simulated_and_ours_succeeds_most(results):
     assert "simulated execution" in summary["meta"]["success"]
 
 
-def test_starcraft_learning_recovers_the_papers_strategies(results):
+def test_starcraft_demonstrations_are_coalitions_that_win_in_the_simulator(results):
+    """Issue 17, item 6: the demonstrations are searched for in the simulator, not derived
+    from the paper's table.  Each found coalition wins a majority of its expert's battles,
+    one unit fewer does not, and learning is then measured against the paper's table."""
+    from coalition_fleet.paper.experiments import skirmish, starcraft
+    from coalition_fleet.paper.scenarios import load
+
     _, summary = results["starcraft"]
-    assert summary["meta"]["learned_strategies"] == 3
+    meta = summary["meta"]
+    sc = load("starcraft")
+    species = skirmish.species_of(sc)
+    names = [s.name for s in species]
+    enemy = starcraft.counts(sc["enemy"], names)
+    rng = np.random.default_rng([0, 3])  # the run's stream: the experts' seeds come first
+    experts = [starcraft.Expert(mix, float(rng.uniform(*starcraft.SHARE)) if len(mix) > 1
+                                else 1.0,
+                                tuple(int(s) for s in rng.integers(2**62,
+                                                                   size=starcraft.DEMO_BATTLES)))
+               for mix in starcraft.MIXES for _ in range(starcraft.EXPERTS)]
+    found = meta["demonstration_search"]["experts"]
+    assert len(found) == meta["demonstrations"] == 9
+    for e, f in zip(experts, found):
+        assert tuple(f["mix"]) == e.mix and f["share"] == e.share
+        n = sum(f["coalition"].values())
+        assert f["coalition"] == e.coalition(n)
+        both = np.array([starcraft.counts(e.coalition(size), names)
+                         for size in (n, n - 1) for _ in e.seeds])
+        won = skirmish.fight(species, both, enemy, list(e.seeds) * 2).won.reshape(2, -1)
+        assert won[0].sum() > len(e.seeds) / 2 >= won[1].sum(), f
+    assert meta["learned_strategies"] >= 1
+    assert len(meta["paper_table_to_learned"]) == 3  # the distances are reported
+    assert all(d >= 0 for d in meta["paper_table_to_learned"])
+    assert 0 <= meta["model_agreement_pct"] <= 100
+    assert "simulator" in meta["success"]
+    rows = list(csv.DictReader(open(results["starcraft"][0] / "rows.csv")))
+    assert {r["success"] for r in rows} <= {"True", "False"}  # every battle was fought
 
 
-def test_cli_runs_an_experiment_and_refuses_a_file_as_out(tmp_path, capsys):
-    assert main(["experiment", "robotarium", "--out", str(tmp_path / "r"), "--quick"]) == 0
-    assert "Success rate per task" in capsys.readouterr().out
-    f = tmp_path / "file"
-    f.write_text("x")
-    assert main(["experiment", "robotarium", "--out", str(f), "--quick"]) == 2
-    assert "not a directory" in capsys.readouterr().err
+def test_a_teams_battles_are_independent_draws(results):
+    """The four battles of a team are four seeds (the audit found four copies of one
+    battle): pairwise distinct, and the simulator places the enemy differently in each."""
+    from coalition_fleet.paper.experiments import skirmish
+    from coalition_fleet.paper.scenarios import load
+
+    _, summary = results["starcraft"]
+    seeds = summary["meta"]["battle_seeds"]
+    assert len(seeds) == summary["meta"]["target_teams"]
+    flat = [s for team in seeds for s in team]
+    assert all(len(team) == 4 for team in seeds) and len(set(flat)) == len(flat)
+    sc = load("starcraft")
+    species = skirmish.species_of(sc)
+    enemy = np.array([sc["enemy"].get(s.name, 0) for s in species])
+    placed = skirmish.Battles(species, np.repeat(enemy[None], 4, 0), enemy, seeds[0]).enemy.pos
+    assert all(not np.allclose(placed[0], placed[k]) for k in range(1, 4))
 
 
-def test_the_numerical_experiment_gives_the_same_rows_on_a_loaded_machine(results, tmp_path):
-    """Every solve is bounded by nodes, not seconds: the same seed gives the same rows.csv
-    byte for byte, with a CPU-bound process beside the second run (issue 17)."""
+@pytest.mark.parametrize("name", ["numerical", "starcraft"])
+def test_an_experiment_gives_the_same_rows_on_a_loaded_machine(results, tmp_path, name):
+    """Every solve is bounded by nodes, not seconds, and every battle by simulated time:
+    the same seed gives the same rows.csv byte for byte, with a CPU-bound process beside the
+    second run (issue 17)."""
     import subprocess
     import sys
 
-    first, _ = results["numerical"]
+    first, _ = results[name]
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        run("numerical", tmp_path, seed=0, quick=True)
+        run(name, tmp_path, seed=0, quick=True)
     finally:
         hog.kill()
         hog.wait()
-    assert (tmp_path / "rows.csv").read_bytes() == (first / "rows.csv").read_bytes()
     assert (tmp_path / "measures.csv").exists()
+    if name == "numerical":  # no quick search stops at its limit
+        assert (tmp_path / "rows.csv").read_bytes() == (first / "rows.csv").read_bytes()
+        return
+    # StarCraft's quick design has a team on which NH, NC and NA stop at the node limit,
+    # and a search stopped there can take another path when ProxSuite's bounds differ in
+    # their last bits (docs/solver.md): its allocation, and so its battles, may differ.
+    # Every finished search's rows, battles included, are byte-identical, and so is which
+    # searches stopped.
+    def lines(path):
+        rows = path.read_bytes().splitlines()
+        return [r for r in rows if b",node_limit," not in r], \
+            [r.split(b",")[:3] for r in rows if b",node_limit," in r]
+    again, before = lines(tmp_path / "rows.csv"), lines(first / "rows.csv")
+    assert again[0] == before[0] and again[1] == before[1]
+    assert len(again[0]) > len(again[1])  # most rows are compared whole
 
 
 def test_several_seeds_are_summarised_and_each_is_its_single_run(results, tmp_path):

@@ -121,14 +121,17 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                 node_limit: int, bc: B.BehaviouralCloning | None = None,
                 judge: Callable[[np.ndarray, np.ndarray, np.ndarray, int], list[bool]] | None
                 = None,
+                judge_all: Callable[[list[tuple[np.ndarray, int]]], list[list[bool]]]
+                | None = None,
                 label: str = "") -> list[Row]:
     """Every method on every team; rows scored against the reference strategies, and
     against `strategies` (the learned ones, the paper's reference).
 
     The (method, team) calls run where `engine` says (a process per CPU by default, a Dask
     cluster if given), each timed where it runs; `judge(X, Q, N, j)` gives each task's success
-    where the experiment has an outcome model, and peak memory is traced in this process on
-    the first teams.
+    where the experiment has an outcome model (or `judge_all`, given every (X, j) at once,
+    for a simulator that runs them as one batch), and peak memory is traced in this process
+    on the first teams.
     """
     ctx = Context(len(tasks), strategies, demonstrated, node_limit, bc)
     seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
@@ -143,8 +146,11 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,
                                                                     seeds[m, j]))[1]
                     for j, (Q, N) in enumerate(teams[:MEMORY_TEAMS])) for m in methods}
-    for (m, j), out in zip(keys, outcomes):
+    batch = judge_all([(out.X, j) for (_, j), out in zip(keys, outcomes)]) \
+        if judge_all is not None else None
+    for c, ((m, j), out) in enumerate(zip(keys, outcomes)):
         Q, N = teams[j]
-        success = judge(out.X, Q, N, j) if judge is not None else None
+        success = judge(out.X, Q, N, j) if judge is not None else \
+            (batch[c] if batch is not None else None)
         rows += rows_for(j, m, tasks, out, peaks[m], Q, N, reference, strategies, success)
     return rows

@@ -1,35 +1,59 @@
-"""The paper's "Evaluation on StarCraft II", with battles decided by `combat.py` (a model).
+"""The paper's "Evaluation on StarCraft II", with battles fought in a unit-level simulator
+(`skirmish.py`: a simulator of units with the paper's traits, not the game).
 
-Species traits are the paper's table (Zealot, Stalker, Marine, Marauder, Roach) with the
-cooldown inverted (attacks per second add up over a coalition) and speed thresholded at 4 to
-a binary trait.  Nine demonstrations of three strategies for a battle against 10 Stalkers
-and 15 Zealots are built so that their means are the paper's inferred-strategies table:
-15 Stalkers with 13–14 Zealots; 44–45 Marines; 20–22 Zealots with 9 Marauders.  Ten target
-teams each hold three to five of the five species, so Roach, never demonstrated, appears in
-some.  Four concurrent battles share those strategies.  BC is left out, as in the paper (its
-input cannot change species).
+- **Species** are the paper's table (Zealot, Stalker, Marine, Marauder, Roach).  The
+  methods see the paper's transform of it: cooldown inverted (attacks per second add up
+  over a coalition), speed thresholded at 4 to a binary trait.  The simulator uses the raw
+  table.
+- **Demonstrations are searched for, not derived from the paper's table.**  For each
+  species mix the paper demonstrated (Stalkers with Zealots; Marines; Zealots with
+  Marauders), three experts each find the smallest coalition of that mix that wins a
+  majority of their own `DEMO_BATTLES` seeded battles against the enemy (10 Stalkers and 15
+  Zealots).  An expert of a two-species mix first draws the share of the first species
+  (uniform in `SHARE`); the count is found by bisection (`smallest_winning`).  The expert's
+  team holds the coalition plus a few spare units.  Learning is then judged on how close
+  it comes to the paper's inferred-strategies table, which it never sees.
+- **Ten target teams** each hold three to five of the five species (10–50 units each), so
+  Roach, never demonstrated, appears in some.  Each team's coalitions fight four battles,
+  each from its own seed: the enemy's placement and everything else that is drawn differs
+  from battle to battle, and every method meets the same four battles of a team.
+- **Success** of a (team, battle) pair: the coalition a method sent to that battle wipes
+  the enemy out within `skirmish.MAX_S` and keeps at least one unit, in the simulator.  A
+  method that sends nobody loses.
+- The pooled Lanchester model (`combat.py`) judges the same coalitions alongside, as a
+  fast check: the summary gives how often it agrees with the simulator.
+
+BC is left out, as in the paper (its input cannot change species).
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from coalition_fleet.paper.experiments import report
-from coalition_fleet.paper.experiments.combat import Army, fight
+from coalition_fleet.paper.experiments import combat, report, skirmish
 from coalition_fleet.paper.experiments.common import Demonstrations, learned_strategies, run_methods
 from coalition_fleet.paper.scenarios import load
 
 METHODS = ("ours", "NH", "NC", "NA", "RA")
 DEMO_SPECIES = ("zealot", "stalker", "marine", "marauder")
-# The nine demonstrated coalitions, three per strategy (species -> count).
-DEMONSTRATED = (
+MIXES = (("stalker", "zealot"), ("marine",), ("zealot", "marauder"))  # the paper's mixes
+EXPERTS = 3  # demonstrations per mix, as in the paper
+DEMO_BATTLES = 5  # an expert's battles; a coalition is a winner if it wins a majority
+SHARE = (0.25, 0.75)  # the first species' share of a two-species coalition
+MAX_UNITS = 256  # the largest coalition the search considers
+BATTLES = 4
+# The paper's nine demonstrations (species -> count); their means are its inferred table.
+# Not used to learn: the simulator's verdict on them is reported, and the bundled demo log
+# (examples/make_demo_logs.py) carries them.
+PAPER_COALITIONS = (
     [{"stalker": 15, "zealot": z} for z in (13, 14, 14)]
     + [{"marine": n} for n in (44, 45, 45)]
     + [{"zealot": z, "marauder": 9} for z in (20, 21, 22)]
 )
-BATTLES = 4
 
 
 def model_traits(raw: np.ndarray) -> np.ndarray:
@@ -40,29 +64,93 @@ def model_traits(raw: np.ndarray) -> np.ndarray:
     return t
 
 
+@dataclass(frozen=True)
+class Expert:
+    """One demonstration's search: a species mix, the first species' share, the battles."""
+
+    mix: tuple[str, ...]
+    share: float
+    seeds: tuple[int, ...]
+
+    def coalition(self, n: int) -> dict[str, int]:
+        """n units of the mix: the first species' share of them (at least one of each)."""
+        if len(self.mix) == 1 or n < 2:
+            return {self.mix[0]: n}
+        first = int(np.clip(round(self.share * n), 1, n - 1))
+        return {self.mix[0]: first, self.mix[1]: n - first}
+
+
+def counts(coalition: dict[str, int], names: list[str]) -> np.ndarray:
+    return np.array([coalition.get(s, 0) for s in names], np.int64)
+
+
+def smallest_winning(experts: list[Expert], species: list[skirmish.Species],
+                     enemy: np.ndarray) -> list[int]:
+    """Per expert, the size n at which its coalition wins a majority of its battles while
+    n − 1 does not, found by bisection on [0, MAX_UNITS] (the smallest such size if winning
+    is monotone in size).  All experts bisect in lockstep, so each round's battles run as
+    one batch."""
+    names = [s.name for s in species]
+    k = len(experts[0].seeds)
+
+    def winners(sizes: list[int]) -> np.ndarray:
+        ours = np.array([counts(e.coalition(n), names) for e, n in zip(experts, sizes)
+                         for _ in range(k)])
+        seeds = [s for e in experts for s in e.seeds]
+        won = skirmish.fight(species, ours, enemy, seeds).won.reshape(len(experts), k)
+        return won.sum(axis=1) > k / 2
+
+    lo, hi = np.zeros(len(experts), int), np.full(len(experts), MAX_UNITS)
+    if not winners(hi.tolist()).all():
+        raise RuntimeError(f"a mix does not win with {MAX_UNITS} units")
+    while (hi - lo > 1).any():
+        mid = (lo + hi) // 2
+        won = winners(mid.tolist())
+        open_ = hi - lo > 1
+        hi = np.where(open_ & won, mid, hi)
+        lo = np.where(open_ & ~won, mid, lo)
+    return hi.tolist()
+
+
+def distances(table: np.ndarray, learned: np.ndarray) -> list[float]:
+    """Per strategy of the paper's table, its distance to the nearest learned strategy,
+    relative to its norm: ‖ŷ^r − ŷ‖ / ‖ŷ^r‖."""
+    return [float(np.min(np.linalg.norm(learned - y, axis=1)) / np.linalg.norm(y))
+            for y in table]
+
+
 def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     rng = np.random.default_rng([seed, 3])
     sc = load("starcraft")
     names = list(sc["species"])
+    species = skirmish.species_of(sc)
     raw = np.array([sc["species"][s] for s in names], float)
     traits = tuple(f"{t}_per_s" if t == "cooldown_s" else ("fast" if t == "speed" else t)
                    for t in sc["traits"])
-    enemy_counts = np.array([sc["enemy"].get(s, 0) for s in names])
-    enemy = Army(enemy_counts, raw)
+    enemy = counts(sc["enemy"], names)
     table = np.array(sc["inferred_strategies"]["strategies"], float)
+    t_sim = time.perf_counter()
 
-    # demonstrations: the expert's team holds the coalition plus a few spare units
+    # demonstrations: coalitions found to win in the simulator
+    experts = [Expert(mix, float(rng.uniform(*SHARE)) if len(mix) > 1 else 1.0,
+                      tuple(int(s) for s in rng.integers(2**62, size=DEMO_BATTLES)))
+               for mix in MIXES for _ in range(EXPERTS)]
+    sizes = smallest_winning(experts, species, enemy)
+    found = [e.coalition(n) for e, n in zip(experts, sizes)]
     idx = [names.index(s) for s in DEMO_SPECIES]
     Qd = model_traits(raw[idx])
     teams, Xs = [], []
-    for coalition in DEMONSTRATED:
-        x = np.array([coalition.get(s, 0) for s in DEMO_SPECIES], np.int64)
+    for coalition in found:
+        x = counts(coalition, list(DEMO_SPECIES))
         teams.append((Qd, x + rng.integers(0, 6, size=len(x))))
         Xs.append(x[None, :])
     demos = Demonstrations(DEMO_SPECIES, traits, ("battle",), teams, Xs, [])
     learned, k = learned_strategies(demos)
-    demo_wins = [fight(Army(np.array([c.get(s, 0) for s in names]), raw), enemy).won
-                 for c in DEMONSTRATED]
+    paper_seeds = [int(s) for s in rng.integers(2**62, size=DEMO_BATTLES)]
+    paper = skirmish.fight(species, np.repeat([counts(c, names) for c in PAPER_COALITIONS],
+                                              DEMO_BATTLES, axis=0), enemy,
+                           paper_seeds * len(PAPER_COALITIONS)).won.reshape(-1, DEMO_BATTLES)
+    t_sim = time.perf_counter() - t_sim
 
     tasks = [f"battle_{b + 1}" for b in range(BATTLES)]
     strategies = learned * BATTLES
@@ -75,26 +163,73 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
         members.append(present)
         targets.append((model_traits(raw[present]),
                         rng.integers(10, 51, size=len(present)).astype(np.int64)))
-    member_of = {id(Q): present for (Q, _), present in zip(targets, members)}
+    # battle b of team j: one seed, the same for every method (the enemy is placed alike)
+    battle_seeds = rng.integers(2**62, size=(n_teams, BATTLES))
+    verdicts = {}
 
-    def judge(X, Q, N, _team):
-        present = member_of[id(Q)]
-        wins = []
-        for m in range(len(tasks)):
-            counts = np.zeros(len(names), np.int64)
-            counts[present] = X[m]
-            wins.append(fight(Army(counts, raw), enemy).won)
-        return wins
+    def judge_all(cases: list[tuple[np.ndarray, int]]) -> list[list[bool]]:
+        """Every (allocation, team) of every method, in one batch of battles."""
+        nonlocal t_sim
+        t0 = time.perf_counter()
+        ours = np.zeros((len(cases) * BATTLES, len(names)), np.int64)
+        for c, (X, j) in enumerate(cases):
+            ours[c * BATTLES:(c + 1) * BATTLES][:, members[j]] = X
+        seeds = [int(battle_seeds[j, b]) for _, j in cases for b in range(BATTLES)]
+        won = skirmish.fight(species, ours, enemy, seeds).won
+        model = np.array([combat.fight(combat.Army(o, raw), combat.Army(enemy, raw)).won
+                          for o in ours])
+        verdicts["simulator"], verdicts["model"] = won, model
+        t_sim += time.perf_counter() - t0
+        return won.reshape(len(cases), BATTLES).tolist()
 
     rows = run_methods(METHODS, targets, tasks, reference, strategies, demonstrated, rng,
-                       node_limit=2000 if quick else 20_000, judge=judge, label="starcraft")
-    learned_vs_table = [float(np.min(np.linalg.norm(table - y, axis=1) / np.linalg.norm(y)))
-                        for y in learned[0]]
-    meta = {"battles": BATTLES, "target_teams": n_teams, "demonstrations": len(DEMONSTRATED),
+                       node_limit=2000 if quick else 20_000, judge_all=judge_all,
+                       label="starcraft")
+    sim, model = verdicts["simulator"], verdicts["model"]
+    model_demo = [combat.fight(combat.Army(counts(c, names), raw),
+                               combat.Army(enemy, raw)).won for c in found]
+    meta = {"battles": BATTLES, "target_teams": n_teams,
+            "success": "the coalition wipes out the enemy (10 Stalkers, 15 Zealots) within "
+                       f"{skirmish.MAX_S:.0f} s of simulated battle and keeps a unit, in the "
+                       "unit-level simulator (skirmish.py); each (team, battle) its own seed",
+            "demonstrations": len(found),
+            "demonstration_search": {
+                "experts": [{**asdict(e), "seeds": len(e.seeds), "coalition": c}
+                            for e, c in zip(experts, found)],
+                "battles_per_expert": DEMO_BATTLES, "max_units": MAX_UNITS},
             "learned_strategies": k["battle"],
-            "learned_vs_paper_table_rel_error": learned_vs_table,
-            "demonstrated_coalitions_winning_in_model": int(sum(demo_wins)),
+            "learned": [[round(float(v), 2) for v in y] for y in learned[0]],
+            "paper_table_to_learned": distances(table, learned[0]),
+            "paper_coalitions_wins_of_5": [int(w.sum()) for w in paper],
+            "model_agreement_pct": float(100.0 * np.mean(sim == model)),
+            "model_wins_demonstrations": int(sum(model_demo)),
+            "simulator_battles": int(len(sim)),
+            "simulator_wins": int(sim.sum()), "model_wins": int(model.sum()),
+            "battle_seeds": battle_seeds.tolist(),
             "teams": [{names[s]: int(n) for s, n in zip(p, N)} for p, (_, N) in
                       zip(members, targets)],
             "seed": seed, "quick": quick}
-    return report.write(out, "starcraft", rows, METHODS, meta)
+    summary = report.write(out, "starcraft", rows, METHODS, meta)
+    summary["simulator_seconds"] = t_sim  # machine-dependent: summary.json only
+    lines = ["", "## Demonstrations found in the simulator", "",
+             f"Each expert's coalition is the smallest of its mix (and share) that wins a "
+             f"majority of its {DEMO_BATTLES} battles.", "",
+             "| mix | first species' share | coalition |", "|---|---|---|"]
+    lines += [f"| {' + '.join(e.mix)} | {e.share:.2f} | "
+              + ", ".join(f"{n} {s}" for s, n in c.items()) + " |"
+              for e, c in zip(experts, found)]
+    lines += ["", f"Learned {k['battle']} strategies.  Each strategy of the paper's table, "
+              "distance to the nearest learned one relative to its norm: "
+              + ", ".join(f"{v:.3f}" for v in meta["paper_table_to_learned"]) + ".",
+              "", "The paper's nine demonstrated coalitions, wins of 5 in the simulator: "
+              + ", ".join(f"{' + '.join(f'{n} {s}' for s, n in c.items())}: {w}"
+                          for c, w in zip(PAPER_COALITIONS, meta["paper_coalitions_wins_of_5"]))
+              + ".", "",
+              f"The pooled Lanchester model (combat.py) agrees with the simulator on "
+              f"{meta['model_agreement_pct']:.1f} % of the {len(sim)} judged battles "
+              f"(simulator wins {int(sim.sum())}, model wins {int(model.sum())}); it calls "
+              f"{sum(model_demo)} of the {len(found)} demonstrations wins."]
+    with open(out / "summary.md", "a") as f:
+        f.write("\n".join(lines) + "\n")
+    report.save_json(out, summary)
+    return summary
