@@ -167,10 +167,12 @@ def test_several_seeds_are_summarised_and_each_is_its_single_run(results, tmp_pa
             assert len(per) == 2 and e[k]["min"] == min(per) and e[k]["max"] == max(per), (m, k)
             summary = json.loads((tmp_path / "seed-1" / "summary.json").read_text())
             assert per[1] == summary["methods"][m][k]["median"]
+        assert e["sr"]["per_seed"][1] == summary["methods"][m]["sr"]  # an outcome: SR too
     for other, per in agg["ours_vs"].items():
         assert 0 <= per["e_min"]["significant"] <= per["e_min"]["of"] <= 2, other
     md = (tmp_path / "seeds.md").read_text()
     assert "2 seeds (0–1)" in md and "Against the inferred (learned) strategies" in md
+    assert "| SR (%) |" in md
     with pytest.raises(SystemExit) as refused:  # argparse: at least 1
         main(["experiment", "robotarium", "--out", str(tmp_path / "x"), "--seeds", "0"])
     assert refused.value.code == 2

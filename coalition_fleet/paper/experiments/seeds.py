@@ -33,6 +33,10 @@ def across(summaries: dict[int, dict]) -> dict:
             meds = np.array([summaries[s]["methods"][m][k]["median"] for s in seeds])
             entry[k] = {"median": float(np.median(meds)), "min": float(meds.min()),
                         "max": float(meds.max()), "per_seed": meds.tolist()}
+        srs = [summaries[s]["methods"][m].get("sr") for s in seeds]
+        if all(v is not None for v in srs):  # experiments with an outcome: the success rate
+            entry["sr"] = {"median": float(np.median(srs)), "min": float(min(srs)),
+                           "max": float(max(srs)), "per_seed": srs}
         entry["limit_teams"] = [summaries[s]["methods"][m]["limit_teams"] for s in seeds]
         out["methods"][m] = entry
     if "ours" in methods:
@@ -52,15 +56,19 @@ def across(summaries: dict[int, dict]) -> dict:
 def markdown(name: str, agg: dict) -> str:
     seeds = agg["seeds"]
     lines = [f"# Experiment: {name}, {len(seeds)} seeds ({seeds[0]}–{seeds[-1]})", "",
-             "Each cell: the median over seeds of the per-seed medians (%), and their range. "
+             "Each cell: the median over seeds of the per-seed medians (%), and their range "
+             "(SR: of the per-seed success rates). "
              "Each seed's own tables are in `seed-<k>/summary.md`.", ""]
-    for title, keys in (("Against the planted (true) strategies", METRICS),
-                        ("Against the inferred (learned) strategies", INFERRED)):
-        lines += [f"## {title}", "", "| method | " + " | ".join(LABELS[k] for k in keys)
-                  + " | teams stopped at the limit, per seed |", "|" + "---|" * (len(keys) + 2)]
+    # the success rate (one number per seed, not a median) beside the first table's errors
+    sr = ("sr",) if agg["methods"] and all("sr" in e for e in agg["methods"].values()) else ()
+    for title, keys, shown in (("Against the planted (true) strategies", METRICS, METRICS + sr),
+                               ("Against the inferred (learned) strategies", INFERRED,
+                                INFERRED)):
+        lines += [f"## {title}", "", "| method | " + " | ".join(LABELS[k] for k in shown)
+                  + " | teams stopped at the limit, per seed |", "|" + "---|" * (len(shown) + 2)]
         for m, e in agg["methods"].items():
             lines.append(f"| {m} | " + " | ".join(
-                f"{e[k]['median']:.2f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]" for k in keys)
+                f"{e[k]['median']:.2f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]" for k in shown)
                 + f" | {', '.join(map(str, e['limit_teams']))} |")
         if agg["ours_vs"]:
             lines += ["", f"Ours against each method (Dunn, BH-adjusted): the range of p over "

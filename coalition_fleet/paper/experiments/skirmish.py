@@ -26,9 +26,10 @@ start, when their weapons are ready) makes one battle differ from the next.
 
 1. *Targets.*  A unit not yet in reach of its target picks again, and so does one whose
    target died: the nearest enemy that is not already doomed, i.e. whose shields and health
-   are less than one attack of every unit that is locked on it and in reach (the nearest of
-   all, if every enemy is doomed).  Ties are broken by seeded noise.  A unit in reach keeps
-   its target until it dies.
+   exceed one attack of every unit committed to it (locked on it and in reach, or picked
+   earlier this step by a nearer unit; `_choose`), or the nearest of all if every enemy is
+   doomed.  Ties are broken by seeded noise.  A unit in reach keeps its target until it
+   dies.
 2. *Movement.*  A unit out of reach of its target moves toward it at its speed, and stops
    in reach.
 3. *Attacks.*  A unit in reach whose weapon is ready attacks, and its weapon's cooldown
