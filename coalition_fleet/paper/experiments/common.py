@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -111,6 +111,16 @@ def call_method(method: str, Q, N, ctx: Context, seed: int) -> B.Outcome:
     raise ValueError(f"unknown method {method!r}")
 
 
+def canonical(out: B.Outcome) -> B.Outcome:
+    """The outcome with its tasks' coalitions in lexicographic order of their counts (and
+    what the method pursued per task reordered alike): for tasks that are copies of one."""
+    order = np.lexsort(out.X.T[::-1])
+    return replace(out, X=out.X[order],
+                   strategy=None if out.strategy is None else out.strategy[order],
+                   requirements=None if out.requirements is None else
+                   [out.requirements[i] for i in order])
+
+
 def _job(args) -> B.Outcome:
     return call_method(*args)
 
@@ -123,7 +133,7 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
                 = None,
                 judge_all: Callable[[list[tuple[np.ndarray, int]]], list[list[bool]]]
                 | None = None,
-                label: str = "") -> list[Row]:
+                interchangeable: bool = False, label: str = "") -> list[Row]:
     """Every method on every team; rows scored against the reference strategies, and
     against `strategies` (the learned ones, the paper's reference).
 
@@ -132,6 +142,12 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     where the experiment has an outcome model (or `judge_all`, given every (X, j) at once,
     for a simulator that runs them as one batch), and peak memory is traced in this process
     on the first teams.
+
+    `interchangeable`: the tasks are copies of one task (StarCraft's battles), so which copy
+    a coalition goes to is arbitrary, and an exact solver may break that tie either way on
+    two runs (its bounds can differ in their last bits).  Each outcome's coalitions are then
+    put in one canonical order (`canonical`) before they are judged and scored, so the copy
+    a coalition meets, and the rows, are a function of the coalitions alone.
     """
     ctx = Context(len(tasks), strategies, demonstrated, node_limit, bc)
     seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
@@ -141,6 +157,8 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     with progress() as bar:
         task = bar.add_task(f"{label} methods × teams", total=len(jobs))
         outcomes = list(engine.map_ordered(_job, jobs, lambda: bar.advance(task)))
+    if interchangeable:
+        outcomes = [canonical(out) for out in outcomes]
     # memory is traced on a rerun of the first teams only: tracing slows Python down several
     # times, so the timed runs are untraced
     peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,

@@ -184,7 +184,7 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
 
     rows = run_methods(METHODS, targets, tasks, reference, strategies, demonstrated, rng,
                        node_limit=2000 if quick else 20_000, judge_all=judge_all,
-                       label="starcraft")
+                       interchangeable=True, label="starcraft")
     sim, model = verdicts["simulator"], verdicts["model"]
     model_demo = [combat.fight(combat.Army(counts(c, names), raw),
                                combat.Army(enemy, raw)).won for c in found]
