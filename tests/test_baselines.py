@@ -81,3 +81,21 @@ def test_combat_model_follows_the_square_law_and_the_papers_demonstrations():
     assert t[zealots, 7] == pytest.approx(1 / 0.86)  # cooldown inverted
     # 21 Zealots + 9 Marauders aggregate to the paper's strategy 3
     assert s3 @ t == pytest.approx(np.array(sc["inferred_strategies"]["strategies"][2]), rel=1e-3)
+
+
+def test_copies_of_one_task_get_their_coalitions_in_one_order_whatever_the_solver_gave():
+    """StarCraft's four battles are copies of one task: an outcome and any permutation of
+    its tasks become the same outcome, what each task pursued moving with its coalition."""
+    from coalition_fleet.paper.experiments.common import canonical
+
+    X = np.array([[3, 1], [0, 5], [3, 0], [0, 4]])
+    reqs = [np.full((1, 2), k) for k in range(4)]
+    out = B.Outcome(X, 0.0, strategy=np.arange(4), requirements=reqs)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        p = rng.permutation(4)
+        c = canonical(B.Outcome(X[p], 0.0, strategy=p, requirements=[reqs[i] for i in p]))
+        assert np.array_equal(c.X, canonical(out).X)
+        assert np.array_equal(c.X, [[0, 4], [0, 5], [3, 0], [3, 1]])
+        for row, s, r in zip(c.X, c.strategy, c.requirements):
+            assert np.array_equal(row, X[s]) and r[0, 0] == s  # pursued what it pursued
