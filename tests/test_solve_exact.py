@@ -97,6 +97,67 @@ def test_auto_is_algorithm_1(inst):
     assert res.status == "optimal"
 
 
+@st.composite
+def pair_problems(draw):
+    S = draw(st.integers(1, 4))
+    U = draw(st.integers(1, 3))
+    value = st.integers(0, 5).map(float) | st.floats(0, 5, allow_nan=False).map(
+        lambda v: round(v, 2))
+    Q = np.array(draw(st.lists(st.lists(value, min_size=U, max_size=U), min_size=S,
+                               max_size=S)))
+    N = np.array(draw(st.lists(st.integers(0, 4), min_size=S, max_size=S)))
+    y = np.array(draw(st.lists(value.map(lambda v: 3 * v), min_size=U, max_size=U)))
+    start = np.array([draw(st.integers(0, int(n))) for n in N])
+    return Q, N, y, start
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pair_problems(), st.booleans())
+def test_pair_enumeration_is_exact(problem, strict):
+    """A pair's optimum by enumeration (refined pairs of small teams) is brute force's, with
+    or without the value of a feasible point to narrow the points it scores."""
+    from coalition_fleet.allocation.enumeration import PairEnumerator
+
+    Q, N, y, start = problem
+    ftol = 1e-9 * max(1.0, float(Q.max(initial=0.0)), float(y.max(initial=0.0)))
+    expected = brute_force(Q, N, [y[None, :]], strict)[0]
+    enum = PairEnumerator(Q, N, strict, ftol)
+    d = y - start @ Q
+    ub = np.inf if strict and (d > ftol).any() else float(d @ d)
+    for bound in (np.inf, ub):
+        value, X = enum.solve(y, bound)
+        if np.isinf(expected):
+            assert np.isinf(value) and X is None
+            continue
+        assert _close(value, expected), (value, expected)
+        d = y - X[0] @ Q
+        assert (X >= 0).all() and (X[0] <= N).all() and _close(float(d @ d), value)
+        assert not strict or (d <= ftol).all()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["strict", "relaxed"]))
+def test_matches_brute_force_with_many_strategies(seed, mode):
+    """Tasks with enough strategies that their pairs are refined (by enumeration)."""
+    from coalition_fleet.allocation.solver import SCREEN_FROM
+
+    rng = np.random.default_rng(seed)
+    S, U, M = int(rng.integers(2, 4)), int(rng.integers(1, 4)), int(rng.integers(1, 3))
+    Q = rng.integers(0, 4, (S, U)).astype(float)
+    N = rng.integers(0, 4, S)
+    Y = [np.round(rng.random((SCREEN_FROM + int(rng.integers(0, 4)), U)) * 6, 1)
+         for _ in range(M)]
+    strict = mode == "strict"
+    res = allocate(Q, N, Y, mode=mode, time_limit_s=60)
+    expected, _ = brute_force(Q, N, Y, strict)
+    if np.isinf(expected):
+        assert res.status == "infeasible"
+        return
+    assert res.status == "optimal" and _close(res.objective, expected), (res.objective,
+                                                                          expected)
+    _check_allocation(res, Q, N, Y, strict)
+
+
 def _scip_agrees(inst, strict):
     ours = allocate(inst.Q, inst.N, inst.Y, mode="strict" if strict else "relaxed",
                     time_limit_s=120)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coalition_fleet.allocation.enumeration import PairEnumerator
 from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
 from coalition_fleet.allocation.limits import check_problem
 from coalition_fleet.allocation.relaxation import (
@@ -45,6 +46,11 @@ INT_TOL = 1e-6
 # proving a pair's optimum can take thousands of nodes, which the joint tree does better.
 PAIR_NODES = 64
 SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
+# Refined pairs of teams whose mesh is small are solved exactly by enumeration
+# (enumeration.py) instead of by a tree: na240's pair refinement cost 120–890 ms a team in
+# trees, 20–150 ms so.  Their roots stay QPs: enumerating every pair cost more than its QP
+# root and, on the paper's design, saved 4 % of the nodes at 11 % more time.
+ENUMERATE = True
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
@@ -614,6 +620,35 @@ class _PairRoot:
         return _TreeResult(self.best_X, self.best, bound, 1, self.qp_solves, complete)
 
 
+class _PairExact:
+    """A (task, strategy) pair solved to optimality by enumeration (`enumeration.py`).
+
+    Where the team's mesh is small this replaces a refined pair's tree: one enumeration
+    costs about as much as one or two of the tree's nodes and proves the optimum, where the
+    tree, flat along Qᵀ's kernel, took tens of nodes and often stopped at `PAIR_NODES` with
+    a bound only.  Counted as one node.  Same interface as `_PairRoot`; `ub` is the value of
+    the root's point, which limits the points the enumeration scores.
+    """
+
+    def __init__(self, enum: PairEnumerator, y: np.ndarray, work: _Work, stop,
+                 ub: float = np.inf) -> None:
+        self.enum, self.y, self.work, self.stop = enum, y, work, stop
+        self.ub = ub  # the value of a point the pair already has (its root's), if any
+        self.best_X: np.ndarray | None = None
+        self.best = np.inf
+        self.nodes = self.qp_solves = 0
+        self.solution = None
+
+    def run(self, max_nodes: float = 1, force_root: bool = False, **_) -> _TreeResult:
+        if not self.nodes:
+            if self.work.past(self.stop) and not force_root:
+                return _TreeResult(None, np.inf, 0.0, 0, 0, False)
+            self.nodes = 1
+            self.work.nodes += 1
+            self.best, self.best_X = self.enum.solve(self.y[0], self.ub)
+        return _TreeResult(self.best_X, self.best, self.best, self.nodes, 0, True)
+
+
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
                    limit: int = 1000, expand: int = 50_000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
@@ -682,9 +717,14 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     # which starts from the root's solution: at 240 strategies a task most pairs never are.
     pairs: dict[tuple[int, int], _PairRoot] = {}
     trees: dict[tuple[int, int], _Tree] = {}
+    exact: dict[tuple[int, int], _PairExact] = {}  # refined pairs solved by enumeration
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     full = (work.deadline, work.node_limit)
     stop = full if give_up is None else give_up  # pairs refine no later than this
+    # Small teams: a pair that is refined is solved exactly by enumeration, in place of a tree
+    # (the enumerator is built on the first refinement: most teams of few strategies have none)
+    enumerate_pairs = ENUMERATE and PairEnumerator.fits(N)
+    enum: PairEnumerator | None = None
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
@@ -697,8 +737,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
 
     def advance(key, **limits) -> None:
-        res = (trees[key] if key in trees else pairs[key]).run(**limits)
-        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if key in trees else res.bound
+        res = (trees[key] if key in trees else exact[key] if key in exact
+               else pairs[key]).run(**limits)
+        refined = key in trees or key in exact
+        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if refined else res.bound
         done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
@@ -765,6 +807,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
+        if enumerate_pairs:  # solved outright, in place of a tree
+            if enum is None:
+                enum = PairEnumerator(Q, N, strict, ftol)
+            exact[m, r] = _PairExact(enum, Y[m][r:r + 1], work, stop, pairs[m, r].best)
+            advance((m, r), force_root=True)
+            if exact[m, r].best < np.inf:
+                best_r = [int(np.argmin(p)) for p in lb]
+                tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
+            continue
         refined = pair_tree((m, r))
         before = refined.nodes
         advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
@@ -775,7 +826,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         if done[m][r] or refined.best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
-    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values()])
+    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values(), *exact.values()])
     qps = sum(t.qp_solves for t in [*pairs.values(), *trees.values()])
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
