@@ -65,6 +65,57 @@ def test_matches_brute_force(inst, mode):
     _check_allocation(res, Q, N, Y, strict)
 
 
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances(), st.sampled_from(["strict", "relaxed"]))
+def test_matches_brute_force_with_the_coupling_dual(inst, mode):
+    """The Lagrangian bound on Σ_m x_m ≤ N (lagrangian.py, large teams only by default)
+    turned on for tiny teams: pruning and screening by priced pair values stay exact."""
+    from coalition_fleet.allocation import solver
+
+    Q, N, Y = inst
+    strict = mode == "strict"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(solver, "LAGRANGE_FROM", 1)
+        res = allocate(Q, N, Y, mode=mode, time_limit_s=60)
+    expected, _ = brute_force(Q, N, Y, strict)
+    if np.isinf(expected):
+        assert res.status == "infeasible" and res.X is None
+        return
+    assert res.status == "optimal" and _close(res.objective, expected), (res.objective,
+                                                                          expected)
+    assert res.bound <= res.objective + 1e-9
+    _check_allocation(res, Q, N, Y, strict)
+
+
+def test_coupling_dual_bounds_every_pattern():
+    """Σ_m a_m^{r_m} − μᵀN never exceeds a pattern's integer optimum (brute force per
+    pattern, the priced table after the multiplier steps)."""
+    import itertools
+
+    from coalition_fleet.allocation.lagrangian import CouplingDual
+
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        S, U, M = 3, 2, 3
+        Q = rng.integers(0, 4, (S, U)).astype(float)
+        N = rng.integers(1, 4, S)
+        Y = [np.round(rng.random((2, U)) * 8, 1) for _ in range(M)]
+        for strict in (False, True):
+            ok = [np.ones(2, bool) for _ in range(M)]
+            if strict:
+                ok = [(Ym <= N @ Q + 1e-9).all(axis=1) for Ym in Y]
+                if not all(o.any() for o in ok):
+                    continue
+            dual = CouplingDual(Q, N, Y, strict, 1e-9, ok)
+            dual.ascend(np.inf, steps=20)
+            for pattern in itertools.product(range(2), repeat=M):
+                if not all(ok[m][r] for m, r in enumerate(pattern)):
+                    continue
+                opt = brute_force(Q, N, [Y[m][r:r + 1] for m, r in enumerate(pattern)],
+                                  strict)[0]
+                assert dual.pattern(pattern, ok) <= opt + 1e-7 * max(1.0, opt)
+
+
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tiny_instances(), st.sampled_from(["strict", "relaxed"]))
 def test_two_cores_race_to_the_same_optimum(inst, mode):
@@ -243,6 +294,20 @@ def test_node_limit_gives_the_same_answer_every_time():
     assert runs[0].bound == pytest.approx(runs[1].bound, rel=1e-9)
     assert np.array_equal(runs[0].X, runs[1].X)
     assert runs[0].bound <= runs[0].objective
+
+
+def test_node_limit_with_the_coupling_dual_gives_the_same_answer_every_time():
+    """Past the pairs, a fleet-scale search runs the multiplier steps (a node each) and
+    then its tree: still a function of the input."""
+    inst = numerical_design(np.random.default_rng(7), 1, S=10, U=6, M=8, P=5, n_min=20,
+                            n_max=100)[0]
+    runs = [allocate(inst.Q, inst.N, inst.Y, mode="strict", node_limit=140, time_limit_s=None)
+            for _ in range(2)]
+    assert runs[0].status == "node_limit"
+    assert runs[0].nodes == runs[1].nodes == 140
+    assert runs[0].objective == runs[1].objective
+    assert runs[0].bound == pytest.approx(runs[1].bound, rel=1e-9)
+    assert np.array_equal(runs[0].X, runs[1].X)
 
 
 def test_a_search_needs_some_limit():

@@ -30,6 +30,7 @@ import numpy as np
 
 from coalition_fleet.allocation.enumeration import PairEnumerator
 from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
+from coalition_fleet.allocation.lagrangian import CouplingDual
 from coalition_fleet.allocation.limits import check_problem
 from coalition_fleet.allocation.relaxation import (
     HullRelaxation,
@@ -65,6 +66,9 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
+# Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
+# (lagrangian.py): every pattern bounded by priced pair values, a lookup.
+LAGRANGE_FROM = 30
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -199,6 +203,7 @@ class _Tree:
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self.dual: CouplingDual | None = None  # priced pair values (large teams)
         self._root_solution = root_solution  # the root's QP, when already solved (a pair's)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
@@ -278,7 +283,10 @@ class _Tree:
         runs."""
         got = self._by_pattern.get(fixed)
         if got is None:
-            got = self._by_pattern[fixed] = (self._sep(fixed), self._shared_traits(fixed))
+            sep = self._sep(fixed)
+            if self.dual is not None:
+                sep = max(sep, self.dual.pattern(fixed, self.enabled))
+            got = self._by_pattern[fixed] = (sep, self._shared_traits(fixed))
         return got
 
     def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
@@ -446,10 +454,9 @@ class _Tree:
             # give a strategy to the free task whose cheapest strategy costs most
             m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
             children = []
-            base = sep - self.pair[m][self.enabled[m]].min()
             for r in np.flatnonzero(self.enabled[m]):
                 f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, base + self.pair[m][r], self._pattern_bounds(f)[1])
+                b = max(bound, *self._pattern_bounds(f))
                 if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
@@ -831,11 +838,30 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
+    dual = None
+    if len(Y) > 1 and len(Y) * S >= LAGRANGE_FROM and tree.best > root_bound + tol \
+            and not work.past(stop):
+        # large teams: price the robots (lagrangian.py); each multiplier step is a node
+        def halt() -> bool:
+            if work.past(stop):
+                return True
+            work.nodes += 1
+            return False
+
+        dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair])
+        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
+        nodes += dual.steps
+        qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
     if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
     mins = np.array([p.min() for p in pair])
     tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
+    if dual is not None:  # and those whose priced value cannot either
+        amin = np.array([a.min() for a in dual.table])
+        tree.enabled = [en & (a + dual.offset + (amin.sum() - amin[m]) < tree.best - tol)
+                        for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
+        tree.dual = dual
     if give_up is not None:
         tree.give_up = give_up
     res = tree.run()  # 3.
