@@ -7,14 +7,18 @@ Solved by branch-and-bound whose node relaxations are the QPs of `relaxation.py`
 Search order (docs/solver.md has the details and the measurements):
  0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program.
  1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
-    search: its optimum v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the
-    program; if the best pairs fit the team together they are optimal.  Pairs are searched
-    only as far as the incumbent makes them matter, within a node budget.
- 2. strategies whose v_m^r cannot beat the incumbent are dropped.
+    search (or, refined pairs of small teams, by enumeration: `enumeration.py`): its optimum
+    v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the program; if the
+    best pairs fit the team together they are optimal.  Pairs are searched only as far as
+    the incumbent makes them matter, within a node budget.  Large teams then price the
+    robots (`lagrangian.py`): a table of pair values under the best multipliers of
+    Σ_m x_m ≤ N found bounds every pattern by a lookup.
+ 2. strategies whose v_m^r (or priced value) cannot beat the incumbent are dropped.
  3. the joint tree gives each task a strategy (one child per strategy), then branches on
     counts (pseudo-costs).
 The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound,
-Σ_m v_m^r over its strategies and the shared-traits bound (`_Tree._shared_traits`).
+Σ_m v_m^r over its strategies, the priced pair values' sum (large teams) and the
+shared-traits bound (`_Tree._shared_traits`).
 Optimality is proved, not assumed.
 """
 
