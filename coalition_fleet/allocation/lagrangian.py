@@ -117,11 +117,12 @@ class CouplingDual:
             table.append(values)
         return total, table, used - self.N
 
-    def ascend(self, target: float, steps: int = STEPS,
+    def ascend(self, target: float, steps: int | None = None,
                stop: Callable[[], bool] | None = None) -> float:
-        """Projected subgradient steps on μ towards `target` (the incumbent's value, or
-        any value above the bound); returns the best bound.  `stop` is polled between
-        steps (the caller's limits)."""
+        """Projected subgradient steps on μ (`STEPS` unless told) towards `target` (the
+        incumbent's value, or any value above the bound); returns the best bound.  `stop` is
+        polled between steps (the caller's limits)."""
+        steps = STEPS if steps is None else steps
         mu = self.mu.copy()
         scale, quiet = 2.0, 0
         for _ in range(steps):

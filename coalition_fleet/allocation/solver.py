@@ -53,7 +53,7 @@ PAIR_NODES = 64
 SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
 # Refined pairs of teams whose mesh is small are solved exactly by enumeration
 # (enumeration.py) instead of by a tree: na240's pair refinement cost 120–890 ms a team in
-# trees, 20–150 ms so.  Their roots stay QPs: enumerating every pair cost more than its QP
+# trees, 20–160 ms so.  Their roots stay QPs: enumerating every pair cost more than its QP
 # root and, on the paper's design, saved 4 % of the nodes at 11 % more time.
 ENUMERATE = True
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
