@@ -7,14 +7,18 @@ Solved by branch-and-bound whose node relaxations are the QPs of `relaxation.py`
 Search order (docs/solver.md has the details and the measurements):
  0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program.
  1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
-    search: its optimum v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the
-    program; if the best pairs fit the team together they are optimal.  Pairs are searched
-    only as far as the incumbent makes them matter, within a node budget.
- 2. strategies whose v_m^r cannot beat the incumbent are dropped.
+    search (or, refined pairs of small teams, by enumeration: `enumeration.py`): its optimum
+    v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the program; if the
+    best pairs fit the team together they are optimal.  Pairs are searched only as far as
+    the incumbent makes them matter, within a node budget.  Large teams then price the
+    robots (`lagrangian.py`): a table of pair values under the best multipliers of
+    Σ_m x_m ≤ N found bounds every pattern by a lookup.
+ 2. strategies whose v_m^r (or priced value) cannot beat the incumbent are dropped.
  3. the joint tree gives each task a strategy (one child per strategy), then branches on
     counts (pseudo-costs).
 The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound,
-Σ_m v_m^r over its strategies and the shared-traits bound (`_Tree._shared_traits`).
+Σ_m v_m^r over its strategies, the priced pair values' sum (large teams) and the
+shared-traits bound (`_Tree._shared_traits`).
 Optimality is proved, not assumed.
 """
 
@@ -28,7 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coalition_fleet.allocation.enumeration import PairEnumerator
 from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
+from coalition_fleet.allocation.lagrangian import CouplingDual
 from coalition_fleet.allocation.limits import check_problem
 from coalition_fleet.allocation.relaxation import (
     HullRelaxation,
@@ -45,6 +51,11 @@ INT_TOL = 1e-6
 # proving a pair's optimum can take thousands of nodes, which the joint tree does better.
 PAIR_NODES = 64
 SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many strategies
+# Refined pairs of teams whose mesh is small are solved exactly by enumeration
+# (enumeration.py) instead of by a tree: na240's pair refinement cost 120–890 ms a team in
+# trees, 20–160 ms so.  Their roots stay QPs: enumerating every pair cost more than its QP
+# root and, on the paper's design, saved 4 % of the nodes at 11 % more time.
+ENUMERATE = True
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
@@ -59,6 +70,9 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
+# Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
+# (lagrangian.py): every pattern bounded by priced pair values, a lookup.
+LAGRANGE_FROM = 30
 _PRUNED = NodeSolution(np.inf, None, True, None)  # a strong-branching child with no point
 
 
@@ -193,6 +207,7 @@ class _Tree:
         # covered tasks → the single-strategy relaxation over them (trees may share these)
         self._shared: dict = {} if shared is None else shared
         self.strong = strong  # strong branching while pseudo-costs are unreliable
+        self.dual: CouplingDual | None = None  # priced pair values (large teams)
         self._root_solution = root_solution  # the root's QP, when already solved (a pair's)
         self._tried: set[bytes] = set()
         self._heap: list[_Node] | None = None
@@ -272,7 +287,10 @@ class _Tree:
         runs."""
         got = self._by_pattern.get(fixed)
         if got is None:
-            got = self._by_pattern[fixed] = (self._sep(fixed), self._shared_traits(fixed))
+            sep = self._sep(fixed)
+            if self.dual is not None:
+                sep = max(sep, self.dual.pattern(fixed, self.enabled))
+            got = self._by_pattern[fixed] = (sep, self._shared_traits(fixed))
         return got
 
     def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
@@ -440,10 +458,9 @@ class _Tree:
             # give a strategy to the free task whose cheapest strategy costs most
             m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
             children = []
-            base = sep - self.pair[m][self.enabled[m]].min()
             for r in np.flatnonzero(self.enabled[m]):
                 f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, base + self.pair[m][r], self._pattern_bounds(f)[1])
+                b = max(bound, *self._pattern_bounds(f))
                 if b < self.cut:
                     children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
             return children
@@ -614,6 +631,35 @@ class _PairRoot:
         return _TreeResult(self.best_X, self.best, bound, 1, self.qp_solves, complete)
 
 
+class _PairExact:
+    """A (task, strategy) pair solved to optimality by enumeration (`enumeration.py`).
+
+    Where the team's mesh is small this replaces a refined pair's tree: one enumeration
+    costs about as much as one or two of the tree's nodes and proves the optimum, where the
+    tree, flat along Qᵀ's kernel, took tens of nodes and often stopped at `PAIR_NODES` with
+    a bound only.  Counted as one node.  Same interface as `_PairRoot`; `ub` is the value of
+    the root's point, which limits the points the enumeration scores.
+    """
+
+    def __init__(self, enum: PairEnumerator, y: np.ndarray, work: _Work, stop,
+                 ub: float = np.inf) -> None:
+        self.enum, self.y, self.work, self.stop = enum, y, work, stop
+        self.ub = ub  # the value of a point the pair already has (its root's), if any
+        self.best_X: np.ndarray | None = None
+        self.best = np.inf
+        self.nodes = self.qp_solves = 0
+        self.solution = None
+
+    def run(self, max_nodes: float = 1, force_root: bool = False, **_) -> _TreeResult:
+        if not self.nodes:
+            if self.work.past(self.stop) and not force_root:
+                return _TreeResult(None, np.inf, 0.0, 0, 0, False)
+            self.nodes = 1
+            self.work.nodes += 1
+            self.best, self.best_X = self.enum.solve(self.y[0], self.ub)
+        return _TreeResult(self.best_X, self.best, self.best, self.nodes, 0, True)
+
+
 def _fits_together(Y: list[np.ndarray], reach: np.ndarray, ftol: float,
                    limit: int = 1000, expand: int = 50_000) -> bool:
     """False when no choice of one strategy per task has Σ_m ŷ_m ≤ Qᵀ N (within ftol): since
@@ -682,9 +728,14 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     # which starts from the root's solution: at 240 strategies a task most pairs never are.
     pairs: dict[tuple[int, int], _PairRoot] = {}
     trees: dict[tuple[int, int], _Tree] = {}
+    exact: dict[tuple[int, int], _PairExact] = {}  # refined pairs solved by enumeration
     pair_relaxations: dict = {}  # one retargeted relaxation serves every pair
     full = (work.deadline, work.node_limit)
     stop = full if give_up is None else give_up  # pairs refine no later than this
+    # Small teams: a pair that is refined is solved exactly by enumeration, in place of a tree
+    # (the enumerator is built on the first refinement: most teams of few strategies have none)
+    enumerate_pairs = ENUMERATE and PairEnumerator.fits(N)
+    enum: PairEnumerator | None = None
     for m, Ym in enumerate(Y):
         for r in range(Ym.shape[0]):
             if strict and not (Ym[r] <= reach + ftol).all():
@@ -697,8 +748,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     done = [np.ones(Ym.shape[0], bool) for Ym in Y]  # pairs not in `pairs` are settled
 
     def advance(key, **limits) -> None:
-        res = (trees[key] if key in trees else pairs[key]).run(**limits)
-        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if key in trees else res.bound
+        res = (trees[key] if key in trees else exact[key] if key in exact
+               else pairs[key]).run(**limits)
+        refined = key in trees or key in exact
+        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if refined else res.bound
         done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
@@ -765,6 +818,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 key=lambda k: lb[k][todo[k]].min())
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
+        if enumerate_pairs:  # solved outright, in place of a tree
+            if enum is None:
+                enum = PairEnumerator(Q, N, strict, ftol)
+            exact[m, r] = _PairExact(enum, Y[m][r:r + 1], work, stop, pairs[m, r].best)
+            advance((m, r), force_root=True)
+            if exact[m, r].best < np.inf:
+                best_r = [int(np.argmin(p)) for p in lb]
+                tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
+            continue
         refined = pair_tree((m, r))
         before = refined.nodes
         advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
@@ -775,16 +837,35 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         if done[m][r] or refined.best < np.inf:
             best_r = [int(np.argmin(p)) for p in lb]
             tree.offer(np.array([pair_x[k][b] for k, b in enumerate(best_r)]))
-    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values()])
+    nodes = sum(t.nodes for t in [*pairs.values(), *trees.values(), *exact.values()])
     qps = sum(t.qp_solves for t in [*pairs.values(), *trees.values()])
     pair = lb
     root_bound = float(sum(p.min() for p in pair))
     tol = tree._tol()
+    dual = None
+    if len(Y) > 1 and len(Y) * S >= LAGRANGE_FROM and tree.best > root_bound + tol \
+            and not work.past(stop):
+        # large teams: price the robots (lagrangian.py); each multiplier step is a node
+        def halt() -> bool:
+            if work.past(stop):
+                return True
+            work.nodes += 1
+            return False
+
+        dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair])
+        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
+        nodes += dual.steps
+        qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
     if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
     mins = np.array([p.min() for p in pair])
     tree.enabled = [p + (mins.sum() - mins[m]) < tree.best - tol for m, p in enumerate(pair)]
+    if dual is not None:  # and those whose priced value cannot either
+        amin = np.array([a.min() for a in dual.table])
+        tree.enabled = [en & (a + dual.offset + (amin.sum() - amin[m]) < tree.best - tol)
+                        for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
+        tree.dual = dual
     if give_up is not None:
         tree.give_up = give_up
     res = tree.run()  # 3.
