@@ -6,6 +6,7 @@ agent id), so a thousand agents cost one process.
 
 from __future__ import annotations
 
+import heapq
 import random
 import threading
 import time
@@ -128,3 +129,106 @@ class Watcher:
 
     def close(self) -> None:
         self.session.close()
+
+
+class PacedCrowd(Crowd):
+    """A Crowd whose agents re-advertise on their own, each every 1-5 s (its own period,
+    from `period_s`, with a random phase), as a fleet of real robots does, and which notes
+    when each agent first hears its assignment.
+
+    Ids must start with `prefix` (say "c0-"): the crowd subscribes to `agent/<prefix>$*/
+    assignment` only, so that ten crowds of a thousand do not each receive all ten thousand
+    robots' assignments.
+    """
+
+    def __init__(self, endpoint: str, fleet: str, species: dict[str, dict[str, float]],
+                 prefix: str, period_s: tuple[float, float] = (1.0, 5.0),
+                 seed: int = 0) -> None:
+        super().__init__(endpoint, fleet, species)
+        self.period_s = period_s
+        self.rng = random.Random(seed)
+        self.first_assignment: dict[str, float] = {}  # agent → when its first one came
+        self.adverts_sent = 0
+        self._lock = threading.Lock()
+        self._due: list[tuple[float, str]] = []  # (next advertisement at, agent): a heap
+        self._period: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._sub = self.session.declare_subscriber(
+            f"{self.keys.base}/agent/{prefix}$*/assignment", self._on_assignment)
+        self._pacer = threading.Thread(target=self._pace, daemon=True, name="pacer")
+        self._pacer.start()
+
+    def _on_assignment(self, sample) -> None:
+        aid = self.keys.agent_id(str(sample.key_expr))
+        if aid is not None and aid not in self.first_assignment:
+            self.first_assignment[aid] = time.monotonic()
+
+    def join(self, aid: str, species: str) -> None:
+        with self._lock:
+            super().join(aid, species)
+            period = self._period[aid] = self.rng.uniform(*self.period_s)
+            heapq.heappush(self._due, (time.monotonic() + self.rng.uniform(0, period), aid))
+
+    def leave(self, aid: str) -> float:
+        """The agent's token is undeclared; returns when (after the call, so that a plan
+        seen later cannot precede it)."""
+        with self._lock:
+            super().leave(aid)
+            self._period.pop(aid, None)
+            return self.lost[aid][-1]
+
+    def _pace(self) -> None:
+        """Each present agent's advertisement when it is due, then again one period on."""
+        while not self._stop.is_set():
+            now = time.monotonic()
+            with self._lock:
+                due = []
+                while self._due and self._due[0][0] <= now:
+                    at, aid = heapq.heappop(self._due)
+                    if aid in self._period:  # still present
+                        due.append(aid)
+                        heapq.heappush(self._due, (at + self._period[aid], aid))
+                wake = self._due[0][0] if self._due else now + 0.1
+            for aid in due:
+                self.advertise(aid)
+            self.adverts_sent += len(due)
+            self._stop.wait(min(0.1, max(0.0, wake - time.monotonic())))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._pacer.join()
+        super().close()
+
+
+def paced_crowd_process(endpoint: str, fleet: str, species: dict[str, dict[str, float]],
+                        prefix: str, ids: list[str], commands, replies, seed: int = 0) -> None:
+    """A PacedCrowd in a process of its own (multiprocessing's spawn): `ids` join (species
+    in turn) and it replies ("joined", {agent: join time}); then it follows commands,
+    replying to each: ("join", [ids]) → {agent: join time}, ("leave", id) → the loss time,
+    ("assigned", ids or None) → {agent: first assignment time}, ("sent", None) → advertisements
+    sent so far, ("stop", None) → None."""
+    crowd = PacedCrowd(endpoint, fleet, species, prefix, seed=seed)
+    names = list(species)
+
+    def join(new: list[str]) -> dict[str, float]:
+        base = len(crowd.species)  # species in turn, across joins
+        for i, aid in enumerate(new):
+            crowd.join(aid, names[(base + i) % len(names)])
+        return {aid: crowd.joined[aid][-1] for aid in new}
+
+    replies.put(("joined", join(ids)))
+    while True:
+        cmd, arg = commands.get()
+        if cmd == "join":
+            replies.put((cmd, join(arg)))
+        elif cmd == "leave":
+            replies.put((cmd, crowd.leave(arg)))
+        elif cmd == "assigned":  # of the agents named, or of all
+            got = dict(crowd.first_assignment)
+            replies.put((cmd, got if arg is None else {a: got[a] for a in arg if a in got}))
+        elif cmd == "sent":
+            replies.put((cmd, crowd.adverts_sent))
+        elif cmd == "stop":
+            break
+    crowd.close()
+    replies.put(("stop", None))
