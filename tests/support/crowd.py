@@ -152,6 +152,7 @@ class PacedCrowd(Crowd):
         self._lock = threading.Lock()
         self._due: list[tuple[float, str]] = []  # (next advertisement at, agent): a heap
         self._period: dict[str, float] = {}
+        self._payloads: dict[str, bytes] = {}
         self._stop = threading.Event()
         self._sub = self.session.declare_subscriber(
             f"{self.keys.base}/agent/{prefix}$*/assignment", self._on_assignment)
@@ -163,9 +164,19 @@ class PacedCrowd(Crowd):
         if aid is not None and aid not in self.first_assignment:
             self.first_assignment[aid] = time.monotonic()
 
+    def advertise(self, aid: str) -> None:
+        """The agent's advertisement, encoded (and so checked) once: a robot's repeats are
+        the same bytes, and checking each of thousands a second would starve the crowd."""
+        payload = self._payloads.get(aid)
+        if payload is None:
+            payload = self._payloads[aid] = encode(
+                {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
+                 "traits": self.traits[self.species[aid]], "session": "crowd"})
+        self.session.put(self.keys.agent(aid, "advertisement"), payload)
+
     def join(self, aid: str, species: str) -> None:
+        super().join(aid, species)
         with self._lock:
-            super().join(aid, species)
             period = self._period[aid] = self.rng.uniform(*self.period_s)
             heapq.heappush(self._due, (time.monotonic() + self.rng.uniform(0, period), aid))
 
@@ -173,21 +184,22 @@ class PacedCrowd(Crowd):
         """The agent's token is undeclared; returns when (after the call, so that a plan
         seen later cannot precede it)."""
         with self._lock:
-            super().leave(aid)
             self._period.pop(aid, None)
-            return self.lost[aid][-1]
+        super().leave(aid)
+        return self.lost[aid][-1]
 
     def _pace(self) -> None:
-        """Each present agent's advertisement when it is due, then again one period on."""
+        """Each present agent's advertisement when it is due, then again one period on (from
+        now, if the crowd fell behind: late advertisements are not made up for in a burst)."""
         while not self._stop.is_set():
             now = time.monotonic()
+            due = []
             with self._lock:
-                due = []
                 while self._due and self._due[0][0] <= now:
                     at, aid = heapq.heappop(self._due)
                     if aid in self._period:  # still present
                         due.append(aid)
-                        heapq.heappush(self._due, (at + self._period[aid], aid))
+                        heapq.heappush(self._due, (max(at + self._period[aid], now), aid))
                 wake = self._due[0][0] if self._due else now + 0.1
             for aid in due:
                 self.advertise(aid)
