@@ -53,7 +53,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 import msgpack  # noqa: E402
 import zenoh  # noqa: E402
 from coalition_agent import client_config  # noqa: E402
-from support.crowd import paced_crowd_process  # noqa: E402
+from support.crowd import paced_crowd_process, session_ids  # noqa: E402
 
 from coalition_fleet.allocation.documents import library_document, load_json, parse_problem  # noqa: E402,I001
 from coalition_fleet.fleets import read_fleet  # noqa: E402
@@ -171,16 +171,18 @@ class RawWatcher:
 class Crowds:
     """Processes of paced crowds, each a Zenoh client of one of the routers, in turn."""
 
-    def __init__(self, routers: list[str], n: int, per_process: int) -> None:
+    def __init__(self, routers: list[str], n: int, per_process: int,
+                 per_session: int) -> None:
         self.ctx = mp.get_context("spawn")
         count = max(len(routers), math.ceil(n / per_process))
-        self.ids = [[f"c{p}-{i}" for i in range(p, n, count)] for p in range(count)]
+        self.ids = [session_ids(f"c{p}", len(range(p, n, count)), per_session)
+                    for p in range(count)]
         self.pipes = []
         self.procs = []
         for p in range(count):
             commands, replies = self.ctx.Queue(), self.ctx.Queue()
             proc = self.ctx.Process(target=paced_crowd_process, daemon=True, args=(
-                routers[p % len(routers)], FLEET_NAME, SPECIES, f"c{p}-", self.ids[p],
+                routers[p % len(routers)], FLEET_NAME, SPECIES, f"c{p}", self.ids[p],
                 commands, replies, p))
             self.pipes.append((commands, replies))
             self.procs.append(proc)
@@ -215,7 +217,7 @@ class Crowds:
         return out
 
     def crowd_of(self, aid: str) -> int:
-        return int(aid.split("-", 1)[0][1:])
+        return int(aid.split("s", 1)[0][1:])
 
     def close(self) -> None:
         for p, proc in enumerate(self.procs):
@@ -259,7 +261,7 @@ def run_size(n: int, args, files: Path) -> dict:
         procs.append(coord)
         assert listening(cport), "the coordinator did not start"
         rss0 = rss_mib(coord.pid)
-        crowds = Crowds(routers, n, args.per_process)
+        crowds = Crowds(routers, n, args.per_process, args.per_session)
         rng = random.Random(n)
         everyone = [a for ids in crowds.ids for a in ids]
         to_lose = rng.sample(everyone, args.losses)
@@ -302,7 +304,7 @@ def run_size(n: int, args, files: Path) -> dict:
         joins = []
         for i in range(args.joins):
             p = i % len(crowds.procs)
-            aid = f"c{p}-new{i}"
+            aid = f"c{p}s0-new{i}"
             at = crowds.ask(p, "join", [aid])[aid]
             if not wait(lambda p=p, aid=aid: aid in crowds.ask(p, "assigned", [aid]), 30, 0.01):
                 print(f"  {n}: {aid} got no assignment", flush=True)
@@ -400,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--routers", type=int, default=2, help="plain routers (besides the "
                    "coordinator's embedded one)")
     p.add_argument("--per-process", type=int, default=2500, help="robots per crowd process")
+    p.add_argument("--per-session", type=int, default=250, help="robots per Zenoh session")
     p.add_argument("--steady-s", type=float, default=20.0)
     p.add_argument("--joins", type=int, default=20)
     p.add_argument("--losses", type=int, default=20)

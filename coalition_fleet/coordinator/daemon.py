@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
-from coalition_agent import load_config
+from coalition_agent import client_config, load_config
 
 from coalition_fleet.allocation.anytime import AnytimeSolve
 from coalition_fleet.allocation.explain import explain
@@ -69,6 +69,37 @@ def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     return c
+
+
+def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
+    """A client configuration connected to the coordinator's own embedded router (its first
+    plain TCP listen endpoint, over loopback), for the session the coordinator publishes on;
+    None where that is not plain (not a router, no such endpoint, credentials, access
+    control): the coordinator then publishes on its main session.
+
+    Why a session of its own: a session that holds many liveliness tokens (the main one
+    subscribes to every robot's) spends time in proportion to them on each new key it
+    declares or puts on; under `agent/` that is every robot's assignment key.  Measured with
+    5,000 robots: a publisher declared in 857 µs there, in 86 µs from a client of the same
+    router; at 10,000 the first plan's 10,000 assignments took minutes (docs/reliability.md,
+    "Ten thousand robots")."""
+    try:
+        mode = json.loads(config.get_json("mode"))
+        listen = json.loads(config.get_json("listen/endpoints"))
+        user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+        acl = json.loads(config.get_json("access_control/enabled"))
+    except (zenoh.ZError, ValueError, TypeError):
+        return None
+    if mode != "router" or user or acl or not isinstance(listen, list):
+        return None
+    for ep in listen:
+        proto, _, address = str(ep).partition("/")
+        host, _, port = address.rpartition(":")
+        if proto != "tcp" or not port.isdigit() or port == "0" or "#" in ep or "?" in ep:
+            continue
+        host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
+        return client_config([f"tcp/{host}:{port}"])
+    return None
 
 
 class Tally:
@@ -157,6 +188,7 @@ class Coordinator:
         self.plan = PlanRecord()
         self.events: list[tuple[float, str]] = []
         self.session: zenoh.Session | None = None
+        self._publishing: zenoh.Session | None = None  # publishing_config; else self.session
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -170,6 +202,12 @@ class Coordinator:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
         s = self.session = zenoh.open(self.config)
+        pconfig = publishing_config(self.config)
+        if pconfig is not None:
+            try:
+                self._publishing = zenoh.open(pconfig)
+            except zenoh.ZError as exc:  # published on the main session instead
+                log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._events.put
 
         def on_sample(kind: str) -> Callable:
@@ -239,6 +277,9 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        if self._publishing is not None:
+            self._publishing.close()
+            self._publishing = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -407,7 +448,7 @@ class Coordinator:
         msg = refusal_message(aid, self.election.epoch, reason, self.traits, MAX_TRAIT,
                               sorted(m.reference) if m.configured else None)
         try:  # not a cached publisher: made-up ids must not grow the coordinator
-            self.session.put(self.keys.agent(aid, "refusal"), encode(msg),
+            (self._publishing or self.session).put(self.keys.agent(aid, "refusal"), encode(msg),
                              congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
             log.debug("refusal to %s not sent: %s", aid, exc)
@@ -811,12 +852,15 @@ class Coordinator:
 
     # ------------------------------------------------------------------ publishing
     def _put(self, key: str, message: dict) -> None:
-        if self.session is None:
+        """Everything the coordinator publishes goes through one session, so in order: the
+        plan before its assignments (the publishing session, see `publishing_config`)."""
+        session = self._publishing or self.session
+        if session is None:
             return
         p = self._pubs.get(key)
         try:
             if p is None:
-                p = self._pubs[key] = self.session.declare_publisher(
+                p = self._pubs[key] = session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.INTERACTIVE_HIGH)
             p.put(encode(message))

@@ -152,7 +152,7 @@ class PacedCrowd(Crowd):
         self._lock = threading.Lock()
         self._due: list[tuple[float, str]] = []  # (next advertisement at, agent): a heap
         self._period: dict[str, float] = {}
-        self._payloads: dict[str, bytes] = {}
+        self._payloads: dict[str, tuple[zenoh.Publisher, bytes]] = {}
         self._stop = threading.Event()
         self._sub = self.session.declare_subscriber(
             f"{self.keys.base}/agent/{prefix}$*/assignment", self._on_assignment)
@@ -165,14 +165,18 @@ class PacedCrowd(Crowd):
             self.first_assignment[aid] = time.monotonic()
 
     def advertise(self, aid: str) -> None:
-        """The agent's advertisement, encoded (and so checked) once: a robot's repeats are
-        the same bytes, and checking each of thousands a second would starve the crowd."""
-        payload = self._payloads.get(aid)
-        if payload is None:
-            payload = self._payloads[aid] = encode(
-                {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
-                 "traits": self.traits[self.species[aid]], "session": "crowd"})
-        self.session.put(self.keys.agent(aid, "advertisement"), payload)
+        """The agent's advertisement, encoded (and so checked) once, on a publisher of its
+        own: a robot's repeats are the same bytes, checking each of thousands a second would
+        starve the crowd, and a session's put on an undeclared key costs time in proportion
+        to the liveliness tokens the session holds (1.7 ms each with 1,500 of them)."""
+        got = self._payloads.get(aid)
+        if got is None:
+            got = self._payloads[aid] = (
+                self.session.declare_publisher(self.keys.agent(aid, "advertisement")),
+                encode({"schema": "advertisement/1", "id": aid, "species": self.species[aid],
+                        "traits": self.traits[self.species[aid]], "session": "crowd"}))
+        publisher, payload = got
+        publisher.put(payload)
 
     def join(self, aid: str, species: str) -> None:
         super().join(aid, species)
@@ -186,6 +190,9 @@ class PacedCrowd(Crowd):
         with self._lock:
             self._period.pop(aid, None)
         super().leave(aid)
+        got = self._payloads.pop(aid, None)
+        if got is not None:
+            got[0].undeclare()
         return self.lost[aid][-1]
 
     def _pace(self) -> None:
@@ -212,21 +219,37 @@ class PacedCrowd(Crowd):
         super().close()
 
 
+def session_ids(prefix: str, n: int, per_session: int = 250) -> list[str]:
+    """`n` agent ids for `paced_crowd_process`, `per_session` to a session."""
+    return [f"{prefix}s{i // per_session}-{i}" for i in range(n)]
+
+
 def paced_crowd_process(endpoint: str, fleet: str, species: dict[str, dict[str, float]],
-                        prefix: str, ids: list[str], commands, replies, seed: int = 0) -> None:
-    """A PacedCrowd in a process of its own (multiprocessing's spawn): `ids` join (species
-    in turn) and it replies ("joined", {agent: join time}); then it follows commands,
-    replying to each: ("join", [ids]) → {agent: join time}, ("leave", id) → the loss time,
-    ("assigned", ids or None) → {agent: first assignment time}, ("sent", None) → advertisements
-    sent so far, ("stop", None) → None."""
-    crowd = PacedCrowd(endpoint, fleet, species, prefix, seed=seed)
+                        prefix: str, ids: list[str], commands, replies,
+                        seed: int = 0) -> None:
+    """PacedCrowds in a process of their own (multiprocessing's spawn), at most
+    `per_session` agents in each Zenoh session: declaring a token, a publisher or a put on a
+    new key costs time in proportion to what the session already holds (a 2,500-robot
+    session took 10 s to declare its tokens).  Ids must read `<prefix>s<k>-...`: session k
+    holds them, and subscribes to their assignments only (`session_ids` names them so).  Agents join
+    (species in turn) and it replies ("joined", {agent: join time}); then it follows
+    commands, replying to each: ("join", [ids]) → {agent: join time} (in session 0),
+    ("leave", id) → the loss time, ("assigned", ids or None) → {agent: first assignment
+    time}, ("sent", None) → advertisements sent so far, ("stop", None) → None."""
+    count = 1 + max((int(a[len(prefix) + 1:].split("-", 1)[0]) for a in ids), default=0)
+    crowds = [PacedCrowd(endpoint, fleet, species, f"{prefix}s{k}-", seed=seed * 1000 + k)
+              for k in range(count)]
     names = list(species)
+    joined = [0]
+
+    def crowd_of(aid: str) -> PacedCrowd:
+        return crowds[int(aid[len(prefix) + 1:].split("-", 1)[0])]
 
     def join(new: list[str]) -> dict[str, float]:
-        base = len(crowd.species)  # species in turn, across joins
-        for i, aid in enumerate(new):
-            crowd.join(aid, names[(base + i) % len(names)])
-        return {aid: crowd.joined[aid][-1] for aid in new}
+        for aid in new:
+            crowd_of(aid).join(aid, names[joined[0] % len(names)])
+            joined[0] += 1
+        return {aid: crowd_of(aid).joined[aid][-1] for aid in new}
 
     replies.put(("joined", join(ids)))
     while True:
@@ -234,13 +257,14 @@ def paced_crowd_process(endpoint: str, fleet: str, species: dict[str, dict[str, 
         if cmd == "join":
             replies.put((cmd, join(arg)))
         elif cmd == "leave":
-            replies.put((cmd, crowd.leave(arg)))
+            replies.put((cmd, crowd_of(arg).leave(arg)))
         elif cmd == "assigned":  # of the agents named, or of all
-            got = dict(crowd.first_assignment)
+            got = {a: t for c in crowds for a, t in dict(c.first_assignment).items()}
             replies.put((cmd, got if arg is None else {a: got[a] for a in arg if a in got}))
         elif cmd == "sent":
-            replies.put((cmd, crowd.adverts_sent))
+            replies.put((cmd, sum(c.adverts_sent for c in crowds)))
         elif cmd == "stop":
             break
-    crowd.close()
+    for c in crowds:
+        c.close()
     replies.put(("stop", None))
