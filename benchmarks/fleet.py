@@ -5,9 +5,11 @@
         [--png OUT.png] [--py-spy DIR]
 
 The network is a mesh of Zenoh routers: `--routers` plain `coalition-fleet router`
-processes connected to each other, and the coordinator (`coalition-fleet coordinator`, its
-own process, so that what is measured is the coordinator alone) with its embedded router
-connected to all of them.  Robots are lightweight: many per process
+processes connected to each other.  The coordinator (`coalition-fleet coordinator`, its own
+process, so that what is measured is the coordinator alone) is a client of the first
+(`--coordinator client`, the default), or an embedded router connected to all of them
+(`--coordinator router`; at 3,000 robots a token then took 48 s to reach it: see
+docs/reliability.md).  Robots are lightweight: many per process
 (`tests/support/crowd.py`, `paced_crowd_process`: one liveliness token and advertisement
 per robot id in one Zenoh client session), the processes spread over the plain routers, each
 robot re-advertising every 1-5 s (its own period, random phase).  The tasks and strategies
@@ -251,15 +253,22 @@ def run_size(n: int, args, files: Path) -> dict:
                                files / f"router{i}-{n}.log"))
             assert listening(port), f"router {i} did not start"
         cport = free_port()
+        where = ["--listen", f"tcp/127.0.0.1:{cport}"] + sum((["--connect", r]
+                                                               for r in routers), [])
+        if args.coordinator == "client":  # a client of the first router
+            (files / "client.json5").write_text(json.dumps({
+                "mode": "client", "connect": {"endpoints": routers[:1]},
+                "scouting": {"multicast": {"enabled": False}}}))
+            where = ["--zenoh-config", str(files / "client.json5")]
+        log = files / f"coordinator-{n}.log"
         coord = start(cli + ["coordinator", "--fleet", FLEET_NAME,
                              "--tasks", str(files / "tasks.toml"),
                              "--strategies", str(files / "strategies.json"),
-                             "--species", str(ROOT / "agents" / "fleets" / "robotarium.toml"),
-                             "--listen", f"tcp/127.0.0.1:{cport}"]
-                      + sum((["--connect", r] for r in routers), []),
-                      files / f"coordinator-{n}.log")
+                             "--species", str(ROOT / "agents" / "fleets" / "robotarium.toml")]
+                      + where, log)
         procs.append(coord)
-        assert listening(cport), "the coordinator did not start"
+        assert wait(lambda: "coordinator for fleet" in log.read_text(), 60, 0.1), \
+            "the coordinator did not start"
         rss0 = rss_mib(coord.pid)
         crowds = Crowds(routers, n, args.per_process, args.per_session)
         rng = random.Random(n)
@@ -302,21 +311,29 @@ def run_size(n: int, args, files: Path) -> dict:
         churn0 = time.monotonic()
         c0 = cpu_s(coord.pid)
         joins = []
+        missed = {"join": [0] * args.routers, "loss": [0] * args.routers}  # by router
+        out["missed"] = missed
         for i in range(args.joins):
             p = i % len(crowds.procs)
             aid = f"c{p}s0-new{i}"
             at = crowds.ask(p, "join", [aid])[aid]
-            if not wait(lambda p=p, aid=aid: aid in crowds.ask(p, "assigned", [aid]), 30, 0.01):
-                print(f"  {n}: {aid} got no assignment", flush=True)
+            if not wait(lambda p=p, aid=aid: aid in crowds.ask(p, "assigned", [aid]),
+                        args.wait_s, 0.01):
+                print(f"  {n}: {aid} (router {p % args.routers}) got no assignment within "
+                      f"{args.wait_s:g} s", flush=True)
+                missed["join"][p % args.routers] += 1
                 continue
             joins.append(crowds.ask(p, "assigned", [aid])[aid] - at)
             time.sleep(rng.uniform(0.2, 0.7))  # not in step with the coordinator's plans
         losses = []
         for aid in to_lose:
             at = crowds.ask(crowds.crowd_of(aid), "leave", aid)
-            if not wait(lambda aid=aid, at=at: watcher.first_without(aid, at) is not None, 30,
-                        0.005):
-                print(f"  {n}: no plan left {aid} out", flush=True)
+            if not wait(lambda aid=aid, at=at: watcher.first_without(aid, at) is not None,
+                        args.wait_s, 0.005):
+                router = crowds.crowd_of(aid) % args.routers
+                print(f"  {n}: no plan left {aid} (router {router}) out within "
+                      f"{args.wait_s:g} s", flush=True)
+                missed["loss"][router] += 1
                 continue
             losses.append(watcher.first_without(aid, at) - at)
             time.sleep(rng.uniform(0.2, 0.7))
@@ -363,7 +380,7 @@ def summary(r: dict) -> dict:
         "join_p95_ms": round(1000 * pct(r["join_s"], 0.95), 1),
         "loss_p50_ms": round(1000 * pct(r["loss_s"], 0.5), 1),
         "loss_p95_ms": round(1000 * pct(r["loss_s"], 0.95), 1),
-        "losses": len(r["loss_s"]), "joins": len(r["join_s"]),
+        "losses": len(r["loss_s"]), "joins": len(r["join_s"]), "missed": r["missed"],
         "fanout_p50_ms": round(1000 * pct(fan, 0.5), 1),
         "fanout_p95_ms": round(1000 * pct(fan, 0.95), 1),
         "fanout_assignments_p50": statistics.median([x[1] for x in r["fanout"]])
@@ -401,11 +418,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000])
     p.add_argument("--routers", type=int, default=2, help="plain routers (besides the "
                    "coordinator's embedded one)")
+    p.add_argument("--coordinator", choices=("client", "router"), default="client",
+                   help="a client of the first router, or an embedded router connected to "
+                        "every router (default client)")
     p.add_argument("--per-process", type=int, default=2500, help="robots per crowd process")
     p.add_argument("--per-session", type=int, default=250, help="robots per Zenoh session")
     p.add_argument("--steady-s", type=float, default=20.0)
     p.add_argument("--joins", type=int, default=20)
     p.add_argument("--losses", type=int, default=20)
+    p.add_argument("--wait-s", type=float, default=30.0,
+                   help="for one robot's assignment, or a plan without it")
     p.add_argument("--timeout", type=float, default=300.0, help="for the fleet to converge")
     p.add_argument("--json", metavar="OUT.json")
     p.add_argument("--png", metavar="OUT.png")

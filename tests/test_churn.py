@@ -10,7 +10,8 @@ import time
 from collections import Counter
 
 import pytest
-from support.crowd import Crowd, Watcher, crowd_process
+import zenoh
+from support.crowd import Crowd, Watcher, crowd_process, paced_crowd_process, session_ids
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -137,3 +138,48 @@ def test_a_thousand_agents_advertising_at_one_hertz():
     print(f"\nload: 1000 agents at 1 Hz for {span:.1f} s: coordinator CPU {100 * cpu:.0f} % "
           f"of a core, RSS +{rss:.0f} MiB, loss to plan without it: "
           f"{', '.join(f'{1000 * x:.0f}' for x in latencies)} ms")
+
+
+@pytest.mark.slow
+def test_a_thousand_paced_robots_over_two_routers_converge_and_a_loss_leaves_the_plan():
+    """benchmarks/fleet.py in small: 1,000 robots re-advertising every 1-5 s from four
+    sessions behind a plain router, the coordinator's embedded router connected to it.  All
+    are assigned (idle ones hear a null task), and a robot lost leaves the next plan.  No
+    time is asserted: the figures are in docs/reliability.md, "Ten thousand robots"."""
+    import multiprocessing as mp
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(router_config([ep]))
+    ctx = mp.get_context("spawn")
+    commands, replies = ctx.Queue(), ctx.Queue()
+    ids = session_ids("c0", 1000)
+    try:
+        with Coordinator("robotarium", TASKS, LIBRARY,
+                         router_config([f"tcp/127.0.0.1:{free_port()}"], [ep]),
+                         settle_quiet_s=ARRIVAL_QUIET_S) as c:
+            proc = ctx.Process(target=paced_crowd_process, args=(
+                ep, "robotarium", SPECIES, "c0", ids, commands, replies))
+            proc.start()
+            try:
+                assert replies.get(timeout=120)[0] == "joined"
+
+                def assigned() -> dict:
+                    commands.put(("assigned", None))
+                    return replies.get(timeout=60)[1]
+                assert wait(lambda: c.plan.message is not None
+                            and sum(c.plan.message.get("team", {}).values()) == 1000
+                            and len(assigned()) == 1000, 120, step=0.5)
+                lost = ids[7]
+                commands.put(("leave", lost))
+                replies.get(timeout=60)
+                assert wait(lambda: lost not in c.plan.message["idle"]
+                            and lost not in c.plan.assignments
+                            and sum(c.plan.message.get("team", {}).values()) == 999, 60)
+                commands.put(("stop", None))
+                replies.get(timeout=60)
+                proc.join(timeout=30)
+            finally:
+                if proc.is_alive():
+                    proc.kill()
+    finally:
+        router.close()

@@ -72,10 +72,11 @@ def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
 
 
 def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
-    """A client configuration connected to the coordinator's own embedded router (its first
-    plain TCP listen endpoint, over loopback), for the session the coordinator publishes on;
-    None where that is not plain (not a router, no such endpoint, credentials, access
-    control): the coordinator then publishes on its main session.
+    """A client configuration for the session the coordinator publishes on: connected to its
+    own embedded router (its first plain TCP listen endpoint, over loopback), or, for a
+    coordinator that is a client, to the routers it connects to.  None where that is not
+    plain (a peer, no plain TCP endpoint, credentials, access control): the coordinator then
+    publishes on its main session.
 
     Why a session of its own: a session that holds many liveliness tokens (the main one
     subscribes to every robot's) spends time in proportion to them on each new key it
@@ -85,21 +86,25 @@ def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
     "Ten thousand robots")."""
     try:
         mode = json.loads(config.get_json("mode"))
-        listen = json.loads(config.get_json("listen/endpoints"))
+        endpoints = json.loads(config.get_json(
+            "listen/endpoints" if mode == "router" else "connect/endpoints"))
         user = json.loads(config.get_json("transport/auth/usrpwd/user"))
         acl = json.loads(config.get_json("access_control/enabled"))
     except (zenoh.ZError, ValueError, TypeError):
         return None
-    if mode != "router" or user or acl or not isinstance(listen, list):
+    if mode not in ("router", "client") or user or acl or not isinstance(endpoints, list):
         return None
-    for ep in listen:
+    plain = []
+    for ep in endpoints:
         proto, _, address = str(ep).partition("/")
         host, _, port = address.rpartition(":")
         if proto != "tcp" or not port.isdigit() or port == "0" or "#" in ep or "?" in ep:
             continue
-        host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
-        return client_config([f"tcp/{host}:{port}"])
-    return None
+        plain.append(f"tcp/{ {'0.0.0.0': '127.0.0.1', '[::]': '[::1]'}.get(host, host)}:{port}")
+    if not plain:
+        return None
+    # a router's own endpoint (one); a client's routers, as the coordinator connects to them
+    return client_config(plain[:1] if mode == "router" else plain)
 
 
 class Tally:
