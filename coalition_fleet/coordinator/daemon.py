@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
-from coalition_agent import load_config
+from coalition_agent import client_config, load_config
 
 from coalition_fleet.allocation.anytime import AnytimeSolve
 from coalition_fleet.allocation.explain import explain
@@ -69,6 +69,42 @@ def router_config(listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     return c
+
+
+def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
+    """A client configuration for the session the coordinator publishes on: connected to its
+    own embedded router (its first plain TCP listen endpoint, over loopback), or, for a
+    coordinator that is a client, to the routers it connects to.  None where that is not
+    plain (a peer, no plain TCP endpoint, credentials, access control): the coordinator then
+    publishes on its main session.
+
+    Why a session of its own: a session that holds many liveliness tokens (the main one
+    subscribes to every robot's) spends time in proportion to them on each new key it
+    declares or puts on; under `agent/` that is every robot's assignment key.  Measured with
+    5,000 robots: a publisher declared in 857 µs there, in 86 µs from a client of the same
+    router; at 10,000 the first plan's 10,000 assignments took minutes (docs/reliability.md,
+    "Ten thousand robots")."""
+    try:
+        mode = json.loads(config.get_json("mode"))
+        endpoints = json.loads(config.get_json(
+            "listen/endpoints" if mode == "router" else "connect/endpoints"))
+        user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+        acl = json.loads(config.get_json("access_control/enabled"))
+    except (zenoh.ZError, ValueError, TypeError):
+        return None
+    if mode not in ("router", "client") or user or acl or not isinstance(endpoints, list):
+        return None
+    plain = []
+    for ep in endpoints:
+        proto, _, address = str(ep).partition("/")
+        host, _, port = address.rpartition(":")
+        if proto != "tcp" or not port.isdigit() or port == "0" or "#" in ep or "?" in ep:
+            continue
+        plain.append(f"tcp/{ {'0.0.0.0': '127.0.0.1', '[::]': '[::1]'}.get(host, host)}:{port}")
+    if not plain:
+        return None
+    # a router's own endpoint (one); a client's routers, as the coordinator connects to them
+    return client_config(plain[:1] if mode == "router" else plain)
 
 
 class Tally:
@@ -157,6 +193,7 @@ class Coordinator:
         self.plan = PlanRecord()
         self.events: list[tuple[float, str]] = []
         self.session: zenoh.Session | None = None
+        self._publishing: zenoh.Session | None = None  # publishing_config; else self.session
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -170,6 +207,12 @@ class Coordinator:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
         s = self.session = zenoh.open(self.config)
+        pconfig = publishing_config(self.config)
+        if pconfig is not None:
+            try:
+                self._publishing = zenoh.open(pconfig)
+            except zenoh.ZError as exc:  # published on the main session instead
+                log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._events.put
 
         def on_sample(kind: str) -> Callable:
@@ -239,6 +282,9 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        if self._publishing is not None:
+            self._publishing.close()
+            self._publishing = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -407,7 +453,7 @@ class Coordinator:
         msg = refusal_message(aid, self.election.epoch, reason, self.traits, MAX_TRAIT,
                               sorted(m.reference) if m.configured else None)
         try:  # not a cached publisher: made-up ids must not grow the coordinator
-            self.session.put(self.keys.agent(aid, "refusal"), encode(msg),
+            (self._publishing or self.session).put(self.keys.agent(aid, "refusal"), encode(msg),
                              congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
             log.debug("refusal to %s not sent: %s", aid, exc)
@@ -815,12 +861,15 @@ class Coordinator:
 
     # ------------------------------------------------------------------ publishing
     def _put(self, key: str, message: dict) -> None:
-        if self.session is None:
+        """Everything the coordinator publishes goes through one session, so in order: the
+        plan before its assignments (the publishing session, see `publishing_config`)."""
+        session = self._publishing or self.session
+        if session is None:
             return
         p = self._pubs.get(key)
         try:
             if p is None:
-                p = self._pubs[key] = self.session.declare_publisher(
+                p = self._pubs[key] = session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.INTERACTIVE_HIGH)
             p.put(encode(message))
