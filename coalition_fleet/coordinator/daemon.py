@@ -35,7 +35,13 @@ from coalition_fleet.allocation.model import StrategyLibrary
 from coalition_fleet.allocation.solver import Incumbent
 from coalition_fleet.coordinator import planning, queries
 from coalition_fleet.coordinator.leadership import Election
-from coalition_fleet.coordinator.membership import MAX_TRAIT, Agent, Membership, Registry
+from coalition_fleet.coordinator.membership import (
+    MAX_AGENTS,
+    MAX_TRAIT,
+    Agent,
+    Membership,
+    Registry,
+)
 from coalition_fleet.coordinator.planning import Context, PlanRecord
 from coalition_fleet.coordinator.refusals import Refusals, refusal_message
 from coalition_fleet.coordinator.workers import SOLVE_LIMIT_S, Explainer, SolveWorker, reply_json
@@ -105,6 +111,11 @@ def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
         return None
     # a router's own endpoint (one); a client's routers, as the coordinator connects to them
     return client_config(plain[:1] if mode == "router" else plain)
+
+
+# declared publishers kept (an assignment and a mission key per agent, the fleet's own keys):
+# robots that come and go under new ids must not grow the table for ever
+MAX_PUBLISHERS = 2 * MAX_AGENTS + 1024
 
 
 class Tally:
@@ -869,6 +880,8 @@ class Coordinator:
         p = self._pubs.get(key)
         try:
             if p is None:
+                if len(self._pubs) >= MAX_PUBLISHERS:  # churn of ids: the oldest key goes
+                    self._pubs.pop(next(iter(self._pubs))).undeclare()
                 p = self._pubs[key] = session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.INTERACTIVE_HIGH)
