@@ -161,6 +161,17 @@ def test_same_named_fleets_in_zenoh_namespaces_stay_apart_when_scouting_joins_th
             procs.append(r)
         raw = Prefixes(ns["a"], str(tmp / "raw-a.json5"))
         watchers.append(raw)
+        # a raw subscriber at each site, in its namespace, before anything is planned
+        for s in "ab":
+            path = tmp / f"watch-{s}.jsonl"
+            p = subprocess.Popen(["ip", "netns", "exec", ns[s], sys.executable,
+                                  str(ROOT / "tests" / "support" / "site_watch.py"), "--fleet",
+                                  "robotarium", "--out", str(path), "--zenoh-config",
+                                  str(tmp / f"client-{s}.json5")],
+                                 cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            assert p.stdout.readline().strip() == "ready"
+            procs.append(p)
+            watchers.append((s, Watch(p, path)))
         for s in "ab":
             procs.append(subprocess.Popen(
                 ["ip", "netns", "exec", ns[s], sys.executable, "-m", "coalition_fleet.cli",
@@ -174,16 +185,6 @@ def test_same_named_fleets_in_zenoh_namespaces_stay_apart_when_scouting_joins_th
         # scouting joined the two sites' routers: site b's traffic reaches site a
         assert wait(lambda: {"site-a", "site-b"} <= raw.seen, 60), raw.seen
         # ... yet each site's coordinator leads and plans its own 13 robots only
-        for s in "ab":
-            path = tmp / f"watch-{s}.jsonl"
-            p = subprocess.Popen(["ip", "netns", "exec", ns[s], sys.executable,
-                                  str(ROOT / "tests" / "support" / "site_watch.py"), "--fleet",
-                                  "robotarium", "--out", str(path), "--zenoh-config",
-                                  str(tmp / f"client-{s}.json5")],
-                                 cwd=ROOT, stdout=subprocess.PIPE, text=True)
-            assert p.stdout.readline().strip() == "ready"
-            procs.append(p)
-            watchers.append((s, Watch(p, path)))
         for s, w in watchers[1:]:
             assert wait(lambda w=w: (w.last_plan() or {}).get("team") and
                         sum(w.last_plan()["team"].values()) == 13 and

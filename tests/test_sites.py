@@ -26,6 +26,7 @@ from coalition_fleet.logs import reading as logs
 from coalition_fleet.simulation.fleet import SimulatedFleet
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("sites")]
+PATHS = (("depot", "relay"), ("relay", "control"), ("depot", "field"), ("field", "control"))
 LEASE_S = 3.0  # the routers' lease (examples/deployment/router-*.json5)
 DEPOT_SPECIES = ("ground", "mini_ground")  # the rest are at the field
 GROUND_ONLY = {s.name: dataclasses.replace(s, mavlink=False) for s in FLEET.species}
@@ -130,6 +131,9 @@ def test_a_router_on_one_path_dies_and_traffic_takes_the_other(world):
     assert wait(lambda: converged(world), 60)
     for down, how in (("relay", "the relay's router SIGKILLed"),
                       ("field-link", "the depot-field link cut")):
+        # both paths up first: the depot's router dials the relay and the field again with
+        # a back-off after a failure
+        assert wait(lambda: all(mesh.joined(*p) for p in PATHS), 60), "a path is down"
         t0 = time.time()
         if down == "relay":
             mesh.kill_router("relay")
@@ -148,20 +152,28 @@ def test_a_router_on_one_path_dies_and_traffic_takes_the_other(world):
               f"{longest_gap(control, world['depot'], t0 - 3, time.time()):.1f} s (they "
               f"advertise every 2 s); robots lost: {sorted(gone)}; plans without a robot: "
               f"{len(lost_plans)}")
-        assert gone == set() and lost_plans == []
-        if down == "relay":
-            mesh.start_router("relay")
-        else:
-            mesh.cut_link("depot", "field", up=True)
+        try:
+            assert gone == set() and lost_plans == []
+        finally:  # the deployment is restored for the tests that follow
+            if down == "relay":
+                mesh.start_router("relay")
+            else:
+                mesh.cut_link("depot", "field", up=True)
         assert wait(lambda: converged(world), 60)
 
 
 def test_a_site_cut_off_is_seen_within_the_lease_and_heals(world):
     mesh, control = world["mesh"], world["watch"]["control"]
     assert wait(lambda: converged(world), 60)
+    assert wait(lambda: all(mesh.joined(*p) for p in PATHS), 60), "a path is down"
     t0 = time.time()
     mesh.cut("depot")
-    assert wait(lambda: world["depot"] <= {e["agent"] for e in control.of("gone", t0)}, 60)
+    try:
+        assert wait(lambda: world["depot"] <= {e["agent"] for e in control.of("gone", t0)},
+                    60)
+    except AssertionError:
+        mesh.heal("depot")
+        raise
     gone = [e["t"] - t0 for e in control.of("gone", t0) if e["agent"] in world["depot"]]
     assert wait(lambda: (control.last_plan() or {}).get("team") and
                 sum(control.last_plan()["team"].values()) == len(world["field"]), 30)
@@ -180,13 +192,19 @@ def test_a_site_cut_off_is_seen_within_the_lease_and_heals(world):
 def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world):
     mesh, watch = world["mesh"], world["watch"]
     assert wait(lambda: converged(world), 60)
+    assert wait(lambda: all(mesh.joined(*p) for p in PATHS), 60), "a path is down"
     before = leader_epoch(world)
     t0 = time.time()
     mesh.cut("control")
     # the standby at the field takes over: every robot, at the depot and the field, follows
     # one new epoch
-    assert wait(lambda: all(settled(watch[s], world["robots"]) and
-                            leader_epoch_at(watch[s]) != before for s in ("depot", "field")), 60)
+    try:
+        assert wait(lambda: all(settled(watch[s], world["robots"]) and
+                                leader_epoch_at(watch[s]) != before
+                                for s in ("depot", "field")), 60)
+    except AssertionError:
+        mesh.heal("control")
+        raise
     took = time.time() - t0
     standby_epoch = leader_epoch_at(watch["field"])
     t1 = time.time()

@@ -110,7 +110,14 @@ def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
     if not plain:
         return None
     # a router's own endpoint (one); a client's routers, as the coordinator connects to them
-    return client_config(plain[:1] if mode == "router" else plain)
+    out = client_config(plain[:1] if mode == "router" else plain)
+    try:  # in the same Zenoh namespace, or what it publishes would reach no one of its own
+        namespace = json.loads(config.get_json("namespace"))
+    except (zenoh.ZError, ValueError, TypeError):
+        namespace = None
+    if namespace:
+        out.insert_json5("namespace", json.dumps(namespace))
+    return out
 
 
 # declared publishers kept (an assignment and a mission key per agent, the fleet's own keys):

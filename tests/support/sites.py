@@ -18,6 +18,8 @@ ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "examples" / "deployment"
 SITES = ("depot", "field", "control", "relay")
 CLIENT = str(DEPLOY / "client.json5")
+LINK_NET = {frozenset(("depot", "relay")): 1, frozenset(("relay", "control")): 2,
+            frozenset(("depot", "field")): 3, frozenset(("field", "control")): 4}  # sites.sh
 
 
 class Watch:
@@ -105,6 +107,14 @@ class Mesh:
         for x, y in ((a, b), (b, a)):
             subprocess.run(["ip", "-n", self.ns(x), "link", "set", f"{self.prefix}{x[0]}{y[0]}",
                             "up" if up else "down"], check=True, capture_output=True)
+
+    def joined(self, a: str, b: str) -> bool:
+        """Whether the routers of neighbours a and b hold a TCP connection (one of them
+        dials the other's 7447): the readiness of that link for Zenoh."""
+        out = subprocess.run(["ip", "netns", "exec", self.ns(a), "ss", "-Htn",
+                              "state", "established"], capture_output=True, text=True).stdout
+        n = LINK_NET[frozenset((a, b))]
+        return any(f"10.78.{n}." in line and ":7447" in line for line in out.splitlines())
 
     def start(self, site: str, *argv: str, log: str, ready: bool = False) -> subprocess.Popen:
         """`python -m coalition_fleet.cli ARGV` in a site, stderr to tmp/<log>; with `ready`,
