@@ -156,7 +156,7 @@ class FoxgloveBridge:
         for sub in self._subs:
             try:
                 sub.undeclare()
-            except zenoh.ZError:
+            except zenoh.ZError:  # the session is closing under us: nothing left to undo
                 pass
         self._subs = []
         if self.session is not None:  # first: it ends a question still waiting for a reply

@@ -69,7 +69,7 @@ class Body:
                 v = self.vehicle
                 if v.position is not None:
                     self.at, self.alt, self.heading = v.position, v.alt, v.heading_deg
-                there = bool(v.mission) and v.current == len(v.mission) - 1 and v._there
+                there = bool(v.mission) and v.current == len(v.mission) - 1 and v.arrived
                 moving = bool(v.mission) and not there
             elif self.site is not None:
                 self.heading = heading_deg(self.at, self.site, self.heading)
@@ -80,11 +80,10 @@ class Body:
             if self.task is not None and self.site is not None and there:
                 self.progress = 0.0 if self.progress is None else \
                     min(1.0, self.progress + dt / self.work_s)
-            task, progress = self.task, self.progress
+            task, progress, told = self.task, self.progress, self.told
         try:
             robot.report_pose(*self.at, self.alt, heading_deg=self.heading,
                               speed_m_s=self.speed if moving else 0.0)
-            told = self.told
             if task is not None and progress is not None and progress != told and \
                     (told is None or progress == 1.0 or now - self.reported >= PROGRESS_S):
                 robot.report("underway", "on site", progress=round(progress, 4))

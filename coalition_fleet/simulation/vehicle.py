@@ -71,6 +71,11 @@ class SimulatedVehicle:
         """What this vehicle advertises: where a ground station reaches it."""
         return f"udpout:127.0.0.1:{self.port}"
 
+    @property
+    def arrived(self) -> bool:
+        """At the current mission item's target (a robot's "on site" for the last item)."""
+        return self._there
+
     def start(self) -> SimulatedVehicle:
         self._thread.start()
         return self
