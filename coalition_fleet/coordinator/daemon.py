@@ -188,6 +188,8 @@ class Coordinator:
         self._rejections = Rejections()
         self._refusals = Refusals()  # which refused robots to tell, and when
         self._progress: dict[str, tuple[str, float]] = {}  # agent → (task, progress reported)
+        # agent → the task it was last told, kept after it is lost (its last report counts)
+        self._last_task: dict[str, str] = {}
         self.finished: dict[str, str] = {}  # task → completed | failed (out of the task set)
         self.mission_errors = 0
         self._applied_adverts = 0  # advertisements the event thread took (load measures)
@@ -603,11 +605,16 @@ class Coordinator:
             self._reject(key, f"status for unknown task {task!r}")
             return
         if self._sent.get(aid, (None,))[0] != task:
-            if not self.members.available(aid):  # planned around: stale news, not bad
-                log.debug("status from %s, planned around, for %r", aid, task)
+            if not self.members.available(aid):  # planned around: stale news, not bad ...
+                if not (msg["state"] in ("completed", "failed") and
+                        self._last_task.get(aid) == task):
+                    log.debug("status from %s, planned around, for %r", aid, task)
+                    return
+                # ... except the last word of a robot that finished its task and left: the
+                # report and the robot's leaving race, and its leaving may come first
+            else:
+                self._reject(key, f"status for task {task!r}, which {aid!r} is not assigned to")
                 return
-            self._reject(key, f"status for task {task!r}, which {aid!r} is not assigned to")
-            return
         if msg.get("progress") is not None:
             self._progress[aid] = (task, float(msg["progress"]))
         if msg["state"] in ("completed", "failed") and task not in self.finished:
@@ -909,6 +916,13 @@ class Coordinator:
         where = {t.name: t.location for t in self.tasks}
         for aid, held in tell.items():
             self._progress.pop(aid, None)  # what it reported was for the task it held
+            if held[0] is not None:
+                self._last_task.pop(aid, None)  # newest last, so the oldest go first
+                self._last_task[aid] = held[0]
+                if len(self._last_task) > MAX_PUBLISHERS:  # ids churning: bounded
+                    self._last_task.pop(next(iter(self._last_task)))
+            elif self.members.available(aid):  # released while here: it holds nothing
+                self._last_task.pop(aid, None)
             self._put(self.keys.agent(aid, "assignment"),
                       planning.assignment(epoch, number, aid, held, where.get(held[0])))
         for c in msg.get("coalitions", []):

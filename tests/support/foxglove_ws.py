@@ -144,11 +144,15 @@ class FoxgloveClient:
             with self._lock:
                 cid = int(refused.group(1)) if refused else None
                 retry = cid in self.channels and self._retries.get(cid, 0) < MAX_RETRIES
+                # a refused subscription to a channel the server has withdrawn since (one we
+                # subscribed to, no longer advertised) is the withdrawal, not a fault
+                gone = refused is not None and cid not in self.channels and \
+                    cid in self._subscriptions.values()
                 if retry:
                     self._retries[cid] = self._retries.get(cid, 0) + 1
                     sid = len(self._subscriptions) + 1
                     self._subscriptions[sid] = cid
-                else:
+                elif not gone:
                     self.errors.append(f"server: {op.get('message')}")
             if retry:
                 await ws.send_str(json.dumps({"op": "subscribe",
