@@ -174,7 +174,7 @@ def cmd_experiment(args) -> int:
         raise UserError(f"--seeds {seeds}: at most {MAX_SEEDS}")
     with engine.use(args.scheduler):
         summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick,
-                           regime=args.regime)
+                           regime=args.regime, resume=args.resume)
     console = _console()
     if seeds == 1:
         console.print((out / "summary.md").read_text(), markup=False, highlight=False)
@@ -581,6 +581,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"run under N seeds from --seed, and summarise across them (default "
                         f"{FULL_SEEDS}; 1 with --quick)")
     e.add_argument("--quick", action="store_true", help="a small version, in seconds")
+    e.add_argument("--resume", action="store_true",
+                   help="with --seeds: keep the seeds this command already finished in DIR "
+                        "(the same seed gives the same rows), run the rest")
     e.add_argument("--regime", choices=("paper", "audit"), default=None,
                    help="numerical and grid: how the world is drawn (default paper: strategies "
                         "apart, a third of the teams under-resourced; audit: as before "

@@ -176,6 +176,14 @@ def test_several_seeds_are_summarised_and_each_is_its_single_run(results, tmp_pa
     with pytest.raises(SystemExit) as refused:  # argparse: at least 1
         main(["experiment", "robotarium", "--out", str(tmp_path / "x"), "--seeds", "0"])
     assert refused.value.code == 2
+    # --resume keeps the seeds this command finished, and reruns a seed marked otherwise
+    written = {k: (tmp_path / f"seed-{k}" / "rows.csv").stat().st_mtime_ns for k in (0, 1)}
+    (tmp_path / "seed-1" / "complete.json").write_text('{"seed": 1}\n')  # another command's
+    assert main(["experiment", "robotarium", "--out", str(tmp_path), "--quick",
+                 "--seeds", "2", "--resume"]) == 0
+    assert (tmp_path / "seed-0" / "rows.csv").stat().st_mtime_ns == written[0]
+    assert (tmp_path / "seed-1" / "rows.csv").stat().st_mtime_ns != written[1]
+    assert json.loads((tmp_path / "seeds.json").read_text()) == agg
 
 
 def test_the_quick_grid_on_a_dask_cluster_gives_the_rows_of_a_local_run(results, tmp_path):

@@ -32,13 +32,15 @@ def run(name: str, out: Path, seed: int = 0, quick: bool = False,
 
 
 def run_many(name: str, out: Path, seeds: int, first_seed: int = 0,
-             quick: bool = False, regime: str | None = None) -> dict:
+             quick: bool = False, regime: str | None = None, resume: bool = False) -> dict:
     """Run one experiment under `seeds` seeds from `first_seed` (seeds.run_seeds); one seed
     writes into `out` itself, as `run` does.  Returns the summary across seeds (or the
-    single run's summary)."""
+    single run's summary).  `resume`: seeds already finished in `out` by the same command
+    are read back, not rerun (seeds.run_seeds)."""
     if seeds == 1:
         return run(name, out, first_seed, quick, regime)
     from coalition_fleet.paper.experiments.seeds import run_seeds
 
+    params = {"experiment": name, "quick": quick, "regime": regime}
     return run_seeds(lambda d, s: run(name, d, s, quick, regime), name, Path(out),
-                     range(first_seed, first_seed + seeds))
+                     range(first_seed, first_seed + seeds), params if resume else None)

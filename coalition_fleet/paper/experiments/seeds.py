@@ -87,12 +87,40 @@ def markdown(name: str, agg: dict) -> str:
     return "\n".join(lines)
 
 
+COMPLETE = "complete.json"  # written into a seed's directory once its run has finished
+
+
 def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
-              seeds: Sequence[int]) -> dict:
-    """Run `run_one(dir, seed)` for each seed into `out/seed-<k>`, then summarise across."""
-    summaries = {s: run_one(out / f"seed-{s}", s) for s in seeds}
+              seeds: Sequence[int], resume: dict | None = None) -> dict:
+    """Run `run_one(dir, seed)` for each seed into `out/seed-<k>`, then summarise across.
+
+    A full sweep runs for hours, so each finished seed is marked (`COMPLETE`, with the run's
+    parameters).  With `resume` (those parameters: experiment, quick, regime), a seed whose
+    directory is marked with the same ones is read back instead of run again: every result
+    is a function of the seed and the code (the searches are bounded by nodes), so a rerun
+    would write the same rows.  An unmarked or differently marked directory is run afresh.
+    """
+    summaries = {}
+    for s in seeds:
+        where = out / f"seed-{s}"
+        params = {**(resume or {}), "seed": s}
+        marker = where / COMPLETE
+        if resume is not None and marker.is_file() and \
+                _read_json(marker) == params and (where / "summary.json").is_file():
+            summaries[s] = json.loads((where / "summary.json").read_text())
+            continue
+        marker.unlink(missing_ok=True)
+        summaries[s] = run_one(where, s)
+        marker.write_text(json.dumps(params, sort_keys=True) + "\n")
     agg = across(summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "seeds.json").write_text(json.dumps({"experiment": name, **agg}, indent=2) + "\n")
     (out / "seeds.md").write_text(markdown(name, agg))
     return agg
+
+
+def _read_json(path: Path) -> object:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
