@@ -91,3 +91,33 @@ def test_no_headline_number_comes_from_an_unfinished_search():
     s = summarize(rows, ("ours", "NA"), {})
     assert s["methods"]["NA"]["teams"] == 0 and not s["tests"]  # nothing to compare
     assert "| NA | 3 |" in markdown(s, "x")
+
+
+def test_success_is_compared_paired_by_trial():
+    """Issue 17: every method meets the same trials, so success is compared trial by trial
+    (exact McNemar): only trials the two disagree on count, and a method that wins the
+    same trials as ours is not told apart however many trials there are."""
+    from scipy.stats import binomtest
+
+    from coalition_fleet.paper.experiments.report import Row, markdown, summarize
+    from coalition_fleet.paper.stats import paired_success
+
+    ours = {j: j % 4 != 0 for j in range(40)}  # wins 30 of 40
+    worse = {j: j % 2 == 0 for j in range(40)}  # 20 of 40: 20 trials only ours, 10 only it
+    same = dict(ours)
+    got = paired_success(ours, {"worse": worse, "same": same, "none": {}})
+    assert (got["worse"].pairs, got["worse"].ours_only, got["worse"].other_only) == (40, 20, 10)
+    raw = binomtest(20, 30, 0.5).pvalue
+    assert got["same"].p == 1.0 and got["none"].pairs == 0
+    assert got["worse"].p == pytest.approx(min(1.0, raw * 3))  # BH: the smallest of three
+
+    def row(team, method, won):
+        return Row(team, method, "t", 0.0, 0.0, 0.1, True, 0.0, 0.0, 0.0, True, won, False,
+                   "optimal", 0, 1.0, 1.0)
+
+    rows = [row(j, "ours", w) for j, w in ours.items()] + \
+        [row(j, "RA", w) for j, w in worse.items()]
+    s = summarize(rows, ("ours", "RA"), {})
+    assert s["tests"]["sr"]["RA"] == {"pairs": 40, "ours_only": 20, "other_only": 10,
+                                      "p": pytest.approx(raw)}
+    assert "| RA | 40 | 20 | 10 |" in markdown(s, "x")

@@ -43,3 +43,38 @@ def compare(metric: str, samples: dict[str, np.ndarray]) -> Comparison:
     dunn = sp.posthoc_dunn(data, p_adjust="fdr_bh").to_numpy(dtype=float, copy=True)
     np.fill_diagonal(dunn, np.nan)
     return Comparison(metric, methods, float(h), float(p_kw), dunn)
+
+
+@dataclass(frozen=True)
+class PairedSuccess:
+    """Ours against another method on the same trials (exact McNemar test)."""
+
+    pairs: int  # trials both were judged on
+    ours_only: int  # trials ours won and the other lost
+    other_only: int  # and the reverse
+    p: float  # BH-adjusted over the comparisons made together
+
+
+def paired_success(ours: dict, others: dict[str, dict]) -> dict[str, PairedSuccess]:
+    """Success of ours against each other method, paired by trial.
+
+    Every method meets the same trials (a StarCraft battle, a Robotarium trial), so the
+    comparison is paired: only the trials where the two disagree tell them apart, and under
+    "no difference" each such trial goes either way with probability ½.  This is McNemar's
+    test in its exact form, a binomial test on the discordant trials (scipy), then BH across
+    the other methods.  Success is not a ranked metric, so Kruskal–Wallis/Dunn do not apply.
+    `ours` and each of `others` map a trial's key to its success.
+    """
+    from scipy.stats import binomtest, false_discovery_control
+
+    raw = {}
+    for name, theirs in others.items():
+        keys = ours.keys() & theirs.keys()
+        b = sum(bool(ours[k]) and not theirs[k] for k in keys)
+        c = sum(bool(theirs[k]) and not ours[k] for k in keys)
+        raw[name] = (len(keys), b, c, binomtest(b, b + c, 0.5).pvalue if b + c else 1.0)
+    if not raw:
+        return {}
+    adjusted = false_discovery_control([v[3] for v in raw.values()], method="bh")
+    return {name: PairedSuccess(n, b, c, float(p))
+            for (name, (n, b, c, _)), p in zip(raw.items(), adjusted)}

@@ -43,4 +43,4 @@ def run_many(name: str, out: Path, seeds: int, first_seed: int = 0,
 
     params = {"experiment": name, "quick": quick, "regime": regime}
     return run_seeds(lambda d, s: run(name, d, s, quick, regime), name, Path(out),
-                     range(first_seed, first_seed + seeds), params if resume else None)
+                     range(first_seed, first_seed + seeds), params, resume)

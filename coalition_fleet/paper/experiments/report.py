@@ -16,7 +16,7 @@ import numpy as np
 
 from coalition_fleet.paper.baselines import Outcome
 from coalition_fleet.paper.metrics import min_mismatch, score_tasks
-from coalition_fleet.paper.stats import compare
+from coalition_fleet.paper.stats import compare, paired_success
 
 METRICS = ("e_min", "e_exact", "ru")
 INFERRED = ("e_min_inferred", "e_exact_inferred")  # the same, against the learned strategies
@@ -133,6 +133,11 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
                 "kruskal_h": c.kruskal_h, "kruskal_p": c.kruskal_p,
                 "dunn_bh": {a: {b: (None if a == b or math.isnan(c.p(a, b)) else c.p(a, b))
                                 for b in present} for a in present}}
+    judged = {m: {(r.team, r.task): r.success for r in rows if r.method == m
+                  and r.success is not None} for m in present}
+    if "ours" in present and judged["ours"] and any(judged[m] for m in present if m != "ours"):
+        out["tests"]["sr"] = {m: asdict(v) for m, v in paired_success(
+            judged["ours"], {m: judged[m] for m in present if m != "ours" and judged[m]}).items()}
     return out
 
 
@@ -181,6 +186,7 @@ def markdown(summary: dict, title: str) -> str:
                   str(e["violations"]) if m == "BC" else "—"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += _tests(summary, METRICS, meths)
+    lines += _success_tests(summary)
     stopped = {m: e["stopped"] for m, e in summary["methods"].items() if e["stopped"]["teams"]}
     if stopped:
         lines += ["", "## Runs stopped at their limit", "",
@@ -223,6 +229,19 @@ def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]
         t = summary["tests"][k]
         lines.append(f"| {LABELS[k]} | {p_text(t['kruskal_p'])} | "
                      + " | ".join(p_text(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+    return lines
+
+
+def _success_tests(summary: dict) -> list[str]:
+    """Ours against each method on success, paired by trial (stats.paired_success)."""
+    sr = summary["tests"].get("sr")
+    if not sr:
+        return []
+    lines = ["", "Success, paired by trial (every method meets the same trials): exact "
+             "McNemar test, BH-adjusted.", "",
+             "| vs | trials | ours won, it lost | it won, ours lost | p |", "|---|---|---|---|---|"]
+    lines += [f"| {m} | {t['pairs']} | {t['ours_only']} | {t['other_only']} | {p_text(t['p'])} |"
+              for m, t in sr.items()]
     return lines
 
 

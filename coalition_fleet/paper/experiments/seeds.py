@@ -49,6 +49,11 @@ def across(summaries: dict[int, dict]) -> dict:
                 per[k] = {"min": min(got) if got else None, "max": max(got) if got else None,
                           "significant": sum(p < ALPHA for p in got), "of": len(got),
                           "per_seed": ps}
+            srs = [summaries[s]["tests"].get("sr", {}).get(other) for s in seeds]
+            if all(t is not None for t in srs):  # success, paired by trial
+                ps = [t["p"] for t in srs]
+                per["sr"] = {"min": min(ps), "max": max(ps), "of": len(ps),
+                             "significant": sum(p < ALPHA for p in ps), "per_seed": ps}
             out["ours_vs"][other] = per
     return out
 
@@ -71,11 +76,13 @@ def markdown(name: str, agg: dict) -> str:
                 f"{e[k]['median']:.2f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]" for k in shown)
                 + f" | {', '.join(map(str, e['limit_teams']))} |")
         if agg["ours_vs"]:
-            lines += ["", f"Ours against each method (Dunn, BH-adjusted): the range of p over "
+            lines += ["", f"Ours against each method (Dunn, BH-adjusted; SR: exact McNemar "
+                      f"paired by trial, BH-adjusted): the range of p over "
                       f"the seeds, and on how many seeds p < {agg['alpha']}.", "",
                       "| metric | " + " | ".join(f"vs {m}" for m in agg["ours_vs"]) + " |",
                       "|" + "---|" * (len(agg["ours_vs"]) + 1)]
-            for k in keys:
+            paired = keys == METRICS and all("sr" in per for per in agg["ours_vs"].values())
+            for k in keys + (("sr",) if paired else ()):
                 cells = []
                 for per in agg["ours_vs"].values():
                     c = per[k]
@@ -91,27 +98,28 @@ COMPLETE = "complete.json"  # written into a seed's directory once its run has f
 
 
 def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
-              seeds: Sequence[int], resume: dict | None = None) -> dict:
+              seeds: Sequence[int], params: dict | None = None, resume: bool = False
+              ) -> dict:
     """Run `run_one(dir, seed)` for each seed into `out/seed-<k>`, then summarise across.
 
-    A full sweep runs for hours, so each finished seed is marked (`COMPLETE`, with the run's
-    parameters).  With `resume` (those parameters: experiment, quick, regime), a seed whose
-    directory is marked with the same ones is read back instead of run again: every result
-    is a function of the seed and the code (the searches are bounded by nodes), so a rerun
-    would write the same rows.  An unmarked or differently marked directory is run afresh.
+    A full sweep runs for hours, so each finished seed is marked (`COMPLETE`, with `params`:
+    the command's experiment, quick and regime).  With `resume`, a seed whose directory is
+    marked with the same parameters is read back instead of run again: every result is a
+    function of the seed and the code (the searches are bounded by nodes), so a rerun would
+    write the same rows.  An unmarked or differently marked directory is run afresh.
     """
     summaries = {}
     for s in seeds:
         where = out / f"seed-{s}"
-        params = {**(resume or {}), "seed": s}
+        mark = {**(params or {}), "seed": s}
         marker = where / COMPLETE
-        if resume is not None and marker.is_file() and \
-                _read_json(marker) == params and (where / "summary.json").is_file():
+        if resume and marker.is_file() and _read_json(marker) == mark and \
+                (where / "summary.json").is_file():
             summaries[s] = json.loads((where / "summary.json").read_text())
             continue
         marker.unlink(missing_ok=True)
         summaries[s] = run_one(where, s)
-        marker.write_text(json.dumps(params, sort_keys=True) + "\n")
+        marker.write_text(json.dumps(mark, sort_keys=True) + "\n")
     agg = across(summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "seeds.json").write_text(json.dumps({"experiment": name, **agg}, indent=2) + "\n")
