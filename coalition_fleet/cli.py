@@ -290,9 +290,17 @@ def cmd_agents(args) -> int:
     from coalition_fleet.simulation.fleet import SimulatedFleet
 
     spec = read_fleet(args.fleet_file)
+    if args.zenoh_config:  # every robot reads it: refuse a bad one once, before any starts
+        from coalition_agent import load_config
+
+        load_config(args.zenoh_config)
     rng = random.Random(args.seed)
     console = _console()
-    with SimulatedFleet(spec, args.connect or ["tcp/127.0.0.1:7447"]) as sim:
+    # SIGTERM as Ctrl-C: the robots are this process's children, stopped on the way out
+    # (killed by the default action instead, it left every robot running)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    with SimulatedFleet(spec, args.connect or ["tcp/127.0.0.1:7447"],
+                        zenoh_config=args.zenoh_config) as sim:
         console.print(f"{len(sim.procs)} agents of fleet {spec.fleet!r} started; Ctrl-C stops")
         t0 = last_kill = last_add = time.monotonic()
         try:
@@ -709,6 +717,9 @@ def build_parser() -> argparse.ArgumentParser:
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")
     ag.add_argument("--connect", action="append", metavar="ENDPOINT")
+    ag.add_argument("--zenoh-config", metavar="FILE",
+                    help="a zenoh JSON5 configuration for every robot, instead of --connect "
+                         "(e.g. examples/deployment/client.json5)")
     ag.add_argument("--kill-every", type=POSITIVE, metavar="S", help="SIGKILL a random agent")
     ag.add_argument("--add-every", type=POSITIVE, metavar="S", help="start another agent")
     ag.add_argument("--seed", type=COUNT, default=0)

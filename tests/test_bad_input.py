@@ -6,11 +6,14 @@ import copy
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from coalition_fleet import solve
 from coalition_fleet.allocation.documents import parse_demonstrations
+
+ROOT = Path(__file__).resolve().parents[1]
 
 GOOD = {
     "traits": ["payload", "coverage"],
@@ -187,7 +190,9 @@ def test_a_zenoh_configuration_nested_deeply_is_refused_not_a_crash(tmp_path):
     deep.write_text("{a: " * 100_000 + "1" + "}" * 100_000)
     for args in (["router", "--zenoh-config", str(deep), "--seconds", "0"],
                  ["record", "--out", str(tmp_path / "r.mcap"), "--zenoh-config", str(deep),
-                  "--seconds", "0"]):
+                  "--seconds", "0"],
+                 ["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--zenoh-config",
+                  str(deep), "--seconds", "0"]):
         out = _cli(*args)
         assert out.returncode == 2, (args, out.returncode, out.stderr[-500:])
         assert out.stderr.strip() == f"coalition-fleet: zenoh configuration {deep}: nested " \

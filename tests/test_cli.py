@@ -175,3 +175,51 @@ def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, name
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
     last = out.stderr.strip().splitlines()[-1]
     assert named in last and ".rs:" not in last, out.stderr
+
+
+def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
+    """Issue 19: a site's robots connect with the site's client configuration
+    (examples/deployment/client.json5), which can say what --connect cannot, here a Zenoh
+    namespace.  Every robot of `coalition-fleet agents` must then be present under it; a
+    configuration that cannot be read is refused once, before any robot starts."""
+    import zenoh
+
+    from tests.support.fleet import FLEET, free_port, wait
+
+    port = free_port()
+    router = zenoh.Config()
+    router.insert_json5("mode", '"router"')
+    router.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    router.insert_json5("scouting/multicast/enabled", "false")
+    client = tmp_path / "client.json5"
+    client.write_text(json.dumps({"mode": "client", "namespace": "site-x",
+                                  "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    fleet = tmp_path / "fleet.toml"  # the Robotarium team without autopilots (no UDP ports)
+    fleet.write_text((ROOT / "agents/fleets/robotarium.toml").read_text()
+                     .replace("mavlink = true\n", ""))
+    seen: set[str] = set()
+    with zenoh.open(router) as session:
+        sub = session.liveliness().declare_subscriber(
+            "site-x/coalition/robotarium/agent/*/alive", history=True,
+            handler=lambda s: seen.add(str(s.key_expr).split("/")[-2])
+            if s.kind == zenoh.SampleKind.PUT else None)
+        proc = subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "agents",
+                                 str(fleet), "--zenoh-config", str(client)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            every = {aid for aid, _ in FLEET.agents()}
+            assert wait(lambda: seen >= every, 120), (sorted(seen), proc.poll())
+        finally:
+            proc.terminate()
+            out, err = proc.communicate(timeout=60)
+            sub.undeclare()
+    assert "13 agents of fleet 'robotarium' started" in out, (out, err[-2000:])
+    assert proc.returncode == 0, err[-2000:]  # SIGTERM stops the robots, then the command
+    robots = subprocess.run(["pgrep", "-f", f"simulation.robot .*--zenoh-config {client}"],
+                            capture_output=True, text=True).stdout.split()
+    assert not robots, f"robots left running after SIGTERM: {robots}"
+    bad = _cli("agents", str(fleet), "--zenoh-config", str(tmp_path / "missing.json5"))
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip() == f"coalition-fleet: zenoh configuration " \
+                                 f"{tmp_path / 'missing.json5'}: No such file or directory"

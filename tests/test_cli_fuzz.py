@@ -149,7 +149,7 @@ def commands(files, closed: str):
             "--operator": name, "--zenoh-config": config},
             always=[("--connect", unreachable), ("--seconds", seconds)]),
         cmd("agents", any_file(files, "fleet").map(lambda f: [f]), {
-            "--kill-every": num, "--add-every": num, "--seed": num},
+            "--kill-every": num, "--add-every": num, "--seed": num, "--zenoh-config": config},
             always=[("--connect", unreachable), ("--seconds", seconds)]),
     )
 
