@@ -11,7 +11,6 @@ import argparse
 import json
 import math
 import os
-import re
 import signal
 import sys
 import time
@@ -742,9 +741,12 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if type(exc).__module__.split(".")[0] != "zenoh":
             raise  # a bug of ours: its traceback is wanted
-        # zenoh's messages end with the path of its Rust source: not the user's business
-        why = re.sub(r"\s+at /\S+\.rs:\d+\.?$", "", str(exc).strip())
-        print(f"coalition-fleet: cannot reach the fleet's router: {why}", file=sys.stderr)
+        from coalition_agent import zenoh_reason
+
+        why = zenoh_reason(exc)
+        # a session that cannot listen (an embedded router's port taken) is not unreachable
+        what = "cannot listen" if "listener" in why.lower() else "cannot reach the fleet's router"
+        print(f"coalition-fleet: {what}: {why}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130

@@ -223,3 +223,22 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert bad.stderr.strip() == f"coalition-fleet: zenoh configuration " \
                                  f"{tmp_path / 'missing.json5'}: No such file or directory"
+
+
+def test_a_taken_port_is_one_line_saying_it_cannot_listen():
+    """The demo's embedded router on a port something else holds printed "cannot reach the
+    fleet's router" and zenoh's Rust source path (its message did not end with it, so it
+    was not cut).  Now: one line, "cannot listen", no source path."""
+    import socket
+
+    from tests.support.fleet import free_port
+
+    port = free_port()
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", port))
+        held.listen()
+        out = _cli("demo", "--listen", f"tcp/127.0.0.1:{port}", "--seconds", "1")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    line = out.stderr.strip()
+    assert line.startswith("coalition-fleet: cannot listen: ") and "\n" not in line, line
+    assert ".rs:" not in line and f"127.0.0.1:{port}" in line and "in use" in line, line

@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -61,10 +62,15 @@ def load_config(path: str) -> zenoh.Config:
         raise ValueError(f"{what}: nested {depth} deep, at most {MAX_CONFIG_DEPTH}")
     try:
         return zenoh.Config.from_file(path)
-    except zenoh.ZError as exc:  # its messages end with the path of zenoh's Rust source
-        why = " ".join(str(exc).split())
-        why = why.split(" at /", 1)[0] if ".rs:" in why else why
-        raise ValueError(f"{what}: {why[:300]}") from None
+    except zenoh.ZError as exc:
+        raise ValueError(f"{what}: {zenoh_reason(exc)[:300]}") from None
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """A zenoh error's message on one line, without the paths of zenoh's Rust source that
+    its messages carry ("... at /root/.cargo/.../tcp.rs:61."), which say nothing to a user."""
+    why = " ".join(str(exc).split())
+    return re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", why).strip()
 
 
 def _nesting(text: str) -> int:
