@@ -44,7 +44,13 @@ from coalition_fleet.coordinator.membership import (
 )
 from coalition_fleet.coordinator.planning import Context, PlanRecord
 from coalition_fleet.coordinator.refusals import Refusals, refusal_message
-from coalition_fleet.coordinator.workers import SOLVE_LIMIT_S, Explainer, SolveWorker, reply_json
+from coalition_fleet.coordinator.workers import (
+    SOLVE_LIMIT_S,
+    Explainer,
+    Landing,
+    SolveWorker,
+    reply_json,
+)
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
 from coalition_fleet.protocol import Keys, Rejections, decode, encode, message_type
@@ -58,6 +64,9 @@ PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far i
 IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 KEEP_REASONS = 50  # reasons kept for the next plan (a standby hears events but never plans)
+# what robots send the coordinator on keys of their own (the subscriptions in `start`): a
+# publisher on each, at the coordinator's router, for each robot present (`Landing`)
+LANDING_KEYS = ("advertisement", "ack", "status")
 MAX_QUEUED = 100_000  # events waiting for the event thread; more advertisements are dropped
 __all__ = ["Coordinator", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
 
@@ -89,7 +98,10 @@ def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
     declares or puts on; under `agent/` that is every robot's assignment key.  Measured with
     5,000 robots: a publisher declared in 857 µs there, in 86 µs from a client of the same
     router; at 10,000 the first plan's 10,000 assignments took minutes (docs/reliability.md,
-    "Ten thousand robots")."""
+    "Ten thousand robots").  The same holds for each sample received on a key the session
+    has not declared, so what robots send (advertisements, acknowledgements, status) is
+    subscribed to on this session too, which also holds each present robot's keys
+    (`workers.Landing`)."""
     try:
         mode = json.loads(config.get_json("mode"))
         endpoints = json.loads(config.get_json(
@@ -214,6 +226,7 @@ class Coordinator:
         self.events: list[tuple[float, str]] = []
         self.session: zenoh.Session | None = None
         self._publishing: zenoh.Session | None = None  # publishing_config; else self.session
+        self._landing: Landing | None = None  # robots' keys held at our router (publishing)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -231,6 +244,8 @@ class Coordinator:
         if pconfig is not None:
             try:
                 self._publishing = zenoh.open(pconfig)
+                self._landing = Landing(self._publishing, lambda aid: [
+                    self.keys.agent(aid, leaf) for leaf in LANDING_KEYS], MAX_AGENTS)
             except zenoh.ZError as exc:  # published on the main session instead
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._events.put
@@ -256,12 +271,18 @@ class Coordinator:
             return lambda sample: put((kind, str(sample.key_expr),
                                        sample.kind == zenoh.SampleKind.PUT))
 
+        # what robots send comes in on the publishing session, which holds no liveliness
+        # tokens: a session computes the route of each sample on a key it has not declared
+        # in time proportional to the keys it holds under agent/, and the main session holds
+        # every robot's token (docs/reliability.md, "Ten thousand robots"); that session
+        # also holds each present robot's keys (`Landing`)
+        d = self._publishing or s
         self._subs = [
             s.liveliness().declare_subscriber(k.agents("alive"), on_token("alive"),
                                               history=True),
-            s.declare_subscriber(k.agents("advertisement"), on_advert),
-            s.declare_subscriber(k.agents("ack"), on_sample("ack")),
-            s.declare_subscriber(k.agents("status"), on_sample("status")),
+            d.declare_subscriber(k.agents("advertisement"), on_advert),
+            d.declare_subscriber(k.agents("ack"), on_sample("ack")),
+            d.declare_subscriber(k.agents("status"), on_sample("status")),
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
         ]
@@ -302,6 +323,9 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        if self._landing is not None:
+            self._landing.close()
+            self._landing = None
         if self._publishing is not None:
             self._publishing.close()
             self._publishing = None
@@ -491,6 +515,8 @@ class Coordinator:
         aid = self.keys.agent_id(key)
         if aid is None:
             return
+        if self._landing is not None:
+            self._landing.note(aid, present)
         if present:
             self._last_arrival = time.monotonic()
             agent = self.members.appeared(aid)

@@ -110,3 +110,49 @@ class Explainer:
                 self.on_done(number, explain())
             except Exception:  # an explanation bug must not stop the next plan's
                 log.exception("explaining plan %d failed", number)
+
+
+class Landing:
+    """Publishers, never put on, on the keys each present robot sends the coordinator
+    (`keys_of(agent)`), declared on their own thread on a session at the coordinator's
+    router; undeclared when the robot goes.
+
+    Why (zenoh 1.10, docs/reliability.md, "Ten thousand robots"): a router holds a cached
+    route only for a key something at it has declared.  A robot's publisher declares its
+    keys at the robot's own router; the router they reach the coordinator through has no
+    such key and computes each sample's route afresh, in time proportional to the keys it
+    holds under `agent/` (every robot's, from their liveliness tokens).  With 10,000 robots
+    that router forwarded 216 of 4,000 advertisements a second, and a token's undeclaration
+    queued behind the rest for more than 30 s.  A publisher declared here for the key gives
+    the coordinator's router the key and its route: 4,000 a second, and the undeclaration in
+    a millisecond (benchmarks/mesh_tokens.py).  At most `limit` robots are held."""
+
+    def __init__(self, session, keys_of: Callable[[str], list[str]], limit: int) -> None:
+        self.session = session
+        self.keys_of = keys_of
+        self.limit = limit
+        self.held: dict[str, list] = {}  # agent → its publishers (the thread's own)
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="landing", daemon=True)
+        self._thread.start()
+
+    def note(self, agent: str, present: bool) -> None:
+        """An agent appeared (its token) or went; never waits."""
+        self._queue.put((agent, present))
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=10)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            agent, present = item
+            try:
+                if present and agent not in self.held and len(self.held) < self.limit:
+                    self.held[agent] = [self.session.declare_publisher(k)
+                                        for k in self.keys_of(agent)]
+                elif not present:
+                    for p in self.held.pop(agent, ()):
+                        p.undeclare()
+            except Exception as exc:  # closing, or a key no publisher can take: no harm
+                log.debug("landing for %s not changed: %s", agent, exc)
