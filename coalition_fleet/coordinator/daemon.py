@@ -38,6 +38,7 @@ from coalition_fleet.coordinator.leadership import Election
 from coalition_fleet.coordinator.membership import (
     MAX_AGENTS,
     MAX_TRAIT,
+    WAITING_S,
     Agent,
     Membership,
     Registry,
@@ -64,9 +65,6 @@ PLANNING_BUDGET_S = 0.25  # a plan goes out within this, the best found so far i
 IMPROVE_THRESHOLD = 0.01  # a later, better allocation moves robots only if it gains this much
 REFUSAL_RETRY_S = 30.0  # a unit whose autopilot refused its mission is tried again after this
 KEEP_REASONS = 50  # reasons kept for the next plan (a standby hears events but never plans)
-# what robots send the coordinator on keys of their own (the subscriptions in `start`): a
-# publisher on each, at the coordinator's router, for each robot present (`Landing`)
-LANDING_KEYS = ("advertisement", "ack", "status")
 MAX_QUEUED = 100_000  # events waiting for the event thread; more advertisements are dropped
 __all__ = ["Coordinator", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
 
@@ -227,6 +225,7 @@ class Coordinator:
         self.session: zenoh.Session | None = None
         self._publishing: zenoh.Session | None = None  # publishing_config; else self.session
         self._landing: Landing | None = None  # robots' keys held at our router (publishing)
+        self._landing_swept = 0.0  # when agents without a token were last released from it
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -244,8 +243,7 @@ class Coordinator:
         if pconfig is not None:
             try:
                 self._publishing = zenoh.open(pconfig)
-                self._landing = Landing(self._publishing, lambda aid: [
-                    self.keys.agent(aid, leaf) for leaf in LANDING_KEYS], MAX_AGENTS)
+                self._landing = Landing(self._publishing, self.keys, MAX_AGENTS)
             except zenoh.ZError as exc:  # published on the main session instead
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._events.put
@@ -516,7 +514,7 @@ class Coordinator:
         if aid is None:
             return
         if self._landing is not None:
-            self._landing.note(aid, present)
+            self._landing.present(aid, present)
         if present:
             self._last_arrival = time.monotonic()
             agent = self.members.appeared(aid)
@@ -582,7 +580,15 @@ class Coordinator:
             self._mark(f"agent {aid} restarted")
         known = aid in m.registry.agents
         held = msg.get("holds")
+        expired = m.expired
         m.advertised(agent, held.get("task") if held else None, time.monotonic())
+        if self._landing is not None:  # its keys held at our router (workers.Landing)
+            now = time.monotonic()
+            if m.expired != expired and now >= self._landing_swept + WAITING_S:
+                self._landing_swept = now  # advertisements without a token: let them go
+                self._landing.keep(m.alive | set(m.waiting))
+            if aid in m.alive or aid in m.waiting:
+                self._landing.sent(aid, "advertisement")
         if aid in m.alive:
             self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
         if m.registry.agents.get(aid) == agent:
@@ -601,6 +607,8 @@ class Coordinator:
         if msg["agent"] != aid:
             self._reject(key, f"{tag} for {msg['agent']!r} on {aid!r}'s key")
             return None
+        if self._landing is not None and aid in self.members.alive:
+            self._landing.sent(aid, key.rsplit("/", 1)[-1])  # its key held at our router
         return aid, msg
 
     def _on_ack(self, key: str, payload: bytes) -> None:

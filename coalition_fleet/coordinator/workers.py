@@ -14,6 +14,8 @@ import queue
 import threading
 from collections.abc import Callable
 
+from coalition_agent.keys import Keys
+
 log = logging.getLogger("coalition_fleet.coordinator")
 SOLVE_LIMIT_S = 10.0  # the most an ad-hoc solve query may take
 SOLVE_DEPTH = 2  # queries waiting behind the one being solved; more are refused
@@ -113,9 +115,10 @@ class Explainer:
 
 
 class Landing:
-    """Publishers, never put on, on the keys each present robot sends the coordinator
-    (`keys_of(agent)`), declared on their own thread on a session at the coordinator's
-    router; undeclared when the robot goes.
+    """Publishers, never put on, on the keys robots send the coordinator, declared on their
+    own thread on a session at the coordinator's router: a robot's advertisement key while
+    its token is present, and its other keys (`leaves`) once it has sent on them; all
+    undeclared when the token goes.  At most `limit` robots are held.
 
     Why (zenoh 1.10, docs/reliability.md, "Ten thousand robots"): a router holds a cached
     route only for a key something at it has declared.  A robot's publisher declares its
@@ -123,22 +126,49 @@ class Landing:
     such key and computes each sample's route afresh, in time proportional to the keys it
     holds under `agent/` (every robot's, from their liveliness tokens).  With 10,000 robots
     that router forwarded 216 of 4,000 advertisements a second, and a token's undeclaration
-    queued behind the rest for more than 30 s.  A publisher declared here for the key gives
-    the coordinator's router the key and its route: 4,000 a second, and the undeclaration in
-    a millisecond (benchmarks/mesh_tokens.py).  At most `limit` robots are held."""
+    queued behind them for more than 30 s.  A publisher declared here for the key gives the
+    coordinator's router the key and its route (benchmarks/mesh_tokens.py); it is declared
+    at a robot's first advertisement, since its token may take long to come through a busy
+    mesh, and meanwhile every advertisement costs the router a route.  Each
+    declaration costs the router the same time once, so keys a robot never sends on (acks
+    and status, for robots that do neither) are not declared."""
 
-    def __init__(self, session, keys_of: Callable[[str], list[str]], limit: int) -> None:
+    def __init__(self, session, keys: Keys, limit: int,
+                 leaves: tuple[str, ...] = ("ack", "status")) -> None:
         self.session = session
-        self.keys_of = keys_of
+        self.keys = keys
         self.limit = limit
-        self.held: dict[str, list] = {}  # agent → its publishers (the thread's own)
+        self.leaves = leaves
+        self.held: dict[str, dict[str, object]] = {}  # agent → leaf → publisher (thread's)
+        self._asked: set[tuple[str, str]] = set()  # (agent, leaf) already queued: the caller's
         self._queue: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="landing", daemon=True)
         self._thread.start()
 
-    def note(self, agent: str, present: bool) -> None:
-        """An agent appeared (its token) or went; never waits."""
-        self._queue.put((agent, present))
+    def present(self, agent: str, present: bool) -> None:
+        """An agent's token appeared or went (the event thread); never waits."""
+        if present:
+            self._ask(agent, "advertisement")
+        else:
+            self._asked -= {(agent, leaf) for leaf in ("advertisement", *self.leaves)}
+            self._queue.put((agent, None))
+
+    def sent(self, agent: str, leaf: str) -> None:
+        """An agent sent on its `leaf` key (the event thread); never waits.  Its
+        advertisement's key is held from its first, token or not: the token may come after
+        many more (the caller releases agents whose advertisement expired, `keep`)."""
+        if leaf in self.leaves or leaf == "advertisement":
+            self._ask(agent, leaf)
+
+    def keep(self, agents: set[str]) -> None:
+        """Release every agent held but not in `agents` (the event thread)."""
+        for agent in {a for a, _ in self._asked} - agents:
+            self.present(agent, False)
+
+    def _ask(self, agent: str, leaf: str) -> None:
+        if (agent, leaf) not in self._asked:
+            self._asked.add((agent, leaf))
+            self._queue.put((agent, leaf))
 
     def close(self) -> None:
         self._queue.put(None)
@@ -146,13 +176,15 @@ class Landing:
 
     def _run(self) -> None:
         while (item := self._queue.get()) is not None:
-            agent, present = item
+            agent, leaf = item
             try:
-                if present and agent not in self.held and len(self.held) < self.limit:
-                    self.held[agent] = [self.session.declare_publisher(k)
-                                        for k in self.keys_of(agent)]
-                elif not present:
-                    for p in self.held.pop(agent, ()):
+                if leaf is None:
+                    for p in self.held.pop(agent, {}).values():
                         p.undeclare()
+                elif agent in self.held or len(self.held) < self.limit:
+                    mine = self.held.setdefault(agent, {})
+                    if leaf not in mine:
+                        mine[leaf] = self.session.declare_publisher(
+                            self.keys.agent(agent, leaf))
             except Exception as exc:  # closing, or a key no publisher can take: no harm
                 log.debug("landing for %s not changed: %s", agent, exc)

@@ -136,11 +136,9 @@ class PacedCrowd(Crowd):
     from `period_s`, with a random phase), as a fleet of real robots does, and which notes
     when each agent first hears its assignment.
 
-    Each agent subscribes to its own assignment key, as a robot (the SDK) does: a router
-    holds a cached route only for a key something at it has declared, and computes the
-    route of any other key afresh for each sample, in time proportional to the keys it
-    holds under `agent/` (docs/reliability.md, "Ten thousand robots").  `prefix` is kept
-    for the callers (ids start with it).
+    Ids must start with `prefix` (say "c0-"): the crowd subscribes to `agent/<prefix>$*/
+    assignment` only, so that ten crowds of a thousand do not each receive all ten thousand
+    robots' assignments.
     """
 
     def __init__(self, endpoint: str, fleet: str, species: dict[str, dict[str, float]],
@@ -156,7 +154,8 @@ class PacedCrowd(Crowd):
         self._period: dict[str, float] = {}
         self._payloads: dict[str, tuple[zenoh.Publisher, bytes]] = {}
         self._stop = threading.Event()
-        self._subs: dict[str, zenoh.Subscriber] = {}  # agent → its assignment's
+        self._sub = self.session.declare_subscriber(
+            f"{self.keys.base}/agent/{prefix}$*/assignment", self._on_assignment)
         self._pacer = threading.Thread(target=self._pace, daemon=True, name="pacer")
         self._pacer.start()
 
@@ -180,9 +179,6 @@ class PacedCrowd(Crowd):
         publisher.put(payload)
 
     def join(self, aid: str, species: str) -> None:
-        if aid not in self._subs:
-            self._subs[aid] = self.session.declare_subscriber(
-                self.keys.agent(aid, "assignment"), self._on_assignment)
         super().join(aid, species)
         with self._lock:
             period = self._period[aid] = self.rng.uniform(*self.period_s)
@@ -194,9 +190,6 @@ class PacedCrowd(Crowd):
         with self._lock:
             self._period.pop(aid, None)
         super().leave(aid)
-        sub = self._subs.pop(aid, None)
-        if sub is not None:
-            sub.undeclare()
         got = self._payloads.pop(aid, None)
         if got is not None:
             got[0].undeclare()
