@@ -1,7 +1,9 @@
 """Liveliness tokens across two Zenoh routers, with plain zenoh only (issue 19, item 3).
 
     .venv/bin/python benchmarks/mesh_tokens.py [--sizes 1000 3000 10000] [--per-session 250]
-        [--rate-per-token 0.33] [--history] [--router-json5 '{...}'] [--losses 10]
+        [--rate-per-token 0.4] [--declare-at-a none|keyexpr|publisher|subscriber]
+        [--data-session same|apart] [--key agent|flat|split] [--history]
+        [--router-json5 '{"path": value}'] [--losses 10] [--perf DIR]
 
 Two routers in processes of their own (A listens; B listens and connects to A), multicast
 scouting off.  N liveliness tokens `mesh/agent/<id>/alive` are declared at B, by client
@@ -16,7 +18,12 @@ notes when it sees each.  Reported per size:
 - optionally with data flowing B → A meanwhile: `--rate-per-token` puts a second per token
   (each token's session puts `mesh/agent/<id>/advertisement`, on a publisher per key),
   counted at A.
-Readiness is signalled (queues), never slept for; CLOCK_MONOTONIC is shared by processes.
+Data starts once all tokens are seen and runs `--warmup-s` before losses are measured.
+`--declare-at-a` has a session at A declare every data key (a publisher never put on is
+what gives router A the key and its cached route); `--data-session apart` puts A's data
+subscriber on that session instead of the liveliness subscriber's, which holds the tokens.
+Findings: docs/reliability.md, "Ten thousand robots".  Readiness is signalled (queues),
+never slept for, except for `perf` attaching and the warm-up; CLOCK_MONOTONIC is shared.
 """
 
 from __future__ import annotations
