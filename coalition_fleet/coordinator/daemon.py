@@ -38,13 +38,20 @@ from coalition_fleet.coordinator.leadership import Election
 from coalition_fleet.coordinator.membership import (
     MAX_AGENTS,
     MAX_TRAIT,
+    WAITING_S,
     Agent,
     Membership,
     Registry,
 )
 from coalition_fleet.coordinator.planning import Context, PlanRecord
 from coalition_fleet.coordinator.refusals import Refusals, refusal_message
-from coalition_fleet.coordinator.workers import SOLVE_LIMIT_S, Explainer, SolveWorker, reply_json
+from coalition_fleet.coordinator.workers import (
+    SOLVE_LIMIT_S,
+    Explainer,
+    Landing,
+    SolveWorker,
+    reply_json,
+)
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import LOST_AFTER_S, MavlinkBridge, MissionEvent
 from coalition_fleet.protocol import Keys, Rejections, decode, encode, message_type
@@ -89,7 +96,10 @@ def publishing_config(config: zenoh.Config) -> zenoh.Config | None:
     declares or puts on; under `agent/` that is every robot's assignment key.  Measured with
     5,000 robots: a publisher declared in 857 µs there, in 86 µs from a client of the same
     router; at 10,000 the first plan's 10,000 assignments took minutes (docs/reliability.md,
-    "Ten thousand robots")."""
+    "Ten thousand robots").  The same holds for each sample received on a key the session
+    has not declared, so what robots send (advertisements, acknowledgements, status) is
+    subscribed to on this session too, which also holds each present robot's keys
+    (`workers.Landing`)."""
     try:
         mode = json.loads(config.get_json("mode"))
         endpoints = json.loads(config.get_json(
@@ -214,6 +224,8 @@ class Coordinator:
         self.events: list[tuple[float, str]] = []
         self.session: zenoh.Session | None = None
         self._publishing: zenoh.Session | None = None  # publishing_config; else self.session
+        self._landing: Landing | None = None  # robots' keys held at our router (publishing)
+        self._landing_swept = 0.0  # when agents without a token were last released from it
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -231,6 +243,7 @@ class Coordinator:
         if pconfig is not None:
             try:
                 self._publishing = zenoh.open(pconfig)
+                self._landing = Landing(self._publishing, self.keys, MAX_AGENTS)
             except zenoh.ZError as exc:  # published on the main session instead
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._events.put
@@ -256,12 +269,18 @@ class Coordinator:
             return lambda sample: put((kind, str(sample.key_expr),
                                        sample.kind == zenoh.SampleKind.PUT))
 
+        # what robots send comes in on the publishing session, which holds no liveliness
+        # tokens: a session computes the route of each sample on a key it has not declared
+        # in time proportional to the keys it holds under agent/, and the main session holds
+        # every robot's token (docs/reliability.md, "Ten thousand robots"); that session
+        # also holds each present robot's keys (`Landing`)
+        d = self._publishing or s
         self._subs = [
             s.liveliness().declare_subscriber(k.agents("alive"), on_token("alive"),
                                               history=True),
-            s.declare_subscriber(k.agents("advertisement"), on_advert),
-            s.declare_subscriber(k.agents("ack"), on_sample("ack")),
-            s.declare_subscriber(k.agents("status"), on_sample("status")),
+            d.declare_subscriber(k.agents("advertisement"), on_advert),
+            d.declare_subscriber(k.agents("ack"), on_sample("ack")),
+            d.declare_subscriber(k.agents("status"), on_sample("status")),
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
         ]
@@ -302,6 +321,9 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        if self._landing is not None:
+            self._landing.close()
+            self._landing = None
         if self._publishing is not None:
             self._publishing.close()
             self._publishing = None
@@ -491,6 +513,8 @@ class Coordinator:
         aid = self.keys.agent_id(key)
         if aid is None:
             return
+        if self._landing is not None:
+            self._landing.present(aid, present)
         if present:
             self._last_arrival = time.monotonic()
             agent = self.members.appeared(aid)
@@ -556,7 +580,15 @@ class Coordinator:
             self._mark(f"agent {aid} restarted")
         known = aid in m.registry.agents
         held = msg.get("holds")
+        expired = m.expired
         m.advertised(agent, held.get("task") if held else None, time.monotonic())
+        if self._landing is not None:  # its keys held at our router (workers.Landing)
+            now = time.monotonic()
+            if m.expired != expired and now >= self._landing_swept + WAITING_S:
+                self._landing_swept = now  # advertisements without a token: let them go
+                self._landing.keep(m.alive | set(m.waiting))
+            if aid in m.alive or aid in m.waiting:
+                self._landing.sent(aid, "advertisement")
         if aid in m.alive:
             self._admit(agent, f"agent {aid} {'changed traits' if known else 'joined'}")
         if m.registry.agents.get(aid) == agent:
@@ -575,6 +607,8 @@ class Coordinator:
         if msg["agent"] != aid:
             self._reject(key, f"{tag} for {msg['agent']!r} on {aid!r}'s key")
             return None
+        if self._landing is not None and aid in self.members.alive:
+            self._landing.sent(aid, key.rsplit("/", 1)[-1])  # its key held at our router
         return aid, msg
 
     def _on_ack(self, key: str, payload: bytes) -> None:
