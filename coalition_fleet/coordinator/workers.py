@@ -140,7 +140,9 @@ class Landing:
         self.limit = limit
         self.leaves = leaves
         self.held: dict[str, dict[str, object]] = {}  # agent → leaf → publisher (thread's)
-        self._asked: set[tuple[str, str]] = set()  # (agent, leaf) already queued: the caller's
+        # agent → leaves already queued (the caller's); at most `limit` agents, so an agent
+        # refused for room is asked for again on its next advertisement
+        self._asked: dict[str, set[str]] = {}
         self._queue: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="landing", daemon=True)
         self._thread.start()
@@ -149,8 +151,7 @@ class Landing:
         """An agent's token appeared or went (the event thread); never waits."""
         if present:
             self._ask(agent, "advertisement")
-        else:
-            self._asked -= {(agent, leaf) for leaf in ("advertisement", *self.leaves)}
+        elif self._asked.pop(agent, None) is not None:
             self._queue.put((agent, None))
 
     def sent(self, agent: str, leaf: str) -> None:
@@ -162,12 +163,17 @@ class Landing:
 
     def keep(self, agents: set[str]) -> None:
         """Release every agent held but not in `agents` (the event thread)."""
-        for agent in {a for a, _ in self._asked} - agents:
+        for agent in self._asked.keys() - agents:
             self.present(agent, False)
 
     def _ask(self, agent: str, leaf: str) -> None:
-        if (agent, leaf) not in self._asked:
-            self._asked.add((agent, leaf))
+        leaves = self._asked.get(agent)
+        if leaves is None:
+            if len(self._asked) >= self.limit:
+                return
+            leaves = self._asked[agent] = set()
+        if leaf not in leaves:
+            leaves.add(leaf)
             self._queue.put((agent, leaf))
 
     def close(self) -> None:
@@ -181,7 +187,7 @@ class Landing:
                 if leaf is None:
                     for p in self.held.pop(agent, {}).values():
                         p.undeclare()
-                elif agent in self.held or len(self.held) < self.limit:
+                else:  # the caller keeps within `limit`
                     mine = self.held.setdefault(agent, {})
                     if leaf not in mine:
                         mine[leaf] = self.session.declare_publisher(
