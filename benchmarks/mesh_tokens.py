@@ -44,7 +44,15 @@ KEYS = {  # key shapes: (token, data) templates
     "agent": ("mesh/agent/{}/alive", "mesh/agent/{}/advertisement"),  # the protocol's
     "flat": ("mesh/alive/{}", "mesh/advertisement/{}"),
     "split": ("mesh/alive/{}", "mesh/agent/{}/advertisement"),  # tokens apart from data
+    # ids spread over 64 shards a level up (`agent/<shard>/<id>`): at most ~N/64 keys a level
+    "sharded": ("mesh/agent/{shard}/{}/alive", "mesh/agent/{shard}/{}/advertisement"),
 }
+
+
+def key_of(shape: str, agent: object) -> str:
+    """A key of `shape` for `agent` (an id, or "*" for every agent)."""
+    shard = "*" if agent == "*" else f"{int(agent) % 64:02x}"
+    return shape.format(agent, shard=shard)
 
 
 def id_of(template: str, key: str) -> int:
@@ -104,7 +112,7 @@ def tokens_process(endpoint: str, n: int, per_session: int, rate: float, client_
     tokens: dict[int, zenoh.LivelinessToken] = {}
     t0 = time.monotonic()
     for i in range(n):
-        tokens[i] = sessions[i // per_session].liveliness().declare_token(keys[0].format(i))
+        tokens[i] = sessions[i // per_session].liveliness().declare_token(key_of(keys[0], i))
     replies.put(("declared", (t0, time.monotonic())))
     stop = threading.Event()
     sent = [0]
@@ -125,7 +133,7 @@ def tokens_process(endpoint: str, n: int, per_session: int, rate: float, client_
                 p = pubs.get(k)
                 if p is None:
                     p = pubs[k] = sessions[k // per_session].declare_publisher(
-                        keys[1].format(k))
+                        key_of(keys[1], k))
                 p.put(b"x" * 120)
                 sent[0] += 1
                 i += 1
@@ -142,7 +150,7 @@ def tokens_process(endpoint: str, n: int, per_session: int, rate: float, client_
         elif cmd == "join":
             at = time.monotonic()
             tokens[arg] = sessions[arg // per_session].liveliness().declare_token(
-                keys[0].format(arg))
+                key_of(keys[0], arg))
             replies.put((cmd, at))
         elif cmd == "traffic":
             replies.put((cmd, sent[0]))
@@ -171,8 +179,8 @@ class Seen:
         self.data = 0
         self.cond = threading.Condition()
         self.sub = self.session.liveliness().declare_subscriber(
-            keys[0].format("*"), self._on, history=history)
-        self.dsub = ((data_session or self.session).declare_subscriber(keys[1].format("*"),
+            key_of(keys[0], "*"), self._on, history=history)
+        self.dsub = ((data_session or self.session).declare_subscriber(key_of(keys[1], "*"),
                                                                        self._on_data)
                      if data else None)
 
@@ -227,7 +235,7 @@ def run(n: int, args) -> dict:
         at_b = Seen(eb, keys, args.history, False) if args.watch_b else None
         # the subscribers' declarations reach the routers: a probe token from B seen at A
         probe = zenoh.open(client_cfg(eb))
-        ptok = probe.liveliness().declare_token(keys[0].format(10**9))
+        ptok = probe.liveliness().declare_token(key_of(keys[0], 10**9))
         assert at_a.until(lambda: 10**9 in at_a.put, 30), "probe token not seen at A"
         ptok.undeclare()
         assert at_a.until(lambda: 10**9 in at_a.gone, 30)
@@ -276,7 +284,7 @@ def run(n: int, args) -> dict:
             helper = apart or zenoh.open(client_cfg(ea))
             t = time.monotonic()
             for i in range(n):
-                key = keys[1].format(i)
+                key = key_of(keys[1], i)
                 held.append(helper.declare_keyexpr(key) if args.declare_at_a == "keyexpr" else
                             helper.declare_publisher(key) if args.declare_at_a == "publisher"
                             else helper.declare_subscriber(key, lambda s: None))
