@@ -296,23 +296,25 @@ def run(n: int, args) -> dict:
         d0 = at_a.data
         s0 = (commands.put(("traffic", None)), replies.get(timeout=60))[1][1]
         w0 = time.monotonic()
-        losses, joins, missed = [], [], 0
+        losses, joins = [], []
+
+        def seen_through(cmd: str, i: int, seen: dict, out: list) -> int:
+            """Token i left or joined at B; how long until A saw it (appended to `out`);
+            returns 1 if A did not within --wait-s."""
+            commands.put((cmd, i))
+            _, at = replies.get(timeout=60)
+            if at_a.until(lambda: i in seen, args.wait_s):
+                out.append(seen[i] - at)
+                return 0
+            return 1
+
+        missed = 0
         for j in range(args.losses):
             i = (j * 7919) % n
-            commands.put(("leave", i))
-            _, at = replies.get(timeout=60)
-            if at_a.until(lambda i=i: i in at_a.gone, args.wait_s):
-                losses.append(at_a.gone[i] - at)
-            else:
-                missed += 1
+            missed += seen_through("leave", i, at_a.gone, losses)
             with at_a.cond:
                 at_a.put.pop(i, None)
-            commands.put(("join", i))
-            _, at = replies.get(timeout=60)
-            if at_a.until(lambda i=i: i in at_a.put, args.wait_s):
-                joins.append(at_a.put[i] - at)
-            else:
-                missed += 1
+            missed += seen_through("join", i, at_a.put, joins)
             time.sleep(args.gap_s)
         w1 = time.monotonic()
         for sp in spies:
