@@ -217,3 +217,36 @@ def test_a_team_holds_at_most_ten_thousand_agents():
     except ValueError as exc:
         assert "at most 10000 are allowed" in str(exc)
     assert m.admit(Agent("r0", sp.name, {t: v + 1 for t, v in sp.traits.items()}))  # members
+
+
+def test_agents_lost_during_the_search_are_left_out_where_the_allocation_still_fits():
+    """A search can run for its whole time limit while agents leave.  Its allocation stays
+    optimal for the smaller team whenever that team still holds it, so the plan goes out
+    to the agents still present, naming that team; where it no longer fits, the context
+    is unchanged (the loss has queued a re-plan)."""
+    m = robotarium_members()
+    ground = dict(next(sp.traits for aid, sp in FLEET.agents() if sp.name == "ground"))
+    m.appeared("ground-spare")  # one ground robot more than the tasks use
+    m.admit(Agent("ground-spare", "ground", ground))
+    ctx = planning.context(m.planned(), TASKS, LIBRARY, {})
+    a = allocate(ctx.team.Q, ctx.team.N, ctx.Y, "auto", None, node_limit=10_000)
+    used = dict(zip(ctx.team.species, a.X.sum(axis=0)))
+    species, ids = "ground", ctx.members["ground"]
+    assert 0 < used[species] < len(ids)
+    after, _ = planning.fill(1, "t", ctx, a, a.status)
+    busy = next(aid for aid in ids if aid in after)  # an assigned robot its species can spare
+    smaller = planning.without(ctx, {busy}, a.X)
+    assert smaller is not None and busy not in smaller.agents
+    assert int(smaller.team.N[list(ctx.team.species).index(species)]) == len(ids) - 1
+    after2, msg = planning.fill(2, "t", smaller, a, a.status)
+    assert busy not in after2 and busy not in msg["idle"]
+    assert sorted(after2.values()) == sorted(after.values())  # the same coalitions' sizes
+    assert msg["team"][species] == len(ids) - 1 and msg["optimal"] == (a.status == "optimal")
+    # that allocation is what a search for the smaller team proves too
+    again = allocate(smaller.team.Q, smaller.team.N, ctx.Y, "auto", None, node_limit=10_000)
+    assert again.status == a.status == "optimal"
+    assert np.isclose(again.objective, a.objective, rtol=1e-9, atol=1e-9)
+    # every robot of a species the allocation needs all of: it no longer fits
+    full = next(s for s, n in used.items() if n and n == len(ctx.members[s]))
+    assert planning.without(ctx, {ctx.members[full][0]}, a.X) is None
+    assert planning.without(ctx, set(), a.X) is ctx

@@ -866,14 +866,23 @@ class Coordinator:
                 raise job.error
             if job.done:
                 final = job.result
+                ctx = self._present(ctx, final)
                 after, msg = planning.fill(number, reason, ctx, final, final.status)
             else:  # the best so far goes out now; the search goes on (_conclude)
                 inc = job.best
+                ctx = self._present(ctx, inc)
                 after, msg = planning.fill(number, reason, ctx, inc, "improving")
                 self._pending = _Pending(job, ctx, inc)
         msg["solve_time_s"] = time.perf_counter() - t0
         self._publish(number, after, msg, resend | set(reg.agents) - self._told, ctx, final)
         return msg
+
+    def _present(self, ctx: Context, a) -> Context:
+        """`ctx` without the agents lost while the search ran, where allocation `a` still
+        fits those that remain (planning.without): a plan never names an agent already
+        known gone when it can do without it.  The loss has queued a re-plan anyway."""
+        gone = {aid for aid in ctx.agents if not self.members.available(aid)}
+        return planning.without(ctx, gone, a.X) or ctx
 
     def _await(self, job: AnytimeSolve, timeout: float | None, first: bool = False) -> None:
         """Handle events while `job` searches, until it ends (or, with `first`, has an
@@ -914,6 +923,7 @@ class Coordinator:
                       f"(objective {shown.objective:.6g}, best {a.objective:.6g})")
         else:
             reason = f"search ended ({a.status}); the published allocation is kept"
+        ctx = self._present(ctx, final)
         after, msg = planning.fill(number, reason, ctx, final, status)
         msg["solve_time_s"] = a.solve_time_s
         self._publish(number, after, msg, set(), ctx, final)

@@ -11,7 +11,7 @@ allocation found within its planning budget first and a proven one later
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -58,6 +58,26 @@ def context(team: Registry, tasks: Sequence[TaskSpec], library: StrategyLibrary,
     q, members = team.team()
     return Context(q, members, list(tasks), Y, list(team.agents), dict(before),
                    tuple(library.traits))
+
+
+def without(ctx: Context, gone: set[str], X: np.ndarray | None) -> Context | None:
+    """The context with the agents in `gone` left out (lost while its search ran), if the
+    allocation X (tasks × species) still fits the agents that remain; else None.
+
+    An allocation optimal for a team stays optimal for any smaller team that still holds
+    it (the smaller team's allocations are a subset that contains it), and so do its
+    feasibility and strict or relaxed verdict; so the plan can go out to the agents still
+    present, with the team it names reduced, instead of assigning agents already gone.
+    """
+    if not gone or ctx.team is None or X is None:
+        return ctx
+    members = {s: [a for a in ids if a not in gone] for s, ids in ctx.members.items()}
+    N = np.array([len(members.get(s, [])) for s in ctx.team.species], dtype=np.int64)
+    if (X.sum(axis=0) > N).any():
+        return None
+    team = Team(ctx.team.species, ctx.team.traits, ctx.team.Q, N)
+    return replace(ctx, team=team, members=members,
+                   agents=[a for a in ctx.agents if a not in gone])
 
 
 def empty(number: int, reason: str, ctx: Context) -> tuple[dict[str, str], dict]:
