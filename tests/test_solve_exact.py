@@ -13,18 +13,26 @@ from coalition_fleet.allocation.reference import solve_scip
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design
 
 
+def values(top: int):
+    """Whole numbers and two-decimal values in [0, top]: ties and near-ties both occur."""
+    return st.integers(0, top).map(float) | st.floats(0, top, allow_nan=False).map(
+        lambda v: round(v, 2))
+
+
+def team(draw, S: int, U: int, top: int, most: int) -> tuple[np.ndarray, np.ndarray]:
+    """Q (S×U, traits in [0, top]) and N (S, 0..most robots a species)."""
+    Q = np.array(draw(st.lists(st.lists(values(top), min_size=U, max_size=U), min_size=S,
+                               max_size=S)))
+    return Q, np.array(draw(st.lists(st.integers(0, most), min_size=S, max_size=S)))
+
+
 @st.composite
 def tiny_instances(draw):
     S = draw(st.integers(1, 3))
     U = draw(st.integers(1, 3))
     M = draw(st.integers(1, 3))
-    trait = st.integers(0, 6).map(float) | st.floats(0, 6, allow_nan=False).map(
-        lambda v: round(v, 2))
-    Q = np.array(draw(st.lists(st.lists(trait, min_size=U, max_size=U), min_size=S,
-                               max_size=S)))
-    N = np.array(draw(st.lists(st.integers(0, 3), min_size=S, max_size=S)))
-    req = st.integers(0, 14).map(float) | st.floats(0, 14, allow_nan=False).map(
-        lambda v: round(v, 2))
+    Q, N = team(draw, S, U, 6, 3)
+    req = values(14)
     Y = [np.array(draw(st.lists(st.lists(req, min_size=U, max_size=U), min_size=1,
                                 max_size=3))) for _ in range(M)]
     return Q, N, Y
@@ -152,12 +160,8 @@ def test_auto_is_algorithm_1(inst):
 def pair_problems(draw):
     S = draw(st.integers(1, 4))
     U = draw(st.integers(1, 3))
-    value = st.integers(0, 5).map(float) | st.floats(0, 5, allow_nan=False).map(
-        lambda v: round(v, 2))
-    Q = np.array(draw(st.lists(st.lists(value, min_size=U, max_size=U), min_size=S,
-                               max_size=S)))
-    N = np.array(draw(st.lists(st.integers(0, 4), min_size=S, max_size=S)))
-    y = np.array(draw(st.lists(value.map(lambda v: 3 * v), min_size=U, max_size=U)))
+    Q, N = team(draw, S, U, 5, 4)
+    y = np.array(draw(st.lists(values(5).map(lambda v: 3 * v), min_size=U, max_size=U)))
     start = np.array([draw(st.integers(0, int(n))) for n in N])
     return Q, N, y, start
 
