@@ -1,7 +1,8 @@
 """The threads the coordinator hands slow work to, so that its event thread never waits on
-it: ad-hoc solves for `coordinator/solve` queries, and plan explanations.
+it: ad-hoc solves for `coordinator/solve` queries, plan explanations, and the declarations
+that hold robots' keys at its router (`Landing`).
 
-Both are bounded.  The solve worker takes one query at a time with at most `depth` more
+All are bounded.  The solve worker takes one query at a time with at most `depth` more
 waiting and refuses the rest with a one-line reason; the explainer keeps only the newest
 plan to explain, since an explanation of a plan already replaced helps no one.
 """
