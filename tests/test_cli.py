@@ -177,6 +177,7 @@ def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, name
     assert named in last and ".rs:" not in last, out.stderr
 
 
+@pytest.mark.slow  # a fleet or a demo process: seconds each
 def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     """Issue 19: a site's robots connect with the site's client configuration
     (examples/deployment/client.json5), which can say what --connect cannot, here a Zenoh
@@ -225,6 +226,7 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
                                  f"{tmp_path / 'missing.json5'}: No such file or directory"
 
 
+@pytest.mark.slow  # a fleet or a demo process: seconds each
 def test_a_taken_port_is_one_line_saying_it_cannot_listen():
     """The demo's embedded router on a port something else holds printed "cannot reach the
     fleet's router" and zenoh's Rust source path (its message did not end with it, so it
