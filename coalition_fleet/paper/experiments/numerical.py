@@ -133,7 +133,10 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     # over (a larger bound made one seed's classification take 7 minutes)
     classify = min(node_limit, CLASSIFY_NODES)
     targets = target_teams(draw_team, Y, n_teams, world, classify)
-    under = sum(allocate(Q, N, Y, "strict", None, classify).X is None for Q, N in targets)
+    # in the paper's regime the count is the regime's: target_teams took that many teams it
+    # had classified under-resourced (no strict allocation within the same nodes)
+    under = round(world.under * n_teams) if world.under is not None else \
+        sum(allocate(Q, N, Y, "strict", None, classify).X is None for Q, N in targets)
     bc = None
     if "BC" in methods:
         bc = BehaviouralCloning(random_state=int(rng.integers(2**31))).fit(teams, Xs)
