@@ -76,7 +76,10 @@ def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tm
         for a in agents[1:]:
             a.close()
     info = logs.info(tmp_path / "log.mcap")
-    assert info.complete and info.messages > 40
+    # How many advertisements and plans a run holds depends on timing; that every message the
+    # recorder took is in the file, and every kind of message is there, does not.
+    assert info.complete and info.messages == sum(rec.recorded.values())
+    assert info.types["presence/1"] >= 14 and info.types["assignment/1"] >= 12
     for kind in ("advertisement/1", "assignment/1", "ack/1", "coalition/1", "plan/1",
                  "presence/1"):
         assert info.types[kind] > 0, kind
