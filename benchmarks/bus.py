@@ -155,8 +155,8 @@ def main(argv=None) -> int:
     raw_s = zenoh.open(_client(port))
     deletes: dict[str, float] = {}
     raw_l = raw_s.liveliness().declare_subscriber(
-        "coalition/bench/agent/*/alive",
-        lambda smp: deletes.__setitem__(str(smp.key_expr).split("/")[3], time.monotonic())
+        "coalition/bench/agent/*/*/alive",
+        lambda smp: deletes.__setitem__(str(smp.key_expr).split("/")[4], time.monotonic())
         if smp.kind == zenoh.SampleKind.DELETE else None)
     time.sleep(0.3)
 

@@ -117,7 +117,7 @@ def run(robots: int, args) -> dict:
     def on_alive(sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             with seen:
-                gone[str(sample.key_expr).split("/")[3]] = time.perf_counter()
+                gone[str(sample.key_expr).split("/")[4]] = time.perf_counter()
                 seen.notify_all()
 
     species = {s.name: s.traits for s in FLEET.species}
@@ -125,7 +125,7 @@ def run(robots: int, args) -> dict:
     with Coordinator("robotarium", SITED_TASKS, paper_library(), router_config([ep])) as c, \
             Console("robotarium", [ep]) as console, \
             zenoh.open(client_config([ep])) as raw, sync_playwright() as p:
-        raw.liveliness().declare_subscriber("coalition/robotarium/agent/*/alive", on_alive)
+        raw.liveliness().declare_subscriber("coalition/robotarium/agent/*/*/alive", on_alive)
         if robots == len(FLEET.agents()):
             fleet = SimulatedFleet(FLEET, connect=[ep]).start()
             ids = [a for a, _ in FLEET.agents()]

@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 import msgpack  # noqa: E402
 import zenoh  # noqa: E402
 from coalition_agent import client_config  # noqa: E402
+from coalition_agent.keys import Keys  # noqa: E402
 from support.fleet import free_port, subscribed, wait  # noqa: E402
 from support.foxglove_ws import FoxgloveClient  # noqa: E402
 
@@ -55,9 +56,9 @@ def main(argv=None) -> int:
     with zenoh.open(router_config([ep])), \
             FoxgloveBridge("bench", [ep], port=0) as bridge, \
             zenoh.open(client_config([ep])) as s:
-        assert subscribed(s, "coalition/bench/agent/probe/pose")
+        assert subscribed(s, Keys("bench").agent("probe", "pose"))
         for aid in robots:  # every channel exists before the client connects
-            s.put(f"coalition/bench/agent/{aid}/pose", pose(aid, 0))
+            s.put(Keys("bench").agent(aid, "pose"), pose(aid, 0))
         assert wait(lambda: bridge.counts.by_type.get("pose/1", 0) >= len(robots), 60)
         with FoxgloveClient(bridge.url) as fox:
             topics = [location_fix.robot_topic("bench", aid) for aid in robots]
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
                 topic = location_fix.robot_topic("bench", aid)
                 before = len(fox.messages(topic))
                 t0 = time.perf_counter()
-                s.put(f"coalition/bench/agent/{aid}/pose", pose(aid, k))
+                s.put(Keys("bench").agent(aid, "pose"), pose(aid, k))
                 assert wait(lambda t=topic, b=before: len(fox.messages(t)) > b, 10, step=0.0002)
                 lat.append((time.perf_counter() - t0) * 1000)
             lat.sort()
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             for k in range(a.poses):
                 aid = robots[k % len(robots)]
-                s.put(f"coalition/bench/agent/{aid}/pose", pose(aid, 10_000 + k),
+                s.put(Keys("bench").agent(aid, "pose"), pose(aid, 10_000 + k),
                       congestion_control=zenoh.CongestionControl.BLOCK)  # none lost on the way
             put_s = time.perf_counter() - t0
             ok = wait(lambda: bridge.counts.by_type.get("pose/1", 0) - served0 >= a.poses, 120)

@@ -61,6 +61,8 @@ def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
     if field_ is None:
         return
     subject, owner = msg.get(field_), keys.agent_id(key)
+    if owner is None:  # e.g. a shard that is not the id's (docs/protocol.md, "Keys")
+        raise ValueError(one_line(f"{key} is no agent's key in fleet {keys.fleet!r}"))
     if subject != owner:
         raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
 

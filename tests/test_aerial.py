@@ -12,6 +12,7 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
+from coalition_agent.keys import Keys
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -42,7 +43,7 @@ class Air:
         self.agents: dict[str, FleetAgent] = {}
         self.events: list[dict] = []
         self.watch = zenoh.open(client_config([f"tcp/127.0.0.1:{self.port}"]))
-        self.watch.declare_subscriber("coalition/robotarium/agent/*/mission", lambda s:
+        self.watch.declare_subscriber(Keys("robotarium").agents("mission"), lambda s:
                                       self.events.append(msgpack.unpackb(s.payload.to_bytes())))
         for n, (aid, sp) in enumerate(FLEET.agents()):
             mavlink = None

@@ -119,12 +119,18 @@ def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coord
             put(keys.agent("ground-1", "status"), encode(
                 {"schema": "task_status/1", "agent": "ground-1", "task": "nope",
                  "state": "failed"}))
-            assert wait(lambda: coordinator.rejections.total >= 5)
-        # the event thread has applied all five (status is answered after them), in order
+            # a robot that spells its key with another id's shard names no agent
+            wrong = keys.agent("aerial-1", "advertisement").replace("/aerial-1/", "/ground-9/")
+            put(wrong, msgpack.packb({"schema": "advertisement/1", "id": "ground-9",
+                                      "species": "ground", "traits": {"payload_lb": 1.0}}))
+            assert wait(lambda: coordinator.rejections.total >= 6)
+        # the event thread has applied all six (status is answered after them), in order
         assert coordinator.plan.number == plan_no
+        assert "ground-9" not in coordinator.registry.agents
         status = coordinator.status()
-        assert status["rejections"]["total"] == 5
+        assert status["rejections"]["total"] == 6
         assert any("not msgpack" in r for r in status["rejections"]["recent"])
+        assert any("is no agent's key" in r for r in status["rejections"]["recent"])
     finally:
         for a in agents:
             a.close()

@@ -202,7 +202,7 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     seen: set[str] = set()
     with zenoh.open(router) as session:
         sub = session.liveliness().declare_subscriber(
-            "site-x/coalition/robotarium/agent/*/alive", history=True,
+            "site-x/coalition/robotarium/agent/*/*/alive", history=True,
             handler=lambda s: seen.add(str(s.key_expr).split("/")[-2])
             if s.kind == zenoh.SampleKind.PUT else None)
         proc = subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "agents",

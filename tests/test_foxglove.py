@@ -13,7 +13,7 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import client_config
-from coalition_agent.keys import message_type
+from coalition_agent.keys import Keys, message_type
 from mcap.reader import make_reader
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, subscribed, wait
 from support.foxglove_ws import SUBPROTOCOLS, FoxgloveClient
@@ -93,11 +93,11 @@ def test_a_foxglove_client_sees_the_bus_and_the_fleet_on_the_map(live):
             fixes = fox.messages(topic)
             assert {f.data["frame_id"] for f in fixes} == {aid}
             assert {f.channel["metadata"]["source"] for f in fixes} == \
-                {f"coalition/robotarium/agent/{aid}/pose"}
+                {Keys("robotarium").agent(aid, "pose")}
 
         # bad input is counted and never served: garbage, then another robot's name on this
         # key, then a good message, in this order on one session
-        key = "coalition/robotarium/agent/intruder/ack"
+        key = Keys("robotarium").agent("intruder", "ack")
         good = {"schema": "ack/1", "plan": 1, "agent": "intruder", "task": None,
                 "state": "released"}
         with zenoh.open(client_config([ep])) as s:
@@ -113,7 +113,7 @@ def test_a_recorded_log_draws_the_same_map(live, tmp_path):
     c, _, _, rec, _ = live
     fixes = location_fix.SCHEMA_NAME
     assert wait(lambda: rec.recorded.get(fixes, 0) >= len(SITES) + len(ROBOTS) and
-                all(rec.last(f"coalition/robotarium/agent/{a}/pose") for a in ROBOTS), 60)
+                all(rec.last(Keys("robotarium").agent(a, "pose")) for a in ROBOTS), 60)
     rec.close()
     path = rec.files[-1]
     with open(path, "rb") as f:
@@ -151,7 +151,7 @@ def test_location_fixes_from_a_pose_and_a_task_set():
     pose = {"schema": "pose/1", "agent": "ground-1", "lat": 33.7756, "lon": -84.3963,
             "alt": 2.5, "heading_deg": 90.0}
     one = location_fix.from_pose("robotarium", "ground-1", pose, 1_700_000_000_123_456_789,
-                                 "coalition/robotarium/agent/ground-1/pose")
+                                 Keys("robotarium").agent("ground-1", "pose"))
     assert one.topic == "/fleet/robotarium/robot/ground-1/location"
     assert one.message["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
     assert (one.message["latitude"], one.message["altitude"]) == (33.7756, 2.5)

@@ -18,7 +18,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from coalition_agent.keys import NAME
+from coalition_agent.keys import NAME, Keys
 from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType
@@ -147,7 +147,7 @@ def decoded(payload: bytes, expect: str):
         assert msgpack.unpackb(protocol.encode(msg), strict_map_key=True) == msg  # lossless
     else:
         table = protocol.Rejections()
-        table.add("coalition/fleet/agent/x/ack", reason)
+        table.add(Keys("fleet").agent("x", "ack"), reason)
         assert table.total == 1 and len(next(iter(table.counts))) <= 40
     return msg, reason
 
@@ -447,7 +447,7 @@ EXECUTED = [
         "team_traits": {"aerial": [2.0, 0.0, 10.0, 0.0, 1.0], "ground": [2.0, 1.0, 10.0, 0.0,
                                                                         0.0]},
         "traits": ["coverage_m2", "ground", "payload_lb", "miniature", "aerial"]}),
-    logs.LogMessage("coalition/robotarium/agent/aerial-1/status", "task_status/1",
+    logs.LogMessage(Keys("robotarium").agent("aerial-1", "status"), "task_status/1",
                     1765000101000000000, {"schema": "task_status/1", "agent": "aerial-1",
                                           "task": "search_urban", "state": "completed"}),
 ]

@@ -10,6 +10,7 @@ import time
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
+from coalition_agent.keys import Keys
 from mcap.reader import make_reader
 from support.fleet import (
     ARRIVAL_QUIET_S,
@@ -118,7 +119,7 @@ def test_rotation_by_size(bus, tmp_path):
 def recording(port) -> bool:
     """The recorder process is subscribed (only it listens to agents' mission keys here)."""
     with zenoh.open(client_config([f"tcp/127.0.0.1:{port}"])) as s:
-        return subscribed(s, "coalition/robotarium/agent/probe/mission", timeout=30)
+        return subscribed(s, Keys("robotarium").agent("probe", "mission"), timeout=30)
 
 
 def _record(port, out, seconds=30, *extra: str):
@@ -145,7 +146,7 @@ def test_a_killed_recorder_loses_nothing_that_was_flushed(bus, tmp_path):
         with zenoh.open(client_config([f"tcp/127.0.0.1:{port}"])) as raw:
             raw.declare_subscriber("coalition/robotarium/agent/**", lambda s: seen.__setitem__(
                 str(s.key_expr), seen.get(str(s.key_expr), 0) + 1))
-            assert subscribed(raw, "coalition/robotarium/agent/probe/mission")
+            assert subscribed(raw, Keys("robotarium").agent("probe", "mission"))
             agents = [FleetAgent("robotarium", aid, sp.name, sp.traits,  # a few quiet robots:
                                  connect=[f"tcp/127.0.0.1:{port}"],  # no full chunk
                                  advertise_every_s=0).start()
@@ -257,7 +258,7 @@ def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
     with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port2}"]),
                      debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as fresh, \
             zenoh.open(client_config([f"tcp/127.0.0.1:{port2}"])) as s:
-        assert subscribed(s, "coalition/robotarium/agent/probe/advertisement")
+        assert subscribed(s, Keys("robotarium").agent("probe", "advertisement"))
         replayer = Replayer(s)
         assert replayer.play(tmp_path / "live.mcap", speed=4.0) > 0
         assert wait(lambda: fresh.plan.message is not None and
@@ -398,7 +399,7 @@ def test_a_full_disk_stops_the_recording_in_one_line_and_keeps_what_was_written(
         while p.poll() is None:  # traffic until the recorder process gives up
             for a in agents:
                 a.update_traits(payload_lb=a.traits["payload_lb"])
-            session.put("coalition/robotarium/agent/ground-1/mission", filler)  # rejected
+            session.put(Keys("robotarium").agent("ground-1", "mission"), filler)  # rejected
             time.sleep(0.01)
         assert p.returncode == 2
         err = p.stderr.read()

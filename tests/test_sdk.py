@@ -4,10 +4,12 @@ nothing of the solver's stack, and a robot built on it joins a real fleet."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
+from coalition_agent.keys import Keys, message_type, relayout, shard
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, ROOT, TASKS, free_port, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -79,3 +81,44 @@ def test_the_minimal_robot_of_docs_sdk_md_runs_as_written(tmp_path):
         task = done.split()[1]
         assert task in {t.name for t in TASKS}
         assert wait(lambda: c.finished.get(task) == "completed"), c.status()["events"]
+
+
+def _crc32(data: bytes) -> int:
+    """CRC-32 as docs/protocol.md defines it, bit by bit: what a robot in another language
+    would write from the docs."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
+
+
+def test_a_robots_keys_carry_the_shard_docs_protocol_md_defines():
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    examples = re.findall(r"`([A-Za-z0-9_.:-]+)` → `([0-9a-f]{2})`", text)
+    assert len(examples) >= 4
+    for aid, expected in examples:
+        assert shard(aid) == expected == f"{_crc32(aid.encode()) % 64:02x}", aid
+    for aid in ("a", "Z" * 64, "x:y.z_w-1", "ground-10"):
+        assert shard(aid) == f"{_crc32(aid.encode()) % 64:02x}"
+    k = Keys("robotarium")
+    key = k.agent("ground-1", "advertisement")
+    assert key == "coalition/robotarium/agent/20/ground-1/advertisement"
+    assert k.agent_id(key) == "ground-1" and message_type(key) == "advertisement/1"
+    # another id's shard, the old layout, another fleet: no agent, no message type
+    for bad in (key.replace("/20/", "/21/"), "coalition/robotarium/agent/ground-1/advertisement",
+                key.replace("robotarium", "other")):
+        assert k.agent_id(bad) is None
+    assert message_type(key.replace("/20/", "/21/")) is None
+    assert message_type("coalition/robotarium/agent/ground-1/advertisement") is None
+    # logs of the layout before shards replay onto today's keys; other keys are unchanged
+    assert relayout("coalition/robotarium/agent/ground-1/advertisement") == key
+    for same in (key, "coalition/robotarium/task/move_debris/coalition",
+                 "coalition/robotarium/plan", "coalition/robotarium/operator/demonstration"):
+        assert relayout(same) == same
+    # a shard level spreads ids: 10,000 ids over the 64 shards, none with twice its share
+    counts = {}
+    for i in range(10_000):
+        counts[shard(f"r{i}")] = counts.get(shard(f"r{i}"), 0) + 1
+    assert len(counts) == 64 and max(counts.values()) < 2 * 10_000 / 64

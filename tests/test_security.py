@@ -207,12 +207,15 @@ def test_an_agent_may_say_only_its_own_advertisement_ack_status_and_liveliness(b
             for a, s in (("alpha", alpha), ("beta", beta))
             for leaf in ("advertisement", "ack", "status")}
     time.sleep(0.3)
-    forged = {"agent/beta/advertisement", "agent/beta/ack", "agent/beta/status",
-              "agent/alpha/assignment", "agent/beta/assignment", "agent/alpha/mission",
-              "plan", "tasks", "task/move_debris/coalition", "operator/demonstration",
-              "coordinator/status", "agent/*/advertisement", "agent/alpha/*", "**"}
-    for leaf in forged:
-        alpha.put(f"{K.base}/{leaf}", f"alpha forged {leaf}".encode())
+    forged = {K.agent(a, leaf) for a, leaf in (
+        ("beta", "advertisement"), ("beta", "ack"), ("beta", "status"), ("alpha", "assignment"),
+        ("beta", "assignment"), ("alpha", "mission"))}
+    forged |= {f"{K.base}/{leaf}" for leaf in (
+        "plan", "tasks", "task/move_debris/coalition", "operator/demonstration",
+        "coordinator/status", "agent/*/*/advertisement", "agent/**", "**")}
+    forged.add(K.agent("alpha", "*"))
+    for key in forged:
+        alpha.put(key, f"alpha forged {key}".encode())
     alpha.declare_publisher(K.agent("beta", "advertisement")).put(b"alpha forged by publisher")
     for (a, leaf), pub in pubs.items():
         pub.put(f"{a} {leaf}".encode())

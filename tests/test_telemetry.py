@@ -12,6 +12,7 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import POSE_PERIOD_S, FleetAgent, client_config
+from coalition_agent.keys import Keys
 from support.fleet import ARRIVAL_QUIET_S, free_port, subscribed, wait
 
 from coalition_fleet.allocation.documents import validate
@@ -47,7 +48,7 @@ class Poses:
         self.count: dict[str, int] = {}
         self.bad: list[str] = []
         self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(f"coalition/{fleet}/agent/*/pose", self._on)
+        self.sub = session.declare_subscriber(Keys(fleet).agents("pose"), self._on)
 
     def _on(self, sample) -> None:
         msg = msgpack.unpackb(sample.payload.to_bytes())
@@ -56,7 +57,7 @@ class Poses:
         except ValueError as exc:
             self.bad.append(str(exc))
         with self.lock:
-            self.last[str(sample.key_expr).split("/")[3]] = msg
+            self.last[str(sample.key_expr).split("/")[4]] = msg
             self.count[msg["agent"]] = self.count.get(msg["agent"], 0) + 1
 
 
@@ -70,7 +71,7 @@ def test_robots_go_to_their_sites_and_report_progress_on_site():
         watch = zenoh.open(client_config([ep]))
         try:
             poses = Poses(watch, "telemetry")
-            assert subscribed(watch, "coalition/telemetry/agent/x/pose")
+            assert subscribed(watch, Keys("telemetry").agent("x", "pose"))
             with SimulatedFleet(SPEC, [ep]) as sim:
                 sim_ids = sorted(sim.procs)
                 # at the depot first
@@ -111,7 +112,7 @@ def test_report_pose_sends_at_most_twice_a_second_and_the_latest_wins():
         watch = zenoh.open(client_config([ep]))
         try:
             poses = Poses(watch, "poses")
-            assert subscribed(watch, "coalition/poses/agent/x/pose")
+            assert subscribed(watch, Keys("poses").agent("x", "pose"))
             with FleetAgent("poses", "r1", "rover", {"a": 1.0}, connect=[ep],
                             advertise_every_s=0) as robot:
                 t0 = time.monotonic()

@@ -344,7 +344,7 @@ class FleetAgent:
     def report_pose(self, lat: float, lon: float, alt: float = 0.0, *,
                     heading_deg: float | None = None, speed_m_s: float | None = None) -> None:
         """Say where the robot is: WGS 84 degrees, metres above home, heading clockwise from
-        north, ground speed (a `pose/1` on `agent/<id>/pose`).  Call it as often as the
+        north, ground speed (a `pose/1` on `agent/<shard>/<id>/pose`).  Call it as often as the
         robot's localisation updates: poses leave at most every POSE_PERIOD_S, the latest one
         when it is due, so a 100 Hz loop costs the bus 2 Hz.  ValueError out of range."""
         msg = {"schema": "pose/1", "agent": self.id,

@@ -1,15 +1,30 @@
 """Key expressions of a fleet (docs/protocol.md is the reference): the one place they are spelt.
 
 Every key starts with `coalition/<fleet>/`, so fleets sharing a Zenoh network stay apart.
+
+A robot's keys carry a shard a level above its id, `agent/<shard>/<id>/<leaf>`, so that no
+level of the key space holds one key per robot: Zenoh's routers walk every key of a level
+for each declaration and for each sample on a key they hold no declaration for, and at
+10,000 robots under one `agent/` that walk was what a mesh could not keep up with
+(docs/reliability.md, "Ten thousand robots").  The shard is computed from the id alone, so
+anyone can spell a robot's keys: CRC-32 (IEEE 802.3, as zlib's and Ethernet's) of the id's
+UTF-8 bytes, modulo 64, as two lowercase hex digits.
 """
 
 from __future__ import annotations
 
 import re
+import zlib
 from dataclasses import dataclass
 
 ROOT = "coalition"
 NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # fleet names and agent ids: one key segment
+SHARDS = 64
+
+
+def shard(agent_id: str) -> str:
+    """The key segment above an agent's id: `crc32(id) mod 64` as two hex digits."""
+    return f"{zlib.crc32(agent_id.encode()) % SHARDS:02x}"
 
 
 def check_name(value: str, what: str) -> str:
@@ -33,12 +48,14 @@ class Keys:
         return f"{ROOT}/{self.fleet}"
 
     def agent(self, agent_id: str, leaf: str) -> str:
-        """`coalition/<fleet>/agent/<id>/<leaf>`; leaf: alive, advertisement, assignment, ack,
-        status, mission, refusal, pose."""
-        return f"{self.base}/agent/{check_name(agent_id, 'agent id')}/{leaf}"
+        """`coalition/<fleet>/agent/<shard>/<id>/<leaf>`; leaf: alive, advertisement,
+        assignment, ack, status, mission, refusal, pose."""
+        check_name(agent_id, "agent id")
+        return f"{self.base}/agent/{shard(agent_id)}/{agent_id}/{leaf}"
 
     def agents(self, leaf: str) -> str:
-        return f"{self.base}/agent/*/{leaf}"
+        """Every agent's `leaf`: `coalition/<fleet>/agent/*/*/<leaf>`."""
+        return f"{self.base}/agent/*/*/{leaf}"
 
     def task(self, task: str) -> str:
         return f"{self.base}/task/{task}/coalition"
@@ -70,11 +87,26 @@ class Keys:
         return f"{self.base}/coordinator/{leaf}"
 
     def agent_id(self, key: str) -> str | None:
-        """The agent id in `coalition/<fleet>/agent/<id>/...`, or None."""
+        """The agent id in `coalition/<fleet>/agent/<shard>/<id>/...`, or None (also when the
+        shard is not the id's: no key names an agent twice)."""
         parts = str(key).split("/")
-        if len(parts) >= 4 and parts[0] == ROOT and parts[1] == self.fleet and parts[2] == "agent":
-            return parts[3]
+        if len(parts) >= 5 and parts[0] == ROOT and parts[1] == self.fleet \
+                and parts[2] == "agent" and _sharded(parts[3], parts[4]):
+            return parts[4]
         return None
+
+
+def _sharded(segment: str, agent_id: str) -> bool:
+    return NAME.fullmatch(agent_id) is not None and segment == shard(agent_id)
+
+
+def relayout(key: str) -> str:
+    """A key of the layout before shards (`coalition/<fleet>/agent/<id>/<leaf>`, logs
+    recorded until 2026-12-19) in today's layout; any other key unchanged."""
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "agent" and NAME.fullmatch(parts[3]):
+        return "/".join([*parts[:3], shard(parts[3]), *parts[3:]])
+    return str(key)
 
 
 AGENT_LEAVES = {"advertisement": "advertisement/1", "assignment": "assignment/1", "ack": "ack/1",
@@ -90,7 +122,7 @@ def message_type(key: str) -> str | None:
     if len(parts) < 3 or parts[0] != ROOT:
         return None
     leaf = parts[-1]
-    if len(parts) == 5 and parts[2] == "agent":
+    if len(parts) == 6 and parts[2] == "agent" and _sharded(parts[3], parts[4]):
         return AGENT_LEAVES.get(leaf)
     if len(parts) == 5 and parts[2] == "task" and leaf == "coalition":
         return "coalition/1"

@@ -555,6 +555,9 @@ class Coordinator:
 
     def _on_advert(self, key: str, payload: bytes) -> None:
         aid = self.keys.agent_id(key)
+        if aid is None:  # a shard that is not the id's (docs/protocol.md, "Keys")
+            self._reject(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
+            return
         self._applied_adverts += 1
         m = self.members
         if m.repeat(aid, payload):  # the periodic repeat: already applied
@@ -598,12 +601,15 @@ class Coordinator:
     def _from_agent(self, key: str, payload: bytes, tag: str) -> tuple[str, dict] | None:
         """(agent id, message) of an agent's own message; None (rejected, counted) for a
         malformed one or one about another agent than the key's."""
+        aid = self.keys.agent_id(key)
+        if aid is None:  # a shard that is not the id's (docs/protocol.md, "Keys")
+            self._reject(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
+            return None
         try:
             msg = decode(payload, tag)
         except ValueError as exc:
             self._reject(key, str(exc))
             return None
-        aid = self.keys.agent_id(key)
         if msg["agent"] != aid:
             self._reject(key, f"{tag} for {msg['agent']!r} on {aid!r}'s key")
             return None

@@ -5,7 +5,8 @@ task status, operator demonstrations), so a fresh coordinator can be rerun again
 recorded fleet; the recorded coordinator's own output (assignments, coalitions, plans) is
 left out unless asked for.  Presence is replayed as real liveliness tokens, one per agent.
 The recorder's `foxglove.LocationFix` channels (the map) were derived from poses and task
-sets, which replay themselves; they are never put on the bus.
+sets, which replay themselves; they are never put on the bus.  Logs recorded before robots'
+keys had shards (docs/protocol.md, "Keys") replay onto today's keys.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import time
 from collections.abc import Sequence
 
 import zenoh
+from coalition_agent.keys import relayout
 
 from coalition_fleet.logs.reading import read
 from coalition_fleet.protocol import MESSAGES, encode
@@ -54,7 +56,8 @@ class Replayer:
             for m in read(path):
                 if m.message_type not in types:
                     continue
-                if patterns and not any(p.intersects(zenoh.KeyExpr(m.topic)) for p in patterns):
+                topic = relayout(m.topic)
+                if patterns and not any(p.intersects(zenoh.KeyExpr(topic)) for p in patterns):
                     continue
                 if t_log is None:
                     t_log = m.log_time_ns
@@ -66,7 +69,7 @@ class Replayer:
                         time.sleep(min(due - now, 0.05))
                 if stop is not None and stop():
                     return sent
-                self._send(m.topic, m.message_type, m.data)
+                self._send(topic, m.message_type, m.data)
                 sent += 1
         finally:
             if stop is not None and stop():  # interrupted: the fleet leaves with us

@@ -35,6 +35,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from coalition_agent.keys import Keys
+
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # an agent id without ':' (the dictionary's separator)
 ROLES = ("coordinator", "operator", "recorder")
 MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -73,8 +75,7 @@ def access_control(fleet: str, agents: list[str]) -> dict:
         # a client's declared publisher sends only once the router told it of a matching
         # subscriber, and a subscriber is told only if its own key expression is allowed
         rule("agents: see the coordinator listen", ["egress"], ["declare_subscriber"],
-             [f"{p}/agent/*/advertisement", f"{p}/agent/*/ack", f"{p}/agent/*/status",
-              f"{p}/agent/*/pose"]),
+             [Keys(fleet).agents(leaf) for leaf in ("advertisement", "ack", "status", "pose")]),
     ]
     subjects = [{"id": role, "usernames": [role]} for role in ROLES]
     policies = [
@@ -85,13 +86,14 @@ def access_control(fleet: str, agents: list[str]) -> dict:
         {"subjects": ["recorder"], "rules": ["observe: subscribe", "observe: receive"]},
     ]
     for a in agents:
-        k = f"{p}/agent/{a}"
+        def k(leaf: str, a: str = a) -> str:
+            return Keys(fleet).agent(a, leaf)
         own = [rule(f"agent {a}: say", ["ingress"], ["put"],
-                    [f"{k}/advertisement", f"{k}/ack", f"{k}/status", f"{k}/pose"]),
-               rule(f"agent {a}: alive", ["ingress"], ["liveliness_token"], [f"{k}/alive"]),
+                    [k("advertisement"), k("ack"), k("status"), k("pose")]),
+               rule(f"agent {a}: alive", ["ingress"], ["liveliness_token"], [k("alive")]),
                rule(f"agent {a}: subscribe", ["ingress"], ["declare_subscriber"],
-                    [f"{k}/assignment", f"{k}/refusal"]),
-               rule(f"agent {a}: hear", ["egress"], ["put"], [f"{k}/assignment", f"{k}/refusal"])]
+                    [k("assignment"), k("refusal")]),
+               rule(f"agent {a}: hear", ["egress"], ["put"], [k("assignment"), k("refusal")])]
         rules += own
         subjects.append({"id": f"agent {a}", "usernames": [a]})
         policies.append({"subjects": [f"agent {a}"],
@@ -118,7 +120,7 @@ def flood_limits(fleet: str) -> dict:
     at the router before anyone decodes them; poses at most 4 a second (the SDK sends 2; each
     replaces the last, so a dropped one is healed by the next). Acks and statuses are events,
     not state: a dropped one would be lost, so their rate is not limited."""
-    a = f"coalition/{fleet}/agent/*"
+    a = f"coalition/{fleet}/agent/*/*"  # every agent's keys: agent/<shard>/<id>/<leaf>
     return {"downsampling": [{"id": "advertisements", "flows": ["ingress"], "messages": ["put"],
                               "rules": [{"key_expr": f"{a}/advertisement", "freq": 10.0}]},
                              {"id": "poses", "flows": ["ingress"], "messages": ["put"],

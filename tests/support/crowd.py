@@ -136,7 +136,7 @@ class PacedCrowd(Crowd):
     from `period_s`, with a random phase), as a fleet of real robots does, and which notes
     when each agent first hears its assignment.
 
-    Ids must start with `prefix` (say "c0-"): the crowd subscribes to `agent/<prefix>$*/
+    Ids must start with `prefix` (say "c0-"): the crowd subscribes to `agent/*/<prefix>$*/
     assignment` only, so that ten crowds of a thousand do not each receive all ten thousand
     robots' assignments.
     """
@@ -155,7 +155,7 @@ class PacedCrowd(Crowd):
         self._payloads: dict[str, tuple[zenoh.Publisher, bytes]] = {}
         self._stop = threading.Event()
         self._sub = self.session.declare_subscriber(
-            f"{self.keys.base}/agent/{prefix}$*/assignment", self._on_assignment)
+            f"{self.keys.base}/agent/*/{prefix}$*/assignment", self._on_assignment)
         self._pacer = threading.Thread(target=self._pace, daemon=True, name="pacer")
         self._pacer.start()
 
