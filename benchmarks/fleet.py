@@ -16,7 +16,8 @@ robot re-advertising every 1-5 s (its own period, random phase).  The tasks and 
 are the Robotarium mission's: 3 tasks that need about a dozen robots, so a plan is cheap to
 solve and what grows with the fleet is membership, the plan message and the fan-out.
 
-Per fleet size it reports:
+A fleet of size n starts as n − `--joins` robots joining at once; the joins, one at a time,
+bring it to n (the coordinator admits at most 10,000).  Per fleet size it reports:
 - the coordinator's CPU (process CPU seconds per wall second, from /proc/<pid>/stat) and RSS
   (/proc/<pid>/status), while the fleet only advertises ("steady") and while robots join
   and leave ("churn");
@@ -128,6 +129,8 @@ class RawWatcher:
         self.tracked = tracked
         self.plans: list[tuple[float, int, frozenset[str], int]] = []  # at, n, tracked, size
         self.assigned: dict[int, list] = {}  # plan → [count, first at, last at]
+        self.heard: set[str] = set()  # robots whose assignment it heard (a run's diagnosis)
+        self.last_plan: dict = {}
         self._lock = threading.Lock()
         k = Keys(FLEET_NAME)
         self._subs = [self.session.declare_subscriber(k.plan, self._on_plan),
@@ -138,13 +141,16 @@ class RawWatcher:
         msg = msgpack.unpackb(sample.payload.to_bytes())
         present = set(msg["assignments"]) | set(msg["idle"])
         with self._lock:
+            self.last_plan = msg
             self.plans.append((at, msg["plan"], frozenset(self.tracked & present),
                                sum(msg.get("team", {}).values())))
 
     def _on_one(self, sample) -> None:
         at = time.monotonic()
-        n = msgpack.unpackb(sample.payload.to_bytes())["plan"]
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        n = msg["plan"]
         with self._lock:
+            self.heard.add(msg["agent"])
             got = self.assigned.setdefault(n, [0, at, at])
             got[0] += 1
             got[2] = at
@@ -270,7 +276,10 @@ def run_size(n: int, args, files: Path) -> dict:
         assert wait(lambda: "coordinator for fleet" in log.read_text(), 60, 0.1), \
             "the coordinator did not start"
         rss0 = rss_mib(coord.pid)
-        crowds = Crowds(routers, n, args.per_process, args.per_session)
+        # the fleet reaches n with the joins below: the coordinator admits at most
+        # MAX_AGENTS (10,000), so a bulk of n and n + joins would have refused every join
+        bulk = n - args.joins
+        crowds = Crowds(routers, bulk, args.per_process, args.per_session)
         rng = random.Random(n)
         everyone = [a for ids in crowds.ids for a in ids]
         to_lose = rng.sample(everyone, args.losses)
@@ -278,13 +287,19 @@ def run_size(n: int, args, files: Path) -> dict:
         time.sleep(1.0)  # the watcher's subscriptions reach the routers (not measured)
         t0 = time.monotonic()
         joined = crowds.start()
-        ok = wait(lambda: watcher.plan_of_size(n), args.timeout, 0.2)
+        ok = wait(lambda: watcher.plan_of_size(bulk), args.timeout, 0.2)
         got: dict[str, float] = {}
-        ok = ok and wait(lambda: len(got.update(crowds.assigned()) or got) == n,
+        ok = ok and wait(lambda: len(got.update(crowds.assigned()) or got) == bulk,
                          args.timeout, 1.0)
         out["converged"] = ok
         if not ok:
             print(f"  {n}: did not converge ({len(got)} assigned)", flush=True)
+            plan = watcher.last_plan
+            for aid in sorted(set(everyone) - set(got))[:10]:
+                print(f"    {aid} (crowd {crowds.crowd_of(aid)}): in the last plan "
+                      f"{aid in plan.get('assignments', {}) or aid in plan.get('idle', [])}, "
+                      f"an assignment heard at router {args.routers - 1} "
+                      f"{aid in watcher.heard}", flush=True)
             return out
         first = [got[a] - joined[a] for a in everyone]
         out["bulk_join_s"] = {"p50": pct(first, 0.5), "p95": pct(first, 0.95),
