@@ -324,9 +324,25 @@ def verdict(ours: Run, peer: Run, tol: float = REL_TOL) -> str:
     return f"time limit, {'ours' if a < b else 'peer'} better"
 
 
-def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str, bool]) -> Result:
+def _fastest(first: Run, again: Run) -> Run:
+    """`first` with the shorter of the two runs' times (the same search twice: only the
+    machine's noise differs, and the fastest run is the least disturbed; timeit's rule)."""
+    if again.seconds is not None and (first.seconds is None or again.seconds < first.seconds):
+        first.seconds = again.seconds
+    return first
+
+
+def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str, bool],
+             repeat: int = 1) -> Result:
+    """Every solver on the case, `repeat` times in turn (ours, the peers, ours, ...), each
+    with its fastest time."""
     ours = run_ours(case, limit)
     runs = {p: run_peer(p, case, limit) if available[p] else Run("unavailable") for p in peers}
+    for _ in range(repeat - 1):
+        ours = _fastest(ours, run_ours(case, limit))
+        for p in peers:
+            if available[p] and runs[p].ran:
+                runs[p] = _fastest(runs[p], run_peer(p, case, limit))
     return Result(case, ours, runs, {p: verdict(ours, r, PEER_TOL.get(p, REL_TOL))
                                      for p, r in runs.items()})
 
@@ -564,6 +580,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, default=None, help="write the summaries here")
     ap.add_argument("--dimensions", nargs="+", choices=list(GROWTH), default=None,
                     help="growth: only these dimensions (default all)")
+    ap.add_argument("--repeat", type=int, default=1, metavar="K",
+                    help="run every solver K times per instance, in turn, and keep each "
+                         "one's fastest time (default 1)")
     ap.add_argument("--plot", type=Path, default=None,
                     help="growth: a log-scale plot of median time per setting, all solvers")
     args = ap.parse_args(argv)
@@ -573,7 +592,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     console = probe if probe.is_terminal else Console(width=max(probe.width, 180))
     available, versions = _versions(peers)
     header = (f"seed {args.seed}, time limit {limit:g} s per solver and instance"
-              f"{', quick' if args.quick else ''}; {'; '.join(versions)}")
+              f"{', quick' if args.quick else ''}"
+              f"{f', fastest of {args.repeat} runs' if args.repeat > 1 else ''}; "
+              f"{'; '.join(versions)}")
     console.print(header)
 
     results: dict[str, list[Result]] = {}
@@ -585,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with console.status("") as status:
             for k, case in enumerate(cases):
                 status.update(f"{case.label} ({k + 1}/{len(cases)})")
-                out.append(run_case(case, limit, peers, available))
+                out.append(run_case(case, limit, peers, available, max(1, args.repeat)))
         results[family] = out
         console.print(instance_table(family, out, peers))
         for r in out:
