@@ -217,3 +217,24 @@ def test_the_numerical_world_is_drawn_in_the_papers_regime_and_recovery_is_repor
         assert task["planted"] == 3 and 1 <= task["learned"] <= 6
         assert task["planted_separation"] >= meta["regime"]["separation"]
         assert len(task["relative_distance"]) == 3
+
+
+def test_classifying_a_team_stops_at_its_first_allocation_with_the_full_searchs_verdict():
+    """`under_resourced` stops at the first strict allocation; its verdict (infeasible, an
+    allocation, or neither within the nodes) is the full search's within the same nodes."""
+    from coalition_fleet.allocation.solver import allocate
+    from coalition_fleet.paper.experiments.numerical import REGIMES, design, under_resourced
+
+    rng = np.random.default_rng(0)
+    _, Y, draw = design(rng, 6, 3, 4, 3, n_min=2, n_max=14, regime=REGIMES["paper"])
+    # a team drawn around the strategies' scale, and cut to a half and a third
+    teams = [(Q, N // k) for Q, N in (draw() for _ in range(4)) for k in (1, 2, 3)]
+    verdicts = set()
+    for limit in (5, 200):
+        for Q, N in teams:
+            full = allocate(Q, N, Y, "strict", None, limit)
+            expected = True if full.status == "infeasible" else \
+                False if full.X is not None else None
+            assert under_resourced(Q, N, Y, limit) is expected
+            verdicts.add(expected)
+    assert verdicts == {True, False, None}  # every verdict was met

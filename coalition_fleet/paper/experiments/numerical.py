@@ -83,6 +83,25 @@ def design(rng: np.random.Generator, S: int = 4, U: int = 3, M: int = 3, P: int 
     return base, Y, draw_team
 
 
+def under_resourced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray],
+                    node_limit: int) -> bool | None:
+    """True when the strict program is proved infeasible for the team (it cannot meet one
+    strategy per task at once), False when a strict allocation exists, None when the search
+    settles neither within `node_limit` nodes.
+
+    The search stops at its first strict allocation: a verdict needs one, not the best.  So
+    the verdicts are those of the full search within the same nodes (it has an allocation
+    exactly when an incumbent came within them, and proves infeasibility only with none),
+    for a fraction of its work: on the grid's 10-species cells the full searches ran to
+    their limit on the feasible teams."""
+    found: list = []
+    a = allocate(Q, N, Y, "strict", None, node_limit, on_incumbent=found.append,
+                 cancel=lambda: bool(found))
+    if a.status == "infeasible":
+        return True
+    return False if a.X is not None else None
+
+
 def target_teams(draw_team, Y, n: int, regime: Regime, node_limit: int) -> list[tuple]:
     """n target teams: as drawn, or with round(regime.under × n) of them under-resourced
     (the strict program is infeasible for the planted strategies) and the rest not, in the
@@ -96,8 +115,7 @@ def target_teams(draw_team, Y, n: int, regime: Regime, node_limit: int) -> list[
         if len(teams) == n:
             return teams
         Q, N = draw_team()
-        a = allocate(Q, N, Y, "strict", None, node_limit)
-        kind = True if a.status == "infeasible" else False if a.X is not None else None
+        kind = under_resourced(Q, N, Y, node_limit)
         if kind is not None and room[kind]:
             room[kind] -= 1
             teams.append((Q, N))
@@ -136,7 +154,7 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     # in the paper's regime the count is the regime's: target_teams took that many teams it
     # had classified under-resourced (no strict allocation within the same nodes)
     under = round(world.under * n_teams) if world.under is not None else \
-        sum(allocate(Q, N, Y, "strict", None, classify).X is None for Q, N in targets)
+        sum(under_resourced(Q, N, Y, classify) is not False for Q, N in targets)
     bc = None
     if "BC" in methods:
         bc = BehaviouralCloning(random_state=int(rng.integers(2**31))).fit(teams, Xs)
