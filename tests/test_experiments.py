@@ -238,3 +238,28 @@ def test_classifying_a_team_stops_at_its_first_allocation_with_the_full_searchs_
             assert under_resourced(Q, N, Y, limit) is expected
             verdicts.add(expected)
     assert verdicts == {True, False, None}  # every verdict was met
+
+
+def test_a_mix_of_teams_out_of_reach_is_completed_with_the_other_kind_and_counted():
+    from coalition_fleet.paper.experiments.numerical import REGIMES, target_teams
+
+    Y = [np.array([[1.0, 1.0]])]  # one task, one strategy: one robot of each species
+    Q = np.eye(2)
+    drawn = []
+
+    def alternating():  # a team that meets it, then one that cannot, then ...
+        drawn.append(len(drawn))
+        return Q, np.array([5, 5]) if len(drawn) % 2 else np.array([0, 3])
+
+    teams, under = target_teams(alternating, Y, 3, REGIMES["paper"], 50)
+    assert [int(N.sum()) for _, N in teams] == [10, 3, 10] and under == 1  # a third, as drawn
+    assert len(drawn) == 3
+
+    def never_short():
+        drawn.append(len(drawn))
+        return Q, np.array([5, 5])
+
+    drawn.clear()
+    teams, under = target_teams(never_short, Y, 3, REGIMES["paper"], 50)
+    assert len(teams) == 3 and under == 0  # completed with teams that meet it, and counted
+    assert len(drawn) == 200 * 3  # MAX_DRAWS × n draws were tried first

@@ -102,24 +102,41 @@ def under_resourced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray],
     return False if a.X is not None else None
 
 
-def target_teams(draw_team, Y, n: int, regime: Regime, node_limit: int) -> list[tuple]:
-    """n target teams: as drawn, or with round(regime.under × n) of them under-resourced
-    (the strict program is infeasible for the planted strategies) and the rest not, in the
-    order drawn.  A team the search cannot classify within `node_limit` nodes, or of a kind
-    already complete, is passed over."""
+def target_teams(draw_team, Y, n: int, regime: Regime,
+                 node_limit: int) -> tuple[list[tuple], int | None]:
+    """n target teams, and how many of them are under-resourced (None: not counted).
+
+    As drawn, or with round(regime.under × n) of them under-resourced (the strict program is
+    infeasible for the planted strategies) and the rest not, in the order drawn.  A team the
+    search cannot classify within `node_limit` nodes, or of a kind already complete, is
+    passed over.  Where the mix cannot be drawn within MAX_DRAWS × n draws (grid cells of
+    many species and few tasks, whose teams are almost never under-resourced), the teams
+    are completed with the other kind's passed over, in the order drawn, and the count says
+    how many are under-resourced.
+    """
     if regime.under is None:
-        return [draw_team() for _ in range(n)]
+        return [draw_team() for _ in range(n)], None
     room = {True: round(regime.under * n), False: n - round(regime.under * n)}
-    teams = []
-    for _ in range(MAX_DRAWS * n):
-        if len(teams) == n:
-            return teams
+    taken: list[tuple[int, tuple, bool]] = []  # (draw, team, under-resourced)
+    spare: list[tuple[int, tuple, bool]] = []  # classified, of a kind already complete
+    for i in range(MAX_DRAWS * n):
+        if len(taken) == n:
+            break
         Q, N = draw_team()
         kind = under_resourced(Q, N, Y, node_limit)
-        if kind is not None and room[kind]:
+        if kind is None:
+            continue
+        if room[kind]:
             room[kind] -= 1
-            teams.append((Q, N))
-    raise RuntimeError(f"{len(teams)} of {n} target teams drawn in the {regime.name} regime")
+            taken.append((i, (Q, N), kind))
+        elif len(spare) < n:
+            spare.append((i, (Q, N), kind))
+    if len(taken) < n:  # the mix is out of reach: complete it with what was passed over
+        taken = sorted(taken + spare[:n - len(taken)], key=lambda t: t[0])
+    if len(taken) < n:
+        raise RuntimeError(f"{len(taken)} of {n} target teams drawn in the {regime.name} "
+                           "regime")
+    return [team for _, team, _ in taken], sum(kind for _, _, kind in taken)
 
 
 def recovery(Y: list[np.ndarray], learned: list[np.ndarray]) -> list[dict]:
@@ -150,11 +167,9 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
     # classifying is not a method's search: a team unsettled within CLASSIFY_NODES is passed
     # over (a larger bound made one seed's classification take 7 minutes)
     classify = min(node_limit, CLASSIFY_NODES)
-    targets = target_teams(draw_team, Y, n_teams, world, classify)
-    # in the paper's regime the count is the regime's: target_teams took that many teams it
-    # had classified under-resourced (no strict allocation within the same nodes)
-    under = round(world.under * n_teams) if world.under is not None else \
-        sum(under_resourced(Q, N, Y, classify) is not False for Q, N in targets)
+    targets, under = target_teams(draw_team, Y, n_teams, world, classify)
+    if under is None:  # as drawn: teams without a strict allocation within the nodes
+        under = sum(under_resourced(Q, N, Y, classify) is not False for Q, N in targets)
     bc = None
     if "BC" in methods:
         bc = BehaviouralCloning(random_state=int(rng.integers(2**31))).fit(teams, Xs)
