@@ -121,8 +121,14 @@ def canonical(out: B.Outcome) -> B.Outcome:
                    [out.requirements[i] for i in order])
 
 
-def _job(args) -> B.Outcome:
-    return call_method(*args)
+def _job(args) -> tuple[B.Outcome, float | None]:
+    """One (method, team) call where the engine runs it; for the first `MEMORY_TEAMS` teams
+    also its peak Python heap, from a rerun under tracemalloc (tracing slows Python several
+    times, so the timed run is untraced).  The rerun happens beside the others: in the main
+    process, after the pool, it was as long as the whole pool's work on the grid's cells."""
+    *call, traced = args
+    out = call_method(*call)
+    return out, (measured(lambda: call_method(*call))[1] if traced else None)
 
 
 def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -152,18 +158,17 @@ def run_methods(methods: Sequence[str], teams: Sequence[tuple[np.ndarray, np.nda
     ctx = Context(len(tasks), strategies, demonstrated, node_limit, bc)
     seeds = {(m, j): int(rng.integers(2**63)) for m in methods for j in range(len(teams))}
     keys = [(m, j) for m in methods for j in range(len(teams))]
-    jobs = [(m, *teams[j], ctx, seeds[m, j]) for m, j in keys]
+    jobs = [(m, *teams[j], ctx, seeds[m, j], j < MEMORY_TEAMS) for m, j in keys]
     rows: list[Row] = []
     with progress() as bar:
         task = bar.add_task(f"{label} methods × teams", total=len(jobs))
-        outcomes = list(engine.map_ordered(_job, jobs, lambda: bar.advance(task)))
+        done = list(engine.map_ordered(_job, jobs, lambda: bar.advance(task)))
+    outcomes = [out for out, _ in done]
     if interchangeable:
         outcomes = [canonical(out) for out in outcomes]
-    # memory is traced on a rerun of the first teams only: tracing slows Python down several
-    # times, so the timed runs are untraced
-    peaks = {m: max(measured(lambda Q=Q, N=N, m=m, j=j: call_method(m, Q, N, ctx,
-                                                                    seeds[m, j]))[1]
-                    for j, (Q, N) in enumerate(teams[:MEMORY_TEAMS])) for m in methods}
+    # memory is traced on a rerun of the first teams only (`_job`)
+    peaks = {m: max(p for (k, _), (_, p) in zip(keys, done) if k == m and p is not None)
+             for m in methods}
     batch = judge_all([(out.X, j) for (_, j), out in zip(keys, outcomes)]) \
         if judge_all is not None else None
     for c, ((m, j), out) in enumerate(zip(keys, outcomes)):
