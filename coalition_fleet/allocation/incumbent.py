@@ -169,35 +169,44 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
 
     for m in range(M):
         neighbourhood(m)
+    # Every candidate's gain in one vector, kinds in the order of preference: add (M·S),
+    # remove (M·S), swap (M·S·S, row a·S+b: a → b), move (M·M·S, task a → task b); the first
+    # smallest wins, so a later kind wins only when strictly better, as in a loop over the
+    # moves.  One argmin instead of four, and no temporaries per kind: a step is a few array
+    # operations on the paper's design, where they are most of the time.
+    n_add, n_swap = M * S, M * S * S
+    gains = np.empty(2 * n_add + n_swap + (M * M * S if M > 1 else 0))
+    g_add = gains[:n_add].reshape(M, S)
+    g_rem = gains[n_add:2 * n_add].reshape(M, S)
+    g_swap = gains[2 * n_add:2 * n_add + n_swap].reshape(M, S, S)
+    g_move = gains[2 * n_add + n_swap:].reshape(M, M, S) if M > 1 else None
+    diagonal = np.arange(M)
     for _ in range(max_moves):
         if time.perf_counter() > deadline:
             break
-        room = (N - X.sum(axis=0)) > 0
-        gain_add = np.where(room[None, :], add - cur[:, None], np.inf)
-        gain_rem = rem - cur[:, None]
-        best, step = -tol * (1.0 + float(np.abs(cur).sum())), None
-        # the same candidates, in the same order of preference, as a loop over the moves:
-        # add, remove, swap (task by task), move; a later kind wins only if strictly better
-        k = int(np.argmin(gain_add))
-        if gain_add.flat[k] < best:
-            best, step = gain_add.flat[k], [(k // S, eye[k % S])]
-        k = int(np.argmin(gain_rem))
-        if gain_rem.flat[k] < best:
-            best, step = gain_rem.flat[k], [(k // S, -eye[k % S])]
-        gain_swap = np.where(room[None, None, :], swap - cur[:, None, None], np.inf)
-        k = int(np.argmin(gain_swap))
-        if gain_swap.flat[k] < best:
-            m, a, b = np.unravel_index(k, gain_swap.shape)
-            best, step = gain_swap.flat[k], [(int(m), eye[b] - eye[a])]
-        if M > 1:  # move one robot of species s from task a to task b
-            move = gain_rem[:, None, :] + (add - cur[:, None])[None, :, :]
-            move[np.arange(M), np.arange(M), :] = np.inf
-            k = int(np.argmin(move))
-            if move.flat[k] < best:
-                a, b, s = np.unravel_index(k, move.shape)
-                best, step = move.flat[k], [(int(a), -eye[s]), (int(b), eye[s])]
-        if step is None:
+        full = (N - X.sum(axis=0)) <= 0
+        np.subtract(add, cur[:, None], out=g_add)
+        np.subtract(rem, cur[:, None], out=g_rem)
+        np.subtract(swap, cur[:, None, None], out=g_swap)
+        if g_move is not None:  # from a: its removal's gain, to b: its addition's
+            np.add(g_rem[:, None, :], g_add[None, :, :], out=g_move)
+            g_move[diagonal, diagonal, :] = np.inf
+        g_add[:, full] = np.inf  # no robot of that species left to add
+        g_swap[:, :, full] = np.inf
+        k = int(np.argmin(gains))
+        if not gains[k] < -tol * (1.0 + float(np.abs(cur).sum())):
             break
+        if k < n_add:
+            step = [(k // S, eye[k % S])]
+        elif k < 2 * n_add:
+            k -= n_add
+            step = [(k // S, -eye[k % S])]
+        elif k < 2 * n_add + n_swap:
+            m, a, b = np.unravel_index(k - 2 * n_add, (M, S, S))
+            step = [(int(m), eye[b] - eye[a])]
+        else:
+            a, b, s = np.unravel_index(k - 2 * n_add - n_swap, (M, M, S))
+            step = [(int(a), -eye[s]), (int(b), eye[s])]
         for m, d in step:
             X[m] += d
             neighbourhood(m)
