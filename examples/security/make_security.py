@@ -19,6 +19,9 @@ again with the longer list: only the new robot gets a new password.
     python examples/security/make_security.py --fleet robotarium --agents alpha beta \\
         --example --out examples/security        # the shipped example (public passwords)
 
+Run it with a Python that has the robot SDK (`pip install ./agents`, or the project's
+.venv): robots' keys are spelt by `coalition_agent.keys`, the one place they are.
+
 --tls also makes a certificate authority and the router's certificate (openssl), switches
 every endpoint to tls/ and gives the clients the authority to check the router with.
 See README.md beside this file and docs/security.md.
