@@ -240,7 +240,39 @@ def test_corrupt_and_truncated_logs_give_one_line_errors(bus, tmp_path, capsys):
     assert "not an MCAP file" in capsys.readouterr().err
 
 
-def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
+def _before_shards(src, dst) -> int:
+    """A copy of a log with robots' keys in the layout before shards
+    (`coalition/<fleet>/agent/<id>/<leaf>`), as logs recorded until 2026-12-19 have them;
+    returns how many topics it changed."""
+    from mcap.writer import CompressionType, Writer
+
+    changed = set()
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g, compression=CompressionType.ZSTD)
+        w.start()
+        sids, cids = {}, {}
+        for schema, channel, message in reader.iter_messages():
+            if schema.id not in sids:
+                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in cids:
+                parts = channel.topic.split("/")
+                topic = channel.topic
+                if len(parts) == 6 and parts[2] == "agent":
+                    topic = "/".join(parts[:3] + parts[4:])
+                    changed.add(topic)
+                cids[channel.id] = w.register_channel(topic, channel.message_encoding,
+                                                      sids[schema.id], dict(channel.metadata))
+            w.add_message(cids[channel.id], message.log_time, message.data,
+                          message.publish_time)
+        for record in reader.iter_metadata():
+            w.add_metadata(record.name, dict(record.metadata))
+        w.finish()
+    return len(changed)
+
+
+@pytest.mark.parametrize("layout", ["today", "before shards"])
+def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path, layout):
     from coalition_fleet.logs.replay import Replayer
 
     port, c = bus
@@ -260,7 +292,11 @@ def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path):
             zenoh.open(client_config([f"tcp/127.0.0.1:{port2}"])) as s:
         assert subscribed(s, Keys("robotarium").agent("probe", "advertisement"))
         replayer = Replayer(s)
-        assert replayer.play(tmp_path / "live.mcap", speed=4.0) > 0
+        log = tmp_path / "live.mcap"
+        if layout == "before shards":  # replayed onto today's keys (keys.relayout)
+            assert _before_shards(log, tmp_path / "old.mcap") >= 13 * 3
+            log = tmp_path / "old.mcap"
+        assert replayer.play(log, speed=4.0) > 0
         assert wait(lambda: fresh.plan.message is not None and
                     len(fresh.plan.assignments) == 12)
         again = fresh.plan.message
