@@ -554,9 +554,8 @@ class Coordinator:
             self.members.vehicle_lost.add(agent.id)  # it cannot be sent missions
 
     def _on_advert(self, key: str, payload: bytes) -> None:
-        aid = self.keys.agent_id(key)
-        if aid is None:  # a shard that is not the id's (docs/protocol.md, "Keys")
-            self._reject(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
+        aid = self._agent_of(key)
+        if aid is None:
             return
         self._applied_adverts += 1
         m = self.members
@@ -598,12 +597,19 @@ class Coordinator:
             m.last_advert[aid] = payload  # accepted: repeats of it can skip checks
             self._refusals.accepted(aid)
 
+    def _agent_of(self, key: str) -> str | None:
+        """The agent a key belongs to; None, rejected and counted, for a key that names none
+        (a shard that is not the id's, docs/protocol.md, "Keys"), before any decoding."""
+        aid = self.keys.agent_id(key)
+        if aid is None:
+            self._reject(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
+        return aid
+
     def _from_agent(self, key: str, payload: bytes, tag: str) -> tuple[str, dict] | None:
         """(agent id, message) of an agent's own message; None (rejected, counted) for a
         malformed one or one about another agent than the key's."""
-        aid = self.keys.agent_id(key)
-        if aid is None:  # a shard that is not the id's (docs/protocol.md, "Keys")
-            self._reject(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
+        aid = self._agent_of(key)
+        if aid is None:
             return None
         try:
             msg = decode(payload, tag)
