@@ -124,8 +124,9 @@ def canonical(out: B.Outcome) -> B.Outcome:
 def _job(args) -> tuple[B.Outcome, float | None]:
     """One (method, team) call where the engine runs it; for the first `MEMORY_TEAMS` teams
     also its peak Python heap, from a rerun under tracemalloc (tracing slows Python several
-    times, so the timed run is untraced).  The rerun happens beside the others: in the main
-    process, after the pool, it was as long as the whole pool's work on the grid's cells."""
+    times, so the timed run is untraced).  The rerun happens beside the others, in the pool;
+    in the main process after the pool it ran serially, one core idle (quick grid 17.3-18.5 s
+    then, 15.4-15.9 s now)."""
     *call, traced = args
     out = call_method(*call)
     return out, (measured(lambda: call_method(*call))[1] if traced else None)
