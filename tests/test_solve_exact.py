@@ -9,7 +9,9 @@ from hypothesis import strategies as st
 from support.brute_force import brute_force
 
 from coalition_fleet import allocate
+from coalition_fleet.allocation.feasibility import strict_feasibility
 from coalition_fleet.allocation.reference import solve_scip
+from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design
 
 
@@ -343,3 +345,37 @@ def test_fleet_scale_bounds_hold_against_scip(seed):
     assert peer.bound <= ours.objective + slack, (peer.bound, ours.objective)
     if ours.status == "optimal":
         assert ours.objective <= peer.objective + slack
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances())
+def test_feasibility_milp_is_exact(inst):
+    """Its "infeasible" is a proof (the strict program has no allocation), and its point
+    meets every requirement: it lets a strict search skip a tree that cannot find one."""
+    Q, N, Y = inst
+    Qf = np.asarray(Q, float)
+    sigma = unit(Qf, Y)
+    verdict = strict_feasibility(Qf / sigma, N, [np.asarray(y, float) / sigma for y in Y],
+                                 FEAS_TOL, 1000)
+    expected, _ = brute_force(Q, N, Y, True)
+    assert verdict.infeasible == np.isinf(expected)
+    if not verdict.infeasible:
+        assert verdict.X is not None and (verdict.X.sum(axis=0) <= N).all()
+        assert all(any(met(verdict.X[m] @ Qf, y, FEAS_TOL * sigma) for y in Y[m])
+                   for m in range(len(Y)))
+
+
+def test_a_team_the_lp_admits_and_integers_do_not_is_proved_under_resourced_at_once():
+    """The sums and the hull LP admit this team; no integer allocation meets every task.
+    The feasibility MILP proves it after the pairs' roots (6 nodes; the strict tree took 47),
+    so auto mode says why and solves the relaxed program with the rest of its budget."""
+    Q, N = np.array([[3.0, 3.0], [3.0, 2.0], [3.0, 4.0]]), np.array([1, 1, 3])
+    Y = [np.array([[5.0, 0.0], [3.0, 6.0]]), np.array([[11.0, 4.0], [5.0, 1.0]]),
+         np.array([[1.0, 6.0], [5.0, 1.0]])]
+    assert np.isinf(brute_force(Q, N, Y, True)[0])
+    res = allocate(Q, N, Y, mode="strict", time_limit_s=None, node_limit=10)
+    assert res.status == "infeasible" and res.X is None
+    res = allocate(Q, N, Y, mode="auto", time_limit_s=None, node_limit=400)
+    assert res.notes == ["requirements cannot all be met by this team: solved without them"]
+    assert res.relaxed and res.status == "optimal"
+    assert _close(res.objective, brute_force(Q, N, Y, False)[0])

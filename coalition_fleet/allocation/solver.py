@@ -5,7 +5,9 @@
 
 Solved by branch-and-bound whose node relaxations are the QPs of `relaxation.py` (ProxSuite).
 Search order (docs/solver.md has the details and the measurements):
- 0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program.
+ 0. strict mode: if the LP of the whole program in hull form is infeasible, so is the program;
+    without a strict point after the first incumbents, a feasibility MILP decides whether
+    there is one (`feasibility.py`).
  1. every (task, strategy) pair alone, an integer least-squares problem solved by the same
     search (or, refined pairs of small teams, by enumeration: `enumeration.py`): its optimum
     v_m^r bounds the pair in any allocation and Σ_m min_r v_m^r bounds the program; if the
@@ -33,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coalition_fleet.allocation.enumeration import PairEnumerator
+from coalition_fleet.allocation.feasibility import strict_feasibility
 from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
 from coalition_fleet.allocation.lagrangian import CouplingDual
 from coalition_fleet.allocation.limits import check_problem
@@ -70,6 +73,9 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
+# A strict search with no point after its first incumbents asks a feasibility MILP
+# (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
+FEASIBILITY_NODES = 1000
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -798,6 +804,16 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
             if X is not None:
                 tree.offer(X)
+    if strict and tree.best_X is None and not work.past(stop):
+        # no strict point yet: the integer question on its own (feasibility.py), whose
+        # "infeasible" spares the strict tree from proving it node by node
+        verdict = strict_feasibility(Q, N, [_pareto_minimal(c) for c in cands], ftol,
+                                     FEASIBILITY_NODES, stop[0] - time.perf_counter())
+        if verdict.infeasible:
+            return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
+                               sum(t.qp_solves for t in pairs.values()), True)
+        if verdict.X is not None:
+            tree.offer(verdict.X)
 
     spent = [np.zeros(Ym.shape[0], bool) for Ym in Y]  # pairs that used their node budget
 
