@@ -299,6 +299,38 @@ class _Tree:
             got = self._by_pattern[fixed] = (sep, self._shared_traits(fixed))
         return got
 
+    def _children_bounds(self, fixed, m: int, rs: np.ndarray) -> np.ndarray:
+        """`_cheap_bound` of the patterns `fixed` with task m given each strategy in `rs`, in
+        one pass over the strategies (and kept as `_pattern_bounds` for their children).
+
+        A strategy branch at 240 strategies a task has 240 children: bounded one by one,
+        they took a third of an NA search's time.
+        """
+        sep = 0.0
+        total = np.zeros(self.Q.shape[1])
+        for k, r in enumerate(fixed):
+            if k == m:
+                sep = sep + self.pair[m][rs]
+                total = total + self.Y[m][rs]
+            else:
+                sep = sep + (self.pair[k][r] if r >= 0 else self.pair[k][self.enabled[k]].min())
+                total = total + (self.Y[k][r] if r >= 0 else
+                                 self.Y[k][self.enabled[k]].min(axis=0))
+        if self.dual is not None:
+            a = self.dual.table
+            priced = self.dual.offset + a[m][rs] + sum(
+                float(a[k][r]) if r >= 0 else float(a[k][self.enabled[k]].min(initial=np.inf))
+                for k, r in enumerate(fixed) if k != m)
+            sep = np.maximum(sep, priced)
+        if self._reach_bound:
+            short = np.maximum(total - self._reach, 0.0)
+            shared = np.einsum("ru,ru->r", short, short) / self.M
+        else:
+            shared = np.zeros(len(rs))
+        for r, a, b in zip(rs.tolist(), sep.tolist(), shared.tolist()):
+            self._by_pattern.setdefault(fixed[:m] + (r,) + fixed[m + 1:], (a, b))
+        return np.maximum(sep, shared)
+
     def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
         """The tasks of a pattern that have a strategy, and their requirements (rows)."""
         got = self._requirements.get(fixed)
@@ -463,13 +495,11 @@ class _Tree:
         if not all_fixed:
             # give a strategy to the free task whose cheapest strategy costs most
             m = max(free, key=lambda k: self.pair[k][self.enabled[k]].min())
-            children = []
-            for r in np.flatnonzero(self.enabled[m]):
-                f = fixed[:m] + (int(r),) + fixed[m + 1:]
-                b = max(bound, *self._pattern_bounds(f))
-                if b < self.cut:
-                    children.append(_Node(b, -depth, next(counter), f, lo, hi, warm))
-            return children
+            rs = np.flatnonzero(self.enabled[m])
+            bounds = np.maximum(self._children_bounds(fixed, m, rs), bound)
+            keep = bounds < self.cut
+            return [_Node(b, -depth, next(counter), fixed[:m] + (r,) + fixed[m + 1:], lo, hi,
+                          warm) for r, b in zip(rs[keep].tolist(), bounds[keep].tolist())]
         x = sol.x
         frac = np.abs(x - np.rint(x))
         frac[lo == hi] = -1.0
