@@ -30,6 +30,8 @@ import numpy as np
 import proxsuite
 from scipy.optimize import linprog
 
+from coalition_fleet.allocation.node_lp import NodeLP
+
 INF = 1e20  # ProxSuite's notion of an absent bound
 PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
 EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this is about speed)
@@ -77,6 +79,7 @@ class HullRelaxation:
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
         self._hard_tries = self._hard_fails = 0  # strict hard-form solves, and failures
+        self._lp: NodeLP | None = None  # the node LP (node_lp.py), built on first need
         self._args = (Q, N, candidates, strict, ftol, True, penalty, eps)
         # Requirement rows are loosened by the feasibility tolerance used at integer points,
         # so the relaxation contains every point the search accepts as feasible.
@@ -389,18 +392,9 @@ class HullRelaxation:
         for L in self.layouts:
             if L.s is not None:
                 ub[L.s] = 0.0
-        A_ub, b_ub = [], []
-        if C.shape[0]:
-            fin_u = self.u_in < INF
-            fin_l = self.l_in > -INF
-            A_ub += [C[fin_u], -C[fin_l]]
-            b_ub += [self.u_in[fin_u], -self.l_in[fin_l]]
-        res = linprog(np.zeros(self.n), A_ub=np.vstack(A_ub) if A_ub else None,
-                      b_ub=np.concatenate(b_ub) if b_ub else None,
-                      A_eq=self.A if self.A.shape[0] else None,
-                      b_eq=self.b if self.A.shape[0] else None,
-                      bounds=np.c_[lb, ub], method="highs")
-        return res.status == 2
+        if self._lp is None:
+            self._lp = NodeLP(self.A, self.b)
+        return self._lp.infeasible(lb, ub, C, self.l_in, self.u_in)
 
 
 def hull_lp_infeasible(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
@@ -515,6 +509,7 @@ class TraitRelaxation:
         self._qp: proxsuite.proxqp.dense.QP | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._decided = self._infeasible = 0  # LP verdicts so far, and how many infeasible
+        self._lp: NodeLP | None = None  # the node LP (node_lp.py), built on first need
         self.Y: list[np.ndarray] = []
         self.retarget(candidates)
 
@@ -624,6 +619,6 @@ class TraitRelaxation:
 
     def _lp_infeasible(self, lb: np.ndarray, ub: np.ndarray) -> bool:
         """Certify by LP (HiGHS) that no point of the box meets the coupling rows."""
-        res = linprog(np.zeros(self.n), A_ub=self.C, b_ub=self.u_in, A_eq=self.A, b_eq=self.b,
-                      bounds=np.c_[lb, ub], method="highs")
-        return res.status == 2
+        if self._lp is None:
+            self._lp = NodeLP(self.A, self.b)
+        return self._lp.infeasible(lb, ub, self.C, self.l_in, self.u_in)
