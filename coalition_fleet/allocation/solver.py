@@ -327,9 +327,11 @@ class _Tree:
             shared = np.einsum("ru,ru->r", short, short) / self.M
         else:
             shared = np.zeros(len(rs))
-        for r, a, b in zip(rs.tolist(), sep.tolist(), shared.tolist()):
+        bounds = np.maximum(sep, shared)
+        keep = np.flatnonzero(bounds < self.cut)  # the others are pruned: nothing to keep
+        for r, a, b in zip(rs[keep].tolist(), sep[keep].tolist(), shared[keep].tolist()):
             self._by_pattern.setdefault(fixed[:m] + (r,) + fixed[m + 1:], (a, b))
-        return np.maximum(sep, shared)
+        return bounds
 
     def _fixed_requirements(self, fixed) -> tuple[np.ndarray, np.ndarray]:
         """The tasks of a pattern that have a strategy, and their requirements (rows)."""
