@@ -85,3 +85,30 @@ def test_sparse_hull_lp_agrees_with_the_node_lp():
         box = np.repeat(N[None, :].astype(float), len(Y), axis=0)
         node = relax.infeasible(np.zeros_like(box), box, [np.ones(len(y), bool) for y in Y])
         assert hull_lp_infeasible(Q, N, Y) == node
+
+
+def test_the_reused_node_lp_agrees_with_a_fresh_lp_on_every_box():
+    """One highspy model per relaxation, re-solved from its last basis after each box and
+    retargeting (node_lp.py), gives the verdict of a fresh scipy LP on the same node."""
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(7)
+    agree = infeasible = 0
+    for seed in range(4):
+        Q, N, Y = _scaled(seed)
+        single = [y[:1] for y in Y]
+        relax = HullRelaxation(Q, N, single, strict=True)
+        for _ in range(40):
+            relax.retarget([y[rng.integers(len(y))][None, :] for y in Y])
+            hi = rng.integers(0, N + 1, size=(len(Y), len(N))).astype(float)
+            lo = np.floor(hi * rng.random(hi.shape))
+            got = relax.infeasible(lo, hi, [np.ones(1, bool)] * len(Y))
+            rows = relax.C
+            up, low = relax.u_in < 1e19, relax.l_in > -1e19
+            fresh = linprog(np.zeros(relax.n), A_ub=np.vstack([rows[up], -rows[low]]),
+                            b_ub=np.r_[relax.u_in[up], -relax.l_in[low]],
+                            bounds=np.c_[lo.ravel(), hi.ravel()], method="highs")
+            assert got == (fresh.status == 2)
+            agree += 1
+            infeasible += got
+    assert agree == 160 and 0 < infeasible < 160  # both verdicts occur
