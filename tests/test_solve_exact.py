@@ -216,8 +216,10 @@ def test_matches_brute_force_with_many_strategies(seed, mode):
 
 
 def _scip_agrees(inst, strict):
+    # ours bounded by nodes, not seconds: on a loaded machine the 120 s limit cut off a
+    # search that proves in ~10,000 nodes (and passes alone), so the verdict was the load's
     ours = allocate(inst.Q, inst.N, inst.Y, mode="strict" if strict else "relaxed",
-                    time_limit_s=120)
+                    time_limit_s=None, node_limit=200_000)
     peer = solve_scip(inst.Q, inst.N, inst.Y, strict, time_limit_s=120)
     if peer.status == "infeasible":
         assert ours.status == "infeasible"

@@ -35,10 +35,6 @@ from coalition_fleet.allocation.node_lp import NodeLP
 INF = 1e20  # ProxSuite's notion of an absent bound
 PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
 EPS = 1e-9  # ProxSuite's absolute tolerance (the bound is safeguarded, so this is about speed)
-# A strict relaxation whose hard form failed on this many nodes, and on more than three in
-# four, goes to its elastic twin at once: on NA's strict teams (12 counts) it failed on every
-# node, and its 40 iterations before the twin were a fifth of the search.
-HARD_GIVE_UP = 8
 MAX_ITER, MAX_ITER_IN = 200, 100  # TraitRelaxation: ProxSuite's outer and inner iteration caps
 _WARM_START = proxsuite.proxqp.InitialGuess.WARM_START
 _EQUALITY_GUESS = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
@@ -78,7 +74,6 @@ class HullRelaxation:
         self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
-        self._hard_tries = self._hard_fails = 0  # strict hard-form solves, and failures
         self._lp: NodeLP | None = None  # the node LP (node_lp.py), built on first need
         self._args = (Q, N, candidates, strict, ftol, True, penalty, eps)
         # Requirement rows are loosened by the feasibility tolerance used at integer points,
@@ -289,11 +284,6 @@ class HullRelaxation:
         changes it stalled or reported false infeasibility; and passing inequality duals
         together with box constraints crashes it, so only x and y are carried over.
         """
-        if self.strict and not self.elastic and self._hard_fails >= HARD_GIVE_UP and \
-                self._hard_fails > 0.75 * self._hard_tries:
-            # the hard form keeps failing here: go to the elastic twin at once, as after a
-            # failure (the LP decides unless its bound prunes)
-            return self._elastic(lo, hi, enabled, cutoff, suspect=True)
         lb, ub, C = self._node_bounds(lo, hi, enabled)
         A, b = self._A_arg, self._b_arg
         Cn = C if C.shape[0] else None
@@ -320,11 +310,14 @@ class HullRelaxation:
             qp.settings.initial_guess = _EQUALITY_GUESS
             qp.solve()
         self.solves += 1
-        if self.strict and not self.elastic:
-            self._hard_tries += 1
-            if qp.results.info.status != _SOLVED:
-                self._hard_fails += 1
-                return self._elastic(lo, hi, enabled, cutoff, suspect=True)
+        if self.strict and not self.elastic and qp.results.info.status != _SOLVED:
+            if self._twin is None:
+                self._twin = HullRelaxation(*self._args)
+            sol = self._twin.solve(lo, hi, enabled, None, cutoff, suspect=True)
+            self.solves += self._twin.solves
+            self._twin.solves = 0
+            sol.warm = None
+            return sol
         bound, xhat, objective = self._safeguarded_bound(qp.results, lb, ub, C)
         if not np.isfinite(bound) or objective - bound > 1e-7 * (1.0 + abs(objective)):
             qp = self._new_qp()  # an inaccurate warm-started solve: retry from scratch once
@@ -341,17 +334,6 @@ class HullRelaxation:
             self._lp_infeasible(lb, ub, C)
         self._last = (xhat, qp.results.y.copy())
         return NodeSolution(max(bound, 0.0), X, infeasible, self._last)
-
-    def _elastic(self, lo, hi, enabled, cutoff: float, suspect: bool) -> NodeSolution:
-        """The node in elastic form (`_twin`, built on first need); `suspect`: the hard form
-        failed on it, so the LP decides unless the bound prunes."""
-        if self._twin is None:
-            self._twin = HullRelaxation(*self._args)
-        sol = self._twin.solve(lo, hi, enabled, None, cutoff, suspect=suspect)
-        self.solves += self._twin.solves
-        self._twin.solves = 0
-        sol.warm = None
-        return sol
 
     def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray, C: np.ndarray):
         """min over the box of the Lagrangian linearised at ProxSuite's point: a valid bound.
