@@ -60,6 +60,9 @@ def agents_on(port):
                        connect=[f"tcp/127.0.0.1:{port}"]).start() for aid, sp in FLEET.agents()]
 
 
+KINDS = ("advertisement/1", "assignment/1", "ack/1", "coalition/1", "plan/1", "presence/1")
+
+
 def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tmp_path):
     port, c = bus
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
@@ -71,6 +74,9 @@ def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tm
         agents[0].close()
         assert wait(lambda: "ground-1" not in c.registry.agents)
         assert wait(lambda: rec.recorded.get("presence/1", 0) >= 14)  # 13 came, 1 left
+        # the plan record is set before its messages go out: wait until each kind has come
+        # (under load the coalitions could still be on their way when the recorder closed)
+        assert wait(lambda: all(rec.recorded.get(k, 0) > 0 for k in KINDS)), rec.recorded
     finally:
         rec.close()
         session.close()
@@ -81,8 +87,7 @@ def test_a_recorded_session_reads_back_and_every_message_fits_its_schema(bus, tm
     # recorder took is in the file, and every kind of message is there, does not.
     assert info.complete and info.messages == sum(rec.recorded.values())
     assert info.types["presence/1"] >= 14 and info.types["assignment/1"] >= 12
-    for kind in ("advertisement/1", "assignment/1", "ack/1", "coalition/1", "plan/1",
-                 "presence/1"):
+    for kind in KINDS:
         assert info.types[kind] > 0, kind
     assert info.metadata["fleet"]["name"] == "robotarium" and "tasks" in info.metadata
     for m in logs.read(tmp_path / "log.mcap"):
