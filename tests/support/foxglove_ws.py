@@ -24,10 +24,13 @@ STATUS_ERROR = 2  # a status message's level: 0 info, 1 warning, 2 error
 # foxglove-sdk 0.30.3 sometimes refuses, with this status, a subscription to a channel it has
 # just advertised and never withdrawn, when the channel was made while the client connected
 # (105 of 187,860 subscriptions in a stress of channels made every 0.5 ms; a race in the SDK).
-# The channel stays advertised, so the client subscribes again, as any client may; a channel
-# refused MAX_RETRIES times is reported in `errors`.
+# The channel stays advertised, so the client subscribes again, as any client may, after a
+# pause that grows with each refusal (immediate retries were all refused on a loaded machine:
+# a fresh-clone run beside a CPU hog at load 5); a channel refused MAX_RETRIES times is
+# reported in `errors`.
 UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")
-MAX_RETRIES = 5
+MAX_RETRIES = 8
+RETRY_PAUSE_S = 0.02  # times the number of refusals so far: 0.72 s over all eight
 
 
 @dataclass
@@ -155,6 +158,7 @@ class FoxgloveClient:
                 elif not gone:
                     self.errors.append(f"server: {op.get('message')}")
             if retry:
+                await asyncio.sleep(RETRY_PAUSE_S * self._retries[cid])
                 await ws.send_str(json.dumps({"op": "subscribe",
                                               "subscriptions": [{"id": sid, "channelId": cid}]}))
 
