@@ -754,7 +754,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         # place): at 240 strategies a task 6-16 remain and the LP took 11 ms instead of 95.
         # Large teams keep every strategy: the MILP below searches those the LP uses.
         milp = len(Y) * S >= MILP_FROM
-        lp = hull_lp(Q, N, cands if milp else [_pareto_minimal(c) for c in cands], ftol,
+        minimal = [_pareto_minimal(c) for c in cands]  # also what feasibility.py needs
+        lp = hull_lp(Q, N, cands if milp else minimal, ftol,
                      weights=True, deadline=until if np.isfinite(until) else None)
         if lp is None:
             return _TreeResult(None, np.inf, np.inf, 0, 0, True)
@@ -839,7 +840,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if strict and tree.best_X is None and not work.past(stop):
         # no strict point yet: the integer question on its own (feasibility.py), whose
         # "infeasible" spares the strict tree from proving it node by node
-        verdict = strict_feasibility(Q, N, [_pareto_minimal(c) for c in cands], ftol,
+        verdict = strict_feasibility(Q, N, minimal, ftol,
                                      FEASIBILITY_NODES, stop[0] - time.perf_counter())
         if verdict.infeasible:
             return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
