@@ -75,6 +75,30 @@ def test_strict_infeasible_node_is_certified():
     assert relax.infeasible(np.zeros((2, 2)), box, [np.ones(1, bool)] * 2)
 
 
+def test_mostly_infeasible_strict_nodes_are_decided_by_the_lp_alone():
+    """Once most strict nodes have been infeasible, the LP decides a node before any QP: the
+    hard form and its elastic twin are not run on it, and a node the LP admits gets the
+    same bound as in a relaxation that never went LP-first."""
+    Q = np.eye(2)
+    N = np.array([4, 4])
+    Y = [np.array([[2.0, 2.0], [4.0, 0.0]])] * 2  # two strategies a task: the hull form
+    on = [np.ones(2, bool)] * 2
+    full = np.repeat(N[None, :].astype(float), 2, axis=0)
+    starved = full.copy()
+    starved[0, 0] = 1.0  # task 0 gets one robot of species 0: neither strategy is met
+    relax = HullRelaxation(Q, N, Y, strict=True)
+    qps = []
+    for _ in range(6):
+        before = relax.solves
+        assert relax.solve(np.zeros((2, 2)), starved, on).infeasible
+        qps.append(relax.solves - before)
+    assert qps[0] > 0 and qps[-1] == 0
+    got = relax.solve(np.zeros((2, 2)), full, on)
+    assert not got.infeasible and relax.solves > 0
+    fresh = HullRelaxation(Q, N, Y, strict=True).solve(np.zeros((2, 2)), full, on)
+    assert got.bound == pytest.approx(fresh.bound, rel=1e-6, abs=1e-8)
+
+
 def test_sparse_hull_lp_agrees_with_the_node_lp():
     from coalition_fleet.allocation.relaxation import hull_lp_infeasible
 

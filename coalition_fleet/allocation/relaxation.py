@@ -39,8 +39,8 @@ MAX_ITER, MAX_ITER_IN = 200, 100  # TraitRelaxation: ProxSuite's outer and inner
 _WARM_START = proxsuite.proxqp.InitialGuess.WARM_START
 _EQUALITY_GUESS = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-LP_FIRST_ABOVE = 0.3  # TraitRelaxation: the LP goes first once this share of its verdicts
-                      # were "infeasible"
+LP_FIRST_ABOVE = 0.3  # strict nodes: the LP goes first once this share of the verdicts so
+                      # far were "infeasible"
 
 
 @dataclass
@@ -75,6 +75,7 @@ class HullRelaxation:
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
         self._lp: NodeLP | None = None  # the node LP (node_lp.py), built on first need
+        self._decided = self._infeasible = 0  # hard strict form: nodes settled, infeasible
         self._args = (Q, N, candidates, strict, ftol, True, penalty, eps)
         # Requirement rows are loosened by the feasibility tolerance used at integer points,
         # so the relaxation contains every point the search accepts as feasible.
@@ -285,6 +286,17 @@ class HullRelaxation:
         together with box constraints crashes it, so only x and y are carried over.
         """
         lb, ub, C = self._node_bounds(lo, hi, enabled)
+        hard = self.strict and not self.elastic
+        if hard:
+            # Where most strict nodes have turned out infeasible (NA's strict teams: 240
+            # strategies a task), HiGHS decides first, in 0.1–0.7 ms, where the hard form
+            # would iterate to its cap and the elastic twin and the LP then run anyway.
+            # A node the LP admits goes on to the QP as before, so no bound changes.
+            share = self._infeasible / (self._decided + 2)  # QP first until told otherwise
+            self._decided += 1
+            if share > LP_FIRST_ABOVE and self._lp_infeasible(lb, ub, C):
+                self._infeasible += 1
+                return NodeSolution(np.inf, None, True, None)
         A, b = self._A_arg, self._b_arg
         Cn = C if C.shape[0] else None
         ln = self.l_in if Cn is not None else None
@@ -317,6 +329,7 @@ class HullRelaxation:
             self.solves += self._twin.solves
             self._twin.solves = 0
             sol.warm = None
+            self._infeasible += sol.infeasible
             return sol
         bound, xhat, objective = self._safeguarded_bound(qp.results, lb, ub, C)
         if not np.isfinite(bound) or objective - bound > 1e-7 * (1.0 + abs(objective)):
