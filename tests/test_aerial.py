@@ -311,6 +311,11 @@ def test_a_fleet_file_points_robots_at_external_autopilots(tmp_path):
                          settle_quiet_s=ARRIVAL_QUIET_S) as c, \
                 SimulatedFleet(spec, connect=[ep]):
             def flying() -> bool:
+                # both vehicles attached first: an unassigned robot's autopilot has no mission
+                # either way, so that alone does not say its link is up (under load,
+                # aerial-1's was attached after aerial-2 had flown)
+                if set(c.status()["vehicles"]) != {"aerial-1", "aerial-2"}:
+                    return False
                 held = {a: c.plan.assignments.get(a) for a in ("aerial-1", "aerial-2")}
                 return c.plan.number > 0 and any(held.values()) and all(
                     v.mission == mission_for(WHERE[held[a]] if held[a] else None)
