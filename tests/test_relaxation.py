@@ -93,8 +93,9 @@ def test_mostly_infeasible_strict_nodes_are_decided_by_the_lp_alone():
         assert relax.solve(np.zeros((2, 2)), starved, on).infeasible
         qps.append(relax.solves - before)
     assert qps[0] > 0 and qps[-1] == 0
+    before = relax.solves
     got = relax.solve(np.zeros((2, 2)), full, on)
-    assert not got.infeasible and relax.solves > 0
+    assert not got.infeasible and relax.solves > before  # admitted: the QP ran
     fresh = HullRelaxation(Q, N, Y, strict=True).solve(np.zeros((2, 2)), full, on)
     assert got.bound == pytest.approx(fresh.bound, rel=1e-6, abs=1e-8)
 

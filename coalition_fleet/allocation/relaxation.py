@@ -322,7 +322,7 @@ class HullRelaxation:
             qp.settings.initial_guess = _EQUALITY_GUESS
             qp.solve()
         self.solves += 1
-        if self.strict and not self.elastic and qp.results.info.status != _SOLVED:
+        if hard and qp.results.info.status != _SOLVED:
             if self._twin is None:
                 self._twin = HullRelaxation(*self._args)
             sol = self._twin.solve(lo, hi, enabled, None, cutoff, suspect=True)
