@@ -232,6 +232,92 @@ def greedy(N: np.ndarray, ev: Evaluator, order: list[int], deadline: float = np.
     return X
 
 
+def pair_point(Q: np.ndarray, left: np.ndarray, y: np.ndarray, node_limit: int,
+               time_limit_s: float = np.inf, cuts: int = 10) -> np.ndarray | None:
+    """Counts x ≤ `left` meeting requirement y (Qᵀx ≥ y) with little overshoot, by MILP.
+
+    The strict pair problem min ‖Qᵀx − y‖² has a continuous relaxation of value 0 whenever
+    there are more species than traits, so neither QP bounds nor rounding see which integer
+    points overshoot least: on the grid experiment's strict searches (8–10 species, 3 traits)
+    the tree's incumbents overshot 10–40 times more than Gurobi's.  Each eᵤ² (e = Qᵀx − y ≥ 0)
+    is replaced by the largest of `cuts` tangents, at 0 and geometrically spaced from a
+    thousandth of the trait's largest species value to twice it (a good point overshoots by
+    less than one robot's worth), and HiGHS searches the MILP for at most `node_limit` nodes.
+    Returns None when HiGHS found no point.
+    """
+    from scipy.optimize import Bounds, LinearConstraint, milp
+
+    S, U = Q.shape
+    n = S + 2 * U  # x, then e, then t
+    rows, lo, hi = [], [], []
+    for u in range(U):  # Qᵀx − e = y
+        row = np.zeros(n)
+        row[:S], row[S + u] = Q[:, u], -1.0
+        rows.append(row)
+        lo.append(float(y[u]))
+        hi.append(float(y[u]))
+    for u in range(U):
+        top = 2.0 * float(Q[:, u].max(initial=0.0))
+        for a in ([0.0, *np.geomspace(top * 1e-3, top, cuts - 1)] if top > 0 else [0.0]):
+            row = np.zeros(n)  # t ≥ 2a·e − a²
+            row[S + U + u], row[S + u] = 1.0, -2.0 * a
+            rows.append(row)
+            lo.append(-a * a)
+            hi.append(np.inf)
+    c = np.r_[np.zeros(S + U), np.ones(U)]
+    options = {"node_limit": int(node_limit), "disp": False}
+    if np.isfinite(time_limit_s):
+        options["time_limit"] = max(float(time_limit_s), 0.05)
+    res = milp(c, constraints=LinearConstraint(np.array(rows), lo, hi),
+               bounds=Bounds(np.zeros(n), np.r_[left.astype(float), np.full(2 * U, np.inf)]),
+               integrality=np.r_[np.ones(S), np.zeros(2 * U)], options=options)
+    if res.x is None:
+        return None
+    return np.rint(res.x[:S]).astype(np.int64)
+
+
+def staffed_by_pairs(N: np.ndarray, ev: Evaluator, candidates: list[np.ndarray],
+                     order: list[int], node_limit: int, deadline: float = np.inf
+                     ) -> np.ndarray | None:
+    """Staff the tasks one after another (strict mode), each by `pair_point` over its
+    candidate strategies from the robots the others left, keeping its cheapest strategy.
+
+    Where robots are not scarce this lands close to the optimum (on the grid's strict searches
+    with 8 species and 4 tasks: 1.05 where Gurobi held 1.07 after 10 s and the tree 9.3 after
+    2,000 nodes).  A task that finds nothing left that meets it gets its best point from the
+    whole team, and the result asks for more than the team has: the caller repairs it.
+    """
+    M, S = len(ev.Y), ev.Q.shape[0]
+    X = np.zeros((M, S), np.int64)
+    left = N.astype(np.int64).copy()
+    for m in order:
+        best, best_x = np.inf, None
+        for y in candidates[m]:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return None
+            x = pair_point(ev.Q, left, y, node_limit, remaining)
+            if x is None:
+                continue
+            cost = ev.costs(m, np.minimum(np.maximum(x, 0), left)[None, :])[0][0]
+            if cost < best:
+                best, best_x = cost, np.minimum(np.maximum(x, 0), left)
+        if best_x is None:  # nothing left meets the task: its own best, for `repair` to fit
+            for y in candidates[m]:
+                x = pair_point(ev.Q, N, y, node_limit, deadline - time.perf_counter())
+                cost = np.inf if x is None else ev.costs(m, x[None, :])[0][0]
+                if cost < best:
+                    best, best_x = cost, x
+            if best_x is None:
+                return None
+            X[m] = best_x
+            left = np.maximum(left - best_x, 0)
+            continue
+        X[m] = best_x
+        left = left - best_x
+    return X
+
+
 def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
                node_limit: int, time_limit_s: float, cuts: int = 6) -> np.ndarray | None:
     """An allocation from a MILP (HiGHS) that approximates the program from below.

@@ -36,7 +36,14 @@ import numpy as np
 
 from coalition_fleet.allocation.enumeration import PairEnumerator
 from coalition_fleet.allocation.feasibility import strict_feasibility
-from coalition_fleet.allocation.incumbent import Evaluator, greedy, local_search, milp_point, repair
+from coalition_fleet.allocation.incumbent import (
+    Evaluator,
+    greedy,
+    local_search,
+    milp_point,
+    repair,
+    staffed_by_pairs,
+)
 from coalition_fleet.allocation.lagrangian import CouplingDual
 from coalition_fleet.allocation.limits import check_problem
 from coalition_fleet.allocation.relaxation import (
@@ -76,6 +83,10 @@ MILP_FROM, MILP_NODES = 30, 200
 # A strict search with no point after its first incumbents asks a feasibility MILP
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
+# Strict searches the pairs do not settle, on teams too large to enumerate pairs and with at
+# most PAIRS_STAFF_MAX (task, strategy) pairs, get an incumbent staffed pair by pair, each pair
+# a MILP of at most PAIRS_STAFF_NODES HiGHS nodes (incumbent.staffed_by_pairs).
+PAIRS_STAFF_MAX, PAIRS_STAFF_NODES = 24, 500
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -915,6 +926,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         tree.enabled = [en & (a + dual.offset + (amin.sum() - amin[m]) < tree.best - tol)
                         for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
         tree.dual = dual
+    if strict and not enumerate_pairs and not work.past(stop) and \
+            sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX:
+        # more species than traits: the strict QPs are 0 near every point, so the tree's
+        # rounded points overshoot far more than the best ones (incumbent.pair_point)
+        order = sorted(range(len(Y)), key=lambda m: -float(np.min(pair[m])))
+        X = staffed_by_pairs(N, tree.ev, [Ym[en] for Ym, en in zip(Y, tree.enabled)], order,
+                             PAIRS_STAFF_NODES, stop[0])
+        if X is not None:
+            tree.offer(X)
     if give_up is not None:
         tree.give_up = give_up
     res = tree.run()  # 3.

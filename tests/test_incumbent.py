@@ -1,0 +1,83 @@
+"""Strict incumbents staffed pair by pair (incumbent.pair_point, incumbent.staffed_by_pairs).
+
+With more species than traits the strict program's QPs are 0 near every point, so the tree's
+rounded points overshoot the requirements far more than the best integer points do; these
+tests hold the MILP that finds those points to brute force, and the search that uses them to
+the search without them and to brute force.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from coalition_fleet import allocate
+from coalition_fleet.allocation import solver
+from coalition_fleet.allocation.incumbent import pair_point
+from coalition_fleet.allocation.requirements import tolerance
+
+
+def _reachable_team(seed: int, species: int = 8, traits: int = 3, tasks: int = 3):
+    """Requirements a little below demonstrated coalitions' traits, as learned strategies are:
+    reachable, so the best integer points overshoot little."""
+    rng = np.random.default_rng(seed)
+    Q = np.round(rng.uniform(1, 10, size=(species, traits)), 2)
+    demos = rng.integers(0, 6, size=(tasks, species))
+    Y = [np.round(np.atleast_2d(d @ Q - rng.uniform(0, 4, size=traits)), 2) for d in demos]
+    N = demos.sum(axis=0) + rng.integers(1, 4, size=species)
+    return Q, N, Y
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_pair_point_finds_the_least_overshoot_of_a_small_box(seed):
+    rng = np.random.default_rng(seed)
+    Q = np.round(rng.uniform(0, 1, size=(5, 3)), 3)
+    Q[rng.random((5, 3)) < 0.3] = 0.0
+    left = rng.integers(2, 7, size=5)
+    X = np.array(list(itertools.product(*[range(n + 1) for n in left])))
+    T = X @ Q
+    y = np.maximum(T[rng.integers(len(T))] - rng.uniform(0, 0.3, size=3), 0.0)
+    cost = np.where((T >= y).all(axis=1), ((T - y) ** 2).sum(axis=1), np.inf)
+    x = pair_point(Q, left, y, node_limit=10_000)
+    e = x @ Q - y
+    assert (0 <= x).all() and (x <= left).all()
+    assert (e >= -1e-9).all()  # meets the requirement
+    # the tangents cannot tell overshoots below a thousandth of a robot's worth apart
+    floor = 3 * (2e-3 * Q.max()) ** 2
+    assert e @ e <= 1.25 * cost.min() + floor
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_staffed_incumbents_overshoot_far_less_than_the_tree_alone(seed, monkeypatch):
+    Q, N, Y = _reachable_team(seed)
+    staffed = allocate(Q, N, Y, "strict", time_limit_s=None, node_limit=300)
+    monkeypatch.setattr(solver, "PAIRS_STAFF_MAX", 0)
+    alone = allocate(Q, N, Y, "strict", time_limit_s=None, node_limit=300)
+    assert staffed.objective is not None and alone.objective is not None
+    # measured: 4.1 against 29.5, 2.9 against 30.9, 1.8 against 15.1
+    assert staffed.objective < 0.5 * alone.objective
+    assert staffed.bound <= staffed.objective
+
+
+@pytest.mark.parametrize("mode", ["strict", "auto"])
+@pytest.mark.parametrize("seed", range(2))
+def test_searches_with_staffed_incumbents_match_brute_force(seed, mode):
+    # 7 species of up to 5 robots: too many for exact pairs by enumeration, so the staffed
+    # incumbent is offered; one task keeps brute force to 6^7 points
+    rng = np.random.default_rng(100 + seed)
+    Q = np.round(rng.uniform(1, 10, size=(7, 3)), 2)
+    N = np.full(7, 5)
+    d = rng.integers(0, 4, size=(2, 7))
+    Y = [np.round(d @ Q - rng.uniform(0, 4, size=(2, 3)), 2)]
+    assert not solver.PairEnumerator.fits(N)
+    res = allocate(Q, N, Y, mode, time_limit_s=60)
+    # one task: brute force is every count vector against every strategy (support.brute_force
+    # enumerates the same, task by task, at ten times the cost)
+    T = np.array(list(itertools.product(range(6), repeat=7))) @ Q
+    tol = tolerance(Q, Y)
+    best = min(float(np.where((T >= y - tol).all(axis=1), ((T - y) ** 2).sum(axis=1), np.inf)
+                     .min()) for y in Y[0])
+    assert res.status == "optimal"
+    assert res.objective == pytest.approx(best, rel=1e-7, abs=1e-9)
