@@ -282,10 +282,10 @@ def staffed_by_pairs(N: np.ndarray, ev: Evaluator, candidates: list[np.ndarray],
     """Staff the tasks one after another (strict mode), each by `pair_point` over its
     candidate strategies from the robots the others left, keeping its cheapest strategy.
 
-    Where robots are not scarce this lands close to the optimum (on the grid's strict searches
-    with 8 species and 4 tasks: 1.05 where Gurobi held 1.07 after 10 s and the tree 9.3 after
-    2,000 nodes).  A task that finds nothing left that meets it gets its best point from the
-    whole team, and the result asks for more than the team has: the caller repairs it.
+    Where robots are not scarce this lands close to the optimum; where they are, the order
+    matters (the first tasks take what the later ones need), so callers try several.  A task
+    that finds nothing left that meets it gets its best point from the whole team, and the
+    result asks for more than the team has: the caller repairs it.
     """
     M, S = len(ev.Y), ev.Q.shape[0]
     X = np.zeros((M, S), np.int64)

@@ -84,9 +84,10 @@ MILP_FROM, MILP_NODES = 30, 200
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
 # Strict searches the pairs do not settle, on teams too large to enumerate pairs and with at
-# most PAIRS_STAFF_MAX (task, strategy) pairs, get an incumbent staffed pair by pair, each pair
-# a MILP of at most PAIRS_STAFF_NODES HiGHS nodes (incumbent.staffed_by_pairs).
-PAIRS_STAFF_MAX, PAIRS_STAFF_NODES = 24, 500
+# most PAIRS_STAFF_MAX (task, strategy) pairs, get incumbents staffed pair by pair, each pair
+# a MILP of at most PAIRS_STAFF_NODES HiGHS nodes, in as many task orders as fit in
+# PAIRS_STAFF_MILPS pair MILPs (incumbent.staffed_by_pairs).
+PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 48
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -930,11 +931,18 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX:
         # more species than traits: the strict QPs are 0 near every point, so the tree's
         # rounded points overshoot far more than the best ones (incumbent.pair_point)
+        # The first tasks staffed take what later ones need, so each of the first tasks in
+        # turn goes first (the order's rotations), within PAIRS_STAFF_MILPS pair MILPs.
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(pair[m])))
-        X = staffed_by_pairs(N, tree.ev, [Ym[en] for Ym, en in zip(Y, tree.enabled)], order,
-                             PAIRS_STAFF_NODES, stop[0])
-        if X is not None:
-            tree.offer(X)
+        enabled = [Ym[en] for Ym, en in zip(Y, tree.enabled)]
+        n_pairs = sum(len(c) for c in enabled)
+        for k in range(min(len(Y), max(1, PAIRS_STAFF_MILPS // n_pairs))):
+            if work.past(stop):
+                break
+            X = staffed_by_pairs(N, tree.ev, enabled, order[k:] + order[:k], PAIRS_STAFF_NODES,
+                                 stop[0])
+            if X is not None:
+                tree.offer(X)
     if give_up is not None:
         tree.give_up = give_up
     res = tree.run()  # 3.
