@@ -932,14 +932,24 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         # more species than traits: the strict QPs are 0 near every point, so the tree's
         # rounded points overshoot far more than the best ones (incumbent.pair_point)
         # The first tasks staffed take what later ones need, so each of the first tasks in
-        # turn goes first (the order's rotations), within PAIRS_STAFF_MILPS pair MILPs.
-        order = sorted(range(len(Y)), key=lambda m: -float(np.min(pair[m])))
+        # turn goes first (the order's rotations); and the strategy each task picks alone may
+        # not leave the others what they need, so where every pattern in every rotation fits
+        # in PAIRS_STAFF_MILPS pair MILPs, each pattern is staffed on its own.
+        M = len(Y)
+        order = sorted(range(M), key=lambda m: -float(np.min(pair[m])))
         enabled = [Ym[en] for Ym, en in zip(Y, tree.enabled)]
-        n_pairs = sum(len(c) for c in enabled)
-        for k in range(min(len(Y), max(1, PAIRS_STAFF_MILPS // n_pairs))):
+        n_patterns = int(np.prod([len(c) for c in enabled]))
+        if n_patterns * M * M <= PAIRS_STAFF_MILPS:
+            choices = [[c[r:r + 1] for c, r in zip(enabled, rs)]
+                       for rs in itertools.product(*[range(len(c)) for c in enabled])]
+            rotations = M
+        else:
+            choices = [enabled]
+            rotations = min(M, max(1, PAIRS_STAFF_MILPS // sum(len(c) for c in enabled)))
+        for cands_m, k in itertools.product(choices, range(rotations)):
             if work.past(stop):
                 break
-            X = staffed_by_pairs(N, tree.ev, enabled, order[k:] + order[:k], PAIRS_STAFF_NODES,
+            X = staffed_by_pairs(N, tree.ev, cands_m, order[k:] + order[:k], PAIRS_STAFF_NODES,
                                  stop[0])
             if X is not None:
                 tree.offer(X)
