@@ -84,10 +84,12 @@ MILP_FROM, MILP_NODES = 30, 200
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
 # Strict searches the pairs do not settle, on teams too large to enumerate pairs and with at
-# most PAIRS_STAFF_MAX (task, strategy) pairs, get incumbents staffed pair by pair, each pair
-# a MILP of at most PAIRS_STAFF_NODES HiGHS nodes, in as many task orders as fit in
-# PAIRS_STAFF_MILPS pair MILPs (incumbent.staffed_by_pairs).
+# most PAIRS_STAFF_MAX (task, strategy) pairs, that the tree has not closed in PAIRS_STAFF_AFTER
+# nodes, get incumbents staffed pair by pair, each pair a MILP of at most PAIRS_STAFF_NODES
+# HiGHS nodes, in as many task orders as fit in PAIRS_STAFF_MILPS pair MILPs
+# (incumbent.staffed_by_pairs).
 PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 48
+PAIRS_STAFF_AFTER = 200
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -927,14 +929,14 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         tree.enabled = [en & (a + dual.offset + (amin.sum() - amin[m]) < tree.best - tol)
                         for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
         tree.dual = dual
-    if strict and not enumerate_pairs and not work.past(stop) and \
-            sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX:
-        # more species than traits: the strict QPs are 0 near every point, so the tree's
-        # rounded points overshoot far more than the best ones (incumbent.pair_point)
-        # The first tasks staffed take what later ones need, so each of the first tasks in
-        # turn goes first (the order's rotations); and the strategy each task picks alone may
-        # not leave the others what they need, so where every pattern in every rotation fits
-        # in PAIRS_STAFF_MILPS pair MILPs, each pattern is staffed on its own.
+
+    def staff() -> None:
+        """Incumbents staffed pair by pair (incumbent.staffed_by_pairs): with more species than
+        traits the strict QPs are 0 near every point, so the tree's rounded points overshoot
+        far more than the best ones.  The first tasks staffed take what later ones need, so
+        each task in turn goes first (the order's rotations); and the strategy each task picks
+        alone may not leave the others what they need, so where every pattern in every
+        rotation fits in PAIRS_STAFF_MILPS pair MILPs, each pattern is staffed on its own."""
         M = len(Y)
         order = sorted(range(M), key=lambda m: -float(np.min(pair[m])))
         enabled = [Ym[en] for Ym, en in zip(Y, tree.enabled)]
@@ -953,14 +955,20 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                                  stop[0])
             if X is not None:
                 tree.offer(X)
+
     if give_up is not None:
         tree.give_up = give_up
-    res = tree.run()  # 3.
+    # Searches the tree closes within PAIRS_STAFF_AFTER nodes do not pay for staffing.
+    staffed = strict and not enumerate_pairs and \
+        sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX
+    res = tree.run(max_nodes=PAIRS_STAFF_AFTER if staffed else np.inf)  # 3.
+    if staffed and not res.complete and not work.past(stop):
+        staff()
+        res = tree.run()
     res.nodes += nodes
     res.qp_solves += qps
     res.bound = min(max(res.bound, root_bound), res.value)
     return res
-
 
 
 def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
