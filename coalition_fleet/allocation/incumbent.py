@@ -239,7 +239,7 @@ def pair_point(Q: np.ndarray, left: np.ndarray, y: np.ndarray, node_limit: int,
     The strict pair problem min ‖Qᵀx − y‖² has a continuous relaxation of value 0 whenever
     there are more species than traits, so neither QP bounds nor rounding see which integer
     points overshoot least: on the grid experiment's strict searches (8–10 species, 3 traits)
-    the tree's incumbents overshot 10–40 times more than Gurobi's.  Each eᵤ² (e = Qᵀx − y ≥ 0)
+    the tree's allocations were 6–41 times worse than Gurobi's.  Each eᵤ² (e = Qᵀx − y ≥ 0)
     is replaced by the largest of `cuts` tangents, at 0 and geometrically spaced from a
     thousandth of the trait's largest species value to twice it (a good point overshoots by
     less than one robot's worth), and HiGHS searches the MILP for at most `node_limit` nodes.
