@@ -277,34 +277,47 @@ def pair_point(Q: np.ndarray, left: np.ndarray, y: np.ndarray, node_limit: int,
 
 
 def staffed_by_pairs(N: np.ndarray, ev: Evaluator, candidates: list[np.ndarray],
-                     order: list[int], node_limit: int, deadline: float = np.inf
-                     ) -> np.ndarray | None:
+                     order: list[int], node_limit: int, deadline: float = np.inf,
+                     memo: dict | None = None) -> np.ndarray | None:
     """Staff the tasks one after another (strict mode), each by `pair_point` over its
     candidate strategies from the robots the others left, keeping its cheapest strategy.
 
     Where robots are not scarce this lands close to the optimum; where they are, the order
     matters (the first tasks take what the later ones need), so callers try several.  A task
     that finds nothing left that meets it gets its best point from the whole team, and the
-    result asks for more than the team has: the caller repairs it.
+    result asks for more than the team has: the caller repairs it.  `memo`, shared between
+    calls, keeps each (strategy, robots left) MILP's point: calls for several orders and
+    patterns ask many of the same ones, and a node-bounded MILP gives the same point again.
     """
+    memo = {} if memo is None else memo
+
+    def point(y: np.ndarray, left: np.ndarray) -> np.ndarray | None:
+        key = (y.tobytes(), left.tobytes())
+        if key not in memo:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return None
+            x = pair_point(ev.Q, left, y, node_limit, remaining)
+            memo[key] = None if x is None else np.minimum(np.maximum(x, 0), left)
+        return memo[key]
+
     M, S = len(ev.Y), ev.Q.shape[0]
     X = np.zeros((M, S), np.int64)
     left = N.astype(np.int64).copy()
     for m in order:
         best, best_x = np.inf, None
+        if time.perf_counter() > deadline:
+            return None
         for y in candidates[m]:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                return None
-            x = pair_point(ev.Q, left, y, node_limit, remaining)
+            x = point(y, left)
             if x is None:
                 continue
-            cost = ev.costs(m, np.minimum(np.maximum(x, 0), left)[None, :])[0][0]
+            cost = ev.costs(m, x[None, :])[0][0]
             if cost < best:
-                best, best_x = cost, np.minimum(np.maximum(x, 0), left)
+                best, best_x = cost, x
         if best_x is None:  # nothing left meets the task: its own best, for `repair` to fit
             for y in candidates[m]:
-                x = pair_point(ev.Q, N, y, node_limit, deadline - time.perf_counter())
+                x = point(y, N.astype(np.int64))
                 cost = np.inf if x is None else ev.costs(m, x[None, :])[0][0]
                 if cost < best:
                     best, best_x = cost, x

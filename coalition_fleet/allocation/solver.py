@@ -948,11 +948,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         else:
             choices = [enabled]
             rotations = min(M, max(1, PAIRS_STAFF_MILPS // sum(len(c) for c in enabled)))
+        memo: dict = {}  # the orders and patterns share many pair MILPs
         for cands_m, k in itertools.product(choices, range(rotations)):
             if work.past(stop):
                 break
             X = staffed_by_pairs(N, tree.ev, cands_m, order[k:] + order[:k], PAIRS_STAFF_NODES,
-                                 stop[0])
+                                 stop[0], memo)
             if X is not None:
                 tree.offer(X)
 
