@@ -26,11 +26,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import highspy
 import numpy as np
 import proxsuite
-from scipy.optimize import linprog
+from scipy.sparse import csc_matrix
 
-from coalition_fleet.allocation.node_lp import NodeLP
+from coalition_fleet.allocation.node_lp import NodeLP, highs_model
 
 INF = 1e20  # ProxSuite's notion of an absent bound
 PRECONDITION = True  # Ruiz equilibration: the traits of a team can differ by orders of magnitude
@@ -39,6 +40,10 @@ MAX_ITER, MAX_ITER_IN = 200, 100  # TraitRelaxation: ProxSuite's outer and inner
 _WARM_START = proxsuite.proxqp.InitialGuess.WARM_START
 _EQUALITY_GUESS = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_OPTIMAL = highspy.HighsModelStatus.kOptimal
+# the hull LP is bounded, so "unbounded or infeasible" (presolve's verdict) means infeasible
+_NO_POINT = (highspy.HighsModelStatus.kInfeasible,
+             highspy.HighsModelStatus.kUnboundedOrInfeasible)
 LP_FIRST_ABOVE = 0.3  # strict nodes: the LP goes first once this share of the verdicts so
                       # far were "infeasible"
 
@@ -404,17 +409,17 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
     at least total overshoot of the requirements, a start for rounding heuristics; with
     `weights`, (counts, per task the LP's weight z_m^r of each candidate).  HiGHS stops at
     `deadline` (time.perf_counter), so that a large LP cannot overrun the caller's limit; the
-    answer is then undecided, (None, None), which only a caller asking for `weights` may get.
+    answer is then undecided: (None, None) with `weights`, else a point of zeros (not "no
+    point", which would be a claim).
 
     Variables w_m^r (S each) and z_m^r per (task, strategy): w_m^r ≤ N z_m^r,
     Qᵀw_m^r ≥ ŷ_m^(r) z_m^r, Σ_r z_m^r = 1, Σ_{m,r} w_m^r ≤ N.  Built sparse, so it stays
     cheap with hundreds of strategies per task.
     """
-    from scipy.sparse import coo_matrix
-
     S, U = Q.shape
     pairs = [(m, r) for m, Ym in enumerate(candidates) for r in range(Ym.shape[0])]
     K = len(pairs)
+    M = len(candidates)
     n = K * (S + 1)  # w blocks first, then the z's
     w = np.arange(K * S).reshape(K, S)
     z = K * S + np.arange(K)
@@ -426,39 +431,42 @@ def hull_lp(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray],
     req = K * S + np.arange(K * U).reshape(K, U)
     # rows K·S + K·U + s: Σ_k w_ks ≤ N_s
     team = K * S + K * U + np.arange(S)
+    # rows K·S + K·U + S + m: Σ_r z_m^r = 1
+    one = K * S + K * U + S + np.array([m for m, _ in pairs], np.int64)
     rows = np.concatenate([cap.ravel(), cap.ravel(),
                            np.repeat(req, S, axis=1).ravel(), req.ravel(),
-                           np.broadcast_to(team, (K, S)).ravel()])
+                           np.broadcast_to(team, (K, S)).ravel(), one])
     cols = np.concatenate([w.ravel(), np.repeat(z, S),
                            np.repeat(w, U, axis=0).reshape(K, U, S).ravel(), np.repeat(z, U),
-                           w.ravel()])
+                           w.ravel(), z])
     vals = np.concatenate([np.ones(K * S), -np.tile(Nf, K),
                            np.broadcast_to(-Q.T, (K, U, S)).ravel(), y.ravel(),
-                           np.ones(K * S)])
-    row = K * S + K * U + S
-    b_ub = np.r_[np.zeros(row - S), Nf]
-    A_ub = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
-    M = len(candidates)
-    eq_rows = [m for m, _ in pairs]
-    A_eq = coo_matrix((np.ones(K), (eq_rows, z)), shape=(M, n)).tocsr()
-    ub = np.r_[np.tile(N.astype(float), K), np.ones(K)]
+                           np.ones(K * S), np.ones(K)])
+    n_rows = K * S + K * U + S + M
+    A = csc_matrix((vals, (rows, cols)), shape=(n_rows, n))
+    A.eliminate_zeros()  # requirements of 0, traits a species lacks: not entries for HiGHS
+    inf = highspy.kHighsInf
+    row_lower = np.r_[np.full(n_rows - M, -inf), np.ones(M)]
+    row_upper = np.r_[np.zeros(K * S + K * U), Nf, np.ones(M)]
+    ub = np.r_[np.tile(Nf, K), np.ones(K)]
     # least total overshoot: a point near the requirements, for rounding heuristics
     c = np.r_[np.tile(Q.sum(axis=1), K), -y.sum(axis=1)]
-    options = {} if deadline is None else \
-        {"time_limit": max(deadline - time.perf_counter(), 1e-3)}
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.ones(M),
-                  bounds=np.c_[np.zeros(n), ub], method="highs", options=options)
-    if res.status == 2:
+    limit = None if deadline is None else max(deadline - time.perf_counter(), 1e-3)
+    h = highs_model(c, A, row_lower, row_upper, np.zeros(n), ub, limit)
+    h.run()
+    status = h.getModelStatus()
+    if status in _NO_POINT:
         return None
-    if res.status == 1:  # the time limit: feasibility undecided
-        assert weights, "an undecided LP cannot answer `infeasible`"
-        return None, None
+    if status != _OPTIMAL:  # the time limit (or a solver failure): feasibility undecided
+        if weights:
+            return None, None
+        return np.zeros((M, S))  # not proved infeasible
+    x = np.asarray(h.getSolution().col_value)
     X = np.zeros((M, S))
     Z = [np.zeros(Ym.shape[0]) for Ym in candidates]
-    if res.x is not None:
-        for k, (m, r) in enumerate(pairs):
-            X[m] += res.x[w[k]]
-            Z[m][r] = res.x[z[k]]
+    for k, (m, r) in enumerate(pairs):
+        X[m] += x[w[k]]
+        Z[m][r] = x[z[k]]
     return (X, Z) if weights else X
 
 
