@@ -87,8 +87,10 @@ FEASIBILITY_NODES = 1000
 # most PAIRS_STAFF_MAX (task, strategy) pairs, that the tree has not closed in PAIRS_STAFF_AFTER
 # nodes, get incumbents staffed pair by pair, each pair a MILP of at most PAIRS_STAFF_NODES
 # HiGHS nodes, in as many task orders as fit in PAIRS_STAFF_MILPS pair MILPs
-# (incumbent.staffed_by_pairs).
-PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 48
+# (incumbent.staffed_by_pairs).  On the grid's stopped strict searches of its 8-species,
+# 4-task cell, 24 MILPs gave the allocations of 48 on all 13, and staffing's CPU fell from
+# 19 s to 8 s over them (docs/solver.md); 12 lost one.
+PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 24
 PAIRS_STAFF_AFTER = 200
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
