@@ -9,9 +9,10 @@ from hypothesis import strategies as st
 from support.brute_force import brute_force
 
 from coalition_fleet import allocate
-from coalition_fleet.allocation.feasibility import strict_feasibility
+from coalition_fleet.allocation.feasibility import least_shortfall, strict_feasibility
 from coalition_fleet.allocation.reference import solve_scip
 from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
+from coalition_fleet.allocation.solver import FEASIBILITY_NODES, SHORTFALL_NODES, _pareto_minimal
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design
 
 
@@ -365,6 +366,39 @@ def test_feasibility_milp_is_exact(inst):
         assert verdict.X is not None and (verdict.X.sum(axis=0) <= N).all()
         assert all(any(met(verdict.X[m] @ Qf, y, FEAS_TOL * sigma) for y in Y[m])
                    for m in range(len(Y)))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tiny_instances())
+def test_least_shortfall_meets_every_requirement_where_a_team_can(inst):
+    """The elastic MILP always holds a point that fits the team; solved to its end (tiny
+    teams), that point meets every requirement exactly when some allocation does."""
+    Q, N, Y = inst
+    Qf = np.asarray(Q, float)
+    sigma = unit(Qf, Y)
+    X = least_shortfall(Qf / sigma, N, [np.asarray(y, float) / sigma for y in Y], FEAS_TOL,
+                        1000)
+    assert X is not None and (X >= 0).all() and (X.sum(axis=0) <= N).all()
+    meets = all(any(met(X[m] @ Qf, y, FEAS_TOL * sigma) for y in Y[m]) for m in range(len(Y)))
+    assert meets == np.isfinite(brute_force(Q, N, Y, True)[0])
+
+
+def test_least_shortfall_finds_the_strict_allocation_the_feasibility_milp_misses():
+    """A team of the benchmark's big family (12 tasks, 16 species, 8 traits, 50–500 robots
+    a species): the feasibility MILP holds no point after its 1,000 nodes, so the search
+    used to stop its strict half without one and report a relaxed allocation; the
+    least-shortfall MILP meets every requirement within the search's budget for it."""
+    rng = np.random.default_rng([0, 6])  # benchmarks/solver.py: seed 0, family "big"
+    inst = numerical_design(rng, 4, M=12, S=16, U=8, P=5, n_min=50, n_max=500)[3]
+    sigma = unit(inst.Q, inst.Y)
+    Q, Y = inst.Q / sigma, [np.asarray(y) / sigma for y in inst.Y]
+    minimal = [_pareto_minimal(y) for y in Y]
+    verdict = strict_feasibility(Q, inst.N, minimal, FEAS_TOL, FEASIBILITY_NODES)
+    assert not verdict.infeasible and verdict.X is None
+    X = least_shortfall(Q, inst.N, minimal, FEAS_TOL, SHORTFALL_NODES)
+    assert X is not None and (X.sum(axis=0) <= inst.N).all()
+    assert all(any(met(X[m] @ inst.Q, y, FEAS_TOL * sigma) for y in inst.Y[m])
+               for m in range(len(inst.Y)))
 
 
 def test_a_team_the_lp_admits_and_integers_do_not_is_proved_under_resourced_at_once():

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coalition_fleet.allocation.enumeration import PairEnumerator
-from coalition_fleet.allocation.feasibility import strict_feasibility
+from coalition_fleet.allocation.feasibility import least_shortfall, strict_feasibility
 from coalition_fleet.allocation.incumbent import (
     Evaluator,
     greedy,
@@ -83,6 +83,10 @@ MILP_FROM, MILP_NODES = 30, 200
 # A strict search with no point after its first incumbents asks a feasibility MILP
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
+# Undecided there, the least-shortfall MILP (feasibility.least_shortfall) looks for a strict
+# point for at most this many HiGHS nodes: 4 of 5 teams of the big family (12 tasks × 16
+# species) had one that the search, stopping its strict half without, never reported.
+SHORTFALL_NODES = 5000
 # Strict searches the pairs do not settle, on teams too large to enumerate pairs and with at
 # most PAIRS_STAFF_MAX (task, strategy) pairs, that the tree has not closed in PAIRS_STAFF_AFTER
 # nodes, get incumbents staffed pair by pair, each pair a MILP of at most PAIRS_STAFF_NODES
@@ -863,6 +867,11 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                                sum(t.qp_solves for t in pairs.values()), True)
         if verdict.X is not None:
             tree.offer(verdict.X)
+        elif not work.past(stop):  # undecided: a point that leads towards one (large teams)
+            X = least_shortfall(Q, N, minimal, ftol, SHORTFALL_NODES,
+                                stop[0] - time.perf_counter())
+            if X is not None:
+                tree.offer(X)
 
     spent = [np.zeros(Ym.shape[0], bool) for Ym in Y]  # pairs that used their node budget
 
