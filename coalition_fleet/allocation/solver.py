@@ -84,8 +84,9 @@ MILP_FROM, MILP_NODES = 30, 200
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
 # Undecided there, the least-shortfall MILP (feasibility.least_shortfall) looks for a strict
-# point for at most this many HiGHS nodes: 4 of 5 teams of the big family (12 tasks × 16
-# species) had one that the search, stopping its strict half without, never reported.
+# point for at most this many HiGHS nodes: 2 of 5 teams of the big family (12 tasks × 16
+# species) that can meet every requirement were reported relaxed, the strict half having
+# found no point (docs/solver.md).
 SHORTFALL_NODES = 5000
 # Strict searches the pairs do not settle, on teams too large to enumerate pairs and with at
 # most PAIRS_STAFF_MAX (task, strategy) pairs, that the tree has not closed in PAIRS_STAFF_AFTER
@@ -93,7 +94,7 @@ SHORTFALL_NODES = 5000
 # HiGHS nodes, in as many task orders as fit in PAIRS_STAFF_MILPS pair MILPs
 # (incumbent.staffed_by_pairs).  On the grid's stopped strict searches of its 8-species,
 # 4-task cell, 24 MILPs gave the allocations of 48 on all 13, and staffing's CPU fell from
-# 19 s to 8 s over them (docs/solver.md); 12 lost one.
+# 17–22 s to 8 s over them (docs/solver.md); 12 lost one.
 PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 24
 PAIRS_STAFF_AFTER = 200
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
