@@ -193,6 +193,62 @@ def test_pair_enumeration_is_exact(problem, strict):
         assert not strict or (d <= ftol).all()
 
 
+@st.composite
+def pattern_problems(draw):
+    """A team, one requirement vector per task, prices λ ≥ 0, a box and a cut."""
+    S, U, M = draw(st.integers(1, 3)), draw(st.integers(1, 3)), draw(st.integers(2, 3))
+    Q, N = team(draw, S, U, 5, 3)
+    Y = np.array(draw(st.lists(st.lists(values(5).map(lambda v: 2 * v), min_size=U,
+                                        max_size=U), min_size=M, max_size=M)))
+    lam = np.array(draw(st.lists(st.floats(0, 20) | st.just(0.0), min_size=S, max_size=S)))
+    lo = np.array([[draw(st.integers(0, int(n))) if draw(st.booleans()) else 0 for n in N]
+                   for _ in range(M)])
+    hi = np.array([[draw(st.integers(int(a), int(n))) if draw(st.booleans()) else int(n)
+                    for a, n in zip(row, N)] for row in lo])
+    return Q, N, Y, lam, lo, hi, draw(st.floats(0.5, 3.0) | st.just(np.inf))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pattern_problems(), st.booleans())
+def test_pattern_enumeration_is_exact(problem, strict):
+    """A count node settled by enumeration (`PairEnumerator.pattern`): its priced bound holds
+    for every allocation of the box, and when it is complete its allocation is brute force's
+    best of the box below the cut, or there is none."""
+    import itertools
+
+    from coalition_fleet.allocation.enumeration import PairEnumerator
+
+    Q, N, Y, lam, lo, hi, factor = problem
+    ftol = 1e-9 * max(1.0, float(Q.max(initial=0.0)), float(Y.max(initial=0.0)))
+    values_ = []  # every allocation of the box that fits the team, with its value
+    for flat in itertools.product(*[range(int(a), int(b) + 1)
+                                    for a, b in zip(lo.ravel(), hi.ravel())]):
+        X = np.array(flat, np.int64).reshape(lo.shape)
+        if (X.sum(axis=0) > N).any():
+            continue
+        D = Y - X @ Q
+        if strict and (D > ftol).any():
+            continue
+        values_.append((float((D * D).sum()), X))
+    best = min((v for v, _ in values_), default=np.inf)
+    cut = best * factor if np.isfinite(best) and best > 0 and np.isfinite(factor) else factor
+    verdict = PairEnumerator(Q, N, strict, ftol).pattern(Y, lam, lo, hi, cut)
+    scale = 1e-7 * max(1.0, best if np.isfinite(best) else 1.0)
+    assert verdict.bound <= best + scale
+    if not verdict.complete:
+        return
+    below = [v for v, _ in values_ if v < cut - scale]
+    if verdict.X is None:
+        assert not below, (below, cut)
+        return
+    X = verdict.X
+    D = Y - X @ Q
+    assert (X >= lo).all() and (X <= hi).all() and (X.sum(axis=0) <= N).all()
+    assert not strict or (D <= ftol).all()
+    assert _close(float((D * D).sum()), verdict.value) and verdict.value < cut
+    assert _close(verdict.value, best)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**32 - 1), st.sampled_from(["strict", "relaxed"]))
 def test_matches_brute_force_with_many_strategies(seed, mode):

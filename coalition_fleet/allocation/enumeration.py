@@ -18,6 +18,12 @@ operations on arrays prepared once per team (the mesh's traits P, ‖P‖² and 
 strategy only P·ŷ and the strict requirement test are new.  s* is the species with the most
 robots, which makes the mesh smallest.
 
+The same mesh also settles a whole pattern (every task with its strategy) at once
+(`PairEnumerator.pattern`): pricing the shared team Σ_m x_m ≤ N with multipliers λ ≥ 0
+splits the count problem into one priced problem per task, h_m(x) = ‖Qᵀx − ŷ_m‖² + λᵀx, each
+enumerated exactly, and only the few count vectors each task can use within the gap between
+the incumbent and the priced bound are combined.
+
 Pure numpy in, numpy out; exact: the value returned is recomputed directly at the best
 points, and every mesh point's candidates are compared within a window wider than the
 rounding error of the expanded form, so the minimum is never missed by rounding.
@@ -25,11 +31,33 @@ rounding error of the expanded form, so the minimum is never missed by rounding.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 # Largest mesh (points) a team is enumerated over: at 40,000 points one strict pair costs
 # about 1 ms, the price of a handful of QP nodes.
 ENUM_MAX = 40_000
+# A pattern is settled by enumeration only while each task has at most this many count
+# vectors within the gap, and each step of combining them compares at most PATTERN_PAIRS
+# pairs; past either the search branches as before, with the priced bound.
+PATTERN_CANDIDATES = 1024
+PATTERN_PAIRS = 1 << 16
+
+
+@dataclass
+class PatternVerdict:
+    """What `PairEnumerator.pattern` proved about one pattern within one box.
+
+    `bound` is Σ_m φ_m(λ) − λᵀN, a lower bound on every allocation of the box (scaled units).
+    When `complete`, `X` is the best allocation of the box whose value is below the cut
+    (None: there is none), so the box needs no further search; otherwise only `bound` holds.
+    """
+
+    bound: float
+    complete: bool
+    X: np.ndarray | None = None
+    value: float = np.inf
 
 
 def mesh_size(N: np.ndarray) -> int:
@@ -172,3 +200,111 @@ class PairEnumerator:
         X[0, self.others] = self.mesh[at[k]]
         X[0, self.last] = t[cand[k]]
         return float(exact[k]), X
+
+    def pattern(self, Y: np.ndarray, lam: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                cut: float) -> PatternVerdict:
+        """The best allocation of the box lo ≤ X ≤ hi (M×S) with task m held to requirement
+        Y[m], if its value is below `cut`.
+
+        For any λ ≥ 0 and any allocation X of the box that fits the team,
+        f(X) ≥ Σ_m h_m(x_m) − λᵀN with h_m(x) = ‖Qᵀx − ŷ_m‖² + λᵀx, so with φ_m the least h_m
+        over the box's counts, LB = Σ_m φ_m − λᵀN bounds the box, and an allocation below the
+        cut has Σ_m (h_m(x_m) − φ_m) ≤ cut − LB =: Δ.  Each task keeps only its counts with
+        h_m − φ_m ≤ Δ (per mesh point an interval of t = x_s*, h_m being a convex quadratic
+        in t), and the combinations of those whose excesses sum to at most Δ and that fit
+        the team are compared exactly.  With λ the node QP's coupling duals, Δ is the QP's
+        gap to the incumbent, and on the paper's design a few dozen counts per task remain.
+        """
+        M, S = Y.shape[0], self.Q.shape[0]
+        if self.qq <= 0 or S < 1:
+            return PatternVerdict(-np.inf, False)
+        lam = np.maximum(np.asarray(lam, float), 0.0)
+        lam_o, lam_s = lam[self.others], float(lam[self.last])
+        lamN = float(lam @ self.N)
+        tasks = []
+        phi = np.zeros(M)
+        window = 0.0
+        for m in range(M):
+            y = np.asarray(Y[m], float)
+            yy = float(y @ y)
+            o_lo, o_hi = lo[m, self.others], hi[m, self.others]
+            rows = None
+            if (o_lo > 0).any() or (o_hi < self.N[self.others]).any():
+                rows = np.flatnonzero(((self.mesh >= o_lo) & (self.mesh <= o_hi)).all(axis=1))
+            PT = self.PT if rows is None else self.PT[:, rows]
+            mesh = self.mesh if rows is None else self.mesh[rows]
+            base = ((self.PP if rows is None else self.PP[rows]) - 2.0 * (y @ PT) + yy
+                    + mesh @ lam_o)
+            lin = 2.0 * ((self.Pq if rows is None else self.Pq[rows]) - float(y @ self.q)) + lam_s
+            t_lo = np.full(len(base), int(lo[m, self.last]), np.int64)
+            if self.strict:
+                t_lo = np.maximum(t_lo, self._lowest(y, PT))
+            t_hi = int(min(hi[m, self.last], self.hi))
+            ok = t_lo <= t_hi
+            if not ok.any():  # no count of the box meets the task's requirements
+                return PatternVerdict(np.inf, True)
+            t0 = -lin / (2.0 * self.qq)
+            h_min = np.full(len(base), np.inf)
+            for t in (np.floor(t0), np.ceil(t0)):
+                t = np.clip(t, t_lo, t_hi)
+                h_min = np.minimum(h_min, base + t * (lin + t * self.qq))
+            h_min[~ok] = np.inf
+            phi[m] = h_min.min()
+            # the expanded form's rounding error: a few ulps of its largest term
+            window += 64 * np.finfo(float).eps * ((self._scale + np.sqrt(yy)) ** 2 + lamN)
+            tasks.append((y, mesh, base, lin, t_lo, t_hi, ok))
+        bound = float(phi.sum() - lamN)
+        if bound - window >= cut:
+            return PatternVerdict(bound, True)
+        gap = cut - bound + 2 * window
+        cands = []
+        for m, (y, mesh, base, lin, t_lo, t_hi, ok) in enumerate(tasks):
+            # qq t² + lin t + base − φ_m − Δ ≤ 0: an interval of t, widened by one each
+            # side against rounding and then tested exactly
+            c = base - phi[m] - gap
+            disc = lin * lin - 4.0 * self.qq * c
+            keep = ok & (disc >= 0)
+            root = np.sqrt(np.where(keep, disc, 0.0))
+            first = np.maximum(np.ceil((-lin - root) / (2.0 * self.qq)) - 1, t_lo)
+            last = np.minimum(np.floor((-lin + root) / (2.0 * self.qq)) + 1, t_hi)
+            keep &= first <= last
+            pts = np.flatnonzero(keep)
+            n = (last[pts] - first[pts] + 1).astype(np.int64)
+            total = int(n.sum())
+            if total > PATTERN_CANDIDATES:
+                return PatternVerdict(bound, False)
+            if total == 0:
+                return PatternVerdict(bound, True)
+            at = np.repeat(pts, n)
+            t = first[at].astype(np.int64) + (np.arange(total) - np.repeat(np.cumsum(n) - n, n))
+            X = np.zeros((total, S), np.int64)
+            X[:, self.others] = mesh[at]
+            X[:, self.last] = t
+            d = X @ self.Q - y
+            g = (d * d).sum(axis=1)
+            if self.strict:  # the test `Evaluator` applies: Qᵀx ≥ ŷ − ftol
+                g = np.where((d >= -self.ftol).all(axis=1), g, np.inf)
+            excess = g + X @ lam - phi[m]
+            fine = excess <= gap
+            if not fine.any():
+                return PatternVerdict(bound, True)
+            cands.append((X[fine], g[fine], excess[fine]))
+        # combine task by task: partial sums of counts, values and excesses
+        sum_x, sum_g, sum_e = cands[0][0], cands[0][1], cands[0][2]
+        pick = np.arange(len(sum_g))[:, None]
+        for Xm, gm, em in cands[1:]:
+            if len(sum_e) * len(em) > PATTERN_PAIRS:
+                return PatternVerdict(bound, False)
+            i, j = np.nonzero(sum_e[:, None] + em[None, :] <= gap)
+            x = sum_x[i] + Xm[j]
+            fit = (x <= self.N).all(axis=1)
+            i, j = i[fit], j[fit]
+            if not len(i):
+                return PatternVerdict(bound, True)
+            sum_x, sum_g, sum_e = x[fit], sum_g[i] + gm[j], sum_e[i] + em[j]
+            pick = np.hstack([pick[i], j[:, None]])
+        k = int(np.argmin(sum_g))
+        if not sum_g[k] < cut:
+            return PatternVerdict(bound, True)
+        best = np.array([cands[m][0][pick[k, m]] for m in range(M)])
+        return PatternVerdict(bound, True, best, float(sum_g[k]))

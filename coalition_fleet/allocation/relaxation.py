@@ -54,6 +54,8 @@ class NodeSolution:
     x: np.ndarray  # M×S relaxed counts
     infeasible: bool  # certified: no point of the node satisfies the constraints
     warm: tuple[np.ndarray, np.ndarray] | None  # (primal, equality dual) for the children
+    # the duals of Σ_m x_m ≤ N (S, or None): prices for `PairEnumerator.pattern`
+    coupling: np.ndarray | None = None
 
 
 @dataclass
@@ -351,7 +353,9 @@ class HullRelaxation:
         infeasible = (violation > 1e-7 or suspect) and bound < cutoff and \
             self._lp_infeasible(lb, ub, C)
         self._last = (xhat, qp.results.y.copy())
-        return NodeSolution(max(bound, 0.0), X, infeasible, self._last)
+        # Σ_m x_m ≤ N are the first S rows of C when there are several tasks
+        coupling = qp.results.z[:self.Q.shape[0]].copy() if self.M > 1 else None
+        return NodeSolution(max(bound, 0.0), X, infeasible, self._last, coupling)
 
     def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray, C: np.ndarray):
         """min over the box of the Lagrangian linearised at ProxSuite's point: a valid bound.

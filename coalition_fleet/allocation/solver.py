@@ -66,6 +66,12 @@ SCREEN_FROM = 8  # pairs are refined only for tasks with at least this many stra
 # trees, 20–160 ms so.  Their roots stay QPs: enumerating every pair cost more than its QP
 # root and, on the paper's design, saved 4 % of the nodes at 11 % more time.
 ENUMERATE = True
+# Count nodes of such teams (every task with its strategy) are settled by pricing the shared
+# team and enumerating each task (`PairEnumerator.pattern`), where their trees closed a gap
+# of about 0.5 % in 30–100 nodes on the paper's design.  A tree stops trying after this many
+# nodes the enumeration could not settle (too many counts within the gap).
+PATTERN_ENUMERATE = True
+PATTERN_MISSES = 8
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
@@ -210,8 +216,12 @@ class _Tree:
 
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
-                 on_improve=None, root_solution: NodeSolution | None = None):
+                 on_improve=None, root_solution: NodeSolution | None = None,
+                 enumerator: Callable[[], PairEnumerator] | None = None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
+        # the team's mesh (built on first use), for count nodes settled by enumeration
+        self.enumerator = enumerator
+        self._enum_misses = 0
         self.work = work
         self.deadline = work.deadline  # local search stops here too
         # (seconds, nodes) at which the search stops; `give_up` is where it stops while it
@@ -497,6 +507,20 @@ class _Tree:
                 self._pc_n[up, bm, bs] += 1
         if bound >= self.cut:
             return []
+        if all_fixed and sol is not None and sol.coupling is not None and \
+                self.enumerator is not None and np.isfinite(self.cut) and \
+                self._enum_misses < PATTERN_MISSES:
+            verdict = self.enumerator().pattern(
+                np.array([self.Y[m][r] for m, r in enumerate(fixed)]), sol.coupling, lo, hi,
+                self.cut)
+            if verdict.complete:  # the box's best allocation is known: nothing to branch on
+                if verdict.X is not None:
+                    self.offer(verdict.X)
+                return []
+            self._enum_misses += 1
+            bound = max(bound, verdict.bound)
+            if bound >= self.cut:
+                return []
         # an integer point to try: rounded QP counts, pair optima for tasks it does not cover
         if sol is not None:  # round the relaxation, and in strict mode also round it up
             covered = len(tasks) == self.M  # then no pair optimum is needed
@@ -837,8 +861,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
     heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
+    def enumerator() -> PairEnumerator:
+        nonlocal enum
+        if enum is None:
+            enum = PairEnumerator(Q, N, strict, ftol)
+        return enum
+
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
-                 on_improve=on_improve)
+                 on_improve=on_improve,
+                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE else None)
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
@@ -894,9 +925,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         r = int(np.flatnonzero(todo[m])[np.argmin(lb[m][todo[m]])])
         mins = np.array([p.min() for p in lb])
         if enumerate_pairs:  # solved outright, in place of a tree
-            if enum is None:
-                enum = PairEnumerator(Q, N, strict, ftol)
-            exact[m, r] = _PairExact(enum, Y[m][r:r + 1], work, stop, pairs[m, r].best)
+            exact[m, r] = _PairExact(enumerator(), Y[m][r:r + 1], work, stop, pairs[m, r].best)
             advance((m, r), force_root=True)
             if exact[m, r].best < np.inf:
                 best_r = [int(np.argmin(p)) for p in lb]
