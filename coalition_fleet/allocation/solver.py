@@ -71,7 +71,7 @@ ENUMERATE = True
 # of about 0.5 % in 30–100 nodes on the paper's design.  A tree stops trying after this many
 # nodes the enumeration could not settle (too many counts within the gap).
 PATTERN_ENUMERATE = True
-PATTERN_MISSES = 8
+PATTERN_MISSES = 64
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
