@@ -249,6 +249,23 @@ def test_pattern_enumeration_is_exact(problem, strict):
     assert _close(verdict.value, best)
 
 
+def test_count_nodes_are_settled_by_enumeration(monkeypatch):
+    """On the paper's design the priced enumeration closes the count trees: the same optima
+    as branching alone, in a fraction of the nodes (node-bounded, so machine-independent)."""
+    import coalition_fleet.allocation.solver as solver
+
+    teams = numerical_design(np.random.default_rng(3), 8)
+    for t in (teams[2], teams[3], teams[7]):
+        settled = allocate(t.Q, t.N, t.Y, time_limit_s=None, node_limit=20_000)
+        monkeypatch.setattr(solver, "PATTERN_ENUMERATE", False)
+        branched = allocate(t.Q, t.N, t.Y, time_limit_s=None, node_limit=20_000)
+        monkeypatch.setattr(solver, "PATTERN_ENUMERATE", True)
+        assert settled.status == branched.status == "optimal"
+        assert _close(settled.objective, branched.objective)
+        assert settled.nodes * 2 < branched.nodes, (settled.nodes, branched.nodes)
+        _check_allocation(settled, t.Q, t.N, t.Y, not settled.relaxed)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**32 - 1), st.sampled_from(["strict", "relaxed"]))
 def test_matches_brute_force_with_many_strategies(seed, mode):

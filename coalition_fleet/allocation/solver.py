@@ -17,7 +17,8 @@ Search order (docs/solver.md has the details and the measurements):
     Σ_m x_m ≤ N found bounds every pattern by a lookup.
  2. strategies whose v_m^r (or priced value) cannot beat the incumbent are dropped.
  3. the joint tree gives each task a strategy (one child per strategy), then branches on
-    counts (pseudo-costs).
+    counts (pseudo-costs); on small teams a count node is settled at once by pricing the
+    shared team with its QP's duals and enumerating each task (`PairEnumerator.pattern`).
 The bound of a node is the largest of its parent's, its QP's safeguarded Lagrangian bound,
 Σ_m v_m^r over its strategies, the priced pair values' sum (large teams) and the
 shared-traits bound (`_Tree._shared_traits`).
