@@ -347,6 +347,19 @@ def run_case(case: Case, limit: float, peers: Sequence[str], available: dict[str
                                      for p, r in runs.items()})
 
 
+def warm_up(peers: Sequence[str], available: dict[str, bool]) -> None:
+    """Every solver once on a paper-design team, untimed: the first call of each pays for
+    imports (scipy.optimize, on ours' first MILP) and licence checks, about 0.1 s, which
+    otherwise landed on whichever instance came first (the growth table's 3 tasks)."""
+    import scipy.optimize  # noqa: F401  (ours imports it on its first MILP, lazily)
+
+    case = build_family("paper", 0, True)[0]
+    run_ours(case, QUICK_LIMIT)
+    for p in peers:
+        if available[p]:
+            run_peer(p, case, QUICK_LIMIT)
+
+
 # ---------------------------------------------------------------------------------------------
 # reporting
 
@@ -600,6 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results: dict[str, list[Result]] = {}
     disagreements: list[str] = []
     t_start = time.perf_counter()
+    warm_up(peers, available)
     for family in [f for f in FAMILIES if f in args.family]:
         cases = build_family(family, args.seed, args.quick, args.instances, args.dimensions)
         out: list[Result] = []
