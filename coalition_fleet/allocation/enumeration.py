@@ -43,6 +43,7 @@ ENUM_MAX = 40_000
 # pairs; past either the search branches as before, with the priced bound.
 PATTERN_CANDIDATES = 1024
 PATTERN_PAIRS = 1 << 16
+LEAST_KEPT = 64  # strategies whose fewest robots of s* per mesh point `_least` keeps (≤ 20 MB)
 
 
 @dataclass
@@ -106,6 +107,19 @@ class PairEnumerator:
         self.RT = np.ascontiguousarray(self._proj @ self.PT)
         self.RR = (self.RT * self.RT).sum(axis=0)
         self._scale = np.sqrt(self.PP.max(initial=0.0)) + self.hi * np.sqrt(self.qq)
+        self._kept: dict[bytes, np.ndarray] = {}  # `_least`
+
+    def _least(self, y: np.ndarray) -> np.ndarray:
+        """`_lowest` over the whole mesh, kept per requirement vector: a tree's count nodes
+        ask again and again for the same few strategies (8 % of a strict paper team's time
+        went to recomputing it). At most `LEAST_KEPT` are kept, the oldest dropped first."""
+        key = y.tobytes()
+        least = self._kept.get(key)
+        if least is None:
+            if len(self._kept) >= LEAST_KEPT:
+                self._kept.pop(next(iter(self._kept)))
+            least = self._kept[key] = self._lowest(y, self.PT)
+        return least
 
     @staticmethod
     def fits(N: np.ndarray, limit: int = ENUM_MAX) -> bool:
@@ -238,7 +252,8 @@ class PairEnumerator:
             lin = 2.0 * ((self.Pq if rows is None else self.Pq[rows]) - float(y @ self.q)) + lam_s
             t_lo = np.full(len(base), int(lo[m, self.last]), np.int64)
             if self.strict:
-                t_lo = np.maximum(t_lo, self._lowest(y, PT))
+                least = self._least(y)
+                t_lo = np.maximum(t_lo, least if rows is None else least[rows])
             t_hi = int(min(hi[m, self.last], self.hi))
             ok = t_lo <= t_hi
             if not ok.any():  # no count of the box meets the task's requirements
