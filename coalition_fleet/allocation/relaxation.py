@@ -592,7 +592,8 @@ class TraitRelaxation:
             bound = 0.0  # nothing learnt; the node is branched on
         self._last = (xhat, res.y.copy())
         X = xhat[: self.nx].reshape(self.M, self.S)
-        return NodeSolution(max(bound, 0.0), X, False, self._last)
+        coupling = res.z[:self.C.shape[0]].copy() if self.C.shape[0] else None  # Σ_m x_m ≤ N
+        return NodeSolution(max(bound, 0.0), X, False, self._last, coupling)
 
     def _safeguarded_bound(self, res, lb: np.ndarray, ub: np.ndarray):
         """The Lagrangian at ProxSuite's duals, minimised over the (finite) box in closed form.
