@@ -232,7 +232,10 @@ def test_pattern_enumeration_is_exact(problem, strict):
         values_.append((float((D * D).sum()), X))
     best = min((v for v, _ in values_), default=np.inf)
     cut = best * factor if np.isfinite(best) and best > 0 and np.isfinite(factor) else factor
-    verdict = PairEnumerator(Q, N, strict, ftol).pattern(Y, lam, lo, hi, cut)
+    enum = PairEnumerator(Q, N, strict, ftol)
+    for bad in (np.nan, np.inf):  # a failed QP's duals conclude nothing
+        assert not enum.pattern(Y, np.full(len(N), bad), lo, hi, cut).complete
+    verdict = enum.pattern(Y, lam, lo, hi, cut)
     scale = 1e-7 * max(1.0, best if np.isfinite(best) else 1.0)
     assert verdict.bound <= best + scale
     if not verdict.complete:

@@ -230,9 +230,12 @@ class PairEnumerator:
         gap to the incumbent, and on the paper's design a few dozen counts per task remain.
         """
         M, S = Y.shape[0], self.Q.shape[0]
-        if self.qq <= 0 or S < 1:
+        lam = np.asarray(lam, float)
+        # a QP that failed can hand over NaN duals, which would make every comparison below
+        # false and the box look empty: nothing is concluded from them
+        if self.qq <= 0 or S < 1 or not np.isfinite(lam).all():
             return PatternVerdict(-np.inf, False)
-        lam = np.maximum(np.asarray(lam, float), 0.0)
+        lam = np.maximum(lam, 0.0)
         lam_o, lam_s = lam[self.others], float(lam[self.last])
         lamN = float(lam @ self.N)
         tasks = []
@@ -269,6 +272,8 @@ class PairEnumerator:
             window += 64 * np.finfo(float).eps * ((self._scale + np.sqrt(yy)) ** 2 + lamN)
             tasks.append((y, mesh, base, lin, t_lo, t_hi, ok))
         bound = float(phi.sum() - lamN)
+        if not np.isfinite(bound) or not np.isfinite(window):  # overflow: prices too large
+            return PatternVerdict(-np.inf, False)
         if bound - window >= cut:
             return PatternVerdict(bound, True)
         gap = cut - bound + 2 * window
