@@ -862,7 +862,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
     heads = [int(np.argmin([pairs[m, r].best if (m, r) in pairs else np.inf
                             for r in range(Ym.shape[0])])) for m, Ym in enumerate(Y)]
+
     def enumerator() -> PairEnumerator:
+        """The team's mesh, built once on first need (pairs refined, or count nodes)."""
         nonlocal enum
         if enum is None:
             enum = PairEnumerator(Q, N, strict, ftol)
