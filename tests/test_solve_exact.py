@@ -252,6 +252,34 @@ def test_pattern_enumeration_is_exact(problem, strict):
     assert _close(verdict.value, best)
 
 
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pair_problems(), st.booleans(), st.lists(st.floats(0, 30), min_size=4, max_size=4))
+def test_priced_pair_enumeration_is_exact(problem, strict, prices):
+    """The priced pair problem φ(μ) by enumeration (the Lagrangian table of small teams) is
+    brute force's minimum of ‖Qᵀx − ŷ‖² + μᵀx over the integer counts, from below, and its
+    count vector reaches it."""
+    import itertools
+
+    from coalition_fleet.allocation.enumeration import PairEnumerator
+
+    Q, N, y, _ = problem
+    mu = np.array(prices[:len(N)])
+    ftol = 1e-9 * max(1.0, float(Q.max(initial=0.0)), float(y.max(initial=0.0)))
+    best = np.inf
+    for x in itertools.product(*[range(int(n) + 1) for n in N]):
+        d = np.array(x) @ Q - y
+        if not (strict and (d < -ftol).any()):
+            best = min(best, float(d @ d + mu @ np.array(x)))
+    value, x = PairEnumerator(Q, N, strict, ftol).priced(y, mu)
+    if np.isinf(best):
+        assert np.isinf(value) and x is None
+        return
+    assert value <= best + 1e-12 and _close(value, best), (value, best)
+    d = x @ Q - y
+    assert (x >= 0).all() and (x <= N).all() and (not strict or (d >= -ftol).all())
+    assert _close(float(d @ d + mu @ x), best)
+
+
 def test_count_nodes_are_settled_by_enumeration(monkeypatch):
     """On the paper's design the priced enumeration closes the count trees: the same optima
     as branching alone, in a fraction of the nodes (node-bounded, so machine-independent)."""

@@ -108,6 +108,8 @@ class PairEnumerator:
         self.RR = (self.RT * self.RT).sum(axis=0)
         self._scale = np.sqrt(self.PP.max(initial=0.0)) + self.hi * np.sqrt(self.qq)
         self._kept: dict[bytes, np.ndarray] = {}  # `_least`
+        self._terms: dict[bytes, tuple | None] = {}  # `priced`: its μ-free terms per ŷ
+        self._mesh_price: tuple[bytes, np.ndarray | None] = (b"", None)  # `priced`
 
     def _least(self, y: np.ndarray) -> np.ndarray:
         """`_lowest` over the whole mesh, kept per requirement vector: a tree's count nodes
@@ -215,6 +217,88 @@ class PairEnumerator:
         X[0, self.last] = t[cand[k]]
         return float(exact[k]), X
 
+    def _priced(self, y: np.ndarray, lam_o: np.ndarray, lam_s: float, lamN: float,
+                lo: np.ndarray, hi: np.ndarray):
+        """h(x) = ‖Qᵀx − ŷ‖² + λᵀx over the counts lo ≤ x ≤ hi (S each) of the mesh: per mesh
+        point (kept: within the box) its expanded form's terms (base + lin t + qq t²), the
+        range of t = x_s* (strict: from the fewest robots meeting ŷ), its least value and
+        where, and the expanded form's rounding window; None when no count meets ŷ."""
+        yy = float(y @ y)
+        o_lo, o_hi = lo[self.others], hi[self.others]
+        rows = None
+        if (o_lo > 0).any() or (o_hi < self.N[self.others]).any():
+            rows = np.flatnonzero(((self.mesh >= o_lo) & (self.mesh <= o_hi)).all(axis=1))
+        PT = self.PT if rows is None else self.PT[:, rows]
+        mesh = self.mesh if rows is None else self.mesh[rows]
+        base = ((self.PP if rows is None else self.PP[rows]) - 2.0 * (y @ PT) + yy
+                + mesh @ lam_o)
+        lin = 2.0 * ((self.Pq if rows is None else self.Pq[rows]) - float(y @ self.q)) + lam_s
+        t_lo = np.full(len(base), int(lo[self.last]), np.int64)
+        if self.strict:
+            least = self._least(y)
+            t_lo = np.maximum(t_lo, least if rows is None else least[rows])
+        t_hi = int(min(hi[self.last], self.hi))
+        ok = t_lo <= t_hi
+        if not ok.any():
+            return None
+        t0 = -lin / (2.0 * self.qq)
+        h_min = np.full(len(base), np.inf)
+        t_min = np.zeros(len(base))
+        for t in (np.floor(t0), np.ceil(t0)):
+            t = np.clip(t, t_lo, t_hi)
+            h = base + t * (lin + t * self.qq)
+            better = h < h_min
+            h_min[better], t_min[better] = h[better], t[better]
+        h_min[~ok] = np.inf
+        # the expanded form's rounding error: a few ulps of its largest term
+        window = 64 * np.finfo(float).eps * ((self._scale + np.sqrt(yy)) ** 2 + lamN)
+        return mesh, base, lin, t_lo, t_hi, ok, h_min, t_min, window
+
+    def priced(self, y: np.ndarray, mu: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """φ(μ) = min ‖Qᵀx − ŷ‖² + μᵀx over the integer counts 0 ≤ x ≤ N (strict: meeting
+        ŷ), less its rounding window so that it is a lower bound, and a count vector (S)
+        reaching it (the pair problem of `lagrangian.py`, exact instead of relaxed);
+        (inf, None) when no count meets ŷ."""
+        mu = np.maximum(np.asarray(mu, float), 0.0)
+        y = np.asarray(y, float)
+        key = y.tobytes()
+        terms = self._terms.get(key)
+        if terms is None:  # what does not depend on μ, over the points that can meet ŷ
+            if len(self._terms) >= LEAST_KEPT:
+                self._terms.pop(next(iter(self._terms)))
+            with np.errstate(divide="ignore", invalid="ignore"):  # qq = 0: t0 unused
+                got = self._priced(y, np.zeros(len(self.others)), 0.0, 0.0,
+                                   np.zeros(len(self.N), np.int64), self.N)
+            if got is None:
+                terms = self._terms[key] = None
+            else:
+                mesh, base, lin, t_lo, t_hi, ok, *_, window = got
+                rows = None if ok.all() else np.flatnonzero(ok)
+                keep = slice(None) if rows is None else rows
+                terms = self._terms[key] = (rows, base[keep], lin[keep], t_lo[keep], window)
+        if terms is None:
+            return np.inf, None
+        rows, base0, lin0, t_lo, window = terms
+        if self._mesh_price[0] != mu.tobytes():  # μ·(the others' counts), once per μ
+            self._mesh_price = (mu.tobytes(), self.mesh @ mu[self.others])
+        base = base0 + (self._mesh_price[1] if rows is None else self._mesh_price[1][rows])
+        lin = lin0 + float(mu[self.last])
+        # the best integer t of each point is the floor of its minimiser or the next one
+        # (a few vector operations over the mesh: this runs once per pair and multiplier step);
+        # a species s* without traits only adds its price, so its fewest robots are best
+        down = np.floor(lin * (-0.5 / self.qq)) if self.qq > 0 else np.zeros(len(base))
+        up = np.minimum(np.maximum(down + 1.0, t_lo), self.hi)
+        down = np.minimum(np.maximum(down, t_lo), self.hi)
+        h_down = base + down * (lin + down * self.qq)
+        h_up = base + up * (lin + up * self.qq)
+        h = np.minimum(h_down, h_up)
+        k = int(np.argmin(h))
+        x = np.zeros(len(self.N))
+        x[self.others] = self.mesh[k if rows is None else rows[k]]
+        x[self.last] = down[k] if h_down[k] <= h_up[k] else up[k]
+        window += 64 * np.finfo(float).eps * float(mu @ self.N)  # the price's own rounding
+        return float(h[k]) - window, x
+
     def pattern(self, Y: np.ndarray, lam: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                 cut: float) -> PatternVerdict:
         """The best allocation of the box lo ≤ X ≤ hi (M×S) with task m held to requirement
@@ -243,33 +327,12 @@ class PairEnumerator:
         window = 0.0
         for m in range(M):
             y = np.asarray(Y[m], float)
-            yy = float(y @ y)
-            o_lo, o_hi = lo[m, self.others], hi[m, self.others]
-            rows = None
-            if (o_lo > 0).any() or (o_hi < self.N[self.others]).any():
-                rows = np.flatnonzero(((self.mesh >= o_lo) & (self.mesh <= o_hi)).all(axis=1))
-            PT = self.PT if rows is None else self.PT[:, rows]
-            mesh = self.mesh if rows is None else self.mesh[rows]
-            base = ((self.PP if rows is None else self.PP[rows]) - 2.0 * (y @ PT) + yy
-                    + mesh @ lam_o)
-            lin = 2.0 * ((self.Pq if rows is None else self.Pq[rows]) - float(y @ self.q)) + lam_s
-            t_lo = np.full(len(base), int(lo[m, self.last]), np.int64)
-            if self.strict:
-                least = self._least(y)
-                t_lo = np.maximum(t_lo, least if rows is None else least[rows])
-            t_hi = int(min(hi[m, self.last], self.hi))
-            ok = t_lo <= t_hi
-            if not ok.any():  # no count of the box meets the task's requirements
+            got = self._priced(y, lam_o, lam_s, lamN, lo[m], hi[m])
+            if got is None:  # no count of the box meets the task's requirements
                 return PatternVerdict(np.inf, True)
-            t0 = -lin / (2.0 * self.qq)
-            h_min = np.full(len(base), np.inf)
-            for t in (np.floor(t0), np.ceil(t0)):
-                t = np.clip(t, t_lo, t_hi)
-                h_min = np.minimum(h_min, base + t * (lin + t * self.qq))
-            h_min[~ok] = np.inf
+            mesh, base, lin, t_lo, t_hi, ok, h_min, _, w = got
             phi[m] = h_min.min()
-            # the expanded form's rounding error: a few ulps of its largest term
-            window += 64 * np.finfo(float).eps * ((self._scale + np.sqrt(yy)) ** 2 + lamN)
+            window += w
             tasks.append((y, mesh, base, lin, t_lo, t_hi, ok))
         bound = float(phi.sum() - lamN)
         if not np.isfinite(bound) or not np.isfinite(window):  # overflow: prices too large

@@ -23,8 +23,10 @@ twice the team, so that is where the search's bound was weakest: the pair bounds
 shrinking when no step improves): the subgradient at μ is Σ_m x_m(μ) − N at the pairs'
 minimisers.  The pair problems are solved by ProxSuite, one model per pair changing only its
 linear term, and each value is the safeguarded bound at ProxSuite's point (as in
-`relaxation.py`), so the table is valid whatever the QP's accuracy.  A fixed number of
-steps, so a node-limited search stays a function of its input.
+`relaxation.py`), so the table is valid whatever the QP's accuracy; on teams whose mesh is
+small (`enumeration.py`) they are solved exactly over the integer counts instead, which
+gives a stronger table.  A fixed number of steps, so a node-limited search stays a function
+of its input.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ from collections.abc import Callable
 
 import numpy as np
 import proxsuite
+
+from coalition_fleet.allocation.enumeration import PairEnumerator
 
 INF = 1e20
 EPS = 1e-9
@@ -81,6 +85,21 @@ class _PricedPair:
         return bound, x
 
 
+class _EnumeratedPair:
+    """φ(μ) of one pair exactly, over the team's integer counts (`PairEnumerator.priced`).
+
+    For teams whose mesh is small.  In strict mode the relaxed pair problem is nearly worthless
+    with more species than traits (its continuous optimum meets the requirements with almost
+    no overshoot), and the integer one is not: on the growth family's 12 tasks × 4 species the
+    priced bound at the same multipliers was 0.056 and 0.121 against 0.001 and 0.000."""
+
+    def __init__(self, enum: PairEnumerator, y: np.ndarray) -> None:
+        self.enum, self.y = enum, y
+
+    def value(self, mu: np.ndarray) -> tuple[float, np.ndarray | None]:
+        return self.enum.priced(self.y, mu)
+
+
 class CouplingDual:
     """The Lagrangian bound of a team's program over the (task, strategy) pairs in play.
 
@@ -90,11 +109,17 @@ class CouplingDual:
     """
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], strict: bool,
-                 ftol: float, candidates: list[np.ndarray]) -> None:
+                 ftol: float, candidates: list[np.ndarray],
+                 enum: PairEnumerator | None = None) -> None:
         self.N = N.astype(float)
         H = 2.0 * Q @ Q.T
-        self.pairs = [[_PricedPair(Q, N, Ym[r], strict, ftol, H) if ok[r] else None
-                       for r in range(len(Ym))] for Ym, ok in zip(Y, candidates)]
+
+        def pair(y: np.ndarray) -> _PricedPair | _EnumeratedPair:
+            return _EnumeratedPair(enum, y) if enum is not None else \
+                _PricedPair(Q, N, y, strict, ftol, H)
+
+        self.pairs = [[pair(Ym[r]) if ok[r] else None for r in range(len(Ym))]
+                      for Ym, ok in zip(Y, candidates)]
         self.table = [np.full(len(Ym), np.inf) for Ym in Y]
         self.offset = 0.0
         self.best = -np.inf

@@ -73,6 +73,9 @@ ENUMERATE = True
 # nodes the enumeration could not settle (too many counts within the gap).
 PATTERN_ENUMERATE = True
 PATTERN_MISSES = 64
+# ... and their priced pairs (large teams' Lagrangian table, `lagrangian.py`) are solved
+# exactly over the integer counts, not as box QPs
+PRICE_ENUMERATE = True
 POLISH_WITHIN = 1.0  # local search only from rounded points that already beat the incumbent
 RELIABLE = 1  # pseudo-cost observations per direction before a variable is not strong-branched
 LOOKAHEAD = 1  # strong branching stops after this many candidates without a better score
@@ -959,7 +962,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             work.nodes += 1
             return False
 
-        dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair])
+        dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
+                            enum=enumerator() if enumerate_pairs and PRICE_ENUMERATE else None)
         root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
         nodes += dual.steps
         qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
