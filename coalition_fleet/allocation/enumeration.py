@@ -43,7 +43,10 @@ ENUM_MAX = 40_000
 # pairs; past either the search branches as before, with the priced bound.
 PATTERN_CANDIDATES = 1024
 PATTERN_PAIRS = 1 << 16
-LEAST_KEPT = 64  # strategies whose fewest robots of s* per mesh point `_least` keeps (≤ 20 MB)
+# Strategies whose per-mesh-point arrays are kept, oldest dropped first: `_least`'s fewest
+# robots of s* (one array) and `priced`'s μ-free terms (three). At `ENUM_MAX` points that is
+# at most 20 MB and 60 MB per enumerator, which lives for one `allocate` call.
+LEAST_KEPT = 64
 
 
 @dataclass
