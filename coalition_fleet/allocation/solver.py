@@ -962,11 +962,13 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             work.nodes += 1
             return False
 
+        priced_exactly = enumerate_pairs and PRICE_ENUMERATE
         dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
-                            enum=enumerator() if enumerate_pairs and PRICE_ENUMERATE else None)
+                            enum=enumerator() if priced_exactly else None)
         root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
         nodes += dual.steps
-        qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
+        if not priced_exactly:  # each step solved every pair's box QP once
+            qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
     if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
