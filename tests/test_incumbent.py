@@ -1,4 +1,5 @@
-"""Strict incumbents staffed pair by pair (incumbent.pair_point, incumbent.staffed_by_pairs).
+"""Strict incumbents staffed pair by pair (incumbent.pair_point, incumbent.staffed_by_pairs,
+incumbent.restaffed).
 
 With more species than traits the strict program's QPs are 0 near every point, so the tree's
 rounded points overshoot the requirements far more than the best integer points do; these
@@ -15,7 +16,7 @@ import pytest
 
 from coalition_fleet import allocate
 from coalition_fleet.allocation import solver
-from coalition_fleet.allocation.incumbent import pair_point
+from coalition_fleet.allocation.incumbent import Evaluator, local_search, pair_point, restaffed
 from coalition_fleet.allocation.requirements import tolerance
 
 
@@ -81,3 +82,29 @@ def test_searches_with_staffed_incumbents_match_brute_force(seed, mode):
                      .min()) for y in Y[0])
     assert res.status == "optimal"
     assert res.objective == pytest.approx(best, rel=1e-7, abs=1e-9)
+
+
+def test_restaffing_reaches_what_one_and_two_robot_moves_cannot():
+    # one robot of species 3 meets (1, 1, 1) with an overshoot of 3; one each of species 0-2
+    # meets it exactly, three robots away: no addition, removal or swap of one robot improves
+    Q = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [2.0, 2.0, 2.0]])
+    N = np.array([1, 1, 1, 2])
+    Y = [np.array([[1.0, 1.0, 1.0]]), np.array([[1.0, 1.0, 1.0]])]
+    ev = Evaluator(Q, Y, True, 1e-9)
+    start = np.array([[0, 0, 0, 1], [0, 0, 0, 1]])
+    assert local_search(start, N, ev)[1] == pytest.approx(6.0)
+    X, value = restaffed(start, N, ev, Y, node_limit=1000)
+    assert value == pytest.approx(3.0)  # the optimum: only one task can have species 0-2
+    assert value == pytest.approx(ev.total(X)[0])
+    assert (X.sum(axis=0) <= N).all() and (X >= 0).all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_restaffing_keeps_the_team_and_never_loses(seed):
+    Q, N, Y = _reachable_team(seed, species=10)
+    ev = Evaluator(Q, Y, True, 1e-9)
+    start = allocate(Q, N, Y, "strict", time_limit_s=None, node_limit=30).X
+    X, value = restaffed(start, N, ev, Y, node_limit=500)
+    assert (X.sum(axis=0) <= N).all() and (X >= 0).all()
+    assert value == pytest.approx(ev.total(X)[0])
+    assert value <= ev.total(start)[0]

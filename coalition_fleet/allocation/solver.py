@@ -43,6 +43,7 @@ from coalition_fleet.allocation.incumbent import (
     local_search,
     milp_point,
     repair,
+    restaffed,
     staffed_by_pairs,
 )
 from coalition_fleet.allocation.lagrangian import CouplingDual
@@ -107,6 +108,9 @@ SHORTFALL_NODES = 5000
 # 17–22 s to 8 s over them (docs/solver.md); 12 lost one.
 PAIRS_STAFF_MAX, PAIRS_STAFF_NODES, PAIRS_STAFF_MILPS = 24, 500, 24
 PAIRS_STAFF_AFTER = 200
+# After staffing, the best allocation so far is staffed again task by task from what the
+# others leave (incumbent.restaffed), with the same pair MILPs.
+RESTAFF = True
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -1006,6 +1010,10 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                                  stop[0], memo)
             if X is not None:
                 tree.offer(X)
+        if RESTAFF and tree.best_X is not None and not work.past(stop):
+            # then the best so far, one task's coalition at a time (incumbent.restaffed)
+            X, _ = restaffed(tree.best_X, N, tree.ev, enabled, PAIRS_STAFF_NODES, stop[0], memo)
+            tree.offer(X, polish=False)
 
     if give_up is not None:
         tree.give_up = give_up
