@@ -59,6 +59,32 @@ def test_the_oldest_candidate_leads_and_a_newcomer_restamps_the_epoch():
     assert old.decide() == "stand by" and not old.leading
 
 
+def test_a_leader_does_not_restamp_while_an_older_candidate_awaits_its_answer():
+    """After a healed split the standby that led sees the old leader's token first as a
+    pending candidate.  Re-stamping then (CI, 2026-12-22: a third epoch from a coordinator
+    about to stand by) could out-date the old leader's own re-stamp.  The re-stamp is owed
+    instead: made if the older one proves a stray, dropped if it is verified."""
+    now = time.time_ns()
+    standby = Election(epoch=now - 1000)
+    assert standby.decide() == "lead"
+    epoch = standby.epoch
+    elder = f"{now - 5000}-1-1"
+    assert standby.seen(elder, True)
+    assert standby.decide(joined=True) is None and standby.epoch == epoch and standby.owed
+    standby.verified(elder, "1")
+    assert standby.decide(joined=True) == "stand by" and standby.epoch == epoch
+    assert not standby.owed
+    leader = Election(epoch=now - 1000)  # the same, but the older token is a stray
+    assert leader.decide() == "lead"
+    epoch = leader.epoch
+    newcomer = f"{now}-2-2"  # a younger candidate joins meanwhile: it is owed its re-stamp
+    assert leader.seen(elder, True) and leader.seen(newcomer, True)
+    leader.verified(newcomer, "2")
+    assert leader.decide(joined=True) is None and leader.epoch == epoch
+    leader.verified(elder, None)
+    assert leader.decide() == "re-stamp" and leader.epoch > epoch and not leader.owed
+
+
 def test_a_stray_candidate_token_cannot_take_the_lead():
     """`coordinator/candidate/0-0-0` once silenced the leader for good (issue 15)."""
     e = Election()

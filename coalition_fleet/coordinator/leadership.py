@@ -59,6 +59,7 @@ class Election:
 
     ignored: int = 0  # candidate tokens seen and not counted: implausible or unverified
     pending: set[str] = field(default_factory=set)  # plausible, awaiting verification
+    owed: bool = False  # a candidate joined while an older one awaited verification
 
     def seen(self, name: str, present: bool) -> bool:
         """A candidate token came or went; True if it must now be verified (`verified`)."""
@@ -88,9 +89,16 @@ class Election:
 
     def decide(self, joined: bool = False) -> str | None:
         """"lead", "stand by", "re-stamp" (we lead and another appeared) or None.  While an
-        older candidate awaits verification, a coordinator that does not lead waits."""
-        if not self.leading and any(seniority(p) < seniority(self.name) for p in self.pending):
+        older candidate awaits verification, a coordinator waits: one that does not lead
+        does not take the lead, and one that leads does not re-stamp yet.  A re-stamp then
+        would be a third epoch, from a coordinator about to stand by, and it could be later
+        than the one the older leader stamps as it comes back (a healed split: robots
+        would follow the one that stood down).  The re-stamp is owed, and made once no
+        older candidate is pending, if this one still leads."""
+        if any(seniority(p) < seniority(self.name) for p in self.pending):
+            self.owed |= joined and self.leading
             return None
+        joined, self.owed = joined or self.owed, False
         lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:
             self.leading = True
