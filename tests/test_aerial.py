@@ -7,13 +7,14 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
 from coalition_agent.keys import Keys
-from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, wait
+from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, subscribed, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.fleets import read_fleet
@@ -32,7 +33,7 @@ class Air:
     """The Robotarium fleet in one process: 13 agents, the 5 aerial ones with autopilots."""
 
     def __init__(self, refuse: tuple[str, ...] = (), busy: tuple[str, ...] = (),
-                 refusal_retry_s: float = 30.0) -> None:
+                 refusal_retry_s: float = 30.0, record: Path | None = None) -> None:
         self.port = free_port()
         self.c = Coordinator("robotarium", TASKS, LIBRARY,
                              router_config([f"tcp/127.0.0.1:{self.port}"]), debounce_s=0.02,
@@ -45,6 +46,14 @@ class Air:
         self.watch = zenoh.open(client_config([f"tcp/127.0.0.1:{self.port}"]))
         self.watch.declare_subscriber(Keys("robotarium").agents("mission"), lambda s:
                                       self.events.append(msgpack.unpackb(s.payload.to_bytes())))
+        # a recorder subscribes before any robot exists: started after them, it could miss
+        # what a loaded machine's coordinator has already said (CI, 2026-12-22)
+        self.recorder: Recorder | None = None
+        if record is not None:
+            self._recording = zenoh.open(client_config([f"tcp/127.0.0.1:{self.port}"]))
+            self.recorder = Recorder(self._recording, "robotarium", record).start()
+            # seen from another session: the router has the recorder's subscription
+            assert subscribed(self.watch, Keys("robotarium").plan)
         for n, (aid, sp) in enumerate(FLEET.agents()):
             mavlink = None
             if sp.mavlink:
@@ -67,6 +76,10 @@ class Air:
         for a in self.agents.values():
             a.close()
         self.watch.close()
+        if self.recorder is not None:
+            self.recorder.close()
+            self._recording.close()
+            self.recorder = None
         self.c.close()
         for v in self.vehicles.values():
             v.close()
@@ -137,9 +150,8 @@ def test_a_silent_vehicle_is_detected_and_planned_around_then_taken_back(air):
 
 def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_path):
     refuser = "aerial-2"
-    a = air(refuse=(refuser,))
-    session = zenoh.open(client_config([f"tcp/127.0.0.1:{a.port}"]))
-    rec = Recorder(session, "robotarium", tmp_path / "log.mcap").start()
+    a = air(refuse=(refuser,), record=tmp_path / "log.mcap")
+    rec = a.recorder
     try:
         assert wait(lambda: refuser in a.c.status()["mission_refused"], 10)
         assert wait(lambda: sum(a.c.plan.message["team"].values()) == 12
@@ -158,8 +170,7 @@ def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_p
         assert wait(lambda: (rec.last("coalition/robotarium/plan") or {}).get("plan", 0)
                     >= number)
     finally:
-        rec.close()
-        session.close()
+        rec.close()  # the log is complete before it is read (closing again is harmless)
     logged = [m.data for m in logs.read(tmp_path / "log.mcap") if m.message_type == "mission/1"]
     assert any(m["agent"] == refuser and m["state"] == "refused" for m in logged)
     assert any(m["state"] == "accepted" for m in logged)
