@@ -148,6 +148,7 @@ def test_a_silent_vehicle_is_detected_and_planned_around_then_taken_back(air):
     assert any(e["agent"] == aid and e["state"] == "online" for e in a.events)
 
 
+@pytest.mark.slow
 def test_a_refused_mission_is_reported_logged_and_the_unit_re_planned(air, tmp_path):
     refuser = "aerial-2"
     a = air(refuse=(refuser,), record=tmp_path / "log.mcap")

@@ -89,6 +89,7 @@ def test_an_improvement_below_the_threshold_moves_no_robot():
     assert last["status"] in ("optimal", "kept", "time_limit")
 
 
+@pytest.mark.slow
 def test_a_cancelled_search_stops_and_says_so():
     inst, _, _ = fleet_scale()
     job = AnytimeSolve(inst.Q, inst.N, inst.Y, "auto", time_limit_s=None, node_limit=10**9)

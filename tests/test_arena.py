@@ -4,6 +4,7 @@ item 7): what each task physically needs, trials that differ, and determinism.""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from coalition_fleet.paper.experiments import arena
 
@@ -21,6 +22,7 @@ def rates(X, trials=40) -> np.ndarray:
                      for s in range(trials)]).mean(axis=0)
 
 
+@pytest.mark.slow
 def test_the_papers_coalitions_do_their_tasks_and_smaller_ones_fall_short():
     assert (rates(TABLE) >= [1.0, 1.0, 0.6]).all()
     short = rates([[4, 0, 0, 0], [0, 2, 0, 0], [0, 0, 1, 0]])

@@ -129,6 +129,7 @@ def test_cli_user_errors_exit_2_without_traceback(tmp_path, content):
     assert len(lines) == 1 and lines[0].startswith("coalition-fleet: ") and str(f) in lines[0]
 
 
+@pytest.mark.slow
 def test_cli_missing_file_and_learn_errors(tmp_path):
     out = _cli("solve", str(tmp_path / "nope.json"))
     assert out.returncode == 2 and "cannot read" in out.stderr and "Traceback" not in out.stderr
@@ -182,6 +183,7 @@ def test_rejection_classes_are_bounded_whatever_the_names_in_them():
     assert len(r.recent) == r.keep
 
 
+@pytest.mark.slow
 def test_a_zenoh_configuration_nested_deeply_is_refused_not_a_crash(tmp_path):
     """Found by tests/test_cli_fuzz.py: zenoh's parser overflows its stack (SIGSEGV) on a
     configuration nested 100,000 deep, so `--zenoh-config` crashed whatever read it.  Now

@@ -71,6 +71,7 @@ def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):
             a.close()
 
 
+@pytest.mark.slow
 def test_a_killed_agent_process_is_planned_around(coordinator, port):
     # how fast: benchmarks/bus.py (loss → new assignments), not a wall-clock bound here
     spec = FleetSpec("robotarium", FLEET.species)
@@ -84,6 +85,7 @@ def test_a_killed_agent_process_is_planned_around(coordinator, port):
         assert victim not in coordinator.registry.agents
 
 
+@pytest.mark.slow
 def test_a_trait_update_moves_the_plan_and_bad_input_is_counted_not_obeyed(coordinator, port):
     agents = start_agents(port)
     try:
@@ -175,6 +177,7 @@ def test_a_refused_robot_hears_why_and_what_an_advertisement_needs(coordinator, 
             robot.close()
 
 
+@pytest.mark.slow
 def test_two_fleets_on_one_router_stay_apart(coordinator, port):
     other = Coordinator("second", TASKS, LIBRARY, _client(port),
                         settle_quiet_s=ARRIVAL_QUIET_S).start()
@@ -422,6 +425,7 @@ def test_one_member_whose_traits_change_is_planned_as_its_own_variant(coordinato
             a.close()
 
 
+@pytest.mark.slow
 def test_restarts_of_the_coordinator_or_of_an_agent_leave_nobody_with_a_stale_task(port):
     cfg = router_config([f"tcp/127.0.0.1:{port}"])
     first = Coordinator("robotarium", TASKS, LIBRARY, cfg, debounce_s=0.02,

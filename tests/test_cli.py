@@ -69,6 +69,7 @@ def test_solve_table_fits_80_columns(tmp_path):
         assert name in out.stdout
 
 
+@pytest.mark.slow
 def test_team_file_with_strategy_library(tmp_path):
     doc = json.loads(EXAMPLE.read_text())
     lib = tmp_path / "strategies.json"
@@ -111,6 +112,7 @@ def test_learn_then_solve_end_to_end(tmp_path):
     assert by_task["retrieve_narrow"]["mini_ground"] == 3
 
 
+@pytest.mark.slow
 def test_example_demonstrations_are_reproducible(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "make_robotarium_demos.py"),
                           "--out", str(tmp_path / "d.json")], capture_output=True, text=True)

@@ -67,6 +67,7 @@ def closed_by_peer(s: socket.socket) -> bool:
         return True
 
 
+@pytest.mark.slow
 def test_slow_clients_lost_bodies_and_deep_json_leave_the_console_and_router_serving(bus):
     limits = HttpLimits(max_connections=64, header_timeout_s=1.0, body_timeout_s=1.0)
     with Console("robotarium", [bus], limits=limits) as console:

@@ -30,6 +30,7 @@ def team(c: Coordinator) -> int:
     return sum((c.plan.message or {}).get("team", {}).values())
 
 
+@pytest.mark.slow
 def test_fleets_with_other_names_on_one_router_never_meet():
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(router_config([ep]))

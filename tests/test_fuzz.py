@@ -175,6 +175,7 @@ def packable(msg) -> bytes:
         assume(False)  # not representable in msgpack at all
 
 
+@pytest.mark.slow
 @PURE
 @given(tag=st.sampled_from(TAGS), expect=st.sampled_from(TAGS), data=st.data())
 def test_random_structures_with_a_schema_tag(tag, expect, data):
@@ -250,6 +251,7 @@ AGENTS = st.builds(Agent, id=st.sampled_from(["a-1", "a-2", "b-1", "c-1"]),
 @PURE
 @given(grouping=st.sampled_from(["species", "traits"]),
        steps=st.lists(st.tuples(st.booleans(), AGENTS), min_size=1, max_size=12))
+@pytest.mark.slow
 def test_registry_takes_any_advertisement_or_refuses_it_in_one_line(grouping, steps):
     reg = Registry(TRAITS, grouping)
     for join, agent in steps:
@@ -331,6 +333,7 @@ def test_the_shipped_documents_parse():
         assert parsed(kind, doc)[1] is None
 
 
+@pytest.mark.slow
 @PURE
 @given(kind=st.sampled_from(sorted(KINDS)), doc=JSON_VALUES)
 def test_random_documents(kind, doc):
@@ -347,6 +350,7 @@ def test_mutated_shipped_documents(kind, data):
 @FEW
 @given(kind=st.sampled_from(sorted(KINDS)), depth=st.integers(1, 5000), as_dict=st.booleans(),
        where=st.sampled_from(["traits", "tasks", "species", "extra"]))
+@pytest.mark.slow
 def test_deeply_nested_documents(kind, depth, as_dict, where):
     doc = copy.deepcopy(KINDS[kind])
     doc[where] = nested(depth, 1.0, as_dict)
@@ -423,6 +427,7 @@ def test_textually_damaged_toml(tmp_path_factory, what, data):
     read_toml(tmp_path_factory, what, text)
 
 
+@pytest.mark.slow
 @settings(PURE, max_examples=400)
 @given(what=st.sampled_from(["fleet", "tasks"]), data=st.data())
 def test_structurally_mutated_toml(tmp_path_factory, what, data):
@@ -527,6 +532,7 @@ def test_damaged_logs(base_logs, tmp_path_factory, variant, data):
     salvage(d / "in.mcap", d / "out.mcap")
 
 
+@pytest.mark.slow
 @settings(PURE, max_examples=200)
 @given(variant=st.sampled_from(["zstd", "chunks", "plain", "executed"]), cut=st.integers(0, 10_000))
 def test_truncated_logs_keep_every_whole_message(base_logs, tmp_path_factory, variant, cut):

@@ -50,6 +50,7 @@ def test_pair_point_finds_the_least_overshoot_of_a_small_box(seed):
     assert e @ e <= 1.25 * cost.min() + floor
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(3))
 def test_staffed_incumbents_overshoot_far_less_than_the_tree_alone(seed, monkeypatch):
     Q, N, Y = _reachable_team(seed)
@@ -99,6 +100,7 @@ def test_restaffing_reaches_what_one_and_two_robot_moves_cannot():
     assert (X.sum(axis=0) <= N).all() and (X >= 0).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(3))
 def test_restaffing_keeps_the_team_and_never_loses(seed):
     Q, N, Y = _reachable_team(seed, species=10)

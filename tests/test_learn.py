@@ -371,6 +371,7 @@ def test_vectorised_silhouette_matches_sklearn() -> None:
             assert _silhouette(D, labels) == pytest.approx(silhouette_score(y, labels))
 
 
+@pytest.mark.slow
 def test_plot_dendrograms_writes_pngs(planted, tmp_path) -> None:
     demos, _, learner = planted
     paths = plot_dendrograms(learner, tmp_path / "figs")

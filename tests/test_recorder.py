@@ -134,6 +134,7 @@ def _record(port, out, seconds=30, *extra: str):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_a_killed_recorder_loses_nothing_that_was_flushed(bus, tmp_path):
     """Issue 16: nothing reached disk until a 64 KiB chunk filled (36 s with 8 quiet robots),
     so a SIGKILL left a 0-byte file.  Now the header is on disk once the recorder runs, and
@@ -276,6 +277,7 @@ def _before_shards(src, dst) -> int:
     return len(changed)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["today", "before shards"])
 def test_replay_into_a_fresh_coordinator_gives_the_same_plan(bus, tmp_path, layout):
     from coalition_fleet.logs.replay import Replayer
@@ -377,6 +379,7 @@ def test_executed_plans_that_succeeded_count_as_demonstrations_when_asked(bus, t
     assert "has no demonstrations" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_an_operator_can_demonstrate_interactively(bus, tmp_path):
     port, c = bus
     session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))

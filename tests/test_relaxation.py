@@ -15,6 +15,7 @@ def _scaled(seed: int):
     return inst.Q / sigma, inst.N, [y / sigma for y in inst.Y]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("strict", [False, True], ids=["relaxed", "strict"])
 def test_loose_solves_still_bound_the_tight_optimum(seed, strict):

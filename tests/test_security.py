@@ -152,6 +152,7 @@ def test_a_session_without_valid_credentials_is_refused(bus, who):
     bus.client("agent-alpha.json5")  # the control: the right password opens
 
 
+@pytest.mark.slow
 def test_a_peer_without_credentials_never_gets_a_session_to_the_router(bus):
     router = bus.router()
     heard = Heard()
@@ -239,6 +240,7 @@ def test_an_agent_may_say_only_its_own_advertisement_ack_status_and_liveliness(b
     del tokens
 
 
+@pytest.mark.slow
 def test_the_router_drops_an_agents_flood_and_oversized_messages_not_the_others(bus):
     router = bus.router()
     heard = Heard()

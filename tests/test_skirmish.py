@@ -41,6 +41,7 @@ def test_a_much_larger_army_of_the_same_unit_wins_and_a_much_smaller_one_loses()
     assert wins(army()) == 0  # no coalition, no win
 
 
+@pytest.mark.slow
 def test_a_mirror_match_is_a_coin_flip_not_a_sure_thing():
     """Neither side is favoured by the rules: 10 Stalkers + 15 Zealots against the same."""
     won = wins(ENEMY, seeds=range(100))

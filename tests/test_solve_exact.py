@@ -76,6 +76,7 @@ def test_matches_brute_force(inst, mode):
     _check_allocation(res, Q, N, Y, strict)
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tiny_instances(), st.sampled_from(["strict", "relaxed"]))
 def test_matches_brute_force_with_the_coupling_dual(inst, mode):
@@ -98,6 +99,7 @@ def test_matches_brute_force_with_the_coupling_dual(inst, mode):
     _check_allocation(res, Q, N, Y, strict)
 
 
+@pytest.mark.slow
 def test_coupling_dual_bounds_every_pattern():
     """Σ_m a_m^{r_m} − μᵀN never exceeds a pattern's integer optimum (brute force per
     pattern, the priced table after the multiplier steps)."""
@@ -169,6 +171,7 @@ def pair_problems(draw):
     return Q, N, y, start
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(pair_problems(), st.booleans())
 def test_pair_enumeration_is_exact(problem, strict):
@@ -208,6 +211,7 @@ def pattern_problems(draw):
     return Q, N, Y, lam, lo, hi, draw(st.floats(0.5, 3.0) | st.just(np.inf))
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(pattern_problems(), st.booleans())
 def test_pattern_enumeration_is_exact(problem, strict):
@@ -252,6 +256,7 @@ def test_pattern_enumeration_is_exact(problem, strict):
     assert _close(verdict.value, best)
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(pair_problems(), st.booleans(), st.lists(st.floats(0, 30), min_size=4, max_size=4))
 def test_priced_pair_enumeration_is_exact(problem, strict, prices):
@@ -340,6 +345,7 @@ def _scip_agrees(inst, strict):
     _check_allocation(ours, inst.Q, inst.N, inst.Y, strict)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("strict", [True, False], ids=["strict", "relaxed"])
 def test_matches_scip_on_paper_design(seed, strict):
@@ -413,6 +419,7 @@ def test_node_limit_gives_the_same_answer_every_time():
     assert runs[0].bound <= runs[0].objective
 
 
+@pytest.mark.slow
 def test_node_limit_with_the_coupling_dual_gives_the_same_answer_every_time():
     """Past the pairs, a fleet-scale search runs the multiplier steps (a node each) and
     then its tree: still a function of the input."""
@@ -454,6 +461,7 @@ def test_fleet_scale_bounds_hold_against_scip(seed):
         assert ours.objective <= peer.objective + slack
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tiny_instances())
 def test_feasibility_milp_is_exact(inst):
@@ -472,6 +480,7 @@ def test_feasibility_milp_is_exact(inst):
                    for m in range(len(Y)))
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tiny_instances())
 def test_least_shortfall_meets_every_requirement_where_a_team_can(inst):
@@ -487,6 +496,7 @@ def test_least_shortfall_meets_every_requirement_where_a_team_can(inst):
     assert meets == np.isfinite(brute_force(Q, N, Y, True)[0])
 
 
+@pytest.mark.slow
 def test_least_shortfall_finds_the_strict_allocation_the_feasibility_milp_misses():
     """A team of the benchmark's big family (12 tasks, 16 species, 8 traits, 50–500 robots
     a species): the feasibility MILP holds no point after its 1,000 nodes, so the search
