@@ -224,29 +224,15 @@ def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world
             if k in seen and seen[k] != m:
                 conflicts.append((site, k))
             seen[k] = m
-    late = [e for site in ("depot", "field") for e in obeyed_since(watch[site], t1)
+    # (a window of the last second once caught the standby's own takeover, when the heal
+    # converged within it: CI, 2026-12-22)
+    late = [e for site in ("depot", "field") for e in watch[site].obeyed(t1)
             if e["msg"]["epoch"] != after]
     print(f"\ncontrol room cut off: the standby led every robot after {took:.1f} s (epoch "
           f"{before} → {standby_epoch}); healed, one leader again after {healed:.1f} s (epoch "
           f"{after}); conflicting assignments: {len(conflicts)}")
     assert conflicts == [] and standby_epoch != before and after not in (before, standby_epoch)
     assert late == [], late[:3]
-
-
-def obeyed_since(w, since: float) -> list[dict]:
-    """The assignments heard at a site after `since` that a robot would obey: later by
-    (epoch, plan) than what it held (the SDK drops the rest as delivered late).  A
-    window of the last second once caught the standby's own takeover when the heal
-    converged within it (CI, 2026-12-22)."""
-    held: dict[str, tuple[int, int]] = {}
-    out = []
-    for e in w.of("assignment"):
-        order = (e["msg"]["epoch"], e["msg"]["plan"])
-        if order >= held.get(e["agent"], (-1, -1)):
-            held[e["agent"]] = order
-            if e["t"] >= since:
-                out.append(e)
-    return out
 
 
 def leader_epoch_at(w) -> int | None:

@@ -44,15 +44,22 @@ class Watch:
     def of(self, kind: str, since: float = 0.0) -> list[dict]:
         return [e for e in self.lines(since) if e["kind"] == kind]
 
+    def obeyed(self, since: float = 0.0) -> list[dict]:
+        """The assignments heard here from `since` on that a robot would obey: not older by
+        (epoch, plan) than what it held (the SDK drops the rest as delivered late)."""
+        held: dict[str, tuple[int, int]] = {}
+        out = []
+        for e in self.of("assignment"):
+            order = (e["msg"]["epoch"], e["msg"]["plan"])
+            if order >= held.get(e["agent"], (-1, -1)):
+                held[e["agent"]] = order
+                if e["t"] >= since:
+                    out.append(e)
+        return out
+
     def holding(self) -> dict[str, dict]:
         """Each robot's assignment as the SDK would hold it: the latest by (epoch, plan)."""
-        out: dict[str, dict] = {}
-        for e in self.of("assignment"):
-            m = e["msg"]
-            old = out.get(e["agent"])
-            if old is None or (m["epoch"], m["plan"]) >= (old["epoch"], old["plan"]):
-                out[e["agent"]] = m
-        return out
+        return {e["agent"]: e["msg"] for e in self.obeyed()}
 
     def last_plan(self) -> dict | None:
         plans = self.of("plan")
