@@ -61,7 +61,7 @@ class Election:
     pending: set[str] = field(default_factory=set)  # plausible, awaiting verification
     owed: bool = False  # a candidate joined while an older one awaited verification
 
-    def seen(self, name: str, present: bool) -> bool:
+    def seen(self, name: str, present: bool, now_ns: int | None = None) -> bool:
         """A candidate token came or went; True if it must now be verified (`verified`)."""
         if not present:
             self.candidates.discard(name)
@@ -70,7 +70,7 @@ class Election:
         if name == self.name or name in self.candidates:
             self.candidates.add(name)
             return False
-        if not plausible(name):
+        if not plausible(name, now_ns):
             self.ignored += 1
             return False
         self.pending.add(name)
@@ -87,7 +87,7 @@ class Election:
         else:
             self.ignored += 1
 
-    def decide(self, joined: bool = False) -> str | None:
+    def decide(self, joined: bool = False, now_ns: int | None = None) -> str | None:
         """"lead", "stand by", "re-stamp" (we lead and another appeared) or None.  While an
         older candidate awaits verification, a coordinator waits: one that does not lead
         does not take the lead, and one that leads does not re-stamp yet.  A re-stamp then
@@ -102,19 +102,20 @@ class Election:
         lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:
             self.leading = True
-            self.restamp()
+            self.restamp(now_ns)
             return "lead"
         if not lead and self.leading:
             self.leading = False
             return "stand by"
         if lead and joined:
-            self.restamp()
+            self.restamp(now_ns)
             return "re-stamp"
         return None
 
-    def restamp(self) -> None:
-        """A new epoch, later than any this coordinator used: its assignments come after."""
-        self.epoch = max(time.time_ns(), self.epoch + 1)
+    def restamp(self, now_ns: int | None = None) -> None:
+        """A new epoch, later than any this coordinator used: its assignments come after.
+        `now_ns` is the wall clock (the core passes the shell's; None: this machine's)."""
+        self.epoch = max(time.time_ns() if now_ns is None else now_ns, self.epoch + 1)
 
     @property
     def count(self) -> int:

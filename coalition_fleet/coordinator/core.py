@@ -1,0 +1,147 @@
+"""The coordinator's functional core: typed events in, typed commands out.
+
+    for event in inbox:
+        for command in core.handle(event, now, wall):
+            shell.run(command)
+
+`CoordinatorCore` holds the three pieces of state a coordinator has — the fleet
+(`FleetState`), the planning (`Planner`) and the election (`Election`) — and routes each
+event to them.  It has no Zenoh, no threads and no clock of its own: the shell passes the
+time with each event (monotonic `now` for timers, `wall` for timestamps), and asks `due`
+when to send the next `Tick`.  Tests drive it with a fake clock (tests/test_core.py); the
+daemon drives it with the bus, and both run this same code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from coalition_fleet.allocation.model import StrategyLibrary
+from coalition_fleet.coordinator import events as ev
+from coalition_fleet.coordinator import planning, queries
+from coalition_fleet.coordinator.commands import Command, Lead, StandBy, Verify
+from coalition_fleet.coordinator.config import CoordinatorConfig
+from coalition_fleet.coordinator.leadership import Election
+from coalition_fleet.coordinator.membership import Membership
+from coalition_fleet.coordinator.planner import Planner
+from coalition_fleet.coordinator.state import FleetState, checked_tasks
+from coalition_fleet.fleets import TaskSpec
+from coalition_fleet.protocol import Keys
+
+
+class CoordinatorCore:
+    """One fleet's coordinator, without its bus (module docstring)."""
+
+    def __init__(self, fleet: str, tasks: Sequence[TaskSpec], library: StrategyLibrary,
+                 config: CoordinatorConfig | None = None, *,
+                 species: dict[str, dict[str, float]] | None = None,
+                 election: Election | None = None) -> None:
+        self.config = config or CoordinatorConfig()
+        self.keys = Keys(fleet)
+        self.fleet = FleetState(self.keys,
+                                Membership.of(tuple(library.traits), self.config.grouping,
+                                              species),
+                                library, checked_tasks(tasks, library),
+                                refusal_retry_s=self.config.refusal_retry_s)
+        self.planner = Planner(self.config)
+        self.election = election or Election()
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def leading(self) -> bool:
+        return self.election.leading
+
+    def due(self, now: float) -> float | None:
+        """When the shell should next send `Tick` (monotonic), or None: no timer."""
+        return self.planner.due(now, self.fleet, self.election.leading)
+
+    def status(self, vehicles: dict, links: dict) -> dict:
+        """coordinator/status, from this moment's state and the shell's vehicle links."""
+        f, p = self.fleet, self.planner
+        out = queries.status(self.keys.fleet, self.election, f.members, p.record, f.traits,
+                             list(f.tasks), f.finished, vehicles, links, f.mission_errors,
+                             f.rejections, p.plans_made, f.events)
+        out["progress"] = planning.task_progress(p.record.assignments, f.progress)
+        out["stale_plans"] = p.stale
+        return out
+
+    # ------------------------------------------------------------------ handling
+    def handle(self, event: ev.Event, now: float, wall: float) -> list[Command]:
+        """The commands `event` calls for, then whatever planning is now due."""
+        out = self._apply(event, now, wall)
+        if isinstance(event, ev.Noted | ev.Explained):
+            return out  # nothing a plan depends on
+        self.fleet.retry_refused(now, wall)
+        return out + self.planner.step(now, wall, self.fleet, self.election.leading,
+                                       self.election.epoch)
+
+    def _apply(self, e: ev.Event, now: float, wall: float) -> list[Command]:
+        f, p, el = self.fleet, self.planner, self.election
+        lead, epoch = el.leading, el.epoch
+        match e:
+            case ev.Presence(agent, present):
+                return f.presence(agent, present, lead, epoch, now, wall)
+            case ev.Advertised(agent, message, payload):
+                return f.advertised(agent, message, payload, lead, epoch, now, wall)
+            case ev.Acked(agent, message):
+                f.acked(agent, message, epoch, p.held(agent), wall)
+                return []
+            case ev.Reported(agent, message):
+                bad = f.reported(agent, message, p.held(agent), wall)
+                return f.reject(bad[0], bad[1], agent, False, lead, epoch, now) if bad else []
+            case ev.Rejected(key, reason, agent, advertisement):
+                return f.reject(key, reason, agent, advertisement, lead, epoch, now)
+            case ev.VehicleNews(event, vehicle):
+                return f.vehicle(event, vehicle, p.held(event.agent), now, wall)
+            case ev.VehicleUnreachable(agent, reason):
+                return f.unreachable(agent, reason, lead, epoch, now)
+            case ev.SearchUpdate(ticket, best, result, error):
+                p.update(ticket, best, result, error)
+                return []
+            case ev.TasksChanged(tasks):
+                f.set_tasks(tasks, wall)
+                return []
+            case ev.Explained(number, explanation):
+                return p.explained(number, dict(explanation)) if lead else []
+            case ev.Noted(text):
+                f.note(text, wall)
+                return []
+            case ev.CandidateSeen(name, present):
+                return self._candidate(name, present, now, wall)
+            case ev.CandidateVerified(name, replier):
+                el.verified(name, replier)
+                return self._elect(name in el.candidates, now, wall)
+            case ev.Started():
+                f.note("coordinator started", wall)
+                return self._elect(False, now, wall)
+            case ev.Tick():
+                return []
+        raise TypeError(f"not a coordinator event: {e!r}")
+
+    # ------------------------------------------------------------------ leadership
+    def _candidate(self, name: str, present: bool, now: float, wall: float) -> list[Command]:
+        el = self.election
+        out: list[Command] = []
+        if el.seen(name, present, now_ns=int(wall * 1e9)):  # asked on a thread: one RTT
+            if len(el.pending) > self.config.max_pending_candidates:
+                el.verified(name, None)  # a flood of tokens: not worth asking
+            else:
+                out.append(Verify(name))
+        return out + self._elect(present and name != el.name, now, wall)
+
+    def _elect(self, joined: bool, now: float, wall: float) -> list[Command]:
+        f, p = self.fleet, self.planner
+        decision = self.election.decide(joined, now_ns=int(wall * 1e9))
+        if decision == "lead":
+            p.take_lead(now)
+            f.last_arrival = now
+            out: list[Command] = [Lead()] + f.vehicles(True)
+            f.mark("leading the fleet", wall)
+            return out
+        if decision == "stand by":
+            f.note("standing by: an older coordinator leads", wall)
+            return p.drop() + [StandBy(tuple(f.members.registry.agents))]
+        if decision == "re-stamp":
+            p.restamp(f.members.registry.agents)
+            f.mark("another coordinator appeared: assignments re-stamped", wall)
+        return []
