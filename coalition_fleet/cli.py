@@ -22,7 +22,10 @@ from rich.table import Table
 from coalition_fleet import __version__
 from coalition_fleet.allocation.documents import library_document, load_json
 from coalition_fleet.allocation.solver import MODES, solve
+from coalition_fleet.coordinator.config import GROUPINGS, CoordinatorConfig
 from coalition_fleet.paper.experiments import EXPERIMENTS
+
+DEFAULTS = CoordinatorConfig()  # the coordinator's defaults, written once (config.py)
 
 EXIT_USAGE = 2
 
@@ -231,19 +234,15 @@ def cmd_coordinator(args) -> int:
                            args.zenoh_config)
     console = _console()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the log as on Ctrl-C
-    if args.mavlink_lost_after <= 1.0:
-        raise UserError("--mavlink-lost-after must exceed the 1 s heartbeat period")
-    if not 0.0 < args.planning_budget <= 60.0:
-        raise UserError("--planning-budget must be in (0, 60] seconds")
-    if not 0.0 <= args.improve_threshold <= 1.0:
-        raise UserError("--improve-threshold must be in [0, 1]")
-    if args.settle > 60.0 or args.settle_quiet > args.settle:
-        raise UserError("--settle must be at most 60 s and --settle-quiet at most --settle")
-    with Coordinator(args.fleet, tasks, library, config, grouping=args.grouping,
-                     species=species, mavlink_lost_after_s=args.mavlink_lost_after,
-                     planning_budget_s=args.planning_budget,
-                     improve_threshold=args.improve_threshold, settle_s=args.settle,
-                     settle_quiet_s=args.settle_quiet) as c:
+    try:  # every setting checked once, by the configuration itself
+        settings = CoordinatorConfig(
+            grouping=args.grouping, mavlink_lost_after_s=args.mavlink_lost_after,
+            planning_budget_s=args.planning_budget, improve_threshold=args.improve_threshold,
+            settle_s=args.settle, settle_quiet_s=args.settle_quiet)
+    except ValueError as exc:
+        raise UserError(f"coordinator: {exc}") from None
+    with Coordinator(args.fleet, tasks, library, config, settings=settings,
+                     species=species) as c:
         rec = None
         if args.record:
             from coalition_fleet.logs.recorder import Recorder
@@ -617,25 +616,31 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
-    co.add_argument("--grouping", choices=("species", "traits"), default="species")
+    co.add_argument("--grouping", choices=GROUPINGS, default=DEFAULTS.grouping)
     co.add_argument("--species", metavar="FLEET.toml",
                     help="the fleet's species and their reference traits (counts unused): "
                          "robots naming another species, or joining with other traits, are "
                          "refused (default: each species' first member sets its traits)")
-    co.add_argument("--mavlink-lost-after", type=float, default=3.0, metavar="S",
+    co.add_argument("--mavlink-lost-after", type=float, metavar="S",
+                    default=DEFAULTS.mavlink_lost_after_s,
                     help="an aerial unit whose autopilot sends no HEARTBEAT for this long is "
-                         "planned around (default 3)")
-    co.add_argument("--planning-budget", type=float, default=0.25, metavar="S",
+                         "planned around (default %(default)s)")
+    co.add_argument("--planning-budget", type=float, default=DEFAULTS.planning_budget_s,
+                    metavar="S",
                     help="a plan goes out within this, the best allocation found so far if "
-                         "the search is still running, marked improving (default 0.25)")
-    co.add_argument("--improve-threshold", type=float, default=0.01, metavar="F",
+                         "the search is still running, marked improving (default "
+                         "%(default)s)")
+    co.add_argument("--improve-threshold", type=float, default=DEFAULTS.improve_threshold,
+                    metavar="F",
                     help="a better allocation found later moves robots only if it lowers "
-                         "the objective by more than this fraction (default 0.01)")
-    co.add_argument("--settle", type=DURATION, default=3.0, metavar="S",
+                         "the objective by more than this fraction (default %(default)s)")
+    co.add_argument("--settle", type=DURATION, default=DEFAULTS.settle_s, metavar="S",
                     help="on taking the lead, wait at most this for the present robots to "
-                         "advertise before the first plan (default 3)")
-    co.add_argument("--settle-quiet", type=DURATION, default=1.0, metavar="S",
-                    help="... and until no robot has arrived for this long (default 1)")
+                         "advertise before the first plan (default %(default)s)")
+    co.add_argument("--settle-quiet", type=DURATION, default=DEFAULTS.settle_quiet_s,
+                    metavar="S",
+                    help="... and until no robot has arrived for this long (default "
+                         "%(default)s)")
     co.add_argument("--record", metavar="LOG.mcap", help="record the bus to MCAP as well")
     co.add_argument("--rotate-mb", type=POSITIVE, metavar="MB")
     co.add_argument("--rotate-s", type=POSITIVE, metavar="S")

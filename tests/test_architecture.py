@@ -79,3 +79,21 @@ def test_a_simulated_robot_loads_neither_the_solver_nor_numpy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "[]"
+
+
+CORE = ("events", "commands", "config", "state", "planner", "core", "planning", "membership",
+        "leadership", "refusals", "queries", "assign")
+
+
+def test_the_coordinator_s_core_has_no_bus_no_threads_and_no_clock_of_its_own():
+    """The functional core (docs/architecture.md) takes events and gives commands: what it
+    decides is a function of what it was told, so tests drive it with a fake clock."""
+    shell_only = NO_IO | {"threading", "queue", "asyncio", "coalition_fleet.coordinator.daemon",
+                          "coalition_fleet.allocation.anytime"}
+    wrong = [f"{name}.py imports {n}" for name in CORE
+             for n in imports(PKG / "coordinator" / f"{name}.py")
+             if n.split(".")[0] in shell_only or n in shell_only]
+    assert not wrong, wrong
+    timed = [name for name in ("events", "commands", "config", "state", "planner", "core")
+             if "time" in set(imports(PKG / "coordinator" / f"{name}.py"))]
+    assert not timed, timed

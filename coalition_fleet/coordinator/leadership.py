@@ -13,7 +13,6 @@ Plain state: the daemon tells it what the bus says and acts on its decisions.
 from __future__ import annotations
 
 import os
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -55,7 +54,7 @@ class Election:
 
     def __post_init__(self) -> None:
         if not self.name:
-            self.name = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
+            self.name = f"{self.epoch}-{os.getpid()}-0"  # the daemon names it by its session
 
     ignored: int = 0  # candidate tokens seen and not counted: implausible or unverified
     pending: set[str] = field(default_factory=set)  # plausible, awaiting verification

@@ -1,0 +1,402 @@
+"""The coordinator's functional core with a fake clock and no Zenoh (coordinator/core.py).
+
+The core takes typed events and returns typed commands.  `Driver` plays the shell: it keeps
+the clock, feeds events, sends `Tick`s when the core says a timer is due, and runs each
+`Solve` with the real solver (node-bounded, so every run is the same), reporting its
+incumbents and its end as `SearchUpdate`s when the test says time has passed.  What the
+daemon publishes is what `Publish` commands say, so these tests check the plans robots get.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from support.fleet import FLEET, LIBRARY, TASKS
+
+from coalition_fleet.allocation.solver import allocate
+from coalition_fleet.coordinator import commands as cmd
+from coalition_fleet.coordinator import events as ev
+from coalition_fleet.coordinator.config import CoordinatorConfig
+from coalition_fleet.coordinator.core import CoordinatorCore
+from coalition_fleet.coordinator.leadership import Election
+
+WALL0 = 1_800_000_000.0  # 2027: the wall clock the fake starts at (epochs are ns of it)
+CONFIG = CoordinatorConfig(debounce_s=0.05, planning_budget_s=0.25, settle_s=3.0,
+                           settle_quiet_s=1.0, improve_threshold=0.01)
+ROBOTS = [(aid, sp) for aid, sp in FLEET.agents()]
+
+
+def advert(aid: str, species, session: str = "s1", traits=None, **extra) -> ev.Advertised:
+    msg = {"schema": "advertisement/1", "id": aid, "species": species.name,
+           "traits": dict(traits or species.traits), "session": session, **extra}
+    return ev.Advertised(aid, msg, msgpack.packb(msg))
+
+
+class Driver:
+    """The shell, played by the test: a fake clock and synchronous, node-bounded searches."""
+
+    def __init__(self, config: CoordinatorConfig = CONFIG, node_limit: int = 400,
+                 lead: bool = True) -> None:
+        self.t = 100.0
+        self.core = CoordinatorCore("test", TASKS, LIBRARY, config,
+                                    election=Election(epoch=int(WALL0 * 1e9),
+                                                      name=f"{int(WALL0 * 1e9)}-me-1"))
+        self.node_limit = node_limit
+        self.searches: dict[int, tuple[list, object]] = {}  # ticket → (incumbents, result)
+        self.commands: list = []
+        self.plans: list[cmd.Publish] = []
+        if lead:
+            self.feed(ev.Started())
+
+    @property
+    def wall(self) -> float:
+        return WALL0 + self.t
+
+    def feed(self, event) -> list:
+        out = self.core.handle(event, self.t, self.wall)
+        for c in out:
+            self.commands.append(c)
+            if isinstance(c, cmd.Publish):
+                self.check(c)
+                self.plans.append(c)
+            elif isinstance(c, cmd.Solve):
+                incumbents: list = []
+                ctx = c.context
+                result = allocate(ctx.team.Q, ctx.team.N, ctx.Y, "auto", None,
+                                  self.node_limit, on_incumbent=incumbents.append)
+                self.searches[c.ticket] = (incumbents, result)
+            elif isinstance(c, cmd.Cancel):
+                self.searches.pop(c.ticket, None)
+        return out
+
+    def check(self, p: cmd.Publish) -> None:
+        """The invariants every published plan keeps."""
+        msg = p.record.message
+        members = [a for co in msg["coalitions"] for a in co.get("members", [])]
+        assert len(members) == len(set(members)), "a robot in two coalitions"
+        available = {a for a in self.core.fleet.members.registry.agents
+                     if self.core.fleet.members.available(a)}
+        assert set(msg["assignments"]) <= available, "a plan names an absent robot"
+        assert not self.plans or p.record.number > self.plans[-1].record.number
+
+    def advance(self, seconds: float) -> None:
+        """Time passes: every timer due meanwhile fires, in order."""
+        end = self.t + seconds
+        while True:
+            due = self.core.due(self.t)
+            if due is None or due > end:
+                break
+            self.t = max(self.t, due)
+            self.feed(ev.Tick())
+        self.t = end
+
+    def search(self, ticket: int | None = None, first_only: bool = False) -> None:
+        """A search reports: its first incumbent only, or its end."""
+        ticket = ticket if ticket is not None else max(self.searches)
+        incumbents, result = self.searches[ticket]
+        if first_only:
+            self.feed(ev.SearchUpdate(ticket, incumbents[0], None))
+        else:
+            del self.searches[ticket]
+            self.feed(ev.SearchUpdate(ticket, incumbents[-1] if incumbents else None,
+                                      result))
+
+    def settle(self) -> None:
+        """Let the core run until nothing is pending: every search ends at once."""
+        for _ in range(50):
+            self.advance(5.0)
+            if not self.searches:
+                quiet = not self.core.fleet.reasons or not self.core.leading
+                if quiet and self.core.planner.solving is None:
+                    return
+                continue
+            self.search()
+        raise AssertionError("the core never settled")
+
+    def join(self, robots=ROBOTS) -> None:
+        for aid, sp in robots:
+            self.feed(ev.Presence(aid, True))
+            self.feed(advert(aid, sp))
+
+    @property
+    def last(self) -> dict:
+        return self.plans[-1].record.message
+
+
+def test_a_new_leader_waits_for_the_team_then_plans_for_all_of_it():
+    d = Driver()
+    assert isinstance(d.commands[0], cmd.Lead)
+    d.join()
+    d.advance(0.5)  # within the quiet time: no search yet
+    assert not any(isinstance(c, cmd.Solve) for c in d.commands)
+    d.advance(0.6)
+    assert [c for c in d.commands if isinstance(c, cmd.Solve)]
+    d.search()
+    msg = d.last
+    assert msg["status"] == "optimal" and all(co["met"] for co in msg["coalitions"])
+    assert set(msg["assignments"]) | set(msg["idle"]) == {a for a, _ in ROBOTS}
+    told = {a for a, _ in d.plans[-1].assignments}
+    assert told == {a for a, _ in ROBOTS}  # a new leader tells everyone, idle ones too
+
+
+def test_a_loss_replans_without_the_robot_and_tells_only_those_whose_work_changed():
+    d = Driver()
+    d.join()
+    d.settle()
+    before = d.last["assignments"]
+    victim = sorted(before)[0]
+    d.feed(ev.Presence(victim, False))
+    assert [c for c in d.commands if isinstance(c, cmd.Detach) and c.agent == victim]
+    d.settle()
+    msg = d.last
+    assert victim not in msg["assignments"] and victim not in msg["idle"]
+    assert "lost" in msg["reason"]
+    told = {a for a, _ in d.plans[-1].assignments}
+    changed = {a for a in set(before) | set(msg["assignments"])
+               if before.get(a) != msg["assignments"].get(a)}
+    assert changed <= told and victim in told or victim not in before
+
+
+def test_a_restarted_robot_is_told_again_and_a_trait_change_replans():
+    d = Driver()
+    d.join()
+    d.settle()
+    aid, sp = ROBOTS[0]
+    n = len(d.plans)
+    d.feed(advert(aid, sp, session="s2"))  # the same id in a new process
+    d.settle()
+    assert len(d.plans) == n + 1 and aid in {a for a, _ in d.plans[-1].assignments}
+    assert "restarted" in d.last["reason"]
+    drained = {t: v / 2 for t, v in sp.traits.items()}
+    d.feed(advert(aid, sp, session="s2", traits=drained))
+    d.settle()
+    assert "changed traits" in d.last["reason"]
+    assert any("~" in s for s in d.last["team"])  # a variant species
+
+
+def test_a_periodic_repeat_is_not_applied_twice():
+    d = Driver()
+    d.join()
+    d.settle()
+    n = len(d.plans)
+    aid, sp = ROBOTS[0]
+    d.feed(advert(aid, sp))
+    d.settle()
+    assert len(d.plans) == n
+
+
+def test_a_refused_advertisement_is_answered_rationed_and_counted():
+    d = Driver()
+    aid, sp = ROBOTS[0]
+    d.feed(ev.Presence(aid, True))
+    bad = {t: -1.0 for t in sp.traits}
+    for _ in range(3):
+        d.feed(advert(aid, sp, traits=bad))
+    refusals = [c for c in d.commands if isinstance(c, cmd.Refuse)]
+    assert len(refusals) == 1 and refusals[0].agent == aid  # once a second at most
+    assert "outside" in refusals[0].message["reason"]
+    assert d.core.fleet.rejections.total == 3
+    d.advance(6.0)
+    d.feed(advert(aid, sp, traits=bad))
+    assert len([c for c in d.commands if isinstance(c, cmd.Refuse)]) == 2
+
+
+def test_the_budget_publishes_the_best_so_far_and_a_better_allocation_follows():
+    d = Driver(node_limit=2000)
+    d.join()
+    d.advance(1.1)
+    ticket = max(d.searches)
+    d.search(ticket, first_only=True)
+    assert not d.plans  # the budget is not spent: the search may still prove
+    d.advance(0.3)
+    assert d.last["status"] == "improving" and d.last["improving"]
+    first = d.plans[-1].record.number
+    d.search(ticket)  # the search ends
+    assert d.plans[-1].record.number == first + 1
+    assert d.last["status"] in ("optimal", "kept") and not d.last["improving"]
+    assert any(isinstance(c, cmd.Explain) for c in d.commands)
+
+
+def test_a_search_that_ends_within_the_budget_goes_out_at_once_as_final():
+    d = Driver()
+    d.join()
+    d.advance(1.1)
+    d.search()
+    assert d.last["status"] == "optimal" and len(d.plans) == 1
+
+
+def test_a_robot_lost_during_the_search_is_left_out_of_its_plan():
+    d = Driver()
+    d.join()
+    d.advance(1.1)
+    ticket = max(d.searches)
+    d.feed(ev.Presence(ROBOTS[-1][0], False))  # the team changes under the search
+    d.search(ticket)
+    for p in d.plans:
+        assert ROBOTS[-1][0] not in p.record.message["assignments"]
+    d.settle()
+    assert ROBOTS[-1][0] not in d.last["idle"]
+
+
+def test_an_older_coordinator_takes_the_lead_and_this_one_stands_by_silently():
+    d = Driver()
+    d.join()
+    d.settle()
+    older = f"{int((WALL0 - 60) * 1e9)}-other-1"
+    out = d.feed(ev.CandidateSeen(older, True))
+    assert [c for c in out if isinstance(c, cmd.Verify) and c.name == older]
+    out = d.feed(ev.CandidateVerified(older, "other"))
+    assert [c for c in out if isinstance(c, cmd.StandBy)]
+    n = len(d.plans)
+    d.feed(ev.Presence(ROBOTS[0][0], False))
+    d.settle()
+    assert len(d.plans) == n and not d.core.leading  # a standby publishes nothing
+    d.feed(ev.CandidateSeen(older, False))  # it went: this one leads again
+    assert d.core.leading
+    d.settle()
+    assert len(d.plans) == n + 1
+
+
+def test_a_younger_coordinator_makes_the_leader_restamp_and_tell_everyone():
+    d = Driver()
+    d.join()
+    d.settle()
+    epoch = d.core.election.epoch
+    younger = f"{int((WALL0 + 50) * 1e9)}-young-1"
+    d.feed(ev.CandidateSeen(younger, True))
+    d.t += 1.0
+    d.feed(ev.CandidateVerified(younger, "young"))
+    assert d.core.leading and d.core.election.epoch > epoch
+    d.settle()
+    told = dict(d.plans[-1].assignments)
+    assert set(told) == {a for a, _ in ROBOTS}  # idle ones too
+    assert {m["epoch"] for m in told.values()} == {d.core.election.epoch}
+
+
+def test_an_unverified_candidate_changes_nothing():
+    d = Driver()
+    stray = f"{int((WALL0 - 60) * 1e9)}-stray-1"
+    d.feed(ev.CandidateSeen(stray, True))
+    d.feed(ev.CandidateVerified(stray, "somebody-else"))
+    assert d.core.leading and d.core.election.ignored == 1
+
+
+def test_a_released_assignment_and_a_completed_task_replan():
+    d = Driver()
+    d.join()
+    d.settle()
+    aid, task = sorted(d.last["assignments"].items())[0]
+    epoch = d.core.election.epoch
+    d.feed(ev.Acked(aid, {"schema": "ack/1", "agent": aid, "epoch": epoch,
+                          "plan": d.last["plan"], "task": task, "state": "released"}))
+    d.settle()
+    assert aid not in d.last["assignments"] and "released" in d.last["reason"]
+    other, task2 = sorted(d.last["assignments"].items())[0]
+    d.feed(ev.Reported(other, {"schema": "task_status/1", "agent": other, "task": task2,
+                               "state": "completed"}))
+    d.settle()
+    assert task2 not in {co["task"] for co in d.last["coalitions"]}
+    assert d.core.fleet.finished == {task2: "completed"}
+    bad = d.core.handle(ev.Reported(other, {"schema": "task_status/1", "agent": other,
+                                            "task": "nonsense", "state": "underway"}),
+                        d.t, d.wall)
+    assert not bad and d.core.fleet.rejections.total == 1
+
+
+def test_a_vehicle_lost_is_planned_around_and_a_refused_mission_is_retried():
+    d = Driver()
+    aerial = [(a, sp) for a, sp in ROBOTS if sp.name == "aerial"]
+    ground = [(a, sp) for a, sp in ROBOTS if sp.name != "aerial"]
+    d.join(ground)
+    for i, (aid, sp) in enumerate(aerial):
+        d.feed(ev.Presence(aid, True))
+        d.feed(advert(aid, sp, mavlink={"system": 10 + i, "component": 1,
+                                        "endpoint": f"udpout:127.0.0.1:{14600 + i}"}))
+    attached = {c.agent for c in d.commands if isinstance(c, cmd.Attach)}
+    assert attached == {a for a, _ in aerial}
+    d.settle()
+    assert [c for c in d.commands if isinstance(c, cmd.Mission)]
+    from coalition_fleet.mavlink.bridge import MissionEvent
+
+    gone = aerial[0][0]
+    d.feed(ev.VehicleNews(MissionEvent(gone, "lost", detail="no heartbeat"), {}))
+    d.settle()
+    assert gone not in d.last["assignments"] and gone in d.core.fleet.members.vehicle_lost
+    d.feed(ev.VehicleNews(MissionEvent(gone, "online"), {}))
+    d.settle()
+    held = d.last["assignments"]
+    unit = next((a for a, _ in aerial if a in held), None)
+    if unit is not None:
+        d.feed(ev.VehicleNews(MissionEvent(unit, "refused", task=held[unit],
+                                           result="MAV_MISSION_DENIED"), {}))
+        d.settle()
+        assert unit not in d.last["assignments"]
+        d.advance(CONFIG.refusal_retry_s + 1)
+        d.settle()
+        assert "trying its vehicle again" in d.last["reason"]
+
+
+def test_the_same_vehicle_cannot_be_two_agents():
+    d = Driver()
+    (a, sp), (b, _) = [(x, s) for x, s in ROBOTS if s.name == "aerial"][:2]
+    mav = {"system": 7, "component": 1, "endpoint": "127.0.0.1:14700"}
+    for aid in (a, b):
+        d.feed(ev.Presence(aid, True))
+        d.feed(advert(aid, sp, mavlink=mav))
+    assert a in d.core.fleet.members.registry.agents
+    assert b not in d.core.fleet.members.registry.agents
+    assert any("already agent" in r for r in d.core.fleet.rejections.recent)
+
+
+# ---------------------------------------------------------------------- properties
+EVENTS = st.lists(st.tuples(
+    st.sampled_from(["join", "leave", "advert", "drain", "tick", "search", "first",
+                     "release", "restart"]),
+    st.integers(0, len(ROBOTS) - 1),
+    st.floats(0.0, 2.0)), min_size=1, max_size=40)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(EVENTS)
+def test_random_event_sequences_keep_the_plan_s_invariants(script):
+    """No robot in two coalitions, no plan names an absent robot, plan numbers only grow
+    (Driver.check, on every plan); and once the fleet is quiet, every present, accepted
+    robot is either assigned or listed idle."""
+    d = Driver(node_limit=150)
+    for what, i, dt in script:
+        aid, sp = ROBOTS[i]
+        if what == "join":
+            d.feed(ev.Presence(aid, True))
+            d.feed(advert(aid, sp))
+        elif what == "leave":
+            d.feed(ev.Presence(aid, False))
+        elif what == "advert":
+            d.feed(advert(aid, sp))
+        elif what == "drain":
+            d.feed(advert(aid, sp, traits={t: v * 0.5 for t, v in sp.traits.items()}))
+        elif what == "restart":
+            d.feed(advert(aid, sp, session=f"s{i}{dt}"))
+        elif what == "release":
+            held = d.core.planner.held(aid)
+            d.feed(ev.Acked(aid, {"schema": "ack/1", "agent": aid, "state": "released",
+                                  "epoch": d.core.election.epoch, "plan": 1, "task": held}))
+        elif what in ("search", "first") and d.searches:
+            ticket = max(d.searches)
+            if what == "first" and d.searches[ticket][0]:
+                d.search(ticket, first_only=True)
+            else:
+                d.search(ticket)
+        d.advance(dt)
+    d.settle()
+    m = d.core.fleet.members
+    accepted = {a for a in m.registry.agents if m.available(a)}
+    if d.plans:
+        msg = d.last
+        assert accepted == set(msg["assignments"]) | set(msg["idle"])
+    else:
+        assert not accepted
+    numbers = [p.record.number for p in d.plans]
+    assert numbers == sorted(set(numbers))
+    assert np.all(np.diff(numbers) > 0) if len(numbers) > 1 else True
