@@ -1,30 +1,50 @@
 """The fleet bus under load: 200 simulated agents, beside raw zenoh-python in the same run.
 
-    .venv/bin/python benchmarks/bus.py [--agents 200] [--losses 20] [--workers 4]
+    .venv/bin/python benchmarks/bus.py [--agents 200] [--losses 20] [--joins N] [--workers 4]
+        [--flood-s 3] [--wait-s 30] [--json OUT.json]
 
 Agents are FleetAgent sessions (Zenoh clients) hosted in `--workers` processes, connected to
-the coordinator's embedded router over loopback TCP.  Two measurements, each beside raw Zenoh:
+the coordinator's embedded router over loopback TCP.  A plain Zenoh subscriber in this
+process (its own session, msgpack only, no checks) watches plan/1 and the agents' liveliness.
+CLOCK_MONOTONIC is shared by the processes, so times taken in different processes compare.
+Into the converged fleet, losses and joins alternate: an assigned agent's session ends, then
+a new agent (its species, a new id) joins, so that every loss and every join happens at
+about `--agents` agents, not in a fleet that shrinks as the losses add up.  Measured:
 
-1. Loss → new assignments: an agent's session ends; the time until every agent whose
-   assignment changed holds its new one (CLOCK_MONOTONIC is shared by the processes).  Raw
-   peer: the time from a session's end to the liveliness DELETE reaching a subscriber.
-2. Advertisement ingestion: every agent re-advertises as fast as it can for a few seconds;
+1. Loss → plan: an agent's session ends (`close()` called), to the first plan/1 without it
+   seen by the watcher: how soon the coordinator notices and replans.  Raw peer: the
+   liveliness DELETE reaching the same watcher.
+2. Loss → new assignments: the same start, to when every agent whose task changed in that
+   plan holds its new one (as its `on_assignment` saw it); what a loss costs the fleet.
+3. Join → assignment: a new FleetAgent started (its session opened, its token and
+   advertisement put), to its first assignment/1 received: how soon a robot can work.
+   Also join → the first plan/1 with it.
+4. Advertisement ingestion: every agent re-advertises as fast as it can for a few seconds;
    messages per second the coordinator decodes, validates and applies.  Raw peer: the same
    senders putting the same payloads to a subscriber that only counts them.
+5. A changed advertisement's full check (decode + JSON Schema), in-process.
+
+`--json` writes every figure (`figures`, with `better`: lower or higher, or info/control for
+what is not the coordinator's: the offered load and raw Zenoh, a check of the machine's
+noise), the raw samples, the load and which tree was imported, for `benchmarks/trees.py`,
+which runs this against two trees (COALITION_TREE, see there) and compares.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import socket
 import statistics
-import sys
+import threading
 import time
 from pathlib import Path
 
+from trees import check, describe, imported, uptime, use_tree
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+TREE = use_tree(ROOT)  # COALITION_TREE, first on the path: this process and its children
 
 TRAITS = {  # the Robotarium species
     "ground": {"coverage_m2": 2.0, "ground": 1.0, "payload_lb": 10.0, "miniature": 0.0,
@@ -34,6 +54,7 @@ TRAITS = {  # the Robotarium species
     "mini_ground": {"coverage_m2": 2.0, "ground": 1.0, "payload_lb": 0.0, "miniature": 1.0,
                     "aerial": 0.0},
 }
+GAP_S = 0.1  # between a settled fleet and the next loss or join: past the 50 ms debounce
 
 
 def free_port() -> int:
@@ -46,24 +67,43 @@ def worker(port: int, ids: list[str], conn) -> None:
     """Host agents; obey commands from the benchmark over a pipe."""
     from coalition_agent import FleetAgent
 
-    arrivals: dict[str, float] = {}
+    arrivals: dict[str, tuple[float, int, str | None]] = {}  # latest: at, plan, task
+    first: dict[str, float] = {}  # when each agent's first assignment arrived
+    got_first: dict[str, threading.Event] = {}
     agents = {}
-    for aid in ids:
+
+    def heard(aid: str, msg: dict) -> None:
+        at = time.monotonic()
+        arrivals[aid] = (at, msg["plan"], msg["task"])
+        if aid not in first:
+            first[aid] = at
+            got_first[aid].set()
+
+    def start(aid: str) -> None:
+        got_first[aid] = threading.Event()
         species = aid.rsplit("-", 1)[0]
         agents[aid] = FleetAgent(
             "bench", aid, species, TRAITS[species], connect=[f"tcp/127.0.0.1:{port}"],
-            advertise_every_s=0,
-            on_assignment=lambda msg, aid=aid: arrivals.__setitem__(
-                aid, (time.monotonic(), msg["plan"], msg["task"]))).start()
-    conn.send("up")
+            advertise_every_s=0, on_assignment=lambda msg, aid=aid: heard(aid, msg)).start()
+
+    for aid in ids:
+        start(aid)
+    conn.send(("up", imported()))
     while True:
         cmd, arg = conn.recv()
-        if cmd == "arrivals":
-            conn.send(dict(arrivals))
+        if cmd == "arrivals":  # of the agents named, or all
+            conn.send({a: arrivals[a] for a in (arrivals if arg is None else arg)
+                       if a in arrivals})
         elif cmd == "drop":
             t = time.monotonic()
             agents.pop(arg).close()
             conn.send(t)
+        elif cmd == "join":  # a new agent; answers once its first assignment came, or not
+            aid, wait_s = arg
+            t = time.monotonic()
+            start(aid)
+            got_first[aid].wait(wait_s)
+            conn.send((t, first.get(aid)))
         elif cmd == "flood":  # re-advertise as fast as possible for arg seconds
             import msgpack
             import zenoh
@@ -104,126 +144,284 @@ def worker(port: int, ids: list[str], conn) -> None:
             return
 
 
+class Watcher:
+    """A plain subscriber to plan/1 and to the agents' liveliness, on its own session (a
+    client of the coordinator's router): when each plan arrived, its number, who was in it
+    (assigned or idle) and the assignments; when each token's DELETE arrived.  msgpack
+    only, no schema checks, so that what it times is the bus, not our checks."""
+
+    def __init__(self, port: int) -> None:
+        import msgpack
+        import zenoh
+        from coalition_agent import Keys
+
+        self.session = zenoh.open(_client(port))
+        self.plans: list[tuple[float, int, frozenset[str], dict[str, str], float]] = []
+        self.deletes: dict[str, float] = {}
+        self._cv = threading.Condition()
+
+        def on_plan(sample) -> None:
+            at = time.monotonic()
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            with self._cv:
+                self.plans.append((at, msg["plan"], frozenset(msg["assignments"])
+                                   | frozenset(msg["idle"]), dict(msg["assignments"]),
+                                   float(msg.get("solve_time_s") or 0.0)))
+                self._cv.notify_all()
+
+        def on_token(sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.deletes[str(sample.key_expr).split("/")[4]] = time.monotonic()
+
+        keys = Keys("bench")
+        self._subs = [self.session.declare_subscriber(keys.plan, on_plan),
+                      self.session.liveliness().declare_subscriber(keys.agents("alive"),
+                                                                   on_token)]
+
+    def latest(self):
+        with self._cv:
+            return self.plans[-1] if self.plans else None
+
+    def seen(self) -> int:
+        with self._cv:
+            return len(self.plans)
+
+    def first(self, since: int, pred, timeout: float):
+        """The first plan from index `since` on for which `pred(plan)`, waiting up to
+        `timeout` seconds for it; None if none came."""
+        found = []
+
+        def done() -> bool:
+            found[:] = [p for p in self.plans[since:] if pred(p)][:1]
+            return bool(found)
+
+        with self._cv:
+            self._cv.wait_for(done, timeout)
+        return found[0] if found else None
+
+    def task(self, number: int, aid: str) -> str | None:
+        """`aid`'s task in plan `number` (None: idle, or a plan not seen)."""
+        with self._cv:
+            return next((p[3].get(aid) for p in self.plans if p[1] == number), None)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
 def pct(xs, p):
     xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(round(p / 100 * (len(xs) - 1))))]
+    return xs[min(len(xs) - 1, int(round(p / 100 * (len(xs) - 1))))] if xs else float("nan")
 
 
-def start_fleet(n_agents: int, n_workers: int):
+def med(xs):
+    return statistics.median(xs) if xs else float("nan")
+
+
+class Fleet:
     """A coordinator (embedded router, default 50 ms debounce, no explanations of
-    alternatives) and `n_agents` agents in `n_workers` processes, all registered."""
-    from coalition_fleet.allocation.documents import load_json, parse_problem
-    from coalition_fleet.coordinator import Coordinator, router_config
-    from coalition_fleet.fleets import TaskSpec
+    alternatives), the watcher, and agents in worker processes; who lives where."""
 
-    _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
-    port = free_port()
-    c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
-                    router_config([f"tcp/127.0.0.1:{port}"]), explain_alternatives=False).start()
-    species = list(TRAITS)
-    ids = [f"{species[i % len(species)]}-{i}" for i in range(n_agents)]
-    ctx = mp.get_context("spawn")
-    pipes = []
-    for w in range(n_workers):
-        a, b = ctx.Pipe()
-        ctx.Process(target=worker, args=(port, ids[w::n_workers], b), daemon=True).start()
-        pipes.append(a)
-    for a in pipes:
-        assert a.recv() == "up"
-    t0 = time.monotonic()
-    while len(c.registry.agents) < n_agents and time.monotonic() - t0 < 60:
-        time.sleep(0.05)
-    time.sleep(1.0)
-    return c, pipes, ids, port
+    def __init__(self, n_agents: int, n_workers: int) -> None:
+        from coalition_fleet.allocation.documents import load_json, parse_problem
+        from coalition_fleet.coordinator import Coordinator, router_config
+        from coalition_fleet.fleets import TaskSpec
+
+        _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
+        self.port = free_port()
+        self.t0 = time.monotonic()
+        self.c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
+                             router_config([f"tcp/127.0.0.1:{self.port}"]),
+                             explain_alternatives=False).start()
+        self.watcher = Watcher(self.port)  # before any agent: it sees every plan
+        species = list(TRAITS)
+        self.ids = [f"{species[i % len(species)]}-{i}" for i in range(n_agents)]
+        self.next_id = n_agents
+        ctx = mp.get_context("spawn")
+        self.pipes = []
+        for w in range(n_workers):
+            a, b = ctx.Pipe()
+            ctx.Process(target=worker, args=(self.port, self.ids[w::n_workers], b),
+                        daemon=True).start()
+            self.pipes.append(a)
+        self.imports = {"main": imported()}
+        check(self.imports["main"], TREE, "main process")
+        for w, a in enumerate(self.pipes):
+            up, files = a.recv()
+            check(files, TREE, f"worker {w}")
+            self.imports[f"worker {w}"] = files
+        self.owner = {aid: w for w in range(n_workers) for aid in self.ids[w::n_workers]}
+
+    def ask(self, w: int, cmd: str, arg=None):
+        self.pipes[w].send((cmd, arg))
+        return self.pipes[w].recv()
+
+    def arrivals(self, ids: list[str] | None = None) -> dict:
+        """Each agent's latest assignment (at, plan, task), from the workers hosting them."""
+        got: dict = {}
+        for w in range(len(self.pipes)):
+            mine = None if ids is None else [a for a in ids if self.owner.get(a) == w]
+            if mine is None or mine:
+                got.update(self.ask(w, "arrivals", mine))
+        return got
+
+    def settled(self, timeout: float) -> bool:
+        """Wait until every agent holds its task in the latest plan seen, the plan has them
+        all, and the coordinator has published what it holds (polled)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            plan = self.watcher.latest()
+            if plan is not None and plan[2] == set(self.owner) \
+                    and plan[1] == self.c.plan.number:
+                got = self.arrivals()
+                if all(a in got and got[a][1] <= plan[1] and got[a][2] == plan[3].get(a)
+                       for a in self.owner):
+                    return True
+            time.sleep(0.01)
+        return False
+
+    def close(self) -> None:
+        for p in self.pipes:
+            p.send(("stop", None))
+            p.recv()
+        self.watcher.close()
+        self.c.close()
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=200)
     ap.add_argument("--losses", type=int, default=20)
+    ap.add_argument("--joins", type=int, help="agents joining, one after each loss "
+                    "(default: as many as --losses)")
     ap.add_argument("--workers", type=int, default=4)
     ap.add_argument("--flood-s", type=float, default=3.0)
+    ap.add_argument("--wait-s", type=float, default=30.0,
+                    help="for a plan, an assignment, or the fleet to settle")
+    ap.add_argument("--json", metavar="OUT.json", help="every figure and sample (module doc)")
     args = ap.parse_args(argv)
+    joins = args.losses if args.joins is None else args.joins
+    load = {"before": uptime()}
+    print(f"load before: {load['before']}", flush=True)
 
-    import zenoh
-
-    c, pipes, ids, port = start_fleet(args.agents, args.workers)
-    owner = {aid: w for w in range(args.workers) for aid in ids[w::args.workers]}
-    print(f"{len(c.registry.agents)} agents registered; plan {c.plan.number}")
-
-    # raw peer for 1: liveliness DELETE latency seen by a plain subscriber
-    raw_s = zenoh.open(_client(port))
-    deletes: dict[str, float] = {}
-    raw_l = raw_s.liveliness().declare_subscriber(
-        "coalition/bench/agent/*/*/alive",
-        lambda smp: deletes.__setitem__(str(smp.key_expr).split("/")[4], time.monotonic())
-        if smp.kind == zenoh.SampleKind.DELETE else None)
-    time.sleep(0.3)
-
-    lat, raw_lat, solve, moved_n = [], [], [], []
-    for k in range(args.losses):
-        before = dict(c.plan.assignments)
-        n0 = c.plan.number
-        victim = sorted(before)[k % len(before)]
-        w = owner.pop(victim)
-        pipes[w].send(("drop", victim))
-        t_drop = pipes[w].recv()
-        while c.plan.number == n0 or victim in c.plan.assignments:
-            time.sleep(0.001)
-        after = dict(c.plan.assignments)
-        changed = [a for a in set(before) | set(after)
-                   if before.get(a) != after.get(a) and a != victim]
-        deadline = time.monotonic() + 5
-        while True:
-            got = {}
-            for p in pipes:
-                p.send(("arrivals", None))
-                got.update(p.recv())
-            ok = [got.get(a) for a in changed]
-            if all(x is not None and x[1] >= c.plan.number - 0 and x[2] == after.get(a)
-                   for a, x in zip(changed, ok)) or time.monotonic() > deadline:
-                break
-            time.sleep(0.002)
-        t_all = max([x[0] for x in ok if x] or [time.monotonic()])
-        lat.append((t_all - t_drop) * 1e3)
-        solve.append(c.plan.message["solve_time_s"] * 1e3)
-        moved_n.append(len(changed))
-        if victim in deletes:
-            raw_lat.append((deletes[victim] - t_drop) * 1e3)
+    f = Fleet(args.agents, args.workers)
+    c, watcher = f.c, f.watcher
+    t_up = time.monotonic()
+    while len(c.registry.agents) < args.agents and time.monotonic() - t_up < 60:
         time.sleep(0.05)
+    if not f.settled(max(60.0, args.wait_s)):
+        print(f"the fleet did not settle: {len(c.registry.agents)} registered, plan "
+              f"{c.plan.number}", flush=True)
+        f.close()
+        return 1
+    converged_s = time.monotonic() - f.t0
+    print(f"{len(c.registry.agents)} agents registered; plan {c.plan.number}; converged "
+          f"{converged_s:.1f} s after the coordinator started", flush=True)
 
-    # 2: ingestion
+    s = {k: [] for k in ("loss_plan_ms", "loss_assigned_ms", "raw_liveliness_ms", "solve_ms",
+                         "moved", "join_assignment_ms", "join_plan_ms")}
+    missed = {"loss_plan": 0, "loss_assigned": 0, "join": 0, "settle": 0}
+    for k in range(max(args.losses, joins)):
+        victim_species = None
+        if k < args.losses:
+            _, n0, _, before, _ = watcher.latest()
+            victim = sorted(before)[k % len(before)] if before else sorted(f.owner)[0]
+            victim_species = victim.rsplit("-", 1)[0]
+            since = watcher.seen()
+            t_drop = f.ask(f.owner.pop(victim), "drop", victim)
+            plan = watcher.first(since, lambda p, v=victim: v not in p[2], args.wait_s)
+            if plan is None:
+                missed["loss_plan"] += 1
+                print(f"  no plan without {victim} within {args.wait_s:g} s", flush=True)
+            else:
+                t_plan, n, _, after, solve_s = plan
+                s["loss_plan_ms"].append((t_plan - t_drop) * 1e3)
+                s["solve_ms"].append(solve_s * 1e3)
+                changed = [a for a in set(before) | set(after)
+                           if before.get(a) != after.get(a) and a != victim and a in f.owner]
+                s["moved"].append(len(changed))
+                deadline = time.monotonic() + args.wait_s
+                while True:  # every changed agent holds an assignment of plan n or later
+                    got = f.arrivals(changed)
+                    if all(a in got and got[a][1] >= n and got[a][2] == watcher.task(got[a][1], a)
+                           for a in changed):
+                        s["loss_assigned_ms"].append(
+                            (max([got[a][0] for a in changed] or [t_plan]) - t_drop) * 1e3)
+                        break
+                    if time.monotonic() > deadline:
+                        missed["loss_assigned"] += 1
+                        break
+                    time.sleep(0.002)
+            if victim in watcher.deletes:
+                s["raw_liveliness_ms"].append((watcher.deletes[victim] - t_drop) * 1e3)
+            if not f.settled(args.wait_s):
+                missed["settle"] += 1
+            time.sleep(GAP_S)
+        if k < joins:
+            species = victim_species or list(TRAITS)[k % len(TRAITS)]
+            aid, f.next_id = f"{species}-{f.next_id}", f.next_id + 1
+            w = k % len(f.pipes)
+            since = watcher.seen()
+            t_start, t_first = f.ask(w, "join", (aid, args.wait_s))
+            f.owner[aid] = w
+            if t_first is None:
+                missed["join"] += 1
+                print(f"  {aid} got no assignment within {args.wait_s:g} s", flush=True)
+            else:
+                s["join_assignment_ms"].append((t_first - t_start) * 1e3)
+                plan = watcher.first(since, lambda p, a=aid: a in p[2], args.wait_s)
+                if plan is not None:
+                    s["join_plan_ms"].append((plan[0] - t_start) * 1e3)
+            if not f.settled(args.wait_s):
+                missed["settle"] += 1
+            time.sleep(GAP_S)
+
+    # ingestion
     seen0 = c.adverts_seen
-    for p in pipes:
+    for p in f.pipes:
         p.send(("flood", args.flood_s))
-    sent = sum(p.recv() for p in pipes)
+    sent = sum(p.recv() for p in f.pipes)
     time.sleep(0.5)
     ingested = (c.adverts_seen - seen0) / args.flood_s
     count = {"n": 0}
     raw_sub = c.session.declare_subscriber("bench/raw", lambda smp: count.__setitem__(
         "n", count["n"] + 1))
     time.sleep(0.3)
-    for p in pipes:
+    for p in f.pipes:
         p.send(("raw", args.flood_s))
-    raw_sent = sum(p.recv() for p in pipes)
+    raw_sent = sum(p.recv() for p in f.pipes)
     time.sleep(0.5)
     raw_rate = count["n"] / args.flood_s
 
-    print("\nloss → every affected agent holds its new assignment (ms), "
-          f"{len(lat)} losses at {args.agents} agents:")
-    print(f"  coalition-fleet  p50 {statistics.median(lat):7.1f}  p95 {pct(lat, 95):7.1f}")
-    print(f"  (of which solving: median {statistics.median(solve):.1f} ms; agents moved per "
-          f"loss: median {statistics.median(moved_n):.0f})")
-    if raw_lat:
-        print(f"  raw liveliness   p50 {statistics.median(raw_lat):7.1f}  "
-              f"p95 {pct(raw_lat, 95):7.1f}   (DELETE seen by a plain subscriber)")
+    n_agents = args.agents
+    print(f"\nloss → the first plan/1 without the agent (ms), {len(s['loss_plan_ms'])} losses "
+          f"at {n_agents} agents:")
+    print(f"  coalition-fleet  p50 {med(s['loss_plan_ms']):7.1f}  "
+          f"p95 {pct(s['loss_plan_ms'], 95):7.1f}")
+    if s["raw_liveliness_ms"]:
+        print(f"  raw liveliness   p50 {med(s['raw_liveliness_ms']):7.1f}  "
+              f"p95 {pct(s['raw_liveliness_ms'], 95):7.1f}   (DELETE seen by a plain subscriber)")
+    print("loss → every affected agent holds its new assignment (ms):")
+    print(f"  coalition-fleet  p50 {med(s['loss_assigned_ms']):7.1f}  "
+          f"p95 {pct(s['loss_assigned_ms'], 95):7.1f}")
+    print(f"  (of which solving: median {med(s['solve_ms']):.1f} ms; agents moved per "
+          f"loss: median {med(s['moved']):.0f})")
+    print(f"\njoin → its first assignment/1 (ms), {len(s['join_assignment_ms'])} joins at "
+          f"{n_agents - 1} agents:")
+    print(f"  coalition-fleet  p50 {med(s['join_assignment_ms']):7.1f}  "
+          f"p95 {pct(s['join_assignment_ms'], 95):7.1f}")
+    print(f"  (join → the first plan/1 with it: p50 {med(s['join_plan_ms']):.1f}, "
+          f"p95 {pct(s['join_plan_ms'], 95):.1f})")
+    if any(missed.values()):
+        print(f"  missed: {missed}")
     print("\nadvertisement ingestion (messages/s):")
     print(f"  coalition-fleet  {ingested:10.0f}  (sent {sent / args.flood_s:.0f}/s; identical "
           "repeats, as periodic re-advertising sends)")
     print(f"  raw zenoh        {raw_rate:10.0f}  (sent {raw_sent / args.flood_s:.0f}/s; a counting "
           "callback on the coordinator's own session)")
     print(f"  ours / raw       {ingested / max(raw_rate, 1e-9):.2f}×")
-    # 3: the full check a changed advertisement gets (decode + JSON Schema), in-process
+    # the full check a changed advertisement gets (decode + JSON Schema), in-process
     import msgpack
 
     from coalition_fleet.protocol import decode
@@ -241,13 +439,35 @@ def main(argv=None) -> int:
     bare = (time.perf_counter() - t) / len(payloads) * 1e6
     print(f"\na changed advertisement's full check: {full:.1f} µs (msgpack alone {bare:.1f} µs; "
           f"a raw Zenoh delivery here costs {1e6 / max(raw_rate, 1e-9):.1f} µs)")
-    for p in pipes:
-        p.send(("stop", None))
-        p.recv()
-    raw_l.undeclare()
     raw_sub.undeclare()
-    raw_s.close()
-    c.close()
+    f.close()
+    load["after"] = uptime()
+    print(f"load after: {load['after']}")
+    if args.json:
+        figures, better = {}, {}
+
+        def put(name: str, value: float, how: str) -> None:
+            figures[name], better[name] = value, how
+
+        for key in ("loss_plan", "loss_assigned", "join_assignment", "join_plan"):
+            put(f"{key}_p50_ms", med(s[f"{key}_ms"]), "lower")
+            put(f"{key}_p95_ms", pct(s[f"{key}_ms"], 95), "lower")
+        put("solve_p50_ms", med(s["solve_ms"]), "lower")
+        put("moved_p50", med(s["moved"]), "info")
+        put("missed", sum(missed.values()), "lower")
+        put("raw_liveliness_p50_ms", med(s["raw_liveliness_ms"]), "control")
+        put("raw_liveliness_p95_ms", pct(s["raw_liveliness_ms"], 95), "control")
+        put("ingest_per_s", ingested, "higher")
+        put("ingest_sent_per_s", sent / args.flood_s, "info")
+        put("raw_ingest_per_s", raw_rate, "control")
+        put("ingest_over_raw", ingested / max(raw_rate, 1e-9), "higher")
+        put("check_us", full, "lower")
+        put("msgpack_us", bare, "control")
+        put("converged_s", converged_s, "info")
+        Path(args.json).write_text(json.dumps({
+            "benchmark": "bus.py", "args": vars(args), "tree": describe(TREE),
+            "imports": f.imports, "load": load, "figures": figures, "better": better,
+            "samples": s, "missed": missed}, indent=1))
     return 0
 
 

@@ -6,10 +6,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from support.fake_shell import Driver
 from support.fleet import FLEET, LIBRARY, TASKS
 
 from coalition_fleet.allocation.requirements import met, tolerance
 from coalition_fleet.allocation.solver import allocate
+from coalition_fleet.coordinator import events as ev
 from coalition_fleet.coordinator import planning
 from coalition_fleet.coordinator.leadership import Election, candidate_session, seniority
 from coalition_fleet.coordinator.membership import Agent, Membership
@@ -112,11 +114,14 @@ def test_a_plausible_token_counts_only_if_its_own_session_answers_for_it():
 
 
 def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():
-    m = robotarium_members()
-    record, a = planning.plan(m.planned(), TASKS, LIBRARY, planning.PlanRecord(),
-                              reason="test", node_limit=10_000, time_limit_s=None)
+    """Through the core, the path the daemon runs (support.fake_shell)."""
+    d = Driver(node_limit=10_000)
+    d.join()
+    d.settle()
+    record = d.plans[-1].record
     msg = record.message
-    assert record.number == 1 and msg["status"] == a.status == "optimal"
+    assert record.number == 1 and msg["status"] == "optimal"
+    m = d.core.fleet.members
     assert set(record.assignments) | set(msg["idle"]) == set(m.registry.agents)
     team, _ = m.planned().team()
     Y = LIBRARY.requirements()
@@ -127,13 +132,13 @@ def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():
         assert c["met"] == met(provided, required, tol)
         assert len(c["members"]) == sum(c["counts"].values())
     # the next plan keeps agents where the allocation allows: nobody moves for nothing
-    again, _ = planning.plan(m.planned(), TASKS, LIBRARY, record, node_limit=10_000,
-                             time_limit_s=None)
-    assert again.number == 2 and again.assignments == record.assignments
+    d.feed(ev.TasksChanged(tuple(reversed(TASKS))))
+    d.settle()
+    again = d.plans[-1]
+    assert again.record.number == 2 and again.record.assignments == record.assignments
+    assert not again.assignments  # nobody is told anything new
     held, tell = planning.dispatch({}, record.assignments, msg, set())
     assert set(held) == set(record.assignments) and set(tell) == set(record.assignments)
-    held2, tell2 = planning.dispatch(held, again.assignments, again.message, set())
-    assert held2 == held and not tell2
 
 
 def test_an_improvement_moves_robots_only_past_the_threshold():

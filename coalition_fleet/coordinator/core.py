@@ -67,13 +67,16 @@ class CoordinatorCore:
 
     # ------------------------------------------------------------------ handling
     def handle(self, event: ev.Event, now: float, wall: float) -> list[Command]:
-        """The commands `event` calls for, then whatever planning is now due."""
+        """The commands `event` calls for.  Planning happens on `Tick` only, which the shell
+        sends when `due` says, so that a burst of events is planned for once, after it."""
         out = self._apply(event, now, wall)
-        if isinstance(event, ev.Noted | ev.Explained):
-            return out  # nothing a plan depends on
-        self.fleet.retry_refused(now, wall)
-        return out + self.planner.step(now, wall, self.fleet, self.election.leading,
-                                       self.election.epoch)
+        if not self.election.leading:  # a standby hears events but never plans
+            del self.fleet.reasons[:-self.config.keep_reasons]
+        if isinstance(event, ev.Tick):
+            self.fleet.retry_refused(now, wall)
+            out += self.planner.step(now, wall, self.fleet, self.election.leading,
+                                     self.election.epoch)
+        return out
 
     def _apply(self, e: ev.Event, now: float, wall: float) -> list[Command]:
         f, p, el = self.fleet, self.planner, self.election

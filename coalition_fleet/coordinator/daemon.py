@@ -53,6 +53,7 @@ from coalition_fleet.protocol import Rejections, check_subject, decode, message_
 log = logging.getLogger("coalition_fleet.coordinator")
 __all__ = ["Coordinator", "CoordinatorConfig", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
 _STOP = ("stop",)
+MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
 
 
@@ -267,13 +268,22 @@ class Coordinator:
 
     # ------------------------------------------------------------------ the event thread
     def _run(self) -> None:
+        """The loop: each inbox item becomes an event for the core; a `Tick` when a timer
+        is due and the inbox is empty, or after MAX_BATCH items, so that a burst is planned
+        for once, after it, and a flood cannot hold planning off."""
+        batch = 0
         while True:
-            due = self.core.due(time.monotonic())
-            timeout = None if due is None else max(0.0, due - time.monotonic())
-            try:
-                item = self._inbox.get(timeout=timeout)
-            except queue.Empty:
+            now = time.monotonic()
+            due = self.core.due(now)
+            if due is not None and due <= now and (batch >= MAX_BATCH or self._inbox.empty()):
+                batch = 0
                 item = ("event", ev.Tick())
+            else:
+                try:
+                    item = self._inbox.get(timeout=None if due is None else due - now)
+                    batch += 1
+                except queue.Empty:
+                    continue
             if item is _STOP:
                 return
             try:
@@ -352,8 +362,9 @@ class Coordinator:
                     now >= self._landing_swept + WAITING_S:
                 self._expired, self._landing_swept = f.members.expired, now
                 self._landing.keep(f.members.alive | set(f.members.waiting))
-        with self._lock:
-            self.events = list(f.events)
+        if self.events is not f.events:  # the core replaces its timeline, never edits it
+            with self._lock:
+                self.events = f.events
 
     # ------------------------------------------------------------------ commands
     def _do(self, c: cmd.Command, verify_now: bool = False) -> None:

@@ -109,10 +109,12 @@ class Planner:
             due.append(retry)
         if not leading:
             return min(due, default=None)
-        s = self.solving
-        if s is not None:  # its budget; once spent, its first incumbent (an event) decides
-            if s.deadline > now or s.best is not None:
-                due.append(s.deadline)
+        s, p = self.solving, self.pending
+        if s is not None:
+            if s.result is not None or s.error is not None:
+                due.append(now)  # it ended: its plan goes out at once
+            elif s.deadline > now or s.best is not None:  # its budget; once spent, its
+                due.append(s.deadline)  # first incumbent (an event) decides
         elif fleet.reasons:
             at = self.last_plan + self.config.debounce_s
             if not self.settled(now, fleet):  # the quiet time if still to come, the bound
@@ -121,6 +123,8 @@ class Planner:
                     self.config.settle_s
                 at = max(at, min(quiet, bound) if quiet > now else bound)
             due.append(at)
+        elif p is not None and (p.result is not None or p.error is not None):
+            due.append(now)  # the search behind the improving plan ended: conclude
         return min(due, default=None)
 
     def settled(self, now: float, fleet: FleetState) -> bool:
@@ -142,9 +146,7 @@ class Planner:
              epoch: int) -> list[Command]:
         """Plan, publish or conclude, if it is time to (module docstring)."""
         if not leading:
-            out = self.drop()  # a standby publishes nothing
-            del fleet.reasons[:-self.config.keep_reasons]
-            return out
+            return self.drop()  # a standby publishes nothing
         s = self.solving
         if s is not None:
             if s.error is not None:

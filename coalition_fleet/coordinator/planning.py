@@ -2,10 +2,10 @@
 
 A plan is the allocation in the fleet's words: which agent joins which task's coalition,
 under which strategy, with what each coalition is required and given (the one rule for
-"met", `coalition_fleet.allocation.requirements`).  `plan` makes one in a single call;
-the coordinator uses the pieces (`context`, `fill`, `settle`) to publish the best
-allocation found within its planning budget first and a proven one later
-(docs/protocol.md, "Anytime plans").
+"met", `coalition_fleet.allocation.requirements`).  The planner (planner.py) uses the
+pieces (`context`, `fill`, `settle`, `dispatch`) to publish the best allocation found
+within its planning budget first and a proven one later (docs/protocol.md, "Anytime
+plans").
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from coalition_fleet.allocation.model import StrategyLibrary, Team
 from coalition_fleet.allocation.requirements import met, tolerance
-from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent, allocate
+from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent
 from coalition_fleet.coordinator.assign import assign_agents
 from coalition_fleet.coordinator.membership import Registry
 from coalition_fleet.fleets import TaskSpec
@@ -132,22 +132,6 @@ def fill(number: int, reason: str, ctx: Context, a: Allocation | Incumbent,
                           "the best allocation found within the planning budget; the search "
                           "goes on and a better plan may follow"}
     return after, msg
-
-
-def plan(team: Registry, tasks: Sequence[TaskSpec], library: StrategyLibrary,
-         previous: PlanRecord, *, reason: str = "", time_limit_s: float | None = 2.0,
-         node_limit: int | None = None) -> tuple[PlanRecord, Allocation | None]:
-    """The next plan after `previous` for `team` (agents kept on their tasks where the
-    allocation allows), solved to the end of its limits; and the allocation behind it."""
-    ctx = context(team, tasks, library, previous.assignments)
-    number = previous.number + 1
-    if ctx.team is None or not tasks:
-        after, msg = empty(number, reason, ctx)
-        return PlanRecord(number, after, msg), None
-    a = allocate(ctx.team.Q, ctx.team.N, ctx.Y, "auto", time_limit_s, node_limit)
-    after, msg = fill(number, reason, ctx, a, a.status)
-    msg["solve_time_s"] = a.solve_time_s
-    return PlanRecord(number, after, msg), a
 
 
 def settle(shown: Incumbent, final: Allocation,
