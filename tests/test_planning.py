@@ -6,9 +6,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from support.fleet import FLEET, LIBRARY, TASKS
 
-from coalition_fleet.allocation.requirements import met, tolerance
+from coalition_fleet.allocation.requirements import FEAS_TOL, met, shortfall, tolerance
 from coalition_fleet.allocation.solver import allocate
 from coalition_fleet.coordinator import planning
 from coalition_fleet.coordinator.leadership import Election, candidate_session, seniority
@@ -125,6 +126,7 @@ def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():
         provided = np.array([c["provided"][t] for t in LIBRARY.traits])
         required = Y[k][c["strategy"]]
         assert c["met"] == met(provided, required, tol)
+        assert c["shortfall"] == dict(zip(LIBRARY.traits, shortfall(provided, required, tol)))
         assert len(c["members"]) == sum(c["counts"].values())
     # the next plan keeps agents where the allocation allows: nobody moves for nothing
     again, _ = planning.plan(m.planned(), TASKS, LIBRARY, record, node_limit=10_000,
@@ -134,6 +136,40 @@ def test_a_plan_meets_its_requirements_by_the_solver_s_own_rule():
     assert set(held) == set(record.assignments) and set(tell) == set(record.assignments)
     held2, tell2 = planning.dispatch(held, again.assignments, again.message, set())
     assert held2 == held and not tell2
+
+
+def test_a_coalition_message_says_what_is_short_by_the_plan_s_tolerance():
+    """At the tolerance's edge: a trait tol/2 below its requirement is met (shortfall 0),
+    one 2·tol below is short by its whole gap, and `met` says the same as the shortfalls;
+    both messages are valid coalition/1 (encode checks the schema)."""
+    from coalition_fleet.protocol import encode
+
+    Q, Y = np.array([[10.0, 10.0, 1.0]]), [np.array([[10.0, 10.0, 0.5]])]
+    tol = tolerance(Q, Y)
+    assert tol == FEAS_TOL * 10.0
+    traits = ("payload", "coverage", "speed")
+    required = np.array([10.0, 10.0, 0.5])
+    edge = np.array([10.0 - tol / 2, 10.0 - 2 * tol, 0.75])
+    msg = planning.coalition_message(4, "lift", ["g1"], True, traits=traits, strategy=0,
+                                     counts={"ground": 1}, required=required, provided=edge,
+                                     tol=tol)
+    assert msg["shortfall"] == {"payload": 0.0, "coverage": 10.0 - edge[1], "speed": 0.0}
+    assert msg["shortfall"]["coverage"] > tol and not msg["met"]
+    assert msg["required"] == dict(zip(traits, required)) and msg["provided"]["speed"] == 0.75
+    assert (msg["plan"], msg["task"], msg["strategy"], msg["members"], msg["counts"],
+            msg["relaxed"]) == (4, "lift", 0, ["g1"], {"ground": 1}, True)
+    encode(msg)
+    within = planning.coalition_message(4, "lift", ["g1"], False, traits=traits, strategy=0,
+                                        counts={"ground": 1}, required=required,
+                                        provided=np.array([10.0 - tol / 2] * 2 + [0.5]),
+                                        tol=tol)
+    assert within["met"] and set(within["shortfall"].values()) == {0.0}
+    nothing = planning.coalition_message(4, "lift", [], True)  # no allocation at all
+    assert nothing["strategy"] is None and "shortfall" not in nothing and "met" not in nothing
+    encode(nothing)
+    with pytest.raises(ValueError, match="tol"):  # no silent default tolerance
+        planning.coalition_message(4, "lift", [], True, traits=traits, strategy=0,
+                                   counts={}, required=required, provided=edge)
 
 
 def test_an_improvement_moves_robots_only_past_the_threshold():

@@ -1,22 +1,22 @@
 """From the team, the tasks and the strategy library to a plan: pure, no bus.
 
 A plan is the allocation in the fleet's words: which agent joins which task's coalition,
-under which strategy, with what each coalition is required and given (the one rule for
-"met", `coalition_fleet.allocation.requirements`).  `plan` makes one in a single call;
-the coordinator uses the pieces (`context`, `fill`, `settle`) to publish the best
-allocation found within its planning budget first and a proven one later
+under which strategy, with what each coalition is required and given and what it is short
+of (the one rule for "met", `coalition_fleet.allocation.requirements`).  `plan` makes one
+in a single call; the coordinator uses the pieces (`context`, `fill`, `settle`) to publish
+the best allocation found within its planning budget first and a proven one later
 (docs/protocol.md, "Anytime plans").
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from coalition_fleet.allocation.model import StrategyLibrary, Team
-from coalition_fleet.allocation.requirements import met, tolerance
+from coalition_fleet.allocation.requirements import met, shortfall, tolerance
 from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent, allocate
 from coalition_fleet.coordinator.assign import assign_agents
 from coalition_fleet.coordinator.membership import Registry
@@ -89,6 +89,35 @@ def empty(number: int, reason: str, ctx: Context) -> tuple[dict[str, str], dict]
                 "explanation": {"summary": "no agents" if not ctx.agents else "no tasks"}}
 
 
+def coalition_message(number: int, task: str, members: Sequence[str], relaxed: bool, *,
+                      traits: Sequence[str] = (), strategy: int | None = None,
+                      counts: Mapping[str, int] | None = None,
+                      required: np.ndarray | None = None, provided: np.ndarray | None = None,
+                      tol: float | None = None) -> dict:
+    """One task's coalition/1 message under plan `number`.
+
+    Without a `strategy` the task has no coalition (nothing could be allocated).  With one,
+    `required` and `provided` are per trait (in the order of `traits`) and `tol` is the
+    plan's tolerance (`requirements.tolerance` of its problem), asked for rather than
+    defaulted so that no caller judges by another.  The message carries `met` and each
+    trait's `shortfall` by the one rule (`requirements.met`, `.shortfall`) so that its
+    readers (the demo, the console) need no rule of their own: copies with their own
+    tolerances disagreed with the plan at the tolerance's edge.
+    """
+    if strategy is None:
+        return {"schema": "coalition/1", "plan": number, "task": task, "strategy": None,
+                "members": list(members), "relaxed": bool(relaxed)}
+    if required is None or provided is None or tol is None:
+        raise ValueError("a coalition under a strategy needs required, provided and tol")
+    req, got = np.asarray(required, float), np.asarray(provided, float)
+    return {"schema": "coalition/1", "plan": number, "task": task, "strategy": int(strategy),
+            "members": list(members), "counts": dict(counts or {}),
+            "required": dict(zip(traits, map(float, req))),
+            "provided": dict(zip(traits, map(float, got))),
+            "shortfall": dict(zip(traits, map(float, shortfall(got, req, tol)))),
+            "relaxed": bool(relaxed), "met": met(got, req, tol)}
+
+
 def fill(number: int, reason: str, ctx: Context, a: Allocation | Incumbent,
          status: str) -> tuple[dict[str, str], dict]:
     """(agent → task, plan/1 message) for allocation `a`.
@@ -105,18 +134,13 @@ def fill(number: int, reason: str, ctx: Context, a: Allocation | Incumbent,
     for m, t in enumerate(tasks):
         members = sorted(x for x, task in after.items() if task == t.name)
         if a.X is None:
-            coalitions.append({"schema": "coalition/1", "plan": number, "task": t.name,
-                               "strategy": None, "members": [], "relaxed": a.relaxed})
+            coalitions.append(coalition_message(number, t.name, [], a.relaxed))
             continue
         r = int(a.strategy[m])
-        req, got = Y[m][r], a.X[m] @ team.Q
-        coalitions.append({
-            "schema": "coalition/1", "plan": number, "task": t.name, "strategy": r,
-            "members": members,
-            "counts": {s: int(c) for s, c in zip(team.species, a.X[m]) if c},
-            "required": dict(zip(ctx.traits, map(float, req))),
-            "provided": dict(zip(ctx.traits, map(float, got))),
-            "relaxed": bool(a.relaxed), "met": met(got, req, tol)})
+        coalitions.append(coalition_message(
+            number, t.name, members, a.relaxed, traits=ctx.traits, strategy=r,
+            counts={s: int(c) for s, c in zip(team.species, a.X[m]) if c},
+            required=Y[m][r], provided=a.X[m] @ team.Q, tol=tol))
     final = isinstance(a, Allocation)
     msg = {"schema": "plan/1", "plan": number, "reason": reason[:2000], "status": status,
            "relaxed": bool(a.relaxed), "objective": a.objective,
