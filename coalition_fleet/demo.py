@@ -258,9 +258,8 @@ class Story:
         if not unmet or not why or why == "explanation follows":
             return False
         parts = []
-        for co in unmet:
-            short = {t: co["required"][t] - co["provided"].get(t, 0.0) for t in co["required"]
-                     if co["provided"].get(t, 0.0) + 1e-9 < co["required"][t]}
+        for co in unmet:  # the plan's own shortfall: the demo judges "met" by no rule of its own
+            short = {t: v for t, v in co.get("shortfall", {}).items() if v > 0}
             parts.append(f"{co['task']} short of " + ", ".join(f"{t} by {v:g}"
                                                                for t, v in short.items()))
         step.detail = f"plan {msg['plan']} relaxed without {without}: " \

@@ -108,9 +108,14 @@ function renderTasks(s) {
       const bars = el("div", { class: "bars" });
       for (const t of Object.keys(c.required)) {
         const req = c.required[t], got = (c.provided || {})[t] || 0;
+        // short by the plan's own rule: its shortfall, never a tolerance of the page's (a copy
+        // disagreed with the plan at the edge); a coordinator too old to send one: short only
+        // where the coalition is not met and the trait is below its requirement
+        const short = c.shortfall ? (c.shortfall[t] || 0) > 0 : !c.met && got < req;
         const top = Math.max(req, got, 1e-9);
-        const bar = el("div", { class: "bar", title: `${t}: required ${fmt(req)}, provided ${fmt(got)}` });
-        const p = el("div", { class: "provided" + (got + 1e-9 < req ? " short" : "") });
+        const bar = el("div", { class: "bar", "data-trait": t,
+          title: `${t}: required ${fmt(req)}, provided ${fmt(got)}` });
+        const p = el("div", { class: "provided" + (short ? " short" : "") });
         p.style.width = `${(100 * got) / top}%`;
         const r = el("div", { class: "required" });
         r.style.left = `calc(${(100 * req) / top}% - 1px)`;

@@ -227,6 +227,71 @@ def test_the_console_takes_a_robot_s_identity_from_its_key(tmp_path):
         assert not [a for a in console.agents if a.startswith("ghost")]
 
 
+@pytest.mark.slow
+def test_the_page_draws_short_exactly_what_the_plan_s_coalition_says_is_short(browser):
+    """At the tolerance's edge the page and the plan agree (issue 33, item 4).  One robot
+    provides payload tol/2 below its requirement (met), coverage 2·tol below (short) and
+    speed above it.  The page had its own 1e-9 and drew payload short while the plan said it
+    was met; now a bar is short exactly when the coalition/1 on the bus has a shortfall."""
+    import numpy as np
+    from coalition_agent import FleetAgent
+
+    from coalition_fleet.allocation.model import StrategyLibrary, TaskStrategies
+    from coalition_fleet.allocation.requirements import FEAS_TOL, tolerance
+    from coalition_fleet.fleets import TaskSpec
+    from coalition_fleet.protocol import Keys, decode
+
+    traits = ("payload", "coverage", "speed")
+    given = {"payload": 10.0, "coverage": 10.0, "speed": 1.0}
+    edge = FEAS_TOL * 10.0  # the tolerance, to a hair: the problem's unit is about 10
+    needs = np.array([[10.0 + edge / 2, 10.0 + 2 * edge, 0.5]])
+    tol = tolerance(np.array([list(given.values())]), [needs])
+    assert needs[0, 0] - 10.0 < tol < needs[0, 1] - 10.0  # one within, one beyond
+    assert 10.0 + 1e-9 < needs[0, 0]  # where the page's own rule drew payload short
+    library = StrategyLibrary(traits, (TaskStrategies("lift", needs),))
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys("edge")
+    seen: list[dict] = []
+    with Coordinator("edge", [TaskSpec("lift")], library, router_config([ep]),
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c, \
+            zenoh.open(client_config([ep])) as watch, zenoh.open(client_config([ep])) as probe:
+        watch.declare_subscriber(keys.task("lift"), lambda sample: seen.append(
+            decode(sample.payload.to_bytes(), "coalition/1")))
+        assert subscribed(probe, keys.task("lift"))  # the router has watch's subscription
+        with Console("edge", [ep]) as console:
+            assert subscribed(probe, keys.plan)  # and the console's, before any plan
+            with FleetAgent("edge", "g1", "ground", given, connect=[ep],
+                            advertise_every_s=0):
+                def final() -> dict | None:
+                    msg = c.plan.message or {}
+                    if msg.get("improving") or msg.get("team") != {"ground": 1}:
+                        return None
+                    return next((m for m in seen if m["plan"] == msg["plan"]), None)
+                assert wait(lambda: final() is not None, 20)
+                sent = final()
+                page = browser.new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(console.url)
+                page.wait_for_function(f"() => document.querySelector('#plan').textContent"
+                                       f".includes('plan {sent['plan']}')", timeout=10_000)
+                card = page.locator('#tasks [data-task="lift"]')
+                card.locator(".bar").nth(len(traits) - 1).wait_for(timeout=10_000)
+                drawn = {t: card.locator(f'.bar[data-trait="{t}"] .provided.short').count() == 1
+                         for t in traits}
+                colour = {t: card.locator(f'.bar[data-trait="{t}"] .provided').evaluate(
+                    "e => getComputedStyle(e).backgroundColor") for t in traits}
+                page.close()
+    assert sent["members"] == ["g1"] and sent["relaxed"] and not sent["met"]
+    assert sent["provided"] == given and sent["shortfall"]["payload"] == 0.0
+    assert sent["shortfall"]["coverage"] == needs[0, 1] - 10.0 > tol
+    assert drawn == {t: sent["shortfall"][t] > 0 for t in traits}
+    assert drawn == {"payload": False, "coverage": True, "speed": False}
+    assert colour["coverage"] != colour["payload"] == colour["speed"]  # drawn, not just named
+    assert errors == []
+
+
 def test_deltas_rebuild_every_snapshot_whatever_changes():
     """diff/apply over 400 random steps: rows moved, added, dropped, shrunk; the timeline
     growing past its cut; top-level values changing; through JSON, as a page gets them."""

@@ -15,6 +15,9 @@ Where the paper's formulas leave a choice, we take:
   requirements undefined.)
 - RU(x_m) = x_mᵀ1 / Nᵀ1 (eq. util); a team's RU is the sum over its tasks.
 - SR = successes / runs × 100 (eq. taskperf).
+- "Requirements met" (`meets`) is the plans' rule, `coalition_fleet.allocation.requirements`:
+  met within FEAS_TOL times the problem's unit, so that the paper and a plan never disagree
+  about the same coalition.
 
 A strategy of all zeros is normalised by 1 instead of 0 (its error is then absolute).
 """
@@ -24,6 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from coalition_fleet.allocation.requirements import met, tolerance
 
 
 def _norms(Ym: np.ndarray) -> np.ndarray:
@@ -53,12 +58,17 @@ def utilisation(x: np.ndarray, N: np.ndarray) -> float:
     return float(np.sum(x)) / total if total > 0 else 0.0
 
 
-def meets(x: np.ndarray, Q: np.ndarray, Ym: np.ndarray, tol: float = 1e-9) -> bool:
-    """True when Qᵀx meets every requirement of at least one strategy."""
+def meets(x: np.ndarray, Q: np.ndarray, Ym: np.ndarray, tol: float | None = None) -> bool:
+    """True when Qᵀx meets every requirement of at least one strategy, by the rule plans use
+    (`requirements.met`), so that a paper's "requirements met" and a plan's agree.
+
+    `tol` is the problem's tolerance (`requirements.tolerance` of Q and every task's
+    strategies, as `score_tasks` passes it); alone, a task is its own problem."""
     y = np.asarray(x, float) @ np.asarray(Q, float)
     Ym = np.atleast_2d(np.asarray(Ym, float))
-    scale = max(1.0, float(np.abs(Ym).max(initial=0.0)))
-    return bool((y >= Ym - tol * scale).all(axis=1).any())
+    if tol is None:
+        tol = tolerance(np.asarray(Q, float), [Ym])
+    return any(met(y, row, tol) for row in Ym)
 
 
 def success_rate(successes: int, runs: int) -> float:
@@ -80,5 +90,6 @@ def score_tasks(X: np.ndarray, Q: np.ndarray, N: np.ndarray,
     X = np.asarray(X)
     if X.shape != (len(Y), len(N)):
         raise ValueError(f"assignment has shape {X.shape}, expected {(len(Y), len(N))}")
+    tol = tolerance(np.asarray(Q, float), [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y])
     return [TaskScores(min_mismatch(X[m], Q, Y[m]), exact_mismatch(X[m], Q, Y[m]),
-                       utilisation(X[m], N), meets(X[m], Q, Y[m])) for m in range(len(Y))]
+                       utilisation(X[m], N), meets(X[m], Q, Y[m], tol)) for m in range(len(Y))]
