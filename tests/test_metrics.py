@@ -50,6 +50,27 @@ def test_utilisation_success_and_meets():
     assert not meets([2, 2], Q, np.array([[3.0, 4.0]]))
 
 
+def test_met_in_the_paper_is_met_in_a_plan_at_the_tolerance_s_edge():
+    """The paper's "requirements met" is the plans' rule (requirements.met within the
+    problem's tolerance: FEAS_TOL times its largest trait or requirement, here species b's
+    1000), not a scale of the task's own (its 10 gave 1e-8, and the coalition a tol/2 short
+    counted as unmet in the paper while its plan said met)."""
+    from coalition_fleet.allocation.requirements import met, tolerance
+
+    Qb = np.array([[1.0, 0.0], [0.0, 1000.0]])
+    tol = tolerance(Qb, [np.array([[10.0, 0.0]]), np.array([[0.0, 1000.0]])])
+    assert tol == pytest.approx(1e-6)
+    Y = [np.array([[10.0 + tol / 2, 0.0]]), np.array([[10.0 + 2 * tol, 0.0]]),
+         np.array([[0.0, 1000.0]])]
+    X = np.array([[10, 0], [10, 0], [0, 1]])
+    scores = score_tasks(X, Qb, [30, 1], Y)
+    tol = tolerance(Qb, Y)
+    assert [s.met for s in scores] == [met(X[m] @ Qb, Y[m][0], tol) for m in range(3)] == \
+        [True, False, True]
+    # alone, a task is its own problem, whose unit is the team's 1000 all the same
+    assert meets(X[0], Qb, Y[0]) and not meets(X[1], Qb, Y[1])
+
+
 def test_score_tasks_checks_the_shape():
     s = score_tasks(np.array([[3, 2], [0, 0]]), Q, [4, 4], [np.array([[3.0, 4.0]])] * 2)
     assert s[0].met and s[0].e_min == 0.0 and s[0].ru == pytest.approx(5 / 8)
