@@ -33,6 +33,7 @@ which runs this against two trees (COALITION_TREE, see there) and compares.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import multiprocessing as mp
 import socket
@@ -144,70 +145,100 @@ def worker(port: int, ids: list[str], conn) -> None:
             return
 
 
+def watch(port: int, conn) -> None:
+    """The watcher, a process of its own (so that what it times is the bus, not its turn at
+    the coordinator's interpreter lock): a plain subscriber to plan/1 and to the agents'
+    liveliness, a client of the coordinator's router.  It keeps when each plan arrived, its
+    number, who was in it (assigned or idle) and its assignments, and when each token's
+    DELETE arrived; msgpack only, no schema checks, so that it keeps up.  Answers `Watcher`'s
+    questions over a pipe."""
+    import msgpack
+    import zenoh
+    from coalition_agent import Keys, client_config
+
+    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    plans: list[tuple[float, int, frozenset[str], dict[str, str], float]] = []
+    deletes: dict[str, float] = {}
+    cv = threading.Condition()
+
+    def on_plan(sample) -> None:
+        at = time.monotonic()
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        with cv:
+            plans.append((at, msg["plan"], frozenset(msg["assignments"]) | frozenset(msg["idle"]),
+                          dict(msg["assignments"]), float(msg.get("solve_time_s") or 0.0)))
+            cv.notify_all()
+
+    def on_token(sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            deletes[str(sample.key_expr).split("/")[4]] = time.monotonic()
+
+    def first(since: int, aid: str, present: bool):
+        return next((p for p in plans[since:] if (aid in p[2]) == present), None)
+
+    keys = Keys("bench")
+    subs = [session.declare_subscriber(keys.plan, on_plan),
+            session.liveliness().declare_subscriber(keys.agents("alive"), on_token)]
+    conn.send(("up", imported()))
+    while True:
+        cmd, arg = conn.recv()
+        if cmd == "first":  # the first plan from index `since` on with (or without) `aid`
+            since, aid, present, timeout = arg
+            with cv:  # wait_for returns the predicate's last value: the plan, or None
+                conn.send(cv.wait_for(functools.partial(first, since, aid, present), timeout))
+        elif cmd == "seen":
+            with cv:
+                conn.send(len(plans))
+        elif cmd == "latest":
+            with cv:
+                conn.send(plans[-1] if plans else None)
+        elif cmd == "tasks":  # each (plan, agent)'s task in that plan; None if idle or unseen
+            with cv:
+                by_number = {p[1]: p[3] for p in plans}
+                conn.send([by_number.get(n, {}).get(a) for n, a in arg])
+        elif cmd == "delete":
+            conn.send(deletes.get(arg))
+        elif cmd == "stop":
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+            conn.send("bye")
+            return
+
+
 class Watcher:
-    """A plain subscriber to plan/1 and to the agents' liveliness, on its own session (a
-    client of the coordinator's router): when each plan arrived, its number, who was in it
-    (assigned or idle) and the assignments; when each token's DELETE arrived.  msgpack
-    only, no schema checks, so that what it times is the bus, not our checks."""
+    """The watcher process (`watch`), and its answers; a plan is (arrived at, number, who
+    is in it, assignments, solve time in seconds)."""
 
     def __init__(self, port: int) -> None:
-        import msgpack
-        import zenoh
-        from coalition_agent import Keys
+        self.pipe, theirs = mp.get_context("spawn").Pipe()
+        mp.get_context("spawn").Process(target=watch, args=(port, theirs), daemon=True).start()
+        up, self.files = self.pipe.recv()
 
-        self.session = zenoh.open(_client(port))
-        self.plans: list[tuple[float, int, frozenset[str], dict[str, str], float]] = []
-        self.deletes: dict[str, float] = {}
-        self._cv = threading.Condition()
-
-        def on_plan(sample) -> None:
-            at = time.monotonic()
-            msg = msgpack.unpackb(sample.payload.to_bytes())
-            with self._cv:
-                self.plans.append((at, msg["plan"], frozenset(msg["assignments"])
-                                   | frozenset(msg["idle"]), dict(msg["assignments"]),
-                                   float(msg.get("solve_time_s") or 0.0)))
-                self._cv.notify_all()
-
-        def on_token(sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self.deletes[str(sample.key_expr).split("/")[4]] = time.monotonic()
-
-        keys = Keys("bench")
-        self._subs = [self.session.declare_subscriber(keys.plan, on_plan),
-                      self.session.liveliness().declare_subscriber(keys.agents("alive"),
-                                                                   on_token)]
+    def ask(self, cmd: str, arg=None):
+        self.pipe.send((cmd, arg))
+        return self.pipe.recv()
 
     def latest(self):
-        with self._cv:
-            return self.plans[-1] if self.plans else None
+        return self.ask("latest")
 
     def seen(self) -> int:
-        with self._cv:
-            return len(self.plans)
+        return self.ask("seen")
 
-    def first(self, since: int, pred, timeout: float):
-        """The first plan from index `since` on for which `pred(plan)`, waiting up to
-        `timeout` seconds for it; None if none came."""
-        found = []
+    def first(self, since: int, aid: str, present: bool, timeout: float):
+        """The first plan from index `since` on that has `aid` (or not: present=False),
+        waiting up to `timeout` seconds for it; None if none came."""
+        return self.ask("first", (since, aid, present, timeout))
 
-        def done() -> bool:
-            found[:] = [p for p in self.plans[since:] if pred(p)][:1]
-            return bool(found)
+    def tasks(self, pairs: list[tuple[int, str]]) -> list[str | None]:
+        return self.ask("tasks", pairs)
 
-        with self._cv:
-            self._cv.wait_for(done, timeout)
-        return found[0] if found else None
-
-    def task(self, number: int, aid: str) -> str | None:
-        """`aid`'s task in plan `number` (None: idle, or a plan not seen)."""
-        with self._cv:
-            return next((p[3].get(aid) for p in self.plans if p[1] == number), None)
+    def deleted(self, aid: str) -> float | None:
+        """When `aid`'s token's DELETE arrived."""
+        return self.ask("delete", aid)
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self.session.close()
+        self.ask("stop")
 
 
 def pct(xs, p):
@@ -234,7 +265,7 @@ class Fleet:
         self.c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
                              router_config([f"tcp/127.0.0.1:{self.port}"]),
                              explain_alternatives=False).start()
-        self.watcher = Watcher(self.port)  # before any agent: it sees every plan
+        self.watcher = Watcher(self.port)  # up before any agent: it sees every plan
         species = list(TRAITS)
         self.ids = [f"{species[i % len(species)]}-{i}" for i in range(n_agents)]
         self.next_id = n_agents
@@ -247,6 +278,8 @@ class Fleet:
             self.pipes.append(a)
         self.imports = {"main": imported()}
         check(self.imports["main"], TREE, "main process")
+        check(self.watcher.files, TREE, "watcher")
+        self.imports["watcher"] = self.watcher.files
         for w, a in enumerate(self.pipes):
             up, files = a.recv()
             check(files, TREE, f"worker {w}")
@@ -330,7 +363,7 @@ def main(argv=None) -> int:
             victim_species = victim.rsplit("-", 1)[0]
             since = watcher.seen()
             t_drop = f.ask(f.owner.pop(victim), "drop", victim)
-            plan = watcher.first(since, lambda p, v=victim: v not in p[2], args.wait_s)
+            plan = watcher.first(since, victim, False, args.wait_s)
             if plan is None:
                 missed["loss_plan"] += 1
                 print(f"  no plan without {victim} within {args.wait_s:g} s", flush=True)
@@ -344,8 +377,9 @@ def main(argv=None) -> int:
                 deadline = time.monotonic() + args.wait_s
                 while True:  # every changed agent holds an assignment of plan n or later
                     got = f.arrivals(changed)
-                    if all(a in got and got[a][1] >= n and got[a][2] == watcher.task(got[a][1], a)
-                           for a in changed):
+                    held = [got.get(a, (0, -1, None)) for a in changed]
+                    if all(x[1] >= n for x in held) and [x[2] for x in held] == watcher.tasks(
+                            [(x[1], a) for a, x in zip(changed, held)]):
                         s["loss_assigned_ms"].append(
                             (max([got[a][0] for a in changed] or [t_plan]) - t_drop) * 1e3)
                         break
@@ -353,8 +387,9 @@ def main(argv=None) -> int:
                         missed["loss_assigned"] += 1
                         break
                     time.sleep(0.002)
-            if victim in watcher.deletes:
-                s["raw_liveliness_ms"].append((watcher.deletes[victim] - t_drop) * 1e3)
+            t_delete = watcher.deleted(victim)
+            if t_delete is not None:
+                s["raw_liveliness_ms"].append((t_delete - t_drop) * 1e3)
             if not f.settled(args.wait_s):
                 missed["settle"] += 1
             time.sleep(GAP_S)
@@ -370,7 +405,7 @@ def main(argv=None) -> int:
                 print(f"  {aid} got no assignment within {args.wait_s:g} s", flush=True)
             else:
                 s["join_assignment_ms"].append((t_first - t_start) * 1e3)
-                plan = watcher.first(since, lambda p, a=aid: a in p[2], args.wait_s)
+                plan = watcher.first(since, aid, True, args.wait_s)
                 if plan is not None:
                     s["join_plan_ms"].append((plan[0] - t_start) * 1e3)
             if not f.settled(args.wait_s):
@@ -469,12 +504,6 @@ def main(argv=None) -> int:
             "imports": f.imports, "load": load, "figures": figures, "better": better,
             "samples": s, "missed": missed}, indent=1))
     return 0
-
-
-def _client(port):
-    from coalition_agent import client_config
-
-    return client_config([f"tcp/127.0.0.1:{port}"])
 
 
 if __name__ == "__main__":
