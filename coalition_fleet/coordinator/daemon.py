@@ -280,7 +280,7 @@ class Coordinator:
                 item = ("event", ev.Tick())
             else:
                 try:
-                    item = self._inbox.get(timeout=None if due is None else due - now)
+                    item = self._inbox.get(timeout=None if due is None else max(0.0, due - now))
                     batch += 1
                 except queue.Empty:
                     continue
