@@ -15,7 +15,8 @@ about `--agents` agents, not in a fleet that shrinks as the losses add up.  Meas
    seen by the watcher: how soon the coordinator notices and replans.  Raw peer: the
    liveliness DELETE reaching the same watcher.
 2. Loss → new assignments: the same start, to when every agent whose task changed in that
-   plan holds its new one (as its `on_assignment` saw it); what a loss costs the fleet.
+   plan holds its new one (as its `on_assignment` saw it; the plan itself when none
+   changed): what a loss costs the fleet.
 3. Join → assignment: a new FleetAgent started (its session opened, its token and
    advertisement put), to its first assignment/1 received: how soon a robot can work.
    Also join → the first plan/1 with it.
@@ -301,7 +302,8 @@ class Fleet:
 
     def settled(self, timeout: float) -> bool:
         """Wait until every agent holds its task in the latest plan seen, the plan has them
-        all, and the coordinator has published what it holds (polled)."""
+        all, and it is the coordinator's current plan: the fleet at rest, before the next
+        loss or join (polled: nothing signals rest)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             plan = self.watcher.latest()
@@ -475,14 +477,17 @@ def main(argv=None) -> int:
     print(f"\na changed advertisement's full check: {full:.1f} µs (msgpack alone {bare:.1f} µs; "
           f"a raw Zenoh delivery here costs {1e6 / max(raw_rate, 1e-9):.1f} µs)")
     raw_sub.undeclare()
+    rejected = dict(c.rejections.counts)  # by reason: none expected from this benchmark
+    if rejected:
+        print(f"the coordinator rejected: {rejected}")
     f.close()
     load["after"] = uptime()
     print(f"load after: {load['after']}")
     if args.json:
         figures, better = {}, {}
 
-        def put(name: str, value: float, how: str) -> None:
-            figures[name], better[name] = value, how
+        def put(name: str, value: float, how: str) -> None:  # NaN (no samples): null
+            figures[name], better[name] = value if value == value else None, how
 
         for key in ("loss_plan", "loss_assigned", "join_assignment", "join_plan"):
             put(f"{key}_p50_ms", med(s[f"{key}_ms"]), "lower")
@@ -499,10 +504,12 @@ def main(argv=None) -> int:
         put("check_us", full, "lower")
         put("msgpack_us", bare, "control")
         put("converged_s", converged_s, "info")
+        put("rejected", sum(rejected.values()), "info")
         Path(args.json).write_text(json.dumps({
             "benchmark": "bus.py", "args": vars(args), "tree": describe(TREE),
             "imports": f.imports, "load": load, "figures": figures, "better": better,
-            "samples": s, "missed": missed}, indent=1))
+            "samples": s, "missed": missed,
+            "rejected": rejected}, indent=1))
     return 0
 
 

@@ -29,6 +29,12 @@ bring it to n (the coordinator admits at most 10,000).  Per fleet size it report
 - assignment fan-out: plan/1 seen, to the last of that plan's assignment/1 messages seen by
   the same raw subscriber.
 CLOCK_MONOTONIC is shared by the processes, so times taken in different processes compare.
+
+COALITION_TREE=/path/to/tree runs it against another source tree (benchmarks/trees.py runs
+two and compares): that tree's coalition_fleet and coalition_agent are imported here, in the
+crowds and in the router and coordinator processes, each of which says where it imported
+from and is checked; the harness (tests/support/crowd.py) stays this tree's.  `--json` has
+`figures` (`name@robots`) and `better` for the driver, beside the rows.
 """
 
 from __future__ import annotations
@@ -50,8 +56,11 @@ import threading
 import time
 from pathlib import Path
 
+from trees import check, describe, imported, use_tree
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # the harness (tests/support) is this tree's
+TREE = use_tree(ROOT)  # COALITION_TREE, first on the path: the code under test
 
 import msgpack  # noqa: E402
 import zenoh  # noqa: E402
@@ -67,6 +76,12 @@ FLEET = read_fleet(ROOT / "agents" / "fleets" / "robotarium.toml")
 SPECIES = {sp.name: sp.traits for sp in FLEET.species}
 _, LIBRARY, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
 TICK = os.sysconf("SC_CLK_TCK")
+# `python -m coalition_fleet.cli`, saying first where it imported from (fleet.py checks it)
+CLI = [sys.executable, "-c",
+       "import json, runpy, coalition_agent, coalition_fleet; "
+       "print('imports:', json.dumps({'coalition_fleet': coalition_fleet.__file__, "
+       "'coalition_agent': coalition_agent.__file__}), flush=True); "
+       "runpy.run_module('coalition_fleet.cli', run_name='__main__', alter_sys=True)"]
 
 
 def free_port() -> int:
@@ -189,7 +204,7 @@ class Crowds:
         self.procs = []
         for p in range(count):
             commands, replies = self.ctx.Queue(), self.ctx.Queue()
-            proc = self.ctx.Process(target=paced_crowd_process, daemon=True, args=(
+            proc = self.ctx.Process(target=crowd, daemon=True, args=(
                 routers[p % len(routers)], FLEET_NAME, SPECIES, f"c{p}", self.ids[p],
                 commands, replies, p))
             self.pipes.append((commands, replies))
@@ -240,24 +255,43 @@ class Crowds:
 
 
 def start(cmd: list[str], log: Path) -> subprocess.Popen:
+    """A subprocess logging to `log`, importing the tree under test: use_tree() put it
+    first on PYTHONPATH, and it is the working directory (first on the path of `-c`)."""
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                            env=dict(os.environ), cwd=TREE)
+
+
+def started(log: Path, who: str, imports: dict) -> None:
+    """Check that a process `start`ed with CLI imported the tree under test (its log's first
+    line, written before anything else it does); note it in `imports`."""
+    assert wait(lambda: log.read_text().startswith("imports:"), 60, 0.05), f"{who}: no imports"
+    files = json.loads(log.read_text().split("\n", 1)[0].split(" ", 1)[1])
+    check(files, TREE, who)
+    imports[who] = files
+
+
+def crowd(*args) -> None:
+    """`paced_crowd_process`, in a process that first says (and checks) where it imported
+    from: a crowd that imported another tree exits, and `Crowds.start` says so."""
+    check(imported(), TREE, f"crowd {args[-1]}")
+    paced_crowd_process(*args)
 
 
 def run_size(n: int, args, files: Path) -> dict:
     """One fleet size, from routers up to everything stopped; its figures."""
-    cli = [sys.executable, "-m", "coalition_fleet.cli"]
+    cli = CLI
     procs: list[subprocess.Popen] = []
     ports = [free_port() for _ in range(args.routers)]
     routers = [f"tcp/127.0.0.1:{p}" for p in ports]
     crowds = watcher = spy = None
-    out: dict = {"robots": n}
+    out: dict = {"robots": n, "imports": {}}
     try:
         for i, port in enumerate(ports):  # each router connects to those before it: a mesh
             procs.append(start(cli + ["router", "--listen", routers[i]]
                                + sum((["--connect", r] for r in routers[:i]), []),
                                files / f"router{i}-{n}.log"))
             assert listening(port), f"router {i} did not start"
+            started(files / f"router{i}-{n}.log", f"router {i}", out["imports"])
         cport = free_port()
         where = ["--listen", f"tcp/127.0.0.1:{cport}"] + sum((["--connect", r]
                                                                for r in routers), [])
@@ -275,6 +309,7 @@ def run_size(n: int, args, files: Path) -> dict:
         procs.append(coord)
         assert wait(lambda: "coordinator for fleet" in log.read_text(), 60, 0.1), \
             "the coordinator did not start"
+        started(log, "coordinator", out["imports"])
         rss0 = rss_mib(coord.pid)
         # the fleet reaches n with the joins below: the coordinator admits at most
         # MAX_AGENTS (10,000), so a bulk of n and n + joins would have refused every join
@@ -403,6 +438,33 @@ def summary(r: dict) -> dict:
     }
 
 
+LOWER = ("steady_cpu", "churn_cpu", "rss_mib", "rss_added_mib", "bulk_join_p50_ms",
+         "bulk_join_p95_ms", "bulk_all_assigned_s", "join_p50_ms", "join_p95_ms", "loss_p50_ms",
+         "loss_p95_ms", "fanout_p50_ms", "fanout_p95_ms")
+INFO = ("adverts_per_s", "joins", "losses", "fanout_assignments_p50")  # the load offered
+
+
+def flat(rows: list[dict], raw: list[dict]) -> tuple[dict, dict, dict]:
+    """(figures, better, samples) for benchmarks/trees.py: each row's figures as
+    `name@robots`, whether lower or higher is better (info: the load offered, not judged),
+    and the raw latencies (ms)."""
+    figures, better, samples = {}, {}, {}
+    for row, r in zip(rows, raw):
+        n = row["robots"]
+        figures[f"converged@{n}"], better[f"converged@{n}"] = int(row["converged"]), "higher"
+        for name in LOWER + INFO:
+            if isinstance(row.get(name), int | float):
+                figures[f"{name}@{n}"] = row[name]
+                better[f"{name}@{n}"] = "lower" if name in LOWER else "info"
+        if "missed" in row:
+            figures[f"missed@{n}"] = sum(map(sum, row["missed"].values()))
+            better[f"missed@{n}"] = "lower"
+        samples[str(n)] = {"join_ms": [1000 * x for x in r.get("join_s", [])],
+                           "loss_ms": [1000 * x for x in r.get("loss_s", [])],
+                           "fanout_ms": [1000 * x[2] for x in r.get("fanout", [])]}
+    return figures, better, samples
+
+
 def plot(rows: list[dict], path: str) -> None:
     import matplotlib
 
@@ -454,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     (files / "strategies.json").write_text(json.dumps(library_document(LIBRARY)))
     load = {"before": uptime()}
     print(f"load before: {load['before']}; logs in {files}", flush=True)
+    check(imported(), TREE, "main process")
     raw, rows = [], []
     for n in args.sizes:
         r = run_size(n, args, files)
@@ -463,8 +526,13 @@ def main(argv: list[str] | None = None) -> int:
     load["after"] = uptime()
     print(f"load after: {load['after']}", flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"load": load, "rows": rows, "raw": raw},
-                                              indent=1))
+        figures, better, samples = flat(rows, raw)
+        Path(args.json).write_text(json.dumps({
+            "benchmark": "fleet.py", "args": vars(args), "tree": describe(TREE),
+            "imports": {"main": imported(), **{f"{k}@{r['robots']}": v for r in raw
+                                               for k, v in r["imports"].items()}},
+            "load": load, "rows": rows, "raw": raw, "figures": figures, "better": better,
+            "samples": samples}, indent=1))
     if args.png:
         plot(rows, args.png)
     return 0 if all(r.get("converged") for r in rows) else 1

@@ -155,6 +155,11 @@ def run_one(label: str, k: int, tree: Path, command: list[str], logs: Path,
     except (OSError, ValueError) as exc:
         result["json"] = None
         result["error"] = f"no JSON from the run: {exc}"
+    else:  # the benchmark says which tree it imported: the one asked for, or no result
+        ran = (result["json"].get("tree") or {}).get("path")
+        if ran != str(tree):
+            result["error"] = f"the run imported {ran}, not {tree}"
+            result["json"] = None
     print(f"=== run {k + 1} ({label}) exited {rc} after {seconds:.0f} s", flush=True)
     return result
 
