@@ -4,8 +4,9 @@
         [--flood-s 3] [--wait-s 30] [--json OUT.json]
 
 Agents are FleetAgent sessions (Zenoh clients) hosted in `--workers` processes, connected to
-the coordinator's embedded router over loopback TCP.  A plain Zenoh subscriber in this
-process (its own session, msgpack only, no checks) watches plan/1 and the agents' liveliness.
+the coordinator's embedded router over loopback TCP; the coordinator runs in this process.
+A watcher, a plain Zenoh subscriber (msgpack only, no checks) in a process of its own so that
+it never waits for the coordinator's interpreter lock, sees plan/1 and the agents' liveliness.
 CLOCK_MONOTONIC is shared by the processes, so times taken in different processes compare.
 Into the converged fleet, losses and joins alternate: an assigned agent's session ends, then
 a new agent (its species, a new id) joins, so that every loss and every join happens at

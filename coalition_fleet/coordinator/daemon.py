@@ -31,6 +31,7 @@ from coalition_fleet.allocation.model import StrategyLibrary
 from coalition_fleet.coordinator import commands as cmd
 from coalition_fleet.coordinator import events as ev
 from coalition_fleet.coordinator import queries
+from coalition_fleet.coordinator.answers import Queryables
 from coalition_fleet.coordinator.candidacy import Candidacy
 from coalition_fleet.coordinator.config import CoordinatorConfig
 from coalition_fleet.coordinator.core import CoordinatorCore
@@ -44,7 +45,6 @@ from coalition_fleet.coordinator.workers import (
     Explainer,
     Landing,
     SolveWorker,
-    reply_json,
 )
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MavlinkBridge
@@ -87,7 +87,6 @@ class Coordinator:
         self._applied: dict[str, bytes] = {}  # agent → last accepted advertisement payload
         self._repeats, self._dropped = Tally(), Tally()
         self._searches: dict[int, AnytimeSolve] = {}
-        self._queryables: list = []
         self._lock = threading.Lock()  # guards what other threads read: plan, events
         self.plan = PlanRecord()
         self.events: list[tuple[float, str]] = []
@@ -111,6 +110,7 @@ class Coordinator:
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._inbox.put
         self.outbox = Outbox(self._publishing or s, k)
+        self.queryables = Queryables(s, k, put)
         applied, limit = self._applied, self.settings.max_queued
 
         def on_message(sample) -> None:
@@ -407,23 +407,12 @@ class Coordinator:
                 else:
                     self.candidacy.verify_later(name)
             case cmd.Lead():
-                self._lead()
+                self.queryables.declare()
             case cmd.StandBy(agents):
                 self._stand_by(agents)
 
-    def _lead(self) -> None:
-        s, k = self.session, self.keys
-
-        def on_query(leaf: str) -> Callable:
-            return lambda query: self._inbox.put(("query", leaf, query))
-
-        self._queryables = [s.declare_queryable(k.coordinator(leaf), on_query(leaf))
-                            for leaf in ("status", "plan", "tasks", "strategies", "solve")]
-
     def _stand_by(self, agents: tuple[str, ...]) -> None:
-        for q in self._queryables:
-            q.undeclare()
-        self._queryables = []
+        self.queryables.undeclare()
         for aid in agents:
             self.bridge.detach(aid, clear_first=False)  # one ground station per vehicle
         log.warning("fleet %s: another coordinator leads; standing by", self.keys.fleet)
@@ -439,24 +428,10 @@ class Coordinator:
         return out
 
     def _answer(self, leaf: str, query) -> None:
-        if leaf == "solve":  # slow: on the solve worker, which replies
-            if not self._solver.submit(query):
-                reason = "busy: the solve worker is full, try again later"
-                self._feed(ev.Rejected(str(query.key_expr), reason))
-                with query:
-                    query.reply_err(reason.encode())
-            return
-        f = self.core.fleet
-        answer = {"status": self._status, "plan": lambda: queries.plan(self.plan),
-                  "tasks": lambda: queries.task_set(list(f.tasks), f.finished),
-                  "strategies": lambda: queries.strategies(self.library)}[leaf]
-        with query:
-            try:
-                doc = answer()
-                if doc is None:
-                    query.reply_err(b"no plan yet")
-                else:
-                    reply_json(query, doc)
-            except zenoh.ZError as exc:  # the querier left, or we are closing
-                log.debug("reply to %s not sent: %s", leaf, exc)
-
+        f, key = self.core.fleet, str(query.key_expr)  # before the reply drops the query
+        refused = self.queryables.answer(
+            leaf, query, status=self._status, plan=queries.plan(self.plan),
+            task_set=lambda: queries.task_set(list(f.tasks), f.finished),
+            library=self.library, solver=self._solver)
+        if refused:
+            self._feed(ev.Rejected(key, refused))
