@@ -215,6 +215,7 @@ class Watcher:
     def __init__(self, port: int) -> None:
         self.pipe, theirs = mp.get_context("spawn").Pipe()
         mp.get_context("spawn").Process(target=watch, args=(port, theirs), daemon=True).start()
+        theirs.close()  # a watcher that dies is an EOFError here, not a hang
         up, self.files = self.pipe.recv()
 
     def ask(self, cmd: str, arg=None):
@@ -264,9 +265,12 @@ class Fleet:
         _, library, _, _ = parse_problem(load_json(ROOT / "examples" / "robotarium.json"))
         self.port = free_port()
         self.t0 = time.monotonic()
+        config = router_config([f"tcp/127.0.0.1:{self.port}"])
+        # a Zenoh router admits 1,000 sessions by default (transport/unicast/max_sessions):
+        # room for every agent, the joins, the watcher, and the floods' sessions
+        config.insert_json5("transport/unicast/max_sessions", str(2 * n_agents + 1000))
         self.c = Coordinator("bench", [TaskSpec(t) for t in library.task_names], library,
-                             router_config([f"tcp/127.0.0.1:{self.port}"]),
-                             explain_alternatives=False).start()
+                             config, explain_alternatives=False).start()
         self.watcher = Watcher(self.port)  # up before any agent: it sees every plan
         species = list(TRAITS)
         self.ids = [f"{species[i % len(species)]}-{i}" for i in range(n_agents)]
@@ -277,6 +281,7 @@ class Fleet:
             a, b = ctx.Pipe()
             ctx.Process(target=worker, args=(self.port, self.ids[w::n_workers], b),
                         daemon=True).start()
+            b.close()  # the child's end: a worker that dies is an EOFError here, not a hang
             self.pipes.append(a)
         self.imports = {"main": imported()}
         check(self.imports["main"], TREE, "main process")

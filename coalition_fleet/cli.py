@@ -239,8 +239,15 @@ def cmd_coordinator(args) -> int:
             grouping=args.grouping, mavlink_lost_after_s=args.mavlink_lost_after,
             planning_budget_s=args.planning_budget, improve_threshold=args.improve_threshold,
             settle_s=args.settle, settle_quiet_s=args.settle_quiet)
-    except ValueError as exc:
-        raise UserError(f"coordinator: {exc}") from None
+    except ValueError as exc:  # in the flags' words: "--planning-budget 0", not the field
+        flags = {"grouping": "--grouping", "mavlink_lost_after_s": "--mavlink-lost-after",
+                 "planning_budget_s": "--planning-budget",
+                 "improve_threshold": "--improve-threshold", "settle_s": "--settle",
+                 "settle_quiet_s": "--settle-quiet"}
+        text = str(exc)
+        for name, flag in sorted(flags.items(), key=lambda kv: -len(kv[0])):
+            text = text.replace(f"{name} = ", f"{flag} ").replace(name, flag)
+        raise UserError(text) from None
     with Coordinator(args.fleet, tasks, library, config, settings=settings,
                      species=species) as c:
         rec = None

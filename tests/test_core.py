@@ -291,3 +291,23 @@ def test_random_event_sequences_keep_the_plan_s_invariants(script):
     numbers = [p.record.number for p in d.plans]
     assert numbers == sorted(set(numbers))
     assert np.all(np.diff(numbers) > 0) if len(numbers) > 1 else True
+
+
+def test_the_configuration_is_checked_once_and_the_cli_takes_its_defaults_from_it():
+    import pytest
+
+    from coalition_fleet.cli import build_parser
+    from coalition_fleet.coordinator.config import CoordinatorConfig
+
+    with pytest.raises(ValueError, match="planning_budget_s = 0.0 is outside its range"):
+        CoordinatorConfig(planning_budget_s=0.0)
+    with pytest.raises(ValueError, match="settle_quiet_s"):
+        CoordinatorConfig(settle_s=1.0, settle_quiet_s=2.0)
+    with pytest.raises(ValueError, match="grouping"):
+        CoordinatorConfig(grouping="colour")
+    args = build_parser().parse_args(["coordinator", "--tasks", "t", "--strategies", "s"])
+    default = CoordinatorConfig()
+    assert (args.grouping, args.mavlink_lost_after, args.planning_budget,
+            args.improve_threshold, args.settle, args.settle_quiet) == (
+        default.grouping, default.mavlink_lost_after_s, default.planning_budget_s,
+        default.improve_threshold, default.settle_s, default.settle_quiet_s)
