@@ -66,9 +66,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def client(port: int):
+    """The configuration of every session the benchmark opens (agents, watcher, floods): the
+    SDK's client of the coordinator's router, with Zenoh's shared memory off.  With it on,
+    this machine took about 350 client sessions (4 processes of about 90) before the next
+    connect failed, so 1,000 agents could not start; and a fleet's robots are not on the
+    coordinator's host, so it is TCP they use.  A connect is retried for 30 s, not tried
+    once: while hundreds of agents join on a loaded machine, the router can be slow."""
+    from coalition_agent import client_config
+
+    config = client_config([f"tcp/127.0.0.1:{port}"])
+    config.insert_json5("transport/shared_memory/enabled", "false")
+    config.insert_json5("connect/timeout_ms", "30000")
+    return config
+
+
 def worker(port: int, ids: list[str], conn) -> None:
     """Host agents; obey commands from the benchmark over a pipe."""
     from coalition_agent import FleetAgent
+
+    config = client(port)
 
     arrivals: dict[str, tuple[float, int, str | None]] = {}  # latest: at, plan, task
     first: dict[str, float] = {}  # when each agent's first assignment arrived
@@ -86,11 +103,14 @@ def worker(port: int, ids: list[str], conn) -> None:
         got_first[aid] = threading.Event()
         species = aid.rsplit("-", 1)[0]
         agents[aid] = FleetAgent(
-            "bench", aid, species, TRAITS[species], connect=[f"tcp/127.0.0.1:{port}"],
+            "bench", aid, species, TRAITS[species], config=config,
             advertise_every_s=0, on_assignment=lambda msg, aid=aid: heard(aid, msg)).start()
 
-    for aid in ids:
+    t0 = time.monotonic()
+    for i, aid in enumerate(ids):
         start(aid)
+        if i % 100 == 99:
+            print(f"  {i + 1} agents up in {time.monotonic() - t0:.0f} s", flush=True)
     conn.send(("up", imported()))
     while True:
         cmd, arg = conn.recv()
@@ -110,8 +130,8 @@ def worker(port: int, ids: list[str], conn) -> None:
         elif cmd == "flood":  # re-advertise as fast as possible for arg seconds
             import msgpack
             import zenoh
-            from coalition_agent import Keys, client_config
-            s = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+            from coalition_agent import Keys
+            s = zenoh.open(client(port))
             keys = Keys("bench")
             # each agent's own advertisement, repeated on its key, as the agent itself would
             pubs = [(s.declare_publisher(keys.agent(a.id, "advertisement"),
@@ -128,8 +148,7 @@ def worker(port: int, ids: list[str], conn) -> None:
         elif cmd == "raw":  # the same payloads, put on a key only a counter listens to
             import msgpack
             import zenoh
-            from coalition_agent import client_config
-            s = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+            s = zenoh.open(client(port))
             pub = s.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
             payload = msgpack.packb({"schema": "advertisement/1", "id": ids[0],
                                      "species": "ground", "traits": TRAITS["ground"]})
@@ -156,9 +175,9 @@ def watch(port: int, conn) -> None:
     questions over a pipe."""
     import msgpack
     import zenoh
-    from coalition_agent import Keys, client_config
+    from coalition_agent import Keys
 
-    session = zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+    session = zenoh.open(client(port))
     plans: list[tuple[float, int, frozenset[str], dict[str, str], float]] = []
     deletes: dict[str, float] = {}
     cv = threading.Condition()
@@ -421,6 +440,7 @@ def main(argv=None) -> int:
             time.sleep(GAP_S)
 
     # ingestion
+    churn_rejected = dict(c.rejections.counts)
     seen0 = c.adverts_seen
     for p in f.pipes:
         p.send(("flood", args.flood_s))
@@ -485,7 +505,7 @@ def main(argv=None) -> int:
     raw_sub.undeclare()
     rejected = dict(c.rejections.counts)  # by reason: none expected from this benchmark
     if rejected:
-        print(f"the coordinator rejected: {rejected}")
+        print(f"the coordinator rejected: {rejected} ({churn_rejected} before the floods)")
     f.close()
     load["after"] = uptime()
     print(f"load after: {load['after']}")
