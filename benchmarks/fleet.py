@@ -262,10 +262,14 @@ def start(cmd: list[str], log: Path) -> subprocess.Popen:
 
 
 def started(log: Path, who: str, imports: dict) -> None:
-    """Check that a process `start`ed with CLI imported the tree under test (its log's first
-    line, written before anything else it does); note it in `imports`."""
-    assert wait(lambda: log.read_text().startswith("imports:"), 60, 0.05), f"{who}: no imports"
-    files = json.loads(log.read_text().split("\n", 1)[0].split(" ", 1)[1])
+    """Check that a process `start`ed with CLI imported the tree under test (the line it
+    writes before it does anything else); note it in `imports`."""
+    def line() -> str | None:
+        return next((x for x in log.read_text().splitlines() if x.startswith("imports: ")),
+                    None)
+
+    assert wait(lambda: line() is not None, 60, 0.05), f"{who}: no imports line in {log}"
+    files = json.loads(line().split(" ", 1)[1])
     check(files, TREE, who)
     imports[who] = files
 
