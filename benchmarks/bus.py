@@ -518,7 +518,9 @@ def main(argv=None) -> int:
         for key in ("loss_plan", "loss_assigned", "join_assignment", "join_plan"):
             put(f"{key}_p50_ms", med(s[f"{key}_ms"]), "lower")
             put(f"{key}_p95_ms", pct(s[f"{key}_ms"], 95), "lower")
-        put("solve_p50_ms", med(s["solve_ms"]), "lower")
+        # the plans' own solve_time_s: each tree defines it (the rewrite times a search from
+        # its Solve command to its result on the event thread), so it is shown, not judged
+        put("solve_p50_ms", med(s["solve_ms"]), "info")
         put("moved_p50", med(s["moved"]), "info")
         put("missed", sum(missed.values()), "lower")
         put("raw_liveliness_p50_ms", med(s["raw_liveliness_ms"]), "control")
