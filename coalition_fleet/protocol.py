@@ -12,45 +12,24 @@ from dataclasses import dataclass, field
 
 import msgpack
 from coalition_agent.keys import ROOT, Keys, check_name, message_type  # the SDK owns keys
+from coalition_agent.messages import MAX_FLEET_PAYLOAD, MAX_PAYLOAD, REGISTRY, Record
 
 from coalition_fleet.allocation.documents import one_line, validate
 
-MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
-# ... except the coordinator's fleet-wide messages, which grow with the fleet: a plan names
-# every robot, up to three times (10,000 robots, the most a coordinator admits, with ids of
-# 64 characters, the longest allowed, make at most about 2.1 MB)
-MAX_FLEET_PAYLOAD = 4 * 1024 * 1024
-FLEET_WIDE = frozenset({"plan/1", "explanation/1", "task_set/1"})
+MESSAGES = {t.tag: t.schema for t in REGISTRY.values()}  # tag → schema document kind
+FLEET_WIDE = frozenset(t.tag for t in REGISTRY.values() if t.fleet_wide)
+SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
+    t.tag: t.subject for t in REGISTRY.values() if t.subject is not None}
 MAX_CLASSES = 64  # classes of rejection reasons counted apart; the rest count as "other"
-MESSAGES = {  # schema tag → schema document kind
-    "advertisement/1": "advertisement",
-    "assignment/1": "assignment",
-    "ack/1": "ack",
-    "task_status/1": "task-status",
-    "coalition/1": "coalition",
-    "plan/1": "plan",
-    "explanation/1": "explanation",
-    "presence/1": "presence",  # written by the recorder from liveliness, never sent
-    "demonstration/1": "demonstration",
-    "task_set/1": "task-set",
-    "mission/1": "mission",
-    "refusal/1": "refusal",
-    "pose/1": "pose",
-}
 __all__ = ["ROOT", "Keys", "check_name", "message_type", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD",
-           "MESSAGES", "encode", "decode", "payload_limit", "check_subject", "Rejections"]
+           "MESSAGES", "REGISTRY", "encode", "decode", "payload_limit", "check_subject",
+           "Rejections", "Inbound", "Rejected", "Record"]
 
 
 def payload_limit(tag: str) -> int:
     """The largest payload of message type `tag` that peers accept (docs/limits.md)."""
-    return MAX_FLEET_PAYLOAD if tag in FLEET_WIDE else MAX_PAYLOAD
-
-
-SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
-    "advertisement/1": "id", "ack/1": "agent", "task_status/1": "agent",
-    "assignment/1": "agent", "mission/1": "agent", "refusal/1": "agent",
-    "pose/1": "agent",
-}
+    entry = REGISTRY.get(tag)
+    return entry.limit if entry is not None else MAX_PAYLOAD
 
 
 def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
@@ -67,9 +46,11 @@ def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
         raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
 
 
-def encode(message: dict) -> bytes:
-    """msgpack bytes of a message, validated first (a bug here is ours, not the peer's),
-    and never larger than its receivers accept."""
+def encode(message: dict | Record) -> bytes:
+    """msgpack bytes of a message (or a record's), validated first (a bug here is ours, not
+    the peer's), and never larger than its receivers accept."""
+    if isinstance(message, Record):
+        message = message.to_message()
     decode_checked(message)
     payload = msgpack.packb(message, use_bin_type=True)
     if len(payload) > payload_limit(message["schema"]):
@@ -153,3 +134,83 @@ class Rejections:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A message `Inbound.accept` refused, and counted already: why, in one line of our own
+    wording (its class, the words before the first quote, digit or colon, is what
+    `Rejections` counts), with what the key said about it."""
+
+    key: str
+    reason: str
+    tag: str | None = None  # the key's message type, if it has one
+    agent: str | None = None  # the agent the key names, if it names one
+
+
+class Inbound:
+    """The one way a message comes in off the bus: `accept(key, payload)` gives the typed
+    record (`coalition_agent.messages`), or a `Rejected` counted in `rejections`.
+
+    The checks, in order, each before any work the next one costs:
+
+    1. the key: this fleet's, of a message type (`keys.message_type`; a put on a liveliness
+       key is none), and for an agent's key the agent it names (`keys.agent_id`: a shard that
+       is not the id's names no agent);
+    2. the payload's size against the type's limit (`MessageType.limit`), unread;
+    3. msgpack, JSON-like content and the type's JSON Schema (`decode`);
+    4. identity: a message about one agent must name the key's agent (`MessageType.subject`),
+       since access control ties keys, not payloads, to credentials.
+
+    Pure and not thread-safe by itself: call it from one thread (a daemon's event thread),
+    or give the `lock` that guards `rejections` where other threads read them.  Deletes
+    (zenoh's DELETE samples) carry no message: callers skip them before.
+    """
+
+    def __init__(self, keys: Keys, rejections: Rejections | None = None, *,
+                 lock=None) -> None:
+        self.keys = keys
+        self.rejections = rejections if rejections is not None else Rejections()
+        self._lock = lock
+
+    def accept(self, key: str, payload: bytes) -> Record | Rejected:
+        """The record of `payload` put on `key`, or its rejection (counted)."""
+        key = str(key)
+        tag = message_type(key)
+        parts = key.split("/")
+        if tag is None or parts[1] != self.keys.fleet:
+            return self._reject(key, self._no_type(parts, key))
+        entry = REGISTRY[tag]
+        agent = self.keys.agent_id(key) if entry.per_agent else None
+        if entry.sender == "liveliness":
+            return self._reject(key, f"a put on a liveliness key: {key!r}", tag, agent)
+        if len(payload) > entry.limit:
+            return self._reject(key, f"payload of {len(payload)} bytes exceeds {entry.limit}",
+                                tag, agent)
+        try:
+            msg = decode(payload, tag)
+            if entry.subject is not None and msg.get(entry.subject) != agent:
+                raise ValueError(one_line(f"{tag} names {msg.get(entry.subject)!r}, not its "
+                                          f"key's agent {agent!r}"))
+            return entry.record.from_message(msg)
+        except ValueError as exc:  # msgpack's ExtraData is one too
+            return self._reject(key, one_line(str(exc)), tag, agent)
+
+    def _no_type(self, parts: list[str], key: str) -> str:
+        if len(parts) == 6 and parts[0] == ROOT and parts[1] == self.keys.fleet \
+                and parts[2] == "agent" and parts[5] in REGISTRY_AGENT_LEAVES:
+            return one_line(f"wrong shard: {key!r} is no agent's key in fleet "
+                            f"{self.keys.fleet!r}")
+        return one_line(f"no message type on key {key!r}")
+
+    def _reject(self, key: str, reason: str, tag: str | None = None,
+                agent: str | None = None) -> Rejected:
+        if self._lock is None:
+            self.rejections.add(key, reason)
+        else:
+            with self._lock:
+                self.rejections.add(key, reason)
+        return Rejected(key, reason, tag, agent)
+
+
+REGISTRY_AGENT_LEAVES = frozenset(t.leaf for t in REGISTRY.values() if t.per_agent)

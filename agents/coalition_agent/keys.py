@@ -17,6 +17,8 @@ import re
 import zlib
 from dataclasses import dataclass
 
+from .messages import LEAVES
+
 ROOT = "coalition"
 NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # fleet names and agent ids: one key segment
 SHARDS = 64
@@ -109,25 +111,23 @@ def relayout(key: str) -> str:
     return str(key)
 
 
-AGENT_LEAVES = {"advertisement": "advertisement/1", "assignment": "assignment/1", "ack": "ack/1",
-                "status": "task_status/1", "alive": "presence/1", "mission": "mission/1",
-                "refusal": "refusal/1", "pose": "pose/1"}
-FLEET_LEAVES = {"plan": "plan/1", "explanation": "explanation/1", "tasks": "task_set/1"}
+AGENT_LEAVES = dict(LEAVES["agent"])  # leaf → tag, derived from messages.REGISTRY
+FLEET_LEAVES = dict(LEAVES["fleet"])
+_SCOPED = {"task": 5, "operator": 4}  # scope → parts of its keys (`task/<task>/<leaf>`, ...)
 
 
 def message_type(key: str) -> str | None:
     """The message type a key carries (docs/protocol.md), or None for keys outside the
-    message layout (queryables, candidacy tokens).  The parser of the layout built above."""
+    message layout (queryables, candidacy tokens, a shard that is not the id's).  The parser
+    of the layout built above, by the leaves of `messages.REGISTRY`."""
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != ROOT:
         return None
     leaf = parts[-1]
     if len(parts) == 6 and parts[2] == "agent" and _sharded(parts[3], parts[4]):
         return AGENT_LEAVES.get(leaf)
-    if len(parts) == 5 and parts[2] == "task" and leaf == "coalition":
-        return "coalition/1"
     if len(parts) == 3:
         return FLEET_LEAVES.get(leaf)
-    if len(parts) == 4 and parts[2] == "operator" and leaf == "demonstration":
-        return "demonstration/1"
+    if _SCOPED.get(parts[2]) == len(parts):
+        return LEAVES[parts[2]].get(leaf)
     return None

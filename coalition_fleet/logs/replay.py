@@ -18,9 +18,10 @@ import zenoh
 from coalition_agent.keys import relayout
 
 from coalition_fleet.logs.reading import read
-from coalition_fleet.protocol import MESSAGES, encode
+from coalition_fleet.protocol import MESSAGES, REGISTRY, encode
 
-FLEET_SIDE = ("presence/1", "advertisement/1", "ack/1", "task_status/1", "demonstration/1")
+# what the fleet said that a coordinator plans from (`MessageType.replayed`)
+FLEET_SIDE = tuple(t.tag for t in REGISTRY.values() if t.replayed)
 
 
 class Replayer:
