@@ -19,7 +19,6 @@ import json
 import logging
 import math
 import os
-import queue
 import re
 import threading
 import time
@@ -28,12 +27,34 @@ from collections.abc import Callable, Sequence
 import msgpack
 import zenoh
 
+from .inbox import Closed, Empty, Inbox
 from .keys import Keys, check_name
+from .messages import (
+    REGISTRY,
+    Ack,
+    Advertisement,
+    Assignment,
+    Coalition,
+    Demonstration,
+    Explanation,
+    Mission,
+    Plan,
+    Pose,
+    Presence,
+    Record,
+    Refusal,
+    TaskSet,
+    TaskStatus,
+)
 
-__all__ = ["FleetAgent", "Keys", "client_config", "load_config"]
+__all__ = ["FleetAgent", "Keys", "client_config", "load_config", "Inbox", "Record",
+           "Advertisement", "Assignment", "Ack", "TaskStatus", "Refusal", "Pose", "Mission",
+           "Presence", "Coalition", "Plan", "Explanation", "TaskSet", "Demonstration"]
 log = logging.getLogger("coalition_agent")
 STATES = ("underway", "completed", "failed")
-MAX_REFUSAL_BYTES = 64 * 1024  # a refusal/1 is small; anything bigger is not read
+MAX_REFUSAL_BYTES = REGISTRY["refusal/1"].limit  # a refusal/1 is small; bigger is not read
+MAX_ASSIGNMENT_BYTES = REGISTRY["assignment/1"].limit
+MAX_INBOX = 10_000  # what arrived and what was asked for, waiting for the agent's thread
 POSE_PERIOD_S = 0.5  # poses leave at most twice a second; a faster caller's latest one wins
 
 
@@ -157,22 +178,24 @@ def assignment_problem(msg, agent_id: str, now_ns: int | None = None) -> str | N
 class FleetAgent:
     """One robot on the bus.
 
-    `on_assignment(assignment)` is called with each new assignment message, a dict with at
-    least "plan" and "task" (None when released).  `on_refusal(refusal)` is called when the
-    coordinator refuses this robot's advertisement (a refusal/1 message: "reason", and the
-    "traits" an advertisement must give); the last one is also in `refusal` (None once an
-    assignment arrives) and logged as a warning.  Both run on the agent's own thread, never
-    on Zenoh's: the Zenoh callbacks only put what arrives on a queue, so a slow callback
-    delays this robot's later messages but never the bus.  The same thread advertises every
-    `advertise_every_s` seconds.
+    `on_assignment(assignment)` is called with each new assignment, an `Assignment` record
+    (`coalition_agent.messages`: `.plan`, `.task`, None when released, …).
+    `on_refusal(refusal)` is called when the coordinator refuses this robot's advertisement
+    (a `Refusal`: `.reason`, and the `.traits` an advertisement must give); the last one is
+    also in `refusal` (None once an assignment arrives) and logged as a warning.  Records
+    still read as the dicts they were until 2026-12-25 (`a["task"]`), for one release.
+    Both run on the agent's own thread, never on Zenoh's: the Zenoh callbacks only put what
+    arrives on a bounded `Inbox` (MAX_INBOX; beyond it, dropped and counted in `dropped`),
+    so a slow callback delays this robot's later messages but never the bus.  The same
+    thread advertises every `advertise_every_s` seconds.
     """
 
     def __init__(self, fleet: str, agent_id: str, species: str, traits: dict[str, float], *,
                  connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
                  config: zenoh.Config | None = None,
                  mavlink: dict | None = None,
-                 on_assignment: Callable[[dict], None] | None = None,
-                 on_refusal: Callable[[dict], None] | None = None,
+                 on_assignment: Callable[[Assignment], None] | None = None,
+                 on_refusal: Callable[[Refusal], None] | None = None,
                  advertise_every_s: float = 2.0, auto_ack: bool = True) -> None:
         self.keys = Keys(fleet)
         self.id = check_name(agent_id, "agent id")
@@ -187,12 +210,12 @@ class FleetAgent:
         self._lock = threading.RLock()
         self._nonce = f"{os.getpid()}-{time.monotonic_ns()}"  # tells a restart from a repeat
         self._stop = threading.Event()
-        self._inbox: queue.Queue = queue.Queue()
+        self._inbox = Inbox(MAX_INBOX)
         self._thread: threading.Thread | None = None
         self._pose: dict | None = None  # the latest pose asked for, not yet sent
         self._pose_sent = -math.inf  # when the last pose left (monotonic)
-        self.assignment: dict | None = None
-        self.refusal: dict | None = None  # why the coordinator last refused us (module doc)
+        self.assignment: Assignment | None = None
+        self.refusal: Refusal | None = None  # why the coordinator last refused us (class doc)
         self.session: zenoh.Session | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -209,16 +232,17 @@ class FleetAgent:
         # a pose is soon outdated by the next: never worth blocking for
         self._pose_pub = s.declare_publisher(self.keys.agent(self.id, "pose"),
                                              congestion_control=zenoh.CongestionControl.DROP)
-        inbox = self._inbox
-        self._sub = s.declare_subscriber(self.keys.agent(self.id, "assignment"),
-                                         lambda sample: inbox.put(sample.payload.to_bytes()))
+        put = self._inbox.put  # the callbacks only enqueue (no Zenoh call inside them)
+        self._sub = s.declare_subscriber(
+            self.keys.agent(self.id, "assignment"),
+            lambda sample: put(("assignment", sample.payload.to_bytes())))
         self._refusals = s.declare_subscriber(
             self.keys.agent(self.id, "refusal"),
-            lambda sample: inbox.put(("refusal", sample.payload.to_bytes())))
+            lambda sample: put(("refusal", sample.payload.to_bytes())))
         # a coordinator (re)starting or taking over hears from us at once, not in 2 s
         self._coordinators = s.liveliness().declare_subscriber(
             self.keys.coordinator("alive"),
-            lambda sample: inbox.put(None) if sample.kind == zenoh.SampleKind.PUT else None)
+            lambda sample: put(("advertise",)) if sample.kind == zenoh.SampleKind.PUT else None)
         self.advertise()
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"agent-{self.id}")
         self._thread.start()
@@ -226,12 +250,17 @@ class FleetAgent:
 
     def close(self) -> None:
         self._stop.set()
-        self._inbox.put(b"")
+        self._inbox.close()  # the thread does what was queued, then ends
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5)
         if self.session is not None:
             self.session.close()  # undeclares the token: the coordinator sees us leave
             self.session = None
+
+    @property
+    def dropped(self) -> int:
+        """What arrived (or was asked for) while the agent's inbox was full, and was lost."""
+        return self._inbox.dropped
 
     def __enter__(self) -> FleetAgent:
         return self.start()
@@ -251,22 +280,22 @@ class FleetAgent:
             try:
                 item = self._inbox.get(timeout=None if wake is None
                                        else max(0.0, wake - time.monotonic()))
-            except queue.Empty:
-                item = "tick"
-            if item == b"" and self._stop.is_set():  # close(): everything before is done
+            except Empty:
+                item = ("tick",)
+            except Closed:  # close(): everything before is done
                 return
             try:
                 now = time.monotonic()
-                if item == "tick" and due is not None and now >= due:
-                    item, due = None, now + every  # time to advertise
+                if item[0] == "tick" and due is not None and now >= due:
+                    item, due = ("advertise",), now + every  # time to advertise
                 if self._pose is not None and now >= self._pose_sent + POSE_PERIOD_S:
                     self._send_pose(now)
-                if item is None:
+                if item[0] == "advertise":
                     self._advertise_now()
-                elif isinstance(item, tuple):
+                elif item[0] == "refusal":
                     self._refused(item[1])
-                elif isinstance(item, bytes) and item:
-                    self._assigned(item)
+                elif item[0] == "assignment":
+                    self._assigned(item[1])
             except zenoh.ZError:  # the session closed under us: we are stopping
                 return
             except Exception:  # no message may stop this thread
@@ -282,8 +311,9 @@ class FleetAgent:
 
     def advertise(self) -> None:
         """Advertise now (on the agent's thread, which sends every advertisement, so they
-        leave in the order they were asked for and never an older one last)."""
-        self._inbox.put(None)
+        leave in the order they were asked for and never an older one last; with the inbox
+        full, the periodic advertisement is the next)."""
+        self._inbox.put(("advertise",))
 
     def advertisement(self) -> dict:
         """The advertisement/1 message this agent sends now (traits, what it holds)."""
@@ -358,7 +388,7 @@ class FleetAgent:
             first = self._pose is None
             self._pose = msg
         if first:
-            self._inbox.put("tick")  # the agent's thread sends it, now or when due
+            self._inbox.put(("tick",))  # the agent's thread sends it, now or when due
 
     def _send_pose(self, now: float) -> None:
         with self._lock:
@@ -368,11 +398,20 @@ class FleetAgent:
             self._put(self._pose_pub, msg)
 
     def _assigned(self, payload: bytes) -> None:
+        if len(payload) > MAX_ASSIGNMENT_BYTES:
+            log.warning("agent %s: assignment ignored: over %d bytes", self.id,
+                        MAX_ASSIGNMENT_BYTES)
+            return
         try:
             msg = msgpack.unpackb(payload, raw=False)
         except Exception:
             return
         why = assignment_problem(msg, self.id)
+        if why is None:
+            try:
+                msg = Assignment.from_message(msg)
+            except ValueError as exc:
+                why = str(exc)
         if why is not None:
             log.warning("agent %s: assignment ignored: %s", self.id, why)
             return
@@ -400,8 +439,11 @@ class FleetAgent:
             msg = msgpack.unpackb(payload, raw=False)
         except Exception:
             return
-        if not (isinstance(msg, dict) and msg.get("schema") == "refusal/1"
-                and msg.get("agent") == self.id and isinstance(msg.get("reason"), str)):
+        try:
+            msg = Refusal.from_message(msg)
+        except ValueError:
+            msg = None
+        if msg is None or msg.agent != self.id:
             log.warning("agent %s: malformed refusal ignored", self.id)
             return
         self.refusal = msg

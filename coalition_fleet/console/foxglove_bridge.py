@@ -12,19 +12,19 @@ live fleet there too, with the same channels the recorder writes (docs/console.m
   `/fleet/<fleet>/task/<name>/location`, which Foxglove's Map panel draws.
 
 A Zenoh client (no router of its own).  The Zenoh callbacks only copy what arrived onto a
-bounded queue; the bridge's own thread decodes, checks (identity from the key, the payload
-against its schema: `protocol.decode` and `check_subject`), and logs to the server, so a slow
-check never holds up Zenoh.  Bad messages are counted as rejections and never sent.  The live
-protocol keeps nothing for late subscribers, so when a client subscribes to a channel the
-last message of that channel is sent again: a Map panel opened after the task set was
-published still shows the task sites.  Module name: `foxglove` itself is the SDK's.
+bounded inbox (`coalition_agent.inbox`); the bridge's own thread decodes and checks it
+(`protocol.Inbound`: identity from the key, the payload against its schema) and logs to the
+server, so a slow check never holds up Zenoh.  Bad messages are counted as rejections and
+never sent.  The live protocol keeps nothing for late subscribers, so when a client
+subscribes to a channel the last message of that channel is sent again: a Map panel opened
+after the task set was published still shows the task sites.  Module name: `foxglove`
+itself is the SDK's.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -34,13 +34,13 @@ import foxglove
 import msgpack
 import zenoh
 from coalition_agent import client_config
-from coalition_agent.keys import message_type
+from coalition_agent.inbox import Closed, Inbox
 from foxglove.websocket import ServerListener
 
 from coalition_fleet import location_fix
 from coalition_fleet.allocation.documents import bundled
 from coalition_fleet.location_fix import Located
-from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, decode
+from coalition_fleet.protocol import MESSAGES, Inbound, Keys, Record, Rejected, Rejections
 
 log = logging.getLogger("coalition_fleet.console.foxglove_bridge")
 DEFAULT_PORT = 8766  # beside the operator console's 8765 (Foxglove's own default is 8765)
@@ -91,11 +91,11 @@ class FoxgloveBridge:
         self.host, self.port = host, port
         self.rejections = Rejections()
         self.counts = BridgeCounts()
-        self._inbox: queue.Queue = queue.Queue(MAX_QUEUED)
-        self._dropping = threading.Lock()  # the drop count is kept by several threads
+        self.inbound = Inbound(self.keys, self.rejections)  # used by the bridge's thread only
+        self._inbox = Inbox(MAX_QUEUED)  # full: dropped and counted (counts.dropped)
         self._channels: dict[str, _Channel] = {}  # topic → channel
         self._by_id: dict[int, str] = {}  # channel id → topic
-        self._seen: dict[str, tuple[bytes, bytes, dict]] = {}  # key → (payload, JSON, message)
+        self._seen: dict[str, tuple[bytes, bytes, Record]] = {}  # key → (payload, JSON, record)
         self._sites: set[str] = set()  # the task-site topics of the last task set
         self._schemas: dict[str, bytes] = {}  # kind → bundled schema, encoded once
         self._context = foxglove.Context()  # our own: nothing else logs to this server
@@ -166,7 +166,7 @@ class FoxgloveBridge:
             self._asking = None
         self.session = None
         if self._thread is not None:
-            self._inbox.put(None)  # after what is queued
+            self._inbox.close()  # after what is queued
             self._thread.join(timeout=30)
             self._thread = None
         if self.server is not None:
@@ -181,16 +181,17 @@ class FoxgloveBridge:
 
     # ------------------------------------------------------------------ the callbacks' side
     def _offer(self, item: tuple) -> None:
-        """Enqueue, never block a Zenoh or SDK thread: a full queue drops and counts."""
-        try:
-            self._inbox.put_nowait(item)
-        except queue.Full:
-            with self._dropping:
-                self.counts.dropped += 1
+        """Enqueue, never block a Zenoh or SDK thread: a full inbox drops and counts."""
+        if not self._inbox.put(item) and not self._inbox.closed:
+            self.counts.dropped = self._inbox.dropped
 
     # ------------------------------------------------------------------ the bridge's thread
     def _run(self) -> None:
-        while (item := self._inbox.get()) is not None:
+        while True:
+            try:
+                item = self._inbox.get()
+            except Closed:
+                return
             try:
                 if item[0] == "sample":
                     self._on_sample(*item[1:])
@@ -205,20 +206,17 @@ class FoxgloveBridge:
                 self.rejections.add(str(item[1]), f"internal error ({type(exc).__name__})")
 
     def _on_sample(self, key: str, payload: bytes, put: bool, at_ns: int) -> None:
-        tag = message_type(key)
-        if tag is None or tag == "presence/1" or tag not in MESSAGES or not put:
-            return  # queryables, candidacy tokens, deletes: not messages
+        if not put:
+            return  # deletes: not messages
         seen = self._seen.get(key)
         if seen is not None and seen[0] == payload:  # a repeat: checked and encoded before
             data, msg = seen[1], seen[2]
         else:
-            try:
-                msg = decode(payload, tag)
-                check_subject(self.keys, key, tag, msg)  # the key says who speaks
-            except ValueError as exc:
-                self.rejections.add(key, str(exc))
+            msg = self.inbound.accept(key, payload)  # the key says who speaks
+            if isinstance(msg, Rejected):
                 return
-            data = json.dumps(msg, separators=(",", ":")).encode()
+            data = json.dumps(msg.to_message(), separators=(",", ":")).encode()
+        tag = msg.TAG
         if not self._send(key, MESSAGES[tag], MESSAGES[tag], {"message_type": tag}, data,
                           at_ns):
             return
@@ -226,9 +224,9 @@ class FoxgloveBridge:
         self._count(tag)
         if tag == "pose/1":
             self._locate([location_fix.from_pose(self.keys.fleet, self.keys.agent_id(key),
-                                                 msg, at_ns, key)], at_ns)
+                                                 msg.to_message(), at_ns, key)], at_ns)
         elif tag == "task_set/1":
-            self._task_sites(key, msg, at_ns)
+            self._task_sites(key, msg.to_message(), at_ns)
 
     def _on_reply(self, key: str, reply: bytes, at_ns: int) -> None:
         """A queryable's JSON reply, taken as if it had been put on `key` (the same checks,

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -27,22 +26,31 @@ from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 
-import msgpack
 import scipy.cluster.hierarchy as sch
 import zenoh
 from coalition_agent import client_config
-from coalition_agent.keys import message_type
+from coalition_agent.inbox import Closed, Inbox
+from coalition_agent.messages import (
+    Advertisement,
+    Demonstration,
+    Explanation,
+    Mission,
+    Plan,
+    Pose,
+    TaskSet,
+)
 
 from coalition_fleet.console.deltas import TIMELINE
 from coalition_fleet.console.demonstration import demonstration_message
 from coalition_fleet.console.http_api import HttpApi, HttpLimits
-from coalition_fleet.protocol import Keys, Rejections, check_subject, decode, encode
+from coalition_fleet.protocol import Inbound, Keys, Rejected, Rejections, encode
 
 log = logging.getLogger("coalition_fleet.console.server")
 STATUS_EVERY_S = 1.0
 MAX_AGENTS = 10_000  # rows in the fleet table (a fleet file's most); newcomers beyond: refused
 POSE_FIELDS = ("lat", "lon", "alt", "heading_deg", "speed_m_s")
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
+MAX_QUEUED = 100_000  # what the Zenoh callbacks received, waiting for the console's thread
 
 
 def assets_dir() -> Path:
@@ -74,6 +82,7 @@ class Console:
         self.assets = Path(assets) if assets else assets_dir()
         self.rejections = Rejections()
         self._lock = threading.Lock()
+        self.inbound = Inbound(self.keys, self.rejections, lock=self._lock)
         self._stop = threading.Event()
         self.version = 0
         self.status: dict | None = None
@@ -87,8 +96,9 @@ class Console:
         self._seq = 0  # the timeline's entries are numbered, so a page can be sent new ones
         self.progress: dict[str, float] = {}  # task → progress (the coordinator's status)
         self.demonstrations = 0
-        self._inbox: queue.Queue = queue.Queue()  # what the Zenoh callbacks received
+        self._inbox = Inbox(MAX_QUEUED)  # what the Zenoh callbacks received; full: dropped
         self._poses: dict[str, bytes] = {}  # key → its latest pose, not yet applied
+        self._poses_woken = False  # _apply_poses is queued
         self._poses_lock = threading.Lock()
         self.session: zenoh.Session | None = None
         self.http: HttpApi | None = None
@@ -132,7 +142,7 @@ class Console:
 
     def close(self) -> None:
         self._stop.set()
-        self._inbox.put(None)
+        self._inbox.close()
         if self.http is not None:
             self.http.close()  # event streams end
         for t in getattr(self, "_threads", []):
@@ -140,6 +150,11 @@ class Console:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+    @property
+    def dropped(self) -> int:
+        """Samples lost because the console's thread was MAX_QUEUED behind."""
+        return self._inbox.dropped
 
     @property
     def stopped(self) -> bool:
@@ -178,30 +193,20 @@ class Console:
                           f"{aid} {'joined' if online else 'lost'}")
 
     def _on_sample(self, key: str, payload: bytes, put: bool) -> None:
-        tag = message_type(key)
-        if tag is None or tag == "presence/1" or not put:
+        if not put:  # a delete carries no message
             return
-        try:
-            msg = decode(payload, tag)
-        except (ValueError, msgpack.ExtraData) as exc:
-            with self._lock:
-                self.rejections.add(key, str(exc))
-            return
-        try:
-            check_subject(self.keys, key, tag, msg)  # the key says who
-        except ValueError as exc:
-            with self._lock:
-                self.rejections.add(key, str(exc))
+        msg = self.inbound.accept(key, payload)  # checked, the key says who; or counted
+        if isinstance(msg, Rejected):
             return
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,
                    "task_set/1": self._on_tasks, "mission/1": self._on_mission,
-                   "demonstration/1": self._on_demonstration}.get(tag)
+                   "demonstration/1": self._on_demonstration}.get(msg.TAG)
         if handler is not None:
             handler(msg)
 
-    def _on_advert(self, msg: dict) -> None:
-        aid = msg["id"]
+    def _on_advert(self, msg: Advertisement) -> None:
+        aid, traits = msg.id, dict(msg.traits)
         with self._lock:
             if aid not in self.agents and len(self.agents) >= MAX_AGENTS:
                 self.rejections.add(self.keys.agent(aid, "advertisement"),
@@ -209,12 +214,11 @@ class Console:
                 return
             a = self.agents.setdefault(aid, {"id": aid, "online": None})
             before = a.get("traits")
-            if a.get("species") == msg["species"] and before == msg["traits"]:
+            if a.get("species") == msg.species and before == traits:
                 return  # the periodic repeat
-            a.update(species=msg["species"], traits=msg["traits"],
-                     aerial=msg.get("mavlink") is not None)
+            a.update(species=msg.species, traits=traits, aerial=msg.mavlink is not None)
         if before:
-            changes = ", ".join(f"{t} {before.get(t)}→{v}" for t, v in msg["traits"].items()
+            changes = ", ".join(f"{t} {before.get(t)}→{v}" for t, v in traits.items()
                                 if before.get(t) != v)
             self._changed("traits", f"{aid} traits changed: {changes}")
         else:
@@ -225,84 +229,84 @@ class Console:
         wake the console's thread when the mailbox was empty.  So poses never queue up
         behind each other, nor delay a robot's loss or a plan, however many robots move."""
         with self._poses_lock:
-            wake = not self._poses
             if key not in self._poses and len(self._poses) >= MAX_AGENTS:
                 return  # more keys than agents at once: dropped (the next pose heals it)
             self._poses[key] = payload
-        if wake:
-            self._inbox.put((self._apply_poses,))
+            wake, self._poses_woken = not self._poses_woken, True
+        if wake and not self._inbox.put((self._apply_poses,)):  # full: the next pose wakes it
+            with self._poses_lock:
+                self._poses_woken = False
 
     def _apply_poses(self) -> None:
         with self._poses_lock:
-            poses, self._poses = self._poses, {}
+            poses, self._poses, self._poses_woken = self._poses, {}, False
         changed = False
         for key, payload in poses.items():
-            try:
-                msg = decode(payload, "pose/1")
-                check_subject(self.keys, key, "pose/1", msg)
-            except (ValueError, msgpack.ExtraData) as exc:
-                with self._lock:
-                    self.rejections.add(key, str(exc))
+            msg = self.inbound.accept(key, payload)  # any key ending in /pose comes here
+            if isinstance(msg, Rejected):
+                continue
+            if not isinstance(msg, Pose):
+                self.refuse(key, f"{msg.TAG} on a pose key")
                 continue
             with self._lock:
-                a = self.agents.get(msg["agent"])  # an unknown one shows up by presence first
+                a = self.agents.get(msg.agent)  # an unknown one shows up by presence first
                 if a is not None:
-                    a["pose"] = {k: msg[k] for k in POSE_FIELDS if k in msg}
+                    a["pose"] = {k: getattr(msg, k) for k in POSE_FIELDS
+                                 if getattr(msg, k) is not None}
                     changed = True
         if changed:
             self._changed()
 
-    def _on_plan(self, msg: dict) -> None:
+    def _on_plan(self, msg: Plan) -> None:
         with self._lock:
-            self.plan = msg
-        relaxed = ", relaxed" if msg.get("relaxed") else ""
-        self._changed("replan", f"plan {msg['plan']}: {msg.get('status')}{relaxed}"
-                      + (f" ({msg['reason']})" if msg.get("reason") else ""))
+            self.plan = msg.to_message()  # kept as JSON's shapes, for the page
+        relaxed = ", relaxed" if msg.relaxed else ""
+        self._changed("replan", f"plan {msg.plan}: {msg.status}{relaxed}"
+                      + (f" ({msg.reason})" if msg.reason else ""))
 
-    def _on_explanation(self, msg: dict) -> None:
+    def _on_explanation(self, msg: Explanation) -> None:
         """The explanation of a plan follows the plan: shown with it if it is still shown."""
         with self._lock:
-            if self.plan is None or self.plan.get("plan") != msg["plan"]:
+            if self.plan is None or self.plan.get("plan") != msg.plan:
                 return
-            self.plan = dict(self.plan, explanation=msg["explanation"])
+            self.plan = dict(self.plan, explanation=dict(msg.explanation))
         self._changed()
 
-    def _on_tasks(self, msg: dict) -> None:
+    def _on_tasks(self, msg: TaskSet) -> None:
         with self._lock:
-            self.task_set = msg
+            self.task_set = msg.to_message()
         self._changed("tasks", "tasks: " + ", ".join(f"{t['name']} ({t['state']})"
-                                                      for t in msg["tasks"]))
+                                                      for t in msg.tasks))
 
-    def _on_mission(self, msg: dict) -> None:
-        aid, state = msg["agent"], msg["state"]
+    def _on_mission(self, msg: Mission) -> None:
+        aid, state = msg.agent, msg.state
         with self._lock:
             v = self.vehicles.setdefault(aid, {})
             if state in ("online", "lost"):
                 v["link"] = state
             elif state in ("current", "reached"):
-                v[state] = msg.get("seq")
+                v[state] = msg.seq
             else:
-                v["mission"] = {"plan": msg.get("plan"), "task": msg.get("task"),
-                                "state": state, "result": msg.get("result"),
-                                "detail": msg.get("detail", "")}
+                v["mission"] = {"plan": msg.plan, "task": msg.task, "state": state,
+                                "result": msg.result, "detail": msg.detail or ""}
                 if state in ("accepted", "cleared"):
                     v["current"] = v["reached"] = None
         if state in ("online", "lost"):
             self._changed("mission", f"{aid}: vehicle {state}")
         elif state in MISSION_EVENTS:
-            task = f" for {msg['task']}" if msg.get("task") else ""
-            why = msg.get("result") or msg.get("detail") or ""
+            task = f" for {msg.task}" if msg.task else ""
+            why = msg.result or msg.detail or ""
             why = f" ({why})" if why and state in ("refused", "failed") else ""
             self._changed("mission", f"{aid}: mission{task} {state}{why}")
         else:
             self._changed()  # progress: shown in the fleet table, not the timeline
 
-    def _on_demonstration(self, msg: dict) -> None:
+    def _on_demonstration(self, msg: Demonstration) -> None:
         with self._lock:
             self.demonstrations += 1
-        who = f" by {msg['operator']}" if msg.get("operator") else ""
+        who = f" by {msg.operator}" if msg.operator else ""
         self._changed("demonstration", f"demonstration{who} for "
-                      + ", ".join(sorted(msg["assignment"])))
+                      + ", ".join(sorted(msg.assignment)))
 
     def _ask(self, leaf: str, timeout: float = 2.0) -> dict | None:
         if self.session is None:
@@ -314,8 +318,11 @@ class Console:
 
     def _run(self) -> None:
         """The console's thread: applies what the bus delivered and what the poller asked."""
-        while (item := self._inbox.get()) is not None and not self._stop.is_set():
-            handler, *args = item
+        while not self._stop.is_set():
+            try:
+                handler, *args = self._inbox.get()
+            except Closed:
+                return
             handler(*args)
 
     def _poll(self) -> None:

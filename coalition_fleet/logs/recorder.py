@@ -30,26 +30,25 @@ from __future__ import annotations
 import json
 import logging
 import os
-import queue
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import msgpack
 import zenoh
-from coalition_agent.keys import message_type
+from coalition_agent.inbox import Closed, Empty, Inbox
 from mcap.writer import CompressionType, Writer
 
 from coalition_fleet import __version__, location_fix
 from coalition_fleet.allocation.documents import bundled
 from coalition_fleet.location_fix import Located
-from coalition_fleet.protocol import MESSAGES, Keys, Rejections, check_subject, decode
+from coalition_fleet.protocol import MESSAGES, Inbound, Keys, Rejected, Rejections, message_type
 
 log = logging.getLogger("coalition_fleet.logs.recorder")
 CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
 FLUSH_S = 1.0  # ... and it is closed this long after its first message at the latest
 LOCATED = frozenset({"pose/1", "task_set/1"})  # messages that also say where things are
+MAX_QUEUED = 100_000  # samples waiting for the writer thread; beyond: dropped, counted
 
 
 class McapLog:
@@ -143,12 +142,13 @@ class Recorder:
         self.metadata = {"fleet": {"name": fleet, "software": f"coalition-fleet {__version__}"},
                          **(metadata or {})}
         self.rejections = Rejections()
+        self.inbound = Inbound(self.keys, self.rejections)  # used by the writer thread only
         self.files: list[Path] = []
         self._lock = threading.Lock()
         self._log: McapLog | None = None
         self._subs: list = []
         self._last: dict[str, tuple[bytes, bytes]] = {}  # key → (last payload, its JSON)
-        self._inbox: queue.Queue = queue.Queue()  # what the callbacks received, in order
+        self._inbox = Inbox(MAX_QUEUED)  # what the callbacks received, in order
         self.recorded: dict[str, int] = {}  # message type → messages written (all files)
         self._writer: threading.Thread | None = None
         self.on_error = on_error
@@ -183,9 +183,9 @@ class Recorder:
         while True:
             try:
                 item = self._inbox.get(timeout=self._until_flush())
-            except queue.Empty:
+            except Empty:
                 item = ()
-            if item is None:
+            except Closed:  # close(): everything received before is written
                 return
             if item:
                 handler, *args = item
@@ -296,23 +296,18 @@ class Recorder:
             log.error("%s", self.error)
 
     def _on_sample(self, key: str, payload: bytes, put: bool, at_ns: int) -> None:
-        tag = message_type(key)
-        if tag is None or tag == "presence/1" or not put:
+        if not put:  # a delete carries no message
             return
         last = self._last.get(key)
         if last is not None and last[0] == payload:  # a repeat: checked and encoded before
+            tag = message_type(key)
             if self.record(key, tag, None, last[1], at_ns) is not None and tag in LOCATED:
                 self.record_located(self._locate(key, tag, json.loads(last[1]), at_ns), at_ns)
             return
-        try:
-            msg = decode(payload, tag)
-            check_subject(self.keys, key, tag, msg)  # the key says who speaks
-        except ValueError as exc:  # the log keeps what the bus meant, not its garbage
-            self.rejections.add(key, str(exc))
+        got = self.inbound.accept(key, payload)  # the log keeps what the bus meant, counted
+        if isinstance(got, Rejected):  # not its garbage
             return
-        except msgpack.ExtraData as exc:
-            self.rejections.add(key, f"not msgpack: {exc}")
-            return
+        tag, msg = got.TAG, got.to_message()
         data = self.record(key, tag, msg, at_ns=at_ns)
         if data is not None:
             self._last[key] = (payload, data)
@@ -332,6 +327,11 @@ class Recorder:
         return json.loads(entry[1]) if entry else None
 
     @property
+    def overflowed(self) -> int:
+        """Samples lost because the writer thread was MAX_QUEUED behind (not in the log)."""
+        return self._inbox.dropped
+
+    @property
     def messages(self) -> int:
         return self._log.messages if self._log else 0
 
@@ -343,7 +343,7 @@ class Recorder:
                 pass
         self._subs = []
         if self._writer is not None:  # what was received is written before the file ends
-            self._inbox.put(None)
+            self._inbox.close()
             self._writer.join(timeout=30)
             self._writer = None
         with self._lock:
