@@ -37,6 +37,7 @@ from support.fuzz import (
     toml_document,
     write_log,
 )
+from support.messages import VALID
 
 from coalition_fleet import fleets, protocol
 from coalition_fleet.allocation import documents
@@ -70,49 +71,6 @@ NETWORK = settings(max_examples=150, deadline=None, phases=NO_SHRINK,
 
 # ============================================================================ bus messages
 
-VALID = {
-    "advertisement/1": {"schema": "advertisement/1", "id": "aerial-1", "species": "aerial",
-                        "traits": {"coverage_m2": 2.0, "payload_lb": 10},
-                        "mavlink": {"system": 7, "component": 1,
-                                    "endpoint": "udpout:127.0.0.1:14550"},
-                        "session": "abc"},
-    "assignment/1": {"schema": "assignment/1", "plan": 3, "agent": "ground-1",
-                     "task": "move_debris", "strategy": 0, "coalition": ["ground-1", "ground-2"],
-                     "relaxed": False, "epoch": 1765000000000000000},
-    "ack/1": {"schema": "ack/1", "plan": 3, "agent": "ground-1", "task": None,
-              "state": "released"},
-    "task_status/1": {"schema": "task_status/1", "agent": "ground-1", "task": "move_debris",
-                      "state": "completed", "detail": "done"},
-    "coalition/1": {"schema": "coalition/1", "plan": 3, "task": "move_debris", "strategy": 1,
-                    "members": ["ground-1"], "counts": {"ground": 1},
-                    "required": {"payload_lb": 50.0}, "provided": {"payload_lb": 10.0},
-                    "relaxed": True, "met": False},
-    "plan/1": {"schema": "plan/1", "plan": 3, "status": "optimal", "relaxed": False,
-               "objective": 1.5, "assignments": {"ground-1": "move_debris"}, "idle": ["x"],
-               "coalitions": [{"task": "move_debris", "counts": {"ground": 1}}],
-               "explanation": {}, "reason": "joined", "solve_time_s": 0.01,
-               "team": {"ground": 1}, "team_traits": {"ground": [1.0, 2.0]},
-               "traits": ["a", "b"]},
-    "explanation/1": {"schema": "explanation/1", "plan": 3,
-                      "explanation": {"summary": "all requirements met.", "tasks": [],
-                                      "idle": {"ground": 0}}},
-    "presence/1": {"schema": "presence/1", "agent": "ground-1", "alive": True},
-    "demonstration/1": {"schema": "demonstration/1", "traits": ["a", "b"], "tasks": ["t"],
-                        "species": [{"name": "g", "count": 2, "traits": [1.0, 0.0]}],
-                        "assignment": {"t": {"g": 1}}, "operator": "me",
-                        "source": "operator"},
-    "task_set/1": {"schema": "task_set/1", "tasks": [
-        {"name": "move_debris", "state": "active", "location": {"lat": 33.7, "lon": -84.3}}]},
-    "mission/1": {"schema": "mission/1", "agent": "aerial-1", "state": "current", "plan": 2,
-                  "task": "move_debris", "seq": 1, "result": None, "system": 7,
-                  "component": 1, "detail": ""},
-    "refusal/1": {"schema": "refusal/1", "agent": "aerial-1", "epoch": 5,
-                  "reason": "agent 'aerial-1' does not advertise traits ['payload_lb']",
-                  "traits": ["coverage_m2", "payload_lb"], "max_trait": 1e9,
-                  "accepted_species": ["aerial", "ground"]},
-    "pose/1": {"schema": "pose/1", "agent": "ground-1", "lat": 33.7756, "lon": -84.3963,
-               "alt": 0.0, "heading_deg": 90.0, "speed_m_s": 3.0},
-}
 TAGS = sorted(protocol.MESSAGES)
 MSGPACK_SCALARS = st.one_of(SCALARS.filter(lambda v: not (isinstance(v, int) and not
                                                           -2**63 <= v < 2**64)),

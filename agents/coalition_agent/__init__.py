@@ -185,7 +185,8 @@ class FleetAgent:
     also in `refusal` (None once an assignment arrives) and logged as a warning.  Records
     still read as the dicts they were until 2026-12-25 (`a["task"]`), for one release.
     Both run on the agent's own thread, never on Zenoh's: the Zenoh callbacks only put what
-    arrives on a bounded `Inbox` (MAX_INBOX; beyond it, dropped and counted in `dropped`),
+    arrives on a bounded `Inbox` (`inbox_size`, MAX_INBOX by default; beyond it, dropped
+    and counted in `dropped`),
     so a slow callback delays this robot's later messages but never the bus.  The same
     thread advertises every `advertise_every_s` seconds.
     """
@@ -196,7 +197,8 @@ class FleetAgent:
                  mavlink: dict | None = None,
                  on_assignment: Callable[[Assignment], None] | None = None,
                  on_refusal: Callable[[Refusal], None] | None = None,
-                 advertise_every_s: float = 2.0, auto_ack: bool = True) -> None:
+                 advertise_every_s: float = 2.0, auto_ack: bool = True,
+                 inbox_size: int = MAX_INBOX) -> None:
         self.keys = Keys(fleet)
         self.id = check_name(agent_id, "agent id")
         self.species = check_name(species, "species")
@@ -210,7 +212,7 @@ class FleetAgent:
         self._lock = threading.RLock()
         self._nonce = f"{os.getpid()}-{time.monotonic_ns()}"  # tells a restart from a repeat
         self._stop = threading.Event()
-        self._inbox = Inbox(MAX_INBOX)
+        self._inbox = Inbox(inbox_size)
         self._thread: threading.Thread | None = None
         self._pose: dict | None = None  # the latest pose asked for, not yet sent
         self._pose_sent = -math.inf  # when the last pose left (monotonic)

@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 
-from coalition_agent import FleetAgent, client_config
+from coalition_agent import Assignment, FleetAgent, client_config
 
 from coalition_fleet.simulation.motion import heading_deg, moved
 
@@ -52,12 +52,12 @@ class Body:
         self.reported = 0.0  # when progress was last reported, and what it was
         self.told: float | None = None
 
-    def assigned(self, msg: dict) -> None:
-        site = msg.get("site")
+    def assigned(self, msg: Assignment) -> None:
+        site = msg.site
         with self.lock:
-            if msg.get("task") != self.task:
+            if msg.task != self.task:
                 self.progress = self.told = None  # a new task (or none): work starts afresh
-            self.task = msg.get("task")
+            self.task = msg.task
             self.site = (site["lat"], site["lon"]) if self.task and site else None
 
     def step(self, robot: FleetAgent) -> None:
@@ -141,9 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     robot: FleetAgent | None = None
     body = Body(home, a.speed or 3.0, a.work_s, vehicle)
 
-    def on_assignment(msg: dict) -> None:
+    def on_assignment(msg: Assignment) -> None:
         body.assigned(msg)
-        if msg.get("task") is not None and robot is not None:
+        if msg.task is not None and robot is not None:
             robot.report("underway")
 
     try:
