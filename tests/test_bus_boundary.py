@@ -3,6 +3,7 @@ inbound pipeline and one bounded inbox."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import queue
@@ -19,6 +20,7 @@ from support.fleet import ROOT, free_port, subscribed, wait
 from support.messages import VALID
 
 from coalition_fleet import protocol
+from coalition_fleet.allocation.documents import validate
 from coalition_fleet.coordinator import router_config
 from coalition_fleet.logs.replay import FLEET_SIDE
 from coalition_fleet.protocol import Inbound, Rejected, Rejections
@@ -88,7 +90,7 @@ def test_records_and_subjects_agree_with_the_json_schemas():
         assert text == (ROOT / "coalition_fleet" / "schemas" / name).read_text(), name
         schema = json.loads(text)
         assert schema["properties"]["schema"]["const"] == tag
-        fields = {f.name: f for f in dataclasses.fields(entry.record) if f.name != "_wire"}
+        fields = {f.name: f for f in dataclasses.fields(entry.record)}
         assert set(fields) == set(schema["properties"]) - {"schema"}, tag
         required = {n for n, f in fields.items() if not f.metadata["optional"]}
         assert required == set(schema["required"]) - {"schema"}, tag
@@ -113,10 +115,19 @@ def test_a_record_reads_as_the_dict_it_was_made_of():
         a["site"]
     with pytest.raises(dataclasses.FrozenInstanceError):
         a.task = "other"  # type: ignore[misc]
-    copy = a.to_message()
-    copy["task"] = "other"
-    assert a.task == a["task"] == "move_debris"
-    assert protocol.encode(a) == protocol.encode(msg)
+    for change in (lambda: a.__setitem__("task", "other"), lambda: a.update(task="other"),
+                   lambda: a.pop("task"), a.clear, lambda: a.setdefault("site", {})):
+        with pytest.raises(TypeError, match="read-only"):
+            change()
+    mine = a.to_message()
+    mine["task"] = "other"
+    assert a.task == a["task"] == "move_debris" and type(mine) is dict
+    # what took the dicts takes the records (for the release they are deprecated in)
+    assert protocol.encode(a) == protocol.encode(msg) == msgpack.packb(a, use_bin_type=True)
+    assert json.dumps(a) == json.dumps(msg)
+    validate(a, "assignment")
+    again = copy.deepcopy(a)
+    assert type(again) is Assignment and again == a and again.coalition == a.coalition
 
 
 def test_a_record_made_by_hand_is_its_message():

@@ -12,10 +12,10 @@ Records (`Advertisement`, `Assignment`, …) are frozen dataclasses, one per typ
 decoded message: what the SDK hands to a robot's callbacks, and what
 `coalition_fleet.protocol.Inbound` returns.  The SDK checks only the field types
 (`Record.from_message`); `coalition_fleet.protocol` checks the full JSON Schema of `schemas/`
-first.  For one release a record also reads like the dict it came from (`msg["task"]`,
-`msg.get("epoch")`, `dict(msg)`, equal to that dict), as callbacks received dicts until
-2026-12-25 (docs/sdk.md, "Records").  Attributes are read-only: arrays become tuples and
-maps read-only views (one level deep); the dict access returns the message as decoded.
+first.  For one release a record also is the (read-only) dict it came from (`msg["task"]`,
+`msg.get("epoch")`, `json.dumps(msg)`, equal to that dict), as callbacks received dicts
+until 2026-12-25 (docs/sdk.md, "Records").  Attributes are read-only: arrays become tuples
+and maps read-only views (one level deep); the dict access returns the message as decoded.
 """
 
 from __future__ import annotations
@@ -64,37 +64,47 @@ def _is(value: Any, types: tuple[type, ...]) -> bool:
         return True
     if type(value) is bool:  # a boolean is no number on the wire
         return bool in types
-    if isinstance(value, tuple):
-        value = list(value)
     return isinstance(value, types)
 
 
+def _read_only(self, *args, **kwargs):
+    raise TypeError(f"a {type(self).__name__} record is read-only: use to_message() for a "
+                    f"dict to change")
+
+
 @dataclass(frozen=True, eq=False, kw_only=True)
-class Record(Mapping):
+class Record(dict):
     """A message of one type, checked; `TAG` is its tag (set from REGISTRY).
 
-    A Mapping over the message as it came (the deprecated dict access, module docstring);
-    equal to any mapping with the same items, so a record equals the dict it was made of.
+    Also, for one release, a read-only dict holding the message as it came (the deprecated
+    dict access, module docstring): so a record equals the dict it was made of, and
+    whatever took a message dict until now (json, msgpack, a JSON Schema validator, `a["task"]`)
+    still takes it.  The attributes are the record's own API.
     """
 
     TAG: ClassVar[str] = ""
-    _wire: dict | None = field(default=None, repr=False)
 
-    def __post_init__(self) -> None:
-        if self._wire is None:  # made by hand: the message is the fields
-            wire = {"schema": self.TAG}
-            for f in self._fields():
-                value = getattr(self, f.name)
-                if value is not None or not f.metadata["optional"]:
-                    wire[f.name] = _thaw(value)
-            why = type(self).problem(wire)
-            if why is not None:
-                raise ValueError(f"{self.TAG}: {why}")
-            object.__setattr__(self, "_wire", wire)
+    def __post_init__(self) -> None:  # made by hand: the message is the fields
+        wire = {"schema": self.TAG}
+        for name, _, optional in self._spec():
+            value = getattr(self, name)
+            if value is not None or not optional:
+                wire[name] = _thaw(value)
+        why = type(self).problem(wire)
+        if why is not None:
+            raise ValueError(f"{self.TAG}: {why}")
+        dict.update(self, wire)
 
     @classmethod
-    def _fields(cls) -> list[dataclasses.Field]:
-        return [f for f in dataclasses.fields(cls) if f.name != "_wire"]
+    def _spec(cls) -> tuple[tuple[str, tuple[type, ...], bool], ...]:
+        """(name, types, optional) of each field, worked out once per class: a recorder or a
+        coordinator makes tens of thousands of records a second."""
+        spec = cls.__dict__.get("_SPEC")
+        if spec is None:
+            spec = tuple((f.name, f.metadata["types"], f.metadata["optional"])
+                         for f in dataclasses.fields(cls))
+            cls._SPEC = spec
+        return spec
 
     @classmethod
     def problem(cls, msg: Any) -> str | None:
@@ -103,12 +113,12 @@ class Record(Mapping):
         `coalition_fleet.protocol`'s to check."""
         if not isinstance(msg, Mapping) or msg.get("schema") != cls.TAG:
             return f"not a {cls.TAG}"
-        for f in cls._fields():
-            if f.name not in msg:
-                if not f.metadata["optional"]:
-                    return f"{f.name} is missing"
-            elif not _is(msg[f.name], f.metadata["types"]):
-                return f"{f.name} is a {type(msg[f.name]).__name__}"
+        for name, types, optional in cls._spec():
+            if name not in msg:
+                if not optional:
+                    return f"{name} is missing"
+            elif not _is(msg[name], types):
+                return f"{name} is a {type(msg[name]).__name__}"
         return None
 
     @classmethod
@@ -118,22 +128,22 @@ class Record(Mapping):
         why = cls.problem(msg)
         if why is not None:
             raise ValueError(f"{cls.TAG or cls.__name__}: {why}")
-        return cls(_wire=dict(msg), **{f.name: _freeze(msg[f.name]) for f in cls._fields()
-                                       if f.name in msg})
+        record = dict.__new__(cls)  # as __init__ would, without its checks made above
+        fields = record.__dict__
+        for name, _, _ in cls._spec():
+            fields[name] = _freeze(msg[name]) if name in msg else None  # optional: None
+        dict.update(record, msg)
+        return record
 
     def to_message(self) -> dict:
-        """The message as a plain dict (a copy), to encode or to keep."""
-        return dict(self._wire)
+        """The message as a plain dict (a copy), to encode, keep or change."""
+        return dict(self)
 
-    # the deprecated dict access (module docstring)
-    def __getitem__(self, name: str) -> Any:
-        return self._wire[name]
+    def __reduce__(self):  # copy and pickle make it again from its message
+        return type(self).from_message, (dict(self),)
 
-    def __iter__(self):
-        return iter(self._wire)
-
-    def __len__(self) -> int:
-        return len(self._wire)
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    clear = pop = popitem = setdefault = update = _read_only
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
