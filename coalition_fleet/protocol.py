@@ -11,8 +11,14 @@ import re
 from dataclasses import dataclass, field
 
 import msgpack
-from coalition_agent.keys import ROOT, Keys, check_name, message_type  # the SDK owns keys
-from coalition_agent.messages import MAX_FLEET_PAYLOAD, MAX_PAYLOAD, REGISTRY, Record
+from coalition_agent.keys import (  # the SDK owns keys
+    AGENT_LEAVES,
+    ROOT,
+    Keys,
+    check_name,
+    message_type,
+)
+from coalition_agent.messages import MAX_FLEET_PAYLOAD, MAX_PAYLOAD, REGISTRY, MessageType, Record
 
 from coalition_fleet.allocation.documents import one_line, validate
 
@@ -173,8 +179,11 @@ class Inbound:
         self.rejections = rejections if rejections is not None else Rejections()
         self._lock = lock
 
-    def accept(self, key: str, payload: bytes) -> Record | Rejected:
-        """The record of `payload` put on `key`, or its rejection (counted)."""
+    def route(self, key: str) -> tuple[MessageType, str | None] | Rejected:
+        """Step 1 alone: the message type `key` carries and the agent it names (None for a
+        fleet's key), or its rejection (counted).  For a caller that acts on the key before
+        the payload (a repeat of the last accepted payload skips decoding); `accept` does
+        it first."""
         key = str(key)
         tag = message_type(key)
         parts = key.split("/")
@@ -184,6 +193,16 @@ class Inbound:
         agent = self.keys.agent_id(key) if entry.per_agent else None
         if entry.sender == "liveliness":
             return self._reject(key, f"a put on a liveliness key: {key!r}", tag, agent)
+        return entry, agent
+
+    def accept(self, key: str, payload: bytes) -> Record | Rejected:
+        """The record of `payload` put on `key`, or its rejection (counted)."""
+        key = str(key)
+        routed = self.route(key)
+        if isinstance(routed, Rejected):
+            return routed
+        entry, agent = routed
+        tag = entry.tag
         if len(payload) > entry.limit:
             return self._reject(key, f"payload of {len(payload)} bytes exceeds {entry.limit}",
                                 tag, agent)
@@ -198,7 +217,7 @@ class Inbound:
 
     def _no_type(self, parts: list[str], key: str) -> str:
         if len(parts) == 6 and parts[0] == ROOT and parts[1] == self.keys.fleet \
-                and parts[2] == "agent" and parts[5] in REGISTRY_AGENT_LEAVES:
+                and parts[2] == "agent" and parts[5] in AGENT_LEAVES:
             return one_line(f"wrong shard: {key!r} is no agent's key in fleet "
                             f"{self.keys.fleet!r}")
         return one_line(f"no message type on key {key!r}")
@@ -212,5 +231,3 @@ class Inbound:
                 self.rejections.add(key, reason)
         return Rejected(key, reason, tag, agent)
 
-
-REGISTRY_AGENT_LEAVES = frozenset(t.leaf for t in REGISTRY.values() if t.per_agent)

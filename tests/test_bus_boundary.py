@@ -202,6 +202,17 @@ def test_each_rejection_is_counted_in_its_class(case):
     assert not lock.locked()
 
 
+def test_route_reads_the_key_alone():
+    inbound = Inbound(KEYS)
+    assert inbound.route(KEYS.agent("ground-1", "status")) == (
+        sdk.REGISTRY["task_status/1"], "ground-1")
+    assert inbound.route(KEYS.plan) == (sdk.REGISTRY["plan/1"], None)
+    assert inbound.rejections.total == 0
+    wrong = KEYS.agent("ground-1", "status").replace(f"/{shard('ground-1')}/", "/00/")
+    assert isinstance(inbound.route(wrong), Rejected)
+    assert inbound.rejections.counts == {"wrong shard": 1}
+
+
 def test_a_fleet_wide_message_may_be_larger_than_an_agent_s():
     plan = {**VALID["plan/1"], "assignments": {f"r{i:05d}": "move_debris"
                                                for i in range(6000)}}
