@@ -19,14 +19,18 @@ def test_protocol_md_names_every_message_type_as_the_code_does():
     import re
 
     from coalition_agent.keys import AGENT_LEAVES, FLEET_LEAVES
+    from coalition_agent.messages import REGISTRY
 
     from coalition_fleet.protocol import MESSAGES
 
     text = (ROOT / "docs" / "protocol.md").read_text()
     section = text.split("## Message types", 1)[1].split("\n## ", 1)[0]
     rows = re.findall(r"^\| `([a-z_]+/\d+)` \| `([a-z-]+)\.schema\.json` \| `([a-z-]+)` \| "
-                      r"`([^`]+)` \|", section, flags=re.M)
-    table = {tag: (schema, mcap, key) for tag, schema, mcap, key in rows}
+                      r"`([^`]+)` \| ([^|]+) \|", section, flags=re.M)
+    table = {tag: (schema, mcap, key) for tag, schema, mcap, key, _ in rows}
+    for tag, *_, sender in rows:  # the "from" column is the registry's sender
+        said = REGISTRY[tag].sender
+        assert sender.strip() == said or (said == "liveliness" and "liveliness" in sender), tag
     assert len(rows) == len(table) == len(MESSAGES), sorted(table)
     for tag, kind in MESSAGES.items():
         schema, mcap, key = table[tag]
