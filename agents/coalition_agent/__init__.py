@@ -186,9 +186,8 @@ class FleetAgent:
     still read as the dicts they were until 2026-12-25 (`a["task"]`), for one release.
     Both run on the agent's own thread, never on Zenoh's: the Zenoh callbacks only put what
     arrives on a bounded `Inbox` (`inbox_size`, MAX_INBOX by default; beyond it, dropped
-    and counted in `dropped`),
-    so a slow callback delays this robot's later messages but never the bus.  The same
-    thread advertises every `advertise_every_s` seconds.
+    and counted in `dropped`), so a slow callback delays this robot's later messages but
+    never the bus.  The same thread advertises every `advertise_every_s` seconds.
     """
 
     def __init__(self, fleet: str, agent_id: str, species: str, traits: dict[str, float], *,
