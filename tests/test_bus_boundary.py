@@ -131,7 +131,8 @@ def test_a_record_reads_as_the_dict_it_was_made_of():
 
 
 def test_a_record_made_by_hand_is_its_message():
-    a = Assignment(plan=4, agent="ground-1", task=None, coalition=("ground-1",))
+    a = Assignment(plan=4, agent="ground-1", task=None, coalition=["ground-1"])
+    assert a.coalition == ("ground-1",)
     assert a.to_message() == {"schema": "assignment/1", "plan": 4, "agent": "ground-1",
                               "task": None, "coalition": ["ground-1"]}
     assert protocol.decode(protocol.encode(a), "assignment/1") == a

@@ -90,6 +90,7 @@ class Record(dict):
             value = getattr(self, name)
             if value is not None or not optional:
                 wire[name] = _thaw(value)
+            object.__setattr__(self, name, _freeze(value))  # as a decoded record's
         why = type(self).problem(wire)
         if why is not None:
             raise ValueError(f"{self.TAG}: {why}")
