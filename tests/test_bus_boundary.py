@@ -305,3 +305,29 @@ def test_the_sdk_hands_records_and_counts_what_its_full_inbox_dropped(router):
         assert all(isinstance(a, Assignment) for a in plans)
         assert [a.plan for a in plans] == [a["plan"] for a in plans] == [1, 2, 3]
         assert robot.assignment is plans[-1]
+
+
+def test_the_recorder_counts_puts_outside_the_layout(router, tmp_path):
+    """The recorder takes its input through Inbound: a put on a wrong shard or on a key of
+    no message type is counted (it was ignored before), and a good one is written."""
+    from coalition_fleet.logs import reading
+    from coalition_fleet.logs.recorder import Recorder
+
+    ep, _ = router
+    keys = Keys("robotarium")
+    with zenoh.open(client_config([ep])) as s:
+        rec = Recorder(s, "robotarium", tmp_path / "log.mcap").start()
+        try:
+            good = keys.agent("ground-1", "pose")
+            assert subscribed(s, good)
+            wrong = good.replace(f"/{shard('ground-1')}/", "/00/")
+            s.put(wrong, msgpack.packb(about("pose/1")))
+            s.put(f"{keys.base}/nothing", b"")
+            s.put(good, msgpack.packb(about("pose/1")))
+            assert wait(lambda: rec.recorded.get("pose/1") == 1), rec.rejections.recent
+            assert rec.rejections.counts == {"wrong shard": 1, "no message type on key": 1}
+            assert rec.overflowed == 0
+        finally:
+            rec.close()
+    assert [m.topic for m in reading.read(tmp_path / "log.mcap")
+            if m.message_type == "pose/1"] == [good]
