@@ -254,6 +254,7 @@ class Coalition(Record):
     counts: Mapping | None = _f(dict, optional=True)
     required: Mapping | None = _f(dict, optional=True)
     provided: Mapping | None = _f(dict, optional=True)
+    shortfall: Mapping[str, float] | None = _f(dict, optional=True)  # 0 where a trait is met
     met: bool | None = _f(bool, optional=True)
 
 

@@ -13,7 +13,6 @@ Plain state: the daemon tells it what the bus says and acts on its decisions.
 from __future__ import annotations
 
 import os
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -55,13 +54,13 @@ class Election:
 
     def __post_init__(self) -> None:
         if not self.name:
-            self.name = f"{self.epoch}-{os.getpid()}-{threading.get_ident() % 10**6}"
+            self.name = f"{self.epoch}-{os.getpid()}-0"  # the daemon names it by its session
 
     ignored: int = 0  # candidate tokens seen and not counted: implausible or unverified
     pending: set[str] = field(default_factory=set)  # plausible, awaiting verification
     owed: bool = False  # a candidate joined while an older one awaited verification
 
-    def seen(self, name: str, present: bool) -> bool:
+    def seen(self, name: str, present: bool, now_ns: int | None = None) -> bool:
         """A candidate token came or went; True if it must now be verified (`verified`)."""
         if not present:
             self.candidates.discard(name)
@@ -70,7 +69,7 @@ class Election:
         if name == self.name or name in self.candidates:
             self.candidates.add(name)
             return False
-        if not plausible(name):
+        if not plausible(name, now_ns):
             self.ignored += 1
             return False
         self.pending.add(name)
@@ -87,7 +86,7 @@ class Election:
         else:
             self.ignored += 1
 
-    def decide(self, joined: bool = False) -> str | None:
+    def decide(self, joined: bool = False, now_ns: int | None = None) -> str | None:
         """"lead", "stand by", "re-stamp" (we lead and another appeared) or None.  While an
         older candidate awaits verification, a coordinator waits: one that does not lead
         does not take the lead, and one that leads does not re-stamp yet.  A re-stamp then
@@ -102,19 +101,20 @@ class Election:
         lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:
             self.leading = True
-            self.restamp()
+            self.restamp(now_ns)
             return "lead"
         if not lead and self.leading:
             self.leading = False
             return "stand by"
         if lead and joined:
-            self.restamp()
+            self.restamp(now_ns)
             return "re-stamp"
         return None
 
-    def restamp(self) -> None:
-        """A new epoch, later than any this coordinator used: its assignments come after."""
-        self.epoch = max(time.time_ns(), self.epoch + 1)
+    def restamp(self, now_ns: int | None = None) -> None:
+        """A new epoch, later than any this coordinator used: its assignments come after.
+        `now_ns` is the wall clock (the core passes the shell's; None: this machine's)."""
+        self.epoch = max(time.time_ns() if now_ns is None else now_ns, self.epoch + 1)
 
     @property
     def count(self) -> int:
