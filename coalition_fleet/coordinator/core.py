@@ -92,8 +92,8 @@ class CoordinatorCore:
             case ev.Reported(agent, message):
                 bad = f.reported(agent, message, p.held(agent), wall)
                 return f.reject(bad[0], bad[1], agent, False, lead, epoch, now) if bad else []
-            case ev.Rejected(key, reason, agent, advertisement):
-                return f.reject(key, reason, agent, advertisement, lead, epoch, now)
+            case ev.Rejected(key, reason, agent, advertisement, counted):
+                return f.reject(key, reason, agent, advertisement, lead, epoch, now, counted)
             case ev.VehicleNews(event, vehicle):
                 return f.vehicle(event, vehicle, p.held(event.agent), now, wall)
             case ev.VehicleUnreachable(agent, reason):

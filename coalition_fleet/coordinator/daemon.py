@@ -18,13 +18,13 @@ inside a Zenoh callback.  Key expressions and payloads: docs/protocol.md.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import zenoh
+from coalition_agent.inbox import Closed, Empty, Inbox
 
 from coalition_fleet.allocation.anytime import AnytimeSolve
 from coalition_fleet.allocation.model import StrategyLibrary
@@ -48,11 +48,11 @@ from coalition_fleet.coordinator.workers import (
 )
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MavlinkBridge
-from coalition_fleet.protocol import Rejections, check_subject, decode, message_type
+from coalition_fleet.protocol import Inbound, Rejected, Rejections
 
 log = logging.getLogger("coalition_fleet.coordinator")
 __all__ = ["Coordinator", "CoordinatorConfig", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
-_STOP = ("stop",)
+RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input
 MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
 
@@ -83,7 +83,11 @@ class Coordinator:
         self.config = config or router_config()
         self.bridge = MavlinkBridge(lambda e: self._inbox.put(("vehicle", e)),
                                     lost_after_s=self.settings.mavlink_lost_after_s)
-        self._inbox: queue.Queue = queue.Queue()  # bus input beyond max_queued: dropped
+        # bus input beyond max_queued is dropped and counted (a robot's next repeat brings
+        # it back); the rest (presence, searches, vehicles, calls) has RESERVE more room
+        self._inbox = Inbox(self.settings.max_queued + RESERVE)
+        # what comes off the bus, checked once; its rejections are the core's count
+        self.inbound = Inbound(self.keys, self.core.fleet.rejections)
         self._applied: dict[str, bytes] = {}  # agent → last accepted advertisement payload
         self._repeats, self._dropped = Tally(), Tally()
         self._searches: dict[int, AnytimeSolve] = {}
@@ -120,7 +124,7 @@ class Coordinator:
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
             if applied.get(k.agent_id(key)) == payload:
                 self._repeats.add()
-            elif self._inbox.qsize() >= limit:
+            elif len(self._inbox) >= limit:
                 self._dropped.add()
             else:
                 put(("message", key, payload))
@@ -155,7 +159,7 @@ class Coordinator:
 
     def close(self) -> None:
         self._stop.set()
-        self._inbox.put(_STOP)
+        self._inbox.close()
         if self._thread is not None:
             self._thread.join(timeout=10)
             self._thread = None
@@ -275,17 +279,17 @@ class Coordinator:
         while True:
             now = time.monotonic()
             due = self.core.due(now)
-            if due is not None and due <= now and (batch >= MAX_BATCH or self._inbox.empty()):
+            if due is not None and due <= now and (batch >= MAX_BATCH or not self._inbox):
                 batch = 0
                 item = ("event", ev.Tick())
             else:
                 try:
                     item = self._inbox.get(timeout=None if due is None else max(0.0, due - now))
                     batch += 1
-                except queue.Empty:
+                except Empty:
                     continue
-            if item is _STOP:
-                return
+                except Closed:
+                    return
             try:
                 self._take(item)
             except Exception:  # one bad event, or a planning bug, must not stop the daemon
@@ -320,26 +324,19 @@ class Coordinator:
             item[1]()
 
     def _inbound(self, key: str, payload: bytes) -> ev.Event:
-        """An agent's message on its own key → a typed event, or a counted rejection: the
-        key's agent first (a wrong shard names none, docs/protocol.md "Keys"), then the
-        payload (size, msgpack, schema), then identity (the payload's subject is the key's
-        agent: identity comes from the key, never the payload)."""
+        """An agent's message on its own key → a typed event, or a rejection (counted by
+        `Inbound`: key, size, schema, identity, docs/protocol.md "Keys")."""
+        got = self.inbound.accept(key, payload)
+        if isinstance(got, Rejected):
+            return ev.Rejected(got.key, got.reason, got.agent, got.tag == "advertisement/1",
+                               counted=True)
         aid = self.keys.agent_id(key)
-        tag = message_type(key)
-        if aid is None or tag not in _TAGS.values():
-            return ev.Rejected(key, f"{key} is no agent's key in fleet {self.keys.fleet!r}")
-        advert = tag == "advertisement/1"
-        try:
-            msg = decode(payload, tag)
-            check_subject(self.keys, key, tag, msg)
-        except ValueError as exc:
-            return ev.Rejected(key, str(exc), aid, advert)
-        m = self.core.fleet.members
+        m, advert = self.core.fleet.members, got.TAG == "advertisement/1"
         if self._landing is not None and (aid in m.alive or advert):
             self._landing.sent(aid, key.rsplit("/", 1)[-1])  # its key held at our router
         if advert:
-            return ev.Advertised(aid, msg, payload)
-        return ev.Acked(aid, msg) if tag == "ack/1" else ev.Reported(aid, msg)
+            return ev.Advertised(aid, got, payload)
+        return ev.Acked(aid, got) if got.TAG == "ack/1" else ev.Reported(aid, got)
 
     def _feed(self, event: ev.Event, verify_now: bool = False) -> None:
         for command in self.core.handle(event, time.monotonic(), time.time()):
@@ -423,7 +420,7 @@ class Coordinator:
         m = self.core.fleet.members
         out["adverts"] = {"applied": self.core.fleet.applied_adverts,
                           "repeats": self._repeats.value,
-                          "dropped_in_floods": self._dropped.value,
+                          "dropped_in_floods": self._dropped.value + self._inbox.dropped,
                           "waiting": len(m.waiting), "expired_unpresent": m.expired}
         return out
 

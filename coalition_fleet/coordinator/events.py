@@ -70,6 +70,7 @@ class Rejected:
     reason: str
     agent: str | None = None  # the agent the key names, if any
     advertisement: bool = False  # on an advertisement key: the robot is told
+    counted: bool = False  # already counted (by the shell's `protocol.Inbound`)
 
 
 @dataclass(frozen=True)

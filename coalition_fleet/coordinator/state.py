@@ -79,9 +79,11 @@ class FleetState:
 
     # ------------------------------------------------------------------ bad input
     def reject(self, key: str, reason: str, agent: str | None, advertisement: bool,
-               leading: bool, epoch: int, now: float) -> list[Command]:
-        """Count it; a refused advertisement is answered, rationed per robot."""
-        self.rejections.add(str(key), reason)
+               leading: bool, epoch: int, now: float, counted: bool = False) -> list[Command]:
+        """Count it (unless `counted` already); a refused advertisement is answered, rationed
+        per robot."""
+        if not counted:
+            self.rejections.add(str(key), reason)
         if not (advertisement and agent is not None and leading and
                 self.refusals.due(agent, reason, now)):
             return []
