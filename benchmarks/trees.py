@@ -225,6 +225,23 @@ def report(summary: dict, rounds: int) -> None:
               "weak estimate of the noise; take 3 or more for a verdict)")
 
 
+def markdown(summary: dict, command: list[str], trees: dict, load: dict, rounds: int) -> str:
+    """The comparison as a Markdown table, for benchmarks/history/ (and docs that quote
+    today's figures): written by the run that measured it, never by hand."""
+    lines = [f"`{' '.join([Path(command[0]).name, *command[1:]])}`, {rounds} rounds, "
+             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+             "", *(f"- {k}: {t['path']} at {t['git']}" for k, t in trees.items()),
+             f"- load: {load['start']} → {load['end']}", "",
+             "| figure | before (median) | after (median) | after/before | before runs | "
+             "verdict |", "|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        rng = s["before_range"]
+        lines.append(f"| {name} | {fmt(s['before_median'])} | {fmt(s['after_median'])} | "
+                     f"{fmt(s['ratio'])} | "
+                     f"{(fmt(rng[0]) + '–' + fmt(rng[1])) if rng else '—'} | {s['verdict']} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", type=Path, required=True, help="the tree before the change")
@@ -235,10 +252,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="a worse median must also differ by this fraction (default 0.05)")
     ap.add_argument("--timeout", type=float, help="seconds for one run (default none)")
     ap.add_argument("--out", type=Path, help="the combined JSON")
+    ap.add_argument("--markdown", type=Path, help="the comparison as a Markdown table")
     ap.add_argument("--logs", type=Path, help="each run's output and JSON (default a temp dir)")
     ap.add_argument("command", nargs=argparse.REMAINDER,
                     help="-- SCRIPT [ARGS]: a script beside this file, or a path")
+    ap.add_argument("--report", type=Path, metavar="COMBINED.json",
+                    help="write --markdown from an earlier run's --out, and run nothing")
     args = ap.parse_args(argv)
+    if args.report:
+        done = json.loads(args.report.read_text())
+        text = markdown(done["summary"], done["command"], done["trees"], done["load"],
+                        done["rounds"])
+        if args.markdown:
+            args.markdown.write_text(text)
+        print(text, end="")
+        return 0
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command:
         ap.error("no benchmark: give -- SCRIPT [ARGS]")
@@ -279,6 +307,12 @@ def main(argv: list[str] | None = None) -> int:
             "trees": {label: describe(t) for label, t in trees.items()}, "load": load,
             "summary": summary, "worse": worse, "failed": failed, "runs": runs}, indent=1))
         print(f"combined JSON: {args.out}")
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(markdown(summary, command,
+                                          {k: describe(t) for k, t in trees.items()}, load,
+                                          args.rounds))
+        print(f"Markdown: {args.markdown}")
     return 1 if worse or failed else 0
 
 
