@@ -169,8 +169,11 @@ class Registry:
     def members(self) -> dict[str, list[str]]:
         """Species name → its agents' ids (sorted), species in order of first id."""
         out: dict[str, list[str]] = {}
-        for aid in sorted(self.agents):
-            out.setdefault(self.species_of(self.agents[aid]), []).append(aid)
+        names = self._names  # each member's species, kept as it joined (its reference is
+        for aid in sorted(self.agents):  # fixed while the species has members)
+            name = names.get(aid)
+            out.setdefault(name if name is not None else self.species_of(self.agents[aid]),
+                           []).append(aid)
         return out
 
     def snapshot(self, ids) -> Registry:
