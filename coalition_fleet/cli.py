@@ -490,6 +490,62 @@ def cmd_operator(args) -> int:
     return 0
 
 
+def cmd_task(args) -> int:
+    """`task submit|cancel|list`: the coordinator's task service (docs/protocol.md, "Tasks")."""
+    import uuid
+
+    import zenoh
+    from coalition_agent import client_config
+
+    from coalition_fleet.protocol import Keys
+
+    keys = Keys(args.fleet)
+    if args.action != "list" and not args.name:
+        raise UserError(f"task {args.action} needs the task's name")
+    if args.action == "submit":
+        doc = {"request_id": args.request_id or uuid.uuid4().hex, "name": args.name}
+        if args.strategies:
+            try:
+                doc["strategies"] = json.loads(args.strategies)
+            except ValueError:
+                raise UserError("--strategies must be JSON: [[v, ...], ...]") from None
+        loc = {k: getattr(args, k) for k in ("lat", "lon", "alt") if getattr(args, k) is not None}
+        if loc:
+            doc["location"] = loc
+        leaf, payload = "tasks/submit", doc
+    elif args.action == "cancel":
+        leaf, payload = "tasks/cancel", {"name": args.name}
+    else:
+        leaf, payload = "status", None
+    try:
+        session = zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
+                                           args.zenoh_config))
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    with session as s:
+        body = json.dumps(payload).encode() if payload is not None else None
+        replies = list(s.get(keys.coordinator(leaf), payload=body, timeout=10))
+    if not replies:
+        raise UserError(f"no coordinator answers for fleet {args.fleet!r}")
+    r = replies[0]
+    if r.err is not None:
+        raise UserError(f"refused: {r.err.payload.to_bytes().decode(errors='replace')[:300]}")
+    doc = json.loads(r.ok.payload.to_bytes())
+    rows = doc.get("task_book", []) if args.action == "list" else [doc]
+    t = Table(title=f"tasks of fleet {args.fleet!r}")
+    for col in ("task", "state", "coalition", "started", "ended", "why"):
+        t.add_column(col, overflow="fold")
+
+    def when(x) -> str:
+        return time.strftime("%H:%M:%S", time.localtime(x)) if x else "-"
+
+    for row in rows:
+        t.add_row(row["task"], row["state"], ", ".join(row["coalition"]) or "-",
+                  when(row["started"]), when(row["ended"]), row["why"])
+    _console().print(t)
+    return 0
+
+
 def _ask_assignment(status: dict) -> dict:
     """Ask the operator, task by task, which robots of the live team join (stdin)."""
     console = _console()
@@ -655,6 +711,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the recording's flush period, as for `record` (default 1)")
     co.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     co.set_defaults(func=cmd_coordinator)
+
+    tk = sub.add_parser("task", help="submit, cancel or list the coordinator's tasks")
+    tk.add_argument("action", choices=("submit", "cancel", "list"))
+    tk.add_argument("name", nargs="?", help="the task (submit, cancel)")
+    tk.add_argument("--fleet", default="demo", help="fleet name (a key segment)")
+    tk.add_argument("--strategies", metavar="JSON",
+                    help="submit: the task's strategies, [[v, ...], ...] in the library's trait "
+                         "order (default: the library's task of that name)")
+    tk.add_argument("--lat", type=float)
+    tk.add_argument("--lon", type=float)
+    tk.add_argument("--alt", type=float)
+    tk.add_argument("--request-id", help="submit: the same id again gives the same task "
+                    "(default: a new one)")
+    tk.add_argument("--connect", action="append", metavar="ENDPOINT")
+    tk.add_argument("--zenoh-config", metavar="FILE")
+    tk.set_defaults(func=cmd_task)
 
     ro = sub.add_parser("router", help="a plain Zenoh router (coordinators and agents meet "
                                        "there, so none of them is the network)")

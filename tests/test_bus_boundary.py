@@ -31,7 +31,8 @@ KEYS = Keys("f")
 def key_of(entry: sdk.MessageType, agent: str = "ground-1") -> str:
     """The key a message of this type travels on, spelt by `Keys` (not by the registry)."""
     by_scope = {"agent": lambda: KEYS.agent(agent, entry.leaf),
-                "task": lambda: KEYS.task("move_debris"),
+                "task": lambda: {"coalition": KEYS.task("move_debris"),
+                                 "state": KEYS.task_state("move_debris")}[entry.leaf],
                 "operator": lambda: KEYS.operator(entry.leaf),
                 "fleet": lambda: {"plan": KEYS.plan, "explanation": KEYS.explanation,
                                   "tasks": KEYS.task_set}[entry.leaf]}

@@ -38,4 +38,4 @@ def test_protocol_md_names_every_message_type_as_the_code_does():
         assert (ROOT / "schemas" / f"{kind}.schema.json").is_file(), kind
         leaf = key.rsplit("/", 1)[-1]
         assert AGENT_LEAVES.get(leaf) == tag or FLEET_LEAVES.get(leaf) == tag or \
-            tag in ("coalition/1", "demonstration/1"), (tag, key)
+            tag in ("coalition/1", "demonstration/1", "task_state/1"), (tag, key)

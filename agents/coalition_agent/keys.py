@@ -62,6 +62,10 @@ class Keys:
     def task(self, task: str) -> str:
         return f"{self.base}/task/{task}/coalition"
 
+    def task_state(self, task: str) -> str:
+        """`coalition/<fleet>/task/<task>/state`: the task's life (task_state/1)."""
+        return f"{self.base}/task/{task}/state"
+
     @property
     def tasks_all(self) -> str:
         return f"{self.base}/task/*/coalition"
@@ -85,7 +89,7 @@ class Keys:
 
     def coordinator(self, leaf: str) -> str:
         """`coalition/<fleet>/coordinator/<leaf>`; leaf: alive, status, plan, tasks, strategies,
-        solve."""
+        solve, tasks/submit, tasks/cancel."""
         return f"{self.base}/coordinator/{leaf}"
 
     def agent_id(self, key: str) -> str | None:

@@ -297,6 +297,24 @@ class TaskSet(Record):
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
+class TaskState(Record):
+    """A task's life changed (`task_state/1`, on `task/<name>/state`): queued, active with
+    its coalition, completed, failed or cancelled, and why, with timestamps."""
+
+    task: str = _f(str)
+    state: str = _f(str)
+    why: str = _f(str)
+    source: str = _f(str)
+    priority: str = _f(str)
+    request_id: str | None = _f(str, _NULL)
+    submitted: float | None = _f(*_NUMBER, _NULL)
+    started: float | None = _f(*_NUMBER, _NULL)
+    ended: float | None = _f(*_NUMBER, _NULL)
+    coalition: tuple[str, ...] = _f(list)
+    deadline: float | None = _f(*_NUMBER, _NULL)
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Demonstration(Record):
     """An operator's demonstrated assignment for the live team (`demonstration/1`)."""
 
@@ -372,6 +390,7 @@ REGISTRY: Mapping[str, MessageType] = MappingProxyType({t.tag: t for t in (
     MessageType("explanation/1", "explanation", "fleet", "explanation", "coordinator",
                 Explanation),
     MessageType("task_set/1", "task-set", "fleet", "tasks", "coordinator", TaskSet),
+    MessageType("task_state/1", "task-state", "task", "state", "coordinator", TaskState),
     MessageType("demonstration/1", "demonstration", "operator", "demonstration", "operator",
                 Demonstration, replayed=True),
 )})

@@ -9,17 +9,19 @@ replies from its own thread, or is refused at once when the worker is full.
 
 from __future__ import annotations
 
+import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import zenoh
 
 from coalition_fleet.coordinator import queries
+from coalition_fleet.coordinator.task_book import MAX_REQUEST_BYTES
 from coalition_fleet.coordinator.workers import SolveWorker, reply_json
 from coalition_fleet.protocol import Keys
 
 log = logging.getLogger("coalition_fleet.coordinator")
-LEAVES = ("status", "plan", "tasks", "strategies", "solve")
+LEAVES = ("status", "plan", "tasks", "strategies", "solve", "tasks/submit", "tasks/cancel")
 BUSY = "busy: the solve worker is full, try again later"
 
 
@@ -65,3 +67,27 @@ class Queryables:
             except zenoh.ZError as exc:  # the querier left, or we are closing
                 log.debug("reply to %s not sent: %s", leaf, exc)
         return None
+
+    @staticmethod
+    def request(query) -> tuple[object, str | None]:
+        """A task query's JSON document, or why it is not one: its size is checked before
+        it is read."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        if len(payload) > MAX_REQUEST_BYTES:
+            return None, f"a task request of {len(payload)} bytes: at most {MAX_REQUEST_BYTES}"
+        try:
+            return json.loads(payload), None
+        except (ValueError, RecursionError):
+            return None, "a task request is a JSON object (UTF-8)"
+
+    @staticmethod
+    def reply(query, document: Mapping | None, error: str | None) -> None:
+        """Answer a query the core decided on: a JSON document, or a one-line refusal."""
+        try:
+            with query:
+                if error is not None:
+                    query.reply_err(error.encode())
+                else:
+                    reply_json(query, dict(document))
+        except zenoh.ZError as exc:  # the querier left, or we are closing
+            log.debug("task reply not sent: %s", exc)

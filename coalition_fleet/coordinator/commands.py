@@ -120,5 +120,22 @@ class StandBy:
     agents: tuple[str, ...]
 
 
+@dataclass(frozen=True)
+class TaskState:
+    """task_state/1 on the task's own key: a task's life changed."""
+
+    message: Mapping
+
+
+@dataclass(frozen=True)
+class Answer:
+    """Reply to a query the core was handed (`handle`, the shell's): a JSON document, or a
+    one-line refusal (`error`)."""
+
+    handle: object
+    document: Mapping | None = None
+    error: str | None = None
+
+
 Command = (Publish | PublishExplanation | Explain | Solve | Cancel | Refuse | Announce | Attach
-           | Detach | Mission | Verify | Lead | StandBy)
+           | Detach | Mission | Verify | Lead | StandBy | TaskState | Answer)

@@ -19,12 +19,13 @@ from collections.abc import Sequence
 from coalition_fleet.allocation.model import StrategyLibrary
 from coalition_fleet.coordinator import events as ev
 from coalition_fleet.coordinator import planning, queries
-from coalition_fleet.coordinator.commands import Command, Lead, StandBy, Verify
+from coalition_fleet.coordinator.commands import Answer, Command, Lead, StandBy, Verify
 from coalition_fleet.coordinator.config import CoordinatorConfig
 from coalition_fleet.coordinator.leadership import Election
 from coalition_fleet.coordinator.membership import Membership
 from coalition_fleet.coordinator.planner import Planner
 from coalition_fleet.coordinator.state import FleetState, checked_tasks
+from coalition_fleet.coordinator.task_book import TaskBook, parse_request
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.protocol import Keys
 
@@ -43,6 +44,7 @@ class CoordinatorCore:
                                               species),
                                 library, checked_tasks(tasks, library),
                                 refusal_retry_s=self.config.refusal_retry_s)
+        self.fleet.book = TaskBook.of(t.name for t in self.fleet.tasks)
         self.planner = Planner(self.config)
         self.election = election or Election()
 
@@ -63,6 +65,9 @@ class CoordinatorCore:
                              f.rejections, p.plans_made, f.events)
         out["progress"] = planning.task_progress(p.record.assignments, f.progress)
         out["stale_plans"] = p.stale
+        book = f.book  # every live task, then the latest ended ones
+        out["task_book"] = [t.message() for t in (*book.tasks.values(),
+                                                  *list(book.ended.values())[-50:])]
         return out
 
     # ------------------------------------------------------------------ handling
@@ -76,7 +81,7 @@ class CoordinatorCore:
             self.fleet.retry_refused(now, wall)
             out += self.planner.step(now, wall, self.fleet, self.election.leading,
                                      self.election.epoch)
-        return out
+        return out + self.fleet.take_outbox()  # task states: after the plan they follow
 
     def _apply(self, e: ev.Event, now: float, wall: float) -> list[Command]:
         f, p, el = self.fleet, self.planner, self.election
@@ -119,7 +124,20 @@ class CoordinatorCore:
                 return self._elect(False, now, wall)
             case ev.Tick():
                 return []
+            case ev.TaskSubmitted(document, handle):
+                return self._answer(handle, lambda: f.submit(parse_request(document, f.traits),
+                                                             now, wall), "submit")
+            case ev.TaskCancelRequested(document, handle):
+                return self._answer(handle, lambda: f.cancel(_name(document), wall), "cancel")
         raise TypeError(f"not a coordinator event: {e!r}")
+
+    def _answer(self, handle, act, leaf: str) -> list[Command]:
+        """A task query's answer: the task, or a one-line refusal (counted)."""
+        try:
+            return [Answer(handle, act())]
+        except ValueError as exc:
+            self.fleet.rejections.add(self.keys.coordinator(f"tasks/{leaf}"), str(exc))
+            return [Answer(handle, None, str(exc))]
 
     # ------------------------------------------------------------------ leadership
     def _candidate(self, name: str, present: bool, now: float, wall: float) -> list[Command]:
@@ -148,3 +166,10 @@ class CoordinatorCore:
             p.restamp(f.members.registry.agents)
             f.mark("another coordinator appeared: assignments re-stamped", wall)
         return []
+
+
+def _name(document) -> str:
+    """The task a cancel request names."""
+    if not isinstance(document, dict) or not isinstance(document.get("name"), str):
+        raise ValueError('a cancel request is {"name": TASK}')
+    return document["name"]

@@ -52,6 +52,7 @@ from coalition_fleet.protocol import Inbound, Rejected, Rejections
 
 log = logging.getLogger("coalition_fleet.coordinator")
 __all__ = ["Coordinator", "CoordinatorConfig", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
+TASK_LEAVES = {"tasks/submit": ev.TaskSubmitted, "tasks/cancel": ev.TaskCancelRequested}
 RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input
 MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
@@ -407,6 +408,10 @@ class Coordinator:
                 self.queryables.declare()
             case cmd.StandBy(agents):
                 self._stand_by(agents)
+            case cmd.TaskState(message):
+                self.outbox.put(self.keys.task_state(message["task"]), message)
+            case cmd.Answer(handle, document, error):
+                self.queryables.reply(handle, document, error)
 
     def _stand_by(self, agents: tuple[str, ...]) -> None:
         self.queryables.undeclare()
@@ -426,6 +431,14 @@ class Coordinator:
 
     def _answer(self, leaf: str, query) -> None:
         f, key = self.core.fleet, str(query.key_expr)  # before the reply drops the query
+        if leaf in TASK_LEAVES:  # the core decides; the answer is one of its commands
+            document, error = self.queryables.request(query)
+            if error is not None:
+                self.queryables.reply(query, None, error)
+                self._feed(ev.Rejected(key, error))
+            else:
+                self._feed(TASK_LEAVES[leaf](document, query))
+            return
         refused = self.queryables.answer(
             leaf, query, status=self._status, plan=queries.plan(self.plan),
             task_set=lambda: queries.task_set(list(f.tasks), f.finished),

@@ -138,6 +138,23 @@ class Noted:
     text: str
 
 
+@dataclass(frozen=True)
+class TaskSubmitted:
+    """A `coordinator/tasks/submit` query: its JSON document (the shell decoded it, bounded)
+    and the shell's handle to answer it by."""
+
+    document: object
+    handle: object
+
+
+@dataclass(frozen=True)
+class TaskCancelRequested:
+    """A `coordinator/tasks/cancel` query: {"name": ...}, and the handle to answer by."""
+
+    document: object
+    handle: object
+
+
 Event = (Started | Tick | Presence | Advertised | Acked | Reported | Rejected | CandidateSeen
          | CandidateVerified | VehicleNews | VehicleUnreachable | SearchUpdate | TasksChanged
-         | Explained | Noted)
+         | Explained | Noted | TaskSubmitted | TaskCancelRequested)

@@ -269,6 +269,8 @@ class Planner:
                 out.append(Mission(aid, number, task, where.get(task) if task else None))
         if final is not None:
             out.append(Explain(number, self._explanation(ctx, final, fleet)))
+        fleet.planned({c["task"]: tuple(c.get("members", ()))
+                       for c in msg.get("coalitions", [])}, wall)
         self.told |= set(tell)
         self.plans_made += 1
         self.led_plans += 1

@@ -11,15 +11,26 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from coalition_fleet.allocation.model import StrategyLibrary
-from coalition_fleet.coordinator.commands import Announce, Attach, Command, Detach, Refuse
+import numpy as np
+
+from coalition_fleet.allocation.model import StrategyLibrary, TaskStrategies
+from coalition_fleet.coordinator.commands import (
+    Announce,
+    Attach,
+    Command,
+    Detach,
+    Refuse,
+    TaskState,
+)
 from coalition_fleet.coordinator.membership import MAX_AGENTS, MAX_TRAIT, Agent, Membership
 from coalition_fleet.coordinator.refusals import Refusals, refusal_message
+from coalition_fleet.coordinator.task_book import TaskBook, TaskRequest
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MissionEvent
 from coalition_fleet.mavlink.mission import GCS_SYSTEM, check_endpoint
 from coalition_fleet.protocol import Keys, Rejections
 
+MAX_SUBMITS_PER_S = 20.0  # task requests taken a second, whoever sends them (a bucket of 20)
 MAX_EVENTS = 200  # timeline entries kept (status shows the last 50)
 MAX_REMEMBERED = 2 * MAX_AGENTS + 1024  # agents' last tasks kept after they leave
 
@@ -49,10 +60,14 @@ class FleetState:
     last_task: dict[str, str] = field(default_factory=dict)  # agent → task last told, kept
     events: list[tuple[float, str]] = field(default_factory=list)  # (wall time, text)
     reasons: list[str] = field(default_factory=list)  # what changed since the last plan
+    outbox: list[Command] = field(default_factory=list)  # task states, for the core to send
     restarted: set[str] = field(default_factory=set)  # agents to tell again (new process)
     mission_errors: int = 0
     applied_adverts: int = 0  # advertisements taken (load measures)
     last_arrival: float = 0.0  # when an agent's presence last appeared
+    book: TaskBook = field(default_factory=TaskBook)  # each task's life (task_book.py)
+    allowance: float = 20.0  # task requests that may come now (a token bucket)
+    allowed_at: float = 0.0
 
     @property
     def traits(self) -> tuple[str, ...]:
@@ -232,6 +247,9 @@ class FleetState:
         if msg["state"] in ("completed", "failed") and task not in self.finished:
             self.finished[task] = msg["state"]
             self.mark(f"task {task} {msg['state']} (reported by {aid})", wall)
+            ended = self.book.end(task, msg["state"], f"reported by {aid}", wall)
+            if ended is not None:
+                self.outbox.append(TaskState(ended.message()))
         return None
 
     def told(self, aid: str, task: str | None) -> None:
@@ -295,10 +313,66 @@ class FleetState:
 
     # ------------------------------------------------------------------ the task book
     def set_tasks(self, tasks: tuple[TaskSpec, ...], wall: float) -> None:
+        """The tasks file changed: its tasks are the new initial set; requested tasks stay."""
         old = [t.name for t in self.tasks]
-        self.tasks = checked_tasks(tasks, self.library)
-        names = {t.name for t in tasks}
-        self.finished = {k: v for k, v in self.finished.items() if k in names}
-        if old != [t.name for t in tasks]:
-            self.mark(f"task set changed: {', '.join(t.name for t in tasks)}", wall)
+        files = checked_tasks(tasks, self.library)
+        names = {t.name for t in files}
+        requested = tuple(t for t in self.tasks if t.name not in names and
+                          getattr(self.book.tasks.get(t.name), "source", "") == "request")
+        self.tasks = files + requested
+        keep = names | {t.name for t in requested}
+        self.finished = {k: v for k, v in self.finished.items() if k in keep}
+        for ended in self.book.replace_file_tasks([t.name for t in files], wall):
+            self.outbox.append(TaskState(ended.message()))
+        if old != [t.name for t in self.tasks]:
+            self.mark(f"task set changed: {', '.join(t.name for t in self.tasks)}", wall)
+
+    # ------------------------------------------------------------------ the task service
+    def submit(self, req: TaskRequest, now: float, wall: float) -> dict:
+        """A task request: the accepted task (new, or the one this request id made before);
+        ValueError (one line) if refused (at most MAX_SUBMITS_PER_S a second)."""
+        self.allowance = min(MAX_SUBMITS_PER_S, self.allowance + (now - self.allowed_at) *
+                             MAX_SUBMITS_PER_S)
+        self.allowed_at = now
+        if self.allowance < 1.0:
+            raise ValueError(f"busy: at most {MAX_SUBMITS_PER_S:g} task requests a second")
+        self.allowance -= 1.0
+        task, new = self.book.submit(req, self.library.task_names, wall)
+        if not new:
+            return task.message()
+        if req.strategies is not None:  # its own strategies, in place of the library's
+            own = TaskStrategies(req.name, np.array(req.strategies, float))
+            self.library = StrategyLibrary(
+                self.library.traits,
+                tuple(t for t in self.library.tasks if t.name != req.name) + (own,),
+                self.library.info)
+        self.tasks = tuple(t for t in self.tasks if t.name != req.name) + \
+            (TaskSpec(req.name, dict(req.location)),)
+        self.finished.pop(req.name, None)
+        self.mark(f"task {req.name} submitted ({req.priority})", wall)
+        self.outbox.append(TaskState(task.message()))
+        return task.message()
+
+    def cancel(self, name: str, wall: float) -> dict:
+        """Cancel a live task; ValueError (one line) if there is none of that name."""
+        if name not in self.book.tasks:
+            ended = self.book.ended.get(name)
+            if ended is not None and ended.state == "cancelled":
+                return ended.message()  # cancelled already: the same answer again
+            raise ValueError(f"no live task {name!r}")
+        ended = self.book.end(name, "cancelled", "cancelled on request", wall)
+        self.tasks = tuple(t for t in self.tasks if t.name != name)
+        self.finished.pop(name, None)
+        self.mark(f"task {name} cancelled", wall)
+        self.outbox.append(TaskState(ended.message()))
+        return ended.message()
+
+    def planned(self, coalitions: Mapping[str, tuple[str, ...]], wall: float) -> None:
+        """A plan went out: each live task is active or queued (task_state/1 on change)."""
+        for task in self.book.planned(coalitions, wall):
+            self.outbox.append(TaskState(task.message()))
+
+    def take_outbox(self) -> list[Command]:
+        out, self.outbox = self.outbox, []
+        return out
 

@@ -34,6 +34,10 @@ VALID = {
                         "source": "operator"},
     "task_set/1": {"schema": "task_set/1", "tasks": [
         {"name": "move_debris", "state": "active", "location": {"lat": 33.7, "lon": -84.3}}]},
+    "task_state/1": {"schema": "task_state/1", "task": "survey", "state": "active",
+                     "why": "a coalition holds it", "source": "request", "priority": "normal",
+                     "request_id": "r-1", "submitted": 1.8e9, "started": 1.8e9 + 1,
+                     "ended": None, "coalition": ["aerial-1"], "deadline": None},
     "mission/1": {"schema": "mission/1", "agent": "aerial-1", "state": "current", "plan": 2,
                   "task": "move_debris", "seq": 1, "result": None, "system": 7,
                   "component": 1, "detail": ""},
