@@ -367,6 +367,17 @@ def test_the_coordinator_and_an_agent_work_end_to_end_under_access_control(bus, 
             assert c.rejections.total == 0  # dropped by the router, never seen
             assert c.leading and c.status()["coordinators"] == 1
             del rogue
+            # the task service: only the operator user may submit or cancel
+            cancel = json.dumps({"name": TASKS[0].name}).encode()
+            for who in ("agent-alpha.json5", "recorder.json5"):
+                denied = list(bus.client(who).get(K.coordinator("tasks/cancel"),
+                                                  payload=cancel, timeout=1.0))
+                assert not [r for r in denied if r.ok is not None], who
+            assert TASKS[0].name in {t.name for t in c.tasks}
+            operator = bus.client("operator.json5")
+            done = [r for r in operator.get(K.coordinator("tasks/cancel"), payload=cancel,
+                                            timeout=5) if r.ok is not None]
+            assert json.loads(done[0].ok.payload.to_bytes())["state"] == "cancelled"
         assert wait(lambda: "alpha" not in c.registry.agents)  # its leaving passed too
 
 
