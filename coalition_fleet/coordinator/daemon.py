@@ -101,7 +101,6 @@ class Coordinator:
         self._landing_swept = 0.0
         self._expired = 0
         self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
@@ -159,8 +158,7 @@ class Coordinator:
         return self
 
     def close(self) -> None:
-        self._stop.set()
-        self._inbox.close()
+        self._inbox.close()  # the event thread takes what is queued, then ends
         if self._thread is not None:
             self._thread.join(timeout=10)
             self._thread = None
