@@ -459,21 +459,28 @@ def cmd_foxglove(args) -> int:
     return _run_until(args.seconds, close)
 
 
+def _fleet_session(args):
+    """A client session to the fleet's router (`--connect`, `--zenoh-config`); a one-line
+    error if there is none."""
+    import zenoh
+    from coalition_agent import client_config
+
+    try:
+        return zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
+                                        args.zenoh_config))
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+
+
 def cmd_operator(args) -> int:
     if args.action == "console":
         return cmd_console(args)
-    import zenoh
-    from coalition_agent import client_config
 
     from coalition_fleet.console.demonstration import demonstration_message
     from coalition_fleet.protocol import Keys, encode
 
     keys = Keys(args.fleet)
-    try:
-        session = zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
-                                           args.zenoh_config))
-    except zenoh.ZError as exc:
-        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    session = _fleet_session(args)
     with session as s:
         replies = list(s.get(keys.coordinator("status"), timeout=5))
         ok = [r.ok for r in replies if r.ok is not None]
@@ -493,9 +500,6 @@ def cmd_operator(args) -> int:
 def cmd_task(args) -> int:
     """`task submit|cancel|list`: the coordinator's task service (docs/protocol.md, "Tasks")."""
     import uuid
-
-    import zenoh
-    from coalition_agent import client_config
 
     from coalition_fleet.protocol import Keys
 
@@ -517,11 +521,7 @@ def cmd_task(args) -> int:
         leaf, payload = "tasks/cancel", {"name": args.name}
     else:
         leaf, payload = "status", None
-    try:
-        session = zenoh.open(client_config(args.connect or ["tcp/127.0.0.1:7447"],
-                                           args.zenoh_config))
-    except zenoh.ZError as exc:
-        raise UserError(f"cannot reach the fleet's router: {exc}") from None
+    session = _fleet_session(args)
     with session as s:
         body = json.dumps(payload).encode() if payload is not None else None
         replies = list(s.get(keys.coordinator(leaf), payload=body, timeout=10))
