@@ -10,6 +10,7 @@ from pathlib import Path
 
 import jsonschema
 import pytest
+from support.fleet_scale import teams as fleet_teams
 
 from coalition_fleet import solve
 from coalition_fleet.allocation.documents import schema, validate
@@ -48,6 +49,38 @@ def test_solve_json_lines_one_per_file(tmp_path):
     for r in rows:
         jsonschema.validate({k: v for k, v in r.items() if k != "file"}, schema("result"))
     assert rows[1]["relaxed"] and rows[1]["notes"]
+
+
+@pytest.mark.slow  # five fleet-scale searches of up to a second each
+def test_solve_json_on_the_fleet_scale_teams():
+    """The fleet-scale teams (8 tasks, 10 species) through `solve --json`: every row is valid
+    JSON of the result schema (it once crashed on a numpy int), adds up, and its bound does
+    not exceed Gurobi's best allocation.  What each search reaches in its second depends on
+    the machine's load, so nothing here depends on how far it got."""
+    fleet = fleet_teams()
+    out = _cli("solve", *(str(t["file"]) for t in fleet), "--json", "--time-limit", "1")
+    assert out.returncode == 0, out.stderr
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert [r["file"] for r in rows] == [str(t["file"]) for t in fleet]
+    for t, r in zip(fleet, rows):
+        res = {k: v for k, v in r.items() if k != "file"}
+        jsonschema.validate(res, schema("result"))
+        assert isinstance(res["stats"]["nodes"], int)
+        assert isinstance(res["stats"]["qp_solves"], int)
+        counts = {s["name"]: s["count"] for s in t["doc"]["species"]}
+        for name, n in counts.items():
+            assert sum(task["assignment"][name] for task in res["tasks"]) + \
+                res["unassigned"][name] == n
+        assert res["objective"] == pytest.approx(sum(task["mismatch"] for task in res["tasks"]),
+                                                 rel=1e-9)
+        bound = res["stats"]["bound"]
+        assert bound <= res["objective"] * (1 + 1e-9)
+        assert bound <= t["objective"] * (1 + 1e-6)  # a lower bound, below any allocation
+        if t["mode"] == "relaxed":  # no allocation meets every requirement
+            assert res["relaxed"]
+            assert res["objective"] >= t["objective"] * (1 - 1e-6)  # Gurobi proved it
+        if not res["relaxed"]:
+            assert all(task["met"] for task in res["tasks"])
 
 
 def test_solve_table(tmp_path):

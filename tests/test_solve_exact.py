@@ -2,17 +2,26 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from support.brute_force import brute_force
+from support.fleet_scale import teams as fleet_teams
 
 from coalition_fleet import allocate
+from coalition_fleet.allocation.documents import parse_problem
 from coalition_fleet.allocation.feasibility import least_shortfall, strict_feasibility
 from coalition_fleet.allocation.reference import solve_scip
 from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
-from coalition_fleet.allocation.solver import FEASIBILITY_NODES, SHORTFALL_NODES, _pareto_minimal
+from coalition_fleet.allocation.solver import (
+    FEASIBILITY_NODES,
+    SHORTFALL_NODES,
+    _pareto_minimal,
+    result_document,
+)
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design
 
 
@@ -432,6 +441,24 @@ def test_node_limit_with_the_coupling_dual_gives_the_same_answer_every_time():
     assert runs[0].objective == runs[1].objective
     assert runs[0].bound == pytest.approx(runs[1].bound, rel=1e-9)
     assert np.array_equal(runs[0].X, runs[1].X)
+
+
+@pytest.mark.slow  # about 5 s of search over the three
+@pytest.mark.parametrize("index", [0, 2, 3])
+def test_fleet_scale_relaxed_teams_match_gurobi(index):
+    """The under-resourced fleet-scale teams (tests/data/fleet-scale): proven infeasible in
+    strict mode, then proven optimal in relaxed mode at Gurobi 14's proven optimum, within a
+    node budget (about 10× what the search takes today), and the result is JSON."""
+    t = fleet_teams()[index]
+    assert t["mode"] == "relaxed" and t["proven"]
+    team, library, _, _ = parse_problem(t["doc"])
+    res = allocate(team.Q, team.N, library.requirements(), mode="auto", node_limit=30_000,
+                   time_limit_s=None)
+    assert res.status == "optimal" and res.relaxed
+    assert res.objective == pytest.approx(t["objective"], rel=1e-6)
+    assert (res.X.sum(axis=0) <= team.N).all()
+    doc = result_document(team, library, res, "auto")
+    assert json.loads(json.dumps(doc)) == doc  # plain Python numbers throughout
 
 
 def test_a_search_needs_some_limit():

@@ -972,7 +972,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
         nodes += dual.steps
         if not priced_exactly:  # each step solved every pair's box QP once
-            qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
+            # an int, not numpy's: the count reaches the result document (JSON)
+            qps += dual.steps * sum(int(np.isfinite(p).sum()) for p in pair)
     if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
