@@ -2,6 +2,15 @@
 
     .venv/bin/python benchmarks/solver.py [--family NAME ...] [--quick] [--time-limit S]
                                           [--seed N] [--markdown FILE] [--peers NAME ...]
+    .venv/bin/python benchmarks/solver.py --at 0.25 1 10 60 [--family fleet scale]
+
+`--at L ...` asks what each solver holds at each time limit L (issue 36, item 1): ours and
+Gurobi 1 thread (gaps 1e-9, the one-hot form of reference.py), one after the other on each team
+at each limit, shortest limits first; per limit both objectives, bounds and gaps, and who holds
+the better allocation.  Both run Algorithm 1 within the limit; on the teams whose strict
+program ours proved infeasible, Gurobi is also given the relaxed program alone (told).  Its
+default families are `fleet` (the five documents of tests/data/fleet-scale, copied from
+../shared/instances/fleet-scale) and `scale`.
 
 Every solver runs Algorithm 1 ("auto"): the strict program (requirements Qᵀx_m ≥ ŷ_m^r) and,
 only if that is infeasible, the relaxed one.  Ours does this inside `allocate`; the peers
@@ -45,8 +54,18 @@ from coalition_fleet.allocation.race import allocate_raced  # noqa: E402
 from coalition_fleet.allocation.reference import PeerResult, solve_gurobi, solve_scip  # noqa: E402
 from coalition_fleet.paper.instances import demonstration_strategies, numerical_design  # noqa: E402
 
-FAMILIES = ("paper", "na40", "na240", "scale", "growth", "big")
+FAMILIES = ("paper", "na40", "na240", "scale", "growth", "big", "fleet")
 FAMILY_IDS = {name: i + 1 for i, name in enumerate(FAMILIES)}  # seeds the family's generator
+# `fleet` is not drawn: its five teams are documents (the issue's fleet-scale teams), so it is
+# run when asked for, not by default
+DEFAULT_FAMILIES = FAMILIES[:-1]
+AT_FAMILIES = ("fleet", "scale")
+# --at gives Gurobi the one-hot form (reference.py): the fleet-scale README's model, the one
+# the allocator issue measured; its relaxation is far stronger than the compact form's
+# epigraphs, and the hull form does not fit the licence at fleet scale (200 quadratic
+# variables)
+GUROBI_AT_FORM = "onehot"
+FLEET_DIR = ROOT / "tests" / "data" / "fleet-scale"
 COUNTS = {"paper": (60, 3), "na40": (20, 2), "na240": (10, 2), "scale": (10, 2),
           "big": (10, 2)}  # full, quick
 # fleet scale, and a bigger fleet: (tasks, species, traits, strategies, robots per species)
@@ -161,6 +180,8 @@ def _growth_design(dim: str, value: float) -> dict[str, int]:
 def build_family(name: str, seed: int, quick: bool, cap: int | None = None,
                  dimensions: Sequence[str] | None = None) -> list[Case]:
     fid = FAMILY_IDS[name]
+    if name == "fleet":
+        return fleet_cases(cap)
     if name == "growth":
         cases = []
         n = min(GROWTH_COUNTS[quick], cap or GROWTH_COUNTS[quick])
@@ -182,6 +203,17 @@ def build_family(name: str, seed: int, quick: bool, cap: int | None = None,
     if name in NA_STRATEGIES:  # its own generator, so quick is a prefix of full
         Y = _no_abstraction(_rng(seed, fid, 1), Y, NA_STRATEGIES[name])
     return [Case(name, i, t.Q, t.N, Y) for i, t in enumerate(teams)]
+
+
+def fleet_cases(cap: int | None = None) -> list[Case]:
+    """The fleet-scale teams (tests/data/fleet-scale/team-*.json), in order."""
+    from coalition_fleet.allocation.documents import load_json, parse_problem
+
+    cases = []
+    for i, path in enumerate(sorted(FLEET_DIR.glob("team-*.json"))[:cap]):
+        team, library, _, _ = parse_problem(load_json(str(path)))
+        cases.append(Case("fleet", i, team.Q, team.N, library.requirements()))
+    return cases
 
 
 # ---------------------------------------------------------------------------------------------
@@ -577,10 +609,213 @@ def _versions(peers: Sequence[str]) -> tuple[dict[str, bool], list[str]]:
     return available, versions
 
 
+# ---------------------------------------------------------------------------------------------
+# --at: what each solver holds at equal time limits
+
+
+@dataclass
+class AtRun:
+    """One solver's Algorithm 1 stopped at a time limit: what it holds and what it proved."""
+
+    status: str  # optimal | infeasible | time limit | size limit | error
+    relaxed: bool | None
+    value: float | None  # its allocation evaluated here, in its mode (None: no allocation)
+    bound: float | None  # its proven lower bound (in the mode it ended in)
+    seconds: float  # wall seconds, model building included
+    strict_seconds: float | None = None  # Gurobi: its strict phase (the infeasibility proof)
+    proved_relaxed: bool = False  # ours: the strict program proved infeasible
+
+    @property
+    def gap(self) -> float | None:
+        if self.value is None or self.bound is None or not math.isfinite(self.bound):
+            return None
+        return max(0.0, self.value - self.bound) / max(abs(self.value), 1e-12)
+
+
+def ours_at(case: Case, limit: float) -> AtRun:
+    t0 = time.perf_counter()
+    a = allocate(case.Q, case.N, case.Y, mode="auto", time_limit_s=limit)
+    seconds = time.perf_counter() - t0
+    status = {"time_limit": "time limit"}.get(a.status, a.status)
+    proved = any(n.startswith("requirements cannot all be met") for n in a.notes)
+    return AtRun(status, a.relaxed, evaluate(case, a.X, not a.relaxed), float(a.bound), seconds,
+                 proved_relaxed=proved)
+
+
+def gurobi_at(case: Case, limit: float, told_relaxed: bool = False) -> AtRun:
+    """Gurobi 1 thread, Algorithm 1 within one limit: the strict program, and, once Gurobi has
+    proved it infeasible, the relaxed one with what is left of the limit (at least 10 ms, so
+    that it is asked at all).  `told_relaxed`: the relaxed program alone, with the whole
+    limit (Gurobi told what ours proved: the strict program is infeasible).  The one-hot form
+    (`GUROBI_AT_FORM`)."""
+    t0 = time.perf_counter()
+    notes: list[str] = []
+    if told_relaxed:
+        res = _normalise(solve_gurobi(case.Q, case.N, case.Y, False, limit, form=GUROBI_AT_FORM),
+                         limit, "gurobi", notes)
+        seconds = time.perf_counter() - t0
+        status = {"time_limit": "time limit"}.get(res.status, res.status)
+        return AtRun(status, True, evaluate(case, res.X, False), res.bound, seconds)
+    res = solve_gurobi(case.Q, case.N, case.Y, True, limit, form=GUROBI_AT_FORM)
+    res = _normalise(res, limit, "gurobi", notes)
+    strict_seconds = time.perf_counter() - t0
+    relaxed = False
+    if res.status == "infeasible":
+        relaxed = True
+        rest = max(limit - strict_seconds, 0.01)
+        res = solve_gurobi(case.Q, case.N, case.Y, False, rest, form=GUROBI_AT_FORM)
+        res = _normalise(res, rest, "gurobi", notes)
+    seconds = time.perf_counter() - t0
+    if res.status.startswith("error"):
+        return AtRun("size limit" if _size_limited(res) else "error", None, None, None, seconds)
+    status = {"time_limit": "time limit"}.get(res.status, res.status)
+    return AtRun(status, relaxed, evaluate(case, res.X, not relaxed), res.bound, seconds,
+                 strict_seconds if relaxed else None)
+
+
+def holder(ours: AtRun, peer: AtRun, tol: float = REL_TOL) -> str:
+    """Who holds the better allocation, by Algorithm 1's preference: an allocation over none,
+    one that meets every requirement over a relaxed one, then the lower objective (equal
+    within `tol`, relative)."""
+    if ours.value is None or peer.value is None:
+        return "neither" if ours.value is None and peer.value is None else \
+            ("Gurobi" if ours.value is None else "ours")
+    if ours.relaxed != peer.relaxed:
+        return "Gurobi" if ours.relaxed else "ours"
+    if _close(ours.value, peer.value, tol):
+        return "equal"
+    return "ours" if ours.value < peer.value else "Gurobi"
+
+
+def _v(v: float | None) -> str:
+    return "—" if v is None or not math.isfinite(v) else f"{v:,.1f}"
+
+
+def _g(run: AtRun) -> str:
+    return "—" if run.gap is None else f"{100 * run.gap:.2f} %"
+
+
+def _at_status(run: AtRun) -> str:
+    return run.status + (" (relaxed)" if run.relaxed and run.status != "infeasible" else "")
+
+
+def _excess(ours: AtRun, peer: AtRun) -> str:
+    """Ours' objective above (+) or below (−) Gurobi's, relative, like with like only."""
+    if ours.value is None or peer.value is None or ours.relaxed != peer.relaxed:
+        return "—"
+    return f"{100 * (ours.value - peer.value) / max(abs(peer.value), 1e-12):+.2f} %"
+
+
+AT_HEAD = ["team", "ours", "ours objective", "ours bound", "ours gap", "ours s",
+           "Gurobi 1 thread", "Gurobi objective", "Gurobi bound", "Gurobi gap", "Gurobi s",
+           "ours − Gurobi", "better", "Gurobi told relaxed: objective", "bound", "s",
+           "better"]
+
+
+def at_row(case: Case, ours: AtRun, peer: AtRun, told: AtRun | None) -> list[str]:
+    row = [case.label, _at_status(ours), _v(ours.value), _v(ours.bound), _g(ours),
+           f"{ours.seconds:.2f}", _at_status(peer), _v(peer.value), _v(peer.bound), _g(peer),
+           f"{peer.seconds:.2f}" + ("" if peer.strict_seconds is None else
+                                    f" (strict {peer.strict_seconds:.2f})"),
+           _excess(ours, peer), holder(ours, peer)]
+    if told is None:
+        return row + ["—"] * 4
+    return row + [_v(told.value) + ("" if told.status in DONE else " (limit)"), _v(told.bound),
+                  f"{told.seconds:.2f}", holder(ours, told)]
+
+
+def at_summary(limit: float, family: str,
+               pairs: Sequence[tuple[AtRun, AtRun]], told: Sequence[tuple[AtRun, AtRun]]
+               ) -> list[str]:
+    """Per limit and family: how often ours is at least as good (the issue's target), and,
+    where both proved their optimum, ours' median time over Gurobi's; then the same against
+    Gurobi told relaxed, on the teams whose strict program ours proved infeasible."""
+    told_who = Counter(holder(o, p) for o, p in told)
+    told_done = [(o.seconds, p.seconds) for o, p in told
+                 if o.status in DONE and p.status in DONE]
+    told_ratio = _ratio(_median([a for a, _ in told_done]), _median([b for _, b in told_done]))
+    who = Counter(holder(o, p) for o, p in pairs)
+    proved = [(o.seconds, p.seconds) for o, p in pairs
+              if o.status in DONE and p.status in DONE]
+    ratio = _ratio(_median([a for a, _ in proved]), _median([b for _, b in proved]))
+    done = f"{sum(o.status in DONE for o, _ in pairs)} / {sum(p.status in DONE for _, p in pairs)}"
+    return [_num(limit), family, str(len(pairs)),
+            f"{who['ours'] + who['equal'] + who['neither']}/{len(pairs)}",
+            str(who["ours"]), str(who["equal"]), str(who["Gurobi"]),
+            done, ratio if proved else "—",
+            f"{told_who['ours'] + told_who['equal']}/{len(told)}" if told else "—",
+            f"{sum(o.status in DONE for o, _ in told)} / {sum(p.status in DONE for _, p in told)}"
+            if told else "—", told_ratio if told_done else "—"]
+
+
+AT_SUMMARY_HEAD = ["limit s", "family", "n", "ours at least as good", "ours better", "equal",
+                   "Gurobi better", "proved (ours / Gurobi)", "ours / Gurobi s, both proved",
+                   "vs Gurobi told relaxed: ours at least as good", "proved (ours / told)",
+                   "ours / told s, both proved"]
+
+
+def main_at(args, console: Console) -> int:
+    """The `--at` mode: every team at every limit, shortest limits first."""
+    available, versions = _versions(["gurobi"])
+    if not available["gurobi"]:
+        console.print(f"--at needs Gurobi: {versions[0]}")
+        return 2
+    families = [f for f in FAMILIES if f in (args.family or AT_FAMILIES)]
+    cases = {f: build_family(f, args.seed, args.quick, args.instances) for f in families}
+    header = (f"--at {' '.join(map(_num, args.at))} s, seed {args.seed}, families "
+              f"{', '.join(families)}; {versions[0]}, {GUROBI_AT_FORM} form, 1 thread, gaps 1e-9")
+    console.print(header)
+    warm_up(["gurobi"], available)
+    t_start = time.perf_counter()
+    per_limit: list[tuple[str, list[str], list[list[str]]]] = []
+    summary: list[list[str]] = []
+    for limit in sorted(args.at):
+        body = []
+        for family in families:
+            pairs, told_pairs = [], []
+            for case in cases[family]:
+                ours, peer = ours_at(case, limit), gurobi_at(case, limit)
+                told = gurobi_at(case, limit, told_relaxed=True) if ours.proved_relaxed \
+                    else None
+                pairs.append((ours, peer))
+                if told is not None:
+                    told_pairs.append((ours, told))
+                body.append(at_row(case, ours, peer, told))
+                console.print(f"  {limit:g} s {case.label}: ours {_v(ours.value)} "
+                              f"({_at_status(ours)}), Gurobi {_v(peer.value)} "
+                              f"({_at_status(peer)}): {holder(ours, peer)}"
+                              + ("" if told is None else
+                                 f"; told relaxed {_v(told.value)} ({_at_status(told)}): "
+                                 f"{holder(ours, told)}"), highlight=False)
+            summary.append(at_summary(limit, family, pairs, told_pairs))
+        per_limit.append((f"At {_num(limit)} s", AT_HEAD, body))
+        console.print(rich_table(f"At {_num(limit)} s", AT_HEAD, body))
+    console.print(rich_table("Per limit: who holds the better allocation", AT_SUMMARY_HEAD,
+                             summary))
+    console.print(f"total {time.perf_counter() - t_start:.1f} s")
+    if args.markdown:
+        parts = [f"Benchmark: {header}.", ""]
+        for title, head, body in [*per_limit,
+                                  ("Per limit: who holds the better allocation",
+                                   AT_SUMMARY_HEAD, summary)]:
+            parts += [f"**{title}**", "", markdown_table(head, body), ""]
+        parts += ["Objectives are each allocation evaluated here in its own mode; gaps are "
+                  "(objective − bound) / objective; better: Algorithm 1's preference (an "
+                  "allocation that meets every requirement over a relaxed one), then the lower "
+                  f"objective, equal within {REL_TOL:g} relative.", ""]
+        args.markdown.write_text("\n".join(parts) + "\n")
+        console.print(f"wrote {args.markdown}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--family", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    ap.add_argument("--family", nargs="+", choices=FAMILIES, default=None,
+                    help=f"default: {' '.join(DEFAULT_FAMILIES)} (with --at: "
+                         f"{' '.join(AT_FAMILIES)})")
+    ap.add_argument("--at", nargs="+", type=float, default=None, metavar="S",
+                    help="what ours and Gurobi 1 thread hold at each of these time limits")
     ap.add_argument("--quick", action="store_true",
                     help=f"2–3 instances per family, time limit {QUICK_LIMIT:g} s by default")
     ap.add_argument("--instances", type=int, default=None, metavar="N",
@@ -603,6 +838,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     peers = [p for p in PEERS if p in args.peers]
     probe = Console()
     console = probe if probe.is_terminal else Console(width=max(probe.width, 180))
+    if args.at:
+        return main_at(args, console)
     available, versions = _versions(peers)
     header = (f"seed {args.seed}, time limit {limit:g} s per solver and instance"
               f"{', quick' if args.quick else ''}"
@@ -614,7 +851,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     disagreements: list[str] = []
     t_start = time.perf_counter()
     warm_up(peers, available)
-    for family in [f for f in FAMILIES if f in args.family]:
+    for family in [f for f in FAMILIES if f in (args.family or DEFAULT_FAMILIES)]:
         cases = build_family(family, args.seed, args.quick, args.instances, args.dimensions)
         out: list[Result] = []
         with console.status("") as status:

@@ -6,6 +6,11 @@ Hull form (the disaggregation used by our relaxation, exact with binary z):
     min Σ_m Σ_r ‖Qᵀ w_m^r − ŷ_m^(r) z_m^r‖².
 Compact form (for size-limited licences): one quadratic epigraph per (task, strategy),
     t_m ≥ ‖Qᵀx_m − ŷ_m^(r)‖² − B (1 − z_m^r),  (strict) Qᵀx_m ≥ ŷ_m^(r) − B' (1 − z_m^r).
+One-hot form (Gurobi only; the model of ../shared/instances/fleet-scale/README.md, which the
+allocator issue measured against): the target is Σ_r ŷ_m^r z_m^r, exact for one-hot z,
+    min Σ_m ‖Qᵀx_m − Σ_r ŷ_m^r z_m^r‖²,  (strict) Qᵀx_m ≥ Σ_r ŷ_m^r z_m^r,
+a convex MIQP in (x, z) without big-M terms; it has the compact form's few variables and a far
+stronger relaxation than its epigraphs.
 Neither solver is a runtime dependency; both are imported on use.
 """
 
@@ -124,7 +129,14 @@ def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
             P = Ym.shape[0]
             z = model.addVars(P, vtype=gp.GRB.BINARY)
             model.addConstr(z.sum() == 1)
-            if form == "hull":
+            if form == "onehot":
+                for u in range(U):
+                    e = gp.quicksum(float(Q[s, u]) * x[m, s] for s in range(S)) \
+                        - gp.quicksum(float(Ym[r, u]) * z[r] for r in range(P))
+                    if strict:
+                        model.addConstr(e >= 0)
+                    obj += e * e
+            elif form == "hull":
                 w = model.addVars(P, S, lb=0.0)
                 for s in range(S):
                     model.addConstr(x[m, s] == gp.quicksum(w[r, s] for r in range(P)))
