@@ -125,10 +125,12 @@ class CouplingDual:
         self.best = -np.inf
         self.mu = np.zeros(len(N))
         self.steps = 0
+        self.last: tuple[tuple, list] = ((), [])  # the last step's minimisers (`ascend`)
 
     def _evaluate(self, mu: np.ndarray) -> tuple[float, list[np.ndarray], np.ndarray]:
         table, used = [], np.zeros(len(self.N))
         total = -float(mu @ self.N)
+        pattern, chosen = [], []
         for row in self.pairs:
             values = np.full(len(row), np.inf)
             points: list[np.ndarray | None] = [None] * len(row)
@@ -139,14 +141,25 @@ class CouplingDual:
             total += float(values[r])
             if points[r] is not None:
                 used += points[r]
+            pattern.append(r)
+            chosen.append(points[r])
             table.append(values)
+        self.last = (tuple(pattern), chosen)
         return total, table, used - self.N
 
     def ascend(self, target: float, steps: int | None = None,
-               stop: Callable[[], bool] | None = None) -> float:
+               stop: Callable[[], bool] | None = None,
+               on_step: Callable[[tuple, list], float] | None = None) -> float:
         """Projected subgradient steps on μ (`STEPS` unless told) towards `target` (the
         incumbent's value, or any value above the bound); returns the best bound.  `stop` is
-        polled between steps (the caller's limits)."""
+        polled between steps (the caller's limits).
+
+        `on_step(pattern, points)` is called after each step with the pattern of the pairs'
+        minimisers (per task its cheapest priced strategy) and their points (per task an
+        S-vector, None where enumerated): priced, the tasks' points nearly share the team,
+        so they are where a caller's primal heuristic starts (a Lagrangian heuristic).  It
+        returns the incumbent's value, which becomes the steps' target: the better the
+        incumbent, the better aimed the Polyak steps."""
         steps = STEPS if steps is None else steps
         mu = self.mu.copy()
         scale, quiet = 2.0, 0
@@ -157,6 +170,8 @@ class CouplingDual:
             self.steps += 1
             if not np.isfinite(value):
                 break
+            if on_step is not None:
+                target = min(target, on_step(*self.last))
             if value > self.best:
                 self.best, self.table, self.mu = value, table, mu.copy()
                 self.offset = -float(mu @ self.N)

@@ -111,6 +111,10 @@ PAIRS_STAFF_AFTER = 200
 # After staffing, the best allocation so far is staffed again task by task from what the
 # others leave (incumbent.restaffed), with the same pair MILPs.
 RESTAFF = True
+# Each multiplier step of that bound offers its priced minimisers, rounded, and each new
+# pattern of cheapest priced strategies relaxed and rounded as incumbents (a Lagrangian
+# heuristic, `_solve_mode`).
+LAGRANGIAN_HEURISTIC = True
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -282,18 +286,22 @@ class _Tree:
         if value < self.best:
             self._improve(X, value)
 
-    def pattern_point(self, fixed: tuple) -> np.ndarray:
+    def pattern_point(self, fixed: tuple) -> np.ndarray | None:
         """The relaxation of a pattern (every task with its strategy) over the whole box,
         rounded: a start for local search that already shares the team out between the tasks.
 
         Relaxed, the pair optima together ask for more than an under-resourced team has;
         repaired and descended from, they took about 25 moves (2 ms on the paper's design,
-        a tenth of a search) where the rounded relaxation takes one or two.
+        a tenth of a search) where the rounded relaxation takes one or two.  None when the
+        pattern's QP has no point (strict: the pattern is infeasible, or its bound is past
+        the incumbent's cut).
         """
         tasks, _, relax, ones = self._relaxation(fixed)
         lo = np.zeros((self.M, self.S), np.int64)
         hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
         sol = self._solve(relax, tasks, ones, lo, hi, None)
+        if sol.infeasible or sol.x is None:
+            return None
         return np.rint(sol.x).astype(np.int64)
 
     def _improve(self, X: np.ndarray, value: float) -> None:
@@ -883,7 +891,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
-        tree.offer(tree.pattern_point(tuple(heads)))
+        X = tree.pattern_point(tuple(heads))
+        if X is not None:
+            tree.offer(X)
     if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
@@ -969,7 +979,29 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         priced_exactly = enumerate_pairs and PRICE_ENUMERATE
         dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
                             enum=enumerator() if priced_exactly else None)
-        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
+        priced_patterns: set[tuple] = set()
+
+        def lagrangian_heuristic(pattern: tuple, points: list) -> float:
+            """Incumbents from each multiplier step (`CouplingDual.ascend`): the priced
+            minimisers rounded, and each new pattern of cheapest priced strategies relaxed
+            over the whole box and rounded (`pattern_point`).  Without them an
+            under-resourced fleet kept the heads pattern's point (+72 % on fleet team 0)
+            through the 60 steps, which take most of the first second."""
+            if LAGRANGIAN_HEURISTIC and not work.past(stop):
+                if all(x is not None for x in points):
+                    X = np.array(points)
+                    tree.offer(np.rint(X).astype(np.int64))
+                    if strict:
+                        tree.offer(np.ceil(X - INT_TOL).astype(np.int64))
+                if pattern not in priced_patterns:
+                    priced_patterns.add(pattern)
+                    X = tree.pattern_point(pattern)
+                    if X is not None:
+                        tree.offer(X)
+            return tree.best
+
+        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt,
+                                                 on_step=lagrangian_heuristic))
         nodes += dual.steps
         if not priced_exactly:  # each step solved every pair's box QP once
             # an int, not numpy's: the count reaches the result document (JSON)
