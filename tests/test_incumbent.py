@@ -110,3 +110,32 @@ def test_restaffing_keeps_the_team_and_never_loses(seed):
     assert (X.sum(axis=0) <= N).all() and (X >= 0).all()
     assert value == pytest.approx(ev.total(X)[0])
     assert value <= ev.total(start)[0]
+
+
+@pytest.mark.parametrize("index", [1, 4])
+def test_local_search_from_a_strict_point_keeps_it_strict_and_improves_it(index):
+    """From an allocation that meets every requirement, the descent stays on such allocations
+    and ends no worse.  It used to descend on the merit (a small price on shortfalls, in
+    scaled units) and, from the feasibility MILP's points of the strict fleet-scale teams,
+    ended just short of a requirement every time: the caller then kept the unpolished point."""
+    from support.fleet_scale import teams as fleet_teams
+
+    from coalition_fleet.allocation.documents import parse_problem
+    from coalition_fleet.allocation.feasibility import strict_feasibility
+    from coalition_fleet.allocation.requirements import FEAS_TOL, unit
+    from coalition_fleet.allocation.solver import _pareto_minimal
+
+    team, library, _, _ = parse_problem(fleet_teams()[index]["doc"])
+    Y = library.requirements()
+    sigma = unit(team.Q, Y)
+    Q, Y = team.Q / sigma, [Ym / sigma for Ym in Y]
+    found = strict_feasibility(Q, team.N, [_pareto_minimal(Ym) for Ym in Y], FEAS_TOL, 1000)
+    assert found.X is not None
+    ev = Evaluator(Q, Y, True, FEAS_TOL)
+    X = np.minimum(found.X, team.N[None, :])
+    start = ev.total(X)[0]
+    assert np.isfinite(start)  # the MILP's rows are the requirements, within its tolerance
+    Xd, value = local_search(X, team.N, ev)
+    assert (Xd.sum(axis=0) <= team.N).all() and (Xd >= 0).all()
+    assert np.isfinite(value) and value == pytest.approx(ev.total(Xd)[0])
+    assert value < 0.9 * start  # far from the optimum, one-robot moves gain a lot

@@ -146,6 +146,13 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
     X = X.copy()
     if time.perf_counter() > deadline:  # even the first neighbourhoods cost: at 32 tasks ×
         return X, ev.total(X)[0]  # 64 species they are 135,000 evaluations
+    # From a strict point, descend on the objective itself (inf where a requirement is
+    # unmet), so that every step keeps every requirement met.  On the merit, whose price
+    # of a small shortfall is small in scaled units, the descent from the feasibility MILP's
+    # points of fleet-scale teams ended just short of a requirement every time, and the
+    # caller then kept the unpolished point (ten times the optimum).
+    keep_met = ev.strict and bool(np.isfinite(ev.total(X)[0]))
+    merit = (lambda m, xs: ev.costs(m, xs)[0]) if keep_met else ev.merit
     M, S = X.shape
     eye = np.eye(S, dtype=np.int64)
     swap_shift = (eye[None, :, :] - eye[:, None, :]).reshape(S * S, S)  # row a·S+b: a → b
@@ -160,7 +167,7 @@ def local_search(X: np.ndarray, N: np.ndarray, ev: Evaluator, max_moves: int = 2
 
     def neighbourhood(m: int) -> None:
         x = X[m]
-        v = ev.merit(m, x + shifts)
+        v = merit(m, x + shifts)
         cur[m] = v[0]
         add[m] = v[1:1 + S]
         has = x > 0
