@@ -91,6 +91,8 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
+# Large strict teams (MILP_FROM) ask it before the MILP above when they hold no strict point.
+FEASIBLE_FIRST = True
 # A strict search with no point after its first incumbents asks a feasibility MILP
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
@@ -898,9 +900,22 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
         tree.offer(greedy(N, tree.ev, order, work.deadline if last else stop[0]))
+    asked = None  # the feasibility MILP's answer, once asked (it is asked once)
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
+        if milp and FEASIBLE_FIRST and tree.best_X is None and not work.past(stop):
+            # large teams without a strict point yet: the feasibility MILP first, which
+            # stops at HiGHS's first point (0.01-0.4 s at fleet scale, where the MILP below
+            # spends about a second at its root), so that a short limit still ends with an
+            # allocation meeting every requirement; its "infeasible" is a proof
+            verdict = asked = strict_feasibility(Q, N, minimal, ftol, FEASIBILITY_NODES,
+                                                 stop[0] - time.perf_counter())
+            if verdict.infeasible:
+                return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
+                                   sum(t.qp_solves for t in pairs.values()), True)
+            if verdict.X is not None:
+                tree.offer(verdict.X)
         if milp and not work.past(stop):
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
@@ -912,8 +927,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if strict and tree.best_X is None and not work.past(stop):
         # no strict point yet: the integer question on its own (feasibility.py), whose
         # "infeasible" spares the strict tree from proving it node by node
-        verdict = strict_feasibility(Q, N, minimal, ftol,
-                                     FEASIBILITY_NODES, stop[0] - time.perf_counter())
+        verdict = asked or strict_feasibility(Q, N, minimal, ftol,
+                                              FEASIBILITY_NODES, stop[0] - time.perf_counter())
         if verdict.infeasible:
             return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
                                sum(t.qp_solves for t in pairs.values()), True)
