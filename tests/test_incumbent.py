@@ -139,3 +139,31 @@ def test_local_search_from_a_strict_point_keeps_it_strict_and_improves_it(index)
     assert (Xd.sum(axis=0) <= team.N).all() and (Xd >= 0).all()
     assert np.isfinite(value) and value == pytest.approx(ev.total(Xd)[0])
     assert value < 0.9 * start  # far from the optimum, one-robot moves gain a lot
+
+
+def test_the_pattern_milp_improves_a_strict_fleet_scale_point():
+    """From a strict point of fleet-scale team 1 (the feasibility MILP's, polished), the MILP
+    over that point's strategies, with tangents exact at it, gives an allocation that fits
+    the team, meets every requirement and is better (incumbent.pattern_milp)."""
+    from support.fleet_scale import teams as fleet_teams
+
+    from coalition_fleet.allocation.documents import parse_problem
+    from coalition_fleet.allocation.feasibility import strict_feasibility
+    from coalition_fleet.allocation.incumbent import pattern_milp
+    from coalition_fleet.allocation.requirements import FEAS_TOL, unit
+    from coalition_fleet.allocation.solver import _pareto_minimal
+
+    team, library, _, _ = parse_problem(fleet_teams()[1]["doc"])
+    Y = library.requirements()
+    sigma = unit(team.Q, Y)
+    Q, Y = team.Q / sigma, [Ym / sigma for Ym in Y]
+    ev = Evaluator(Q, Y, True, FEAS_TOL)
+    found = strict_feasibility(Q, team.N, [_pareto_minimal(Ym) for Ym in Y], FEAS_TOL, 1000)
+    X, start = local_search(np.minimum(found.X, team.N[None, :]), team.N, ev)
+    assert np.isfinite(start)
+    _, strategy = ev.total(X)
+    Xp = pattern_milp(Q, team.N, X, [Y[m][r] for m, r in enumerate(strategy)], True, 300,
+                      np.inf)
+    assert Xp is not None and (Xp >= 0).all() and (Xp.sum(axis=0) <= team.N).all()
+    value = ev.total(Xp)[0]
+    assert np.isfinite(value) and value < 0.9 * start

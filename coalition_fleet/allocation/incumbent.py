@@ -452,3 +452,71 @@ def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], stric
     if res.x is None:
         return None
     return np.rint(res.x[:nx]).reshape(M, S).astype(np.int64)
+
+
+def pattern_milp(Q: np.ndarray, N: np.ndarray, X: np.ndarray, targets: list[np.ndarray],
+                 strict: bool, node_limit: int, time_limit_s: float,
+                 cuts: int = 12) -> np.ndarray | None:
+    """An allocation near-optimal for the strategies of an incumbent X, by MILP (HiGHS).
+
+    With each task's strategy fixed (`targets[m]`, the requirement X's task m is scored by),
+    e_m = Qᵀx_m − ŷ_m is linear in the counts and the program is Σ e², which is approximated
+    from below by the largest of its tangents: at 0, geometrically spaced up to what the
+    whole team supplies, and at 0.25–1.5 times X's own mismatches, so that the model is
+    exact at X and close around it.  `milp_point` chooses strategies too, with six tangents
+    spread over the whole range, and lands a few per cent above the optimum at fleet scale;
+    from its point polished, this found allocations 1–8 % better in 1–2 s on the strict
+    fleet-scale teams and the scale family (docs/solver.md).  Its point is a start for local
+    search, never a bound.  Returns None when HiGHS found none.
+    """
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    M, S = X.shape
+    U = Q.shape[1]
+    nx, ne = M * S, M * U
+    x = np.arange(nx).reshape(M, S)
+    e = nx + np.arange(ne).reshape(M, U)
+    t = e + ne
+    rows, cols, vals, lo, hi = [], [], [], [], []
+    row = 0
+
+    def add(cs, vs, lower, upper):
+        nonlocal row
+        rows.extend([row] * len(cs))
+        cols.extend(cs)
+        vals.extend(vs)
+        lo.append(lower)
+        hi.append(upper)
+        row += 1
+
+    Yt = np.array([np.asarray(y, float).reshape(-1) for y in targets])
+    for m in range(M):
+        for u in range(U):  # Qᵀx_m − e_m = ŷ_m
+            add([*x[m], e[m, u]], [*Q[:, u], -1.0], float(Yt[m, u]), float(Yt[m, u]))
+    for s in range(S):  # Σ_m x_m ≤ N
+        add(list(x[:, s]), [1.0] * M, -np.inf, float(N[s]))
+    E0 = X @ Q - Yt
+    reach = N @ Q
+    for m in range(M):
+        for u in range(U):
+            top = max(float(reach[u]), 1e-6)
+            points = [0.0, *np.geomspace(top * 1e-4, top, cuts)]
+            if not strict:
+                low = max(float(Yt[m, u]), 1e-6)
+                points += list(-np.geomspace(low * 1e-4, low, cuts))
+            points += [float(E0[m, u]) * f for f in (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)]
+            for a in points:  # t ≥ 2a·e − a²
+                add([t[m, u], e[m, u]], [1.0, -2.0 * a], -a * a, np.inf)
+    n = nx + 2 * ne
+    A = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
+    c = np.zeros(n)
+    c[t.ravel()] = 1.0
+    lb = np.r_[np.zeros(nx), np.full(ne, 0.0 if strict else -np.inf), np.zeros(ne)]
+    ub = np.r_[np.tile(N.astype(float), M), np.full(2 * ne, np.inf)]
+    res = milp(c, constraints=LinearConstraint(A, lo, hi), bounds=Bounds(lb, ub),
+               integrality=np.r_[np.ones(nx), np.zeros(2 * ne)],
+               options={"node_limit": int(node_limit), "time_limit": max(time_limit_s, 0.1)})
+    if res.x is None:
+        return None
+    return np.rint(res.x[:nx]).reshape(M, S).astype(np.int64)

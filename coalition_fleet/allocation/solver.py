@@ -42,6 +42,7 @@ from coalition_fleet.allocation.incumbent import (
     greedy,
     local_search,
     milp_point,
+    pattern_milp,
     repair,
     restaffed,
     staffed_by_pairs,
@@ -91,7 +92,14 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
-# Large strict teams (MILP_FROM) ask it before the MILP above when they hold no strict point.
+# ... and then, from the best point so far, a MILP over its strategies whose tangents are exact
+# at it (incumbent.pattern_milp), of at most PATTERN_MILP_NODES HiGHS nodes, PATTERN_MILP_ROUNDS
+# times while it improves.  Three rounds gained more at a node budget and lost at 10 s on the
+# scale family, where the tree then had less of the limit; from the tree's best point after
+# 200 nodes it gained nothing measurable (2026-12-25, benchmarks/history).
+PATTERN_MILP_NODES, PATTERN_MILP_ROUNDS = 300, 1
+# Large strict teams (MILP_FROM) without a strict point ask the feasibility MILP (below) before
+# milp_point.
 FEASIBLE_FIRST = True
 # A strict search with no point after its first incumbents asks a feasibility MILP
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
@@ -901,6 +909,24 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
         tree.offer(greedy(N, tree.ev, order, work.deadline if last else stop[0]))
     asked = None  # the feasibility MILP's answer, once asked (it is asked once)
+
+    def refine_pattern(rounds: int) -> None:
+        """The incumbent's strategies kept and its counts searched again by a MILP whose
+        tangents are exact at the incumbent (incumbent.pattern_milp), while that improves,
+        at most `rounds` times: milp_point's tangents are spread over the whole range, and
+        its polished point stayed 1–8 % above Gurobi's at fleet scale."""
+        for _ in range(rounds):
+            if tree.best_X is None or work.past(stop):
+                return
+            before = tree.best
+            _, strategy = tree.ev.total(tree.best_X)
+            X = pattern_milp(Q, N, tree.best_X, [Y[m][r] for m, r in enumerate(strategy)],
+                             strict, PATTERN_MILP_NODES, stop[0] - time.perf_counter())
+            if X is None:
+                return
+            tree.offer(X)
+            if tree.best >= before - tree._tol():
+                return
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
@@ -924,6 +950,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
             if X is not None:
                 tree.offer(X)
+            refine_pattern(PATTERN_MILP_ROUNDS)
     if strict and tree.best_X is None and not work.past(stop):
         # no strict point yet: the integer question on its own (feasibility.py), whose
         # "infeasible" spares the strict tree from proving it node by node
