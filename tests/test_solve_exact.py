@@ -461,6 +461,19 @@ def test_fleet_scale_relaxed_teams_match_gurobi(index):
     assert json.loads(json.dumps(doc)) == doc  # plain Python numbers throughout
 
 
+@pytest.mark.slow  # strict fleet-scale nodes and staffing MILPs: about 10 s
+def test_a_strict_search_past_half_its_budget_uses_the_rest():
+    """Auto mode gives up the strict program at half the budget only while it has no strict
+    point.  Fleet-scale team 1 has one from its first MILPs; its tree reaches the staffing
+    checkpoint (200 nodes) at node 300, past half of 320, and must go on to the limit (it used
+    to end there, reported as "time_limit" at 300 of 320 nodes)."""
+    team, library, _, _ = parse_problem(fleet_teams()[1]["doc"])
+    res = allocate(team.Q, team.N, library.requirements(), mode="auto", node_limit=320,
+                   time_limit_s=None)
+    assert not res.relaxed
+    assert res.status == "node_limit" and res.nodes == 320
+
+
 def test_a_search_needs_some_limit():
     inst = numerical_design(np.random.default_rng(0), 1)[0]
     with pytest.raises(ValueError, match="time limit or a node limit"):

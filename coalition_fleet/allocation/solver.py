@@ -1059,7 +1059,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                         for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
         tree.dual = dual
 
-    def staff() -> None:
+    def staff(limit: tuple[float, float]) -> None:
         """Incumbents staffed pair by pair (incumbent.staffed_by_pairs): with more species than
         traits the strict QPs are 0 near every point, so the tree's rounded points overshoot
         far more than the best ones.  The first tasks staffed take what later ones need, so
@@ -1079,15 +1079,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             rotations = min(M, max(1, PAIRS_STAFF_MILPS // sum(len(c) for c in enabled)))
         memo: dict = {}  # the orders and patterns share many pair MILPs
         for cands_m, k in itertools.product(choices, range(rotations)):
-            if work.past(stop):
+            if work.past(limit):
                 break
             X = staffed_by_pairs(N, tree.ev, cands_m, order[k:] + order[:k], PAIRS_STAFF_NODES,
-                                 stop[0], memo)
+                                 limit[0], memo)
             if X is not None:
                 tree.offer(X)
-        if RESTAFF and tree.best_X is not None and not work.past(stop):
+        if RESTAFF and tree.best_X is not None and not work.past(limit):
             # then the best so far, one task's coalition at a time (incumbent.restaffed)
-            X, _ = restaffed(tree.best_X, N, tree.ev, enabled, PAIRS_STAFF_NODES, stop[0], memo)
+            X, _ = restaffed(tree.best_X, N, tree.ev, enabled, PAIRS_STAFF_NODES, limit[0], memo)
             tree.offer(X, polish=False)
 
     if give_up is not None:
@@ -1096,8 +1096,13 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     staffed = strict and not enumerate_pairs and \
         sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX
     res = tree.run(max_nodes=PAIRS_STAFF_AFTER if staffed else np.inf)  # 3.
-    if staffed and not res.complete and not work.past(stop):
-        staff()
+    # With a strict point the search has the whole budget, as the tree itself has; auto
+    # mode's give-up point is for searches without one.  Gated by `stop`, a strict search
+    # that reached this checkpoint after half the budget ended there, unstaffed (fleet-scale
+    # team 1 at a 10 s limit stopped at 8.6 s).
+    until = full if tree.best_X is not None else stop
+    if staffed and not res.complete and not work.past(until):
+        staff(until)
         res = tree.run()
     res.nodes += nodes
     res.qp_solves += qps
