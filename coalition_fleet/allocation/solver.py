@@ -42,6 +42,7 @@ from coalition_fleet.allocation.incumbent import (
     greedy,
     local_search,
     milp_point,
+    pattern_milp,
     repair,
     restaffed,
     staffed_by_pairs,
@@ -91,6 +92,15 @@ TRAIT_FROM = 30
 # strategies, searched for at most MILP_NODES nodes (HiGHS): ~2 s at fleet scale, where it
 # found allocations 10–20 % better than Gurobi's after 20 s.
 MILP_FROM, MILP_NODES = 30, 200
+# ... and then, from the best point so far, a MILP over its strategies whose tangents are exact
+# at it (incumbent.pattern_milp), of at most PATTERN_MILP_NODES HiGHS nodes, PATTERN_MILP_ROUNDS
+# times while it improves.  Three rounds gained more at a node budget and lost at 10 s on the
+# scale family, where the tree then had less of the limit; from the tree's best point after
+# 200 nodes it gained nothing measurable (2026-12-25, benchmarks/history).
+PATTERN_MILP_NODES, PATTERN_MILP_ROUNDS = 300, 1
+# Large strict teams (MILP_FROM) without a strict point ask the feasibility MILP (below) before
+# milp_point.
+FEASIBLE_FIRST = True
 # A strict search with no point after its first incumbents asks a feasibility MILP
 # (feasibility.py) for at most this many HiGHS nodes whether the team has one at all.
 FEASIBILITY_NODES = 1000
@@ -111,6 +121,10 @@ PAIRS_STAFF_AFTER = 200
 # After staffing, the best allocation so far is staffed again task by task from what the
 # others leave (incumbent.restaffed), with the same pair MILPs.
 RESTAFF = True
+# Each multiplier step of that bound offers its priced minimisers, rounded, and each new
+# pattern of cheapest priced strategies relaxed and rounded as incumbents (a Lagrangian
+# heuristic, `_solve_mode`).
+LAGRANGIAN_HEURISTIC = True
 # Teams with at least this many counts get the Lagrangian bound on Σ_m x_m ≤ N
 # (lagrangian.py): every pattern bounded by priced pair values, a lookup.
 LAGRANGE_FROM = 30
@@ -282,18 +296,22 @@ class _Tree:
         if value < self.best:
             self._improve(X, value)
 
-    def pattern_point(self, fixed: tuple) -> np.ndarray:
+    def pattern_point(self, fixed: tuple) -> np.ndarray | None:
         """The relaxation of a pattern (every task with its strategy) over the whole box,
         rounded: a start for local search that already shares the team out between the tasks.
 
         Relaxed, the pair optima together ask for more than an under-resourced team has;
         repaired and descended from, they took about 25 moves (2 ms on the paper's design,
-        a tenth of a search) where the rounded relaxation takes one or two.
+        a tenth of a search) where the rounded relaxation takes one or two.  None when the
+        pattern's QP has no point (strict: the pattern is infeasible, or its bound is past
+        the incumbent's cut).
         """
         tasks, _, relax, ones = self._relaxation(fixed)
         lo = np.zeros((self.M, self.S), np.int64)
         hi = np.repeat(self.N[None, :], self.M, axis=0).astype(np.int64)
         sol = self._solve(relax, tasks, ones, lo, hi, None)
+        if sol.infeasible or sol.x is None:
+            return None
         return np.rint(sol.x).astype(np.int64)
 
     def _improve(self, X: np.ndarray, value: float) -> None:
@@ -883,14 +901,47 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
-        tree.offer(tree.pattern_point(tuple(heads)))
+        X = tree.pattern_point(tuple(heads))
+        if X is not None:
+            tree.offer(X)
     if strict:  # relaxed, any point is feasible, and the pair heads' one does this job
         # the most demanding tasks first, staffed from what the others leave
         order = sorted(range(len(Y)), key=lambda m: -float(np.min(lb[m])))
         tree.offer(greedy(N, tree.ev, order, work.deadline if last else stop[0]))
+    asked = None  # the feasibility MILP's answer, once asked (it is asked once)
+
+    def refine_pattern(rounds: int) -> None:
+        """The incumbent's strategies kept and its counts searched again by a MILP whose
+        tangents are exact at the incumbent (incumbent.pattern_milp), while that improves,
+        at most `rounds` times: milp_point's tangents are spread over the whole range, and
+        its polished point stayed 1–8 % above Gurobi's at fleet scale."""
+        for _ in range(rounds):
+            if tree.best_X is None or work.past(stop):
+                return
+            before = tree.best
+            _, strategy = tree.ev.total(tree.best_X)
+            X = pattern_milp(Q, N, tree.best_X, [Y[m][r] for m, r in enumerate(strategy)],
+                             strict, PATTERN_MILP_NODES, stop[0] - time.perf_counter())
+            if X is None:
+                return
+            tree.offer(X)
+            if tree.best >= before - tree._tol():
+                return
     if lp_point is not None:  # strict: round the hull LP's point, to nearest and up
         tree.offer(np.rint(lp_point).astype(np.int64))
         tree.offer(np.ceil(lp_point - INT_TOL).astype(np.int64))
+        if milp and FEASIBLE_FIRST and tree.best_X is None and not work.past(stop):
+            # large teams without a strict point yet: the feasibility MILP first, which
+            # stops at HiGHS's first point (0.01-0.4 s at fleet scale, where the MILP below
+            # spends about a second at its root), so that a short limit still ends with an
+            # allocation meeting every requirement; its "infeasible" is a proof
+            verdict = asked = strict_feasibility(Q, N, minimal, ftol, FEASIBILITY_NODES,
+                                                 stop[0] - time.perf_counter())
+            if verdict.infeasible:
+                return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
+                                   sum(t.qp_solves for t in pairs.values()), True)
+            if verdict.X is not None:
+                tree.offer(verdict.X)
         if milp and not work.past(stop):
             # large teams: a MILP over the strategies the LP uses (incumbent.milp_point)
             support = [c[w > 1e-6] if (w > 1e-6).any() else c for c, w in zip(cands, lp_weights)]
@@ -899,11 +950,12 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                 X = milp_point(Q, N, cands, True, MILP_NODES, stop[0] - time.perf_counter())
             if X is not None:
                 tree.offer(X)
+            refine_pattern(PATTERN_MILP_ROUNDS)
     if strict and tree.best_X is None and not work.past(stop):
         # no strict point yet: the integer question on its own (feasibility.py), whose
         # "infeasible" spares the strict tree from proving it node by node
-        verdict = strict_feasibility(Q, N, minimal, ftol,
-                                     FEASIBILITY_NODES, stop[0] - time.perf_counter())
+        verdict = asked or strict_feasibility(Q, N, minimal, ftol,
+                                              FEASIBILITY_NODES, stop[0] - time.perf_counter())
         if verdict.infeasible:
             return _TreeResult(None, np.inf, np.inf, sum(t.nodes for t in pairs.values()),
                                sum(t.qp_solves for t in pairs.values()), True)
@@ -969,10 +1021,33 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         priced_exactly = enumerate_pairs and PRICE_ENUMERATE
         dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
                             enum=enumerator() if priced_exactly else None)
-        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt))
+        priced_patterns: set[tuple] = set()
+
+        def lagrangian_heuristic(pattern: tuple, points: list) -> float:
+            """Incumbents from each multiplier step (`CouplingDual.ascend`): the priced
+            minimisers rounded, and each new pattern of cheapest priced strategies relaxed
+            over the whole box and rounded (`pattern_point`).  Without them an
+            under-resourced fleet kept the heads pattern's point (+72 % on fleet team 0)
+            through the 60 steps, which take most of the first second."""
+            if LAGRANGIAN_HEURISTIC and not work.past(stop):
+                if all(x is not None for x in points):
+                    X = np.array(points)
+                    tree.offer(np.rint(X).astype(np.int64))
+                    if strict:
+                        tree.offer(np.ceil(X - INT_TOL).astype(np.int64))
+                if pattern not in priced_patterns:
+                    priced_patterns.add(pattern)
+                    X = tree.pattern_point(pattern)
+                    if X is not None:
+                        tree.offer(X)
+            return tree.best
+
+        root_bound = max(root_bound, dual.ascend(tree.best, stop=halt,
+                                                 on_step=lagrangian_heuristic))
         nodes += dual.steps
         if not priced_exactly:  # each step solved every pair's box QP once
-            qps += dual.steps * sum(np.isfinite(p).sum() for p in pair)
+            # an int, not numpy's: the count reaches the result document (JSON)
+            qps += dual.steps * sum(int(np.isfinite(p).sum()) for p in pair)
     if tree.best <= root_bound + tol:  # the pairs' bounds prove the incumbent
         return _TreeResult(tree.best_X, tree.best, root_bound, nodes, qps, True)
     # 2. strategies that cannot be part of anything better than the incumbent are dropped
@@ -984,7 +1059,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
                         for m, (en, a) in enumerate(zip(tree.enabled, dual.table))]
         tree.dual = dual
 
-    def staff() -> None:
+    def staff(limit: tuple[float, float]) -> None:
         """Incumbents staffed pair by pair (incumbent.staffed_by_pairs): with more species than
         traits the strict QPs are 0 near every point, so the tree's rounded points overshoot
         far more than the best ones.  The first tasks staffed take what later ones need, so
@@ -1004,15 +1079,15 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             rotations = min(M, max(1, PAIRS_STAFF_MILPS // sum(len(c) for c in enabled)))
         memo: dict = {}  # the orders and patterns share many pair MILPs
         for cands_m, k in itertools.product(choices, range(rotations)):
-            if work.past(stop):
+            if work.past(limit):
                 break
             X = staffed_by_pairs(N, tree.ev, cands_m, order[k:] + order[:k], PAIRS_STAFF_NODES,
-                                 stop[0], memo)
+                                 limit[0], memo)
             if X is not None:
                 tree.offer(X)
-        if RESTAFF and tree.best_X is not None and not work.past(stop):
+        if RESTAFF and tree.best_X is not None and not work.past(limit):
             # then the best so far, one task's coalition at a time (incumbent.restaffed)
-            X, _ = restaffed(tree.best_X, N, tree.ev, enabled, PAIRS_STAFF_NODES, stop[0], memo)
+            X, _ = restaffed(tree.best_X, N, tree.ev, enabled, PAIRS_STAFF_NODES, limit[0], memo)
             tree.offer(X, polish=False)
 
     if give_up is not None:
@@ -1021,8 +1096,13 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     staffed = strict and not enumerate_pairs and \
         sum(int(en.sum()) for en in tree.enabled) <= PAIRS_STAFF_MAX
     res = tree.run(max_nodes=PAIRS_STAFF_AFTER if staffed else np.inf)  # 3.
-    if staffed and not res.complete and not work.past(stop):
-        staff()
+    # With a strict point the search has the whole budget, as the tree itself has; auto
+    # mode's give-up point is for searches without one.  Gated by `stop`, a strict search
+    # that reached this checkpoint after half the budget ended there, unstaffed (fleet-scale
+    # team 1 at a 10 s limit stopped at 8.6 s).
+    until = full if tree.best_X is not None else stop
+    if staffed and not res.complete and not work.past(until):
+        staff(until)
         res = tree.run()
     res.nodes += nodes
     res.qp_solves += qps
