@@ -608,7 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
     d.add_argument("--seconds", type=DURATION, default=None,
-                   help="stop after this long (default: when the story ends, about 1 min)")
+                   help="stop this long after the start, the story told or not (default: "
+                        "at Ctrl-C; the story takes about 40 s, then the fleet stays up, "
+                        "live here and in the console)")
     d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
     d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
                    help="the operator console's port on 127.0.0.1 (taken: any free one)")

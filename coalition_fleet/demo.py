@@ -14,6 +14,10 @@ The demo tells a story, each step waiting for what the fleet does, not for a clo
 4. an aerial unit's autopilot goes silent: it is planned around, and the search relaxes;
 5. it speaks again, and the plan is met again.
 
+Then the fleet stays up, live in the terminal and in the operator console, until Ctrl-C (or
+SIGTERM), or until `--seconds` after the start.  Robots added meanwhile (an SDK robot of
+docs/sdk.md, say) are planned with the rest: no step waits for exactly the demo's 13.
+
 Why the paper's table and not strategies learned from the shipped demonstrations: learned
 strategies are means of noisy demonstrations, and ask a little more than this team has
 (coverage 10.15 m² where five ground robots give 10), so every plan would be relaxed and no
@@ -25,11 +29,14 @@ from __future__ import annotations
 import logging
 import re
 import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 
+import zenoh
+from coalition_agent import client_config
 from rich.console import Console as RichConsole
 from rich.console import Group
 from rich.live import Live
@@ -46,6 +53,7 @@ from coalition_fleet.simulation.fleet import SimulatedFleet
 
 HOLD_S = 6.0  # between steps: time to look (robots drive meanwhile)
 STEP_TIMEOUT_S = 60.0  # a step the fleet does not reach in this long has failed
+STOP_SEEN_S = 10.0  # on the way out, at most this for the console to see the coordinator go
 
 
 def _scenario(name: str) -> str:
@@ -93,7 +101,9 @@ def needs(library: StrategyLibrary, task: str, strategy: int | None) -> str:
 ROUTINE = re.compile(r": mission (accepted|cleared)|: vehicle (online)")  # shown elsewhere
 
 
-def render(c: Coordinator, library: StrategyLibrary, steps: list[Step]) -> Group:
+def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None) -> Group:
+    """The live view: the story (None once it is told and summarised), the plan, the aerial
+    units, why, and the latest events."""
     msg = c.plan.message or {}
     met = all(co.get("met") for co in msg.get("coalitions", [])) and msg.get("coalitions")
     t = Table(title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
@@ -115,6 +125,13 @@ def render(c: Coordinator, library: StrategyLibrary, steps: list[Step]) -> Group
         air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})" if m["state"] == "refused"
                                                   else ""),
                     m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
+    events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
+                       for ts, e in [(ts, e) for ts, e in c.events
+                                     if not ROUTINE.search(e)][-6:])
+    parts = [t, air, Panel(f"idle: {idle}\n{expl}", title="why"),
+             Panel(events, title="latest events")]
+    if steps is None:
+        return Group(*parts)
     story = Table(title="the story", show_edge=False)
     for col in ("step", "done to the fleet", "what the fleet did", "took"):
         story.add_column(col)
@@ -123,11 +140,7 @@ def render(c: Coordinator, library: StrategyLibrary, steps: list[Step]) -> Group
             "waiting…" if s.started is not None else ""
         story.add_row(s.name, s.action, s.detail if s.took_s is not None else
                       f"[dim]expected: {s.expect}[/dim]", took)
-    events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
-                       for ts, e in [(ts, e) for ts, e in c.events
-                                     if not ROUTINE.search(e)][-6:])
-    return Group(story, t, air, Panel(f"idle: {idle}\n{expl}", title="why"),
-                 Panel(events, title="latest events"))
+    return Group(story, *parts)
 
 
 def _operator_console(fleet: str, listen: str, port: int) -> OperatorConsole:
@@ -142,10 +155,12 @@ def final_plan(c: Coordinator) -> dict | None:
     return msg if msg and msg.get("coalitions") and not msg.get("improving") else None
 
 
-def all_met(c: Coordinator, team: int) -> bool:
+def all_met(c: Coordinator, robots: set[str]) -> bool:
+    """A final plan that has every one of `robots` on the team (assigned or idle), whoever
+    else joined, and meets every task."""
     msg = final_plan(c)
-    return bool(msg) and sum(msg.get("team", {}).values()) == team and \
-        all(co.get("met") for co in msg["coalitions"])
+    return bool(msg) and robots <= set(msg.get("assignments", {})) | set(msg.get("idle", ())) \
+        and all(co.get("met") for co in msg["coalitions"])
 
 
 def explanation(c: Coordinator) -> str:
@@ -154,54 +169,98 @@ def explanation(c: Coordinator) -> str:
 
 def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447", console=None,
         console_port: int = 8765, hold_s: float = HOLD_S) -> int:
-    """The story (module docstring); stops early after `seconds`.  0 if every step
-    happened."""
+    """The story (module docstring), then the fleet stays up, live here and in the operator
+    console, until Ctrl-C or SIGTERM, or until `seconds` after the start (which may cut the
+    story short).  0, or 1 if a step did not happen within STEP_TIMEOUT_S."""
     fleet = read_fleet(_scenario("robotarium-fleet.toml"))
     tasks = read_tasks(_scenario("robotarium-tasks.toml"))
     library = paper_library()
-    team = len(fleet.agents())
-    with Coordinator(fleet.fleet, tasks, library, router_config([listen])) as c, \
-            _operator_console(fleet.fleet, listen, console_port) as page, \
-            SimulatedFleet(fleet, [listen]) as sim:
-        out = console or RichConsole()
-        out.print(f"operator console: {page.url} (open it in a browser)", highlight=False)
-        # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
-        # tear the live display
-        logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
-        story = Story(c, sim, library, team, hold_s)
-        deadline = None if seconds is None else time.monotonic() + seconds
-        with Live(render(c, library, story.steps), console=out, refresh_per_second=4) as live:
-            try:
-                story.tell(lambda: live.update(render(c, library, story.steps)), deadline)
-            except KeyboardInterrupt:
-                pass
-            live.update(render(c, library, story.steps))
-        done = [s for s in story.steps if s.took_s is not None]
-        summary = Table(title=f"demo summary: {len(done)} of {len(story.steps)} steps")
-        for col in ("step", "what happened", "took"):
-            summary.add_column(col)
-        for s in story.steps:
-            summary.add_row(s.name, (s.detail + (f" ({s.why})" if s.why else ""))
-                            if s.took_s is not None else f"not reached: {s.expect}",
-                            "-" if s.took_s is None else f"{s.took_s:.1f} s")
-        out.print()
-        out.print(summary)
-        out.print(f"each step waited for the fleet; {hold_s:g} s between steps to look. "
-                  "The same story is in the console's timeline and the coordinator's events.",
-                  highlight=False)
-        return 0 if seconds is not None or len(done) == len(story.steps) else 1
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # stopped as by Ctrl-C
+    deadline = None if seconds is None else time.monotonic() + seconds
+    out = console or RichConsole()
+    # the bus is a router of its own, not the coordinator's session: on the way out the
+    # coordinator stops first, and the console sees it stop (and says so to its pages)
+    # before it closes; with the coordinator as the router, the console lost the bus with
+    # it and its pages kept "coordinator up"
+    with zenoh.open(router_config([listen])):
+        c = Coordinator(fleet.fleet, tasks, library, client_config([listen]))
+        page = sim = None
+        try:
+            c.start()
+            page = _operator_console(fleet.fleet, listen, console_port)
+            sim = SimulatedFleet(fleet, [listen]).start()
+            return _tell(c, page, sim, library, hold_s, deadline, out)
+        finally:
+            c.close()
+            if page is not None:
+                page.wait_for(lambda snap: snap["coordinator_state"] != "up", STOP_SEEN_S)
+                page.close()
+            if sim is not None:
+                sim.stop()
+            out.print("\nstopped: the coordinator, the console, the robots", highlight=False)
+
+
+def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
+          library: StrategyLibrary, hold_s: float, deadline: float | None, out) -> int:
+    """The story, its summary (printed as soon as it is told), then the fleet live."""
+    out.print(f"operator console: {page.url} (open it in a browser)", highlight=False)
+    # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
+    # tear the live display
+    logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
+    story = Story(c, sim, library, hold_s)
+    interrupted = False
+    with Live(render(c, library, story.steps), console=out, refresh_per_second=4) as live:
+        try:
+            story.tell(lambda: live.update(render(c, library, story.steps)), deadline)
+        except KeyboardInterrupt:
+            interrupted = True
+        live.update(render(c, library, story.steps))
+    done = [s for s in story.steps if s.took_s is not None]
+    summary = Table(title=f"demo summary: {len(done)} of {len(story.steps)} steps")
+    for col in ("step", "what happened", "took"):
+        summary.add_column(col)
+    for s in story.steps:
+        summary.add_row(s.name, (s.detail + (f" ({s.why})" if s.why else ""))
+                        if s.took_s is not None else f"not reached: {s.expect}",
+                        "-" if s.took_s is None else f"{s.took_s:.1f} s")
+    out.print()
+    out.print(summary)
+    out.print(f"each step waited for the fleet; {hold_s:g} s between steps to look. "
+              "The same story is in the coordinator's events.", highlight=False)
+    if interrupted or (deadline is not None and time.monotonic() >= deadline):
+        return 1 if story.failed else 0
+    until = "" if deadline is None else f", or in {deadline - time.monotonic():.0f} s"
+    out.print(f"the fleet stays up, live here and at {page.url}: Ctrl-C stops{until}",
+              highlight=False)
+    c.note("demo: the story is told; the fleet stays up until Ctrl-C" + until)
+    with Live(render(c, library, None), console=out, refresh_per_second=4) as live:
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                live.update(render(c, library, None))
+                time.sleep(0.25)
+        except KeyboardInterrupt:
+            pass
+    return 1 if story.failed else 0
 
 
 class Story:
-    """The demo's steps, each an action and a condition on the fleet to wait for."""
+    """The demo's steps, each an action and a condition on the fleet to wait for.
+
+    The conditions are about the demo's own robots (those it started and has not killed),
+    never a count of the team: robots that join the fleet meanwhile are planned with the
+    rest, and a step that kills or silences one of ours judges the plan without it, met or
+    short, as the extra robots allow."""
 
     def __init__(self, c: Coordinator, sim: SimulatedFleet, library: StrategyLibrary,
-                 team: int, hold_s: float) -> None:
-        self.c, self.sim, self.library, self.team, self.hold_s = c, sim, library, team, hold_s
+                 hold_s: float) -> None:
+        self.c, self.sim, self.library, self.hold_s = c, sim, library, hold_s
         self.victim: str | None = None
         self.flyer: str | None = None
+        self.failed: Step | None = None  # the step that did not happen in STEP_TIMEOUT_S
+        self._before = 0  # the plan in force when a step acted
         self.steps = [
-            Step("1 join", "start 13 robot processes",
+            Step("1 join", f"start {len(sim.procs)} robot processes",
                  "every robot joins; every requirement met"),
             Step("2 kill", "SIGKILL a ground robot of the debris coalition",
                  "the plan relaxes, and says which trait is short"),
@@ -210,6 +269,11 @@ class Story:
                  "the unit is planned around; the plan relaxes"),
             Step("5 revive", "the autopilot speaks again", "every requirement met again")]
 
+    @property
+    def ours(self) -> set[str]:
+        """The robots the demo runs now."""
+        return set(self.sim.procs)
+
     def tell(self, refresh: Callable[[], None], deadline: float | None) -> None:
         c = self.c
         plans = [self._joined, self._kill, self._restore, self._silence, self._revive]
@@ -217,12 +281,15 @@ class Story:
             if step is not self.steps[0] and not self._pause(refresh, deadline):
                 return
             step.started = time.monotonic()
+            self._before = c.plan.number
             act()
             who = {"2 kill": self.victim, "4 silence": self.flyer}.get(step.name)
             c.note(f"demo: {step.name}: {step.action}" + (f" ({who})" if who else ""))
             while not done(step):
-                if deadline is not None and time.monotonic() > deadline or \
-                        time.monotonic() - step.started > STEP_TIMEOUT_S:
+                if deadline is not None and time.monotonic() > deadline:
+                    return
+                if time.monotonic() - step.started > STEP_TIMEOUT_S:
+                    self.failed = step
                     return
                 refresh()
                 time.sleep(0.1)
@@ -242,20 +309,33 @@ class Story:
     # each step: (action, condition); the condition may fill in the step's detail
     def _joined(self):
         def done(step: Step) -> bool:
-            if not all_met(self.c, self.team):
+            if not all_met(self.c, self.ours):
                 return False
-            step.detail = f"plan {self.c.plan.number}: {self.team} robots, every task met"
+            msg = final_plan(self.c)
+            n = len(set(msg.get("assignments", {})) | set(msg.get("idle", ())))
+            extra = n - len(self.ours)
+            step.detail = f"plan {self.c.plan.number}: {n} robots" + \
+                (f" ({extra} not the demo's)" if extra > 0 else "") + ", every task met"
             return True
         return (lambda: None), done
 
     def _short(self, step: Step, without: str) -> bool:
-        """A final plan without `without`, some task unmet, and the explanation in."""
+        """A final plan after the step's action, without `without`, with the rest of ours on
+        the team and the explanation in: some task short (said by which traits), or every
+        task still met (robots that joined the demo make up for the one lost)."""
         msg = final_plan(self.c)
-        if not msg or without in self.c.plan.assignments:
+        if not msg or msg["plan"] <= self._before or without in self.c.plan.assignments:
+            return False
+        if not self.ours - {without} <= set(msg.get("assignments", {})) | \
+                set(msg.get("idle", ())):
             return False
         unmet = [co for co in msg["coalitions"] if not co.get("met")]
         why = explanation(self.c)
-        if not unmet or not why or why == "explanation follows":
+        if not unmet:
+            step.detail = f"plan {msg['plan']} without {without}: every task still met " \
+                          "(robots that joined the demo make up for it)"
+            return True
+        if not why or why == "explanation follows":
             return False
         parts = []
         for co in unmet:  # the plan's own shortfall: the demo judges "met" by no rule of its own
@@ -270,16 +350,20 @@ class Story:
     def _kill(self):
         def act() -> None:
             debris = sorted(a for a, t in self.c.plan.assignments.items()
-                            if t == "move_debris" and a.startswith("ground"))
+                            if t == "move_debris" and a in self.sim.procs and
+                            self.sim.species[a].name == "ground")
             self.victim = debris[0]
             self.sim.kill(self.victim)
         return act, lambda step: self._short(step, self.victim)
 
     def _met_with(self, step: Step, agent: str) -> bool:
-        if agent not in self.c.plan.assignments or not all_met(self.c, self.team):
+        """`agent` back on the team (on a task, or idle where robots that joined the demo
+        cover it), and every task met."""
+        if not all_met(self.c, self.ours | {agent}):
             return False
-        step.detail = f"plan {self.c.plan.number}: {agent} on " \
-                      f"{self.c.plan.assignments[agent]}, every task met"
+        task = self.c.plan.assignments.get(agent)
+        step.detail = f"plan {self.c.plan.number}: {agent} " + \
+            (f"on {task}" if task else "back, idle") + ", every task met"
         return True
 
     def _restore(self):

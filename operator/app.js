@@ -27,14 +27,41 @@ function svg(tag, attrs = {}) {
 const fmt = (v) => (v === null || v === undefined ? "–" : Number(v).toPrecision(3).replace(/\.?0+$/, ""));
 
 // ------------------------------------------------------------------ header
+const COORDINATOR = { up: ["coordinator up", "ok"], stopped: ["coordinator stopped", "bad"],
+  none: ["no coordinator", "bad"] };
+
 function renderHeader(s) {
   $("fleet").textContent = s.fleet;
+  // a console older than coordinator_state sends only `coordinator`
+  const cs = s.coordinator_state || (s.coordinator ? "up" : "none");
+  const [text, cls] = COORDINATOR[cs] || COORDINATOR.none;
   const c = $("coordinator");
-  c.textContent = s.coordinator ? "coordinator up" : "no coordinator";
-  c.className = "badge " + (s.coordinator ? "ok" : "bad");
+  c.textContent = text;
+  c.className = "badge " + cls;
+  c.dataset.state = cs;
   const p = s.plan || {};
-  $("plan").textContent = p.plan ? `plan ${p.plan}: ${p.status}${p.relaxed ? ", relaxed" : ""}` : "no plan yet";
-  $("plan").className = "badge " + (p.relaxed ? "warn" : p.plan ? "ok" : "");
+  const b = $("plan");
+  if (!p.plan) { b.textContent = "no plan yet"; b.className = "badge"; return; }
+  const coalitions = s.coalitions || [];
+  const met = coalitions.length > 0 && coalitions.every((x) => x.met);
+  b.textContent = `plan ${p.plan}: ${p.status}${p.relaxed ? ", relaxed" : ""}` +
+    (p.status === "empty" ? " (no robots or no tasks)" : "") +
+    (cs === "up" ? "" : " (the last before the coordinator stopped)");
+  // green only for a plan in force that meets every task; the last plan of a stopped
+  // coordinator is history (grey), an empty or short one a warning
+  b.className = "badge " + (cs !== "up" ? "stale" : met && !p.relaxed ? "ok" : "warn");
+}
+
+function renderStopped(why) {
+  // the console went away (it said so, or the stream broke): nothing shown is known to hold
+  const bus = $("bus");
+  bus.textContent = why;
+  bus.className = "badge bad";
+  for (const id of ["coordinator", "plan"]) {
+    const b = $(id);
+    if (b.className.includes("ok") || b.className.includes("warn")) b.className = "badge stale";
+  }
+  if ($("coordinator").dataset.state === "up") $("coordinator").textContent = "coordinator: unknown";
 }
 
 // ------------------------------------------------------------------ fleet
@@ -392,7 +419,10 @@ function connect() {
     if (state && state.version === d.from) later(applyDelta(state, d));
     else fetch("/api/state").then((r) => r.json()).then(render); // cannot happen: resync
   });
-  events.onerror = () => { bus.textContent = "reconnecting…"; bus.className = "badge bad"; };
+  let closed = false; // the console said it stopped: not worth "reconnecting…"
+  events.addEventListener("closed", () => { closed = true; renderStopped("console stopped"); });
+  events.addEventListener("snapshot", () => { closed = false; });
+  events.onerror = () => renderStopped(closed ? "console stopped" : "reconnecting…");
 }
 
 $("demonstrate").addEventListener("submit", saveDemonstration);

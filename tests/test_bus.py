@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import re
-import subprocess
-import sys
 import time
 from functools import partial
 
@@ -344,28 +340,6 @@ def test_assignment_keeps_agents_where_they_are():
     assert len(moved(first, again)) == 1  # one robot changes task, not three
     with pytest.raises(ValueError, match="has 3"):
         assign_agents(np.array([[4], [0]]), ["a", "b"], ["g"], members, {})
-
-
-@pytest.mark.slow
-def test_the_demo_tells_its_story_and_exits_zero():
-    """Every step of the demo's story happens, and the summary says what the fleet did."""
-    port = free_port()
-    r = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "demo",
-                        "--listen", f"tcp/127.0.0.1:{port}", "--console-port", "0"],
-                       capture_output=True, text=True, timeout=240,
-                       env={**os.environ, "COLUMNS": "100"})
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    out = r.stdout
-    summary = out[out.index("demo summary"):]
-    assert "5 of 5 steps" in summary
-    lines = " ".join(summary.split())  # the table wraps: compare words
-    assert "1 join │ plan" in lines and "13 robots, every task met" in lines
-    assert re.search(r"2 kill │ plan \d+ relaxed without ground-\d", lines)
-    assert re.search(r"3 restore │ plan \d+: ground-\d on \w+, every task met", lines)
-    assert re.search(r"4 silence │ plan \d+ relaxed without aerial-\d", lines)
-    assert re.search(r"5 revive │ plan \d+: aerial-\d on \w+, every task met", lines)
-    assert "short of" in lines  # the relaxed plans say which trait is short
-    assert out.count("operator console: http://127.0.0.1:") == 1
 
 
 def test_a_failed_task_frees_its_coalition_and_a_release_is_planned_around(coordinator, port):

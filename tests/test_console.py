@@ -4,13 +4,13 @@ against a live fleet: coordinator, recorder and one process per simulated robot.
 from __future__ import annotations
 
 import json
-import shutil
 import urllib.error
 import urllib.request
 
 import pytest
 import zenoh
 from coalition_agent import client_config
+from support.browser import chromium
 from support.fleet import ARRIVAL_QUIET_S, FLEET, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
 
@@ -21,23 +21,13 @@ from coalition_fleet.logs import reading as logs
 from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.simulation.fleet import SimulatedFleet
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 LIBRARY = robotarium_library()  # learned from the bundled log: it has dendrograms
-# as root in a closed network: no sandbox, and none of Chromium's own connections
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 @pytest.fixture(scope="module")
 def browser():
-    from playwright.sync_api import sync_playwright
-
-    assert shutil.which(CHROMIUM), "Debian's chromium is needed (the README's test command " \
-        "installs it)"
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture

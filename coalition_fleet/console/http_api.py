@@ -345,15 +345,25 @@ class HttpApi:
                     except TimeoutError:
                         await response.write(b": still here\n\n")
                     continue
-                seen, data, whole = self._delta(seen)
-                await response.write((b"event: snapshot\ndata: " if whole
-                                      else b"event: delta\ndata: ") + data + b"\n\n")
+                seen = await self._send(response, seen)
                 await asyncio.sleep(STREAM_EVERY_S)
+            # stopping: the last state (a coordinator seen stopping, say), then a `closed`
+            # event, so the page shows a console that stopped, not one it cannot reach
+            if self.console.version != seen:
+                await self._send(response, seen)
+            await response.write(b"event: closed\ndata: {}\n\n")
             return response
         except ConnectionResetError:  # the page went away
             return web.Response()
         finally:
             self.streams -= 1
+
+    async def _send(self, response: web.StreamResponse, seen: int) -> int:
+        """What a page at version `seen` lacks (a delta, or a snapshot); its new version."""
+        version, data, whole = self._delta(seen)
+        await response.write((b"event: snapshot\ndata: " if whole
+                              else b"event: delta\ndata: ") + data + b"\n\n")
+        return version
 
     async def _demonstration(self, request: web.Request) -> web.Response:
         host = request.headers.get("Host")

@@ -87,6 +87,10 @@ class Console:
         self.version = 0
         self.status: dict | None = None
         self.status_at = 0.0
+        self.status_missed = False  # the last status asked for got no answer
+        self.coordinators: set[str] = set()  # candidates' liveliness tokens (candidacy.py)
+        self.coordinator_seen = False  # a coordinator was up once: gone now is "stopped"
+        self._news = threading.Condition()  # notified on each change (`wait_for`)
         self.library: dict | None = None
         self.agents: dict[str, dict] = {}
         self.vehicles: dict[str, dict] = {}
@@ -132,7 +136,14 @@ class Console:
             s.declare_subscriber(f"{base}/**", on_sample),
             s.liveliness().declare_subscriber(self.keys.agents("alive"), lambda sample: put(
                 (self._on_alive, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)),
-                history=True)]
+                history=True),
+            # every coordinator, leading or standing by, holds a token of its own here: its
+            # going is seen at once, not when its status stops answering
+            s.liveliness().declare_subscriber(self.keys.coordinator("candidate/*"),
+                                              lambda sample: put((
+                                                  self._on_coordinator, str(sample.key_expr),
+                                                  sample.kind == zenoh.SampleKind.PUT)),
+                                              history=True)]
         self.http.start()
         self._threads = [threading.Thread(target=self._run, daemon=True, name="console"),
                          threading.Thread(target=self._poll, daemon=True, name="console-poll")]
@@ -174,8 +185,27 @@ class Console:
                 self.timeline.append({"seq": self._seq, "t": time.time(), "kind": kind,
                                       "text": text})
             self.version += 1
+        with self._news:
+            self._news.notify_all()
         if self.http is not None:
             self.http.changed()
+
+    def wait_for(self, condition, timeout: float) -> bool:
+        """Wait until `condition(snapshot)` holds (checked on each change), at most
+        `timeout` seconds; whether it held.  The demo waits so for its console to have seen
+        the coordinator stop before it closes the console, so pages are told."""
+        with self._news:
+            return self._news.wait_for(lambda: condition(self.snapshot()), timeout)
+
+    def _on_coordinator(self, key: str, online: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        with self._lock:
+            if online:
+                self.coordinators.add(name)
+                self.coordinator_seen = True
+            else:
+                self.coordinators.discard(name)
+        self._changed()
 
     def _on_alive(self, key: str, online: bool) -> None:
         aid = self.keys.agent_id(key)
@@ -344,8 +374,10 @@ class Console:
 
     def _on_status(self, status: dict | None, library: dict | None) -> None:
         with self._lock:
+            self.status_missed = status is None
             if status is not None:
                 self.status, self.status_at = status, time.time()
+                self.coordinator_seen = True
                 for aid, v in status.get("vehicles", {}).items():
                     self.vehicles.setdefault(aid, {}).update(
                         link=v["link"], mission=v["mission"], current=v["current"],
@@ -370,9 +402,10 @@ class Console:
                 a["vehicle"] = dict(v) if v is not None else None
                 agents.append(a)
             plan = self.plan or {}
+            state = self._coordinator_state()
             return {
                 "fleet": self.keys.fleet, "version": self.version,
-                "coordinator": time.time() - self.status_at < 3 * STATUS_EVERY_S + 2,
+                "coordinator": state == "up", "coordinator_state": state,
                 "traits": status.get("traits", []), "team": status.get("team", {}),
                 "team_traits": status.get("team_traits", {}),
                 "tasks": (self.task_set or {}).get("tasks")
@@ -390,6 +423,16 @@ class Console:
                 "rejections": self.rejections.total + status.get("rejections", {}).get(
                     "total", 0),
             }
+
+    def _coordinator_state(self) -> str:
+        """up: a coordinator holds its candidate token, or answered the last status asked
+        (before its token is seen); stopped: one was up, and neither holds now; none: never
+        seen.  A busy coordinator keeps its token, so a slow status reply is not a stop."""
+        recent = not self.status_missed and \
+            time.time() - self.status_at < 3 * STATUS_EVERY_S + 2
+        if self.coordinators or recent:
+            return "up"
+        return "stopped" if self.coordinator_seen else "none"
 
     def refuse(self, key: str, reason: str) -> None:
         """Count a refused input (shown in the snapshot's `rejections`)."""

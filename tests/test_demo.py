@@ -1,0 +1,116 @@
+"""`coalition-fleet demo` as a user runs it: a real demo process, its real console in
+Debian's headless Chromium, and a robot of the user's own (the SDK's) on the demo's bus."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+from coalition_agent import FleetAgent
+from support.browser import chromium
+from support.fleet import FLEET, free_port, wait
+from support.process import Lines
+
+STORY_S = 240  # how long to keep looking for the story's end on a loaded machine
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with chromium() as b:
+        yield b
+
+
+def _demo(ep: str, tmp_path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "demo",
+                             "--listen", ep, "--console-port", "0", *args],
+                            stdout=subprocess.PIPE, stderr=open(tmp_path / "demo.err", "w"),
+                            text=True, env={**os.environ, "COLUMNS": "100"})
+
+
+@pytest.mark.slow
+def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator_stop(
+        browser, tmp_path):
+    """Issue 35, "the demo stays up": the story, with a robot that is not the demo's on the
+    bus from the start (step 1 waited for exactly 13 robots, and stalled), then the fleet
+    stays up with its console live until Ctrl-C; the open page then says the coordinator
+    stopped (it kept "coordinator up" green, and "plan N: empty" green)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = _demo(ep, tmp_path)
+    out = Lines(proc)
+    visitor = None
+    try:
+        url = re.search(r"http://127\.0\.0\.1:\d+/", out.until("operator console:", 60))[0]
+        ground = next(sp for _, sp in FLEET.agents() if sp.name == "ground")
+        visitor = FleetAgent("robotarium", "visitor-1", "ground", ground.traits,
+                             connect=[ep]).start()
+        page = browser.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        out.until("the fleet stays up", STORY_S)
+        summary = " ".join(out.text[out.text.index("demo summary"):].split())
+        assert "5 of 5 steps" in summary, out.text[-3000:]
+        assert re.search(r"1 join │ plan \d+: 14 robots \(1 not the demo's\), every task met",
+                         summary), summary
+        assert proc.poll() is None  # after the story: up
+        assert wait(lambda: visitor.assignment is not None, 30)  # planned with the rest
+        # the page is live after the story: the coordinator up, its plan in force, and news
+        # still coming (the coordinator's status, asked every second)
+        page.wait_for_selector("#bus.ok:has-text('live')", timeout=20_000)
+        page.wait_for_selector("#coordinator.ok:has-text('coordinator up')", timeout=20_000)
+        page.wait_for_selector("#plan.ok", timeout=20_000)
+        version = int(page.evaluate("document.body.dataset.version"))
+        page.wait_for_function(f"() => Number(document.body.dataset.version) > {version}",
+                               timeout=20_000)
+        assert page.locator('tr[data-agent="visitor-1"] .state.online').count() == 1
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        page.wait_for_selector("#coordinator.bad:has-text('coordinator stopped')",
+                               timeout=30_000)
+        page.wait_for_selector("#bus.bad:has-text('console stopped')", timeout=30_000)
+        plan = page.locator("#plan")
+        assert "stale" in plan.get_attribute("class"), plan.get_attribute("class")
+        assert "the last before the coordinator stopped" in plan.inner_text()
+        assert proc.wait(timeout=60) == 0, (tmp_path / "demo.err").read_text()[-3000:]
+        out.until("stopped: the coordinator, the console, the robots", 10)
+        assert errors == []
+    finally:
+        if visitor is not None:
+            visitor.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.slow
+def test_the_demo_tells_its_story_then_stays_up_until_seconds_after_the_start(tmp_path):
+    """Every step of the story happens, the summary (printed as the story ends) says what the
+    fleet did, and with `--seconds N` the fleet stays up until N seconds from the start (it
+    only ever stopped early: everything was torn down 3 s after step 5)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = _demo(ep, tmp_path, "--seconds", "120")
+    out = Lines(proc)
+    try:
+        line = out.until("the fleet stays up", STORY_S)
+        summary = out.text[out.text.index("demo summary"):]
+        assert "5 of 5 steps" in summary
+        lines = " ".join(summary.split())  # the table wraps: compare words
+        assert "1 join │ plan" in lines and "13 robots, every task met" in lines
+        assert re.search(r"2 kill │ plan \d+ relaxed without ground-\d", lines)
+        assert re.search(r"3 restore │ plan \d+: ground-\d on \w+, every task met", lines)
+        assert re.search(r"4 silence │ plan \d+ relaxed without aerial-\d", lines)
+        assert re.search(r"5 revive │ plan \d+: aerial-\d on \w+, every task met", lines)
+        assert "short of" in lines  # the relaxed plans say which trait is short
+        assert out.text.count("operator console: http://127.0.0.1:") == 1
+        left = int(re.search(r"or in (\d+) s", line)[1])
+        assert 0 < left < 120, line
+        assert proc.poll() is None
+        assert proc.wait(timeout=left + 60) == 0, (tmp_path / "demo.err").read_text()[-3000:]
+        out.until("stopped: the coordinator, the console, the robots", 10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
