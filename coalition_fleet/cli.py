@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from coalition_agent import DEFAULT_FLEET
 from rich.console import Console
 from rich.table import Table
 
@@ -619,7 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
     co = sub.add_parser("coordinator", help="run the coordinator daemon for one fleet")
     co.add_argument("--tasks", required=True, metavar="TASKS.toml")
     co.add_argument("--strategies", required=True, metavar="STRATEGIES.json")
-    co.add_argument("--fleet", default="demo", help="fleet name (a key segment)")
+    co.add_argument("--fleet", default=DEFAULT_FLEET,
+                    help="fleet name (a key segment; default %(default)s)")
     co.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help="embedded router endpoint (default tcp/127.0.0.1:7447); repeatable")
     co.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -668,7 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.set_defaults(func=cmd_router)
 
     rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
-    rc.add_argument("--fleet", default="demo")
+    rc.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     rc.add_argument("--out", required=True, metavar="LOG.mcap")
     rc.add_argument("--connect", action="append", metavar="ENDPOINT")
     rc.add_argument("--zenoh-config", metavar="FILE")
@@ -703,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("action", choices=("demonstrate", "console"),
                     help="demonstrate: publish one demonstration; console: serve the browser "
                          "console on 127.0.0.1")
-    op.add_argument("--fleet", default="demo")
+    op.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     op.add_argument("--port", type=int, default=8765, help="console: its port (0: any free)")
     op.add_argument("--seconds", type=DURATION, default=None, help="console: stop after this long")
     op.add_argument("--assignment", metavar="ASSIGNMENT.json",
@@ -717,7 +719,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fx = sub.add_parser("foxglove", help="serve a fleet's live bus to Foxglove (its WebSocket "
                                          "protocol; robots and task sites on the Map panel)")
-    fx.add_argument("--fleet", required=True)
+    fx.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     fx.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="the fleet's router (default tcp/127.0.0.1:7447); repeatable")
     fx.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")

@@ -22,7 +22,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from coalition_agent.keys import NAME
+from coalition_agent.keys import DEFAULT_FLEET, NAME
 
 from coalition_fleet.allocation.documents import one_line
 from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS
@@ -147,7 +147,7 @@ def _named_tables(doc: dict, table: str, what: str):
 
 def read_fleet(path: str | Path) -> FleetSpec:
     doc = _read(path, "fleet file")
-    fleet = check_name(doc.get("fleet", "demo"), "fleet name")
+    fleet = check_name(doc.get("fleet", DEFAULT_FLEET), "fleet name")
     out = []
     total = 0
     taken: set[tuple[str, int, int]] = set()  # (endpoint, system, component) of autopilots

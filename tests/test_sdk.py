@@ -4,16 +4,23 @@ nothing of the solver's stack, and a robot built on it joins a real fleet."""
 from __future__ import annotations
 
 import json
+import logging
 import re
+import shlex
+import signal
 import subprocess
 import sys
 
 import pytest
+import zenoh
+from coalition_agent import FleetAgent, client_config
 from coalition_agent.keys import Keys, message_type, relayout, shard
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, ROOT, TASKS, free_port, wait
+from support.process import Lines
 
 from coalition_fleet.coordinator import Coordinator, router_config
 
+LONE_TRAITS = next(sp for _, sp in FLEET.agents()).traits
 HEAVY = ("numpy", "scipy", "sklearn", "proxsuite", "matplotlib", "pymavlink", "mcap", "rich",
          "jsonschema", "coalition_fleet")
 ROBOT = """
@@ -61,26 +68,90 @@ def test_the_sdk_installs_alone_and_its_robot_is_assigned(tmp_path):
         assert wait(lambda: c.plan.number >= assignment["plan"])
 
 
-def test_the_minimal_robot_of_docs_sdk_md_runs_as_written(tmp_path):
-    """docs/sdk.md's minimal robot is the contract's example: it is extracted from the page
-    and run as its own process against a live coordinator.  It is given a task, reports it
-    underway and completed, and the coordinator takes the task out of the set."""
+def _doc_commands(text: str, section: str) -> list[list[str]]:
+    """The shell commands of a docs page's section, one per ```sh block, split into words."""
+    part = text.split(f"## {section}\n", 1)[1].split("\n## ", 1)[0]
+    return [shlex.split(block.split("\n```", 1)[0]) for block in part.split("```sh\n")[1:]]
+
+
+@pytest.mark.slow
+def test_the_minimal_robot_of_docs_sdk_md_runs_beside_the_coordinator_it_names(tmp_path):
+    """docs/sdk.md's minimal robot and the coordinator command its "Run it" gives (issue 35:
+    the page never said how to start one, nor with which files) are extracted from the page
+    and run as written, on a port of the test's own.  The robot is given a task, reports it
+    underway and completed, and the coordinator takes the task out of the set; it never
+    warns that no coordinator is seen."""
     text = (ROOT / "docs" / "sdk.md").read_text()
     block = text.split("## A complete minimal robot", 1)[1].split("```python\n", 1)[1]
     script = tmp_path / "minimal_robot.py"
     script.write_text(block.split("\n```", 1)[0] + "\n")
-    port = free_port()
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
-        robot = subprocess.run([sys.executable, str(script), "robotarium",
-                                f"tcp/127.0.0.1:{port}", "doc-robot", "--tasks", "1"],
-                               capture_output=True, text=True, timeout=120, cwd=tmp_path)
-        assert robot.returncode == 0, robot.stderr[-2000:]
-        done = robot.stdout.strip().splitlines()[-1]
-        assert done.startswith("completed "), robot.stdout
+    coordinator, robot = _doc_commands(text, "Run it")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    here = {"tcp/127.0.0.1:7447": ep, "coalition-fleet": [sys.executable, "-m",
+                                                          "coalition_fleet.cli"],
+            "python": [sys.executable], "minimal_robot.py": str(script)}
+
+    def words(cmd: list[str]) -> list[str]:
+        out = []
+        for w in cmd:
+            v = here.get(w, w)
+            out += v if isinstance(v, list) else [v]
+        return out
+
+    assert coordinator[:2] == ["coalition-fleet", "coordinator"] and ep not in coordinator
+    proc = subprocess.Popen(words(coordinator), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=open(tmp_path / "coordinator.err", "w"), text=True)
+    out = Lines(proc)
+    try:
+        out.until("coordinator for fleet 'robotarium'", 60)
+        ran = subprocess.run([*words(robot), "--tasks", "1"], capture_output=True, text=True,
+                             timeout=120, cwd=tmp_path)
+        assert ran.returncode == 0, ran.stderr[-2000:]
+        done = ran.stdout.strip().splitlines()[-1]
+        assert done.startswith("completed "), ran.stdout
         task = done.split()[1]
         assert task in {t.name for t in TASKS}
-        assert wait(lambda: c.finished.get(task) == "completed"), c.status()["events"]
+        assert "no coordinator" not in ran.stderr, ran.stderr[-2000:]
+        with zenoh.open(client_config([ep])) as s:
+            def finished() -> dict:
+                for r in s.get("coalition/robotarium/coordinator/status", timeout=5):
+                    if r.ok is not None:
+                        return json.loads(r.ok.payload.to_bytes()).get("finished", {})
+                return {}
+            assert wait(lambda: finished().get(task) == "completed", 30)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_robot_says_when_no_coordinator_of_its_fleet_is_seen(caplog):
+    """A robot beside a router but no coordinator of its fleet warned of nothing and waited
+    for ever (issue 35: the SDK's robot beside the demo, on another fleet name).  Now it
+    logs a warning once per absence, an info line when a coordinator comes, and warns again
+    once the coordinator is gone for as long."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    said = lambda: [r.getMessage() for r in caplog.records  # noqa: E731
+                    if "no coordinator of fleet 'robotarium' seen" in r.getMessage()]
+    caplog.set_level(logging.INFO, logger="coalition_agent")
+    with zenoh.open(router_config([ep])), \
+            FleetAgent("robotarium", "lonely-1", "ground", dict(LONE_TRAITS), connect=[ep],
+                       no_coordinator_s=0.5) as robot:
+        assert wait(lambda: len(said()) == 1, 30), caplog.text
+        assert ep in said()[0] and "coalition-fleet coordinator --fleet robotarium" in said()[0]
+        assert not robot.coordinator_up
+        client = client_config([ep])
+        with Coordinator("robotarium", TASKS, LIBRARY, client, debounce_s=0.02,
+                         settle_quiet_s=ARRIVAL_QUIET_S):
+            assert wait(lambda: robot.coordinator_up and robot.assignment is not None, 30)
+            assert any("a coordinator of fleet 'robotarium' is up" in r.getMessage()
+                       for r in caplog.records)
+            assert len(said()) == 1
+        assert wait(lambda: len(said()) == 2, 30), caplog.text  # it went: said again
+        assert not robot.coordinator_up
 
 
 def _crc32(data: bytes) -> int:

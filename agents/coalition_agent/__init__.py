@@ -6,7 +6,7 @@ receives, acknowledges and releases assignments, reports task status and progres
 it is (`report_pose`, at most twice a second), and hears why its advertisement was refused if
 it was.  The reference is docs/sdk.md.
 
-    with FleetAgent("demo", "ground-1", "ground", {"payload_lb": 10.0, "ground": 1.0},
+    with FleetAgent("robotarium", "my-robot-1", "ground", {"payload_lb": 10.0, "ground": 1.0},
                     on_assignment=print) as robot:
         ...
         robot.update_traits(payload_lb=4.0)  # a weakened battery
@@ -28,7 +28,7 @@ import msgpack
 import zenoh
 
 from .inbox import Closed, Empty, Inbox
-from .keys import Keys, check_name
+from .keys import DEFAULT_FLEET, Keys, check_name
 from .messages import (
     REGISTRY,
     Ack,
@@ -47,7 +47,7 @@ from .messages import (
     TaskStatus,
 )
 
-__all__ = ["FleetAgent", "Keys", "client_config", "load_config", "Inbox", "Record",
+__all__ = ["FleetAgent", "DEFAULT_FLEET", "Keys", "client_config", "load_config", "Inbox", "Record",
            "Advertisement", "Assignment", "Ack", "TaskStatus", "Refusal", "Pose", "Mission",
            "Presence", "Coalition", "Plan", "Explanation", "TaskSet", "Demonstration"]
 log = logging.getLogger("coalition_agent")
@@ -56,6 +56,7 @@ MAX_REFUSAL_BYTES = REGISTRY["refusal/1"].limit  # a refusal/1 is small; bigger 
 MAX_ASSIGNMENT_BYTES = REGISTRY["assignment/1"].limit
 MAX_INBOX = 10_000  # what arrived and what was asked for, waiting for the agent's thread
 POSE_PERIOD_S = 0.5  # poses leave at most twice a second; a faster caller's latest one wins
+NO_COORDINATOR_S = 5.0  # a robot that sees no coordinator of its fleet this long says so
 
 
 MAX_CONFIG_BYTES = 1024 * 1024  # a zenoh configuration file
@@ -197,7 +198,8 @@ class FleetAgent:
                  on_assignment: Callable[[Assignment], None] | None = None,
                  on_refusal: Callable[[Refusal], None] | None = None,
                  advertise_every_s: float = 2.0, auto_ack: bool = True,
-                 inbox_size: int = MAX_INBOX) -> None:
+                 inbox_size: int = MAX_INBOX,
+                 no_coordinator_s: float = NO_COORDINATOR_S) -> None:
         self.keys = Keys(fleet)
         self.id = check_name(agent_id, "agent id")
         self.species = check_name(species, "species")
@@ -208,6 +210,12 @@ class FleetAgent:
         self.advertise_every_s = advertise_every_s
         self.auto_ack = auto_ack
         self._config = config or client_config(connect)
+        self._where = "the routers of its zenoh configuration" if config is not None \
+            else ", ".join(connect)
+        self.no_coordinator_s = no_coordinator_s
+        self.coordinator_up = False  # a coordinator of this fleet holds coordinator/alive
+        self._alone_since = 0.0  # monotonic: since when no coordinator has been seen
+        self._alone_said = False  # the warning for this absence is logged
         self._lock = threading.RLock()
         self._nonce = f"{os.getpid()}-{time.monotonic_ns()}"  # tells a restart from a repeat
         self._stop = threading.Event()
@@ -240,10 +248,13 @@ class FleetAgent:
         self._refusals = s.declare_subscriber(
             self.keys.agent(self.id, "refusal"),
             lambda sample: put(("refusal", sample.payload.to_bytes())))
-        # a coordinator (re)starting or taking over hears from us at once, not in 2 s
+        # a coordinator (re)starting or taking over hears from us at once, not in 2 s; and
+        # one that is up already (history) tells the robot it is not alone
+        self._alone_since = time.monotonic()
         self._coordinators = s.liveliness().declare_subscriber(
             self.keys.coordinator("alive"),
-            lambda sample: put(("advertise",)) if sample.kind == zenoh.SampleKind.PUT else None)
+            lambda sample: put(("coordinator", sample.kind == zenoh.SampleKind.PUT)),
+            history=True)
         self.advertise()
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"agent-{self.id}")
         self._thread.start()
@@ -277,7 +288,9 @@ class FleetAgent:
         due = time.monotonic() + every if every else None
         while True:
             pose_due = self._pose_sent + POSE_PERIOD_S if self._pose is not None else None
-            wake = min((t for t in (due, pose_due) if t is not None), default=None)
+            alone_due = None if self.coordinator_up or self._alone_said \
+                else self._alone_since + self.no_coordinator_s
+            wake = min((t for t in (due, pose_due, alone_due) if t is not None), default=None)
             try:
                 item = self._inbox.get(timeout=None if wake is None
                                        else max(0.0, wake - time.monotonic()))
@@ -291,7 +304,11 @@ class FleetAgent:
                     item, due = ("advertise",), now + every  # time to advertise
                 if self._pose is not None and now >= self._pose_sent + POSE_PERIOD_S:
                     self._send_pose(now)
-                if item[0] == "advertise":
+                if alone_due is not None and now >= alone_due and not self.coordinator_up:
+                    self._say_alone()
+                if item[0] == "coordinator":
+                    self._coordinator(item[1], now)
+                if item[0] == "advertise" or item[0] == "coordinator" and item[1]:
                     self._advertise_now()
                 elif item[0] == "refusal":
                     self._refused(item[1])
@@ -301,6 +318,22 @@ class FleetAgent:
                 return
             except Exception:  # no message may stop this thread
                 log.exception("agent %s: message not handled", self.id)
+
+    def _coordinator(self, up: bool, now: float) -> None:
+        """A coordinator of the fleet appeared (the first of several), or the last went."""
+        if up and self._alone_said:
+            log.info("agent %s: a coordinator of fleet %r is up", self.id, self.keys.fleet)
+        self.coordinator_up = up
+        if not up:
+            self._alone_since, self._alone_said = now, False
+
+    def _say_alone(self) -> None:
+        """Once per absence: a robot waiting in silence looked like a robot that works."""
+        self._alone_said = True
+        log.warning("agent %s: no coordinator of fleet %r seen in %g s on %s: is one running "
+                    "for this fleet (coalition-fleet coordinator --fleet %s ..., docs/sdk.md), "
+                    "and is the fleet name right?", self.id, self.keys.fleet,
+                    self.no_coordinator_s, self._where, self.keys.fleet)
 
     # ------------------------------------------------------------------ what we say
     def _put(self, publisher, message: dict) -> None:

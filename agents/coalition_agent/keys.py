@@ -20,6 +20,11 @@ from dataclasses import dataclass
 from .messages import LEAVES
 
 ROOT = "coalition"
+# The fleet every command defaults to (coordinator, record, operator, foxglove, a FLEET.toml
+# without `fleet`, docs/sdk.md's robot): the one the shipped fleet files and the demo run,
+# so a new user's robot, recorder and console meet the demo without a flag.  Until
+# 2026-12-25 the commands said "demo" and the demo "robotarium": nothing met.
+DEFAULT_FLEET = "robotarium"
 NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # fleet names and agent ids: one key segment
 SHARDS = 64
 
