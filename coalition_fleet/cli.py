@@ -396,6 +396,8 @@ def cmd_replay(args) -> int:
 
     from coalition_fleet.logs.replay import FLEET_SIDE, Replayer
 
+    with open(args.log, "rb"):  # a missing log is said as such, before any router is asked
+        pass
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("now", True))
     types = tuple(args.types) if args.types else FLEET_SIDE
@@ -548,6 +550,21 @@ FULL_SEEDS = 5  # a full experiment's seeds: a verdict from one draw is one draw
 MAX_SEEDS = 1000
 
 
+def ENDPOINT(text: str) -> str:  # noqa: N802 (an argparse type, named like the others)
+    """A Zenoh endpoint, as Zenoh itself parses one (`<protocol>/<address>`): `--listen foo`
+    was refused only when the session opened, as "cannot reach the fleet's router" with
+    Zenoh's Rust debug text."""
+    import zenoh
+
+    try:
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([text]))
+    except zenoh.ZError:
+        raise argparse.ArgumentTypeError(
+            f"not a Zenoh endpoint: {text!r} (<protocol>/<address>, e.g. "
+            "tcp/127.0.0.1:7447)") from None
+    return text
+
+
 def FLUSH(text: str) -> float:  # noqa: N802 (an argparse type, named like the others)
     """A flush period: more than 0, at most an hour."""
     value = POSITIVE(text)
@@ -612,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop this long after the start, the story told or not (default: "
                         "at Ctrl-C; the story takes about 40 s, then the fleet stays up, "
                         "live here and in the console)")
-    d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
+    d.add_argument("--listen", default="tcp/127.0.0.1:7447", type=ENDPOINT, metavar="ENDPOINT")
     d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
                    help="the operator console's port on 127.0.0.1 (taken: any free one)")
     d.set_defaults(func=cmd_demo)
@@ -622,9 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--strategies", required=True, metavar="STRATEGIES.json")
     co.add_argument("--fleet", default=DEFAULT_FLEET,
                     help="fleet name (a key segment; default %(default)s)")
-    co.add_argument("--listen", action="append", metavar="ENDPOINT",
+    co.add_argument("--listen", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="embedded router endpoint (default tcp/127.0.0.1:7447); repeatable")
-    co.add_argument("--connect", action="append", metavar="ENDPOINT",
+    co.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=GROUPINGS, default=DEFAULTS.grouping)
@@ -662,9 +679,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     ro = sub.add_parser("router", help="a plain Zenoh router (coordinators and agents meet "
                                        "there, so none of them is the network)")
-    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+    ro.add_argument("--listen", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="default tcp/127.0.0.1:7447; repeatable")
-    ro.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers")
+    ro.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
+                    help="other routers")
     ro.add_argument("--zenoh-config", metavar="FILE")
     ro.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     ro.set_defaults(func=cmd_router)
@@ -672,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
     rc.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     rc.add_argument("--out", required=True, metavar="LOG.mcap")
-    rc.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rc.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     rc.add_argument("--zenoh-config", metavar="FILE")
     rc.add_argument("--rotate-mb", type=POSITIVE, metavar="MB", help="start a new file past this")
     rc.add_argument("--rotate-s", type=POSITIVE, metavar="S", help="start a new file this often")
@@ -698,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="only keys intersecting these key expressions")
     rp.add_argument("--hold", action="store_true",
                     help="keep the agents alive at the end of the log present until Ctrl-C")
-    rp.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rp.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     rp.set_defaults(func=cmd_replay)
 
     op = sub.add_parser("operator", help="operator actions on a live fleet")
@@ -712,7 +730,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help='{"task": {"species": count, ...}, ...} for the live team '
                          "(without it: asked task by task)")
     op.add_argument("--operator", help="who demonstrates (kept in the log)")
-    op.add_argument("--connect", action="append", metavar="ENDPOINT")
+    op.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     op.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration (e.g. examples/security/operator.json5)")
     op.set_defaults(func=cmd_operator)
@@ -720,7 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
     fx = sub.add_parser("foxglove", help="serve a fleet's live bus to Foxglove (its WebSocket "
                                          "protocol; robots and task sites on the Map panel)")
     fx.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
-    fx.add_argument("--connect", action="append", metavar="ENDPOINT",
+    fx.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="the fleet's router (default tcp/127.0.0.1:7447); repeatable")
     fx.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     fx.add_argument("--host", default="127.0.0.1",
@@ -731,7 +749,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")
-    ag.add_argument("--connect", action="append", metavar="ENDPOINT")
+    ag.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     ag.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration for every robot, instead of --connect "
                          "(e.g. examples/deployment/client.json5)")

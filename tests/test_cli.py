@@ -168,6 +168,16 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
       "--plots", "{tmp}/taken"], "taken: File exists"),
     (["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--seed", "-1"],
      "argument --seed: must be at least 0"),
+    # issue 35: these blamed the router, with Zenoh's Rust debug text
+    (["router", "--listen", "foo", "--seconds", "1"], "argument --listen: not a Zenoh "
+     "endpoint: 'foo'"),
+    (["coordinator", "--tasks", str(ROOT / "agents/fleets/robotarium-tasks.toml"),
+      "--strategies", str(ROOT / "examples/robotarium.json"), "--listen", "tcp/",
+      "--seconds", "1"], "argument --listen: not a Zenoh endpoint: 'tcp/'"),
+    (["demo", "--listen", "foo"], "argument --listen: not a Zenoh endpoint: 'foo'"),
+    (["record", "--out", "{tmp}/r.mcap", "--connect", "garbage"],
+     "argument --connect: not a Zenoh endpoint: 'garbage'"),
+    (["replay", "{tmp}/missing.mcap"], "missing.mcap: No such file or directory"),
 ])
 def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, named):
     """Issue 16: these printed tracebacks (zenoh.ZError, FileExistsError), did not name
@@ -177,6 +187,8 @@ def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, name
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
     last = out.stderr.strip().splitlines()[-1]
     assert named in last and ".rs:" not in last, out.stderr
+    assert "router" not in last or args[0] == "router" or "router" in named, last
+    assert "Json5Err" not in out.stderr and "Message {" not in out.stderr, out.stderr
 
 
 @pytest.mark.slow  # a fleet or a demo process: seconds each

@@ -150,6 +150,31 @@ def test_an_older_coordinator_takes_the_lead_and_this_one_stands_by_silently():
     assert len(d.plans) == n + 1
 
 
+def test_a_standby_takes_the_leader_s_task_reports_as_news_not_as_bad_input():
+    """Issue 35: a standby counted every task_status/1 of the leader's plan as a rejection
+    (it holds no plan), some 4 a second beside the Robotarium team (~184 in 50 s).  Reports on
+    a task it does not know are still bad input."""
+    d = Driver()
+    older = f"{int((WALL0 - 60) * 1e9)}-other-1"
+    d.feed(ev.CandidateSeen(older, True))
+    d.feed(ev.CandidateVerified(older, "other"))
+    assert not d.core.leading
+    d.join()
+    d.settle()
+    assert not d.plans  # it made no plan: the leader's robots hold the leader's tasks
+    tasks = [t.name for t in d.core.fleet.tasks]
+    assignments = {aid: tasks[i % len(tasks)] for i, (aid, _) in enumerate(ROBOTS)}
+    for _ in range(50):  # the leader's robots at work
+        for aid, task in assignments.items():
+            d.feed(ev.Reported(aid, {"schema": "task_status/1", "agent": aid, "task": task,
+                                     "state": "underway", "progress": 0.5}))
+    assert d.core.fleet.rejections.total == 0, d.core.fleet.rejections.counts
+    aid = next(iter(assignments))
+    d.feed(ev.Reported(aid, {"schema": "task_status/1", "agent": aid, "task": "nonsense",
+                             "state": "underway"}))
+    assert d.core.fleet.rejections.total == 1
+
+
 def test_a_younger_coordinator_makes_the_leader_restamp_and_tell_everyone():
     d = Driver()
     d.join()

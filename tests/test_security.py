@@ -545,3 +545,31 @@ def test_tls_hides_the_link_and_clients_trust_only_their_own_authority(tmp_path)
             tap.close()
         for s in reversed(sessions):
             s.close()
+
+
+def test_every_command_the_security_readme_gives_parses_with_its_files_there():
+    """Issue 35: examples/security/README.md said `operator` had no `--zenoh-config` (it has
+    had one since docs/security.md's change was applied).  Every `coalition-fleet` command
+    the README gives must parse with today's CLI, and the files it names must exist."""
+    import re
+    import shlex
+
+    from coalition_fleet.cli import build_parser
+
+    text = (HERE / "README.md").read_text()
+    spans = re.findall(r"`(coalition-fleet [^`]+)`", text)
+    spans += re.findall(r"^(coalition-fleet .+?)$", text.replace("\\\n", " "), re.MULTILINE)
+    commands = [shlex.split(" ".join(s.split()))[1:] for s in spans]
+    assert {c[0] for c in commands} >= {"coordinator", "record", "router", "operator"}, spans
+    assert ["operator", "console"] in [c[:2] for c in commands]
+    parser = build_parser()
+    for words in commands:
+        if len(words) == 1:  # a command named in prose ("`coalition-fleet record`")
+            continue
+        try:
+            args = parser.parse_args(words)
+        except SystemExit:
+            raise AssertionError(f"examples/security/README.md: does not parse: {words}") \
+                from None
+        if getattr(args, "zenoh_config", None):
+            assert (ROOT / args.zenoh_config).is_file(), args.zenoh_config

@@ -260,3 +260,24 @@ def test_the_recorders_log_is_complete_while_its_site_was_connected(world):
     print(f"\nrecorder at the depot: {len(logged)} plans logged; {len(wanted)} seen in the "
           f"control room while the depot was connected, {len(missing)} of them missing")
     assert wanted and missing == []
+
+
+def test_sites_sh_down_lets_the_recorder_finish_its_log(tmp_path):
+    """Issue 35: `sites.sh down` SIGKILLed every process in the sites, and the recorder's log
+    was left unfinished.  Now it asks them to stop (SIGTERM) and waits: the recorder exits 0
+    and its log is complete."""
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("network namespaces need root and iproute2")
+    mesh = Mesh(f"cfd{os.getpid() % 1000}", tmp_path)
+    try:
+        mesh.script("down", mesh.prefix)
+        mesh.script("up", mesh.prefix)
+        mesh.start_router("depot")
+        rec = mesh.start("depot", "record", "--fleet", "robotarium", "--out",
+                         str(tmp_path / "log.mcap"), "--zenoh-config", CLIENT,
+                         log="recorder.log", ready=True)
+        mesh.script("down", mesh.prefix)
+        assert rec.wait(timeout=30) == 0, (tmp_path / "recorder.log").read_text()[-2000:]
+        assert logs.info(tmp_path / "log.mcap").complete
+    finally:
+        mesh.down()

@@ -90,7 +90,7 @@ class CoordinatorCore:
                 f.acked(agent, message, epoch, p.held(agent), wall)
                 return []
             case ev.Reported(agent, message):
-                bad = f.reported(agent, message, p.held(agent), wall)
+                bad = f.reported(agent, message, p.held(agent), wall, lead)
                 return f.reject(bad[0], bad[1], agent, False, lead, epoch, now) if bad else []
             case ev.Rejected(key, reason, agent, advertisement, counted):
                 return f.reject(key, reason, agent, advertisement, lead, epoch, now, counted)

@@ -211,13 +211,17 @@ class FleetState:
             self.members.released.add(aid)
             self.mark(f"agent {aid} released its assignment", wall)
 
-    def reported(self, aid: str, msg: Mapping, held: str | None,
-                 wall: float) -> tuple[str, str] | None:
-        """Apply a task_status/1; (key, reason) if it is to be rejected."""
+    def reported(self, aid: str, msg: Mapping, held: str | None, wall: float,
+                 leading: bool = True) -> tuple[str, str] | None:
+        """Apply a task_status/1; (key, reason) if it is to be rejected.  A standby holds
+        no plan, so every report it hears is on the leader's: not bad input (it counted
+        each as a rejection, some 4 a second beside the Robotarium team)."""
         task = msg["task"]
         key = self.keys.agent(aid, "status")
         if task not in {t.name for t in self.tasks}:
             return key, f"status for unknown task {task!r}"
+        if held != task and not leading:
+            return None
         if held != task:
             if not self.members.available(aid):  # planned around: stale news, not bad ...
                 if not (msg["state"] in ("completed", "failed") and

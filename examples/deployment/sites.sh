@@ -2,7 +2,8 @@
 # Bring the four-site deployment of docs/deployment.md up or down (needs root and iproute2).
 #
 #   examples/deployment/sites.sh up [PREFIX]     network namespaces and links
-#   examples/deployment/sites.sh down [PREFIX]   remove them (and every process in them)
+#   examples/deployment/sites.sh down [PREFIX]   remove them, after stopping every process in
+#                                                them (SIGTERM; SIGKILL after SITES_STOP_S, 10)
 #   examples/deployment/sites.sh cut|heal SITE [PREFIX]   take a site's links down or up
 #
 # Sites are network namespaces PREFIX-depot, PREFIX-field, PREFIX-control and PREFIX-relay
@@ -42,11 +43,40 @@ up() {
   done
 }
 
+STOP_S=${SITES_STOP_S:-10}  # down: how long the sites' processes get to stop by themselves
+
+running() {  # the pids given that have not ended (a zombie has: its parent reaps it)
+  for pid in "$@"; do
+    [[ -r /proc/$pid/status ]] && ! grep -q '^State:[[:space:]]*Z' "/proc/$pid/status" \
+      2>/dev/null && echo "$pid"
+  done
+  return 0
+}
+
 down() {
+  # Every process in the sites is asked to stop (SIGTERM: the recorder finishes its log, a
+  # coordinator its recording, `agents` stops its robots), and given STOP_S seconds to;
+  # only those still running then are killed.  SIGKILL at once left the log unfinished.
+  local pids=() left=() i
   for s in depot field control relay; do
     if ip netns pids "$(ns $s)" >/dev/null 2>&1; then
-      ip netns pids "$(ns $s)" | xargs -r kill -9 2>/dev/null || true
+      pids+=($(ip netns pids "$(ns $s)"))
     fi
+  done
+  if ((${#pids[@]})); then
+    kill -TERM "${pids[@]}" 2>/dev/null || true
+    for ((i = 0; i < STOP_S * 10; i++)); do
+      left=($(running "${pids[@]}"))
+      ((${#left[@]})) || break
+      sleep 0.1
+    done
+    left=($(running "${pids[@]}"))
+    if ((${#left[@]})); then
+      echo "sites.sh: killing ${#left[@]} processes still running after ${STOP_S} s" >&2
+      kill -9 "${left[@]}" 2>/dev/null || true
+    fi
+  fi
+  for s in depot field control relay; do
     ip netns del "$(ns $s)" 2>/dev/null || true  # its veth ends go with it
   done
 }
