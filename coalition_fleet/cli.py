@@ -178,13 +178,17 @@ def cmd_experiment(args) -> int:
     with engine.use(args.scheduler):
         summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick,
                            regime=args.regime, resume=args.resume)
+    from rich.markdown import Markdown
+
     console = _console()
+    # the summaries are Markdown (for the files): rendered, their tables fit the terminal
+    # (printed raw, a table's rows wrapped at 80 columns into unreadable lines)
     if seeds == 1:
-        console.print((out / "summary.md").read_text(), markup=False, highlight=False)
+        console.print(Markdown((out / "summary.md").read_text()))
         console.print(f"wrote {out}/rows.csv, summary.json, summary.md and plots "
                       f"({len(summary.get('methods', {}))} methods)")
     else:
-        console.print((out / "seeds.md").read_text(), markup=False, highlight=False)
+        console.print(Markdown((out / "seeds.md").read_text()))
         console.print(f"wrote {out}/seed-<k>/ for seeds {args.seed}–{args.seed + seeds - 1}, "
                       "and seeds.json, seeds.md across them")
     return 0

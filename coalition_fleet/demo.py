@@ -40,8 +40,8 @@ from coalition_agent import client_config
 from rich.console import Console as RichConsole
 from rich.console import Group
 from rich.live import Live
-from rich.panel import Panel
 from rich.table import Table
+from rich.text import Text
 
 from coalition_fleet.allocation.documents import load_json, parse_demonstrations, parse_problem
 from coalition_fleet.allocation.model import StrategyLibrary
@@ -89,58 +89,87 @@ class Step:
 
 
 def needs(library: StrategyLibrary, task: str, strategy: int | None) -> str:
-    """A strategy in words: what it asks for (its non-zero requirements)."""
+    """A strategy in words: its number and what it asks for (its non-zero requirements).
+    Numbered from 0, as the plan, the explanation, the console and `solve` number it (this
+    view said S1, S2 for their 0, 1)."""
     if strategy is None:
         return "-"
     t = next(x for x in library.tasks if x.name == task)
     row = t.requirements[strategy]
-    return f"S{strategy + 1}: " + ", ".join(f"{name} {v:g}" for name, v in
-                                            zip(library.traits, row) if v)
+    return f"{strategy}: " + ", ".join(f"{name} {v:g}" for name, v in
+                                       zip(library.traits, row) if v)
 
 
 ROUTINE = re.compile(r": mission (accepted|cleared)|: vehicle (online)")  # shown elsewhere
 
 
-def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None) -> Group:
-    """The live view: the story (None once it is told and summarised), the plan, the aerial
-    units, why, and the latest events."""
+def _line(text: str, style: str = "") -> Text:
+    """One line, cut with an ellipsis at the terminal's edge (never wrapped)."""
+    return Text(text, style=style, no_wrap=True, overflow="ellipsis")
+
+
+def _members(co: dict) -> str:
+    """A coalition in few characters: its counts by species (the ids are on the console)."""
+    counts = co.get("counts") or {}
+    return ", ".join(f"{n} {sp}" for sp, n in counts.items()) or \
+        ", ".join(co.get("members", [])) or "-"
+
+
+def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None,
+           height: int = 24) -> Group:
+    """The live view, made to fit a terminal of `height` rows and 80 columns (it did not:
+    rich's Live cut it with "..."): the plan (a line per task), the aerial units (a line
+    each), the story (a line per step; None once it is told and summarised), why, and as
+    many of the latest events as the rows left allow."""
     msg = c.plan.message or {}
     met = all(co.get("met") for co in msg.get("coalitions", [])) and msg.get("coalitions")
-    t = Table(title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
-                    f"({msg.get('status', 'waiting for agents')}"
-                    f"{', relaxed' if msg.get('relaxed') else ''}"
-                    f"{', every requirement met' if met else ''})")
-    for col in ("task", "strategy (needs)", "members", "met"):
-        t.add_column(col)
+    parts: list = [_line(f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
+                         f"({msg.get('status', 'waiting for agents')}"
+                         f"{', relaxed' if msg.get('relaxed') else ''}"
+                         f"{', every requirement met' if met else ''})", "bold")]
+    compact = {"box": None, "pad_edge": False, "show_edge": False, "header_style": "dim"}
+    t = Table(**compact)
+    for col, kw in (("task", {"no_wrap": True}), ("strategy: needs", {"ratio": 3}),
+                    ("coalition", {"ratio": 2}), ("met", {"no_wrap": True})):
+        t.add_column(col, overflow="ellipsis", **kw)
     for co in msg.get("coalitions", []):
-        t.add_row(co["task"], needs(library, co["task"], co.get("strategy")),
-                  ", ".join(co.get("members", [])), "yes" if co.get("met") else "no")
+        t.add_row(co["task"], _line(needs(library, co["task"], co.get("strategy"))),
+                  _line(_members(co)), "yes" if co.get("met") else "[bold]no[/bold]")
+    parts.append(t)
+    states = sorted(c.bridge.states().items())
+    if states:
+        air = Table(**compact)
+        for col in ("aerial unit", "MAVLink", "mission", "for task", "item"):
+            air.add_column(col, no_wrap=True, overflow="ellipsis")
+        for aid, v in states:
+            m = v["mission"]
+            air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})"
+                                                      if m["state"] == "refused" else ""),
+                        m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
+        parts.append(air)
+    if steps is not None:
+        story = Table(**compact)
+        story.add_column("step", no_wrap=True)
+        story.add_column("took", no_wrap=True, justify="right")
+        story.add_column("the story: what the fleet did", ratio=1, overflow="ellipsis")
+        for s in steps:
+            took = f"{s.took_s:.1f} s" if s.took_s is not None else \
+                "waiting…" if s.started is not None else ""
+            story.add_row(s.name, took, _line(s.detail if s.took_s is not None else
+                                              f"{s.action}; expected: {s.expect}",
+                                              "" if s.took_s is not None else "dim"))
+        parts.append(story)
     idle = ", ".join(msg.get("idle", [])) or "none"
-    expl = (msg.get("explanation") or {}).get("summary", "")
-    air = Table(title="aerial units (MAVLink)")
-    for col in ("agent", "link", "mission", "task", "item"):
-        air.add_column(col)
-    for aid, v in sorted(c.bridge.states().items()):
-        m = v["mission"]
-        air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})" if m["state"] == "refused"
-                                                  else ""),
-                    m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
-    events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
-                       for ts, e in [(ts, e) for ts, e in c.events
-                                     if not ROUTINE.search(e)][-6:])
-    parts = [t, air, Panel(f"idle: {idle}\n{expl}", title="why"),
-             Panel(events, title="latest events")]
-    if steps is None:
-        return Group(*parts)
-    story = Table(title="the story", show_edge=False)
-    for col in ("step", "done to the fleet", "what the fleet did", "took"):
-        story.add_column(col)
-    for s in steps:
-        took = f"{s.took_s:.1f} s" if s.took_s is not None else \
-            "waiting…" if s.started is not None else ""
-        story.add_row(s.name, s.action, s.detail if s.took_s is not None else
-                      f"[dim]expected: {s.expect}[/dim]", took)
-    return Group(story, *parts)
+    parts.append(_line(f"why: {(msg.get('explanation') or {}).get('summary', '') or '-'}"))
+    parts.append(_line(f"idle: {idle}", "dim"))
+    used = 1 + (1 + len(msg.get("coalitions", []))) + (1 + len(states) if states else 0) + \
+        (1 + len(steps) if steps is not None else 0) + 2
+    room = max(0, height - used - 1)  # the last row stays for the cursor
+    if room:
+        recent = [(ts, e) for ts, e in c.events if not ROUTINE.search(e)][-room:]
+        parts += [_line(time.strftime("%H:%M:%S ", time.localtime(ts)) + e, "dim")
+                  for ts, e in recent]
+    return Group(*parts)
 
 
 def _operator_console(fleet: str, listen: str, port: int) -> OperatorConsole:
@@ -165,6 +194,12 @@ def all_met(c: Coordinator, robots: set[str]) -> bool:
 
 def explanation(c: Coordinator) -> str:
     return ((c.plan.message or {}).get("explanation") or {}).get("summary", "")
+
+
+def explained(c: Coordinator) -> bool:
+    """The plan in force has its explanation (it follows the plan, explanation/1)."""
+    why = explanation(c)
+    return bool(why) and why != "explanation follows"
 
 
 def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447", console=None,
@@ -210,12 +245,15 @@ def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
     logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
     story = Story(c, sim, library, hold_s)
     interrupted = False
-    with Live(render(c, library, story.steps), console=out, refresh_per_second=4) as live:
+    def view(steps: list[Step] | None) -> Group:
+        return render(c, library, steps, out.size.height)
+
+    with Live(view(story.steps), console=out, refresh_per_second=4) as live:
         try:
-            story.tell(lambda: live.update(render(c, library, story.steps)), deadline)
+            story.tell(lambda: live.update(view(story.steps)), deadline)
         except KeyboardInterrupt:
             interrupted = True
-        live.update(render(c, library, story.steps))
+        live.update(view(story.steps))
     done = [s for s in story.steps if s.took_s is not None]
     summary = Table(title=f"demo summary: {len(done)} of {len(story.steps)} steps")
     for col in ("step", "what happened", "took"):
@@ -234,10 +272,10 @@ def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
     out.print(f"the fleet stays up, live here and at {page.url}: Ctrl-C stops{until}",
               highlight=False)
     c.note("demo: the story is told; the fleet stays up until Ctrl-C" + until)
-    with Live(render(c, library, None), console=out, refresh_per_second=4) as live:
+    with Live(view(None), console=out, refresh_per_second=4) as live:
         try:
             while deadline is None or time.monotonic() < deadline:
-                live.update(render(c, library, None))
+                live.update(view(None))
                 time.sleep(0.25)
         except KeyboardInterrupt:
             pass
@@ -309,7 +347,7 @@ class Story:
     # each step: (action, condition); the condition may fill in the step's detail
     def _joined(self):
         def done(step: Step) -> bool:
-            if not all_met(self.c, self.ours):
+            if not all_met(self.c, self.ours) or not explained(self.c):
                 return False
             msg = final_plan(self.c)
             n = len(set(msg.get("assignments", {})) | set(msg.get("idle", ())))
@@ -330,13 +368,12 @@ class Story:
                 set(msg.get("idle", ())):
             return False
         unmet = [co for co in msg["coalitions"] if not co.get("met")]
-        why = explanation(self.c)
+        if not explained(self.c):
+            return False
         if not unmet:
             step.detail = f"plan {msg['plan']} without {without}: every task still met " \
                           "(robots that joined the demo make up for it)"
             return True
-        if not why or why == "explanation follows":
-            return False
         parts = []
         for co in unmet:  # the plan's own shortfall: the demo judges "met" by no rule of its own
             short = {t: v for t, v in co.get("shortfall", {}).items() if v > 0}
@@ -358,8 +395,9 @@ class Story:
 
     def _met_with(self, step: Step, agent: str) -> bool:
         """`agent` back on the team (on a task, or idle where robots that joined the demo
-        cover it), and every task met."""
-        if not all_met(self.c, self.ours | {agent}):
+        cover it), every task met, and the plan's explanation in (the view showed
+        "explanation follows" at the end of the story)."""
+        if not all_met(self.c, self.ours | {agent}) or not explained(self.c):
             return False
         task = self.c.plan.assignments.get(agent)
         step.detail = f"plan {self.c.plan.number}: {agent} " + \

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -258,3 +259,23 @@ def test_a_taken_port_is_one_line_saying_it_cannot_listen():
     line = out.stderr.strip()
     assert line.startswith("coalition-fleet: cannot listen: ") and "\n" not in line, line
     assert ".rs:" not in line and f"127.0.0.1:{port}" in line and "in use" in line, line
+
+
+@pytest.mark.slow
+def test_experiment_tables_come_through_rich_and_fit_80_columns(tmp_path):
+    """Issue 35: `experiment` printed its summary's Markdown tables raw, and at 80 columns
+    each row wrapped into lines no one could read.  Rendered, every table is drawn (no
+    `|---|` rule), every method has its row, and no line is wider than the terminal."""
+    out = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "experiment",
+                          "numerical", "--quick", "--scheduler", "serial", "--out",
+                          str(tmp_path / "n")], capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "COLUMNS": "80"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout
+    assert "|---" not in text and "─" in text, text[:3000]
+    assert max(map(len, text.splitlines())) <= 80
+    table = (tmp_path / "n" / "summary.md").read_text()
+    methods = [row.split("|")[1].strip() for row in table.split("| method |", 1)[1]
+               .split("\n\n", 1)[0].splitlines()[2:]]
+    assert methods and all(re.search(rf"^\s*{re.escape(m)}\s", text, re.MULTILINE)
+                           for m in methods), (methods, text[:3000])

@@ -114,3 +114,45 @@ def test_the_demo_tells_its_story_then_stays_up_until_seconds_after_the_start(tm
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.slow
+def test_the_live_view_fits_80_by_24_with_the_whole_team_planned():
+    """Issue 35: the demo's live view did not fit 80×24 (rich's Live cut it with "...").
+    Drawn from a real coordinator planning the 13 robots (aerial units over MAVLink), with
+    every step of the story told at its longest, it fits: at most 23 rows (the last is the
+    cursor's), none wider than 80, and every task, aerial unit and step is on it."""
+    import io
+
+    from rich.console import Console as RichConsole
+    from support.fleet import ARRIVAL_QUIET_S, SITED_TASKS
+
+    from coalition_fleet.coordinator import Coordinator, router_config
+    from coalition_fleet.demo import Story, all_met, explained, paper_library, render
+    from coalition_fleet.simulation.fleet import SimulatedFleet
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    library = paper_library()
+    with Coordinator("robotarium", SITED_TASKS, library, router_config([ep]),
+                     settle_quiet_s=ARRIVAL_QUIET_S) as c, \
+            SimulatedFleet(FLEET, [ep]) as sim:
+        aerial = {a for a, sp in FLEET.agents() if sp.mavlink}
+        assert wait(lambda: all_met(c, set(sim.procs)) and explained(c) and
+                    set(c.bridge.states()) == aerial, 120), c.events[-10:]
+        story = Story(c, sim, library, 0)
+        long = ("plan 4 relaxed without ground-1: 3 of 3 tasks short (move_debris short of "
+                "aerial by 1; search_urban short of coverage_m2 by 4, ground by 2)")
+        for i, step in enumerate(story.steps):
+            step.started, step.took_s, step.detail = 0.0, 1.5, long if i % 2 else long[:40]
+        story.steps[-1].took_s = None  # the last one still waited for
+        for steps in (story.steps, None):
+            out = io.StringIO()
+            RichConsole(file=out, width=80, height=24, color_system=None).print(
+                render(c, library, steps, 24))
+            rows = out.getvalue().rstrip("\n").split("\n")
+            assert len(rows) <= 23, out.getvalue()
+            assert max(map(len, rows)) <= 80, out.getvalue()
+            text = out.getvalue()
+            assert all(t.name in text for t in SITED_TASKS) and all(a in text for a in aerial)
+            if steps is not None:
+                assert all(s.name in text for s in steps), text
