@@ -290,6 +290,46 @@ function where(a) {
   return p || null;
 }
 
+// A species keeps its colour for the page's life: the first free one from its name's hash
+// (by index in the sorted species, a species joining shifted every colour after it).
+const COLOURS = new Map();
+
+function speciesColour(sp) {
+  if (!COLOURS.has(sp)) {
+    let h = 0;
+    for (const ch of sp) h = (h * 31 + ch.codePointAt(0)) >>> 0;
+    const taken = new Set(COLOURS.values());
+    let i = h % PALETTE.length;
+    for (let k = 0; k < PALETTE.length && taken.has(PALETTE[i]); k++) i = (i + 1) % PALETTE.length;
+    COLOURS.set(sp, PALETTE[i]);
+  }
+  return COLOURS.get(sp);
+}
+
+// Labels are placed so that none overlaps another: sites first, then robots, each at the
+// first free place around its point; a robot whose every place is taken goes unlabelled
+// (its dot's tooltip names it). Boxes are in the map's own units (its viewBox).
+function placeLabels(m, labels) {
+  const boxes = [...m.querySelectorAll("text.scale-label")].map((t) => {
+    const b = t.getBBox();
+    return { x: b.x, y: b.y, w: b.width, h: b.height };
+  });
+  const free = (b) => b.x >= 0 && b.y >= 0 && b.x + b.w <= 600 && b.y + b.h <= 360 &&
+    boxes.every((o) => b.x >= o.x + o.w || o.x >= b.x + b.w || b.y >= o.y + o.h || o.y >= b.y + b.h);
+  for (const { text, x, y, places } of labels) {
+    const w = text.getComputedTextLength() + 1, h = 14; // the glyphs' whole box, and a margin
+    let spot = null;
+    for (const [dx, dy] of places(w)) {
+      const b = { x: x + dx, y: y + dy - 11, w, h };
+      if (free(b)) { spot = [x + dx, y + dy, b]; break; }
+    }
+    if (!spot) { text.remove(); continue; }
+    text.setAttribute("x", spot[0]);
+    text.setAttribute("y", spot[1]);
+    boxes.push(spot[2]);
+  }
+}
+
 function renderMap(s) {
   const box = $("map");
   const sites = s.tasks.filter((t) => t.location && t.location.lat !== undefined);
@@ -319,7 +359,7 @@ function renderMap(s) {
   st.textContent = `${bar} m`;
   m.append(st);
   const species = [...new Set(s.agents.map((a) => a.species || "?"))].sort();
-  const colour = (sp) => PALETTE[species.indexOf(sp) % PALETTE.length];
+  const colour = speciesColour;
   const siteOf = new Map(sites.map((t) => [t.name, t.location]));
   const taskOf = new Map();
   for (const c of s.coalitions || []) for (const id of c.members || []) taskOf.set(id, c.task);
@@ -340,35 +380,39 @@ function renderMap(s) {
         "data-waypoint": `${a.id}:${i}`, ...(current ? { "data-current": "true" } : {}) }));
     });
   }
+  const labels = [];
   for (const t of sites) {
     const p = t.location, c = (s.coalitions || []).find((x) => x.task === t.name);
     const g = svg("g", { class: "site", "data-site": t.name });
     g.append(svg("rect", { x: X(p) - 7, y: Y(p) - 7, width: 14, height: 14, class: c && c.met ? "met" : c ? "short" : "" }));
-    const label = svg("text", { x: X(p) + 10, y: Y(p) - 8 });
+    const label = svg("text", { x: X(p) + 10, y: Y(p) - 8, class: "site-label" });
     const prog = (s.progress || {})[t.name];
     label.textContent = `${t.name}` + (c ? ` · ${(c.members || []).length} robots` : "") + (prog !== undefined ? ` · ${Math.round(100 * prog)} %` : "");
     g.append(label);
     m.append(g);
+    labels.push({ text: label, x: X(p), y: Y(p), places: (w) => [[10, -8], [10, 16], [-10 - w, -8], [-10 - w, 16], [-w / 2, -12], [-w / 2, 22]] });
   }
   const labelled = robots.length <= 40;
   for (const [a, p] of robots) {
     const state = a.online ? "online" : "lost";
     const dot = svg("circle", { cx: X(p), cy: Y(p), r: 5, class: "robot " + state, fill: a.online ? colour(a.species || "?") : "#aab",
-      "data-robot": a.id, "data-state": state });
+      "data-robot": a.id, "data-state": state, "data-species": a.species || "?" });
     const tip = svg("title");
     tip.textContent = `${a.id} (${a.species}) ${state}` + (taskOf.has(a.id) ? `, on ${taskOf.get(a.id)}` : "");
     dot.append(tip);
     m.append(dot);
     if (labelled) {
-      const t = svg("text", { x: X(p) + 6, y: Y(p) + 12, class: "robot-label" });
+      const t = svg("text", { x: X(p) + 6, y: Y(p) + 12, class: "robot-label", "data-label": a.id });
       t.textContent = a.id;
       m.append(t);
+      labels.push({ text: t, x: X(p), y: Y(p), places: (w) => [[7, 4], [-7 - w, 4], [-w / 2, -8], [-w / 2, 16], [7, 16], [7, -8], [-7 - w, 16], [-7 - w, -8]] });
     }
   }
   const swatch = (c) => { const i = el("i"); i.style.background = c; return i; }; // CSSOM: the CSP forbids style attributes
   const legend = el("p", { class: "legend" }, ...species.map((sp) => el("span", {}, swatch(colour(sp)), document.createTextNode(sp))),
     el("span", {}, swatch("#aab"), document.createTextNode("lost")));
   box.replaceChildren(m, legend);
+  placeLabels(m, labels); // measured once drawn: the text's length is the browser's
 }
 
 // ------------------------------------------------------------------ deltas

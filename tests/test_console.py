@@ -9,7 +9,7 @@ import urllib.request
 
 import pytest
 import zenoh
-from coalition_agent import client_config
+from coalition_agent import FleetAgent, client_config
 from support.browser import chromium
 from support.fleet import ARRIVAL_QUIET_S, FLEET, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
@@ -319,3 +319,87 @@ def test_deltas_rebuild_every_snapshot_whatever_changes():
     assert kinds == {"put", "patch", "drop"} and seq > deltas.TIMELINE
     with pytest.raises(ValueError, match="cannot apply"):
         deltas.apply(prev, {"version": 5, "from": 3, "set": {}})
+
+
+OVERLAPS = """() => {
+  const boxes = [...document.querySelectorAll('#map svg text')].map((t) => {
+    const r = t.getBoundingClientRect();
+    return { name: t.textContent, x: r.x, y: r.y, w: r.width, h: r.height };
+  });
+  const out = [];
+  for (let i = 0; i < boxes.length; i++) for (let j = i + 1; j < boxes.length; j++) {
+    const a = boxes[i], b = boxes[j];
+    const dx = Math.min(a.x + a.w, b.x + b.w) - Math.max(a.x, b.x);
+    const dy = Math.min(a.y + a.h, b.y + b.h) - Math.max(a.y, b.y);
+    if (dx > 0.5 && dy > 0.5) out.push([a.name, b.name]);
+  }
+  return { overlaps: out, labels: boxes.length };
+}"""
+COLOURS = """() => Object.fromEntries([...document.querySelectorAll('#map circle.robot.online')]
+  .map((c) => [c.dataset.species, c.getAttribute('fill')]))"""
+
+
+PLACES = """() => ({
+  tasks: document.querySelector('#tasks-section').getBoundingClientRect().top,
+  cards: [...document.querySelectorAll('#tasks .task')]
+    .map((c) => c.getBoundingClientRect().bottom),
+  timeline: document.querySelector('#timeline-section').getBoundingClientRect().top })"""
+
+
+def _png_size(path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+@pytest.mark.slow
+def test_the_console_layout_at_two_sizes_tasks_in_view_labels_apart_colours_kept(
+        browser, live, tmp_path):
+    """Issue 35: at 1400×1000 the tasks and the timeline were below the fold, map labels
+    overlapped where robots cluster (the depot, each task's site), and a species joining
+    shifted every colour.  At 1400×1000 and 1024×768, screenshots taken: no two labels'
+    boxes overlap; at 1400×1000 every task card and the timeline's top are in view, at
+    1024×768 the tasks' top; a species joining later leaves the others' colours alone."""
+    c, console, fleet, rec = live
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(console.url)
+    for aid, _ in FLEET.agents():
+        page.wait_for_selector(f'#map [data-robot="{aid}"][data-state="online"]',
+                               timeout=30_000)
+    assert wait(lambda: c.plan.message and c.plan.message.get("coalitions"), 30)
+    page.wait_for_selector("#tasks .task .bar", timeout=20_000)
+    page.wait_for_selector("#map [data-waypoint]", timeout=30_000)  # missions flown
+    before = page.evaluate(COLOURS)
+    assert len(set(before.values())) == len(before) == len(FLEET.species), before
+    for width, height in ((1400, 1000), (1024, 768)):
+        page.set_viewport_size({"width": width, "height": height})
+        for _ in range(3):  # robots move: the map is drawn anew with each change
+            v = int(page.evaluate("document.body.dataset.version"))
+            page.wait_for_function(f"() => Number(document.body.dataset.version) > {v}",
+                                   timeout=20_000)
+            got = page.evaluate(OVERLAPS)
+            assert got["overlaps"] == [], (width, got)
+            assert got["labels"] >= len(TASKS) + 5, got  # sites and robots still labelled
+        shot = tmp_path / f"console-{width}x{height}.png"
+        page.screenshot(path=str(shot))
+        assert _png_size(shot) == (width, height)
+        # measured at one instant (the cards are drawn anew with each change)
+        at = page.evaluate(PLACES)
+        assert at["tasks"] < height, (width, at)
+        if width == 1400:
+            assert len(at["cards"]) == len(TASKS) and max(at["cards"]) <= height, at
+            assert at["timeline"] < height, at
+    # a species sorted before the others joins: theirs stay as they were
+    ep = console.config.get_json("connect/endpoints")
+    newcomer = FleetAgent("robotarium", "aardvark-1", "aardvark", dict(FLEET.species[0].traits),
+                          connect=json.loads(ep))
+    with newcomer:
+        depot = FLEET.depot
+        newcomer.report_pose(depot["lat"], depot["lon"])
+        page.wait_for_selector('#map [data-robot="aardvark-1"]', timeout=20_000)
+        after = page.evaluate(COLOURS)
+        assert {sp: after[sp] for sp in before} == before, (before, after)
+        assert after["aardvark"] not in before.values()
+    assert errors == []
