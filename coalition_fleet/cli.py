@@ -39,7 +39,25 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
-def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> None:
+def _idle_why(res: dict, problem: dict) -> list[str]:
+    """Why the idle robots stay idle, in the operator's terms (explain.idle_reasons)."""
+    import numpy as np
+
+    from coalition_fleet.allocation.explain import idle_reasons
+
+    species = [s["name"] for s in problem.get("species", [])]
+    if not res["tasks"] or not species or not any(res["unassigned"].values()):
+        return []
+    Q = np.array([s["traits"] for s in problem["species"]], float)
+    X = np.array([[t["assignment"].get(sp, 0) for sp in species] for t in res["tasks"]])
+    why = idle_reasons(Q, [np.array(t["requirement"], float) for t in res["tasks"]], X,
+                       res["unassigned"], [t["name"] for t in res["tasks"]],
+                       list(problem["traits"]), species, [t["strategy"] for t in res["tasks"]])
+    return [r["words"] for r in why.values()]
+
+
+def _print_result(console: Console, name: str, res: dict, traits: list[str],
+                  problem: dict | None = None) -> None:
     st = res["stats"]
     head = f"[bold]{name}[/bold]: {res['status']}"
     if res["objective"] is not None:
@@ -77,6 +95,8 @@ def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> 
     console.print(table)
     idle = ", ".join(f"{c} {s}" for s, c in res["unassigned"].items() if c) or "none"
     console.print(f"  traits shown as provided / required; idle robots: {idle}")
+    for words in _idle_why(res, problem or {}):
+        console.print(f"  idle, why: {words}", highlight=False)
 
 
 def _problem_from(path: str, library: dict | None, args) -> dict:
@@ -125,7 +145,7 @@ def cmd_solve(args) -> int:
         if args.json:
             print(json.dumps({"file": path, **res}), flush=True)
         else:
-            _print_result(console, path, res, problem["traits"])
+            _print_result(console, path, res, problem["traits"], problem)
     return EXIT_USAGE if failed else 0
 
 

@@ -160,6 +160,10 @@ def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None,
                                               "" if s.took_s is not None else "dim"))
         parts.append(story)
     idle = ", ".join(msg.get("idle", [])) or "none"
+    why_idle = [r.get("words", "") for r in
+                ((msg.get("explanation") or {}).get("idle_why") or {}).values()]
+    if why_idle and msg.get("idle"):  # the robots by id, then why, in the operator's terms
+        idle += " (" + "; ".join(why_idle) + ")"
     parts.append(_line(f"why: {(msg.get('explanation') or {}).get('summary', '') or '-'}"))
     parts.append(_line(f"idle: {idle}", "dim"))
     used = 1 + (1 + len(msg.get("coalitions", []))) + (1 + len(states) if states else 0) + \

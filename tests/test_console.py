@@ -373,6 +373,10 @@ def test_the_console_layout_at_two_sizes_tasks_in_view_labels_apart_colours_kept
     page.wait_for_selector("#map [data-waypoint]", timeout=30_000)  # missions flown
     before = page.evaluate(COLOURS)
     assert len(set(before.values())) == len(before) == len(FLEET.species), before
+    if (c.plan.message or {}).get("idle"):  # idle robots: the page says why, in its terms
+        page.wait_for_function("() => /idle: \\d+ \\w+: one more on \\w+/.test("
+                               "document.querySelector('#summary').textContent)",
+                               timeout=20_000)
     for width, height in ((1400, 1000), (1024, 768)):
         page.set_viewport_size({"width": width, "height": height})
         for _ in range(3):  # robots move: the map is drawn anew with each change

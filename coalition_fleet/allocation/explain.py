@@ -3,7 +3,12 @@
 For each task: the strategy it got and what each alternative would have cost (the whole
 program re-solved with the task held to that alternative), the requirements that bind
 (provided exactly as required), and, when the plan is relaxed, the traits that fall short.
-For the team: which robots stay idle.
+For the team: which robots stay idle, and why, in the operator's terms (`idle_reasons`):
+for each idle species, the task where one more of its robots would do the least harm, what
+it would add that the task's strategy does not ask for and what it would cover, and what
+that does to the mismatch.  The objective counts surplus as it counts shortfall, so a robot
+whose traits a coalition does not need costs more than the little it brings: an operator saw
+"idle: 3 aerial" under a relaxed plan and took it for a bug.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ import numpy as np
 
 from coalition_fleet.allocation.requirements import shortfall, tolerance
 from coalition_fleet.allocation.solver import Allocation, allocate
+
+MAX_SUMMARY = 20_000  # explanation.schema.json's summary maxLength
 
 
 def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation,
@@ -71,7 +78,60 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
             why += "; binding: " + ", ".join(binding)
         words.append(why)
     idle = {s: int(n - u) for s, n, u in zip(species, N, alloc.X.sum(axis=0))}
+    reasons = idle_reasons(Q, [Y[m][int(alloc.strategy[m])] for m in range(len(Y))],
+                           alloc.X, idle, task_names, trait_names, species,
+                           [int(r) for r in alloc.strategy])
     if any(idle.values()):
-        words.append("idle: " + ", ".join(f"{n} {s}" for s, n in idle.items() if n))
+        words.append("idle: " + "; ".join(r["words"] for r in reasons.values()))
     head = "relaxed (requirements cannot all be met)" if alloc.relaxed else "all requirements met"
-    return {"summary": f"{head}. " + ". ".join(words), "tasks": tasks, "idle": idle}
+    summary = f"{head}. " + ". ".join(words)
+    if len(summary) > MAX_SUMMARY:  # explanation/1 refuses more (its schema): the rest is data
+        summary = summary[:MAX_SUMMARY - 1] + "…"
+    return {"summary": summary, "tasks": tasks, "idle": idle, "idle_why": reasons}
+
+
+def idle_reasons(Q: np.ndarray, required: list[np.ndarray], X: np.ndarray,
+                 idle: dict[str, int], task_names: list[str], trait_names: list[str],
+                 species: list[str], strategies: list[int]) -> dict[str, dict]:
+    """For each species with idle robots: the task where one more of them would cost the
+    least (each task under its strategy, `required[m]`, with coalition X[m]), and why it
+    stays idle: the traits it would add beyond what the strategy asks (`adds`), the shortfall
+    it would cover (`covers`), the mismatch that adds (`cost`) and removes (`saves`), and
+    `words` saying so.  The objective is Σ_m ‖required_m − Qᵀx_m‖², trait by trait."""
+    out: dict[str, dict] = {}
+    got = X @ Q
+    for j, sp in enumerate(species):
+        n = idle.get(sp, 0)
+        if not n:
+            continue
+        q, best = Q[j], None
+        for m, task in enumerate(task_names):
+            req, have = np.asarray(required[m], float), got[m]
+            delta = (have + q - req) ** 2 - (have - req) ** 2
+            cost, saves = float(delta[delta > 0].sum()), float(-delta[delta < 0].sum())
+            if best is None or cost - saves < best["cost"] - best["saves"]:
+                surplus = np.maximum(have + q - req, 0) - np.maximum(have - req, 0)
+                cover = np.minimum(q, np.maximum(req - have, 0))
+                best = {"task": task, "strategy": strategies[m],
+                        "adds": {trait_names[u]: float(surplus[u])
+                                 for u in range(len(q)) if surplus[u] > 0},
+                        "covers": {trait_names[u]: float(cover[u])
+                                   for u in range(len(q)) if cover[u] > 0},
+                        "cost": cost, "saves": saves}
+        if best is None:  # no tasks
+            out[sp] = {"words": f"{n} {sp}", "cost": 0.0, "saves": 0.0}
+            continue
+        one = f"one more on {best['task']}"
+        adds = ", ".join(f"{t} {v:g}" for t, v in best["adds"].items())
+        covers = ", ".join(f"{t} {v:g}" for t, v in best["covers"].items())
+        if best["cost"] > best["saves"]:
+            what = f"would add {adds} beyond what its strategy {best['strategy']} asks" \
+                if adds else "would change nothing it needs"
+            gain = f"more than the {best['saves']:.3g} it saves (covering {covers})" \
+                if covers else "and covers nothing it lacks"
+            words = f"{n} {sp}: {one} {what}: +{best['cost']:.3g} mismatch, {gain}"
+        else:
+            words = f"{n} {sp}: {one} would lower the mismatch by " \
+                    f"{best['saves'] - best['cost']:.3g}, a plan the search did not reach"
+        out[sp] = {**best, "words": words}
+    return out
