@@ -142,10 +142,16 @@ def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None,
         for col in ("aerial unit", "MAVLink", "mission", "for task", "item"):
             air.add_column(col, no_wrap=True, overflow="ellipsis")
         for aid, v in states:
-            m = v["mission"]
-            air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})"
-                                                      if m["state"] == "refused" else ""),
-                        m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
+            # the task the plan gives it (the plan table's), and the state of its mission
+            # only if that mission is the one for it: the last one tried, shown as it was,
+            # disagreed with the plan table while a new one waited to go up
+            m, wanted = v["mission"], v.get("wanted_task")
+            mine = m["task"] == wanted
+            state = m["state"] + (f" ({m['result']})" if m["state"] == "refused" else "") \
+                if mine else "to upload"
+            item = v["current"] if mine and v.get("holds_task") == wanted else None
+            air.add_row(aid, v["link"], state, wanted or "-",
+                        "-" if item is None else str(item))
         parts.append(air)
     if steps is not None:
         story = Table(**compact)

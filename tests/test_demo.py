@@ -154,5 +154,10 @@ def test_the_live_view_fits_80_by_24_with_the_whole_team_planned():
             assert max(map(len, rows)) <= 80, out.getvalue()
             text = out.getvalue()
             assert all(t.name in text for t in SITED_TASKS) and all(a in text for a in aerial)
+            for aid in aerial:  # the aerial table agrees with the plan table
+                row = next(r for r in rows if r.startswith(aid + " "))
+                task = c.plan.assignments.get(aid)
+                assert (task in row.split()) if task else \
+                    not any(t.name in row for t in SITED_TASKS), (row, text)
             if steps is not None:
                 assert all(s.name in text for s in steps), text
