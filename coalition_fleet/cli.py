@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from coalition_agent import DEFAULT_FLEET
 from rich.console import Console
 from rich.table import Table
 
@@ -38,7 +39,25 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
-def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> None:
+def _idle_why(res: dict, problem: dict) -> list[str]:
+    """Why the idle robots stay idle, in the operator's terms (explain.idle_reasons)."""
+    import numpy as np
+
+    from coalition_fleet.allocation.explain import idle_reasons
+
+    species = [s["name"] for s in problem.get("species", [])]
+    if not res["tasks"] or not species or not any(res["unassigned"].values()):
+        return []
+    Q = np.array([s["traits"] for s in problem["species"]], float)
+    X = np.array([[t["assignment"].get(sp, 0) for sp in species] for t in res["tasks"]])
+    why = idle_reasons(Q, [np.array(t["requirement"], float) for t in res["tasks"]], X,
+                       res["unassigned"], [t["name"] for t in res["tasks"]],
+                       list(problem["traits"]), species, [t["strategy"] for t in res["tasks"]])
+    return [r["words"] for r in why.values()]
+
+
+def _print_result(console: Console, name: str, res: dict, traits: list[str],
+                  problem: dict | None = None) -> None:
     st = res["stats"]
     head = f"[bold]{name}[/bold]: {res['status']}"
     if res["objective"] is not None:
@@ -76,6 +95,8 @@ def _print_result(console: Console, name: str, res: dict, traits: list[str]) -> 
     console.print(table)
     idle = ", ".join(f"{c} {s}" for s, c in res["unassigned"].items() if c) or "none"
     console.print(f"  traits shown as provided / required; idle robots: {idle}")
+    for words in _idle_why(res, problem or {}):
+        console.print(f"  idle, why: {words}", highlight=False)
 
 
 def _problem_from(path: str, library: dict | None, args) -> dict:
@@ -124,7 +145,7 @@ def cmd_solve(args) -> int:
         if args.json:
             print(json.dumps({"file": path, **res}), flush=True)
         else:
-            _print_result(console, path, res, problem["traits"])
+            _print_result(console, path, res, problem["traits"], problem)
     return EXIT_USAGE if failed else 0
 
 
@@ -177,13 +198,17 @@ def cmd_experiment(args) -> int:
     with engine.use(args.scheduler):
         summary = run_many(args.name, out, seeds, first_seed=args.seed, quick=args.quick,
                            regime=args.regime, resume=args.resume)
+    from rich.markdown import Markdown
+
     console = _console()
+    # the summaries are Markdown (for the files): rendered, their tables fit the terminal
+    # (printed raw, a table's rows wrapped at 80 columns into unreadable lines)
     if seeds == 1:
-        console.print((out / "summary.md").read_text(), markup=False, highlight=False)
+        console.print(Markdown((out / "summary.md").read_text()))
         console.print(f"wrote {out}/rows.csv, summary.json, summary.md and plots "
                       f"({len(summary.get('methods', {}))} methods)")
     else:
-        console.print((out / "seeds.md").read_text(), markup=False, highlight=False)
+        console.print(Markdown((out / "seeds.md").read_text()))
         console.print(f"wrote {out}/seed-<k>/ for seeds {args.seed}–{args.seed + seeds - 1}, "
                       "and seeds.json, seeds.md across them")
     return 0
@@ -395,6 +420,8 @@ def cmd_replay(args) -> int:
 
     from coalition_fleet.logs.replay import FLEET_SIDE, Replayer
 
+    with open(args.log, "rb"):  # a missing log is said as such, before any router is asked
+        pass
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("now", True))
     types = tuple(args.types) if args.types else FLEET_SIDE
@@ -603,6 +630,21 @@ FULL_SEEDS = 5  # a full experiment's seeds: a verdict from one draw is one draw
 MAX_SEEDS = 1000
 
 
+def ENDPOINT(text: str) -> str:  # noqa: N802 (an argparse type, named like the others)
+    """A Zenoh endpoint, as Zenoh itself parses one (`<protocol>/<address>`): `--listen foo`
+    was refused only when the session opened, as "cannot reach the fleet's router" with
+    Zenoh's Rust debug text."""
+    import zenoh
+
+    try:
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([text]))
+    except zenoh.ZError:
+        raise argparse.ArgumentTypeError(
+            f"not a Zenoh endpoint: {text!r} (<protocol>/<address>, e.g. "
+            "tcp/127.0.0.1:7447)") from None
+    return text
+
+
 def FLUSH(text: str) -> float:  # noqa: N802 (an argparse type, named like the others)
     """A flush period: more than 0, at most an hour."""
     value = POSITIVE(text)
@@ -664,8 +706,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="router, coordinator and the simulated Robotarium team, live")
     d.add_argument("--seconds", type=DURATION, default=None,
-                   help="stop after this long (default: when the story ends, about 1 min)")
-    d.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
+                   help="stop this long after the start, the story told or not (default: "
+                        "at Ctrl-C; the story takes about 40 s, then the fleet stays up, "
+                        "live here and in the console)")
+    d.add_argument("--listen", default="tcp/127.0.0.1:7447", type=ENDPOINT, metavar="ENDPOINT")
     d.add_argument("--console-port", type=int, default=8765, metavar="PORT",
                    help="the operator console's port on 127.0.0.1 (taken: any free one)")
     d.set_defaults(func=cmd_demo)
@@ -673,10 +717,11 @@ def build_parser() -> argparse.ArgumentParser:
     co = sub.add_parser("coordinator", help="run the coordinator daemon for one fleet")
     co.add_argument("--tasks", required=True, metavar="TASKS.toml")
     co.add_argument("--strategies", required=True, metavar="STRATEGIES.json")
-    co.add_argument("--fleet", default="demo", help="fleet name (a key segment)")
-    co.add_argument("--listen", action="append", metavar="ENDPOINT",
+    co.add_argument("--fleet", default=DEFAULT_FLEET,
+                    help="fleet name (a key segment; default %(default)s)")
+    co.add_argument("--listen", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="embedded router endpoint (default tcp/127.0.0.1:7447); repeatable")
-    co.add_argument("--connect", action="append", metavar="ENDPOINT",
+    co.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=GROUPINGS, default=DEFAULTS.grouping)
@@ -730,17 +775,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     ro = sub.add_parser("router", help="a plain Zenoh router (coordinators and agents meet "
                                        "there, so none of them is the network)")
-    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+    ro.add_argument("--listen", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="default tcp/127.0.0.1:7447; repeatable")
-    ro.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers")
+    ro.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
+                    help="other routers")
     ro.add_argument("--zenoh-config", metavar="FILE")
     ro.add_argument("--seconds", type=DURATION, default=None, help="stop after this long")
     ro.set_defaults(func=cmd_router)
 
     rc = sub.add_parser("record", help="record a fleet's bus to MCAP")
-    rc.add_argument("--fleet", default="demo")
+    rc.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     rc.add_argument("--out", required=True, metavar="LOG.mcap")
-    rc.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rc.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     rc.add_argument("--zenoh-config", metavar="FILE")
     rc.add_argument("--rotate-mb", type=POSITIVE, metavar="MB", help="start a new file past this")
     rc.add_argument("--rotate-s", type=POSITIVE, metavar="S", help="start a new file this often")
@@ -766,29 +812,29 @@ def build_parser() -> argparse.ArgumentParser:
                     help="only keys intersecting these key expressions")
     rp.add_argument("--hold", action="store_true",
                     help="keep the agents alive at the end of the log present until Ctrl-C")
-    rp.add_argument("--connect", action="append", metavar="ENDPOINT")
+    rp.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     rp.set_defaults(func=cmd_replay)
 
     op = sub.add_parser("operator", help="operator actions on a live fleet")
     op.add_argument("action", choices=("demonstrate", "console"),
                     help="demonstrate: publish one demonstration; console: serve the browser "
                          "console on 127.0.0.1")
-    op.add_argument("--fleet", default="demo")
+    op.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     op.add_argument("--port", type=int, default=8765, help="console: its port (0: any free)")
     op.add_argument("--seconds", type=DURATION, default=None, help="console: stop after this long")
     op.add_argument("--assignment", metavar="ASSIGNMENT.json",
                     help='{"task": {"species": count, ...}, ...} for the live team '
                          "(without it: asked task by task)")
     op.add_argument("--operator", help="who demonstrates (kept in the log)")
-    op.add_argument("--connect", action="append", metavar="ENDPOINT")
+    op.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     op.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration (e.g. examples/security/operator.json5)")
     op.set_defaults(func=cmd_operator)
 
     fx = sub.add_parser("foxglove", help="serve a fleet's live bus to Foxglove (its WebSocket "
                                          "protocol; robots and task sites on the Map panel)")
-    fx.add_argument("--fleet", required=True)
-    fx.add_argument("--connect", action="append", metavar="ENDPOINT",
+    fx.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
+    fx.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT",
                     help="the fleet's router (default tcp/127.0.0.1:7447); repeatable")
     fx.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     fx.add_argument("--host", default="127.0.0.1",
@@ -799,7 +845,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ag = sub.add_parser("agents", help="start a simulated fleet, one process per robot")
     ag.add_argument("fleet_file", metavar="FLEET.toml")
-    ag.add_argument("--connect", action="append", metavar="ENDPOINT")
+    ag.add_argument("--connect", action="append", type=ENDPOINT, metavar="ENDPOINT")
     ag.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration for every robot, instead of --connect "
                          "(e.g. examples/deployment/client.json5)")

@@ -14,6 +14,10 @@ The demo tells a story, each step waiting for what the fleet does, not for a clo
 4. an aerial unit's autopilot goes silent: it is planned around, and the search relaxes;
 5. it speaks again, and the plan is met again.
 
+Then the fleet stays up, live in the terminal and in the operator console, until Ctrl-C (or
+SIGTERM), or until `--seconds` after the start.  Robots added meanwhile (an SDK robot of
+docs/sdk.md, say) are planned with the rest: no step waits for exactly the demo's 13.
+
 Why the paper's table and not strategies learned from the shipped demonstrations: learned
 strategies are means of noisy demonstrations, and ask a little more than this team has
 (coverage 10.15 m² where five ground robots give 10), so every plan would be relaxed and no
@@ -25,16 +29,19 @@ from __future__ import annotations
 import logging
 import re
 import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 
+import zenoh
+from coalition_agent import client_config
 from rich.console import Console as RichConsole
 from rich.console import Group
 from rich.live import Live
-from rich.panel import Panel
 from rich.table import Table
+from rich.text import Text
 
 from coalition_fleet.allocation.documents import load_json, parse_demonstrations, parse_problem
 from coalition_fleet.allocation.model import StrategyLibrary
@@ -46,6 +53,7 @@ from coalition_fleet.simulation.fleet import SimulatedFleet
 
 HOLD_S = 6.0  # between steps: time to look (robots drive meanwhile)
 STEP_TIMEOUT_S = 60.0  # a step the fleet does not reach in this long has failed
+STOP_SEEN_S = 10.0  # on the way out, at most this for the console to see the coordinator go
 
 
 def _scenario(name: str) -> str:
@@ -81,53 +89,97 @@ class Step:
 
 
 def needs(library: StrategyLibrary, task: str, strategy: int | None) -> str:
-    """A strategy in words: what it asks for (its non-zero requirements)."""
+    """A strategy in words: its number and what it asks for (its non-zero requirements).
+    Numbered from 0, as the plan, the explanation, the console and `solve` number it (this
+    view said S1, S2 for their 0, 1)."""
     if strategy is None:
         return "-"
     t = next(x for x in library.tasks if x.name == task)
     row = t.requirements[strategy]
-    return f"S{strategy + 1}: " + ", ".join(f"{name} {v:g}" for name, v in
-                                            zip(library.traits, row) if v)
+    return f"{strategy}: " + ", ".join(f"{name} {v:g}" for name, v in
+                                       zip(library.traits, row) if v)
 
 
 ROUTINE = re.compile(r": mission (accepted|cleared)|: vehicle (online)")  # shown elsewhere
 
 
-def render(c: Coordinator, library: StrategyLibrary, steps: list[Step]) -> Group:
+def _line(text: str, style: str = "") -> Text:
+    """One line, cut with an ellipsis at the terminal's edge (never wrapped)."""
+    return Text(text, style=style, no_wrap=True, overflow="ellipsis")
+
+
+def _members(co: dict) -> str:
+    """A coalition in few characters: its counts by species (the ids are on the console)."""
+    counts = co.get("counts") or {}
+    return ", ".join(f"{n} {sp}" for sp, n in counts.items()) or \
+        ", ".join(co.get("members", [])) or "-"
+
+
+def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None,
+           height: int = 24) -> Group:
+    """The live view, made to fit a terminal of `height` rows and 80 columns (it did not:
+    rich's Live cut it with "..."): the plan (a line per task), the aerial units (a line
+    each), the story (a line per step; None once it is told and summarised), why, and as
+    many of the latest events as the rows left allow."""
     msg = c.plan.message or {}
     met = all(co.get("met") for co in msg.get("coalitions", [])) and msg.get("coalitions")
-    t = Table(title=f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
-                    f"({msg.get('status', 'waiting for agents')}"
-                    f"{', relaxed' if msg.get('relaxed') else ''}"
-                    f"{', every requirement met' if met else ''})")
-    for col in ("task", "strategy (needs)", "members", "met"):
-        t.add_column(col)
+    parts: list = [_line(f"fleet {c.keys.fleet}: plan {msg.get('plan', 0)} "
+                         f"({msg.get('status', 'waiting for agents')}"
+                         f"{', relaxed' if msg.get('relaxed') else ''}"
+                         f"{', every requirement met' if met else ''})", "bold")]
+    compact = {"box": None, "pad_edge": False, "show_edge": False, "header_style": "dim"}
+    t = Table(**compact)
+    for col, kw in (("task", {"no_wrap": True}), ("strategy: needs", {"ratio": 3}),
+                    ("coalition", {"ratio": 2}), ("met", {"no_wrap": True})):
+        t.add_column(col, overflow="ellipsis", **kw)
     for co in msg.get("coalitions", []):
-        t.add_row(co["task"], needs(library, co["task"], co.get("strategy")),
-                  ", ".join(co.get("members", [])), "yes" if co.get("met") else "no")
+        t.add_row(co["task"], _line(needs(library, co["task"], co.get("strategy"))),
+                  _line(_members(co)), "yes" if co.get("met") else "[bold]no[/bold]")
+    parts.append(t)
+    states = sorted(c.bridge.states().items())
+    if states:
+        air = Table(**compact)
+        for col in ("aerial unit", "MAVLink", "mission", "for task", "item"):
+            air.add_column(col, no_wrap=True, overflow="ellipsis")
+        for aid, v in states:
+            # the task the plan gives it (the plan table's), and the state of its mission
+            # only if that mission is the one for it: the last one tried, shown as it was,
+            # disagreed with the plan table while a new one waited to go up
+            m, wanted = v["mission"], v.get("wanted_task")
+            mine = m["task"] == wanted
+            state = m["state"] + (f" ({m['result']})" if m["state"] == "refused" else "") \
+                if mine else "to upload"
+            item = v["current"] if mine and v.get("holds_task") == wanted else None
+            air.add_row(aid, v["link"], state, wanted or "-",
+                        "-" if item is None else str(item))
+        parts.append(air)
+    if steps is not None:
+        story = Table(**compact)
+        story.add_column("step", no_wrap=True)
+        story.add_column("took", no_wrap=True, justify="right")
+        story.add_column("the story: what the fleet did", ratio=1, overflow="ellipsis")
+        for s in steps:
+            took = f"{s.took_s:.1f} s" if s.took_s is not None else \
+                "waiting…" if s.started is not None else ""
+            story.add_row(s.name, took, _line(s.detail if s.took_s is not None else
+                                              f"{s.action}; expected: {s.expect}",
+                                              "" if s.took_s is not None else "dim"))
+        parts.append(story)
     idle = ", ".join(msg.get("idle", [])) or "none"
-    expl = (msg.get("explanation") or {}).get("summary", "")
-    air = Table(title="aerial units (MAVLink)")
-    for col in ("agent", "link", "mission", "task", "item"):
-        air.add_column(col)
-    for aid, v in sorted(c.bridge.states().items()):
-        m = v["mission"]
-        air.add_row(aid, v["link"], m["state"] + (f" ({m['result']})" if m["state"] == "refused"
-                                                  else ""),
-                    m["task"] or "-", "-" if v["current"] is None else str(v["current"]))
-    story = Table(title="the story", show_edge=False)
-    for col in ("step", "done to the fleet", "what the fleet did", "took"):
-        story.add_column(col)
-    for s in steps:
-        took = f"{s.took_s:.1f} s" if s.took_s is not None else \
-            "waiting…" if s.started is not None else ""
-        story.add_row(s.name, s.action, s.detail if s.took_s is not None else
-                      f"[dim]expected: {s.expect}[/dim]", took)
-    events = "\n".join(time.strftime("%H:%M:%S ", time.localtime(ts)) + e
-                       for ts, e in [(ts, e) for ts, e in c.events
-                                     if not ROUTINE.search(e)][-6:])
-    return Group(story, t, air, Panel(f"idle: {idle}\n{expl}", title="why"),
-                 Panel(events, title="latest events"))
+    why_idle = [r.get("words", "") for r in
+                ((msg.get("explanation") or {}).get("idle_why") or {}).values()]
+    if why_idle and msg.get("idle"):  # the robots by id, then why, in the operator's terms
+        idle += " (" + "; ".join(why_idle) + ")"
+    parts.append(_line(f"why: {(msg.get('explanation') or {}).get('summary', '') or '-'}"))
+    parts.append(_line(f"idle: {idle}", "dim"))
+    used = 1 + (1 + len(msg.get("coalitions", []))) + (1 + len(states) if states else 0) + \
+        (1 + len(steps) if steps is not None else 0) + 2
+    room = max(0, height - used - 1)  # the last row stays for the cursor
+    if room:
+        recent = [(ts, e) for ts, e in c.events if not ROUTINE.search(e)][-room:]
+        parts += [_line(time.strftime("%H:%M:%S ", time.localtime(ts)) + e, "dim")
+                  for ts, e in recent]
+    return Group(*parts)
 
 
 def _operator_console(fleet: str, listen: str, port: int) -> OperatorConsole:
@@ -142,66 +194,121 @@ def final_plan(c: Coordinator) -> dict | None:
     return msg if msg and msg.get("coalitions") and not msg.get("improving") else None
 
 
-def all_met(c: Coordinator, team: int) -> bool:
+def all_met(c: Coordinator, robots: set[str]) -> bool:
+    """A final plan that has every one of `robots` on the team (assigned or idle), whoever
+    else joined, and meets every task."""
     msg = final_plan(c)
-    return bool(msg) and sum(msg.get("team", {}).values()) == team and \
-        all(co.get("met") for co in msg["coalitions"])
+    return bool(msg) and robots <= set(msg.get("assignments", {})) | set(msg.get("idle", ())) \
+        and all(co.get("met") for co in msg["coalitions"])
 
 
 def explanation(c: Coordinator) -> str:
     return ((c.plan.message or {}).get("explanation") or {}).get("summary", "")
 
 
+def explained(c: Coordinator) -> bool:
+    """The plan in force has its explanation (it follows the plan, explanation/1)."""
+    why = explanation(c)
+    return bool(why) and why != "explanation follows"
+
+
 def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447", console=None,
         console_port: int = 8765, hold_s: float = HOLD_S) -> int:
-    """The story (module docstring); stops early after `seconds`.  0 if every step
-    happened."""
+    """The story (module docstring), then the fleet stays up, live here and in the operator
+    console, until Ctrl-C or SIGTERM, or until `seconds` after the start (which may cut the
+    story short).  0, or 1 if a step did not happen within STEP_TIMEOUT_S."""
     fleet = read_fleet(_scenario("robotarium-fleet.toml"))
     tasks = read_tasks(_scenario("robotarium-tasks.toml"))
     library = paper_library()
-    team = len(fleet.agents())
-    with Coordinator(fleet.fleet, tasks, library, router_config([listen])) as c, \
-            _operator_console(fleet.fleet, listen, console_port) as page, \
-            SimulatedFleet(fleet, [listen]) as sim:
-        out = console or RichConsole()
-        out.print(f"operator console: {page.url} (open it in a browser)", highlight=False)
-        # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
-        # tear the live display
-        logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
-        story = Story(c, sim, library, team, hold_s)
-        deadline = None if seconds is None else time.monotonic() + seconds
-        with Live(render(c, library, story.steps), console=out, refresh_per_second=4) as live:
-            try:
-                story.tell(lambda: live.update(render(c, library, story.steps)), deadline)
-            except KeyboardInterrupt:
-                pass
-            live.update(render(c, library, story.steps))
-        done = [s for s in story.steps if s.took_s is not None]
-        summary = Table(title=f"demo summary: {len(done)} of {len(story.steps)} steps")
-        for col in ("step", "what happened", "took"):
-            summary.add_column(col)
-        for s in story.steps:
-            summary.add_row(s.name, (s.detail + (f" ({s.why})" if s.why else ""))
-                            if s.took_s is not None else f"not reached: {s.expect}",
-                            "-" if s.took_s is None else f"{s.took_s:.1f} s")
-        out.print()
-        out.print(summary)
-        out.print(f"each step waited for the fleet; {hold_s:g} s between steps to look. "
-                  "The same story is in the console's timeline and the coordinator's events.",
-                  highlight=False)
-        return 0 if seconds is not None or len(done) == len(story.steps) else 1
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # stopped as by Ctrl-C
+    deadline = None if seconds is None else time.monotonic() + seconds
+    out = console or RichConsole()
+    # the bus is a router of its own, not the coordinator's session: on the way out the
+    # coordinator stops first, and the console sees it stop (and says so to its pages)
+    # before it closes; with the coordinator as the router, the console lost the bus with
+    # it and its pages kept "coordinator up"
+    with zenoh.open(router_config([listen])):
+        c = Coordinator(fleet.fleet, tasks, library, client_config([listen]))
+        page = sim = None
+        try:
+            c.start()
+            page = _operator_console(fleet.fleet, listen, console_port)
+            sim = SimulatedFleet(fleet, [listen]).start()
+            return _tell(c, page, sim, library, hold_s, deadline, out)
+        finally:
+            c.close()
+            if page is not None:
+                page.wait_for(lambda snap: snap["coordinator_state"] != "up", STOP_SEEN_S)
+                page.close()
+            if sim is not None:
+                sim.stop()
+            out.print("\nstopped: the coordinator, the console, the robots", highlight=False)
+
+
+def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
+          library: StrategyLibrary, hold_s: float, deadline: float | None, out) -> int:
+    """The story, its summary (printed as soon as it is told), then the fleet live."""
+    out.print(f"operator console: {page.url} (open it in a browser)", highlight=False)
+    # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
+    # tear the live display
+    logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
+    story = Story(c, sim, library, hold_s)
+    interrupted = False
+    def view(steps: list[Step] | None) -> Group:
+        return render(c, library, steps, out.size.height)
+
+    with Live(view(story.steps), console=out, refresh_per_second=4) as live:
+        try:
+            story.tell(lambda: live.update(view(story.steps)), deadline)
+        except KeyboardInterrupt:
+            interrupted = True
+        live.update(view(story.steps))
+    done = [s for s in story.steps if s.took_s is not None]
+    summary = Table(title=f"demo summary: {len(done)} of {len(story.steps)} steps")
+    for col in ("step", "what happened", "took"):
+        summary.add_column(col)
+    for s in story.steps:
+        summary.add_row(s.name, (s.detail + (f" ({s.why})" if s.why else ""))
+                        if s.took_s is not None else f"not reached: {s.expect}",
+                        "-" if s.took_s is None else f"{s.took_s:.1f} s")
+    out.print()
+    out.print(summary)
+    out.print(f"each step waited for the fleet; {hold_s:g} s between steps to look. "
+              "The same story is in the coordinator's events.", highlight=False)
+    if interrupted or (deadline is not None and time.monotonic() >= deadline):
+        return 1 if story.failed else 0
+    until = "" if deadline is None else f", or in {deadline - time.monotonic():.0f} s"
+    out.print(f"the fleet stays up, live here and at {page.url}: Ctrl-C stops{until}",
+              highlight=False)
+    c.note("demo: the story is told; the fleet stays up until Ctrl-C" + until)
+    with Live(view(None), console=out, refresh_per_second=4) as live:
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                live.update(view(None))
+                time.sleep(0.25)
+        except KeyboardInterrupt:
+            pass
+    return 1 if story.failed else 0
 
 
 class Story:
-    """The demo's steps, each an action and a condition on the fleet to wait for."""
+    """The demo's steps, each an action and a condition on the fleet to wait for.
+
+    The conditions are about the demo's own robots (those it started and has not killed),
+    never a count of the team: robots that join the fleet meanwhile are planned with the
+    rest, and a step that kills or silences one of ours judges the plan without it, met or
+    short, as the extra robots allow."""
 
     def __init__(self, c: Coordinator, sim: SimulatedFleet, library: StrategyLibrary,
-                 team: int, hold_s: float) -> None:
-        self.c, self.sim, self.library, self.team, self.hold_s = c, sim, library, team, hold_s
+                 hold_s: float) -> None:
+        self.c, self.sim, self.library, self.hold_s = c, sim, library, hold_s
         self.victim: str | None = None
         self.flyer: str | None = None
+        self.failed: Step | None = None  # the step that did not happen in STEP_TIMEOUT_S
+        self._before = 0  # the plan in force when a step acted
         self.steps = [
-            Step("1 join", "start 13 robot processes",
+            Step("1 join", f"start {len(sim.procs)} robot processes",
                  "every robot joins; every requirement met"),
             Step("2 kill", "SIGKILL a ground robot of the debris coalition",
                  "the plan relaxes, and says which trait is short"),
@@ -210,6 +317,11 @@ class Story:
                  "the unit is planned around; the plan relaxes"),
             Step("5 revive", "the autopilot speaks again", "every requirement met again")]
 
+    @property
+    def ours(self) -> set[str]:
+        """The robots the demo runs now."""
+        return set(self.sim.procs)
+
     def tell(self, refresh: Callable[[], None], deadline: float | None) -> None:
         c = self.c
         plans = [self._joined, self._kill, self._restore, self._silence, self._revive]
@@ -217,12 +329,15 @@ class Story:
             if step is not self.steps[0] and not self._pause(refresh, deadline):
                 return
             step.started = time.monotonic()
+            self._before = c.plan.number
             act()
             who = {"2 kill": self.victim, "4 silence": self.flyer}.get(step.name)
             c.note(f"demo: {step.name}: {step.action}" + (f" ({who})" if who else ""))
             while not done(step):
-                if deadline is not None and time.monotonic() > deadline or \
-                        time.monotonic() - step.started > STEP_TIMEOUT_S:
+                if deadline is not None and time.monotonic() > deadline:
+                    return
+                if time.monotonic() - step.started > STEP_TIMEOUT_S:
+                    self.failed = step
                     return
                 refresh()
                 time.sleep(0.1)
@@ -242,21 +357,33 @@ class Story:
     # each step: (action, condition); the condition may fill in the step's detail
     def _joined(self):
         def done(step: Step) -> bool:
-            if not all_met(self.c, self.team):
+            if not all_met(self.c, self.ours) or not explained(self.c):
                 return False
-            step.detail = f"plan {self.c.plan.number}: {self.team} robots, every task met"
+            msg = final_plan(self.c)
+            n = len(set(msg.get("assignments", {})) | set(msg.get("idle", ())))
+            extra = n - len(self.ours)
+            step.detail = f"plan {self.c.plan.number}: {n} robots" + \
+                (f" ({extra} not the demo's)" if extra > 0 else "") + ", every task met"
             return True
         return (lambda: None), done
 
     def _short(self, step: Step, without: str) -> bool:
-        """A final plan without `without`, some task unmet, and the explanation in."""
+        """A final plan after the step's action, without `without`, with the rest of ours on
+        the team and the explanation in: some task short (said by which traits), or every
+        task still met (robots that joined the demo make up for the one lost)."""
         msg = final_plan(self.c)
-        if not msg or without in self.c.plan.assignments:
+        if not msg or msg["plan"] <= self._before or without in self.c.plan.assignments:
+            return False
+        if not self.ours - {without} <= set(msg.get("assignments", {})) | \
+                set(msg.get("idle", ())):
             return False
         unmet = [co for co in msg["coalitions"] if not co.get("met")]
-        why = explanation(self.c)
-        if not unmet or not why or why == "explanation follows":
+        if not explained(self.c):
             return False
+        if not unmet:
+            step.detail = f"plan {msg['plan']} without {without}: every task still met " \
+                          "(robots that joined the demo make up for it)"
+            return True
         parts = []
         for co in unmet:  # the plan's own shortfall: the demo judges "met" by no rule of its own
             short = {t: v for t, v in co.get("shortfall", {}).items() if v > 0}
@@ -270,16 +397,21 @@ class Story:
     def _kill(self):
         def act() -> None:
             debris = sorted(a for a, t in self.c.plan.assignments.items()
-                            if t == "move_debris" and a.startswith("ground"))
+                            if t == "move_debris" and a in self.sim.procs and
+                            self.sim.species[a].name == "ground")
             self.victim = debris[0]
             self.sim.kill(self.victim)
         return act, lambda step: self._short(step, self.victim)
 
     def _met_with(self, step: Step, agent: str) -> bool:
-        if agent not in self.c.plan.assignments or not all_met(self.c, self.team):
+        """`agent` back on the team (on a task, or idle where robots that joined the demo
+        cover it), every task met, and the plan's explanation in (the view showed
+        "explanation follows" at the end of the story)."""
+        if not all_met(self.c, self.ours | {agent}) or not explained(self.c):
             return False
-        step.detail = f"plan {self.c.plan.number}: {agent} on " \
-                      f"{self.c.plan.assignments[agent]}, every task met"
+        task = self.c.plan.assignments.get(agent)
+        step.detail = f"plan {self.c.plan.number}: {agent} " + \
+            (f"on {task}" if task else "back, idle") + ", every task met"
         return True
 
     def _restore(self):

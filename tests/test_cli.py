@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -201,6 +202,16 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
       "--plots", "{tmp}/taken"], "taken: File exists"),
     (["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--seed", "-1"],
      "argument --seed: must be at least 0"),
+    # issue 35: these blamed the router, with Zenoh's Rust debug text
+    (["router", "--listen", "foo", "--seconds", "1"], "argument --listen: not a Zenoh "
+     "endpoint: 'foo'"),
+    (["coordinator", "--tasks", str(ROOT / "agents/fleets/robotarium-tasks.toml"),
+      "--strategies", str(ROOT / "examples/robotarium.json"), "--listen", "tcp/",
+      "--seconds", "1"], "argument --listen: not a Zenoh endpoint: 'tcp/'"),
+    (["demo", "--listen", "foo"], "argument --listen: not a Zenoh endpoint: 'foo'"),
+    (["record", "--out", "{tmp}/r.mcap", "--connect", "garbage"],
+     "argument --connect: not a Zenoh endpoint: 'garbage'"),
+    (["replay", "{tmp}/missing.mcap"], "missing.mcap: No such file or directory"),
 ])
 def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, named):
     """Issue 16: these printed tracebacks (zenoh.ZError, FileExistsError), did not name
@@ -210,6 +221,8 @@ def test_cli_failures_are_one_line_naming_what_they_concern(tmp_path, args, name
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
     last = out.stderr.strip().splitlines()[-1]
     assert named in last and ".rs:" not in last, out.stderr
+    assert "router" not in last or args[0] == "router" or "router" in named, last
+    assert "Json5Err" not in out.stderr and "Message {" not in out.stderr, out.stderr
 
 
 @pytest.mark.slow  # a fleet or a demo process: seconds each
@@ -279,3 +292,23 @@ def test_a_taken_port_is_one_line_saying_it_cannot_listen():
     line = out.stderr.strip()
     assert line.startswith("coalition-fleet: cannot listen: ") and "\n" not in line, line
     assert ".rs:" not in line and f"127.0.0.1:{port}" in line and "in use" in line, line
+
+
+@pytest.mark.slow
+def test_experiment_tables_come_through_rich_and_fit_80_columns(tmp_path):
+    """Issue 35: `experiment` printed its summary's Markdown tables raw, and at 80 columns
+    each row wrapped into lines no one could read.  Rendered, every table is drawn (no
+    `|---|` rule), every method has its row, and no line is wider than the terminal."""
+    out = subprocess.run([sys.executable, "-m", "coalition_fleet.cli", "experiment",
+                          "numerical", "--quick", "--scheduler", "serial", "--out",
+                          str(tmp_path / "n")], capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "COLUMNS": "80"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout
+    assert "|---" not in text and "─" in text, text[:3000]
+    assert max(map(len, text.splitlines())) <= 80
+    table = (tmp_path / "n" / "summary.md").read_text()
+    methods = [row.split("|")[1].strip() for row in table.split("| method |", 1)[1]
+               .split("\n\n", 1)[0].splitlines()[2:]]
+    assert methods and all(re.search(rf"^\s*{re.escape(m)}\s", text, re.MULTILINE)
+                           for m in methods), (methods, text[:3000])
