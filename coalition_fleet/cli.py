@@ -760,7 +760,7 @@ def build_parser() -> argparse.ArgumentParser:
     tk = sub.add_parser("task", help="submit, cancel or list the coordinator's tasks")
     tk.add_argument("action", choices=("submit", "cancel", "list"))
     tk.add_argument("name", nargs="?", help="the task (submit, cancel)")
-    tk.add_argument("--fleet", default="demo", help="fleet name (a key segment)")
+    tk.add_argument("--fleet", default=DEFAULT_FLEET, help="default %(default)s")
     tk.add_argument("--strategies", metavar="JSON",
                     help="submit: the task's strategies, [[v, ...], ...] in the library's trait "
                          "order (default: the library's task of that name)")
