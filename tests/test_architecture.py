@@ -82,7 +82,7 @@ def test_a_simulated_robot_loads_neither_the_solver_nor_numpy():
 
 
 CORE = ("events", "commands", "config", "state", "planner", "core", "planning", "membership",
-        "leadership", "refusals", "queries", "assign")
+        "leadership", "refusals", "queries", "assign", "task_book")
 
 
 def test_the_coordinator_s_core_has_no_bus_no_threads_and_no_clock_of_its_own():
@@ -94,6 +94,7 @@ def test_the_coordinator_s_core_has_no_bus_no_threads_and_no_clock_of_its_own():
              for n in imports(PKG / "coordinator" / f"{name}.py")
              if n.split(".")[0] in shell_only or n in shell_only]
     assert not wrong, wrong
-    timed = [name for name in ("events", "commands", "config", "state", "planner", "core")
+    timed = [name for name in ("events", "commands", "config", "state", "planner", "core",
+                               "task_book")
              if "time" in set(imports(PKG / "coordinator" / f"{name}.py"))]
     assert not timed, timed
