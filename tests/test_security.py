@@ -358,6 +358,9 @@ def test_the_coordinator_and_an_agent_work_end_to_end_under_access_control(bus, 
                     a["plan"] == plan.number and a.get("task") == plan.assignments["alpha"]
             assert wait(settled, timeout=10), (c.status(), agent.assignment)
             assert wait(lambda: "alpha" in c.acks)  # its acknowledgement passed the ACL
+            # and it saw the coordinator that was up before it (its liveliness get passed:
+            # without, it warns that no coordinator is seen, issue 35)
+            assert wait(lambda: agent.coordinator_up, 10)
             # beta's credentials cannot speak for alpha, nor claim to be a coordinator
             beta = bus.client("agent-beta.json5")
             beta.put(K.agent("alpha", "advertisement"), b"\xc1 not even msgpack")

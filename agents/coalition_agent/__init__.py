@@ -248,13 +248,16 @@ class FleetAgent:
         self._refusals = s.declare_subscriber(
             self.keys.agent(self.id, "refusal"),
             lambda sample: put(("refusal", sample.payload.to_bytes())))
-        # a coordinator (re)starting or taking over hears from us at once, not in 2 s; and
-        # one that is up already (history) tells the robot it is not alone
+        # a coordinator (re)starting or taking over hears from us at once, not in 2 s; one
+        # that is up already is asked for (not the subscriber's history: its sample would
+        # look like a newcomer, and the robot would advertise twice at start), and tells the
+        # robot it is not alone (None: present, no news to advertise on)
         self._alone_since = time.monotonic()
         self._coordinators = s.liveliness().declare_subscriber(
             self.keys.coordinator("alive"),
-            lambda sample: put(("coordinator", sample.kind == zenoh.SampleKind.PUT)),
-            history=True)
+            lambda sample: put(("coordinator", sample.kind == zenoh.SampleKind.PUT)))
+        s.liveliness().get(self.keys.coordinator("alive"), lambda reply: put(
+            ("coordinator", None)) if reply.ok is not None else None, timeout=10)
         self.advertise()
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"agent-{self.id}")
         self._thread.start()
@@ -308,7 +311,7 @@ class FleetAgent:
                     self._say_alone()
                 if item[0] == "coordinator":
                     self._coordinator(item[1], now)
-                if item[0] == "advertise" or item[0] == "coordinator" and item[1]:
+                if item[0] == "advertise" or item[0] == "coordinator" and item[1] is True:
                     self._advertise_now()
                 elif item[0] == "refusal":
                     self._refused(item[1])
@@ -319,8 +322,10 @@ class FleetAgent:
             except Exception:  # no message may stop this thread
                 log.exception("agent %s: message not handled", self.id)
 
-    def _coordinator(self, up: bool, now: float) -> None:
-        """A coordinator of the fleet appeared (the first of several), or the last went."""
+    def _coordinator(self, up: bool | None, now: float) -> None:
+        """A coordinator of the fleet appeared (the first of several; None: one was there
+        when the robot started), or the last went."""
+        up = up is not False
         if up and self._alone_said:
             log.info("agent %s: a coordinator of fleet %r is up", self.id, self.keys.fleet)
         self.coordinator_up = up
