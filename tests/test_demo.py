@@ -24,6 +24,18 @@ def browser():
         yield b
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    """A demo still running when a test ends is stopped as a user would (Ctrl-C), so it
+    stops its robots; SIGKILL left them running, orphaned."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def _demo(ep: str, tmp_path, *args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "demo",
                              "--listen", ep, "--console-port", "0", *args],
@@ -80,9 +92,7 @@ def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator
     finally:
         if visitor is not None:
             visitor.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _stop(proc)
 
 
 @pytest.mark.slow
@@ -111,9 +121,7 @@ def test_the_demo_tells_its_story_then_stays_up_until_seconds_after_the_start(tm
         assert proc.wait(timeout=left + 60) == 0, (tmp_path / "demo.err").read_text()[-3000:]
         out.until("stopped: the coordinator, the console, the robots", 10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _stop(proc)
 
 
 @pytest.mark.slow
