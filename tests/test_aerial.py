@@ -194,10 +194,11 @@ def test_advertised_vehicles_that_cannot_be_reached_safely_are_rejected(air):
     for b in bad:
         b.start()
     try:
-        assert wait(lambda: a.c.rejections.total >= 3)
-        reasons = " ".join(a.c.rejections.recent)
-        assert "is not udpin|udpout|udp|tcp:host:port" in reasons
-        assert "ground station" in reasons and "already agent 'aerial-1'" in reasons
+        expected = ("is not udpin|udpout|udp|tcp:host:port", "ground station",
+                    "already agent 'aerial-1'")  # each rogue's reason (a count of 3 could
+        # be one rogue's advertisement twice, as a robot re-advertises)
+        assert wait(lambda: all(e in " ".join(a.c.rejections.recent) for e in expected)), \
+            a.c.rejections.recent
         assert not {"rogue-1", "rogue-2", "rogue-3"} & set(a.c.registry.agents)
     finally:
         for b in bad:
