@@ -12,7 +12,7 @@ import sys
 
 import zenoh
 from support.fake_shell import Driver
-from support.fleet import FLEET, LIBRARY, TASKS, free_port, start_agents, wait
+from support.fleet import FLEET, LIBRARY, TASKS, free_port, start_agents, subscribed, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.coordinator import commands as cmd
@@ -121,6 +121,9 @@ def test_an_operator_submits_and_cancels_over_the_bus():
             with zenoh.open(client_config([ep])) as s:
                 sub = s.declare_subscriber(keys.task_state("*"), lambda smp: seen.append(
                     decode(smp.payload.to_bytes(), "task_state/1")))
+                # the coordinator publishes on its publishing session (sessions.py): it must
+                # know of this subscriber before the task's first state goes out
+                assert subscribed(c._publishing or c.session, keys.task_state("survey"))
                 reply = next(iter(s.get(keys.coordinator("tasks/submit"),
                                         payload=json.dumps(NEW).encode(), timeout=10)))
                 assert reply.ok is not None, reply.err.payload.to_bytes()
@@ -137,7 +140,8 @@ def test_an_operator_submits_and_cancels_over_the_bus():
                                        timeout=10)))
                 assert json.loads(gone.ok.payload.to_bytes())["state"] == "cancelled"
                 assert wait(lambda: "survey" not in c.plan.assignments.values(), 30)
-                assert wait(lambda: seen and seen[-1]["state"] == "cancelled", 30)
+                assert wait(lambda: [m["state"] for m in seen if m["task"] == "survey"][-1:]
+                            == ["cancelled"], 30)
                 sub.undeclare()
             # the same from the command line
             cli = [sys.executable, "-m", "coalition_fleet.cli", "task"]
