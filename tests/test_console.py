@@ -268,10 +268,15 @@ def test_the_page_draws_short_exactly_what_the_plan_s_coalition_says_is_short(br
                                        f".includes('plan {sent['plan']}')", timeout=10_000)
                 card = page.locator('#tasks [data-task="lift"]')
                 card.locator(".bar").nth(len(traits) - 1).wait_for(timeout=10_000)
-                drawn = {t: card.locator(f'.bar[data-trait="{t}"] .provided.short').count() == 1
-                         for t in traits}
-                colour = {t: card.locator(f'.bar[data-trait="{t}"] .provided').evaluate(
-                    "e => getComputedStyle(e).backgroundColor") for t in traits}
+                # one look at the card, in one call: the page redraws it as the plan's explanation
+                # arrives, and a bar read apart from the others may be one already replaced
+                look = card.evaluate(
+                    "c => Object.fromEntries([...c.querySelectorAll('.bar[data-trait]')]"
+                    ".map(b => { const p = b.querySelector('.provided'); return [b.dataset"
+                    ".trait, [p.classList.contains('short'), getComputedStyle(p)"
+                    ".backgroundColor]]; }))")
+                drawn = {t: look[t][0] for t in traits}
+                colour = {t: look[t][1] for t in traits}
                 page.close()
     assert sent["members"] == ["g1"] and sent["relaxed"] and not sent["met"]
     assert sent["provided"] == given and sent["shortfall"]["payload"] == 0.0
