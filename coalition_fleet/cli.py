@@ -420,8 +420,7 @@ def cmd_replay(args) -> int:
 
     from coalition_fleet.logs.replay import FLEET_SIDE, Replayer
 
-    with open(args.log, "rb"):  # a missing log is said as such, before any router is asked
-        pass
+    open(args.log, "rb").close()  # a missing log is said as such, before any router is asked
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("now", True))
     types = tuple(args.types) if args.types else FLEET_SIDE

@@ -26,6 +26,7 @@ step would show the difference.  The table is what those demonstrations were dra
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import signal
@@ -282,13 +283,11 @@ def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
     out.print(f"the fleet stays up, live here and at {page.url}: Ctrl-C stops{until}",
               highlight=False)
     c.note("demo: the story is told; the fleet stays up until Ctrl-C" + until)
-    with Live(view(None), console=out, refresh_per_second=4) as live:
-        try:
-            while deadline is None or time.monotonic() < deadline:
-                live.update(view(None))
-                time.sleep(0.25)
-        except KeyboardInterrupt:
-            pass
+    with Live(view(None), console=out, refresh_per_second=4) as live, \
+            contextlib.suppress(KeyboardInterrupt):  # Ctrl-C (or SIGTERM) ends the demo
+        while deadline is None or time.monotonic() < deadline:
+            live.update(view(None))
+            time.sleep(0.25)  # the view's refresh; the fleet runs on its own threads
     return 1 if story.failed else 0
 
 

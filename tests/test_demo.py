@@ -12,7 +12,7 @@ import sys
 import pytest
 from coalition_agent import FleetAgent
 from support.browser import chromium
-from support.fleet import FLEET, free_port, wait
+from support.fleet import FLEET, free_port, interrupt, wait
 from support.process import Lines
 
 STORY_S = 240  # how long to keep looking for the story's end on a loaded machine
@@ -24,18 +24,6 @@ def browser():
         yield b
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    """A demo still running when a test ends is stopped as a user would (Ctrl-C), so it
-    stops its robots; SIGKILL left them running, orphaned."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def _demo(ep: str, tmp_path, *args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "coalition_fleet.cli", "demo",
                              "--listen", ep, "--console-port", "0", *args],
@@ -44,7 +32,7 @@ def _demo(ep: str, tmp_path, *args: str) -> subprocess.Popen:
 
 
 @pytest.mark.slow
-def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator_stop(
+def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinatorinterrupt(
         browser, tmp_path):
     """Issue 35, "the demo stays up": the story, with a robot that is not the demo's on the
     bus from the start (step 1 waited for exactly 13 robots, and stalled), then the fleet
@@ -92,7 +80,7 @@ def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator
     finally:
         if visitor is not None:
             visitor.close()
-        _stop(proc)
+        interrupt(proc)
 
 
 @pytest.mark.slow
@@ -121,7 +109,7 @@ def test_the_demo_tells_its_story_then_stays_up_until_seconds_after_the_start(tm
         assert proc.wait(timeout=left + 60) == 0, (tmp_path / "demo.err").read_text()[-3000:]
         out.until("stopped: the coordinator, the console, the robots", 10)
     finally:
-        _stop(proc)
+        interrupt(proc)
 
 
 @pytest.mark.slow

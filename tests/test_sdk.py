@@ -7,7 +7,6 @@ import json
 import logging
 import re
 import shlex
-import signal
 import subprocess
 import sys
 
@@ -15,7 +14,16 @@ import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
 from coalition_agent.keys import Keys, message_type, relayout, shard
-from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, ROOT, TASKS, free_port, wait
+from support.fleet import (
+    ARRIVAL_QUIET_S,
+    FLEET,
+    LIBRARY,
+    ROOT,
+    TASKS,
+    free_port,
+    interrupt,
+    wait,
+)
 from support.process import Lines
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -120,12 +128,7 @@ def test_the_minimal_robot_of_docs_sdk_md_runs_beside_the_coordinator_it_names(t
                 return {}
             assert wait(lambda: finished().get(task) == "completed", 30)
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        interrupt(proc, 30)
 
 
 def test_a_robot_says_when_no_coordinator_of_its_fleet_is_seen(caplog):

@@ -132,6 +132,9 @@ def test_an_operator_submits_and_cancels_over_the_bus():
                 assert wait(lambda: any(m["task"] == "survey" and m["state"] == "active"
                                         for m in seen), 30)
                 assert wait(lambda: "survey" in c.plan.assignments.values(), 30)
+                lib = json.loads(next(iter(s.get(keys.coordinator("strategies"), timeout=10)))
+                                 .ok.payload.to_bytes())  # the library with its strategies
+                assert "survey" in {t["name"] for t in lib["tasks"]}
                 bad = next(iter(s.get(keys.coordinator("tasks/submit"), payload=b"{",
                                       timeout=10)))
                 assert bad.err is not None and b"JSON" in bad.err.payload.to_bytes()

@@ -386,6 +386,33 @@ def restaffed(X: np.ndarray, N: np.ndarray, ev: Evaluator, candidates: list[np.n
     return X, value
 
 
+class _Rows:
+    """The rows of a sparse linear constraint, one `add` a row (the MILPs below)."""
+
+    def __init__(self) -> None:
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list[float] = []
+        self.lo: list[float] = []
+        self.hi: list[float] = []
+
+    def add(self, cs, vs, lower: float, upper: float) -> None:
+        """The row lower ≤ Σ vs·x[cs] ≤ upper."""
+        self.rows.extend([len(self.lo)] * len(cs))
+        self.cols.extend(cs)
+        self.vals.extend(vs)
+        self.lo.append(lower)
+        self.hi.append(upper)
+
+    def constraint(self, n: int):
+        """The rows over n variables, as scipy's LinearConstraint (CSR)."""
+        from scipy.optimize import LinearConstraint
+        from scipy.sparse import coo_matrix
+
+        A = coo_matrix((self.vals, (self.rows, self.cols)), shape=(len(self.lo), n)).tocsr()
+        return LinearConstraint(A, self.lo, self.hi)
+
+
 def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
                node_limit: int, time_limit_s: float, cuts: int = 6) -> np.ndarray | None:
     """An allocation from a MILP (HiGHS) that approximates the program from below.
@@ -399,8 +426,7 @@ def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], stric
     scale (8 tasks, 10 species) this found allocations 10–20 % better in 2 s than Gurobi's
     incumbents after 20 s (docs/solver.md).  Returns None when HiGHS found none.
     """
-    from scipy.optimize import Bounds, LinearConstraint, milp
-    from scipy.sparse import coo_matrix
+    from scipy.optimize import Bounds, milp
 
     S, U = Q.shape
     M = len(candidates)
@@ -411,17 +437,8 @@ def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], stric
     z = [nx + zoff[m] + np.arange(P[m]) for m in range(M)]
     e = nx + nz + np.arange(ne).reshape(M, U)
     t = e + ne
-    rows, cols, vals, lo, hi = [], [], [], [], []
-    row = 0
-
-    def add(cs, vs, lower, upper):
-        nonlocal row
-        rows.extend([row] * len(cs))
-        cols.extend(cs)
-        vals.extend(vs)
-        lo.append(lower)
-        hi.append(upper)
-        row += 1
+    rows = _Rows()
+    add = rows.add
 
     reach = N @ Q
     for m in range(M):
@@ -440,13 +457,12 @@ def milp_point(Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], stric
             for a in points:  # t ≥ 2a·e − a²
                 add([t[m, u], e[m, u]], [1.0, -2.0 * a], -a * a, np.inf)
     n = nx + nz + 2 * ne
-    A = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
     c = np.zeros(n)
     c[t.ravel()] = 1.0
     e_lo = 0.0 if strict else -np.inf
     lb = np.r_[np.zeros(nx + nz), np.full(ne, e_lo), np.zeros(ne)]
     ub = np.r_[np.tile(N.astype(float), M), np.ones(nz), np.full(2 * ne, np.inf)]
-    res = milp(c, constraints=LinearConstraint(A, lo, hi), bounds=Bounds(lb, ub),
+    res = milp(c, constraints=rows.constraint(n), bounds=Bounds(lb, ub),
                integrality=np.r_[np.ones(nx + nz), np.zeros(2 * ne)],
                options={"node_limit": int(node_limit), "time_limit": max(time_limit_s, 0.1)})
     if res.x is None:
@@ -469,8 +485,7 @@ def pattern_milp(Q: np.ndarray, N: np.ndarray, X: np.ndarray, targets: list[np.n
     fleet-scale teams and the scale family (docs/solver.md).  Its point is a start for local
     search, never a bound.  Returns None when HiGHS found none.
     """
-    from scipy.optimize import Bounds, LinearConstraint, milp
-    from scipy.sparse import coo_matrix
+    from scipy.optimize import Bounds, milp
 
     M, S = X.shape
     U = Q.shape[1]
@@ -478,17 +493,8 @@ def pattern_milp(Q: np.ndarray, N: np.ndarray, X: np.ndarray, targets: list[np.n
     x = np.arange(nx).reshape(M, S)
     e = nx + np.arange(ne).reshape(M, U)
     t = e + ne
-    rows, cols, vals, lo, hi = [], [], [], [], []
-    row = 0
-
-    def add(cs, vs, lower, upper):
-        nonlocal row
-        rows.extend([row] * len(cs))
-        cols.extend(cs)
-        vals.extend(vs)
-        lo.append(lower)
-        hi.append(upper)
-        row += 1
+    rows = _Rows()
+    add = rows.add
 
     Yt = np.array([np.asarray(y, float).reshape(-1) for y in targets])
     for m in range(M):
@@ -509,12 +515,11 @@ def pattern_milp(Q: np.ndarray, N: np.ndarray, X: np.ndarray, targets: list[np.n
             for a in points:  # t ≥ 2a·e − a²
                 add([t[m, u], e[m, u]], [1.0, -2.0 * a], -a * a, np.inf)
     n = nx + 2 * ne
-    A = coo_matrix((vals, (rows, cols)), shape=(row, n)).tocsr()
     c = np.zeros(n)
     c[t.ravel()] = 1.0
     lb = np.r_[np.zeros(nx), np.full(ne, 0.0 if strict else -np.inf), np.zeros(ne)]
     ub = np.r_[np.tile(N.astype(float), M), np.full(2 * ne, np.inf)]
-    res = milp(c, constraints=LinearConstraint(A, lo, hi), bounds=Bounds(lb, ub),
+    res = milp(c, constraints=rows.constraint(n), bounds=Bounds(lb, ub),
                integrality=np.r_[np.ones(nx), np.zeros(2 * ne)],
                options={"node_limit": int(node_limit), "time_limit": max(time_limit_s, 0.1)})
     if res.x is None:

@@ -10,6 +10,7 @@ on the event thread.  The decisions are the core's (`Election`, core.py).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 from collections.abc import Callable
@@ -77,7 +78,5 @@ class Candidacy:
 
     def close(self) -> None:
         for thing in (self._alive, self._token, self._queryable):
-            try:
+            with contextlib.suppress(zenoh.ZError):  # the session closed first: gone anyway
                 thing.undeclare()
-            except zenoh.ZError:
-                pass

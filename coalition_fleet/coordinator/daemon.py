@@ -39,7 +39,6 @@ from coalition_fleet.coordinator.membership import MAX_AGENTS, WAITING_S, Regist
 from coalition_fleet.coordinator.outbox import Outbox
 from coalition_fleet.coordinator.planning import PlanRecord
 from coalition_fleet.coordinator.sessions import publishing_config, router_config
-from coalition_fleet.coordinator.state import checked_tasks
 from coalition_fleet.coordinator.workers import (
     SOLVE_LIMIT_S,
     Explainer,
@@ -207,9 +206,9 @@ class Coordinator:
         return self._call(self._status)
 
     def set_tasks(self, tasks: Sequence[TaskSpec]) -> None:
-        """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies."""
-        tasks = checked_tasks(tasks, self.library)
-        self._call(lambda: self._feed(ev.TasksChanged(tasks)))
+        """Replace the task set (e.g. TASKS.toml edited); tasks need library strategies
+        (ValueError here, from the core, if one has none)."""
+        self._call(lambda: self._feed(ev.TasksChanged(tuple(tasks))))
 
     def note(self, text: str) -> None:
         """Add an event to the coordinator's timeline (the demo's own actions, say)."""
@@ -440,6 +439,6 @@ class Coordinator:
         refused = self.queryables.answer(
             leaf, query, status=self._status, plan=queries.plan(self.plan),
             task_set=lambda: queries.task_set(list(f.tasks), f.finished),
-            library=self.library, solver=self._solver)
+            library=f.library, solver=self._solver)  # with the requested tasks' strategies
         if refused:
             self._feed(ev.Rejected(key, refused))

@@ -61,11 +61,3 @@ class Outbox:
                              congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
             log.debug("refusal to %s not sent: %s", agent, exc)
-
-    def close(self) -> None:
-        for p in self._pubs.values():
-            try:
-                p.undeclare()
-            except zenoh.ZError:
-                pass
-        self._pubs.clear()

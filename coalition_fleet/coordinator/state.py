@@ -161,9 +161,6 @@ class FleetState:
         return out
 
     # ------------------------------------------------------------------ advertisements
-    def repeat(self, aid: str, payload: bytes) -> bool:
-        return self.members.repeat(aid, payload)
-
     def advertised(self, aid: str, msg: Mapping, payload: bytes, leading: bool, epoch: int,
                    now: float, wall: float) -> list[Command]:
         """A valid advertisement (schema and identity checked by the shell's inbound)."""

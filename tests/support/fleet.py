@@ -110,3 +110,18 @@ def listening(endpoint: str, timeout: float = 30.0) -> bool:
         except OSError:
             return False
     return wait(accepts, timeout, step=0.05)
+
+
+def interrupt(proc, timeout: float = 60.0) -> None:
+    """Stop a command as a user would (Ctrl-C), so that it stops what it started (a demo's
+    robots: SIGKILL left them running, orphaned); killed if it has not ended in `timeout`."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
