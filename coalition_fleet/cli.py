@@ -405,10 +405,39 @@ def cmd_log(args) -> int:
         demos = i.types.get("demonstration/1", 0)
         console.print(f"demonstrations found: {demos}", highlight=False)
         return 0
+    if args.action == "tasks":
+        return _log_tasks(args.log, console)
     if not args.out:
         raise UserError("log recover needs --out FIXED.mcap")
     i = logs.recover(args.log, args.out)
     console.print(f"recovered {i.messages} messages into {args.out}", highlight=False)
+    return 0
+
+
+def _log_tasks(path: str, console) -> int:
+    """`log tasks`: each task's life from a recorded log (logs/tasks.py)."""
+    from coalition_fleet.logs.tasks import task_lives
+
+    lives = task_lives(path)
+
+    def when(x) -> str:
+        return time.strftime("%H:%M:%S", time.localtime(x)) + f".{int(x * 10) % 10}" \
+            if x is not None else "-"
+
+    def took(x) -> str:
+        return f"{x:.1f} s" if x is not None else "-"
+
+    t = Table(title=f"{path}: {len(lives)} task lives")
+    for col in ("task", "source", "priority", "submitted", "started", "ended", "waited",
+                "ran", "state", "life", "why"):
+        t.add_column(col, overflow="fold",
+                     justify="right" if col in ("waited", "ran") else "left")
+    for life in lives:
+        source = life.source + (f" ({life.requester})" if life.requester else "")
+        t.add_row(life.task, source, life.priority, when(life.submitted), when(life.started),
+                  when(life.ended), took(life.waited_s), took(life.ran_s), life.state,
+                  " → ".join(life.states), life.why)
+    console.print(t)
     return 0
 
 
@@ -523,11 +552,15 @@ def cmd_operator(args) -> int:
     return 0
 
 
+TASK_ATTEMPTS = 5  # `task`: queries sent before "no coordinator answers"
+TASK_RETRY_S = 1.0  # ... this far apart
+
+
 def cmd_task(args) -> int:
     """`task submit|cancel|list`: the coordinator's task service (docs/protocol.md, "Tasks")."""
     import uuid
 
-    from coalition_fleet.protocol import Keys
+    from coalition_fleet.protocol import Keys, check_name
 
     keys = Keys(args.fleet)
     if args.action != "list" and not args.name:
@@ -547,10 +580,19 @@ def cmd_task(args) -> int:
         leaf, payload = "tasks/cancel", {"name": args.name}
     else:
         leaf, payload = "status", None
+    if args.requester:
+        check_name(args.requester, "--requester")
+        if leaf != "status":
+            leaf += f"/{args.requester}"  # the key names the requester (docs/protocol.md)
     session = _fleet_session(args)
     with session as s:
         body = json.dumps(payload).encode() if payload is not None else None
-        replies = list(s.get(keys.coordinator(leaf), payload=body, timeout=10))
+        for attempt in range(TASK_ATTEMPTS):  # a leader that died before its answer: again,
+            replies = list(s.get(keys.coordinator(leaf), payload=body, timeout=10))
+            if replies:  # with the same request id (the same task, never a second)
+                break
+            if attempt + 1 < TASK_ATTEMPTS:
+                time.sleep(TASK_RETRY_S)  # a standby takes the lead within about a second
     if not replies:
         raise UserError(f"no coordinator answers for fleet {args.fleet!r}")
     r = replies[0]
@@ -768,6 +810,9 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--alt", type=float)
     tk.add_argument("--request-id", help="submit: the same id again gives the same task "
                     "(default: a new one)")
+    tk.add_argument("--requester", metavar="NAME",
+                    help="who asks (the query's key names it; requests are rated per "
+                         "requester)")
     tk.add_argument("--connect", action="append", metavar="ENDPOINT")
     tk.add_argument("--zenoh-config", metavar="FILE")
     tk.set_defaults(func=cmd_task)
@@ -796,7 +841,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.set_defaults(func=cmd_record)
 
     lg = sub.add_parser("log", help="inspect or salvage a recorded log")
-    lg.add_argument("action", choices=("info", "recover"))
+    lg.add_argument("action", choices=("info", "recover", "tasks"),
+                    help="info: channels and counts; recover: salvage a broken file; "
+                         "tasks: each task's life (submitted, started, ended, durations)")
     lg.add_argument("log", metavar="LOG.mcap")
     lg.add_argument("--out", metavar="FIXED.mcap", help="recover: where the salvage goes")
     lg.set_defaults(func=cmd_log)

@@ -78,13 +78,20 @@ def test_bad_requests_are_refused_in_one_line_and_counted():
     assert answers(d)[-1].error == "no live task 'nothing'"
 
 
-def test_a_flood_of_requests_is_rationed():
+def test_a_flood_of_requests_is_rationed_per_requester_and_in_all():
     d = Driver()
-    for k in range(40):
-        d.feed(ev.TaskSubmitted({**NEW, "request_id": f"r{k}", "name": f"t{k}"}, "q"))
+    for k in range(15):  # one requester (its key's): its bucket of 10, then busy
+        d.feed(ev.TaskSubmitted({**NEW, "request_id": f"a{k}", "name": f"a{k}"}, "q", "alice"))
     got = answers(d)
-    assert sum(a.error is None for a in got) == 20  # the bucket; then "busy"
-    assert all(a.error.startswith("busy") for a in got[20:30])
+    assert [a.error is None for a in got] == [True] * 10 + [False] * 5
+    assert all(a.error.startswith("busy") and "one requester" in a.error for a in got[10:])
+    for k in range(40):  # others still get through, up to 20 a second in all
+        d.feed(ev.TaskSubmitted({**NEW, "request_id": f"b{k}", "name": f"b{k}"}, "q",
+                                f"r{k % 8}"))
+    got = answers(d)[15:]
+    assert sum(a.error is None for a in got) == 10
+    assert any("in all" in (a.error or "") for a in got)
+    assert d.core.fleet.rejections.total == 5 + 30
 
 
 def test_a_library_task_can_be_submitted_by_name_and_the_file_watch_keeps_requested_tasks():

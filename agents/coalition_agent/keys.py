@@ -88,13 +88,19 @@ class Keys:
     def task_set(self) -> str:
         return f"{self.base}/tasks"
 
+    @property
+    def book(self) -> str:
+        """`coalition/<fleet>/book`: the leader's task book (task_book/1), and the key on which
+        those who keep it answer queries for it."""
+        return f"{self.base}/book"
+
     def operator(self, leaf: str) -> str:
         """`coalition/<fleet>/operator/<leaf>`; leaf: demonstration."""
         return f"{self.base}/operator/{leaf}"
 
     def coordinator(self, leaf: str) -> str:
         """`coalition/<fleet>/coordinator/<leaf>`; leaf: alive, status, plan, tasks, strategies,
-        solve, tasks/submit, tasks/cancel."""
+        solve, tasks/submit, tasks/cancel (each of the last two also with `/<requester>`)."""
         return f"{self.base}/coordinator/{leaf}"
 
     def agent_id(self, key: str) -> str | None:

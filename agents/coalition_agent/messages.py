@@ -315,6 +315,18 @@ class TaskState(Record):
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
+class TaskBook(Record):
+    """The leader's task book (`task_book/1`, on `book`): every live task and the newest
+    ended ones, each with what it was asked with, so that a standby, a restarted
+    coordinator and the recorder hold it (docs/protocol.md, "Durable tasks")."""
+
+    epoch: int = _f(int)
+    seq: int = _f(int)
+    coordinator: str = _f(str)
+    tasks: tuple[Mapping, ...] = _f(list)
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Demonstration(Record):
     """An operator's demonstrated assignment for the live team (`demonstration/1`)."""
 
@@ -391,6 +403,7 @@ REGISTRY: Mapping[str, MessageType] = MappingProxyType({t.tag: t for t in (
                 Explanation),
     MessageType("task_set/1", "task-set", "fleet", "tasks", "coordinator", TaskSet),
     MessageType("task_state/1", "task-state", "task", "state", "coordinator", TaskState),
+    MessageType("task_book/1", "task-book", "fleet", "book", "coordinator", TaskBook),
     MessageType("demonstration/1", "demonstration", "operator", "demonstration", "operator",
                 Demonstration, replayed=True),
 )})

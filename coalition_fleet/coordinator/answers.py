@@ -18,7 +18,7 @@ import zenoh
 from coalition_fleet.coordinator import queries
 from coalition_fleet.coordinator.task_book import MAX_REQUEST_BYTES
 from coalition_fleet.coordinator.workers import SolveWorker, reply_json
-from coalition_fleet.protocol import Keys
+from coalition_fleet.protocol import Keys, encode
 
 log = logging.getLogger("coalition_fleet.coordinator")
 LEAVES = ("status", "plan", "tasks", "strategies", "solve", "tasks/submit", "tasks/cancel")
@@ -37,9 +37,10 @@ class Queryables:
         def on_query(leaf: str) -> Callable:
             return lambda query: self.enqueue(("query", leaf, query))
 
-        self._declared = [self.session.declare_queryable(self.keys.coordinator(leaf),
-                                                         on_query(leaf))
-                          for leaf in LEAVES]
+        # a task request's key may name its requester: tasks/submit/<requester>
+        self._declared = [self.session.declare_queryable(
+            self.keys.coordinator(leaf + ("/**" if leaf.startswith("tasks/") else "")),
+            on_query(leaf)) for leaf in LEAVES]
 
     def undeclare(self) -> None:
         for q in self._declared:
@@ -79,6 +80,17 @@ class Queryables:
             return json.loads(payload), None
         except (ValueError, RecursionError):
             return None, "a task request is a JSON object (UTF-8)"
+
+    @staticmethod
+    def reply_book(query, document: Mapping | None) -> None:
+        """Answer a query for the task book with the task_book/1 this coordinator holds
+        (msgpack, as published); none held: no reply, so the asker hears from others."""
+        try:
+            with query:
+                if document is not None:
+                    query.reply(query.key_expr, encode(dict(document)))
+        except (zenoh.ZError, ValueError) as exc:  # the querier left, or we are closing
+            log.debug("task book reply not sent: %s", exc)
 
     @staticmethod
     def reply(query, document: Mapping | None, error: str | None) -> None:

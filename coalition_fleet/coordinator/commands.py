@@ -128,6 +128,15 @@ class TaskState:
 
 
 @dataclass(frozen=True)
+class PublishBook:
+    """task_book/1 on `book`: the task book changed (or a new leader holds it), sent before
+    the answer to the request that changed it, so that a standby holds every task a
+    requester was told of."""
+
+    message: Mapping
+
+
+@dataclass(frozen=True)
 class Answer:
     """Reply to a query the core was handed (`handle`, the shell's): a JSON document, or a
     one-line refusal (`error`)."""
@@ -138,4 +147,4 @@ class Answer:
 
 
 Command = (Publish | PublishExplanation | Explain | Solve | Cancel | Refuse | Announce | Attach
-           | Detach | Mission | Verify | Lead | StandBy | TaskState | Answer)
+           | Detach | Mission | Verify | Lead | StandBy | TaskState | PublishBook | Answer)

@@ -19,7 +19,14 @@ from collections.abc import Sequence
 from coalition_fleet.allocation.model import StrategyLibrary
 from coalition_fleet.coordinator import events as ev
 from coalition_fleet.coordinator import planning, queries
-from coalition_fleet.coordinator.commands import Answer, Command, Lead, StandBy, Verify
+from coalition_fleet.coordinator.commands import (
+    Answer,
+    Command,
+    Lead,
+    PublishBook,
+    StandBy,
+    Verify,
+)
 from coalition_fleet.coordinator.config import CoordinatorConfig
 from coalition_fleet.coordinator.leadership import Election
 from coalition_fleet.coordinator.membership import Membership
@@ -47,6 +54,8 @@ class CoordinatorCore:
         self.fleet.book = TaskBook.of(t.name for t in self.fleet.tasks)
         self.planner = Planner(self.config)
         self.election = election or Election()
+        self.book_document: dict | None = None  # the task_book/1 last published or adopted
+        self._book_sent = (-1, 0)  # (book version, seq) of the last published
 
     # ------------------------------------------------------------------ reading
     @property
@@ -81,7 +90,23 @@ class CoordinatorCore:
             self.fleet.retry_refused(now, wall)
             out += self.planner.step(now, wall, self.fleet, self.election.leading,
                                      self.election.epoch)
-        return out + self.fleet.take_outbox()  # task states: after the plan they follow
+        out += self.fleet.take_outbox()  # task states: after the plan they follow
+        book = self._book()
+        at = next((i for i, c in enumerate(out) if isinstance(c, Answer)), len(out))
+        return out[:at] + book + out[at:]
+
+    def _book(self) -> list[Command]:
+        """The leader's task_book/1, when the book moved since it was last published (or
+        this coordinator has just taken the lead): before any answer it backs."""
+        version, seq = self._book_sent
+        if not self.election.leading or self.fleet.book.version == version:
+            return []
+        seq += 1
+        self.book_document = self.fleet.book.document(self.election.epoch, seq,
+                                                      self.election.name)
+        self._book_sent = (self.fleet.book.version, seq)
+        self.fleet.book_seen = (self.election.epoch, seq)
+        return [PublishBook(self.book_document)]
 
     def _apply(self, e: ev.Event, now: float, wall: float) -> list[Command]:
         f, p, el = self.fleet, self.planner, self.election
@@ -124,9 +149,13 @@ class CoordinatorCore:
                 return self._elect(False, now, wall)
             case ev.Tick():
                 return []
-            case ev.TaskSubmitted(document, handle):
+            case ev.TaskSubmitted(document, handle, requester):
                 return self._answer(handle, lambda: f.submit(parse_request(document, f.traits),
-                                                             now, wall), "submit")
+                                                             now, wall, requester), "submit")
+            case ev.BookHeard(document):
+                if not el.leading and f.adopt(document, wall):  # the leader's is the book
+                    self.book_document = dict(document)
+                return []
             case ev.TaskCancelRequested(document, handle):
                 return self._answer(handle, lambda: f.cancel(_name(document), wall), "cancel")
         raise TypeError(f"not a coordinator event: {e!r}")
@@ -154,6 +183,7 @@ class CoordinatorCore:
         f, p = self.fleet, self.planner
         decision = self.election.decide(joined, now_ns=int(wall * 1e9))
         if decision == "lead":
+            self._book_sent = (-1, self._book_sent[1])  # the new leader publishes its book
             p.take_lead(now)
             f.last_arrival = now
             out: list[Command] = [Lead()] + f.vehicles(True)

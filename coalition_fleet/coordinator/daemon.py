@@ -47,11 +47,11 @@ from coalition_fleet.coordinator.workers import (
 )
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MavlinkBridge
-from coalition_fleet.protocol import Inbound, Rejected, Rejections
+from coalition_fleet.protocol import Inbound, Rejected, Rejections, check_name, decode, encode
 
 log = logging.getLogger("coalition_fleet.coordinator")
 __all__ = ["Coordinator", "CoordinatorConfig", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
-TASK_LEAVES = {"tasks/submit": ev.TaskSubmitted, "tasks/cancel": ev.TaskCancelRequested}
+TASK_LEAVES = ("tasks/submit", "tasks/cancel")  # answered by the core, by a command
 RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input
 MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
@@ -132,6 +132,14 @@ class Coordinator:
             return lambda sample: put((kind, str(sample.key_expr),
                                        sample.kind == zenoh.SampleKind.PUT))
 
+        # durable tasks: every coordinator keeps the leader's task book and answers for it;
+        # a starting one asks for the newest that a standby or the recorder keeps, before
+        # it answers for one itself (docs/protocol.md, "Durable tasks")
+        book = s.declare_subscriber(k.book, lambda sample: put(("book", str(sample.key_expr),
+                                                                sample.payload.to_bytes())))
+        for reply in s.get(k.book, timeout=self.settings.verify_s):
+            if reply.ok is not None:
+                self._take(("book", k.book, reply.ok.payload.to_bytes()))
         # what robots send comes in on the publishing session, which holds no liveliness
         # tokens (sessions.publishing_config says why)
         d = self._publishing or s
@@ -141,7 +149,10 @@ class Coordinator:
             *(d.declare_subscriber(k.agents(leaf), on_message) for leaf in _TAGS),
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
+            book, s.declare_queryable(k.book, lambda query: put(("query", "book", query))),
         ]
+        self._book = s.declare_publisher(k.book, congestion_control=zenoh.CongestionControl.BLOCK,
+                                         priority=zenoh.Priority.INTERACTIVE_HIGH)
         e = self.core.election
         e.name = f"{e.epoch}-{s.zid()}-{threading.get_ident() % 10**6}"
         self.candidacy = Candidacy(s, k, e.name, self.settings.verify_s,
@@ -316,6 +327,11 @@ class Coordinator:
                 if job.done:
                     del self._searches[item[1]]
                 self._feed(ev.SearchUpdate(item[1], job.best, job.result, job.error))
+        elif kind == "book":
+            try:
+                self._feed(ev.BookHeard(decode(item[2], "task_book/1")))
+            except ValueError as exc:
+                self._feed(ev.Rejected(item[1], str(exc)))
         elif kind == "query":
             self._answer(item[1], item[2])
         elif kind == "call":
@@ -407,6 +423,11 @@ class Coordinator:
                 self._stand_by(agents)
             case cmd.TaskState(message):
                 self.outbox.put(self.keys.task_state(message["task"]), message)
+            case cmd.PublishBook(message):  # on the session that answers the request next
+                try:
+                    self._book.put(encode(dict(message)))
+                except (zenoh.ZError, ValueError) as exc:  # closing; too large (bounded)
+                    log.warning("task book not published: %s", exc)
             case cmd.Answer(handle, document, error):
                 self.queryables.reply(handle, document, error)
 
@@ -428,13 +449,24 @@ class Coordinator:
 
     def _answer(self, leaf: str, query) -> None:
         f, key = self.core.fleet, str(query.key_expr)  # before the reply drops the query
+        if leaf == "book":
+            self.queryables.reply_book(query, self.core.book_document)
+            return
         if leaf in TASK_LEAVES:  # the core decides; the answer is one of its commands
             document, error = self.queryables.request(query)
+            requester = key[len(self.keys.coordinator(leaf)) + 1:]
+            if error is None and requester:
+                try:
+                    check_name(requester, "requester")
+                except ValueError as exc:
+                    error = str(exc)
             if error is not None:
                 self.queryables.reply(query, None, error)
                 self._feed(ev.Rejected(key, error))
+            elif leaf == "tasks/submit":
+                self._feed(ev.TaskSubmitted(document, query, requester))
             else:
-                self._feed(TASK_LEAVES[leaf](document, query))
+                self._feed(ev.TaskCancelRequested(document, query))
             return
         refused = self.queryables.answer(
             leaf, query, status=self._status, plan=queries.plan(self.plan),

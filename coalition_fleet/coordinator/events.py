@@ -140,11 +140,13 @@ class Noted:
 
 @dataclass(frozen=True)
 class TaskSubmitted:
-    """A `coordinator/tasks/submit` query: its JSON document (the shell decoded it, bounded)
-    and the shell's handle to answer it by."""
+    """A `coordinator/tasks/submit[/<requester>]` query: its JSON document (the shell decoded
+    it, bounded), the shell's handle to answer it by, and the requester its key names ("" if
+    none: identity comes from the key, never from the payload)."""
 
     document: object
     handle: object
+    requester: str = ""
 
 
 @dataclass(frozen=True)
@@ -155,6 +157,14 @@ class TaskCancelRequested:
     handle: object
 
 
+@dataclass(frozen=True)
+class BookHeard:
+    """A `task_book/1` from another coordinator (published, or the answer to this one's
+    query when it started), checked against its schema by the shell."""
+
+    document: Mapping
+
+
 Event = (Started | Tick | Presence | Advertised | Acked | Reported | Rejected | CandidateSeen
          | CandidateVerified | VehicleNews | VehicleUnreachable | SearchUpdate | TasksChanged
-         | Explained | Noted | TaskSubmitted | TaskCancelRequested)
+         | Explained | Noted | TaskSubmitted | TaskCancelRequested | BookHeard)

@@ -270,7 +270,8 @@ class Planner:
         if final is not None:
             out.append(Explain(number, self._explanation(ctx, final, fleet)))
         fleet.planned({c["task"]: tuple(c.get("members", ()))
-                       for c in msg.get("coalitions", [])}, wall)
+                       for c in msg.get("coalitions", [])}, wall,
+                      frozenset(t.name for t in ctx.tasks))
         self.told |= set(tell)
         self.plans_made += 1
         self.led_plans += 1

@@ -23,14 +23,16 @@ from coalition_fleet.coordinator.commands import (
     TaskState,
 )
 from coalition_fleet.coordinator.membership import MAX_AGENTS, MAX_TRAIT, Agent, Membership
+from coalition_fleet.coordinator.rates import Rates
 from coalition_fleet.coordinator.refusals import Refusals, refusal_message
-from coalition_fleet.coordinator.task_book import TaskBook, TaskRequest
+from coalition_fleet.coordinator.task_book import Task, TaskBook, TaskRequest
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MissionEvent
 from coalition_fleet.mavlink.mission import GCS_SYSTEM, check_endpoint
 from coalition_fleet.protocol import Keys, Rejections
 
-MAX_SUBMITS_PER_S = 20.0  # task requests taken a second, whoever sends them (a bucket of 20)
+MAX_SUBMITS_PER_S = 20.0  # task requests taken a second in all (a bucket of as many)
+MAX_SUBMITS_PER_REQUESTER_S = 10.0  # ... and from one requester (the query key's)
 MAX_EVENTS = 200  # timeline entries kept (status shows the last 50)
 MAX_REMEMBERED = 2 * MAX_AGENTS + 1024  # agents' last tasks kept after they leave
 
@@ -66,15 +68,20 @@ class FleetState:
     applied_adverts: int = 0  # advertisements taken (load measures)
     last_arrival: float = 0.0  # when an agent's presence last appeared
     book: TaskBook = field(default_factory=TaskBook)  # each task's life (task_book.py)
-    allowance: float = 20.0  # task requests that may come now (a token bucket)
-    allowed_at: float = 0.0
+    rates: Rates = field(default_factory=lambda: Rates(MAX_SUBMITS_PER_REQUESTER_S,
+                                                       MAX_SUBMITS_PER_S))
+    book_seen: tuple[int, int] = (0, 0)  # (epoch, seq) of the newest task_book/1 adopted
 
     @property
     def traits(self) -> tuple[str, ...]:
         return tuple(self.library.traits)
 
     def active_tasks(self) -> list[TaskSpec]:
-        return [t for t in self.tasks if t.name not in self.finished]
+        """The tasks the allocator plans now: live ones, the book's first (task_book.py)."""
+        live = [t for t in self.tasks if t.name not in self.finished]
+        sizes = {t.name: len(t.requirements) for t in self.library.tasks}
+        first = set(self.book.planned_first([t.name for t in live], sizes))
+        return [t for t in live if t.name in first]
 
     def sites(self) -> dict[str, Mapping]:
         return {t.name: t.location for t in self.tasks}
@@ -329,26 +336,16 @@ class FleetState:
             self.mark(f"task set changed: {', '.join(t.name for t in self.tasks)}", wall)
 
     # ------------------------------------------------------------------ the task service
-    def submit(self, req: TaskRequest, now: float, wall: float) -> dict:
+    def submit(self, req: TaskRequest, now: float, wall: float, requester: str = "") -> dict:
         """A task request: the accepted task (new, or the one this request id made before);
-        ValueError (one line) if refused (at most MAX_SUBMITS_PER_S a second)."""
-        self.allowance = min(MAX_SUBMITS_PER_S, self.allowance + (now - self.allowed_at) *
-                             MAX_SUBMITS_PER_S)
-        self.allowed_at = now
-        if self.allowance < 1.0:
-            raise ValueError(f"busy: at most {MAX_SUBMITS_PER_S:g} task requests a second")
-        self.allowance -= 1.0
-        task, new = self.book.submit(req, self.library.task_names, wall)
+        ValueError (one line) if refused (rates.py: per requester and in all)."""
+        busy = self.rates.refusal(requester, now)
+        if busy is not None:
+            raise ValueError(busy)
+        task, new = self.book.submit(req, self.library.task_names, wall, requester)
         if not new:
             return task.message()
-        if req.strategies is not None:  # its own strategies, in place of the library's
-            own = TaskStrategies(req.name, np.array(req.strategies, float))
-            self.library = StrategyLibrary(
-                self.library.traits,
-                tuple(t for t in self.library.tasks if t.name != req.name) + (own,),
-                self.library.info)
-        self.tasks = tuple(t for t in self.tasks if t.name != req.name) + \
-            (TaskSpec(req.name, dict(req.location)),)
+        self._requested(task)
         self.finished.pop(req.name, None)
         self.mark(f"task {req.name} submitted ({req.priority})", wall)
         self.outbox.append(TaskState(task.message()))
@@ -368,10 +365,55 @@ class FleetState:
         self.outbox.append(TaskState(ended.message()))
         return ended.message()
 
-    def planned(self, coalitions: Mapping[str, tuple[str, ...]], wall: float) -> None:
-        """A plan went out: each live task is active or queued (task_state/1 on change)."""
-        for task in self.book.planned(coalitions, wall):
+    def _requested(self, task) -> None:
+        """A requested task joins the task set (its own strategies, if it brought any, in
+        place of the library's)."""
+        if task.strategies is not None:
+            own = TaskStrategies(task.name, np.array(task.strategies, float))
+            self.library = StrategyLibrary(
+                self.library.traits,
+                tuple(t for t in self.library.tasks if t.name != task.name) + (own,),
+                self.library.info)
+        self.tasks = tuple(t for t in self.tasks if t.name != task.name) + \
+            (TaskSpec(task.name, dict(task.location or {})),)
+
+    def planned(self, coalitions: Mapping[str, tuple[str, ...]], wall: float,
+                planned: frozenset[str] | None = None) -> None:
+        """A plan went out: each live task is active or queued (task_state/1 on change);
+        `planned`: the tasks that plan was made for (the others waited their turn)."""
+        waiting = frozenset() if planned is None else frozenset(self.book.tasks) - planned
+        for task in self.book.planned(coalitions, wall, waiting):
             self.outbox.append(TaskState(task.message()))
+
+    # ------------------------------------------------------------------ durable tasks
+    def adopt(self, doc: Mapping, wall: float) -> bool:
+        """Another coordinator's `task_book/1`, newer than any adopted: its book becomes
+        ours (a standby keeps the leader's; a restarted coordinator recovers it).  The
+        tasks file's tasks stay this coordinator's own; requested tasks come from the copy,
+        with their strategies.  True if adopted."""
+        stamp = (int(doc["epoch"]), int(doc["seq"]))
+        if stamp <= self.book_seen:
+            return False
+        copy = TaskBook.from_document(doc)
+        files = {t.name for t in self.tasks if getattr(self.book.tasks.get(t.name), "source",
+                                                       "file") == "file"}
+        for name in [n for n, t in copy.tasks.items() if t.source == "file" and n not in files]:
+            del copy.tasks[name]  # another tasks file's: not ours to plan
+        for name in files:  # a file task keeps its place; its life is the copy's if known
+            if name not in copy.tasks and name not in copy.ended:
+                copy.tasks[name] = self.book.tasks.get(name) or Task(name, "file")
+        file_specs = tuple(t for t in self.tasks if t.name in files)
+        self.book, self.book_seen = copy, stamp
+        self.tasks = file_specs
+        for task in copy.tasks.values():
+            if task.source == "request":
+                self._requested(task)
+        for name, task in copy.ended.items():
+            if task.state in ("completed", "failed") and name in files:
+                self.finished[name] = task.state
+        self.note(f"task book adopted from {str(doc['coordinator'])[:80]} "
+                  f"({len(copy.tasks)} live tasks)", wall)
+        return True
 
     def take_outbox(self) -> list[Command]:
         out, self.outbox = self.outbox, []

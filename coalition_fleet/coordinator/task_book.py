@@ -10,6 +10,12 @@ Pure: requests are checked here (bounded before any work: sizes, counts, names, 
 and the book is plain state that the core edits; no Zenoh, no clock of its own (the core
 passes the wall clock for the timestamps).  Requests are idempotent: the same request id
 again gives the same task, not a second one.
+
+The book holds more live tasks (MAX_LIVE_TASKS) than the allocator plans at once
+(MAX_TASKS): `planned_first` says which are planned, by priority and then by age, and the
+rest wait `queued`, as in a dispatcher's queue.  The book is also a document, `task_book/1`
+(`document`, `from_document`): the leader publishes it on every change, and standbys, a
+restarted coordinator and the recorder keep it (docs/protocol.md, "Durable tasks").
 """
 
 from __future__ import annotations
@@ -20,13 +26,20 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 from coalition_fleet.allocation.documents import one_line
-from coalition_fleet.allocation.limits import MAX_STRATEGIES, MAX_TASKS, MAX_VALUE
+from coalition_fleet.allocation.limits import (
+    MAX_STRATEGIES,
+    MAX_STRATEGIES_TOTAL,
+    MAX_TASKS,
+    MAX_VALUE,
+)
 from coalition_fleet.protocol import check_name
 
 MAX_REQUEST_BYTES = 64 * 1024  # a submit or cancel query's payload, refused unread beyond
 MAX_REQUEST_ID = 64  # characters of a request id
 MAX_REQUESTS_KEPT = 10_000  # request ids remembered for idempotency (oldest forgotten)
 MAX_ENDED_KEPT = 1_000  # ended tasks kept in the book (oldest forgotten)
+MAX_LIVE_TASKS = 256  # live tasks in the book; the allocator plans MAX_TASKS of them at once
+MAX_ENDED_COPIED = 100  # ended tasks in the book's document (the newest)
 PRIORITIES = ("normal",)  # the only one so far: weights and "must" need the solver
 STATES = ("queued", "active", "completed", "failed", "cancelled")
 ENDED = ("completed", "failed", "cancelled")
@@ -60,6 +73,9 @@ class Task:
     ended: float | None = None
     coalition: tuple[str, ...] = ()
     deadline: float | None = None
+    strategies: tuple[tuple[float, ...], ...] | None = None  # a request's own; None: library's
+    location: Mapping[str, float] | None = None  # a request's site
+    requester: str = ""  # the key's requester (docs/protocol.md, "Tasks"); "" for the file
 
     def message(self) -> dict:
         """The `task_state/1` message (schemas/task-state.schema.json)."""
@@ -68,6 +84,25 @@ class Task:
                 "request_id": self.request_id, "submitted": self.submitted,
                 "started": self.started, "ended": self.ended,
                 "coalition": list(self.coalition), "deadline": self.deadline}
+
+    def copy(self) -> dict:
+        """The task as the book's document holds it: its state and what it was asked with."""
+        out = self.message()
+        del out["schema"]
+        out.update(strategies=[list(r) for r in self.strategies] if self.strategies else None,
+                   location=dict(self.location) if self.location is not None else None,
+                   requester=self.requester)
+        return out
+
+    @classmethod
+    def from_copy(cls, doc: Mapping) -> Task:
+        strategies = doc.get("strategies")
+        return cls(doc["task"], doc["source"], doc["state"], doc["why"], doc["priority"],
+                   doc.get("request_id"), doc.get("submitted"), doc.get("started"),
+                   doc.get("ended"), tuple(doc.get("coalition", ())), doc.get("deadline"),
+                   tuple(tuple(float(v) for v in r) for r in strategies) if strategies else None,
+                   dict(doc["location"]) if doc.get("location") is not None else None,
+                   doc.get("requester", ""))
 
 
 def _number(value, what: str, lo: float, hi: float) -> float:
@@ -129,6 +164,7 @@ class TaskBook:
     tasks: dict[str, Task] = field(default_factory=dict)  # live ones, by name
     ended: OrderedDict[str, Task] = field(default_factory=OrderedDict)  # newest last
     requests: OrderedDict[str, str] = field(default_factory=OrderedDict)  # id → task name
+    version: int = 0  # counts changes: the leader publishes the book when it moved
 
     @classmethod
     def of(cls, names) -> TaskBook:
@@ -141,7 +177,8 @@ class TaskBook:
     def find(self, name: str) -> Task | None:
         return self.tasks.get(name) or self.ended.get(name)
 
-    def submit(self, req: TaskRequest, library_names, wall: float) -> tuple[Task, bool]:
+    def submit(self, req: TaskRequest, library_names, wall: float,
+               requester: str = "") -> tuple[Task, bool]:
         """(the task, whether it is new); ValueError (one line) if refused.  A request id
         seen before gives its task again, whatever its state now."""
         known = self.requests.get(req.request_id)
@@ -152,13 +189,16 @@ class TaskBook:
         if req.name in self.tasks:
             raise ValueError(one_line(f"task {req.name!r} exists already "
                                       f"({self.tasks[req.name].state})"))
-        if len(self.tasks) >= MAX_TASKS:
-            raise ValueError(f"at most {MAX_TASKS} tasks at once")
+        if len(self.tasks) >= MAX_LIVE_TASKS:
+            raise ValueError(f"at most {MAX_LIVE_TASKS} live tasks in the book")
         if req.strategies is None and req.name not in library_names:
             raise ValueError(one_line(f"task {req.name!r} is not in the strategy library: "
                                       "give its strategies"))
         task = Task(req.name, "request", priority=req.priority, request_id=req.request_id,
-                    submitted=wall, deadline=req.deadline, why="submitted")
+                    submitted=wall, deadline=req.deadline, why="submitted",
+                    strategies=req.strategies, location=dict(req.location),
+                    requester=requester)
+        self.version += 1
         self.ended.pop(req.name, None)
         self.tasks[req.name] = task
         self.requests[req.request_id] = req.name
@@ -172,26 +212,54 @@ class TaskBook:
         if task is None:
             return None
         task = replace(task, state=state, why=why, ended=wall, coalition=())
+        self.version += 1
         self.ended[name] = task
         while len(self.ended) > MAX_ENDED_KEPT:
             self.ended.popitem(last=False)
         return task
 
-    def planned(self, coalitions: Mapping[str, tuple[str, ...]], wall: float) -> list[Task]:
-        """A plan went out: each live task is active (with its coalition) or queued.
-        Returns the tasks whose state or coalition changed."""
+    def planned_first(self, names, strategies: Mapping[str, int]) -> list[str]:
+        """Of the live tasks `names`, those the allocator plans now, in their given order:
+        the highest priority first, then the oldest, at most MAX_TASKS tasks and
+        MAX_STRATEGIES_TOTAL strategies (`strategies`: each task's count)."""
+        rank = {p: i for i, p in enumerate(PRIORITIES)}
+
+        def key(item: tuple[int, str]) -> tuple:
+            task = self.tasks.get(item[1])
+            if task is None:
+                return (0, 0.0, item[0])
+            return (-rank.get(task.priority, 0), task.submitted or 0.0, item[0])
+
+        chosen, total = set(), 0
+        for _, name in sorted(enumerate(names), key=key):
+            if len(chosen) == MAX_TASKS:
+                break
+            if total + strategies.get(name, 1) <= MAX_STRATEGIES_TOTAL:
+                chosen.add(name)
+                total += strategies.get(name, 1)
+        return [n for n in names if n in chosen]
+
+    def planned(self, coalitions: Mapping[str, tuple[str, ...]], wall: float,
+                waiting: frozenset[str] = frozenset()) -> list[Task]:
+        """A plan went out: each live task is active (with its coalition) or queued (in
+        `waiting`: not planned, the allocator's room was taken by others).  Returns the
+        tasks whose state or coalition changed."""
         changed = []
         for name, task in list(self.tasks.items()):
             members = tuple(coalitions.get(name, ()))
             state = "active" if members else "queued"
-            if (state, members) == (task.state, task.coalition):
-                continue
-            why = "a coalition holds it" if members else "no coalition in this plan"
+            why = "a coalition holds it" if members else \
+                (f"waiting: the allocator plans {MAX_TASKS} tasks at once, by priority then age"
+                 if name in waiting else "no coalition in this plan")
+            if (state, members) == (task.state, task.coalition) and \
+                    (why == task.why or task.why == "submitted" and name not in waiting):
+                continue  # nothing new to tell
             task = replace(task, state=state, coalition=members, why=why,
                            started=task.started if task.started is not None or not members
                            else wall)
             self.tasks[name] = task
             changed.append(task)
+        self.version += bool(changed)
         return changed
 
     def replace_file_tasks(self, names, wall: float) -> list[Task]:
@@ -206,4 +274,28 @@ class TaskBook:
             if name not in self.tasks:
                 self.ended.pop(name, None)
                 self.tasks[name] = Task(name, "file", submitted=wall)
+                self.version += 1
         return out
+
+    # ------------------------------------------------------------------ the document
+    def document(self, epoch: int, seq: int, coordinator: str) -> dict:
+        """`task_book/1` (schemas/task-book.schema.json): every live task, the newest ended
+        ones, each with what it was asked with; `epoch` and `seq` order the copies."""
+        ended = list(self.ended.values())[-MAX_ENDED_COPIED:]
+        return {"schema": "task_book/1", "epoch": epoch, "seq": seq,
+                "coordinator": coordinator,
+                "tasks": [t.copy() for t in (*self.tasks.values(), *ended)]}
+
+    @classmethod
+    def from_document(cls, doc: Mapping) -> TaskBook:
+        """The book a `task_book/1` holds (checked against its schema by the caller)."""
+        book = cls()
+        for entry in doc["tasks"][:MAX_LIVE_TASKS + MAX_ENDED_COPIED]:
+            task = Task.from_copy(entry)
+            if task.state in ENDED:
+                book.ended[task.name] = task
+            elif len(book.tasks) < MAX_LIVE_TASKS:
+                book.tasks[task.name] = task
+            if task.request_id is not None:
+                book.requests[task.request_id] = task.name
+        return book

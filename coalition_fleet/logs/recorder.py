@@ -154,6 +154,7 @@ class Recorder:
         self.on_error = on_error
         self.error: str | None = None  # why recording stopped (one line), None while it runs
         self.dropped = 0  # messages received after it stopped
+        self._book: tuple[tuple[int, int], bytes] | None = None  # the newest task_book/1
 
     def _path(self) -> Path:
         if not self.rotate_bytes and not self.rotate_s:
@@ -176,6 +177,9 @@ class Recorder:
                 self.keys.agents("alive"), lambda sample: put(
                     (self._on_presence, str(sample.key_expr),
                      sample.kind == zenoh.SampleKind.PUT, time.time_ns())), history=True),
+            # the task book's copy of last resort (docs/protocol.md, "Durable tasks")
+            self.session.declare_queryable(self.keys.book, lambda query: put(
+                (self._on_book_query, query))),
         ]
         return self
 
@@ -308,11 +312,26 @@ class Recorder:
         if isinstance(got, Rejected):  # not its garbage
             return
         tag, msg = got.TAG, got.to_message()
+        if tag == "task_book/1":
+            stamp = (msg["epoch"], msg["seq"])
+            if self._book is None or stamp > self._book[0]:
+                self._book = (stamp, payload)
         data = self.record(key, tag, msg, at_ns=at_ns)
         if data is not None:
             self._last[key] = (payload, data)
             if tag in LOCATED:
                 self.record_located(self._locate(key, tag, msg, at_ns), at_ns)
+
+    def _on_book_query(self, query) -> None:
+        """A starting coordinator asks for the task book: the newest one heard, as it came
+        (none heard yet: no reply, and the coordinator hears from the others)."""
+        book = self._book
+        try:
+            with query:
+                if book is not None:
+                    query.reply(query.key_expr, book[1])
+        except zenoh.ZError as exc:  # the querier left, or we are closing
+            log.debug("task book reply not sent: %s", exc)
 
     def _on_presence(self, key: str, alive: bool, at_ns: int) -> None:
         aid = self.keys.agent_id(key)

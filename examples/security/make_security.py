@@ -71,6 +71,10 @@ def access_control(fleet: str, agents: list[str]) -> dict:
         rule("operator: ask the coordinator", ["ingress"], ["query"], [f"{p}/coordinator/**"]),
         rule("operator: hear the answers", ["egress"], ["reply"], [f"{p}/coordinator/**"]),
         rule("operator: demonstrate", ["ingress"], ["put"], [f"{p}/operator/demonstration"]),
+        # the recorder keeps the task book and answers a starting coordinator's query for it
+        rule("recorder: keep the task book", ["ingress"], ["declare_queryable", "reply"],
+             [f"{p}/book"]),
+        rule("recorder: be asked for the task book", ["egress"], ["query"], [f"{p}/book"]),
         rule("agents: watch the coordinator", ["ingress"],
              ["declare_liveliness_subscriber", "liveliness_query"],
              [f"{p}/coordinator/alive"]),
@@ -87,7 +91,9 @@ def access_control(fleet: str, agents: list[str]) -> dict:
         {"subjects": ["operator"],
          "rules": ["observe: subscribe", "observe: receive", "operator: ask the coordinator",
                    "operator: hear the answers", "operator: demonstrate"]},
-        {"subjects": ["recorder"], "rules": ["observe: subscribe", "observe: receive"]},
+        {"subjects": ["recorder"], "rules": ["observe: subscribe", "observe: receive",
+                                             "recorder: keep the task book",
+                                             "recorder: be asked for the task book"]},
     ]
     for a in agents:
         def k(leaf: str, a: str = a) -> str:
