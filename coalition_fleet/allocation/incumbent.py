@@ -19,8 +19,12 @@ CHUNK = 1 << 20  # numbers in one batch of differences (8 MiB): bounds the heuri
 class Evaluator:
     """The objective at integer points, over every strategy of every task."""
 
-    def __init__(self, Q: np.ndarray, Y: list[np.ndarray], strict: bool, ftol: float) -> None:
+    def __init__(self, Q: np.ndarray, Y: list[np.ndarray], strict: bool, ftol: float,
+                 weights: np.ndarray | None = None) -> None:
         self.Q, self.Y, self.strict, self.ftol = Q, Y, strict, ftol
+        # w_m of Σ_m w_m‖ŷ_m − Qᵀx_m‖² (docs/solver.md, "Weights, must and shortfall-first");
+        # None is every weight 1, the paper's program, computed exactly as it always was
+        self.weights = None if weights is None else np.asarray(weights, float)
         # Every task's strategies in one M×P×U block, short ones padded with rows at +inf
         # (never the best, never met), so that a whole allocation is scored in one batch:
         # the solver scores one or two points per node, and a loop over tasks was most of it.
@@ -53,7 +57,8 @@ class Evaluator:
             out.append(err)
         err = np.concatenate(out)
         r = err.argmin(axis=1)
-        return err[np.arange(len(r)), r], r
+        cost = err[np.arange(len(r)), r]
+        return (cost if self.weights is None else cost * self.weights[m]), r
 
     def merit(self, m: int, xs: np.ndarray) -> np.ndarray:
         """What the heuristics descend on: the cost plus a heavy price on unmet requirements.
@@ -62,7 +67,8 @@ class Evaluator:
         (strict mode) is led towards one meeting them instead of being stuck at inf.
         """
         out = [self._merit(D) for D in self._rows(m, xs)]
-        return out[0] if len(out) == 1 else np.concatenate(out)
+        merit = out[0] if len(out) == 1 else np.concatenate(out)
+        return merit if self.weights is None else merit * self.weights[m]
 
     def _merit(self, D: np.ndarray) -> np.ndarray:
         err = np.einsum("kpu,kpu->kp", D, D)
@@ -78,10 +84,13 @@ class Evaluator:
         if self.strict:
             err = np.where((D <= self.ftol).all(axis=2), err, np.inf)
         r = err.argmin(axis=1)
-        return float(err[np.arange(len(r)), r].sum()), r
+        cost = err[np.arange(len(r)), r]
+        return float((cost if self.weights is None else cost * self.weights).sum()), r
 
     def score(self, X: np.ndarray) -> tuple[float, float]:
         """(objective, merit) of one allocation X (M×S), in one batch over the tasks."""
+        if self.weights is not None:
+            return self._weighted_score(X)
         if self._pair is not None:
             d = self._pair - X[0] @ self.Q
             err = float(d @ d)
@@ -100,6 +109,20 @@ class Evaluator:
         value = float(np.where(met, err, np.inf).min(axis=1).sum())
         merit = float((err + SHORTFALL_PRICE * np.einsum("mpu,mpu->mp", short, short))
                       .min(axis=1).sum())
+        return value, merit
+
+    def _weighted_score(self, X: np.ndarray) -> tuple[float, float]:
+        """`score` with task weights: each task's cost and merit times w_m."""
+        D = self._Y - (X @ self.Q)[:, None, :]  # M×P×U
+        err = np.einsum("mpu,mpu->mp", D, D)
+        if not self.strict:
+            value = float((err.min(axis=1) * self.weights).sum())
+            return value, value
+        short = np.maximum(D - self.ftol, 0.0)
+        met = ~(short > 0).any(axis=2)
+        value = float((np.where(met, err, np.inf).min(axis=1) * self.weights).sum())
+        merit = float(((err + SHORTFALL_PRICE * np.einsum("mpu,mpu->mp", short, short))
+                       .min(axis=1) * self.weights).sum())
         return value, merit
 
 

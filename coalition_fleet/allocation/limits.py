@@ -20,6 +20,9 @@ MAX_STRATEGIES = 256  # per task
 MAX_STRATEGIES_TOTAL = 1024  # over all tasks: the hull LP has one block per strategy
 MAX_COUNT = 10_000  # robots of one species
 MAX_VALUE = 1e9  # a trait or a requirement; larger values swamp the solver's tolerances
+# a task's weight (docs/solver.md, "Weights, must and shortfall-first"): a ratio of 10⁶
+# between two tasks keeps every term well above the solver's relative tolerances
+MIN_WEIGHT, MAX_WEIGHT = 1e-3, 1e3
 MAX_DEMONSTRATIONS = 5000  # per learning run: clustering holds n² / 2 distances per task
 
 
@@ -67,3 +70,29 @@ def _values(what: str, a: np.ndarray) -> None:
     if not np.isfinite(a).all() or (a < 0).any() or (a > MAX_VALUE).any():
         raise ValueError(f"{what} must be finite numbers within [0, {MAX_VALUE:g}] "
                          "(docs/limits.md)")
+
+
+def check_weights(weights, M: int) -> np.ndarray | None:
+    """The task weights as an array, or None when absent or all 1 (the paper's program,
+    computed on its own unweighted path); ValueError (one line) unless there is one weight
+    per task, each within [MIN_WEIGHT, MAX_WEIGHT]."""
+    if weights is None:
+        return None
+    w = np.asarray(weights, float)
+    if w.shape != (M,):
+        raise ValueError(f"expected one weight per task ({M}), got shape {w.shape}")
+    if not np.isfinite(w).all() or (w < MIN_WEIGHT).any() or (w > MAX_WEIGHT).any():
+        raise ValueError(f"task weights must be within [{MIN_WEIGHT:g}, {MAX_WEIGHT:g}] "
+                         "(docs/limits.md)")
+    return None if (w == 1.0).all() else w
+
+
+def check_must(must, M: int) -> np.ndarray | None:
+    """The must flags as a bool array, or None when absent or none is set."""
+    if must is None:
+        return None
+    a = np.asarray(must)
+    if a.shape != (M,) or a.dtype != bool:
+        raise ValueError(f"expected one must flag (true/false) per task ({M}), got "
+                         f"{a.dtype} of shape {a.shape}")
+    return a if a.any() else None

@@ -77,13 +77,15 @@ class HullRelaxation:
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
                  ftol: float = 0.0, elastic: bool = False, penalty: float = 1e3,
-                 eps: float | None = None) -> None:
+                 eps: float | None = None, weights: np.ndarray | None = None) -> None:
         self.Q, self.N, self.Y, self.strict = Q, N, candidates, strict
+        # per task the w_m of its objective term (None: all 1, the paper's program)
+        self.weights = weights
         self.elastic = elastic
         self._twin: HullRelaxation | None = None  # the elastic form, built on first need
         self._lp: NodeLP | None = None  # the node LP (node_lp.py), built on first need
         self._decided = self._infeasible = 0  # hard strict form: nodes settled, infeasible
-        self._args = (Q, N, candidates, strict, ftol, True, penalty, eps)
+        self._args = (Q, N, candidates, strict, ftol, True, penalty, eps, weights)
         # Requirement rows are loosened by the feasibility tolerance used at integer points,
         # so the relaxation contains every point the search accepts as feasible.
         Yreq = [np.maximum(Ym - ftol, 0.0) for Ym in candidates]
@@ -127,13 +129,19 @@ class HullRelaxation:
                     row[L.x[s_]] = 1.0
                 lo_c.append(-INF)
                 up_c.append(float(N[s_]))
-        for L, Ym, Yr in zip(layouts, candidates, Yreq):
+        for m, (L, Ym, Yr) in enumerate(zip(layouts, candidates, Yreq)):
             p = Ym.shape[0]
-            if L.w is None:  # single strategy: ‖Qᵀx − ŷ‖²
+            wm = 1.0 if weights is None else float(weights[m])
+            if L.w is None:  # single strategy: w‖Qᵀx − ŷ‖²
                 y = Ym[0]
-                H[np.ix_(L.x, L.x)] += 2 * QQt
-                g[L.x] += -2 * Q @ y
-                const += float(y @ y)
+                if weights is None:
+                    H[np.ix_(L.x, L.x)] += 2 * QQt
+                    g[L.x] += -2 * Q @ y
+                    const += float(y @ y)
+                else:
+                    H[np.ix_(L.x, L.x)] += 2 * wm * QQt
+                    g[L.x] += wm * (-2 * Q @ y)
+                    const += wm * float(y @ y)
                 if strict:  # Qᵀx + s ≥ ŷ
                     L.req_rows = np.arange(len(C_rows), len(C_rows) + U)
                     for u in range(U):
@@ -162,7 +170,7 @@ class HullRelaxation:
                 block[:S, :S] = QQt
                 block[:S, S] = block[S, :S] = -Q @ y
                 block[S, S] = y @ y
-                H[np.ix_(idx, idx)] += 2 * block
+                H[np.ix_(idx, idx)] += 2 * block if weights is None else 2 * wm * block
                 for s_ in range(S):
                     lower[r, s_] = len(C_rows)
                     c_row()[L.w[r, s_]] = 1.0
@@ -234,9 +242,14 @@ class HullRelaxation:
         self.g = np.zeros(self.n)
         self.const = 0.0
         ftol = self._args[4]
-        for L, t in zip(self.layouts, targets):
-            self.g[L.x] = -2 * self.Q @ t[0]
-            self.const += float(t[0] @ t[0])
+        for m, (L, t) in enumerate(zip(self.layouts, targets)):
+            if self.weights is None:
+                self.g[L.x] = -2 * self.Q @ t[0]
+                self.const += float(t[0] @ t[0])
+            else:
+                wm = float(self.weights[m])
+                self.g[L.x] = wm * (-2 * self.Q @ t[0])
+                self.const += wm * float(t[0] @ t[0])
             if L.req_rows is not None:
                 self.l_in[L.req_rows] = np.maximum(t[0] - ftol, 0.0)
             if L.s is not None:
@@ -491,7 +504,8 @@ class TraitRelaxation:
     """
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, candidates: list[np.ndarray], strict: bool,
-                 ftol: float = 0.0, eps: float | None = None) -> None:
+                 ftol: float = 0.0, eps: float | None = None,
+                 weights: np.ndarray | None = None) -> None:
         assert all(Ym.shape[0] == 1 for Ym in candidates), "one strategy per task"
         self.Q, self.N, self.strict, self.ftol = Q, N, strict, ftol
         S, U = Q.shape
@@ -499,8 +513,11 @@ class TraitRelaxation:
         self.S, self.U = S, U
         self.nx, self.ny = M * S, M * U
         n = self.n = self.nx + self.ny
+        # w_m per entry of y (task by task): the objective Σ_m w_m‖y_m − ŷ_m‖² (None: all 1)
+        self._wy = None if weights is None else np.repeat(np.asarray(weights, float), U)
         self.H = np.zeros((n, n))
-        self.H[self.nx:, self.nx:] = 2.0 * np.eye(self.ny)
+        self.H[self.nx:, self.nx:] = 2.0 * np.eye(self.ny) if self._wy is None else \
+            np.diag(2.0 * self._wy)
         self.A = np.zeros((self.ny, n))  # Qᵀx_m − y_m = 0
         for m in range(M):
             self.A[m * U:(m + 1) * U, m * S:(m + 1) * S] = Q.T
@@ -528,8 +545,12 @@ class TraitRelaxation:
         self.Y = [np.atleast_2d(t) for t in targets]
         self._yhat = Yt
         self.g = np.zeros(self.n)
-        self.g[self.nx:] = -2.0 * Yt.ravel()
-        self.const = float((Yt * Yt).sum())
+        if self._wy is None:
+            self.g[self.nx:] = -2.0 * Yt.ravel()
+            self.const = float((Yt * Yt).sum())
+        else:
+            self.g[self.nx:] = -2.0 * self._wy * Yt.ravel()
+            self.const = float((self._wy * (Yt * Yt).ravel()).sum())
         self._retargeted = True
 
     def _box(self, lo: np.ndarray, hi: np.ndarray):
@@ -613,8 +634,12 @@ class TraitRelaxation:
             value -= float(mu @ self.u_in)
         cx, cy = c[: self.nx], c[self.nx:]
         value += float(np.minimum(cx * lb[: self.nx], cx * ub[: self.nx]).sum())
-        ystar = np.clip(-cy / 2.0, lb[self.nx:], ub[self.nx:])
-        value += float((ystar * ystar + cy * ystar).sum())
+        if self._wy is None:
+            ystar = np.clip(-cy / 2.0, lb[self.nx:], ub[self.nx:])
+            value += float((ystar * ystar + cy * ystar).sum())
+        else:  # min over y's box of w‖y‖² + cyᵀy, entry by entry
+            ystar = np.clip(-cy / (2.0 * self._wy), lb[self.nx:], ub[self.nx:])
+            value += float((self._wy * ystar * ystar + cy * ystar).sum())
         return value, xhat
 
     def _certify(self, lb: np.ndarray, ub: np.ndarray) -> bool:

@@ -48,7 +48,7 @@ from coalition_fleet.allocation.incumbent import (
     staffed_by_pairs,
 )
 from coalition_fleet.allocation.lagrangian import CouplingDual
-from coalition_fleet.allocation.limits import check_problem
+from coalition_fleet.allocation.limits import check_must, check_problem, check_weights
 from coalition_fleet.allocation.relaxation import (
     HullRelaxation,
     NodeSolution,
@@ -58,6 +58,7 @@ from coalition_fleet.allocation.relaxation import (
 from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 
 MODES = ("auto", "strict", "relaxed")
+OBJECTIVES = ("mismatch", "shortfall-first")  # the paper's, and lexicographic.py's
 REL_GAP = 1e-9  # a node is pruned when its bound is within this (relative) of the incumbent
 INT_TOL = 1e-6
 # Pair bounds only need to be good enough to prune strategies; when species outnumber traits
@@ -145,6 +146,8 @@ class Allocation:
     qp_solves: int
     solve_time_s: float
     notes: list[str] = field(default_factory=list)
+    # a lexicographic program's levels (lexicographic.py): (name, value, bound), original units
+    levels: list[tuple[str, float, float]] = field(default_factory=list)
 
     @property
     def gap(self) -> float | None:
@@ -239,8 +242,14 @@ class _Tree:
     def __init__(self, Q, N, Y, strict, ftol, work: _Work, stop=None, pair_bounds=None,
                  pair_x=None, enabled=None, incumbent=None, shared=None, strong=True,
                  on_improve=None, root_solution: NodeSolution | None = None,
-                 enumerator: Callable[[], PairEnumerator] | None = None):
+                 enumerator: Callable[[], PairEnumerator] | None = None, weights=None):
         self.Q, self.N, self.Y, self.strict, self.ftol = Q, N, Y, strict, ftol
+        # w_m per task (None: all 1).  Every bound below is of the weighted objective: the
+        # pair bounds come in weighted, the shared-traits bound shares each shortfall in
+        # proportion to 1/w_m, and the relaxations weight each task's term.
+        self.weights = weights
+        # Σ_m 1/w_m: the shared-traits bound's divisor (M when unweighted, exactly)
+        self._share = float(len(Y)) if weights is None else float(np.sum(1.0 / weights))
         # the team's mesh (built on first use), for count nodes settled by enumeration
         self.enumerator = enumerator
         self._enum_misses = 0
@@ -252,7 +261,7 @@ class _Tree:
         self.give_up = self.stop
         self.on_improve = on_improve  # called with (X, value) for every better incumbent
         self.M, self.S = len(Y), Q.shape[0]
-        self.ev = Evaluator(Q, Y, strict, ftol)
+        self.ev = Evaluator(Q, Y, strict, ftol, weights)
         self.pair = pair_bounds or [np.zeros(Ym.shape[0]) for Ym in Y]
         self.pair_x = pair_x or [np.zeros((Ym.shape[0], self.S), np.int64) for Ym in Y]
         self.enabled = enabled or [np.ones(Ym.shape[0], bool) for Ym in Y]
@@ -335,6 +344,8 @@ class _Tree:
         Σ_m ‖y_m − ŷ_m‖² ≥ Σ_u max(Σ_m ŷ_mu − R_u, 0)² / M (the best the tasks can do is to
         share each trait's shortfall equally).  Free tasks count with their smallest
         requirement per trait, which keeps the bound valid for every strategy they may get.
+        Weighted, min Σ_m w_m d_m² subject to Σ_m d_m ≥ δ is δ² / Σ_m (1/w_m): the divisor
+        `_share` (M when every weight is 1).
         """
         if not self._reach_bound:
             return 0.0
@@ -342,7 +353,7 @@ class _Tree:
         for m, r in enumerate(fixed):
             total += self.Y[m][r] if r >= 0 else self.Y[m][self.enabled[m]].min(axis=0)
         short = np.maximum(total - self._reach, 0.0)
-        return float(short @ short) / self.M
+        return float(short @ short) / self._share
 
     def _pattern_bounds(self, fixed) -> tuple[float, float]:
         """(`_sep`, `_shared_traits`) of a pattern, computed once per `run`: every count node
@@ -381,7 +392,7 @@ class _Tree:
             sep = np.maximum(sep, priced)
         if self._reach_bound:
             short = np.maximum(total - self._reach, 0.0)
-            shared = np.einsum("ru,ru->r", short, short) / self.M
+            shared = np.einsum("ru,ru->r", short, short) / self._share
         else:
             shared = np.zeros(len(rs))
         bounds = np.maximum(sep, shared)
@@ -435,13 +446,18 @@ class _Tree:
                     trait_space = self.strict and len(tasks) * self.S >= TRAIT_FROM
                     kind = TraitRelaxation if trait_space else HullRelaxation
                     relax = self._shared[tuple(tasks)] = kind(
-                        self.Q, self.N, Yc, self.strict, self.ftol)
+                        self.Q, self.N, Yc, self.strict, self.ftol, **self._weighted(tasks))
                 relax.retarget(targets)
             else:
-                relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol)
+                relax = HullRelaxation(self.Q, self.N, Yc, self.strict, self.ftol,
+                                       **self._weighted(tasks))
         ones = [np.ones(len(cands[m]), bool) for m in tasks]  # every candidate enabled
         self._relaxations[fixed] = (tasks, cands, relax, targets, ones)
         return tasks, cands, relax, ones
+
+    def _weighted(self, tasks: list[int]) -> dict:
+        """The relaxation's `weights` argument for these tasks (none when unweighted)."""
+        return {} if self.weights is None else {"weights": self.weights[tasks]}
 
     def run(self, stop_at: float = np.inf, max_nodes: float = np.inf,
             force_root: bool = False) -> _TreeResult:
@@ -803,11 +819,18 @@ def _pareto_minimal(P: np.ndarray) -> np.ndarray:
 
 
 def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
-                on_improve=None) -> _TreeResult:
+                on_improve=None, weights=None) -> _TreeResult:
     """Steps 1–3 of the module docstring for one mode, on scaled data.
 
     `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
+    `weights` (None: all 1) weight each task's term.  A pair alone is the same integer
+    program times w_m, so pairs are searched unweighted and their values and bounds enter
+    the joint tree times w_m.  The bounds that price the robots across tasks (the
+    Lagrangian table and the count nodes settled by enumeration) are of the unweighted
+    program, so a weighted search goes without them: its bounds are then the weighted pairs,
+    the weighted shared-traits bound and the weighted QPs (docs/solver.md).
     """
+    w = np.ones(len(Y)) if weights is None else weights
     ftol = FEAS_TOL
     S = Q.shape[0]
     reach = N @ Q  # Q ≥ 0: what the whole team can supply
@@ -861,7 +884,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         res = (trees[key] if key in trees else exact[key] if key in exact
                else pairs[key]).run(**limits)
         refined = key in trees or key in exact
-        lb[key[0]][key[1]] = max(res.bound, lb[key[0]][key[1]]) if refined else res.bound
+        bound = res.bound if weights is None else res.bound * w[key[0]]
+        lb[key[0]][key[1]] = max(bound, lb[key[0]][key[1]]) if refined else bound
         done[key[0]][key[1]] = res.complete
         if res.X is not None:
             pair_x[key[0]][key[1]] = res.X[0]
@@ -896,8 +920,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
         return enum
 
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
-                 on_improve=on_improve,
-                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE else None)
+                 on_improve=on_improve, weights=weights,
+                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE and
+                 weights is None else None)
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
@@ -995,7 +1020,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
             continue
         refined = pair_tree((m, r))
         before = refined.nodes
-        advance((m, r), stop_at=tree.best - tree._tol() - (mins.sum() - mins[m]),
+        advance((m, r), stop_at=(tree.best - tree._tol() - (mins.sum() - mins[m])) / w[m],
                 max_nodes=PAIR_NODES)
         # a pair that expanded nothing (past its own budget, which in auto mode ends at the
         # give-up point) cannot move now: without this the loop spun until the deadline
@@ -1010,7 +1035,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     tol = tree._tol()
     dual = None
     if len(Y) > 1 and len(Y) * S >= LAGRANGE_FROM and tree.best > root_bound + tol \
-            and not work.past(stop):
+            and weights is None and not work.past(stop):
         # large teams: price the robots (lagrangian.py); each multiplier step is a node
         def halt() -> bool:
             if work.past(stop):
@@ -1113,7 +1138,8 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
              time_limit_s: float | None = 10.0, node_limit: int | None = None,
              on_incumbent: Callable[[Incumbent], None] | None = None,
-             cancel: Callable[[], bool] | None = None) -> Allocation:
+             cancel: Callable[[], bool] | None = None, weights=None, must=None,
+             objective: str = "mismatch") -> Allocation:
     """Algorithm 1 with an exact solver: strict program first, requirements dropped if infeasible.
 
     Q: S×U species-trait matrix (≥ 0); N: robots per species; Y: per task its P_m×U strategies.
@@ -1123,12 +1149,27 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     called, on this thread, with every improving allocation as the search finds it; `cancel`
     is polled between nodes, and once it returns True the search stops as at a time limit
     (status "cancelled").
+
+    `weights` (one per task, within limits.MIN_WEIGHT..MAX_WEIGHT; None: all 1) make the
+    objective Σ_m w_m‖ŷ_m − Qᵀx_m‖²; `must` (one bool per task) and `objective`
+    ("mismatch", the paper's, or "shortfall-first") make it lexicographic
+    (`lexicographic.py`; docs/solver.md, "Weights, must and shortfall-first").  With every
+    weight 1, no must task and "mismatch" this is the paper's program exactly.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     if time_limit_s is None and node_limit is None:
         raise ValueError("allocate needs a time limit or a node limit (or both)")
     check_problem(Q, N, Y)  # sizes and ranges, before any work
+    weights = check_weights(weights, len(Y))
+    must = check_must(must, len(Y))
+    if objective != "mismatch" or must is not None:
+        from coalition_fleet.allocation.lexicographic import allocate_lexicographic
+
+        return allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent,
+                                      cancel, weights, must, objective)
     t0 = time.perf_counter()
     seconds = np.inf if time_limit_s is None else float(time_limit_s)
     limit = np.inf if node_limit is None else int(node_limit)
@@ -1144,7 +1185,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
     reporters = {False: None, True: None}
     if on_incumbent is not None:
         def reporter(strict: bool):
-            ev = Evaluator(Q, Y, strict, FEAS_TOL * sigma)
+            ev = Evaluator(Q, Y, strict, FEAS_TOL * sigma, weights)
 
             def report(X: np.ndarray, _value: float) -> None:
                 objective, strategy = ev.total(X)
@@ -1158,7 +1199,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
         # yields to the relaxed program, which then has the rest.
         give_up = (t0 + seconds / 2, limit / 2) if mode == "auto" else None
         res = _solve_mode(Qs, N, Ys, True, work, give_up, last=mode == "strict",
-                          on_improve=reporters[True])
+                          on_improve=reporters[True], weights=weights)
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
         if res.X is None and mode == "auto":
             if res.complete:
@@ -1170,7 +1211,7 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
             relaxed = True
             res = None
     if res is None:
-        res = _solve_mode(Qs, N, Ys, False, work, on_improve=reporters[False])
+        res = _solve_mode(Qs, N, Ys, False, work, on_improve=reporters[False], weights=weights)
         nodes, qps = nodes + res.nodes, qps + res.qp_solves
     elapsed = time.perf_counter() - t0
     stopped = "cancelled" if work.cancelled() else \
@@ -1180,11 +1221,11 @@ def allocate(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "aut
         return Allocation(status, relaxed, None, None, None, res.bound * sigma**2, nodes, qps,
                           elapsed, notes)
     X = res.X.astype(np.int64)
-    ev = Evaluator(Q, Y, not relaxed, FEAS_TOL * sigma)
-    objective, strategy = ev.total(X)
-    bound = min(res.bound * sigma**2, objective)
-    status = "optimal" if res.complete or _gap(objective, bound) <= REL_GAP else stopped
-    return Allocation(status, relaxed, X, strategy, objective, bound, nodes, qps, elapsed, notes)
+    ev = Evaluator(Q, Y, not relaxed, FEAS_TOL * sigma, weights)
+    value, strategy = ev.total(X)
+    bound = min(res.bound * sigma**2, value)
+    status = "optimal" if res.complete or _gap(value, bound) <= REL_GAP else stopped
+    return Allocation(status, relaxed, X, strategy, value, bound, nodes, qps, elapsed, notes)
 
 
 def solve(problem: dict) -> dict:
