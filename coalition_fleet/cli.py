@@ -22,7 +22,8 @@ from rich.table import Table
 
 from coalition_fleet import __version__
 from coalition_fleet.allocation.documents import library_document, load_json
-from coalition_fleet.allocation.solver import MODES, solve
+from coalition_fleet.allocation.priorities import PRIORITIES
+from coalition_fleet.allocation.solver import MODES, OBJECTIVES, solve
 from coalition_fleet.coordinator.config import GROUPINGS, CoordinatorConfig
 from coalition_fleet.paper.experiments import EXPERIMENTS
 
@@ -70,6 +71,9 @@ def _print_result(console: Console, name: str, res: dict, traits: list[str],
     console.print(head + ")")
     for note in res.get("notes", []):
         console.print(f"  note: {note}")
+    for level in res.get("levels", []):
+        console.print(f"  level {level['name']}: {_fmt(level['value'])} "
+                      f"(bound {_fmt(level['bound'])})")
     if not res["tasks"]:
         return
     rows = []
@@ -113,6 +117,8 @@ def _problem_from(path: str, library: dict | None, args) -> dict:
             doc = {**doc, "mode": args.mode}
         if args.time_limit is not None:
             doc = {**doc, "time_limit_s": args.time_limit}
+        if args.objective:
+            doc = {**doc, "objective": args.objective}
     return doc
 
 
@@ -261,11 +267,13 @@ def cmd_coordinator(args) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the log as on Ctrl-C
     try:  # every setting checked once, by the configuration itself
         settings = CoordinatorConfig(
-            grouping=args.grouping, mavlink_lost_after_s=args.mavlink_lost_after,
+            grouping=args.grouping, objective=args.objective,
+            mavlink_lost_after_s=args.mavlink_lost_after,
             planning_budget_s=args.planning_budget, improve_threshold=args.improve_threshold,
             settle_s=args.settle, settle_quiet_s=args.settle_quiet)
     except ValueError as exc:  # in the flags' words: "--planning-budget 0", not the field
-        flags = {"grouping": "--grouping", "mavlink_lost_after_s": "--mavlink-lost-after",
+        flags = {"grouping": "--grouping", "objective": "--objective",
+                 "mavlink_lost_after_s": "--mavlink-lost-after",
                  "planning_budget_s": "--planning-budget",
                  "improve_threshold": "--improve-threshold", "settle_s": "--settle",
                  "settle_quiet_s": "--settle-quiet"}
@@ -542,6 +550,10 @@ def cmd_task(args) -> int:
         loc = {k: getattr(args, k) for k in ("lat", "lon", "alt") if getattr(args, k) is not None}
         if loc:
             doc["location"] = loc
+        if args.priority:
+            doc["priority"] = args.priority
+        if args.weight is not None:
+            doc["weight"] = args.weight
         leaf, payload = "tasks/submit", doc
     elif args.action == "cancel":
         leaf, payload = "tasks/cancel", {"name": args.name}
@@ -666,6 +678,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON result per line")
     s.add_argument("--mode", choices=MODES, help="override the problem's mode")
     s.add_argument("--time-limit", type=POSITIVE, metavar="S", help="override time_limit_s")
+    s.add_argument("--objective", choices=OBJECTIVES,
+                   help="override the problem's objective: mismatch (the paper's) or "
+                        "shortfall-first (docs/solver.md)")
     s.set_defaults(func=cmd_solve)
 
     c = sub.add_parser("learn", help="learn strategies from demonstrations")
@@ -724,6 +739,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="other routers to join; repeatable")
     co.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 configuration")
     co.add_argument("--grouping", choices=GROUPINGS, default=DEFAULTS.grouping)
+    co.add_argument("--objective", choices=OBJECTIVES, default=DEFAULTS.objective,
+                    help="the fleet's objective: mismatch (the paper's, the default) or "
+                         "shortfall-first: first close every shortfall the team can, then "
+                         "waste the least (docs/solver.md)")
     co.add_argument("--species", metavar="FLEET.toml",
                     help="the fleet's species and their reference traits (counts unused): "
                          "robots naming another species, or joining with other traits, are "
@@ -763,6 +782,11 @@ def build_parser() -> argparse.ArgumentParser:
     tk.add_argument("--strategies", metavar="JSON",
                     help="submit: the task's strategies, [[v, ...], ...] in the library's trait "
                          "order (default: the library's task of that name)")
+    tk.add_argument("--priority", choices=PRIORITIES,
+                    help="submit: low, normal (the default), high or must (docs/protocol.md)")
+    tk.add_argument("--weight", type=POSITIVE, metavar="W",
+                    help="submit: the task's weight in the objective, in place of its "
+                         "priority's (0.001 to 1000)")
     tk.add_argument("--lat", type=float)
     tk.add_argument("--lon", type=float)
     tk.add_argument("--alt", type=float)

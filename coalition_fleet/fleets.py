@@ -25,7 +25,8 @@ from pathlib import Path
 from coalition_agent.keys import DEFAULT_FLEET, NAME
 
 from coalition_fleet.allocation.documents import one_line
-from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS
+from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS, MAX_WEIGHT, MIN_WEIGHT
+from coalition_fleet.allocation.priorities import DEFAULT_PRIORITY, PRIORITIES
 from coalition_fleet.protocol import check_name as _check_name
 
 MAX_ROBOTS = 10_000  # robots in one fleet file (a simulated fleet runs a process for each)
@@ -78,6 +79,10 @@ class FleetSpec:
 class TaskSpec:
     name: str
     location: dict[str, float] = field(default_factory=dict)
+    # low, normal, high or must (allocation/priorities.py); `weight`, if given, replaces
+    # the priority's weight in the objective
+    priority: str = "normal"
+    weight: float | None = None
 
 
 def _read(path: str | Path, what: str) -> dict:
@@ -233,8 +238,15 @@ def read_tasks(path: str | Path) -> tuple[TaskSpec, ...]:
                                       "lon and alt"))
         if loc and not {"lat", "lon"} <= set(loc):
             raise ValueError(f"{where}.location needs both lat and lon")
+        priority = t.get("priority", DEFAULT_PRIORITY)
+        if priority not in PRIORITIES:
+            raise ValueError(one_line(f"{where}.priority must be one of "
+                                      f"{', '.join(PRIORITIES)}, got {priority!r}"))
+        weight = t.get("weight")
+        if weight is not None:
+            weight = _within(weight, f"{where}.weight", MIN_WEIGHT, MAX_WEIGHT)
         out.append(TaskSpec(name, {k: _within(v, f"{where}.location.{k}", *LOCATION[k])
-                                   for k, v in loc.items()}))
+                                   for k, v in loc.items()}, priority, weight))
     return tuple(out)
 
 

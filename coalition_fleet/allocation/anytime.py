@@ -18,7 +18,8 @@ from coalition_fleet.allocation.solver import Allocation, Incumbent, allocate
 
 
 class AnytimeSolve:
-    """`allocate(Q, N, Y, mode, time_limit_s)` on a daemon thread.
+    """`allocate(Q, N, Y, mode, time_limit_s, weights=, must=, objective=)` on a daemon
+    thread.
 
     `best` is the latest (best) incumbent, `result` the final `Allocation` once `done`.
     `on_change` is called on the worker thread after each incumbent and when the search
@@ -27,8 +28,10 @@ class AnytimeSolve:
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
                  time_limit_s: float | None = 10.0, node_limit: int | None = None,
-                 on_change: Callable[[], None] | None = None) -> None:
+                 on_change: Callable[[], None] | None = None, weights=None, must=None,
+                 objective: str = "mismatch") -> None:
         self._args = (Q, N, Y, mode, time_limit_s, node_limit)
+        self._program = {"weights": weights, "must": must, "objective": objective}
         self._on_change = on_change
         self._changed = threading.Condition()
         self._cancel = threading.Event()
@@ -72,7 +75,8 @@ class AnytimeSolve:
         Q, N, Y, mode, time_limit_s, node_limit = self._args
         try:
             result = allocate(Q, N, Y, mode, time_limit_s, node_limit,
-                              on_incumbent=self._offer, cancel=self._cancel.is_set)
+                              on_incumbent=self._offer, cancel=self._cancel.is_set,
+                              **self._program)
             error = None
         except Exception as exc:  # reported to the caller, who decides; never lost silently
             result, error = None, exc

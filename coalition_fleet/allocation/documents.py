@@ -20,6 +20,7 @@ import numpy as np
 from referencing import Registry, Resource
 
 from coalition_fleet.allocation.model import Demonstration, StrategyLibrary, TaskStrategies, Team
+from coalition_fleet.allocation.priorities import DEFAULT_PRIORITY, weights_and_must
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"  # the package copy of schemas/
 KINDS = ("problem", "strategies", "demonstrations", "result",  # files
@@ -227,6 +228,17 @@ def parse_problem(doc: Any) -> tuple[Team, StrategyLibrary, str, float]:
     team = _team(doc["species"], traits, "problem", "")
     library = StrategyLibrary(traits, _tasks(doc["tasks"], traits, "problem"))
     return team, library, doc.get("mode", "auto"), float(doc.get("time_limit_s", 10.0))
+
+
+def parse_priorities(doc: Any) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """A problem document's (weights, must flags, objective) for `allocate`: from each task's
+    optional priority and weight (None where they change nothing) and the optional objective.
+    The document is validated first, as by `parse_problem`."""
+    validate(doc, "problem")
+    tasks = doc["tasks"]
+    weights, must = weights_and_must([t.get("priority", DEFAULT_PRIORITY) for t in tasks],
+                                     [t.get("weight") for t in tasks])
+    return weights, must, doc.get("objective", "mismatch")
 
 
 def parse_strategies(doc: Any) -> StrategyLibrary:

@@ -9,6 +9,13 @@ it would add that the task's strategy does not ask for and what it would cover, 
 that does to the mismatch.  The objective counts surplus as it counts shortfall, so a robot
 whose traits a coalition does not need costs more than the little it brings: an operator saw
 "idle: 3 aerial" under a relaxed plan and took it for a bug.
+
+With priorities (allocation/priorities.py): a task that went short while robots that would
+cover its shortfall are on tasks of higher priority, none of them idle, says so
+(`short_because`); and when the must tasks cannot all be met, the summary says so first,
+with what they lack (`must_short`: per must task its shortfall, and the traits the whole
+team has less of than the must tasks ask together).  The alternatives are re-solved as the
+plan was: with its weights, must tasks and objective.
 """
 
 from __future__ import annotations
@@ -24,9 +31,18 @@ MAX_SUMMARY = 20_000  # explanation.schema.json's summary maxLength
 def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation,
             task_names: list[str], trait_names: list[str], species: list[str],
             alternatives_time_s: float = 0.2,
-            max_alternatives: int = 24) -> dict:
-    """A JSON-ready explanation of `alloc` (see module docstring)."""
+            max_alternatives: int = 24, weights=None, must=None,
+            objective: str = "mismatch", priorities: list[str] | None = None) -> dict:
+    """A JSON-ready explanation of `alloc` (see module docstring).  `weights`, `must` and
+    `objective` are the program's (`allocate`'s); `priorities` names each task's priority
+    for the words (default: from `must` and `weights`)."""
     tasks = []
+    M = len(task_names)
+    w = np.ones(M) if weights is None else np.asarray(weights, float)
+    must_a = np.zeros(M, bool) if must is None else np.asarray(must, bool)
+    if priorities is None:
+        priorities = ["must" if must_a[m] else f"weight {w[m]:g}" for m in range(M)]
+    program = {"weights": weights, "must": must, "objective": objective}
     if alloc.X is None:
         return {"summary": "no allocation: " + "; ".join(alloc.notes or [alloc.status]),
                 "tasks": [], "idle": {s: int(n) for s, n in zip(species, N)}}
@@ -51,15 +67,18 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
                 held = [Ym if i != m else Ym[k:k + 1] for i, Ym in enumerate(Y)]
                 # like with like: the program the plan was solved as (strict or relaxed)
                 a = allocate(Q, N, held, "relaxed" if alloc.relaxed else "strict",
-                             alternatives_time_s)
+                             alternatives_time_s, **program)
                 alts.append({"strategy": k,
                              "objective": a.objective,
                              "extra_cost": None if a.objective is None or alloc.objective is None
                              else float(a.objective - alloc.objective),
                              "feasible": a.status != "infeasible",
                              "proved": a.status in ("optimal", "infeasible")})
+        because = _short_because(m, gap, Q, alloc.X, N, w, must_a, task_names, priorities,
+                                 species) if short else []
         tasks.append({"task": name, "strategy": r, "binding": binding, "short": short,
-                      "alternatives": alts})
+                      "alternatives": alts, "priority": priorities[m]}
+                     | ({"short_because": because} if because else {}))
         why = f"{name}: strategy {r}"
         lost = [a for a in alts if a["feasible"] and a["extra_cost"] is not None]
         infeasible = [a["strategy"] for a in alts if a["proved"] and not a["feasible"]]
@@ -74,6 +93,11 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
             why += f"; strategies {infeasible} cannot be staffed"
         if short:
             why += "; short of " + ", ".join(f"{k} by {v:.3g}" for k, v in short.items())
+            if because:
+                why += "; the robots that would cover it are on higher-priority " + \
+                    ", ".join(f"{b['task']} ({b['priority']}: " + ", ".join(
+                        f"{c} {sp}" for sp, c in b["species"].items()) + ")"
+                        for b in because)
         elif binding:
             why += "; binding: " + ", ".join(binding)
         words.append(why)
@@ -84,10 +108,70 @@ def explain(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], alloc: Allocation
     if any(idle.values()):
         words.append("idle: " + "; ".join(r["words"] for r in reasons.values()))
     head = "relaxed (requirements cannot all be met)" if alloc.relaxed else "all requirements met"
+    must_short = _must_short(Q, N, Y, alloc, must_a, task_names, trait_names, tol)
+    if must_short:
+        head = "must tasks cannot all be met: " + "; ".join(
+            [f"{t} short of " + ", ".join(f"{k} by {v:.3g}" for k, v in g.items())
+             for t, g in must_short["tasks"].items()] +
+            ([f"the team has less {', '.join(must_short['team'])} than they ask together"]
+             if must_short["team"] else [])) + ". " + head
+    elif must_a.any():
+        head += f"; must tasks met ({', '.join(task_names[m] for m in np.flatnonzero(must_a))})"
     summary = f"{head}. " + ". ".join(words)
     if len(summary) > MAX_SUMMARY:  # explanation/1 refuses more (its schema): the rest is data
         summary = summary[:MAX_SUMMARY - 1] + "…"
-    return {"summary": summary, "tasks": tasks, "idle": idle, "idle_why": reasons}
+    out = {"summary": summary, "tasks": tasks, "idle": idle, "idle_why": reasons}
+    if must_short:
+        out["must_short"] = must_short
+    if alloc.levels:
+        out["levels"] = [{"name": n, "value": float(v), "bound": float(b)}
+                         for n, v, b in alloc.levels]
+    return out
+
+
+def _higher(k: int, m: int, w: np.ndarray, must: np.ndarray) -> bool:
+    """Task k ranks above task m: must above the rest, then by weight."""
+    return (bool(must[k]), float(w[k])) > (bool(must[m]), float(w[m]))
+
+
+def _short_because(m: int, gap: np.ndarray, Q: np.ndarray, X: np.ndarray, N: np.ndarray,
+                   w: np.ndarray, must: np.ndarray, task_names: list[str],
+                   priorities: list[str], species: list[str]) -> list[dict]:
+    """The higher-priority tasks holding robots that would cover some of task m's shortfall
+    `gap` (per trait), where no robot of their species is idle: per such task, its name,
+    priority and those robots by species."""
+    idle = N - X.sum(axis=0)
+    covers = (Q[:, gap > 0] > 0).any(axis=1) & (idle <= 0)  # species that would help
+    out = []
+    for k in range(len(task_names)):
+        if k == m or not _higher(k, m, w, must):
+            continue
+        held = {species[j]: int(X[k, j]) for j in np.flatnonzero(covers & (X[k] > 0))}
+        if held:
+            out.append({"task": task_names[k], "priority": priorities[k], "species": held})
+    return out
+
+
+def _must_short(Q, N, Y, alloc: Allocation, must: np.ndarray, task_names, trait_names,
+                tol: float) -> dict | None:
+    """When some must task is not met: each such task's shortfall, and the traits of which
+    the whole team has less than the must tasks ask together (each under its strategy)."""
+    if not must.any():
+        return None
+    got = alloc.X @ Q
+    tasks = {}
+    for m in np.flatnonzero(must):
+        req = Y[m][int(alloc.strategy[m])]
+        gap = shortfall(got[m], req, tol)
+        if (gap > 0).any():
+            tasks[task_names[m]] = {trait_names[u]: float(gap[u]) for u in np.flatnonzero(gap)}
+    if not tasks:
+        return None
+    need = sum(Y[m][int(alloc.strategy[m])] for m in np.flatnonzero(must))
+    have = N @ Q
+    team = {trait_names[u]: float(need[u] - have[u]) for u in range(len(have))
+            if need[u] - have[u] > tol}
+    return {"tasks": tasks, "team": team}
 
 
 def idle_reasons(Q: np.ndarray, required: list[np.ndarray], X: np.ndarray,

@@ -279,6 +279,27 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
     return finish("optimal")
 
 
+def lex_key(a) -> tuple[float, ...]:
+    """What ranks two allocations or incumbents of one program: their level values in order
+    (a lexicographic program's), else their objective alone."""
+    levels = getattr(a, "levels", ())
+    values = tuple(v[1] if isinstance(v, tuple) else v for v in levels)
+    return values or (a.objective,)
+
+
+def better(new, old, threshold: float = 0.0) -> bool:
+    """Whether `new` (an Allocation or Incumbent) ranks before `old` by more than
+    `threshold` (relative) at the first level where they differ beyond LEX_GAP."""
+    kn, ko = lex_key(new), lex_key(old)
+    if len(kn) != len(ko):  # one from the strict program (no levels): by objective
+        kn, ko = (new.objective,), (old.objective,)
+    for n, o in zip(kn, ko):
+        if abs(n - o) <= LEX_GAP * max(1.0, abs(o)):
+            continue
+        return o - n > threshold * max(abs(o), 1e-12)
+    return False
+
+
 def _copy_rows(rows: _Rows) -> _Rows:
     out = _Rows()
     out.rows, out.cols, out.vals = list(rows.rows), list(rows.cols), list(rows.vals)
@@ -332,9 +353,9 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
 
     def report(X: np.ndarray, strategy: np.ndarray) -> None:
         if on_incumbent is not None:
-            value = level_value(levels[-1], X, strategy, Q, Y, w)
-            on_incumbent(Incumbent(X.astype(np.int64), strategy, value, True,
-                                   nodes, time.perf_counter() - t0))
+            values = tuple(level_value(lv, X, strategy, Q, Y, w) for lv in levels)
+            on_incumbent(Incumbent(X.astype(np.int64), strategy, values[-1], True,
+                                   nodes, time.perf_counter() - t0, values))
 
     res = solve_levels(Qs, N, Ys, w, levels, t0 + seconds, limit - nodes, cancel, report)
     nodes += res.nodes

@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from coalition_fleet.allocation.lexicographic import lex_key
 from coalition_fleet.allocation.solver import REL_GAP, Allocation, allocate
 
 PROVED = ("optimal", "infeasible")
@@ -39,9 +40,10 @@ def _permutation(n: int, seed: int) -> np.ndarray:
     return p if n < 2 or (p != np.arange(n)).any() else np.roll(p, 1)
 
 
-def _second(Q, N, Y, mode, time_limit_s, node_limit, proved, conn) -> None:
+def _second(Q, N, Y, mode, time_limit_s, node_limit, proved, conn, program=None) -> None:
     """The second process: search, say at once when proved, send the allocation back."""
-    a = allocate(Q, N, Y, mode, time_limit_s, node_limit, cancel=proved.is_set)
+    a = allocate(Q, N, Y, mode, time_limit_s, node_limit, cancel=proved.is_set,
+                 **(program or {}))
     if a.status in PROVED:
         proved.set()
     conn.send(a)
@@ -61,9 +63,11 @@ def _back(a: Allocation, tasks: np.ndarray, species: np.ndarray) -> Allocation:
 
 def allocate_raced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str = "auto",
                    time_limit_s: float | None = 10.0, node_limit: int | None = None,
-                   seed: int = 1) -> Allocation:
-    """`allocate(Q, N, Y, mode, time_limit_s, node_limit)` raced on two cores (see module
-    docstring).  `seed` picks the second process's order of tasks and species.
+                   seed: int = 1, weights=None, must=None,
+                   objective: str = "mismatch") -> Allocation:
+    """`allocate(Q, N, Y, mode, time_limit_s, node_limit, weights=, must=, objective=)`
+    raced on two cores (see module docstring).  `seed` picks the second process's order of
+    tasks and species; the weights and must flags follow their tasks.
 
     The second process comes from multiprocessing's fork server, so a script that calls this
     needs the usual `if __name__ == "__main__":` guard.
@@ -72,15 +76,19 @@ def allocate_raced(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], mode: str 
     Y = [np.atleast_2d(np.asarray(Ym, float)) for Ym in Y]
     t0 = time.perf_counter()
     tasks, species = _permutation(len(Y), seed), _permutation(len(N), seed + 1)
+    program = {"weights": weights, "must": must, "objective": objective}
+    theirs_program = {"weights": None if weights is None else np.asarray(weights, float)[tasks],
+                      "must": None if must is None else np.asarray(must, bool)[tasks],
+                      "objective": objective}
     ctx = _context()
     proved = ctx.Event()
     receive, send = ctx.Pipe(duplex=False)
     other = ctx.Process(target=_second, daemon=True,
                         args=(Q[species], N[species], [Y[m] for m in tasks], mode,
-                              time_limit_s, node_limit, proved, send))
+                              time_limit_s, node_limit, proved, send, theirs_program))
     other.start()
     send.close()
-    mine = allocate(Q, N, Y, mode, time_limit_s, node_limit, cancel=proved.is_set)
+    mine = allocate(Q, N, Y, mode, time_limit_s, node_limit, cancel=proved.is_set, **program)
     if mine.status in PROVED:
         proved.set()  # the second process stops at its next node
     theirs = None
@@ -112,6 +120,8 @@ def _better(a: Allocation, b: Allocation | None) -> Allocation:
         return a
     if a.relaxed != b.relaxed:  # one met every requirement: it wins, as Algorithm 1 says
         return b if a.relaxed else a
+    if a.levels or b.levels:  # lexicographic: level by level; each keeps its own bound
+        return a if lex_key(a) <= lex_key(b) else b
     best = a if a.objective <= b.objective else b
     best.bound = min(best.objective, max(a.bound, b.bound))
     if best.gap is not None and best.gap <= REL_GAP:

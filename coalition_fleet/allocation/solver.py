@@ -177,6 +177,8 @@ class Incumbent:
     relaxed: bool
     nodes: int  # branch-and-bound nodes expanded so far (all trees)
     elapsed_s: float
+    # a lexicographic program's level values here (lexicographic.py), in order; () otherwise
+    levels: tuple[float, ...] = ()
 
 
 class _Work:
@@ -1233,17 +1235,23 @@ def solve(problem: dict) -> dict:
 
     Raises ValueError with a one-line message for any invalid input.
     """
-    from coalition_fleet.allocation.documents import parse_problem
+    from coalition_fleet.allocation.documents import parse_priorities, parse_problem
 
     team, library, mode, time_limit_s = parse_problem(problem)
+    weights, must, objective = parse_priorities(problem)
     if mode not in MODES:
         raise ValueError(f"problem: mode must be one of {', '.join(MODES)}")
-    alloc = allocate(team.Q, team.N, library.requirements(), mode, time_limit_s)
-    return result_document(team, library, alloc, mode)
+    alloc = allocate(team.Q, team.N, library.requirements(), mode, time_limit_s,
+                     weights=weights, must=must, objective=objective)
+    return result_document(team, library, alloc, mode, weights)
 
 
-def result_document(team, library, alloc: Allocation, mode: str) -> dict:
-    """The allocation in words of the problem: per task its strategy, robots and traits."""
+def result_document(team, library, alloc: Allocation, mode: str,
+                    weights: np.ndarray | None = None) -> dict:
+    """The allocation in words of the problem: per task its strategy, robots and traits.
+
+    `objective` is the (weighted) mismatch; a lexicographic program's levels follow in
+    `levels`, and each task of a weighted problem says its `weight`."""
     tasks = []
     if alloc.X is not None:
         Y = alloc.X @ team.Q
@@ -1260,6 +1268,8 @@ def result_document(team, library, alloc: Allocation, mode: str) -> dict:
                 "mismatch": float(np.sum((req - Y[m]) ** 2)),
                 "met": met(Y[m], req, FEAS_TOL * scale),
             })
+            if weights is not None:
+                tasks[-1]["weight"] = float(weights[m])
         used = alloc.X.sum(axis=0)
     else:
         used = np.zeros(len(team.species), np.int64)
@@ -1278,4 +1288,5 @@ def result_document(team, library, alloc: Allocation, mode: str) -> dict:
             "solve_time_s": alloc.solve_time_s,
         },
         "notes": alloc.notes,
-    }
+    } | ({"levels": [{"name": n, "value": float(v), "bound": float(b)}
+                     for n, v, b in alloc.levels]} if alloc.levels else {})

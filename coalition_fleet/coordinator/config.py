@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 GROUPINGS = ("species", "traits")
+OBJECTIVES = ("mismatch", "shortfall-first")  # allocation.solver.OBJECTIVES (the core's copy)
 
 
 @dataclass(frozen=True)
@@ -18,6 +19,9 @@ class CoordinatorConfig:
     default is what it is)."""
 
     grouping: str = "species"  # agents grouped by advertised species, or by trait vector
+    # the fleet's objective: the paper's mismatch, or shortfall-first (docs/solver.md,
+    # "Weights, must and shortfall-first")
+    objective: str = "mismatch"
     debounce_s: float = 0.05  # plans at most this often, so a burst costs one or two solves
     time_limit_s: float = 2.0  # a plan's search stops here (the anytime plan goes out sooner)
     planning_budget_s: float = 0.25  # a plan goes out within this, the best found so far
@@ -35,6 +39,8 @@ class CoordinatorConfig:
     def __post_init__(self) -> None:
         if self.grouping not in GROUPINGS:
             raise ValueError(f"grouping must be one of {', '.join(GROUPINGS)}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}")
         checks = {
             "debounce_s": 0.0 <= self.debounce_s <= 10.0,
             "time_limit_s": 0.0 < self.time_limit_s <= 3600.0,

@@ -44,7 +44,7 @@ class CoordinatorCore:
                                               species),
                                 library, checked_tasks(tasks, library),
                                 refusal_retry_s=self.config.refusal_retry_s)
-        self.fleet.book = TaskBook.of(t.name for t in self.fleet.tasks)
+        self.fleet.book = TaskBook.of(self.fleet.tasks)
         self.planner = Planner(self.config)
         self.election = election or Election()
 

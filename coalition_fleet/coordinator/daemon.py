@@ -376,7 +376,8 @@ class Coordinator:
                 self._explainer.submit(number, make)
             case cmd.Solve(ticket, ctx, limit):
                 job = AnytimeSolve(ctx.team.Q, ctx.team.N, ctx.Y, "auto", limit,
-                                   on_change=lambda: self._inbox.put(("search", ticket)))
+                                   on_change=lambda: self._inbox.put(("search", ticket)),
+                                   **ctx.program())
                 self._searches[ticket] = job
                 job.start()
             case cmd.Cancel(ticket):

@@ -177,7 +177,8 @@ class Planner:
             before = {a: t for a, t in m.holds.items() if t is not None}
         resend, self.resend = self.resend | fleet.restarted, set()
         fleet.restarted = set()
-        ctx = planning.context(m.planned(), fleet.active_tasks(), fleet.library, before)
+        ctx = planning.context(m.planned(), fleet.active_tasks(), fleet.library, before,
+                               self.config.objective)
         reason = "; ".join(why)
         if ctx.team is None or not ctx.tasks:
             after, msg = planning.empty(self.record.number + 1, reason, ctx)
@@ -283,8 +284,11 @@ class Planner:
             return lambda: {"summary": "no agents" if not ctx.agents else "no tasks"}
         alternatives = 24 if self.config.explain_alternatives else 0
         names, traits = [t.name for t in ctx.tasks], list(fleet.traits)
+        priorities = [t.priority if t.weight is None else f"{t.priority}, weight {t.weight:g}"
+                      for t in ctx.tasks]
         return lambda: explain(team.Q, team.N, ctx.Y, a, names, traits, list(team.species),
-                               max_alternatives=alternatives)
+                               max_alternatives=alternatives, priorities=priorities,
+                               **ctx.program())
 
     def explained(self, number: int, explanation: dict) -> list[Command]:
         """An explanation is ready: into the plan record, and on the bus."""

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from coalition_fleet.allocation.lexicographic import better
 from coalition_fleet.allocation.model import StrategyLibrary, Team
+from coalition_fleet.allocation.priorities import weights_and_must
 from coalition_fleet.allocation.requirements import met, shortfall, tolerance
 from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent
 from coalition_fleet.coordinator.assign import assign_agents
@@ -46,18 +48,31 @@ class Context:
     agents: list[str]
     before: dict[str, str]  # assignments to keep where the allocation allows
     traits: tuple[str, ...]
+    # the program (allocate's weights, must and objective), from the tasks' priorities and
+    # the fleet's objective: None where they change nothing (the paper's program)
+    weights: np.ndarray | None = None
+    must: np.ndarray | None = None
+    objective: str = "mismatch"
+
+    def program(self) -> dict:
+        """`allocate`'s weights, must and objective for this context."""
+        return {"weights": self.weights, "must": self.must, "objective": self.objective}
 
 
 def context(team: Registry, tasks: Sequence[TaskSpec], library: StrategyLibrary,
-            before: dict[str, str]) -> Context:
-    """The problem a plan solves: `team` is the registry of the agents to plan for."""
+            before: dict[str, str], objective: str = "mismatch") -> Context:
+    """The problem a plan solves: `team` is the registry of the agents to plan for; each
+    task's priority (and weight) sets its weight and must flag (allocation/priorities.py)."""
     lib = {t.name: t for t in library.tasks}
     Y = [lib[t.name].requirements for t in tasks]
+    weights, must = weights_and_must([t.priority for t in tasks], [t.weight for t in tasks])
+    program = {"weights": weights, "must": must, "objective": objective}
     if not team.agents:
-        return Context(None, {}, list(tasks), Y, [], dict(before), tuple(library.traits))
+        return Context(None, {}, list(tasks), Y, [], dict(before), tuple(library.traits),
+                       **program)
     q, members = team.team()
     return Context(q, members, list(tasks), Y, list(team.agents), dict(before),
-                   tuple(library.traits))
+                   tuple(library.traits), **program)
 
 
 def without(ctx: Context, gone: set[str], X: np.ndarray | None) -> Context | None:
@@ -166,12 +181,18 @@ def settle(shown: Incumbent, final: Allocation,
     over the published one; otherwise the published allocation is kept, `optimal` if the
     proof covers it and `kept` if a better one exists by less than the threshold.
     """
-    gain = shown.objective - final.objective if final.X is not None else 0.0
-    if gain > threshold * max(abs(shown.objective), 1e-12):
-        return final, final.status, True
+    if final.X is not None and (final.levels or shown.levels):  # lexicographic.py's
+        if better(final, shown, threshold):
+            return final, final.status, True
+    else:
+        gain = shown.objective - final.objective if final.X is not None else 0.0
+        if gain > threshold * max(abs(shown.objective), 1e-12):
+            return final, final.status, True
     kept = Allocation(final.status, shown.relaxed, shown.X, shown.strategy, shown.objective,
                       min(final.bound, shown.objective), final.nodes, final.qp_solves,
                       final.solve_time_s, list(final.notes))
+    if len(shown.levels) == len(final.levels):
+        kept.levels = [(n, v, min(b, v)) for (n, _, b), v in zip(final.levels, shown.levels)]
     kept.status = "optimal" if kept.gap is not None and kept.gap <= REL_GAP else \
         "kept" if final.status == "optimal" else final.status
     return kept, kept.status, False

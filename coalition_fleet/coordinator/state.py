@@ -315,7 +315,7 @@ class FleetState:
     # ------------------------------------------------------------------ the task book
     def set_tasks(self, tasks: tuple[TaskSpec, ...], wall: float) -> None:
         """The tasks file changed: its tasks are the new initial set; requested tasks stay."""
-        old = [t.name for t in self.tasks]
+        old = [(t.name, t.priority, t.weight) for t in self.tasks]
         files = checked_tasks(tasks, self.library)
         names = {t.name for t in files}
         requested = tuple(t for t in self.tasks if t.name not in names and
@@ -323,9 +323,9 @@ class FleetState:
         self.tasks = files + requested
         keep = names | {t.name for t in requested}
         self.finished = {k: v for k, v in self.finished.items() if k in keep}
-        for ended in self.book.replace_file_tasks([t.name for t in files], wall):
+        for ended in self.book.replace_file_tasks(files, wall):
             self.outbox.append(TaskState(ended.message()))
-        if old != [t.name for t in self.tasks]:
+        if old != [(t.name, t.priority, t.weight) for t in self.tasks]:
             self.mark(f"task set changed: {', '.join(t.name for t in self.tasks)}", wall)
 
     # ------------------------------------------------------------------ the task service
@@ -348,7 +348,7 @@ class FleetState:
                 tuple(t for t in self.library.tasks if t.name != req.name) + (own,),
                 self.library.info)
         self.tasks = tuple(t for t in self.tasks if t.name != req.name) + \
-            (TaskSpec(req.name, dict(req.location)),)
+            (TaskSpec(req.name, dict(req.location), req.priority, req.weight),)
         self.finished.pop(req.name, None)
         self.mark(f"task {req.name} submitted ({req.priority})", wall)
         self.outbox.append(TaskState(task.message()))

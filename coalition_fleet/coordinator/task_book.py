@@ -20,14 +20,22 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 from coalition_fleet.allocation.documents import one_line
-from coalition_fleet.allocation.limits import MAX_STRATEGIES, MAX_TASKS, MAX_VALUE
+from coalition_fleet.allocation.limits import (
+    MAX_STRATEGIES,
+    MAX_TASKS,
+    MAX_VALUE,
+    MAX_WEIGHT,
+    MIN_WEIGHT,
+)
+from coalition_fleet.allocation.priorities import PRIORITIES
 from coalition_fleet.protocol import check_name
 
 MAX_REQUEST_BYTES = 64 * 1024  # a submit or cancel query's payload, refused unread beyond
 MAX_REQUEST_ID = 64  # characters of a request id
 MAX_REQUESTS_KEPT = 10_000  # request ids remembered for idempotency (oldest forgotten)
 MAX_ENDED_KEPT = 1_000  # ended tasks kept in the book (oldest forgotten)
-PRIORITIES = ("normal",)  # the only one so far: weights and "must" need the solver
+# PRIORITIES: low, normal, high, must (allocation/priorities.py: weights 0.25, 1, 4, and
+# must tasks met first); a request may also give its own `weight`
 STATES = ("queued", "active", "completed", "failed", "cancelled")
 ENDED = ("completed", "failed", "cancelled")
 LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
@@ -43,6 +51,7 @@ class TaskRequest:
     location: Mapping[str, float]
     priority: str = "normal"
     deadline: float | None = None  # wall-clock seconds (Unix time), informational
+    weight: float | None = None  # replaces the priority's weight in the objective
 
 
 @dataclass(frozen=True)
@@ -60,11 +69,13 @@ class Task:
     ended: float | None = None
     coalition: tuple[str, ...] = ()
     deadline: float | None = None
+    weight: float | None = None  # an explicit weight, in place of the priority's
 
     def message(self) -> dict:
         """The `task_state/1` message (schemas/task-state.schema.json)."""
         return {"schema": "task_state/1", "task": self.name, "state": self.state,
                 "why": self.why[:2000], "source": self.source, "priority": self.priority,
+                "weight": self.weight,
                 "request_id": self.request_id, "submitted": self.submitted,
                 "started": self.started, "ended": self.ended,
                 "coalition": list(self.coalition), "deadline": self.deadline}
@@ -83,7 +94,7 @@ def parse_request(doc, traits: tuple[str, ...]) -> TaskRequest:
     if not isinstance(doc, Mapping):
         raise ValueError("a task request is a JSON object")
     unknown = set(doc) - {"schema", "request_id", "name", "strategies", "location",
-                          "priority", "deadline"}
+                          "priority", "weight", "deadline"}
     if unknown:
         raise ValueError(f"a task request has no fields {sorted(unknown)[:5]}")
     if doc.get("schema", "task_request/1") != "task_request/1":
@@ -116,10 +127,13 @@ def parse_request(doc, traits: tuple[str, ...]) -> TaskRequest:
     priority = doc.get("priority", "normal")
     if priority not in PRIORITIES:
         raise ValueError(f"priority must be one of {', '.join(PRIORITIES)}")
+    weight = doc.get("weight")
+    if weight is not None:
+        weight = _number(weight, "weight", MIN_WEIGHT, MAX_WEIGHT)
     deadline = doc.get("deadline")
     if deadline is not None:
         deadline = _number(deadline, "deadline", 0.0, 1e11)
-    return TaskRequest(rid, name, strategies, location, priority, deadline)
+    return TaskRequest(rid, name, strategies, location, priority, deadline, weight)
 
 
 @dataclass
@@ -131,9 +145,11 @@ class TaskBook:
     requests: OrderedDict[str, str] = field(default_factory=OrderedDict)  # id → task name
 
     @classmethod
-    def of(cls, names) -> TaskBook:
-        """The initial set (TASKS.toml): queued until a plan gives them a coalition."""
-        return cls({n: Task(n, "file") for n in names})
+    def of(cls, specs) -> TaskBook:
+        """The initial set (TASKS.toml's TaskSpecs, or names): queued until a plan gives them
+        a coalition."""
+        return cls({n: Task(n, "file", priority=p, weight=w)
+                    for n, p, w in map(_spec, specs)})
 
     def live(self) -> list[str]:
         return list(self.tasks)
@@ -158,7 +174,7 @@ class TaskBook:
             raise ValueError(one_line(f"task {req.name!r} is not in the strategy library: "
                                       "give its strategies"))
         task = Task(req.name, "request", priority=req.priority, request_id=req.request_id,
-                    submitted=wall, deadline=req.deadline, why="submitted")
+                    submitted=wall, deadline=req.deadline, why="submitted", weight=req.weight)
         self.ended.pop(req.name, None)
         self.tasks[req.name] = task
         self.requests[req.request_id] = req.name
@@ -194,16 +210,30 @@ class TaskBook:
             changed.append(task)
         return changed
 
-    def replace_file_tasks(self, names, wall: float) -> list[Task]:
-        """TASKS.toml changed: its tasks are the new initial set (requested tasks stay).
-        Returns the file's tasks that ended (cancelled: no longer in the file)."""
+    def replace_file_tasks(self, specs, wall: float) -> list[Task]:
+        """TASKS.toml changed: its tasks (TaskSpecs, or names) are the new initial set
+        (requested tasks stay; a file task's priority follows the file).  Returns the file's
+        tasks that ended (cancelled: no longer in the file)."""
+        specs = [_spec(s) for s in specs]
+        names = {n for n, _, _ in specs}
         out = []
         for name in [n for n, t in self.tasks.items() if t.source == "file" and n not in names]:
             ended = self.end(name, "cancelled", "removed from the tasks file", wall)
             if ended is not None:
                 out.append(ended)
-        for name in names:
-            if name not in self.tasks:
+        for name, priority, weight in specs:
+            task = self.tasks.get(name)
+            if task is None:
                 self.ended.pop(name, None)
-                self.tasks[name] = Task(name, "file", submitted=wall)
+                self.tasks[name] = Task(name, "file", submitted=wall, priority=priority,
+                                        weight=weight)
+            elif task.source == "file":
+                self.tasks[name] = replace(task, priority=priority, weight=weight)
         return out
+
+
+def _spec(s) -> tuple[str, str, float | None]:
+    """(name, priority, weight) of a TaskSpec, or of a bare name (normal, no weight)."""
+    if isinstance(s, str):
+        return s, "normal", None
+    return s.name, s.priority, s.weight
