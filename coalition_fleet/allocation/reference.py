@@ -37,9 +37,11 @@ def _big_m(Q: np.ndarray, N: np.ndarray, y: np.ndarray) -> float:
 
 
 def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "hull",
-               node_limit: int | None = None) -> PeerResult:
+               node_limit: int | None = None, weights=None) -> PeerResult:
     """SCIP on the same program; `node_limit` (SCIP's limits/totalnodes) bounds it by work,
-    so a test's verdict does not depend on the machine's load."""
+    so a test's verdict does not depend on the machine's load.  `weights` (one per task)
+    weight each task's term."""
+    wt = np.ones(len(Y)) if weights is None else np.asarray(weights, float)
     import pyscipopt
 
     S, U = Q.shape
@@ -70,10 +72,10 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
                         model.addCons(expr >= float(Ym[r, u]) * z[r])
                     e = model.addVar(lb=None)
                     model.addCons(e == expr - float(Ym[r, u]) * z[r])
-                    obj_terms.append(e)
+                    obj_terms.append((float(wt[m]), e))
         else:
             t = model.addVar(lb=0.0)
-            obj_terms.append(("t", t))
+            obj_terms.append(("t", float(wt[m]), t))
             for r in range(P):
                 B = _big_m(Q, N, Ym[r])
                 d = [pyscipopt.quicksum(float(Q[s, u]) * x[m][s] for s in range(S))
@@ -85,9 +87,10 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
     for s in range(S):
         model.addCons(pyscipopt.quicksum(x[m][s] for m in range(M)) <= int(N[s]))
     tot = model.addVar(lb=0.0)
-    quad = [v for v in obj_terms if not isinstance(v, tuple)]
-    lin = [v[1] for v in obj_terms if isinstance(v, tuple)]
-    model.addCons(tot >= pyscipopt.quicksum(e * e for e in quad) + pyscipopt.quicksum(lin))
+    quad = [v for v in obj_terms if len(v) == 2]
+    lin = [v[1:] for v in obj_terms if len(v) == 3]
+    model.addCons(tot >= pyscipopt.quicksum(c * e * e for c, e in quad)
+                  + pyscipopt.quicksum(c * t for c, t in lin))
     model.setObjective(tot, "minimize")
     t0 = time.perf_counter()
     model.optimize()
@@ -101,6 +104,109 @@ def solve_scip(Q, N, Y, strict: bool, time_limit_s: float = 60.0, form: str = "h
     X = np.array([[round(model.getVal(x[m][s])) for s in range(S)] for m in range(M)])
     status = "optimal" if st == "optimal" else "time_limit"
     return PeerResult(status, float(model.getObjVal()), X, seconds, float(model.getDualbound()))
+
+
+def solve_scip_lexicographic(Q, N, Y, weights=None, must=None, objective="mismatch",
+                             mode: str = "auto", time_limit_s: float = 60.0,
+                             rel: float = 1e-7) -> tuple[str, list[float], np.ndarray | None]:
+    """SCIP on lexicographic.py's program, level by level, each level a convex MIQP in the
+    one-hot form (d = Σ_r z^r ŷ^(r) − Qᵀx, exact for binary z) with the levels before it as
+    constraints: (status, per level its optimum, X).  In auto mode the strict program comes
+    first; a shortfall level whose tasks can all be met (within the shared tolerance)
+    becomes those rows, as there.  Independent of lexicographic.py (SCIP's own search)."""
+    import pyscipopt
+
+    from coalition_fleet.allocation.requirements import tolerance
+
+    Q, N = np.asarray(Q, float), np.asarray(N, np.int64)
+    Y = [np.atleast_2d(np.asarray(y, float)) for y in Y]
+    S, U = Q.shape
+    M = len(Y)
+    wt = np.ones(M) if weights is None else np.asarray(weights, float)
+    tol = tolerance(Q, Y)
+    levels = []
+    if must is not None and np.any(must):
+        levels.append(("shortfall", np.asarray(must, bool)))
+    if objective == "shortfall-first":
+        levels.append(("shortfall", np.ones(M, bool)))
+    levels.append(("mismatch", np.ones(M, bool)))
+    fixed: list[tuple] = []  # ("met", tasks) or (kind, tasks, value)
+
+    def model_with(goal):
+        """A SCIP model with the constraints so far, minimising `goal` (None: feasibility)."""
+        model = pyscipopt.Model()
+        model.hideOutput()
+        model.setParam("limits/time", float(time_limit_s))
+        model.setParam("limits/gap", 1e-10)
+        model.setParam("limits/absgap", 1e-12)
+        x = [[model.addVar(vtype="I", lb=0, ub=int(N[s])) for s in range(S)] for m in range(M)]
+        d = []
+        for m, Ym in enumerate(Y):
+            z = [model.addVar(vtype="B") for _ in range(Ym.shape[0])]
+            model.addCons(pyscipopt.quicksum(z) == 1)
+            d.append([pyscipopt.quicksum(float(Ym[r, u]) * z[r] for r in range(len(z)))
+                      - pyscipopt.quicksum(float(Q[s, u]) * x[m][s] for s in range(S))
+                      for u in range(U)])
+        for s in range(S):
+            model.addCons(pyscipopt.quicksum(x[m][s] for m in range(M)) <= int(N[s]))
+
+        def value(kind, tasks):
+            terms = []
+            for m in np.flatnonzero(tasks):
+                for u in range(U):
+                    if kind == "shortfall":
+                        v = model.addVar(lb=0.0)
+                        model.addCons(v >= d[m][u])
+                    else:
+                        v = model.addVar(lb=None)
+                        model.addCons(v == d[m][u])
+                    terms.append((float(wt[m]), v))
+            t = model.addVar(lb=0.0)
+            model.addCons(t >= pyscipopt.quicksum(c * v * v for c, v in terms))
+            return t
+
+        for f in fixed:
+            if f[0] == "met":
+                for m in np.flatnonzero(f[1]):
+                    for u in range(U):
+                        model.addCons(d[m][u] <= tol)
+            else:
+                model.addCons(value(f[0], f[1]) <= f[2] * (1 + rel) + rel * 1e-3)
+        if goal is not None:
+            model.setObjective(value(*goal), "minimize")
+        model.optimize()
+        st = model.getStatus()
+        if st == "infeasible" or model.getNSols() == 0:
+            return st, None, None
+        X = np.array([[round(model.getVal(x[m][s])) for s in range(S)] for m in range(M)])
+        return st, (model.getObjVal() if goal is not None else 0.0), X
+
+    if mode == "auto":
+        fixed.append(("met", np.ones(M, bool)))
+        st, v, X = model_with(("mismatch", np.ones(M, bool)))
+        if X is not None:
+            return ("optimal" if st == "optimal" else st,
+                    [0.0 if k == "shortfall" else float(v) for k, _ in levels], X)
+        fixed.clear()
+    out, X, status = [], None, "optimal"
+    for kind, tasks in levels:
+        if kind == "shortfall":
+            fixed.append(("met", tasks))
+            st, _, Xm = model_with(None)
+            if Xm is not None:
+                out.append(0.0)
+                X = Xm
+                continue
+            fixed.pop()
+        st, v, Xm = model_with((kind, tasks))
+        if Xm is None:
+            return st, out, X
+        if st != "optimal":
+            status = st
+        out.append(float(v))
+        X = Xm
+        fixed.append((kind, tasks, float(v)))
+    return status, out, X
 
 
 def solve_gurobi(Q, N, Y, strict: bool, time_limit_s: float = 60.0,
