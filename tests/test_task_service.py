@@ -163,3 +163,100 @@ def test_an_operator_submits_and_cancels_over_the_bus():
         finally:
             for a in agents:
                 a.close()
+
+
+def test_a_request_carries_a_priority_and_a_weight():
+    req = parse_request({**NEW, "priority": "must", "weight": 2.5}, tuple(LIBRARY.traits))
+    assert req.priority == "must" and req.weight == 2.5
+    for bad in ({"priority": "urgent"}, {"weight": 0}, {"weight": True}, {"weight": 1e4}):
+        try:
+            parse_request({**NEW, **bad}, tuple(LIBRARY.traits))
+        except ValueError as exc:
+            assert "\n" not in str(exc)
+        else:
+            raise AssertionError(f"accepted {bad}")
+
+
+def test_tasks_toml_gives_priorities_and_the_task_state_says_them(tmp_path):
+    from coalition_fleet.fleets import read_tasks
+
+    path = tmp_path / "TASKS.toml"
+    path.write_text('[[task]]\nname = "move_debris"\npriority = "must"\n'
+                    '[[task]]\nname = "search_urban"\nweight = 0.5\n')
+    tasks = read_tasks(path)
+    assert [(t.priority, t.weight) for t in tasks] == [("must", None), ("normal", 0.5)]
+    d = Driver(tasks=tasks)
+    book = d.core.fleet.book.tasks
+    assert book["move_debris"].message()["priority"] == "must"
+    assert book["search_urban"].message()["weight"] == 0.5
+    for bad in ('priority = "vip"', "weight = -1", 'weight = "x"'):
+        path.write_text(f'[[task]]\nname = "move_debris"\n{bad}\n')
+        try:
+            read_tasks(path)
+        except ValueError as exc:
+            assert "\n" not in str(exc) and "task[0]" in str(exc)
+        else:
+            raise AssertionError(f"accepted {bad}")
+
+
+def test_a_must_task_takes_the_robots_a_normal_task_had_over_the_bus():
+    """Three aerial units and move_debris (normal), which wants five: it holds all three.
+    `survey` asks for two; submitted as normal it stays queued (the paper's objective keeps
+    move_debris's three: 440 + 420 in mismatch, against 1620 shared), submitted as must it
+    is met, with two of move_debris's units, and the explanation says why move_debris went
+    short."""
+    from coalition_agent import FleetAgent, client_config
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys("robotarium")
+    units = [f"aerial-{i}" for i in (1, 2, 3)]
+    with Coordinator("robotarium", [TASKS[0]], LIBRARY, router_config([ep]), debounce_s=0.02,
+                     settle_s=0.5, settle_quiet_s=0.2) as c:
+        assert TASKS[0].name == "move_debris"
+        agents = [FleetAgent("robotarium", aid, "aerial", AERIAL.traits, connect=[ep],
+                             advertise_every_s=0).start() for aid in units]
+        try:
+            assert wait(lambda: sorted(c.plan.assignments) == units and
+                        set(c.plan.assignments.values()) == {"move_debris"}, 30)
+            seen: list[dict] = []
+            with zenoh.open(client_config([ep])) as s:
+                sub = s.declare_subscriber(keys.task_state("*"), lambda smp: seen.append(
+                    decode(smp.payload.to_bytes(), "task_state/1")))
+                assert subscribed(c._publishing or c.session, keys.task_state("survey"))
+
+                def submit(doc: dict) -> dict:
+                    reply = next(iter(s.get(keys.coordinator("tasks/submit"),
+                                            payload=json.dumps(doc).encode(), timeout=10)))
+                    assert reply.ok is not None, reply.err.payload.to_bytes()
+                    return json.loads(reply.ok.payload.to_bytes())
+
+                normal = {**NEW, "request_id": "p-1"}
+                before = c.plan.number
+                assert submit(normal)["priority"] == "normal"
+                assert wait(lambda: c.plan.number > before and
+                            "submitted" in (c.plan.message or {}).get("reason", "") and
+                            not (c.plan.message or {}).get("improving"), 30)
+                assert set(c.plan.assignments.values()) == {"move_debris"}
+                assert [m["state"] for m in seen if m["task"] == "survey"] == ["queued"]
+                gone = next(iter(s.get(keys.coordinator("tasks/cancel"),
+                                       payload=json.dumps({"name": "survey"}).encode(),
+                                       timeout=10)))
+                assert gone.ok is not None
+                must = {**NEW, "request_id": "p-2", "name": "rescue", "priority": "must"}
+                assert submit(must)["priority"] == "must"
+                assert wait(lambda: any(m["task"] == "rescue" and m["state"] == "active"
+                                        for m in seen), 30)
+                active = [m for m in seen if m["task"] == "rescue" and m["state"] == "active"]
+                assert len(active[0]["coalition"]) == 2 and set(active[0]["coalition"]) < \
+                    set(units)  # two of the units move_debris held
+                assert wait(lambda: sorted(c.plan.assignments.values()) ==
+                            ["move_debris", "rescue", "rescue"], 30)
+                coalition = {x["task"]: x for x in c.plan.message["coalitions"]}
+                assert coalition["rescue"]["met"] and not coalition["move_debris"]["met"]
+                assert wait(lambda: "rescue (must" in (c.plan.message or {}).get(
+                    "explanation", {}).get("summary", ""), 30), c.plan.message["explanation"]
+                sub.undeclare()
+        finally:
+            for a in agents:
+                a.close()

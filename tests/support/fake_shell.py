@@ -36,9 +36,9 @@ class Driver:
     """The shell, played by the test: a fake clock and synchronous, node-bounded searches."""
 
     def __init__(self, config: CoordinatorConfig = CONFIG, node_limit: int = 400,
-                 lead: bool = True) -> None:
+                 lead: bool = True, tasks=TASKS) -> None:
         self.t = 100.0
-        self.core = CoordinatorCore("test", TASKS, LIBRARY, config,
+        self.core = CoordinatorCore("test", tasks, LIBRARY, config,
                                     election=Election(epoch=int(WALL0 * 1e9),
                                                       name=f"{int(WALL0 * 1e9)}-me-1"))
         self.node_limit = node_limit
@@ -72,7 +72,8 @@ class Driver:
                 incumbents: list = []
                 ctx = c.context
                 result = allocate(ctx.team.Q, ctx.team.N, ctx.Y, "auto", None,
-                                  self.node_limit, on_incumbent=incumbents.append)
+                                  self.node_limit, on_incumbent=incumbents.append,
+                                  **ctx.program())
                 self.searches[c.ticket] = (incumbents, result)
             elif isinstance(c, cmd.Cancel):
                 self.searches.pop(c.ticket, None)
