@@ -31,7 +31,10 @@ from coalition_fleet.allocation.limits import (
     MAX_STRATEGIES_TOTAL,
     MAX_TASKS,
     MAX_VALUE,
+    MAX_WEIGHT,
+    MIN_WEIGHT,
 )
+from coalition_fleet.allocation.priorities import PRIORITIES
 from coalition_fleet.protocol import check_name
 
 MAX_REQUEST_BYTES = 64 * 1024  # a submit or cancel query's payload, refused unread beyond
@@ -40,7 +43,8 @@ MAX_REQUESTS_KEPT = 10_000  # request ids remembered for idempotency (oldest for
 MAX_ENDED_KEPT = 1_000  # ended tasks kept in the book (oldest forgotten)
 MAX_LIVE_TASKS = 256  # live tasks in the book; the allocator plans MAX_TASKS of them at once
 MAX_ENDED_COPIED = 100  # ended tasks in the book's document (the newest)
-PRIORITIES = ("normal",)  # the only one so far: weights and "must" need the solver
+# PRIORITIES: low, normal, high, must (allocation/priorities.py: weights 0.25, 1, 4, and
+# must tasks met first); a request may also give its own `weight`
 STATES = ("queued", "active", "completed", "failed", "cancelled")
 ENDED = ("completed", "failed", "cancelled")
 LOCATION = {"lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (0.0, 10_000.0)}
@@ -56,6 +60,7 @@ class TaskRequest:
     location: Mapping[str, float]
     priority: str = "normal"
     deadline: float | None = None  # wall-clock seconds (Unix time), informational
+    weight: float | None = None  # replaces the priority's weight in the objective
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,7 @@ class Task:
     ended: float | None = None
     coalition: tuple[str, ...] = ()
     deadline: float | None = None
+    weight: float | None = None  # an explicit weight, in place of the priority's
     strategies: tuple[tuple[float, ...], ...] | None = None  # a request's own; None: library's
     location: Mapping[str, float] | None = None  # a request's site
     requester: str = ""  # the key's requester (docs/protocol.md, "Tasks"); "" for the file
@@ -81,6 +87,7 @@ class Task:
         """The `task_state/1` message (schemas/task-state.schema.json)."""
         return {"schema": "task_state/1", "task": self.name, "state": self.state,
                 "why": self.why[:2000], "source": self.source, "priority": self.priority,
+                "weight": self.weight,
                 "request_id": self.request_id, "submitted": self.submitted,
                 "started": self.started, "ended": self.ended,
                 "coalition": list(self.coalition), "deadline": self.deadline}
@@ -100,9 +107,11 @@ class Task:
         return cls(doc["task"], doc["source"], doc["state"], doc["why"], doc["priority"],
                    doc.get("request_id"), doc.get("submitted"), doc.get("started"),
                    doc.get("ended"), tuple(doc.get("coalition", ())), doc.get("deadline"),
-                   tuple(tuple(float(v) for v in r) for r in strategies) if strategies else None,
-                   dict(doc["location"]) if doc.get("location") is not None else None,
-                   doc.get("requester", ""))
+                   weight=doc.get("weight"),
+                   strategies=tuple(tuple(float(v) for v in r) for r in strategies)
+                   if strategies else None,
+                   location=dict(doc["location"]) if doc.get("location") is not None else None,
+                   requester=doc.get("requester", ""))
 
 
 def _number(value, what: str, lo: float, hi: float) -> float:
@@ -118,7 +127,7 @@ def parse_request(doc, traits: tuple[str, ...]) -> TaskRequest:
     if not isinstance(doc, Mapping):
         raise ValueError("a task request is a JSON object")
     unknown = set(doc) - {"schema", "request_id", "name", "strategies", "location",
-                          "priority", "deadline"}
+                          "priority", "weight", "deadline"}
     if unknown:
         raise ValueError(f"a task request has no fields {sorted(unknown)[:5]}")
     if doc.get("schema", "task_request/1") != "task_request/1":
@@ -151,10 +160,13 @@ def parse_request(doc, traits: tuple[str, ...]) -> TaskRequest:
     priority = doc.get("priority", "normal")
     if priority not in PRIORITIES:
         raise ValueError(f"priority must be one of {', '.join(PRIORITIES)}")
+    weight = doc.get("weight")
+    if weight is not None:
+        weight = _number(weight, "weight", MIN_WEIGHT, MAX_WEIGHT)
     deadline = doc.get("deadline")
     if deadline is not None:
         deadline = _number(deadline, "deadline", 0.0, 1e11)
-    return TaskRequest(rid, name, strategies, location, priority, deadline)
+    return TaskRequest(rid, name, strategies, location, priority, deadline, weight)
 
 
 @dataclass
@@ -167,9 +179,11 @@ class TaskBook:
     version: int = 0  # counts changes: the leader publishes the book when it moved
 
     @classmethod
-    def of(cls, names) -> TaskBook:
-        """The initial set (TASKS.toml): queued until a plan gives them a coalition."""
-        return cls({n: Task(n, "file") for n in names})
+    def of(cls, specs) -> TaskBook:
+        """The initial set (TASKS.toml's TaskSpecs, or names): queued until a plan gives them
+        a coalition."""
+        return cls({n: Task(n, "file", priority=p, weight=w)
+                    for n, p, w in map(_spec, specs)})
 
     def live(self) -> list[str]:
         return list(self.tasks)
@@ -195,7 +209,7 @@ class TaskBook:
             raise ValueError(one_line(f"task {req.name!r} is not in the strategy library: "
                                       "give its strategies"))
         task = Task(req.name, "request", priority=req.priority, request_id=req.request_id,
-                    submitted=wall, deadline=req.deadline, why="submitted",
+                    submitted=wall, deadline=req.deadline, why="submitted", weight=req.weight,
                     strategies=req.strategies, location=dict(req.location),
                     requester=requester)
         self.version += 1
@@ -262,18 +276,26 @@ class TaskBook:
         self.version += bool(changed)
         return changed
 
-    def replace_file_tasks(self, names, wall: float) -> list[Task]:
-        """TASKS.toml changed: its tasks are the new initial set (requested tasks stay).
-        Returns the file's tasks that ended (cancelled: no longer in the file)."""
+    def replace_file_tasks(self, specs, wall: float) -> list[Task]:
+        """TASKS.toml changed: its tasks (TaskSpecs, or names) are the new initial set
+        (requested tasks stay; a file task's priority follows the file).  Returns the file's
+        tasks that ended (cancelled: no longer in the file)."""
+        specs = [_spec(s) for s in specs]
+        names = {n for n, _, _ in specs}
         out = []
         for name in [n for n, t in self.tasks.items() if t.source == "file" and n not in names]:
             ended = self.end(name, "cancelled", "removed from the tasks file", wall)
             if ended is not None:
                 out.append(ended)
-        for name in names:
-            if name not in self.tasks:
+        for name, priority, weight in specs:
+            task = self.tasks.get(name)
+            if task is None:
                 self.ended.pop(name, None)
-                self.tasks[name] = Task(name, "file", submitted=wall)
+                self.tasks[name] = Task(name, "file", submitted=wall, priority=priority,
+                                        weight=weight)
+                self.version += 1
+            elif task.source == "file" and (task.priority, task.weight) != (priority, weight):
+                self.tasks[name] = replace(task, priority=priority, weight=weight)
                 self.version += 1
         return out
 
@@ -299,3 +321,10 @@ class TaskBook:
             if task.request_id is not None:
                 book.requests[task.request_id] = task.name
         return book
+
+
+def _spec(s) -> tuple[str, str, float | None]:
+    """(name, priority, weight) of a TaskSpec, or of a bare name (normal, no weight)."""
+    if isinstance(s, str):
+        return s, "normal", None
+    return s.name, s.priority, s.weight
