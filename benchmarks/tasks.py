@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -218,7 +219,8 @@ def markdown(rows: list[dict]) -> str:
     def ms(x) -> str:
         return f"{1000 * x:.0f}" if x is not None else "-"
 
-    lines = ["| robots | tasks queued | priority | rounds reached | answer, median / p90 (ms) "
+    lines = ["**Task service latency**", "",
+             "| robots | tasks queued | priority | rounds reached | answer, median / p90 (ms) "
              "| active, median / p90 (ms) | first assignment, median / p90 (ms) |",
              "|---|---|---|---|---|---|---|"]
     for s in rows:
@@ -249,7 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(rows)
     print(table)
     if args.markdown:
-        Path(args.markdown).write_text(table)
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=HERE).stdout.strip()
+        load = Path("/proc/loadavg").read_text().split()[:3]
+        Path(args.markdown).write_text(
+            f"`benchmarks/tasks.py {' '.join(argv if argv is not None else sys.argv[1:])}` at "
+            f"{head}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+            f"{os.cpu_count()} cores, load average at the end {' / '.join(load)}\n\n" + table)
     return 0
 
 
