@@ -220,6 +220,10 @@ class Inbound:
                 and parts[2] == "agent" and parts[5] in AGENT_LEAVES:
             return one_line(f"wrong shard: {key!r} is no agent's key in fleet "
                             f"{self.keys.fleet!r}")
+        if len(parts) == 5 and parts[0] == ROOT and parts[1] == self.keys.fleet \
+                and parts[2] == "agent" and parts[4] in AGENT_LEAVES:
+            return one_line(f"older key layout: {key!r} is agent/<id>/<leaf>, protocol 1 "
+                            "(docs/protocol.md, Versions)")
         return one_line(f"no message type on key {key!r}")
 
     def _reject(self, key: str, reason: str, tag: str | None = None,

@@ -106,6 +106,16 @@ function renderAgents(s) {
   }
 }
 
+function renderOutdated(s) {
+  // robots heard on an older bus protocol: told by the coordinator which one the fleet speaks
+  const out = Object.entries(s.outdated || {}).sort();
+  const p = $("outdated");
+  p.hidden = out.length === 0;
+  p.textContent = out.length === 0 ? "" : "Outdated: " +
+    out.map(([id, v]) => `${id} (protocol ${v})`).join(", ") +
+    " — told which protocol the fleet speaks (docs/protocol.md, Versions)";
+}
+
 // ------------------------------------------------------------------ tasks
 function renderTasks(s) {
   const box = $("tasks");
@@ -446,6 +456,7 @@ function render(s) {
   renderHeader(s);
   renderMap(s);
   renderAgents(s);
+  renderOutdated(s);
   renderTasks(s);
   renderLibrary(s);
   renderTimeline(s);

@@ -46,8 +46,10 @@ from .messages import (
     TaskSet,
     TaskStatus,
 )
+from .version import PROTOCOL
 
-__all__ = ["FleetAgent", "DEFAULT_FLEET", "Keys", "client_config", "load_config", "Inbox", "Record",
+__all__ = ["FleetAgent", "DEFAULT_FLEET", "PROTOCOL", "Keys", "client_config", "load_config",
+           "Inbox", "Record",
            "Advertisement", "Assignment", "Ack", "TaskStatus", "Refusal", "Pose", "Mission",
            "Presence", "Coalition", "Plan", "Explanation", "TaskSet", "Demonstration"]
 log = logging.getLogger("coalition_agent")
@@ -358,7 +360,7 @@ class FleetAgent:
         """The advertisement/1 message this agent sends now (traits, what it holds)."""
         with self._lock:  # a consistent snapshot
             msg = {"schema": "advertisement/1", "id": self.id, "species": self.species,
-                   "traits": dict(self.traits), "session": self._nonce}
+                   "traits": dict(self.traits), "session": self._nonce, "protocol": PROTOCOL}
             if self.mavlink:
                 msg["mavlink"] = dict(self.mavlink)
             a = self.assignment

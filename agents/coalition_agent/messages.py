@@ -157,6 +157,7 @@ class Advertisement(Record):
     mavlink: Mapping | None = _f(dict, optional=True)
     session: str | None = _f(str, optional=True)
     holds: Mapping | None = _f(dict, optional=True)
+    protocol: int | None = _f(int, optional=True)  # absent: version 2 (coalition_agent.version)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -205,6 +206,8 @@ class Refusal(Record):
     traits: tuple[str, ...] = _f(list)
     max_trait: float = _f(*_NUMBER)
     accepted_species: tuple[str, ...] | None = _f(list, optional=True)
+    protocol: int | None = _f(int, optional=True)  # a notice: the version the fleet speaks
+    docs: str | None = _f(str, optional=True)  # ... and where it is documented
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -422,6 +422,8 @@ class Console:
                 "demonstrations": self.demonstrations,
                 "rejections": self.rejections.total + status.get("rejections", {}).get(
                     "total", 0),
+                # robots of an older protocol, told which one the fleet speaks (the status)
+                "outdated": dict(status.get("protocol", {}).get("outdated", {})),
             }
 
     def _coordinator_state(self) -> str:

@@ -39,6 +39,7 @@ from coalition_fleet.coordinator.membership import MAX_AGENTS, WAITING_S, Regist
 from coalition_fleet.coordinator.outbox import Outbox
 from coalition_fleet.coordinator.planning import PlanRecord
 from coalition_fleet.coordinator.sessions import publishing_config, router_config
+from coalition_fleet.coordinator.versions import Versions, older_advertisement_key
 from coalition_fleet.coordinator.workers import (
     SOLVE_LIMIT_S,
     Explainer,
@@ -88,6 +89,7 @@ class Coordinator:
         self._inbox = Inbox(self.settings.max_queued + RESERVE)
         # what comes off the bus, checked once; its rejections are the core's count
         self.inbound = Inbound(self.keys, self.core.fleet.rejections)
+        self.versions = Versions(self.traits)  # robots of an older protocol: told (versions.py)
         self._applied: dict[str, bytes] = {}  # agent → last accepted advertisement payload
         self._repeats, self._dropped = Tally(), Tally()
         self._searches: dict[int, AnytimeSolve] = {}
@@ -139,6 +141,7 @@ class Coordinator:
             s.liveliness().declare_subscriber(k.agents("alive"), on_token("alive"),
                                               history=True),
             *(d.declare_subscriber(k.agents(leaf), on_message) for leaf in _TAGS),
+            d.declare_subscriber(older_advertisement_key(k.fleet), on_message),  # protocol 1
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
         ]
@@ -306,6 +309,8 @@ class Coordinator:
                 if self._landing is not None:
                     self._landing.present(aid, item[2])
                 self._feed(ev.Presence(aid, item[2]))
+                if not item[2]:
+                    self.versions.gone(aid)
         elif kind == "candidate":
             self._feed(ev.CandidateSeen(item[1].rsplit("/", 1)[-1], item[2]))
         elif kind == "vehicle":
@@ -325,7 +330,10 @@ class Coordinator:
         """An agent's message on its own key → a typed event, or a rejection (counted by
         `Inbound`: key, size, schema, identity, docs/protocol.md "Keys")."""
         got = self.inbound.accept(key, payload)
+        e = self.core.election
         if isinstance(got, Rejected):
+            self._tell(self.versions.older_key(self.keys.fleet, key, e.leading, e.epoch,
+                                               time.monotonic()))
             return ev.Rejected(got.key, got.reason, got.agent, got.tag == "advertisement/1",
                                counted=True)
         aid = self.keys.agent_id(key)
@@ -333,8 +341,17 @@ class Coordinator:
         if self._landing is not None and (aid in m.alive or advert):
             self._landing.sent(aid, key.rsplit("/", 1)[-1])  # its key held at our router
         if advert:
+            self._tell(self.versions.advertised(aid, got, self.keys.agent(aid, "refusal"),
+                                                e.leading, e.epoch, time.monotonic()))
             return ev.Advertised(aid, got, payload)
         return ev.Acked(aid, got) if got.TAG == "ack/1" else ev.Reported(aid, got)
+
+    def _tell(self, notice: tuple[str, dict] | None) -> None:
+        """A notice to a robot of an older protocol or a wrong shard, on its own layout's
+        refusal key."""
+        if notice is not None:
+            key, message = notice
+            self.outbox.refusal(message["agent"], message, key)
 
     def _feed(self, event: ev.Event, verify_now: bool = False) -> None:
         for command in self.core.handle(event, time.monotonic(), time.time()):
@@ -424,6 +441,7 @@ class Coordinator:
                           "repeats": self._repeats.value,
                           "dropped_in_floods": self._dropped.value + self._inbox.dropped,
                           "waiting": len(m.waiting), "expired_unpresent": m.expired}
+        out["protocol"] = self.versions.status()
         return out
 
     def _answer(self, leaf: str, query) -> None:

@@ -55,9 +55,11 @@ class Outbox:
         if command.task_set is not None:
             self.put(k.task_set, command.task_set)
 
-    def refusal(self, agent: str, message: Mapping) -> None:
+    def refusal(self, agent: str, message: Mapping, key: str | None = None) -> None:
+        """refusal/1 on the agent's key, or on `key`: the refusal key of the layout a robot
+        spoke, for a robot of an older protocol or a wrong shard (versions.py)."""
         try:
-            self.session.put(self.keys.agent(agent, "refusal"), encode(dict(message)),
+            self.session.put(key or self.keys.agent(agent, "refusal"), encode(dict(message)),
                              congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
             log.debug("refusal to %s not sent: %s", agent, exc)

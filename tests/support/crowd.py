@@ -12,7 +12,7 @@ import threading
 import time
 
 import zenoh
-from coalition_agent import client_config
+from coalition_agent import PROTOCOL, client_config
 
 from coalition_fleet.protocol import Keys, decode, encode
 
@@ -35,7 +35,8 @@ class Crowd:
     def advertise(self, aid: str) -> None:
         self.session.put(self.keys.agent(aid, "advertisement"), encode(
             {"schema": "advertisement/1", "id": aid, "species": self.species[aid],
-             "traits": self.traits[self.species[aid]], "session": "crowd"}))
+             "traits": self.traits[self.species[aid]], "session": "crowd",
+             "protocol": PROTOCOL}))
 
     def join(self, aid: str, species: str) -> None:
         self.species[aid] = species
@@ -174,7 +175,8 @@ class PacedCrowd(Crowd):
             got = self._payloads[aid] = (
                 self.session.declare_publisher(self.keys.agent(aid, "advertisement")),
                 encode({"schema": "advertisement/1", "id": aid, "species": self.species[aid],
-                        "traits": self.traits[self.species[aid]], "session": "crowd"}))
+                        "traits": self.traits[self.species[aid]], "session": "crowd",
+             "protocol": PROTOCOL}))
         publisher, payload = got
         publisher.put(payload)
 

@@ -6,7 +6,7 @@ VALID = {
                         "traits": {"coverage_m2": 2.0, "payload_lb": 10},
                         "mavlink": {"system": 7, "component": 1,
                                     "endpoint": "udpout:127.0.0.1:14550"},
-                        "session": "abc"},
+                        "session": "abc", "protocol": 3},
     "assignment/1": {"schema": "assignment/1", "plan": 3, "agent": "ground-1",
                      "task": "move_debris", "strategy": 0, "coalition": ["ground-1", "ground-2"],
                      "relaxed": False, "epoch": 1765000000000000000},
