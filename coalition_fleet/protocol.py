@@ -47,7 +47,7 @@ def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
         return
     subject, owner = msg.get(field_), keys.agent_id(key)
     if owner is None:  # e.g. a shard that is not the id's (docs/protocol.md, "Keys")
-        raise ValueError(one_line(f"{key} is no agent's key in fleet {keys.fleet!r}"))
+        raise ValueError(one_line(f"no agent's key in fleet {keys.fleet!r}: {key!r}"))
     if subject != owner:
         raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
 
@@ -118,6 +118,15 @@ def decode_checked(msg: dict) -> dict:
     return msg
 
 
+CLASS_END = re.compile(r"['\"\d:/]")  # where a reason's class ends (Rejections)
+
+
+def reason_class(reason: str) -> str:
+    """The class a rejection reason is counted under: its first words, up to the first
+    quote, digit, colon or slash, at most 40 characters ("other" if none)."""
+    return CLASS_END.split(reason, maxsplit=1)[0].strip()[:40] or "other"
+
+
 @dataclass
 class Rejections:
     """Counted rejections of bad bus input, by reason class; the last few kept for status."""
@@ -127,10 +136,11 @@ class Rejections:
     keep: int = 20
 
     def add(self, key: str, reason: str) -> None:
-        # the class of a reason: its words up to the first quote, digit or colon (our own
-        # wording, never a peer's names or numbers), and at most MAX_CLASSES classes, so
-        # that nothing a peer sends can grow the table
-        kind = re.split(r"['\"\d:]", reason, maxsplit=1)[0].strip()[:40] or "other"
+        # the class of a reason: its words up to the first quote, digit, colon or slash
+        # (our own wording, never a peer's names, numbers or keys: a reason that began with
+        # a key once made "coalition/robotarium/agent/" a class), and at most MAX_CLASSES
+        # classes, so that nothing a peer sends can grow the table
+        kind = reason_class(reason)
         if kind not in self.counts and \
                 len(self.counts) >= MAX_CLASSES - ("other" not in self.counts):
             kind = "other"  # the last slot
