@@ -4,6 +4,9 @@
                                           [--seed N] [--markdown FILE] [--peers NAME ...]
     .venv/bin/python benchmarks/solver.py --at 0.25 1 10 60 [--family fleet scale]
 
+`--doc docs/solver.md` writes the summary tables into the doc's marked places
+(benchmarks/doc_tables.py), so the reference's tables are this command's, not copies.
+
 `--at L ...` asks what each solver holds at each time limit L (issue 36, item 1): ours and
 Gurobi 1 thread (gaps 1e-9, the one-hot form of reference.py), one after the other on each team
 at each limit, shortest limits first; per limit both objectives, bounds and gaps, and who holds
@@ -805,6 +808,9 @@ def main_at(args, console: Console) -> int:
                   f"objective, equal within {REL_TOL:g} relative.", ""]
         args.markdown.write_text("\n".join(parts) + "\n")
         console.print(f"wrote {args.markdown}")
+    if args.doc:
+        write_doc(args, console, [("Per limit: who holds the better allocation",
+                                   AT_SUMMARY_HEAD, summary)])
     return 0
 
 
@@ -826,6 +832,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--peers", nargs="+", choices=PEERS, default=list(DEFAULT_PEERS),
                     help="ours-2cores: ours raced on two cores (allocate_raced), as a peer")
     ap.add_argument("--markdown", type=Path, default=None, help="write the summaries here")
+    ap.add_argument("--doc", type=Path, default=None,
+                    help="write the summaries into this doc's marked tables (doc_tables.py)")
     ap.add_argument("--dimensions", nargs="+", choices=list(GROWTH), default=None,
                     help="growth: only these dimensions (default all)")
     ap.add_argument("--repeat", type=int, default=1, metavar="K",
@@ -908,7 +916,41 @@ def main(argv: Sequence[str] | None = None) -> int:
             parts += ["**Disagreements**", ""] + [f"```\n{d}\n```" for d in disagreements]
         args.markdown.write_text("\n".join(parts) + "\n")
         console.print(f"wrote {args.markdown}")
+    if args.doc:
+        write_doc(args, console, tables)
     return 1 if disagreements else 0
+
+
+DOC_TABLES = {  # a summary's title → the name of its marks in the doc (doc_tables.py)
+    "Per limit: who holds the better allocation": "solver --at",
+    "Per family: median wall seconds": "solver families: time",
+    "Per family: agreement": "solver families: agreement",
+    "Growth, one dimension varied around the paper's design: median wall seconds":
+        "solver growth: time",
+    "Growth: agreement": "solver growth: agreement",
+}
+
+
+def write_doc(args, console, tables) -> None:
+    """The summaries into `args.doc`'s marks (benchmarks/doc_tables.py), with the command
+    that made them; a summary the doc has no marks for is said, not an error."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from doc_tables import embed
+
+    if args.markdown is None:
+        console.print("[red]--doc needs --markdown FILE (kept in benchmarks/history/): the run "
+                      "the doc's tables come from[/]")
+        return
+    argv = [a for a in sys.argv[1:] if a not in (str(args.doc), str(args.markdown),
+                                                  "--doc", "--markdown")]
+    command = f"benchmarks/solver.py {' '.join(argv)} (run: {args.markdown})"
+    for title, head, body in tables:
+        name = DOC_TABLES.get(title)
+        try:
+            embed(args.doc, name or title, markdown_table(head, body), command)
+            console.print(f"{args.doc}: table {name!r} written")
+        except ValueError as exc:
+            console.print(f"[yellow]{exc}[/]")
 
 
 if __name__ == "__main__":

@@ -218,3 +218,27 @@ def test_no_rejection_class_holds_the_peer_s_text(peer, leaf, payload, layout):
     for kind in inbound.rejections.counts:
         assert re.fullmatch(r"[a-z][a-z ,()<>_-]*", kind), kind
         assert peer.lower() not in kind and "coalition" not in kind, kind
+
+
+# ---------------------------------------------------------------- measured tables
+def test_every_measured_table_in_the_docs_is_its_run_s_as_the_command_wrote_it():
+    """docs/solver.md and docs/results.md hold their current tables between marks, written
+    by the benchmark or experiment (benchmarks/doc_tables.py), never edited by hand: each
+    is one of the tables of the run it names, kept in benchmarks/history/."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from doc_tables import marked, tables
+
+    seen = 0
+    for doc in sorted(DOCS.glob("*.md")):
+        text = doc.read_text()
+        assert text.count("<!-- table ") == text.count("<!-- end table "), doc
+        for name, (source, table) in marked(doc).items():
+            run = re.search(r"run: (benchmarks/history/\S+?)\)", source)
+            assert run, (doc.name, name, source)
+            path = ROOT / run.group(1)
+            written = [t for ts in tables(path.read_text()).values() for t in ts]
+            assert table in written, (doc.name, name, "differs from", path.name)
+            seen += 1
+    assert seen >= 4

@@ -1,0 +1,91 @@
+"""Tables in the docs are written by the command that measures them, never by hand.
+
+A reference (docs/solver.md, docs/results.md, …) marks each measured table:
+
+    <!-- table NAME: written by COMMAND; do not edit by hand -->
+    | … |
+    <!-- end table NAME -->
+
+and a benchmark's `--doc FILE` (benchmarks/solver.py) or this script puts the table between
+the marks, from the Markdown the benchmark wrote (`--markdown FILE`, kept in
+benchmarks/history/ with its commit, machine and load):
+
+    python benchmarks/doc_tables.py DOC NAME FROM.md "TITLE" [--nth N] [--source "COMMAND"]
+
+takes the (Nth) table headed `**TITLE**` in FROM.md (the form every `--markdown` output has).
+A name whose marks are missing is an error (exit 2), so a renamed table cannot be left
+stale in silence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+BEGIN = "<!-- table {name}: written by {source}; do not edit by hand -->"
+END = "<!-- end table {name} -->"
+
+
+def tables(markdown: str) -> dict[str, list[str]]:
+    """The tables of a benchmark's or an experiment's Markdown output, by their `**title**`
+    or `## heading` just above, in order (a file of several runs has several of one
+    title)."""
+    out: dict[str, list[str]] = {}
+    for bold, heading, body in re.findall(r"^(?:\*\*(.+?)\*\*|#+ (.+?))\n\n((?:\|.*\n?)+)",
+                                          markdown, flags=re.M):
+        out.setdefault(bold or heading, []).append(body.rstrip("\n"))
+    return out
+
+
+def embed(doc: Path, name: str, table: str, source: str) -> None:
+    """Put `table` between `doc`'s marks for `name` (ValueError if it has none).  `source`
+    names the command, and the run it came from (`run: benchmarks/history/…`), which
+    tests/test_contract.py holds the table to."""
+    text = doc.read_text()
+    begin = re.compile(r"^<!-- table " + re.escape(name) + r": written by .*?-->$", re.M)
+    m = begin.search(text)
+    end = END.format(name=name)
+    stop = text.find(end, m.end()) if m else -1
+    if m is None or stop < 0:
+        raise ValueError(f"{doc} has no marks for table {name!r}")
+    head = BEGIN.format(name=name, source=source)
+    doc.write_text(text[:m.start()] + head + "\n" + table.rstrip("\n") + "\n" + text[stop:])
+
+
+def marked(doc: Path) -> dict[str, tuple[str, str]]:
+    """The marked tables of a doc: name → (the command that wrote it, the table)."""
+    text = doc.read_text()
+    out = {}
+    for m in re.finditer(r"^<!-- table (.+?): written by (.+?); do not edit by hand -->\n"
+                         r"(.*?)^<!-- end table \1 -->", text, flags=re.M | re.S):
+        out[m.group(1)] = (m.group(2), m.group(3).rstrip("\n"))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("doc", type=Path)
+    ap.add_argument("name")
+    ap.add_argument("source_file", type=Path, metavar="FROM.md")
+    ap.add_argument("title")
+    ap.add_argument("--source", default=None, help="the command that wrote FROM.md")
+    ap.add_argument("--nth", type=int, default=1, help="the Nth table of that title (1)")
+    args = ap.parse_args(argv)
+    try:
+        found = tables(args.source_file.read_text())
+        if len(found.get(args.title, [])) < args.nth:
+            raise ValueError(f"{args.source_file} has no table **{args.title}** (it has: "
+                             f"{', '.join(found) or 'none'})")
+        embed(args.doc, args.name, found[args.title][args.nth - 1],
+              args.source or f"the command recorded in {args.source_file}")
+    except (OSError, ValueError) as exc:
+        print(f"doc_tables: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.doc}: table {args.name} written")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
