@@ -7,9 +7,10 @@ a different search order with no change to the search itself.  Whichever proves 
 and the other is cancelled; if both stop at their limits, the better allocation is kept with
 the better of the two proven bounds (each is a valid bound on the one optimum).
 
-Measured in docs/solver.md ("Two cores"); off by default.  With a node limit each process
-has the whole budget, and the objective is the same on every run, but which of two equally
-good allocations comes back can depend on which process finished first.
+Measured in benchmarks/history/2026-12-18-solver-spinning-loop-two-cores.md; off by
+default.  With a node limit each process has the whole budget, and the objective is the
+same on every run, but which of two equally good allocations comes back can depend on
+which process finished first.
 """
 
 from __future__ import annotations
