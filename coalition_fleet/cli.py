@@ -150,6 +150,8 @@ def cmd_solve(args) -> int:
 
 
 def cmd_learn(args) -> int:
+    if args.plots:
+        need_paper("learn --plots", ("matplotlib",))
     from coalition_fleet.allocation.documents import parse_demonstrations
     from coalition_fleet.learning.learn import StrategyLearner
 
@@ -186,7 +188,22 @@ def cmd_learn(args) -> int:
     return 0
 
 
+PAPER_MODULES = {"matplotlib": "matplotlib", "scikit_posthocs": "scikit-posthocs"}
+
+
+def need_paper(what: str, modules=tuple(PAPER_MODULES)) -> None:
+    """The paper's code and its plots need the `[paper]` extra (matplotlib, scikit-posthocs,
+    dask), which the core install leaves out: say so in one line, before any work."""
+    import importlib.util
+
+    missing = [PAPER_MODULES[m] for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise UserError(f"{what} needs {', '.join(missing)}: pip install "
+                        "'coalition-fleet[paper]' (README)")
+
+
 def cmd_experiment(args) -> int:
+    need_paper("coalition-fleet experiment")
     from coalition_fleet.paper.experiments import engine, run_many
 
     out = Path(args.out)

@@ -312,3 +312,21 @@ def test_experiment_tables_come_through_rich_and_fit_80_columns(tmp_path):
                .split("\n\n", 1)[0].splitlines()[2:]]
     assert methods and all(re.search(rf"^\s*{re.escape(m)}\s", text, re.MULTILINE)
                            for m in methods), (methods, text[:3000])
+
+
+@pytest.mark.parametrize("argv", [["experiment", "robotarium", "--quick", "--out", "{tmp}"],
+                                  ["learn", "examples/robotarium-demos.json", "--out",
+                                   "{tmp}/s.json", "--plots", "{tmp}"]])
+def test_the_paper_s_commands_without_the_paper_extra_say_what_to_install(
+        argv, tmp_path, monkeypatch, capsys):
+    """matplotlib, scikit-posthocs and dask are the `[paper]` extra, not the core install
+    (issue 37, item 4): without them `experiment` and `learn --plots` say in one line what
+    to install, exit 2, before any work."""
+    from coalition_fleet.cli import main
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "coalition-fleet[paper]" in err and "matplotlib" in err, err
+    assert not (tmp_path / "seed-0").exists()
