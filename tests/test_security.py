@@ -165,6 +165,10 @@ def test_a_peer_without_credentials_never_gets_a_session_to_the_router(bus):
     time.sleep(QUIET_S)
     assert list(peer.info.routers_zid()) == [] and list(peer.info.peers_zid()) == []
     assert heard.items == []
+    # the control: the same subscriber hears the same put from a session with credentials
+    alpha = bus.client("agent-alpha.json5")
+    alpha.put(K.agent("alpha", "advertisement"), b"from alpha, logged in")
+    assert wait(lambda: heard.payloads() == {b"from alpha, logged in"})
 
 
 def test_an_empty_dictionary_turns_authentication_off_but_the_acl_still_denies(bus, tmp_path):
@@ -181,6 +185,20 @@ def test_an_empty_dictionary_turns_authentication_off_but_the_acl_still_denies(b
     anyone.put(K.agent("alpha", "advertisement"), b"unauthenticated")
     time.sleep(QUIET_S)
     assert heard.items == []  # no user name, no subject: default deny
+    # the control: the subscriber hears the router's own session (trusted, no ACL), and a
+    # router whose dictionary holds alpha lets alpha's same put through
+    router.put(K.agent("alpha", "advertisement"), b"the router's own")
+    assert wait(lambda: heard.payloads() == {b"the router's own"})
+    port = free_port()
+    checked = zenoh.open(zenoh.Config.from_file(str(configure(tmp_path, "router.json5", port))))
+    bus.sessions.append(checked)
+    heard_checked = Heard()
+    checked.declare_subscriber(f"{K.base}/**", heard_checked)
+    alpha = zenoh.open(zenoh.Config.from_file(str(configure(tmp_path, "agent-alpha.json5",
+                                                            port))))
+    bus.sessions.append(alpha)
+    alpha.put(K.agent("alpha", "advertisement"), b"authenticated")
+    assert wait(lambda: heard_checked.payloads() == {b"authenticated"})
 
 
 # ---------------------------------------------------------------------- (b) agents' keys
