@@ -233,7 +233,7 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     configuration that cannot be read is refused once, before any robot starts."""
     import zenoh
 
-    from tests.support.fleet import FLEET, free_port, wait
+    from support.fleet import FLEET, free_port, wait
 
     port = free_port()
     router = zenoh.Config()
@@ -281,7 +281,7 @@ def test_a_taken_port_is_one_line_saying_it_cannot_listen():
     was not cut).  Now: one line, "cannot listen", no source path."""
     import socket
 
-    from tests.support.fleet import free_port
+    from support.fleet import free_port
 
     port = free_port()
     with socket.socket() as held:

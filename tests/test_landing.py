@@ -9,9 +9,9 @@ import json
 
 import zenoh
 from coalition_agent.keys import Keys
+from support.fleet import free_port, wait
 
 from coalition_fleet.coordinator.workers import Landing
-from tests.support.fleet import free_port, wait
 
 
 def _router(port: int) -> zenoh.Session:

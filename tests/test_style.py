@@ -39,3 +39,13 @@ def test_protocol_md_names_every_message_type_as_the_code_does():
         leaf = key.rsplit("/", 1)[-1]
         assert AGENT_LEAVES.get(leaf) == tag or FLEET_LEAVES.get(leaf) == tag or \
             tag in ("coalition/1", "demonstration/1", "task_state/1"), (tag, key)
+
+
+def test_the_tests_helpers_have_one_import_root():
+    """`support.fleet` and `tests.support.fleet` would be two modules, each with its own
+    free-port counter: tests import the helpers one way only (pyproject's pythonpath)."""
+    import re
+
+    twice = [p.name for p in sorted((ROOT / "tests").rglob("*.py"))
+             if re.search(r"^\s*(from|import) tests\.support", p.read_text(), re.M)]
+    assert twice == []
