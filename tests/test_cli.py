@@ -232,7 +232,6 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     namespace.  Every robot of `coalition-fleet agents` must then be present under it; a
     configuration that cannot be read is refused once, before any robot starts."""
     import zenoh
-
     from support.fleet import FLEET, free_port, wait
 
     port = free_port()
