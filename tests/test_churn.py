@@ -84,8 +84,9 @@ def test_a_thousand_joins_and_a_thousand_losses_within_a_minute(bus):
     final = watcher.plans[-1][1]["assignments"]
     for aid in crowd.tokens:
         assert watcher.holding.get(aid, {}).get("task") == final.get(aid), aid
-    print(f"\nchurn: {joins} joins, {losses} losses in {churn_s:.1f} s; {checked} plans "
-          f"checked; coordinator made {c.plans_made} plans")
+    # plans were checked, and a burst of events is planned for once, not once each
+    assert checked >= 1
+    assert c.plans_made < joins + losses, (c.plans_made, joins, losses, churn_s)
 
 
 def rss_mib() -> float:
@@ -118,7 +119,8 @@ def test_a_thousand_agents_advertising_at_one_hertz():
                 time.sleep(max(0.0, 1.0 - (time.monotonic() - start)))
             assert wait(lambda: c.adverts_seen - seen0 >= 10_000, 10)
             span = time.monotonic() - t0
-            cpu = (time.process_time() - cpu0) / span  # the coordinator's process alone
+            cpu_s = time.process_time() - cpu0  # the coordinator's process alone
+            adverts = c.adverts_seen - seen0
             rss = rss_mib() - rss0
             latencies = []
             for i in range(5):  # losses under that load: how soon the plan leaves them out
@@ -134,10 +136,12 @@ def test_a_thousand_agents_advertising_at_one_hertz():
         finally:
             if proc.is_alive():
                 proc.kill()
-    assert len(c.registry.agents) <= 995
-    print(f"\nload: 1000 agents at 1 Hz for {span:.1f} s: coordinator CPU {100 * cpu:.0f} % "
-          f"of a core, RSS +{rss:.0f} MiB, loss to plan without it: "
-          f"{', '.join(f'{1000 * x:.0f}' for x in latencies)} ms")
+    assert len(c.registry.agents) <= 995 and len(latencies) == 5
+    # bounds by work, not by the clock: the CPU an advertisement costs the coordinator's
+    # process (about 0.1 ms on this machine: a repeat stops at a byte comparison; 2 ms
+    # would be a regression of twenty times) and the memory 1,000 agents hold (tens of MiB)
+    assert cpu_s / adverts <= 2e-3, (cpu_s, adverts, span)
+    assert rss <= 256, rss
 
 
 @pytest.mark.slow
