@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from coalition_agent.keys import DEFAULT_FLEET, NAME
 
 from coalition_fleet.allocation.documents import one_line
 from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS
+from coalition_fleet.allocation.model import TaskSpec  # the model's record; read here from files
 from coalition_fleet.protocol import check_name as _check_name
 
 MAX_ROBOTS = 10_000  # robots in one fleet file (a simulated fleet runs a process for each)
@@ -72,12 +73,6 @@ class FleetSpec:
     def agents(self) -> list[tuple[str, SpeciesSpec]]:
         """(agent id, species) for every robot: ids are `<species>-<n>`."""
         return [(f"{s.name}-{i + 1}", s) for s in self.species for i in range(s.count)]
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    location: dict[str, float] = field(default_factory=dict)
 
 
 def _read(path: str | Path, what: str) -> dict:

@@ -90,3 +90,14 @@ class Demonstration:
 def aggregated_traits(X: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Task-trait matrix Y = X Q, i.e. y_m = Qᵀ x_m (Definition "aggregation")."""
     return np.asarray(X, float) @ np.asarray(Q, float)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task the fleet is given: its name (the strategy library's) and, optionally, where
+    it is ({lat, lon, alt}: aerial missions and the map).  A record of the model, not of a
+    file: TASKS.toml (`fleets.read_tasks`) and task requests make them, and the
+    coordinator's core plans with them without reading any file."""
+
+    name: str
+    location: dict[str, float] = field(default_factory=dict)

@@ -11,8 +11,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from coalition_fleet.allocation.model import TaskSpec
 from coalition_fleet.allocation.solver import Allocation, Incumbent
-from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MissionEvent
 
 

@@ -7,11 +7,10 @@ every answer comes from one consistent moment, and from the plan the assignments
 from __future__ import annotations
 
 from coalition_fleet.allocation.documents import library_document
-from coalition_fleet.allocation.model import StrategyLibrary
+from coalition_fleet.allocation.model import StrategyLibrary, TaskSpec
 from coalition_fleet.coordinator.leadership import Election
 from coalition_fleet.coordinator.membership import Membership
 from coalition_fleet.coordinator.planning import PlanRecord
-from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.protocol import Rejections
 
 
