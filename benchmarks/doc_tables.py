@@ -12,7 +12,9 @@ benchmarks/history/ with its commit, machine and load):
 
     python benchmarks/doc_tables.py DOC NAME FROM.md "TITLE" [--nth N] [--source "COMMAND"]
 
-takes the (Nth) table headed `**TITLE**` in FROM.md (the form every `--markdown` output has).
+takes the (Nth) table headed `**TITLE**` or `## TITLE` in FROM.md (the form every
+`--markdown` output and every experiment's `summary.md` and `seeds.md` has); TITLE `*` counts
+every table of the file.
 A name whose marks are missing is an error (exit 2), so a renamed table cannot be left
 stale in silence.
 """
@@ -37,6 +39,11 @@ def tables(markdown: str) -> dict[str, list[str]]:
                                           markdown, flags=re.M):
         out.setdefault(bold or heading, []).append(body.rstrip("\n"))
     return out
+
+
+def all_tables(markdown: str) -> list[str]:
+    """Every table of a Markdown file, titled or not, in order."""
+    return [m.group(0).rstrip("\n") for m in re.finditer(r"(?:^\|.*\n?)+", markdown, re.M)]
 
 
 def embed(doc: Path, name: str, table: str, source: str) -> None:
@@ -74,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nth", type=int, default=1, help="the Nth table of that title (1)")
     args = ap.parse_args(argv)
     try:
-        found = tables(args.source_file.read_text())
+        text = args.source_file.read_text()
+        found = tables(text)
+        if args.title == "*":  # any table, by its place in the file
+            found["*"] = all_tables(text)
         if len(found.get(args.title, [])) < args.nth:
             raise ValueError(f"{args.source_file} has no table **{args.title}** (it has: "
                              f"{', '.join(found) or 'none'})")

@@ -228,7 +228,7 @@ def test_every_measured_table_in_the_docs_is_its_run_s_as_the_command_wrote_it()
     import sys
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from doc_tables import marked, tables
+    from doc_tables import all_tables, marked
 
     seen = 0
     for doc in sorted(DOCS.glob("*.md")):
@@ -238,7 +238,7 @@ def test_every_measured_table_in_the_docs_is_its_run_s_as_the_command_wrote_it()
             run = re.search(r"run: (benchmarks/history/\S+?)\)", source)
             assert run, (doc.name, name, source)
             path = ROOT / run.group(1)
-            written = [t for ts in tables(path.read_text()).values() for t in ts]
+            written = all_tables(path.read_text())
             assert table in written, (doc.name, name, "differs from", path.name)
             seen += 1
     assert seen >= 4
