@@ -48,3 +48,34 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         for name, pattern in FUNCTION_NEEDS.items():
             if pattern.search(body):
                 item.add_marker(name)
+
+
+# ---------------------------------------------------------------- shared fixtures
+@pytest.fixture
+def port() -> int:
+    """A free TCP port on 127.0.0.1, this worker's own (support.fleet.free_port)."""
+    from support.fleet import free_port
+
+    return free_port()
+
+
+@pytest.fixture
+def coordinator(port):
+    """A coordinator of the Robotarium library and tasks, in this process, its embedded
+    router listening on `port`; quick to settle (support.fleet.ARRIVAL_QUIET_S)."""
+    from support.fleet import ARRIVAL_QUIET_S, LIBRARY, TASKS
+
+    from coalition_fleet.coordinator import Coordinator, router_config
+
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Debian's headless Chromium (support.browser), one per test module."""
+    from support.browser import chromium
+
+    with chromium() as b:
+        yield b

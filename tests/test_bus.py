@@ -19,7 +19,6 @@ from support.fleet import (
     ROOT,
     TASKS,
     explained,
-    free_port,
     settled,
     start_agents,
     subscribed,
@@ -33,18 +32,6 @@ from coalition_fleet.coordinator.membership import Agent, Registry
 from coalition_fleet.fleets import FleetSpec, SpeciesSpec, TaskSpec
 from coalition_fleet.protocol import MAX_PAYLOAD, Keys, encode
 from coalition_fleet.simulation.fleet import SimulatedFleet
-
-
-@pytest.fixture
-def port():
-    return free_port()
-
-
-@pytest.fixture
-def coordinator(port):
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
-        yield c
 
 
 def test_agents_join_and_each_holds_a_consistent_assignment(coordinator, port):

@@ -10,7 +10,6 @@ import urllib.request
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from support.browser import chromium
 from support.fleet import ARRIVAL_QUIET_S, FLEET, free_port, subscribed, wait
 from support.fleet import SITED_TASKS as TASKS
 
@@ -22,12 +21,6 @@ from coalition_fleet.logs.recorder import Recorder
 from coalition_fleet.simulation.fleet import SimulatedFleet
 
 LIBRARY = robotarium_library()  # learned from the bundled log: it has dendrograms
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as b:
-        yield b
 
 
 @pytest.fixture

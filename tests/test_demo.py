@@ -11,17 +11,10 @@ import sys
 
 import pytest
 from coalition_agent import FleetAgent
-from support.browser import chromium
 from support.fleet import FLEET, free_port, interrupt, wait
 from support.process import Lines
 
 STORY_S = 240  # how long to keep looking for the story's end on a loaded machine
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as b:
-        yield b
 
 
 def _demo(ep: str, tmp_path, *args: str) -> subprocess.Popen:

@@ -15,27 +15,14 @@ import zenoh
 from coalition_agent import PROTOCOL, FleetAgent
 from coalition_agent.keys import shard
 from coalition_agent.version import DOCS, UNDERSTOOD
-from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, TASKS, free_port, subscribed, wait
+from support.fleet import FLEET, subscribed, wait
 
 from coalition_fleet.allocation.documents import validate
-from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.coordinator.refusals import MAX_TRACKED
 from coalition_fleet.coordinator.versions import Versions, spoken
 from coalition_fleet.protocol import Inbound, Keys, Rejected
 
 SP = FLEET.species[0]
-
-
-@pytest.fixture
-def port():
-    return free_port()
-
-
-@pytest.fixture
-def coordinator(port):
-    with Coordinator("robotarium", TASKS, LIBRARY, router_config([f"tcp/127.0.0.1:{port}"]),
-                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
-        yield c
 
 
 def _raw(port) -> zenoh.Session:
