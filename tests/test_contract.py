@@ -120,6 +120,10 @@ def test_the_limits_md_numbers_are_the_code_s():
               "coordinators appearing, advertisements asked for)"]
     assert f"{MAX_INBOX:,} (`inbox_size`)" in sdk
     assert POSE_PERIOD_S == 0.5 and "at most 2 a second" in row["poses (`pose/1`)"]
+    from coalition_fleet.coordinator.versions import SHOWN
+
+    told = row['robots of an older protocol or on a wrong shard (docs/protocol.md, "Versions")']
+    assert f"{MAX_TRACKED:,} robots remembered, the last {SHOWN} listed" in told
 
 
 def test_security_md_s_robot_row_is_the_shipped_acl():
