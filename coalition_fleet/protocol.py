@@ -49,7 +49,8 @@ def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
     if owner is None:  # e.g. a shard that is not the id's (docs/protocol.md, "Keys")
         raise ValueError(one_line(f"no agent's key in fleet {keys.fleet!r}: {key!r}"))
     if subject != owner:
-        raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
+        raise ValueError(one_line(f"another agent than the key names: {tag} names {subject!r}, "
+                                  f"not its key's agent {owner!r}"))
 
 
 def encode(message: dict | Record) -> bytes:
@@ -219,8 +220,9 @@ class Inbound:
         try:
             msg = decode(payload, tag)
             if entry.subject is not None and msg.get(entry.subject) != agent:
-                raise ValueError(one_line(f"{tag} names {msg.get(entry.subject)!r}, not its "
-                                          f"key's agent {agent!r}"))
+                raise ValueError(one_line(f"another agent than the key names: {tag} names "
+                                          f"{msg.get(entry.subject)!r}, not its key's agent "
+                                          f"{agent!r}"))
             return entry.record.from_message(msg)
         except ValueError as exc:  # msgpack's ExtraData is one too
             return self._reject(key, one_line(str(exc)), tag, agent)

@@ -187,7 +187,7 @@ def test_each_rejection_is_counted_in_its_class(case):
         "schema-invalid": (advert, msgpack.packb({**about("advertisement/1"), "traits": 5}),
                            "advertisement", "advertisement/1"),
         "wrong subject": (advert, msgpack.packb(about("advertisement/1", "ghost")),
-                          "advertisement/", "advertisement/1"),
+                          "another agent than the key names", "advertisement/1"),
         "put on liveliness": (KEYS.agent("ground-1", "alive"), msgpack.packb(
             VALID["presence/1"]), "a put on a liveliness key", "presence/1"),
     }[case]
