@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from coalition_agent.keys import DEFAULT_FLEET, NAME
 
 from coalition_fleet.allocation.documents import one_line
 from coalition_fleet.allocation.limits import MAX_SPECIES, MAX_TASKS, MAX_WEIGHT, MIN_WEIGHT
+from coalition_fleet.allocation.model import TaskSpec  # the model's record; read here from files
 from coalition_fleet.allocation.priorities import DEFAULT_PRIORITY, PRIORITIES
 from coalition_fleet.protocol import check_name as _check_name
 
@@ -73,16 +74,6 @@ class FleetSpec:
     def agents(self) -> list[tuple[str, SpeciesSpec]]:
         """(agent id, species) for every robot: ids are `<species>-<n>`."""
         return [(f"{s.name}-{i + 1}", s) for s in self.species for i in range(s.count)]
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    location: dict[str, float] = field(default_factory=dict)
-    # low, normal, high or must (allocation/priorities.py); `weight`, if given, replaces
-    # the priority's weight in the objective
-    priority: str = "normal"
-    weight: float | None = None
 
 
 def _read(path: str | Path, what: str) -> dict:

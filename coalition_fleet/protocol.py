@@ -47,9 +47,10 @@ def check_subject(keys: Keys, key: str, tag: str, msg: dict) -> None:
         return
     subject, owner = msg.get(field_), keys.agent_id(key)
     if owner is None:  # e.g. a shard that is not the id's (docs/protocol.md, "Keys")
-        raise ValueError(one_line(f"{key} is no agent's key in fleet {keys.fleet!r}"))
+        raise ValueError(one_line(f"no agent's key in fleet {keys.fleet!r}: {key!r}"))
     if subject != owner:
-        raise ValueError(one_line(f"{tag} names {subject!r}, not its key's agent {owner!r}"))
+        raise ValueError(one_line(f"another agent than the key names: {tag} names {subject!r}, "
+                                  f"not its key's agent {owner!r}"))
 
 
 def encode(message: dict | Record) -> bytes:
@@ -118,6 +119,15 @@ def decode_checked(msg: dict) -> dict:
     return msg
 
 
+CLASS_END = re.compile(r"['\"\d:/]")  # where a reason's class ends (Rejections)
+
+
+def reason_class(reason: str) -> str:
+    """The class a rejection reason is counted under: its first words, up to the first
+    quote, digit, colon or slash, at most 40 characters ("other" if none)."""
+    return CLASS_END.split(reason, maxsplit=1)[0].strip()[:40] or "other"
+
+
 @dataclass
 class Rejections:
     """Counted rejections of bad bus input, by reason class; the last few kept for status."""
@@ -127,10 +137,11 @@ class Rejections:
     keep: int = 20
 
     def add(self, key: str, reason: str) -> None:
-        # the class of a reason: its words up to the first quote, digit or colon (our own
-        # wording, never a peer's names or numbers), and at most MAX_CLASSES classes, so
-        # that nothing a peer sends can grow the table
-        kind = re.split(r"['\"\d:]", reason, maxsplit=1)[0].strip()[:40] or "other"
+        # the class of a reason: its words up to the first quote, digit, colon or slash
+        # (our own wording, never a peer's names, numbers or keys: a reason that began with
+        # a key once made "coalition/robotarium/agent/" a class), and at most MAX_CLASSES
+        # classes, so that nothing a peer sends can grow the table
+        kind = reason_class(reason)
         if kind not in self.counts and \
                 len(self.counts) >= MAX_CLASSES - ("other" not in self.counts):
             kind = "other"  # the last slot
@@ -209,8 +220,9 @@ class Inbound:
         try:
             msg = decode(payload, tag)
             if entry.subject is not None and msg.get(entry.subject) != agent:
-                raise ValueError(one_line(f"{tag} names {msg.get(entry.subject)!r}, not its "
-                                          f"key's agent {agent!r}"))
+                raise ValueError(one_line(f"another agent than the key names: {tag} names "
+                                          f"{msg.get(entry.subject)!r}, not its key's agent "
+                                          f"{agent!r}"))
             return entry.record.from_message(msg)
         except ValueError as exc:  # msgpack's ExtraData is one too
             return self._reject(key, one_line(str(exc)), tag, agent)
@@ -220,6 +232,10 @@ class Inbound:
                 and parts[2] == "agent" and parts[5] in AGENT_LEAVES:
             return one_line(f"wrong shard: {key!r} is no agent's key in fleet "
                             f"{self.keys.fleet!r}")
+        if len(parts) == 5 and parts[0] == ROOT and parts[1] == self.keys.fleet \
+                and parts[2] == "agent" and parts[4] in AGENT_LEAVES:
+            return one_line(f"older key layout: {key!r} is agent/<id>/<leaf>, protocol 1 "
+                            "(docs/protocol.md, Versions)")
         return one_line(f"no message type on key {key!r}")
 
     def _reject(self, key: str, reason: str, tag: str | None = None,

@@ -232,8 +232,7 @@ def test_agents_take_a_zenoh_configuration_for_every_robot(tmp_path):
     namespace.  Every robot of `coalition-fleet agents` must then be present under it; a
     configuration that cannot be read is refused once, before any robot starts."""
     import zenoh
-
-    from tests.support.fleet import FLEET, free_port, wait
+    from support.fleet import FLEET, free_port, wait
 
     port = free_port()
     router = zenoh.Config()
@@ -281,7 +280,7 @@ def test_a_taken_port_is_one_line_saying_it_cannot_listen():
     was not cut).  Now: one line, "cannot listen", no source path."""
     import socket
 
-    from tests.support.fleet import free_port
+    from support.fleet import free_port
 
     port = free_port()
     with socket.socket() as held:
@@ -312,3 +311,21 @@ def test_experiment_tables_come_through_rich_and_fit_80_columns(tmp_path):
                .split("\n\n", 1)[0].splitlines()[2:]]
     assert methods and all(re.search(rf"^\s*{re.escape(m)}\s", text, re.MULTILINE)
                            for m in methods), (methods, text[:3000])
+
+
+@pytest.mark.parametrize("argv", [["experiment", "robotarium", "--quick", "--out", "{tmp}"],
+                                  ["learn", "examples/robotarium-demos.json", "--out",
+                                   "{tmp}/s.json", "--plots", "{tmp}"]])
+def test_the_paper_s_commands_without_the_paper_extra_say_what_to_install(
+        argv, tmp_path, monkeypatch, capsys):
+    """matplotlib, scikit-posthocs and dask are the `[paper]` extra, not the core install
+    (issue 37, item 4): without them `experiment` and `learn --plots` say in one line what
+    to install, exit 2, before any work."""
+    from coalition_fleet.cli import main
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "coalition-fleet[paper]" in err and "matplotlib" in err, err
+    assert not (tmp_path / "seed-0").exists()
