@@ -1,6 +1,7 @@
 // The operator console's page: renders the state the console pushes (server-sent events from
-// /api/events: a snapshot, then deltas, coalition_fleet/console/deltas.py) and posts
-// demonstrations to /api/demonstration.
+// /api/events: a snapshot, then deltas, coalition_fleet/console/deltas.py), posts
+// demonstrations to /api/demonstration, and task requests to /api/tasks and
+// /api/tasks/cancel (the console sends them on to the coordinator's task service).
 // Everything that came from the bus is inserted as text, never as markup.
 "use strict";
 
@@ -107,9 +108,26 @@ function renderAgents(s) {
 }
 
 // ------------------------------------------------------------------ tasks
+const clock = (t) => (t === null || t === undefined ? "" : new Date(t * 1000).toLocaleTimeString());
+const ENDED = ["completed", "failed", "cancelled"];
+
+function lifeLine(life) {
+  // a task's life from its task_state/1: its state, priority and times
+  const p = el("p", { class: "life", "data-life": life.state },
+    el("span", { class: "task-state " + life.state, text: life.state }));
+  const parts = [life.source === "request" ? `requested, ${life.priority}` : "from the tasks file"];
+  if (life.submitted) parts.push(`submitted ${clock(life.submitted)}`);
+  if (life.started) parts.push(`active ${clock(life.started)}`);
+  if (life.ended) parts.push(`${life.state} ${clock(life.ended)}`);
+  if (life.deadline) parts.push(`deadline ${clock(life.deadline)}`);
+  p.append(document.createTextNode(" " + parts.join(" · ")));
+  return p;
+}
+
 function renderTasks(s) {
   const box = $("tasks");
   box.replaceChildren();
+  const lives = new Map((s.task_lives || []).map((l) => [l.task, l]));
   const expl = s.explanation || {};
   $("summary").textContent = expl.summary || "";
   const why = new Map((expl.tasks || []).map((t) => [t.task, t]));
@@ -128,7 +146,11 @@ function renderTasks(s) {
       badges.append(el("span", { class: "badge " + (c.met ? "ok" : "warn"),
         text: c.met ? "requirements met" : "relaxed" }));
     }
+    const life = lives.get(task.name);
+    const live = life ? !ENDED.includes(life.state) : task.state === "active";
+    if (live) card.append(el("button", { type: "button", class: "cancel", "data-cancel": task.name, text: "Cancel" }));
     card.append(el("h3", { text: head + " " }, badges));
+    if (life) card.append(lifeLine(life));
     if (!c) { card.append(el("p", { class: "muted", text: "no coalition" })); box.append(card); continue; }
     card.append(el("p", { class: "members", text: "members: " + ((c.members || []).join(", ") || "none") }));
     if (c.required) {
@@ -161,6 +183,112 @@ function renderTasks(s) {
       if (parts.length) card.append(el("p", { class: "explanation muted", text: parts.join(". ") }));
     }
     box.append(card);
+  }
+  // requested tasks that ended and left the task set: the last few, with their times
+  const shown = new Set(s.tasks.map((t) => t.name));
+  const ended = (s.task_lives || []).filter((l) => ENDED.includes(l.state) && !shown.has(l.task))
+    .sort((a, b) => (b.ended || 0) - (a.ended || 0)).slice(0, 5);
+  $("tasks-ended").textContent = ended.length ? "ended: " + ended.map((l) =>
+    `${l.task} ${l.state} ${clock(l.ended)}` + (l.started ? ` (active ${fmt(l.ended - l.started)} s)` : "")).join(" · ") : "";
+}
+
+async function postJSON(path, body) {
+  const r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(body) });
+  let reply = {};
+  try { reply = await r.json(); } catch (e) { /* not JSON: the status says it */ }
+  if (!r.ok) throw new Error(reply.error || r.statusText || `HTTP ${r.status}`);
+  return reply;
+}
+
+async function cancelTask(ev) {
+  const b = ev.target.closest("button[data-cancel]");
+  if (!b) return;
+  const out = $("task-result");
+  b.disabled = true;
+  try {
+    const t = await postJSON("/api/tasks/cancel", { name: b.dataset.cancel });
+    out.className = "ok";
+    out.textContent = `${t.task}: ${t.state}`;
+  } catch (e) {
+    out.className = "bad";
+    out.textContent = `not cancelled: ${e.message}`;
+    b.disabled = false;
+  }
+}
+
+// ------------------------------------------------------------------ the task form
+// Priorities come from the service's schema (the snapshot's task_service), so one added
+// there appears here; "strategies of" copies a library task's strategies into the field.
+let priorityKey = "", reuseKey = "";
+let picked = null; // {lat, lon}: where the operator clicked the map
+
+function renderTaskForm(s) {
+  const svc = s.task_service || { priorities: ["normal"], default_priority: "normal" };
+  const pk = JSON.stringify(svc.priorities);
+  if (pk !== priorityKey) {
+    priorityKey = pk;
+    const sel = $("task-priority"), was = sel.value;
+    sel.replaceChildren(...svc.priorities.map((p) => el("option", { value: p, text: p })));
+    sel.value = svc.priorities.includes(was) ? was : svc.default_priority;
+  }
+  const lib = s.library;
+  const rk = lib ? JSON.stringify(lib.tasks.map((t) => t.name)) : "";
+  if (lib && rk !== reuseKey) {
+    reuseKey = rk;
+    const sel = $("task-reuse"), was = sel.value;
+    sel.replaceChildren(el("option", { value: "", text: "(give them below)" }),
+      ...lib.tasks.map((t) => el("option", { value: t.name, text: t.name })));
+    sel.value = was;
+    $("task-strategies").placeholder = `[[${lib.traits.join(", ")}], …]; empty: the library's task of that name`;
+  }
+}
+
+function reuseStrategies() {
+  const name = $("task-reuse").value;
+  const t = state && state.library && state.library.tasks.find((x) => x.name === name);
+  $("task-strategies").value = t ? JSON.stringify(t.strategies) : "";
+}
+
+function pick(ev) {
+  const m = ev.target.closest("svg.map");
+  if (!m || !mapView) return;
+  const r = m.getBoundingClientRect();
+  const x = ((ev.clientX - r.left) * mapView.W) / r.width, y = ((ev.clientY - r.top) * mapView.H) / r.height;
+  picked = mapView.invert(x, y);
+  $("task-where").textContent = `at ${picked.lat.toFixed(5)}, ${picked.lon.toFixed(5)}`;
+  if (state) renderMap(state);
+}
+
+let requestId = null; // kept until answered: a click again is the same request
+
+async function submitTask(ev) {
+  ev.preventDefault();
+  const out = $("task-result");
+  out.className = "";
+  const doc = { name: $("task-name").value.trim(), priority: $("task-priority").value };
+  try {
+    const raw = $("task-strategies").value.trim();
+    if (raw) {
+      try { doc.strategies = JSON.parse(raw); } catch (e) { throw new Error("strategies must be JSON: [[v, …], …]"); }
+    }
+    if (picked) doc.location = { lat: picked.lat, lon: picked.lon };
+    const dl = $("task-deadline").value;
+    if (dl) doc.deadline = new Date(dl).getTime() / 1000;
+    requestId = requestId || (crypto.randomUUID ? crypto.randomUUID() : `${Date.now()}-${Math.random()}`);
+    doc.request_id = requestId;
+    out.textContent = "submitting…";
+    $("task-submit").disabled = true;
+    const t = await postJSON("/api/tasks", doc);
+    requestId = null;
+    out.className = "ok";
+    out.textContent = `submitted ${t.task}: ${t.state}`;
+  } catch (e) {
+    requestId = null;
+    out.className = "bad";
+    out.textContent = `refused: ${e.message}`;
+  } finally {
+    $("task-submit").disabled = false;
   }
 }
 
@@ -224,7 +352,8 @@ function renderTimeline(s) {
   for (const e of [...s.timeline].reverse()) {
     const bad = e.kind === "mission" && /refused|failed|lost/.test(e.text);
     const t = new Date(e.t * 1000).toLocaleTimeString();
-    list.append(el("li", { "data-kind": e.kind }, el("time", { text: t }),
+    const about = e.task ? { "data-task": e.task, "data-state": e.state } : {};
+    list.append(el("li", { "data-kind": e.kind, ...about }, el("time", { text: t }),
       el("span", { class: "kind " + (bad ? "mission-bad" : e.kind), text: e.kind }),
       document.createTextNode(e.text)));
   }
@@ -330,13 +459,17 @@ function placeLabels(m, labels) {
   }
 }
 
+let mapView = null; // the last map's projection, to place a click
+
 function renderMap(s) {
   const box = $("map");
   const sites = s.tasks.filter((t) => t.location && t.location.lat !== undefined);
   const robots = s.agents.map((a) => [a, where(a)]).filter(([, p]) => p);
   const pts = [...sites.map((t) => t.location), ...robots.map(([, p]) => p)];
   for (const [a] of robots) for (const it of (a.vehicle && a.vehicle.items) || []) pts.push({ lat: it[0], lon: it[1] });
+  if (picked) pts.push(picked);
   if (!pts.length) {
+    mapView = null;
     box.replaceChildren(el("p", { class: "muted", text: "no positions yet: tasks without locations, robots without poses" }));
     return;
   }
@@ -350,6 +483,7 @@ function renderMap(s) {
   const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
   const X = (p) => W / 2 + (p.lon * k - cx) * scale;
   const Y = (p) => H / 2 - (p.lat - cy) * scale;
+  mapView = { W, H, invert: (x, y) => ({ lat: cy - (y - H / 2) / scale, lon: ((x - W / 2) / scale + cx) / k }) };
   const m = svg("svg", { class: "map", viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": "map of the fleet" });
   // a scale bar: the largest round length under a fifth of the width
   const mPerPx = 110540 / scale;
@@ -408,6 +542,13 @@ function renderMap(s) {
       labels.push({ text: t, x: X(p), y: Y(p), places: (w) => [[7, 4], [-7 - w, 4], [-w / 2, -8], [-w / 2, 16], [7, 16], [7, -8], [-7 - w, 16], [-7 - w, -8]] });
     }
   }
+  if (picked) {
+    const g = svg("g", { class: "picked", "data-picked": `${picked.lat},${picked.lon}` });
+    g.append(svg("circle", { cx: X(picked), cy: Y(picked), r: 8 }),
+      svg("line", { x1: X(picked) - 11, x2: X(picked) + 11, y1: Y(picked), y2: Y(picked) }),
+      svg("line", { x1: X(picked), x2: X(picked), y1: Y(picked) - 11, y2: Y(picked) + 11 }));
+    m.append(g);
+  }
   const swatch = (c) => { const i = el("i"); i.style.background = c; return i; }; // CSSOM: the CSP forbids style attributes
   const legend = el("p", { class: "legend" }, ...species.map((sp) => el("span", {}, swatch(colour(sp)), document.createTextNode(sp))),
     el("span", {}, swatch("#aab"), document.createTextNode("lost")));
@@ -450,6 +591,7 @@ function render(s) {
   renderLibrary(s);
   renderTimeline(s);
   renderDemoGrid(s);
+  renderTaskForm(s);
   document.body.dataset.version = s.version;
 }
 
@@ -470,4 +612,8 @@ function connect() {
 }
 
 $("demonstrate").addEventListener("submit", saveDemonstration);
+$("task-form").addEventListener("submit", submitTask);
+$("task-reuse").addEventListener("change", reuseStrategies);
+$("tasks").addEventListener("click", cancelTask);
+$("map").addEventListener("click", pick);
 fetch("/api/state").then((r) => r.json()).then(render).finally(connect);

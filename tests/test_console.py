@@ -412,3 +412,188 @@ def test_the_console_layout_at_two_sizes_tasks_in_view_labels_apart_colours_kept
         assert {sp: after[sp] for sp in before} == before, (before, after)
         assert after["aardvark"] not in before.values()
     assert errors == []
+
+
+# a task two aerial units meet (twice what one brings): moving them there gains more than
+# any task loses by it, so a plan gives it a coalition (tests/test_task_service.py)
+AERIAL = next(sp for sp in FLEET.species if sp.name == "aerial")
+SURVEY = [[2.0 * AERIAL.traits[t] for t in LIBRARY.traits]]
+
+
+def _post(console, path: str, body: bytes, content_type: str = "application/json",
+          origin: str | None = None) -> tuple[int, dict]:
+    """A POST to the console: its status and its JSON reply."""
+    req = urllib.request.Request(console.url + path.lstrip("/"), data=body, headers={
+        "Content-Type": content_type, **({"Origin": origin} if origin else {})})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def test_the_console_s_task_routes_carry_requests_to_the_coordinator_and_refusals_back():
+    """POST /api/tasks and /api/tasks/cancel are queries to the coordinator's task service:
+    its acceptance and its one-line refusals come back as they are, and the task's life
+    (task_state/1 on the bus) is in the snapshot.  The console's own checks come first:
+    Origin, Content-Type, size, rate; each refusal is one line and counted.  With no
+    coordinator, 503."""
+    from coalition_fleet.allocation.documents import schema
+    from coalition_fleet.protocol import Keys
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys("robotarium")
+    with zenoh.open(router_config([ep])) as router:  # the bus outlives the coordinator
+        c = Coordinator("robotarium", TASKS, LIBRARY, client_config([ep]), debounce_s=0.02,
+                        settle_quiet_s=ARRIVAL_QUIET_S).start()
+        try:
+            with Console("robotarium", [ep]) as console:
+                assert subscribed(c._publishing or c.session, keys.task_state("survey"))
+                assert wait(lambda: console.snapshot()["coordinator_state"] == "up", 20)
+                # the bucket's clock is the test's: a second passes before each request
+                # (the bucket full again), until the rate is what is tested
+                http, now = console.http, [0.0]
+                http.clock = lambda: now[0]
+
+                def post(*args, **kw):
+                    now[0] += 1.0
+                    return _post(console, *args, **kw)
+
+                snap = console.snapshot()
+                enum = schema("task-request")["properties"]["priority"]["enum"]
+                assert snap["task_service"]["priorities"] == enum
+                # the coordinator's refusal, relayed in one line
+                code, reply = post("/api/tasks", json.dumps(
+                    {"name": "unknown_task", "request_id": "r-0"}).encode())
+                assert code == 400 and "strategy library" in reply["error"], reply
+                assert "\n" not in reply["error"]
+                code, reply = post("/api/tasks", json.dumps(
+                    {"name": "survey", "strategies": SURVEY, "priority": enum[-1],
+                     "location": {"lat": 33.776, "lon": -84.396}}).encode())
+                assert code == 200 and reply["task"] == "survey", reply
+                assert reply["state"] == "queued" and reply["request_id"]  # the console's id
+                assert wait(lambda: any(d["task"] == "survey" for d in
+                                        console.snapshot()["task_lives"]), 20)
+                code, reply = post("/api/tasks/cancel", b'{"name": "survey"}')
+                assert code == 200 and reply["state"] == "cancelled", reply
+                assert wait(lambda: any(
+                    e.get("task") == "survey" and e.get("state") == "cancelled"
+                    for e in console.snapshot()["timeline"]), 20)
+                life = next(d for d in console.snapshot()["task_lives"]
+                            if d["task"] == "survey")
+                assert life["state"] == "cancelled" and life["ended"] is not None
+                code, reply = post("/api/tasks/cancel", b'{"name": "nothing"}')
+                assert (code, reply) == (400, {"error": "no live task 'nothing'"})
+                # the console's own checks, before any query
+                refused = console.rejections.total
+                assert post("/api/tasks", b'{"name": "x"}',
+                             origin="http://evil.example")[0] == 403
+                code, reply = post("/api/tasks", b'{"name": "x"}', "text/plain")
+                assert code == 400 and "Content-Type" in reply["error"]
+                code, reply = post("/api/tasks/cancel", b'{"name": 1}')
+                assert code == 400 and "cancel" in reply["error"]
+                code, reply = post("/api/tasks", b"{")
+                assert code == 400
+                code, reply = post("/api/tasks", b"[" * 60_000)
+                assert code == 400 and "\n" not in reply["error"]
+                # the rate: the clock stands still, so the bucket holds exactly its burst
+                now[0] += 1.0
+                given = int(http.limits.task_requests_per_s)
+                codes = [_post(console, "/api/tasks/cancel", b'{"name": "nothing"}')[0]
+                         for _ in range(given + 1)]
+                assert codes == [400] * given + [429], codes
+                assert console.rejections.total == refused + 4 + given + 1
+        finally:
+            c.close()
+        with Console("robotarium", [ep]) as alone:  # no coordinator on the bus
+            code, reply = _post(alone, "/api/tasks", b'{"name": "survey"}')
+            assert code == 503 and "no coordinator" in reply["error"], reply
+
+
+@pytest.mark.slow
+def test_an_operator_submits_a_task_from_the_map_sees_it_active_cancels_it_and_a_refusal(
+        browser, live, tmp_path):
+    """Issue 34, item 3: a task submitted from the console's form, placed by a click on the
+    map, goes to the coordinator's task service; the timeline shows it queued, then active
+    with its coalition (the plan's own), then cancelled from its card's button; a request
+    the service refuses is shown as one line.  Screenshots at 1400×1000 (into
+    $CONSOLE_SHOTS, when set: docs/ keeps them)."""
+    import os
+    from pathlib import Path
+
+    from coalition_fleet.allocation.documents import schema
+
+    c, console, fleet, rec = live
+    shots = Path(os.environ.get("CONSOLE_SHOTS") or tmp_path)
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(console.url)
+    for aid, _ in FLEET.agents():
+        page.wait_for_selector(f'#map [data-robot="{aid}"][data-state="online"]',
+                               timeout=30_000)
+    assert wait(lambda: c.plan.message and c.plan.message.get("coalitions") and
+                not c.plan.message.get("improving"), 30)
+    # the priority control offers exactly the schema's priorities
+    enum = schema("task-request")["properties"]["priority"]["enum"]
+    page.wait_for_function(f"() => document.querySelectorAll('#task-priority option')"
+                           f".length === {len(enum)}", timeout=10_000)
+    assert page.eval_on_selector_all("#task-priority option", "os => os.map(o => o.value)") \
+        == enum
+    # "strategies of" copies a library task's strategies into the field
+    page.wait_for_selector("#task-reuse option[value=move_debris]", timeout=20_000)
+    page.select_option("#task-reuse", "move_debris")
+    copied = json.loads(page.input_value("#task-strategies"))
+    assert len(copied) == len(LIBRARY.tasks[0].requirements) and \
+        len(copied[0]) == len(LIBRARY.traits)
+    # the form: a name, its strategies, the highest priority, a deadline, a click on the map
+    page.fill("#task-name", "survey")
+    page.fill("#task-strategies", json.dumps(SURVEY))
+    page.select_option("#task-priority", enum[-1])
+    page.fill("#task-deadline", "2031-01-02T03:04")
+    box = page.locator("#map svg.map").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.8, box["y"] + box["height"] * 0.2)
+    page.wait_for_selector("#map [data-picked]")
+    where = page.inner_text("#task-where")
+    lat, lon = (float(v) for v in where.removeprefix("at ").split(", "))
+    before = c.plan.number
+    page.click("#task-submit")
+    page.wait_for_selector("#task-result.ok:has-text('submitted survey')", timeout=20_000)
+    page.wait_for_selector('#timeline li[data-task="survey"][data-state="queued"]',
+                           timeout=20_000)
+    # the coordinator took it where it was clicked, and a plan gives it its coalition
+    site = next(t for t in c.tasks if t.name == "survey")
+    assert abs(site.location["lat"] - lat) < 1e-5 and abs(site.location["lon"] - lon) < 1e-5
+    assert wait(lambda: c.plan.number > before and "survey" in c.plan.assignments.values(),
+                30)
+    active = page.locator('#timeline li[data-task="survey"][data-state="active"]').first
+    active.wait_for(timeout=20_000)
+    held = sorted(a for a, t in c.plan.assignments.items() if t == "survey")
+    life = next(d for d in console.snapshot()["task_lives"] if d["task"] == "survey")
+    assert life["state"] == "active" and sorted(life["coalition"]) == held
+    assert life["priority"] == enum[-1] and life["deadline"] is not None
+    assert all(a in active.inner_text() for a in held), active.inner_text()
+    card = page.locator('#tasks [data-task="survey"]')
+    card.locator(".life[data-life=active]").wait_for(timeout=20_000)
+    page.wait_for_selector('#map [data-site="survey"]', timeout=20_000)
+    page.screenshot(path=str(shots / "console-task-active-1400x1000.png"))
+    assert _png_size(shots / "console-task-active-1400x1000.png") == (1400, 1000)
+    # a request the service refuses: one line, under the form
+    page.fill("#task-name", TASKS[0].name)  # a live task already
+    page.fill("#task-strategies", "")
+    page.click("#task-submit")
+    page.wait_for_selector("#task-result.bad", timeout=20_000)
+    refusal = page.inner_text("#task-result")
+    assert "exists already" in refusal and "\n" not in refusal, refusal
+    # cancelled from its card: the timeline says so, with how long it was active
+    card.locator("button[data-cancel]").click()
+    page.wait_for_selector('#timeline li[data-task="survey"][data-state="cancelled"]',
+                           timeout=20_000)
+    assert "s active" in page.inner_text(
+        '#timeline li[data-task="survey"][data-state="cancelled"]')
+    page.wait_for_selector("#tasks-ended:has-text('survey cancelled')", timeout=20_000)
+    assert wait(lambda: "survey" not in c.plan.assignments.values(), 30)
+    page.screenshot(path=str(shots / "console-task-cancelled-1400x1000.png"))
+    assert errors == []
+    page.close()

@@ -17,7 +17,10 @@ Limits (`HttpLimits`, docs/console.md "Limits"):
 - event streams: at most `max_streams`, and three quarters of the connections; all share one
   encoded snapshot per version, and one encoded delta per pair of versions (the last
   HISTORY snapshots are kept for them);
-- demonstrations: `demonstrations_at_once` in flight (each asks the coordinator), others 503.
+- demonstrations: `demonstrations_at_once` in flight (each asks the coordinator), others 503;
+- task requests (submit, cancel): `task_requests_per_s` a second, in bursts of as many,
+  others 429; `task_requests_at_once` in flight (each is a query to the coordinator, which
+  checks it and rations requests of its own), others 503.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import logging
 import resource
 import socket
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +67,8 @@ class HttpLimits:
     body_timeout_s: float = 5.0
     max_body: int = 64 * 1024
     demonstrations_at_once: int = 4
+    task_requests_per_s: float = 5.0
+    task_requests_at_once: int = 4
 
 
 def connection_limit(wanted: int) -> int:
@@ -81,6 +87,10 @@ def raise_descriptor_limit(wanted: int = 65536) -> int:
         resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
         soft = target
     return soft
+
+
+class Unanswered(Exception):
+    """No coordinator answered a task request (none is up, or it is too busy to): 503."""
 
 
 class _Refusal(asyncio.Protocol):
@@ -142,6 +152,9 @@ class HttpApi:
         self._history: OrderedDict[int, dict] = OrderedDict()  # version → snapshot
         self._deltas: dict[tuple[int, int], bytes] = {}  # (from, to) → encoded delta
         self._failure: BaseException | None = None
+        self.clock = time.monotonic  # the task requests' bucket's (a test may hold it still)
+        self.task_allowance = self.limits.task_requests_per_s  # a token bucket (the loop's)
+        self._task_allowed_at = self.clock()
 
     # ------------------------------------------------------------------ lifecycle
     def bind(self) -> int:
@@ -218,7 +231,10 @@ class HttpApi:
         app = web.Application(client_max_size=lim.max_body, middlewares=[self._guard])
         app.router.add_get("/api/state", self._state)
         app.router.add_get("/api/events", self._events)
+        self._tasking = asyncio.Semaphore(lim.task_requests_at_once)
         app.router.add_post("/api/demonstration", self._demonstration)
+        app.router.add_post("/api/tasks", self._submit_task)
+        app.router.add_post("/api/tasks/cancel", self._cancel_task)
         app.router.add_get("/{name:[^/]*}", self._asset)
         self._runner = web.AppRunner(app, access_log=None, shutdown_timeout=1.0,
                                      handler_cancellation=True,
@@ -365,24 +381,35 @@ class HttpApi:
                               else b"event: delta\ndata: ") + data + b"\n\n")
         return version
 
-    async def _demonstration(self, request: web.Request) -> web.Response:
+    def _foreign(self, request: web.Request) -> web.Response | None:
+        """A POST from another site's page (its `Origin` is not ours): 403, or None."""
         host = request.headers.get("Host")
         origin = request.headers.get("Origin")
         if origin is not None and origin != f"http://{host}":
             return self._json(403, {"error": f"requests from {origin} are not accepted"})
+        return None
+
+    async def _body(self, request: web.Request):
+        """A POST's JSON body, bounded before it is read (ValueError, one line)."""
+        lim = self.limits
+        if not 0 < (request.content_length or 0) <= lim.max_body:
+            raise ValueError(f"a body of 1 to {lim.max_body} bytes is needed")
         try:
-            lim = self.limits
-            if not 0 < (request.content_length or 0) <= lim.max_body:
-                raise ValueError(f"a body of 1 to {lim.max_body} bytes is needed")
-            try:
-                raw = await asyncio.wait_for(request.read(), lim.body_timeout_s)
-            except TimeoutError:
-                raise ValueError(f"the body did not arrive within {lim.body_timeout_s:g} s") \
-                    from None
-            try:
-                body = json.loads(raw)
-            except RecursionError:
-                raise ValueError("the body is nested too deeply") from None
+            raw = await asyncio.wait_for(request.read(), lim.body_timeout_s)
+        except TimeoutError:
+            raise ValueError(f"the body did not arrive within {lim.body_timeout_s:g} s") \
+                from None
+        try:
+            return json.loads(raw)
+        except RecursionError:
+            raise ValueError("the body is nested too deeply") from None
+
+    async def _demonstration(self, request: web.Request) -> web.Response:
+        foreign = self._foreign(request)
+        if foreign is not None:
+            return foreign
+        try:
+            body = await self._body(request)
             if self._demonstrating.locked():
                 return self._json(503, {"error": "busy with other demonstrations, retry"})
             async with self._demonstrating:  # the coordinator is asked: not on the loop
@@ -393,3 +420,53 @@ class HttpApi:
             self.console.refuse("console/demonstration", reason)
             return self._json(400, {"error": reason})
         return self._json(200, reply)
+
+    async def _submit_task(self, request: web.Request) -> web.Response:
+        return await self._task_request(request, "console/tasks", self.console.submit_task)
+
+    async def _cancel_task(self, request: web.Request) -> web.Response:
+        return await self._task_request(request, "console/tasks/cancel",
+                                        self.console.cancel_task)
+
+    def _take_allowance(self) -> bool:
+        """One task request's token, if the bucket (task_requests_per_s) has one."""
+        rate = self.limits.task_requests_per_s
+        now = self.clock()
+        self.task_allowance = min(rate, self.task_allowance +
+                                  max(0.0, now - self._task_allowed_at) * rate)
+        self._task_allowed_at = now
+        if self.task_allowance < 1.0:
+            return False
+        self.task_allowance -= 1.0
+        return True
+
+    async def _task_request(self, request: web.Request, key: str, send) -> web.Response:
+        """A submit or cancel: checked here for origin, size, rate and load, then sent to
+        the coordinator as a query (`send`, on an executor thread: it waits for the reply);
+        200 and the task's task_state/1, or its one-line refusal: 400 the coordinator's (or
+        a bad body), 429 too many, 503 busy or no coordinator.  Refusals are counted."""
+        foreign = self._foreign(request)
+        if foreign is not None:
+            return foreign
+        code = 400
+        try:
+            if request.content_type != "application/json":
+                raise ValueError("a task request's Content-Type is application/json")
+            if not self._take_allowance():
+                code = 429
+                raise ValueError(f"at most {self.limits.task_requests_per_s:g} task requests "
+                                 "a second, retry")
+            body = await self._body(request)
+            if self._tasking.locked():
+                code = 503
+                raise ValueError("busy with other task requests, retry")
+            async with self._tasking:
+                reply = await asyncio.get_running_loop().run_in_executor(None, send, body)
+        except Unanswered as exc:
+            code, reason = 503, str(exc)
+        except (ValueError, TypeError, KeyError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        else:
+            return self._json(200, reply)
+        self.console.refuse(key, reason)
+        return self._json(code, {"error": reason})

@@ -13,6 +13,12 @@ No CDN, no build step: the page is plain HTML, CSS and JavaScript.
     GET  /api/events        server-sent events: a `snapshot` event, then `delta` events
                             (console/deltas.py), at most ten a second
     POST /api/demonstration {"assignment": {task: {species: count}}, "operator": "..."}
+    POST /api/tasks         a task request (schemas/task-request.schema.json), sent as a
+                            query to the coordinator's `coordinator/tasks/submit`
+    POST /api/tasks/cancel  {"name": TASK}, to `coordinator/tasks/cancel`
+
+The task routes only carry requests to the coordinator's task service and its one-line
+refusals back: the task book, its checks and its ids are the coordinator's alone.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import json
 import logging
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Sequence
 from importlib import resources
@@ -38,11 +45,14 @@ from coalition_agent.messages import (
     Plan,
     Pose,
     TaskSet,
+    TaskState,
 )
 
+from coalition_fleet.allocation.documents import one_line
+from coalition_fleet.allocation.documents import schema as document_schema
 from coalition_fleet.console.deltas import TIMELINE
 from coalition_fleet.console.demonstration import demonstration_message
-from coalition_fleet.console.http_api import HttpApi, HttpLimits
+from coalition_fleet.console.http_api import HttpApi, HttpLimits, Unanswered
 from coalition_fleet.protocol import Inbound, Keys, Rejected, Rejections, encode
 
 log = logging.getLogger("coalition_fleet.console.server")
@@ -51,6 +61,41 @@ MAX_AGENTS = 10_000  # rows in the fleet table (a fleet file's most); newcomers 
 POSE_FIELDS = ("lat", "lon", "alt", "heading_deg", "speed_m_s")
 MISSION_EVENTS = ("online", "lost", "accepted", "cleared", "refused", "failed")
 MAX_QUEUED = 100_000  # what the Zenoh callbacks received, waiting for the console's thread
+MAX_TASK_LIVES = 1_000  # tasks whose life is kept (the live ones, then the newest ended)
+TASK_QUERY_S = 5.0  # a task request's wait for the coordinator's answer
+ENDED = ("completed", "failed", "cancelled")
+
+
+def task_service() -> dict:
+    """What the page's task form offers, read from the service's own schema
+    (schemas/task-request.schema.json): its priorities and default, so a priority added to
+    the schema appears in the form with no change to the page; its bounds, as hints."""
+    props = document_schema("task-request")["properties"]
+    priority = props["priority"]
+    return {"priorities": list(priority["enum"]),
+            "default_priority": priority.get("default", priority["enum"][0]),
+            "max_strategies": props["strategies"]["maxItems"],
+            "name_pattern": props["name"]["pattern"]}
+
+
+def life_text(msg: dict) -> str:
+    """A task's change of state in a line, with the times that matter: how long it waited
+    (queued → active) or ran (→ completed, failed, cancelled)."""
+    state, name = msg["state"], msg["task"]
+    text = f"{name} {state}"
+    if state == "active":
+        text += ": " + (", ".join(msg["coalition"]) or "-")
+        if msg.get("started") is not None and msg.get("submitted") is not None:
+            text += f" (after {max(0.0, msg['started'] - msg['submitted']):.1f} s queued)"
+    elif state in ENDED and msg.get("ended") is not None:
+        since = msg.get("started") if msg.get("started") is not None else msg.get("submitted")
+        ran = "active" if msg.get("started") is not None else "queued"
+        if since is not None:
+            text += f" after {max(0.0, msg['ended'] - since):.1f} s {ran}"
+    elif state == "queued" and msg.get("source") == "request":
+        text += f" (priority {msg.get('priority')})"
+    why = msg.get("why") or ""
+    return text + (f": {why}" if why and state != "active" else "")
 
 
 def assets_dir() -> Path:
@@ -96,6 +141,8 @@ class Console:
         self.vehicles: dict[str, dict] = {}
         self.plan: dict | None = None
         self.task_set: dict | None = None
+        self.task_lives: dict[str, dict] = {}  # task → its latest task_state/1 (JSON shapes)
+        self.task_service = task_service()
         self.timeline: deque[dict] = deque(maxlen=TIMELINE)
         self._seq = 0  # the timeline's entries are numbered, so a page can be sent new ones
         self.progress: dict[str, float] = {}  # task → progress (the coordinator's status)
@@ -178,12 +225,14 @@ class Console:
         self.close()
 
     # ------------------------------------------------------------------ the bus
-    def _changed(self, kind: str | None = None, text: str = "") -> None:
+    def _changed(self, kind: str | None = None, text: str = "", **about: str) -> None:
+        """The state moved on; with `kind`, an entry on the timeline (`about`: fields the
+        page marks it with, a task entry's task and state)."""
         with self._lock:
             if kind:
                 self._seq += 1
                 self.timeline.append({"seq": self._seq, "t": time.time(), "kind": kind,
-                                      "text": text})
+                                      "text": text, **about})
             self.version += 1
         with self._news:
             self._news.notify_all()
@@ -230,7 +279,8 @@ class Console:
             return
         handler = {"advertisement/1": self._on_advert, "plan/1": self._on_plan,
                    "explanation/1": self._on_explanation,
-                   "task_set/1": self._on_tasks, "mission/1": self._on_mission,
+                   "task_set/1": self._on_tasks, "task_state/1": self._on_task_state,
+                   "mission/1": self._on_mission,
                    "demonstration/1": self._on_demonstration}.get(msg.TAG)
         if handler is not None:
             handler(msg)
@@ -308,6 +358,25 @@ class Console:
         self._changed("tasks", "tasks: " + ", ".join(f"{t['name']} ({t['state']})"
                                                       for t in msg.tasks))
 
+    def _on_task_state(self, msg: TaskState) -> None:
+        """A task's life changed (task_state/1): kept per task, and on the timeline."""
+        doc = msg.to_message()
+        with self._lock:
+            if self.task_lives.get(msg.task) == doc:
+                return  # the same again (a status poll may have brought it first)
+            self._keep_life(doc)
+        self._changed("task", life_text(doc), task=doc["task"], state=doc["state"])
+
+    def _keep_life(self, doc: dict) -> None:
+        """Under the lock: `doc` is its task's latest life; at most MAX_TASK_LIVES kept, the
+        oldest ended ones forgotten first."""
+        self.task_lives.pop(doc["task"], None)
+        self.task_lives[doc["task"]] = doc  # newest last
+        while len(self.task_lives) > MAX_TASK_LIVES:
+            gone = next((n for n, d in self.task_lives.items() if d["state"] in ENDED),
+                        next(iter(self.task_lives)))
+            del self.task_lives[gone]
+
     def _on_mission(self, msg: Mission) -> None:
         aid, state = msg.agent, msg.state
         with self._lock:
@@ -384,6 +453,10 @@ class Console:
                         reached=v["reached"], position=v.get("position"),
                         items=v.get("items", []))
                 self.progress = dict(status.get("progress", {}))
+                for doc in status.get("task_book", []):  # lives begun before the console
+                    if isinstance(doc, dict) and isinstance(doc.get("task"), str) and \
+                            doc["task"] not in self.task_lives:
+                        self._keep_life(dict(doc))
             if library is not None:
                 library["dendrograms"] = {
                     t: dendrogram_layout(d) for t, d in
@@ -420,6 +493,8 @@ class Console:
                 "progress": dict(self.progress),
                 "timeline": list(self.timeline),
                 "demonstrations": self.demonstrations,
+                "task_lives": sorted(self.task_lives.values(), key=lambda d: d["task"]),
+                "task_service": self.task_service,
                 "rejections": self.rejections.total + status.get("rejections", {}).get(
                     "total", 0),
             }
@@ -454,4 +529,36 @@ class Console:
         self.session.put(self.keys.operator("demonstration"), encode(msg))
         return {"ok": True, "tasks": sorted(msg["assignment"]),
                 "key": self.keys.operator("demonstration")}
+
+    def submit_task(self, body) -> dict:
+        """Send a task request (task_request/1, the page's form) to the coordinator's
+        `coordinator/tasks/submit`; the task's task_state/1 as accepted.  The coordinator
+        checks it: its refusal comes back as a ValueError of one line.  A request without an
+        id gets one here (the page sends its own, so a repeated click is the same task)."""
+        if not isinstance(body, dict):
+            raise ValueError("a task request is a JSON object")
+        doc = dict(body)
+        if doc.get("request_id") is None:
+            doc["request_id"] = uuid.uuid4().hex
+        return self._task_query("tasks/submit", doc)
+
+    def cancel_task(self, body) -> dict:
+        """Ask the coordinator to cancel a task ({"name": TASK}); its task_state/1."""
+        if not isinstance(body, dict) or set(body) != {"name"} or \
+                not isinstance(body["name"], str):
+            raise ValueError('a cancel request is {"name": TASK}')
+        return self._task_query("tasks/cancel", {"name": body["name"]})
+
+    def _task_query(self, leaf: str, doc: dict) -> dict:
+        session = self.session
+        if session is None:
+            raise Unanswered("the console is not on the bus")
+        payload = json.dumps(doc).encode()
+        for r in session.get(self.keys.coordinator(leaf), payload=payload,
+                             timeout=TASK_QUERY_S):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+            reason = r.err.payload.to_bytes().decode(errors="replace")
+            raise ValueError(one_line(reason)[:300] or "refused")
+        raise Unanswered(f"no coordinator answers for fleet {self.keys.fleet!r}")
 
