@@ -115,9 +115,8 @@ function lifeLine(life) {
   // a task's life from its task_state/1: its state, priority and times
   const p = el("p", { class: "life", "data-life": life.state },
     el("span", { class: "task-state " + life.state, text: life.state }));
-  const parts = [life.source === "request" ? `requested, ${life.priority}` : "from the tasks file"];
-  if (life.submitted) parts.push(`submitted ${clock(life.submitted)}`);
-  if (life.started) parts.push(`active ${clock(life.started)}`);
+  const parts = [life.source === "request" ? `${life.priority}, submitted ${clock(life.submitted)}` : "tasks file"];
+  if (life.started) parts.push(`started ${clock(life.started)}`);
   if (life.ended) parts.push(`${life.state} ${clock(life.ended)}`);
   if (life.deadline) parts.push(`deadline ${clock(life.deadline)}`);
   p.append(document.createTextNode(" " + parts.join(" · ")));
@@ -148,9 +147,13 @@ function renderTasks(s) {
     }
     const life = lives.get(task.name);
     const live = life ? !ENDED.includes(life.state) : task.state === "active";
-    if (live) card.append(el("button", { type: "button", class: "cancel", "data-cancel": task.name, text: "Cancel" }));
     card.append(el("h3", { text: head + " " }, badges));
-    if (life) card.append(lifeLine(life));
+    const cancel = live ? el("button", { type: "button", class: "cancel", "data-cancel": task.name, text: "Cancel" }) : null;
+    if (life || cancel) {
+      const line = life ? lifeLine(life) : el("p", { class: "life" });
+      if (cancel) line.prepend(cancel);
+      card.append(line);
+    }
     if (!c) { card.append(el("p", { class: "muted", text: "no coalition" })); box.append(card); continue; }
     card.append(el("p", { class: "members", text: "members: " + ((c.members || []).join(", ") || "none") }));
     if (c.required) {
@@ -350,11 +353,12 @@ function renderTimeline(s) {
   const list = $("timeline");
   list.replaceChildren();
   for (const e of [...s.timeline].reverse()) {
-    const bad = e.kind === "mission" && /refused|failed|lost/.test(e.text);
+    const bad = (e.kind === "mission" && /refused|failed|lost/.test(e.text)) ||
+      (e.kind === "task" && (e.state === "failed" || e.state === "cancelled"));
     const t = new Date(e.t * 1000).toLocaleTimeString();
     const about = e.task ? { "data-task": e.task, "data-state": e.state } : {};
     list.append(el("li", { "data-kind": e.kind, ...about }, el("time", { text: t }),
-      el("span", { class: "kind " + (bad ? "mission-bad" : e.kind), text: e.kind }),
+      el("span", { class: "kind " + (bad ? "mission-bad" : e.kind === "task" ? "task-life" : e.kind), text: e.kind }),
       document.createTextNode(e.text)));
   }
 }
@@ -614,6 +618,7 @@ function connect() {
 $("demonstrate").addEventListener("submit", saveDemonstration);
 $("task-form").addEventListener("submit", submitTask);
 $("task-reuse").addEventListener("change", reuseStrategies);
+$("task-strategies").addEventListener("input", () => { $("task-reuse").value = ""; });
 $("tasks").addEventListener("click", cancelTask);
 $("map").addEventListener("click", pick);
 fetch("/api/state").then((r) => r.json()).then(render).finally(connect);

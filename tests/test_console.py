@@ -542,7 +542,8 @@ def test_an_operator_submits_a_task_from_the_map_sees_it_active_cancels_it_and_a
     assert page.eval_on_selector_all("#task-priority option", "os => os.map(o => o.value)") \
         == enum
     # "strategies of" copies a library task's strategies into the field
-    page.wait_for_selector("#task-reuse option[value=move_debris]", timeout=20_000)
+    page.wait_for_selector("#task-reuse option[value=move_debris]", state="attached",
+                           timeout=20_000)
     page.select_option("#task-reuse", "move_debris")
     copied = json.loads(page.input_value("#task-strategies"))
     assert len(copied) == len(LIBRARY.tasks[0].requirements) and \
@@ -552,8 +553,10 @@ def test_an_operator_submits_a_task_from_the_map_sees_it_active_cancels_it_and_a
     page.fill("#task-strategies", json.dumps(SURVEY))
     page.select_option("#task-priority", enum[-1])
     page.fill("#task-deadline", "2031-01-02T03:04")
-    box = page.locator("#map svg.map").bounding_box()
-    page.mouse.click(box["x"] + box["width"] * 0.8, box["y"] + box["height"] * 0.2)
+    # where the map is, read in one call (it is drawn anew with each change; its place holds)
+    x, y, w, h = page.evaluate("() => { const r = document.querySelector('#map svg.map')"
+                               ".getBoundingClientRect(); return [r.x, r.y, r.width, r.height]; }")
+    page.mouse.click(x + w * 0.8, y + h * 0.2)
     page.wait_for_selector("#map [data-picked]")
     where = page.inner_text("#task-where")
     lat, lon = (float(v) for v in where.removeprefix("at ").split(", "))
