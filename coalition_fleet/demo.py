@@ -11,8 +11,12 @@ The demo tells a story, each step waiting for what the fleet does, not for a clo
 2. a ground robot of the debris coalition is killed (SIGKILL): five ground robots' payload
    can no longer be had, so the plan relaxes and says which trait is short;
 3. the robot comes back, and the plan is met again;
-4. an aerial unit's autopilot goes silent: it is planned around, and the search relaxes;
-5. it speaks again, and the plan is met again.
+4. a priority task is submitted over the bus, to the coordinator's task service (the
+   operator console sends it, as its form would): the fleet re-forms around it, robots move
+   to it, and its `task_state/1` goes active;
+5. it is cancelled, and the plan is met again;
+6. an aerial unit's autopilot goes silent: it is planned around, and the search relaxes;
+7. it speaks again, and the plan is met again.
 
 Then the fleet stays up, live in the terminal and in the operator console, until Ctrl-C (or
 SIGTERM), or until `--seconds` after the start.  Robots added meanwhile (an SDK robot of
@@ -46,6 +50,7 @@ from rich.text import Text
 
 from coalition_fleet.allocation.documents import load_json, parse_demonstrations, parse_problem
 from coalition_fleet.allocation.model import StrategyLibrary
+from coalition_fleet.console.http_api import Unanswered
 from coalition_fleet.console.server import Console as OperatorConsole
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.fleets import read_fleet, read_tasks
@@ -53,6 +58,13 @@ from coalition_fleet.learning.learn import learn_strategies
 from coalition_fleet.simulation.fleet import SimulatedFleet
 
 HOLD_S = 6.0  # between steps: time to look (robots drive meanwhile)
+# Step 4's task: the highest priority the task service's schema offers (its enum,
+# schemas/task-request.schema.json); "must" once priorities land, and nothing else changes
+PRIORITY = "normal"
+# two aerial units' worth (coverage, ground, payload, miniature, aerial: the paper's traits):
+# the team cannot meet it beside the other three, so the fleet re-forms around it
+URGENT = {"name": "rescue", "strategies": [[4.0, 0.0, 20.0, 0.0, 2.0]],
+          "location": {"lat": 33.77650, "lon": -84.39560, "alt": 12.0}}
 STEP_TIMEOUT_S = 60.0  # a step the fleet does not reach in this long has failed
 STOP_SEEN_S = 10.0  # on the way out, at most this for the console to see the coordinator go
 
@@ -89,16 +101,20 @@ class Step:
     why: str = ""  # and what was short, in full
 
 
-def needs(library: StrategyLibrary, task: str, strategy: int | None) -> str:
+def needs(library: StrategyLibrary, task: str, strategy: int | None,
+          required: dict | None = None) -> str:
     """A strategy in words: its number and what it asks for (its non-zero requirements).
     Numbered from 0, as the plan, the explanation, the console and `solve` number it (this
-    view said S1, S2 for their 0, 1)."""
+    view said S1, S2 for their 0, 1).  A task submitted to the coordinator brings its own
+    strategies, which the demo's library does not hold: its coalition's `required` says."""
     if strategy is None:
         return "-"
-    t = next(x for x in library.tasks if x.name == task)
-    row = t.requirements[strategy]
-    return f"{strategy}: " + ", ".join(f"{name} {v:g}" for name, v in
-                                       zip(library.traits, row) if v)
+    t = next((x for x in library.tasks if x.name == task), None)
+    if t is None:
+        pairs = list((required or {}).items())
+    else:
+        pairs = list(zip(library.traits, t.requirements[strategy]))
+    return f"{strategy}: " + ", ".join(f"{name} {v:g}" for name, v in pairs if v)
 
 
 ROUTINE = re.compile(r": mission (accepted|cleared)|: vehicle (online)")  # shown elsewhere
@@ -134,7 +150,8 @@ def render(c: Coordinator, library: StrategyLibrary, steps: list[Step] | None,
                     ("coalition", {"ratio": 2}), ("met", {"no_wrap": True})):
         t.add_column(col, overflow="ellipsis", **kw)
     for co in msg.get("coalitions", []):
-        t.add_row(co["task"], _line(needs(library, co["task"], co.get("strategy"))),
+        t.add_row(co["task"], _line(needs(library, co["task"], co.get("strategy"),
+                                          co.get("required"))),
                   _line(_members(co)), "yes" if co.get("met") else "[bold]no[/bold]")
     parts.append(t)
     states = sorted(c.bridge.states().items())
@@ -254,7 +271,7 @@ def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
     # warnings (a silenced autopilot, say) are in the events panel; on stderr they would
     # tear the live display
     logging.getLogger("coalition_fleet").setLevel(logging.ERROR)
-    story = Story(c, sim, library, hold_s)
+    story = Story(c, sim, library, hold_s, page)
     interrupted = False
     def view(steps: list[Step] | None) -> Group:
         return render(c, library, steps, out.size.height)
@@ -271,7 +288,8 @@ def _tell(c: Coordinator, page: OperatorConsole, sim: SimulatedFleet,
         summary.add_column(col)
     for s in story.steps:
         summary.add_row(s.name, (s.detail + (f" ({s.why})" if s.why else ""))
-                        if s.took_s is not None else f"not reached: {s.expect}",
+                        if s.took_s is not None else f"not reached: {s.expect}"
+                        + (f" ({s.detail})" if s.detail else ""),
                         "-" if s.took_s is None else f"{s.took_s:.1f} s")
     out.print()
     out.print(summary)
@@ -300,8 +318,11 @@ class Story:
     short, as the extra robots allow."""
 
     def __init__(self, c: Coordinator, sim: SimulatedFleet, library: StrategyLibrary,
-                 hold_s: float) -> None:
+                 hold_s: float, operator: OperatorConsole | None = None) -> None:
         self.c, self.sim, self.library, self.hold_s = c, sim, library, hold_s
+        self.operator = operator  # step 4 submits through it (a query on the bus)
+        self.urgent = URGENT["name"]
+        self.held_before: dict[str, str] = {}  # agent → task, when step 4 submitted
         self.victim: str | None = None
         self.flyer: str | None = None
         self.failed: Step | None = None  # the step that did not happen in STEP_TIMEOUT_S
@@ -312,9 +333,12 @@ class Story:
             Step("2 kill", "SIGKILL a ground robot of the debris coalition",
                  "the plan relaxes, and says which trait is short"),
             Step("3 restore", "start that robot again", "every requirement met again"),
-            Step("4 silence", "silence the autopilot of an aerial unit on search_urban",
+            Step("4 priority", f"submit {self.urgent} ({PRIORITY}) to the task service",
+                 "robots move to it; its task_state goes active"),
+            Step("5 cancel", f"cancel {self.urgent}", "every requirement met again"),
+            Step("6 silence", "silence the autopilot of an aerial unit on search_urban",
                  "the unit is planned around; the plan relaxes"),
-            Step("5 revive", "the autopilot speaks again", "every requirement met again")]
+            Step("7 revive", "the autopilot speaks again", "every requirement met again")]
 
     @property
     def ours(self) -> set[str]:
@@ -323,14 +347,21 @@ class Story:
 
     def tell(self, refresh: Callable[[], None], deadline: float | None) -> None:
         c = self.c
-        plans = [self._joined, self._kill, self._restore, self._silence, self._revive]
+        plans = [self._joined, self._kill, self._restore, self._submit, self._cancel,
+                 self._silence, self._revive]
         for step, (act, done) in zip(self.steps, (p() for p in plans)):
             if step is not self.steps[0] and not self._pause(refresh, deadline):
                 return
             step.started = time.monotonic()
             self._before = c.plan.number
-            act()
-            who = {"2 kill": self.victim, "4 silence": self.flyer}.get(step.name)
+            try:
+                act()
+            except (ValueError, Unanswered) as exc:  # the task service said no, in a line
+                step.detail = f"refused: {exc}"
+                self.failed = step
+                c.note(f"demo: {step.name}: {step.detail}")
+                return
+            who = {"2 kill": self.victim, "6 silence": self.flyer}.get(step.name)
             c.note(f"demo: {step.name}: {step.action}" + (f" ({who})" if who else ""))
             while not done(step):
                 if deadline is not None and time.monotonic() > deadline:
@@ -418,6 +449,63 @@ class Story:
             self.sim.spawn(self.victim, self.sim.species.get(self.victim) or
                            next(s for s in self.sim.spec.species if s.name == "ground"))
         return act, lambda step: self._met_with(step, self.victim)
+
+    def _life(self) -> dict | None:
+        """The urgent task's last task_state/1, as the operator console got it off the bus."""
+        if self.operator is None:
+            return None
+        return next((d for d in self.operator.snapshot()["task_lives"]
+                     if d["task"] == self.urgent), None)
+
+    def _submit(self):
+        def act() -> None:
+            self.held_before = dict(self.c.plan.assignments)
+            # through the console: a query on coordinator/tasks/submit, as its form sends
+            # it; a refusal (one line) fails the step, as a timeout would
+            if self.operator is None:
+                raise Unanswered("step 4 submits through the operator console: none")
+            self.operator.submit_task({**URGENT, "priority": PRIORITY,
+                                       "request_id": f"demo-{time.time_ns()}"})
+
+        def done(step: Step) -> bool:
+            life, msg = self._life(), final_plan(self.c)
+            if not life or life["state"] != "active" or not msg or \
+                    msg["plan"] <= self._before or not explained(self.c):
+                return False
+            held = sorted(a for a, t in msg.get("assignments", {}).items() if t == self.urgent)
+            if not held or sorted(life["coalition"]) != held:
+                return False
+            came: dict[str, list[str]] = {}  # where each robot moved from
+            for a in held:
+                came.setdefault(self.held_before.get(a) or "idle", []).append(a)
+            moved = "; ".join(f"{', '.join(ids)} ← {src}" for src, ids in sorted(came.items()))
+            step.detail = f"{self.urgent} ({PRIORITY}) task_state active: {moved}"
+            where = URGENT["location"]
+            unmet = [co["task"] for co in msg["coalitions"] if not co.get("met")]
+            step.why = f"submitted at {where['lat']:.5f}, {where['lon']:.5f}; plan " \
+                f"{msg['plan']}: " + (f"{len(unmet)} of {len(msg['coalitions'])} tasks short, "
+                                      f"{', '.join(unmet)}" if unmet else "every task met")
+            return True
+        return act, done
+
+    def _cancel(self):
+        def act() -> None:
+            if self.operator is None:
+                raise Unanswered("step 5 cancels through the operator console: none")
+            self.operator.cancel_task({"name": self.urgent})
+
+        def done(step: Step) -> bool:
+            life = self._life()
+            if not life or life["state"] != "cancelled" or \
+                    self.urgent in self.c.plan.assignments.values():
+                return False
+            if not all_met(self.c, self.ours) or not explained(self.c):
+                return False
+            ran = life["ended"] - (life["started"] or life["ended"])
+            step.detail = f"plan {self.c.plan.number}: {self.urgent} cancelled after " \
+                          f"{ran:.0f} s active; every task met"
+            return True
+        return act, done
 
     def _silence(self):
         def act() -> None:

@@ -15,6 +15,8 @@ from support.browser import chromium
 from support.fleet import FLEET, free_port, interrupt, wait
 from support.process import Lines
 
+from coalition_fleet.demo import PRIORITY, URGENT
+
 STORY_S = 240  # how long to keep looking for the story's end on a loaded machine
 
 
@@ -51,9 +53,14 @@ def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(url)
+        # step 4's task, submitted over the bus mid-story: the page shows its life
+        for state in ("active", "cancelled"):
+            page.wait_for_selector(f'#timeline li[data-task="{URGENT["name"]}"]'
+                                   f'[data-state="{state}"]', state="attached",
+                                   timeout=STORY_S * 1000)
         out.until("the fleet stays up", STORY_S)
         summary = " ".join(out.text[out.text.index("demo summary"):].split())
-        assert "5 of 5 steps" in summary, out.text[-3000:]
+        assert "7 of 7 steps" in summary, out.text[-3000:]
         assert re.search(r"1 join │ plan \d+: 14 robots \(1 not the demo's\), every task met",
                          summary), summary
         assert proc.poll() is None  # after the story: up
@@ -86,21 +93,28 @@ def test_the_demo_stays_up_plans_a_visitor_and_its_console_shows_the_coordinator
 @pytest.mark.slow
 def test_the_demo_tells_its_story_then_stays_up_until_seconds_after_the_start(tmp_path):
     """Every step of the story happens, the summary (printed as the story ends) says what the
-    fleet did, and with `--seconds N` the fleet stays up until N seconds from the start (it
-    only ever stopped early: everything was torn down 3 s after step 5)."""
+    fleet did (step 4: which robots moved to the task it submitted), and with `--seconds N`
+    the fleet stays up until N seconds from the start (it only ever stopped early: everything
+    was torn down 3 s after the last step)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = _demo(ep, tmp_path, "--seconds", "120")
     out = Lines(proc)
     try:
         line = out.until("the fleet stays up", STORY_S)
         summary = out.text[out.text.index("demo summary"):]
-        assert "5 of 5 steps" in summary
+        assert "7 of 7 steps" in summary
         lines = " ".join(summary.split())  # the table wraps: compare words
         assert "1 join │ plan" in lines and "13 robots, every task met" in lines
         assert re.search(r"2 kill │ plan \d+ relaxed without ground-\d", lines)
         assert re.search(r"3 restore │ plan \d+: ground-\d on \w+, every task met", lines)
-        assert re.search(r"4 silence │ plan \d+ relaxed without aerial-\d", lines)
-        assert re.search(r"5 revive │ plan \d+: aerial-\d on \w+, every task met", lines)
+        # a priority task submitted to the task service: who moved to it, its state active
+        name = URGENT["name"]
+        assert re.search(rf"4 priority │ {name} \({PRIORITY}\) task_state active: "
+                         r"\w+-\d(, \w+-\d)* ← \w+", lines), lines
+        assert re.search(rf"5 cancel │ plan \d+: {name} cancelled after \d+ s active; "
+                         r"every task met", lines), lines
+        assert re.search(r"6 silence │ plan \d+ relaxed without aerial-\d", lines)
+        assert re.search(r"7 revive │ plan \d+: aerial-\d on \w+, every task met", lines)
         assert "short of" in lines  # the relaxed plans say which trait is short
         assert out.text.count("operator console: http://127.0.0.1:") == 1
         left = int(re.search(r"or in (\d+) s", line)[1])
