@@ -444,7 +444,7 @@ def test_the_console_s_task_routes_carry_requests_to_the_coordinator_and_refusal
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     keys = Keys("robotarium")
-    with zenoh.open(router_config([ep])) as router:  # the bus outlives the coordinator
+    with zenoh.open(router_config([ep])):  # the bus outlives the coordinator
         c = Coordinator("robotarium", TASKS, LIBRARY, client_config([ep]), debounce_s=0.02,
                         settle_quiet_s=ARRIVAL_QUIET_S).start()
         try:
