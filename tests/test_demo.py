@@ -171,3 +171,13 @@ def test_the_live_view_fits_80_by_24_with_the_whole_team_planned():
                     not any(t.name in row for t in SITED_TASKS), (row, text)
             if steps is not None:
                 assert all(s.name in text for s in steps), text
+
+
+def test_the_demo_submits_the_highest_priority_the_task_service_offers():
+    """Step 4's priority is one constant, demo.PRIORITY: the last (highest) of the task
+    request schema's priorities, lowest first.  When priorities are added to the schema this
+    fails until that one line follows."""
+    from coalition_fleet.allocation.documents import schema
+
+    enum = schema("task-request")["properties"]["priority"]["enum"]
+    assert PRIORITY == enum[-1], f"demo.PRIORITY should be {enum[-1]!r} (of {enum})"
