@@ -123,7 +123,14 @@ function lifeLine(life) {
   return p;
 }
 
+let tasksShown = "";
+
 function renderTasks(s) {
+  // drawn anew only when what the cards show changed: not with every pose, so a card's
+  // Cancel button stays the same element under the pointer between press and release
+  const key = JSON.stringify([s.tasks, s.coalitions, s.explanation, s.progress, s.task_lives]);
+  if (key === tasksShown) return;
+  tasksShown = key;
   const box = $("tasks");
   box.replaceChildren();
   const lives = new Map((s.task_lives || []).map((l) => [l.task, l]));
