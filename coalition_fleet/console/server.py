@@ -554,11 +554,15 @@ class Console:
         if session is None:
             raise Unanswered("the console is not on the bus")
         payload = json.dumps(doc).encode()
-        for r in session.get(self.keys.coordinator(leaf), payload=payload,
-                             timeout=TASK_QUERY_S):
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
-            reason = r.err.payload.to_bytes().decode(errors="replace")
-            raise ValueError(one_line(reason)[:300] or "refused")
+        try:
+            replies = session.get(self.keys.coordinator(leaf), payload=payload,
+                                  timeout=TASK_QUERY_S)
+            for r in replies:
+                if r.ok is not None:
+                    return json.loads(r.ok.payload.to_bytes())
+                reason = r.err.payload.to_bytes().decode(errors="replace")
+                raise ValueError(one_line(reason)[:300] or "refused")
+        except zenoh.ZError as exc:  # the console is closing
+            raise Unanswered(f"the console's session: {one_line(str(exc))}") from None
         raise Unanswered(f"no coordinator answers for fleet {self.keys.fleet!r}")
 
