@@ -600,3 +600,45 @@ def test_an_operator_submits_a_task_from_the_map_sees_it_active_cancels_it_and_a
     page.screenshot(path=str(shots / "console-task-cancelled-1400x1000.png"))
     assert errors == []
     page.close()
+
+
+def test_the_console_keeps_each_task_s_life_bounded_and_tells_it_with_its_times():
+    """task_state/1 off the bus (decoded and checked as every message): each task's latest
+    life in the snapshot, each change a timeline entry marked with its task and state, with
+    how long it waited or ran; the same message again adds nothing; at most MAX_TASK_LIVES
+    lives, the ended ones forgotten before any live one."""
+    from coalition_fleet.console import server
+    from coalition_fleet.protocol import Keys, encode
+
+    console = server.Console("robotarium")  # not started: fed as its thread would be
+    keys = Keys("robotarium")
+
+    def state(task: str, st: str, **kw) -> None:
+        msg = {"schema": "task_state/1", "task": task, "state": st, "why": kw.pop("why", ""),
+               "source": "request", "priority": "normal", "request_id": f"r-{task}",
+               "submitted": 100.0, "started": None, "ended": None, "coalition": [],
+               "deadline": None, **kw}
+        console._on_sample(keys.task_state(task), encode(msg), True)
+
+    state("survey", "queued", why="submitted")
+    state("survey", "queued", why="submitted")  # again: nothing new
+    state("survey", "active", started=102.5, coalition=["aerial-1", "aerial-2"])
+    state("survey", "completed", started=102.5, ended=132.5, why="reported by aerial-1")
+    entries = [e for e in console.snapshot()["timeline"] if e["kind"] == "task"]
+    assert [(e["task"], e["state"]) for e in entries] == \
+        [("survey", "queued"), ("survey", "active"), ("survey", "completed")]
+    assert entries[0]["text"] == "survey queued (priority normal): submitted"
+    assert entries[1]["text"] == "survey active: aerial-1, aerial-2 (after 2.5 s queued)"
+    assert entries[2]["text"] == "survey completed after 30.0 s active: reported by aerial-1"
+    lives = console.snapshot()["task_lives"]
+    assert [(d["task"], d["state"], d["ended"]) for d in lives] == [("survey", "completed",
+                                                                     132.5)]
+    state("live", "queued")
+    for k in range(server.MAX_TASK_LIVES + 5):
+        state(f"t{k}", "cancelled", ended=101.0)
+    lives = {d["task"]: d for d in console.snapshot()["task_lives"]}
+    assert len(lives) == server.MAX_TASK_LIVES and "live" in lives and "survey" not in lives
+    assert console.rejections.total == 0
+    console._on_sample(keys.task_state("bad"), b"\x93garbage", True)  # counted, not kept
+    assert console.rejections.total == 1 and "bad" not in {
+        d["task"] for d in console.snapshot()["task_lives"]}
