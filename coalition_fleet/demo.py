@@ -59,8 +59,8 @@ from coalition_fleet.simulation.fleet import SimulatedFleet
 
 HOLD_S = 6.0  # between steps: time to look (robots drive meanwhile)
 # Step 4's task: the highest priority the task service's schema offers (its enum,
-# schemas/task-request.schema.json); "must" once priorities land, and nothing else changes
-PRIORITY = "normal"
+# schemas/task-request.schema.json): must, met before any lower task gets a robot
+PRIORITY = "must"
 # two aerial units' worth (coverage, ground, payload, miniature, aerial: the paper's traits):
 # the team cannot meet it beside the other three, so the fleet re-forms around it
 URGENT = {"name": "rescue", "strategies": [[4.0, 0.0, 20.0, 0.0, 2.0]],
