@@ -18,16 +18,25 @@ from coalition_agent.keys import (  # the SDK owns keys
     check_name,
     message_type,
 )
-from coalition_agent.messages import MAX_FLEET_PAYLOAD, MAX_PAYLOAD, REGISTRY, MessageType, Record
+from coalition_agent.messages import (
+    MAX_FLEET_PAYLOAD,
+    MAX_LISTED,
+    MAX_PAYLOAD,
+    REGISTRY,
+    MessageType,
+    Record,
+)
 
 from coalition_fleet.allocation.documents import one_line, validate
 
 MESSAGES = {t.tag: t.schema for t in REGISTRY.values()}  # tag → schema document kind
 FLEET_WIDE = frozenset(t.tag for t in REGISTRY.values() if t.fleet_wide)
+TEAM_SIZED = frozenset(t.tag for t in REGISTRY.values() if t.team_sized)
 SUBJECT_FIELD = {  # messages about one agent: the field naming it, which its key must match
     t.tag: t.subject for t in REGISTRY.values() if t.subject is not None}
 MAX_CLASSES = 64  # classes of rejection reasons counted apart; the rest count as "other"
 __all__ = ["ROOT", "Keys", "check_name", "message_type", "MAX_PAYLOAD", "MAX_FLEET_PAYLOAD",
+           "MAX_LISTED", "TEAM_SIZED",
            "MESSAGES", "REGISTRY", "encode", "decode", "payload_limit", "check_subject",
            "Rejections", "Inbound", "Rejected", "Record"]
 

@@ -74,9 +74,11 @@ def test_keys_parse_what_the_registry_says():
 def test_protocol_takes_its_tables_from_the_registry():
     assert protocol.MESSAGES == {t: e.schema for t, e in sdk.REGISTRY.items()}
     assert protocol.FLEET_WIDE == {"plan/1", "explanation/1", "task_set/1"}
+    assert protocol.TEAM_SIZED == {"coalition/1", "task_state/1"}  # a task's whole coalition
     for tag, entry in sdk.REGISTRY.items():
         assert protocol.payload_limit(tag) == entry.limit == (
-            protocol.MAX_FLEET_PAYLOAD if tag in protocol.FLEET_WIDE else protocol.MAX_PAYLOAD)
+            protocol.MAX_FLEET_PAYLOAD if tag in protocol.FLEET_WIDE | protocol.TEAM_SIZED
+            else protocol.MAX_PAYLOAD)
         assert protocol.SUBJECT_FIELD.get(tag) == entry.subject
     assert FLEET_SIDE == ("advertisement/1", "ack/1", "task_status/1", "presence/1",
                           "demonstration/1")  # docs/recorder.md, "Replay"

@@ -56,6 +56,10 @@ MAX_REFUSAL_BYTES = REGISTRY["refusal/1"].limit  # a refusal/1 is small; bigger 
 MAX_ASSIGNMENT_BYTES = REGISTRY["assignment/1"].limit
 MAX_INBOX = 10_000  # what arrived and what was asked for, waiting for the agent's thread
 POSE_PERIOD_S = 0.5  # poses leave at most twice a second; a faster caller's latest one wins
+# acks and statuses leave at least this far apart, each: the secure router drops a robot's
+# acks or statuses closer than 10 ms apart (examples/security, downsampling at 100 Hz), and
+# an event dropped would be lost, so the SDK keeps well clear of that
+EVENT_GAP_S = 0.05
 NO_COORDINATOR_S = 5.0  # a robot that sees no coordinator of its fleet this long says so
 
 
@@ -223,6 +227,8 @@ class FleetAgent:
         self._thread: threading.Thread | None = None
         self._pose: dict | None = None  # the latest pose asked for, not yet sent
         self._pose_sent = -math.inf  # when the last pose left (monotonic)
+        self._events_lock = threading.Lock()  # acks and statuses: paced (_put_event)
+        self._events_sent: dict[int, float] = {}
         self.assignment: Assignment | None = None
         self.refusal: Refusal | None = None  # why the coordinator last refused us (class doc)
         self.session: zenoh.Session | None = None
@@ -348,6 +354,17 @@ class FleetAgent:
             if not self._stop.is_set():
                 raise
 
+    def _put_event(self, publisher, message: dict) -> None:
+        """An ack or a status: at least EVENT_GAP_S after the last one on its key (the
+        caller waits the rest), so that no router's rate limit drops it."""
+        with self._events_lock:
+            last = self._events_sent.get(id(publisher), -math.inf)
+            wait = last + EVENT_GAP_S - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            self._put(publisher, message)
+            self._events_sent[id(publisher)] = time.monotonic()
+
     def advertise(self) -> None:
         """Advertise now (on the agent's thread, which sends every advertisement, so they
         leave in the order they were asked for and never an older one last; with the inbox
@@ -384,7 +401,7 @@ class FleetAgent:
                "task": a.get("task"), "state": state}
         if isinstance(a.get("epoch"), int):  # whose assignment: (epoch, plan) names it
             msg["epoch"] = a["epoch"]
-        self._put(self._ack, msg)
+        self._put_event(self._ack, msg)
 
     def release(self) -> None:
         """Give the assignment back (the robot cannot do it)."""
@@ -407,7 +424,7 @@ class FleetAgent:
             msg["detail"] = detail[:1024]
         if progress is not None:
             msg["progress"] = progress
-        self._put(self._status, msg)
+        self._put_event(self._status, msg)
 
     # ------------------------------------------------------------------ what we hear
     def report_pose(self, lat: float, lon: float, alt: float = 0.0, *,

@@ -31,6 +31,11 @@ MAX_PAYLOAD = 64 * 1024  # bytes; larger payloads are rejected unread
 # every robot, up to three times (10,000 robots, the most a coordinator admits, with ids of
 # 64 characters, the longest allowed, make at most about 2.1 MB)
 MAX_FLEET_PAYLOAD = 4 * 1024 * 1024
+# and a coalition's (coalition/1, task_state/1), which names every member of one task: up
+# to the whole team.  An assignment/1 stays within MAX_PAYLOAD: it lists at most MAX_LISTED
+# of its coalition's members (with ids of 64 characters, 17 KB), and says how many there
+# are in all (`coalition_size`); 1,200 members once made it 79 KB, and none was told
+MAX_LISTED = 256
 
 _NUMBER = (int, float)
 _NULL = type(None)
@@ -167,7 +172,8 @@ class Assignment(Record):
     agent: str = _f(str)
     task: str | None = _f(str, _NULL)
     strategy: int | None = _f(int, _NULL, optional=True)
-    coalition: tuple[str, ...] | None = _f(list, optional=True)
+    coalition: tuple[str, ...] | None = _f(list, optional=True)  # at most MAX_LISTED ...
+    coalition_size: int | None = _f(int, optional=True)  # ... of this many (coalition/1: all)
     relaxed: bool | None = _f(bool, optional=True)
     epoch: int | None = _f(int, optional=True)
     site: Mapping | None = _f(dict, optional=True)
@@ -350,6 +356,7 @@ class MessageType:
     record: type[Record]
     subject: str | None = None
     replayed: bool = False
+    team_sized: bool = False  # names a whole coalition's robots: the fleet-wide limit
 
     def __post_init__(self) -> None:
         if self.scope not in SCOPES or self.sender not in SENDERS:
@@ -363,7 +370,7 @@ class MessageType:
     @property
     def limit(self) -> int:
         """The largest payload receivers accept, in bytes (docs/limits.md)."""
-        return MAX_FLEET_PAYLOAD if self.fleet_wide else MAX_PAYLOAD
+        return MAX_FLEET_PAYLOAD if self.fleet_wide or self.team_sized else MAX_PAYLOAD
 
     @property
     def per_agent(self) -> bool:
@@ -385,12 +392,14 @@ REGISTRY: Mapping[str, MessageType] = MappingProxyType({t.tag: t for t in (
                 subject="agent"),
     MessageType("presence/1", "presence", "agent", "alive", "liveliness", Presence,
                 replayed=True),
-    MessageType("coalition/1", "coalition", "task", "coalition", "coordinator", Coalition),
+    MessageType("coalition/1", "coalition", "task", "coalition", "coordinator", Coalition,
+                team_sized=True),
     MessageType("plan/1", "plan", "fleet", "plan", "coordinator", Plan),
     MessageType("explanation/1", "explanation", "fleet", "explanation", "coordinator",
                 Explanation),
     MessageType("task_set/1", "task-set", "fleet", "tasks", "coordinator", TaskSet),
-    MessageType("task_state/1", "task-state", "task", "state", "coordinator", TaskState),
+    MessageType("task_state/1", "task-state", "task", "state", "coordinator", TaskState,
+                team_sized=True),
     MessageType("demonstration/1", "demonstration", "operator", "demonstration", "operator",
                 Demonstration, replayed=True),
 )})

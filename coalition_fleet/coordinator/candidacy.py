@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from coalition_fleet.coordinator.leadership import candidate_session
 from coalition_fleet.protocol import Keys
 
 log = logging.getLogger("coalition_fleet.coordinator")
@@ -62,15 +63,24 @@ class Candidacy:
         return names
 
     def verify(self, name: str) -> str | None:
-        """The session id that answers a query on candidate `name`'s key, or None."""
+        """The session id that answers a query on candidate `name`'s key: the one its name
+        names if that one answers, else another that did, or None.  Every reply is heard
+        (no consolidation): a stranger answering every candidate query first once hid the
+        real candidate's answer (zenoh's default consolidation kept one reply a key), and a
+        standby saw no leader and led beside it (issue 39)."""
+        want, other = candidate_session(name), None
         try:
             for reply in self.session.get(self.keys.coordinator(f"candidate/{name}"),
-                                          timeout=self.verify_s):
+                                          timeout=self.verify_s,
+                                          consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is not None and reply.replier_id is not None:
-                    return str(getattr(reply.replier_id, "zid", reply.replier_id))
+                    zid = str(getattr(reply.replier_id, "zid", reply.replier_id))
+                    if zid == want:
+                        return zid
+                    other = other or zid
         except zenoh.ZError:  # the session is closing: nobody verified
             return None
-        return None
+        return other
 
     def verify_later(self, name: str) -> None:
         threading.Thread(target=lambda: self.on_verified(name, self.verify(name)),

@@ -7,7 +7,9 @@
 The shell holds what touches the world: the Zenoh sessions (sessions.py), the subscriptions,
 the `Outbox` (publishers and the fan-out order), the `Candidacy` (leadership on the bus), the
 MAVLink bridge, the searches' threads and the workers (workers.py).  Zenoh callbacks, the
-bridge and the searches only put what they received on one bounded inbox; the event thread
+bridge and the searches only put what they received on one inbox, bounded in items and in
+bytes (robots' messages rationed per robot before they are queued, rations.py; the
+coordinator's own business, queries and presence among it, in a lane taken first); the event thread
 decodes and checks bus input (the inbound pipeline: key → agent, size, schema, identity),
 turns it into typed events, asks the core, and runs its commands.  A `Tick` comes when the
 core's next timer is due (`core.due`): the debounce, the settle bound, the planning budget,
@@ -38,6 +40,7 @@ from coalition_fleet.coordinator.core import CoordinatorCore
 from coalition_fleet.coordinator.membership import MAX_AGENTS, WAITING_S, Registry
 from coalition_fleet.coordinator.outbox import Outbox
 from coalition_fleet.coordinator.planning import PlanRecord
+from coalition_fleet.coordinator.rations import Rations
 from coalition_fleet.coordinator.sessions import publishing_config, router_config
 from coalition_fleet.coordinator.workers import (
     SOLVE_LIMIT_S,
@@ -52,7 +55,10 @@ from coalition_fleet.protocol import Inbound, Rejected, Rejections
 log = logging.getLogger("coalition_fleet.coordinator")
 __all__ = ["Coordinator", "CoordinatorConfig", "PlanRecord", "router_config", "SOLVE_LIMIT_S"]
 TASK_LEAVES = {"tasks/submit": ev.TaskSubmitted, "tasks/cancel": ev.TaskCancelRequested}
-RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input
+RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input (the urgent lane)
+MAX_QUEUED_BYTES = 32 * 1024 * 1024  # bus input waiting, in bytes (payload, key, ITEM_BYTES)
+ITEM_BYTES = 200  # what a queued message costs beside its payload and key (tuple, objects)
+REFUSAL_CREDIT = 4096  # refusals may send this many bytes more than robots' keys brought
 MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
 
@@ -64,9 +70,9 @@ class Tally:
         self._lock = threading.Lock()
         self.value = 0
 
-    def add(self) -> None:
+    def add(self, n: int = 1) -> None:
         with self._lock:
-            self.value += 1
+            self.value += n
 
 
 class Coordinator:
@@ -81,15 +87,19 @@ class Coordinator:
         self.core = CoordinatorCore(fleet, tasks, library, self.settings, species=species)
         self.keys, self.library, self.traits = self.core.keys, library, tuple(library.traits)
         self.config = config or router_config()
-        self.bridge = MavlinkBridge(lambda e: self._inbox.put(("vehicle", e)),
+        self.bridge = MavlinkBridge(lambda e: self._urgent(("vehicle", e)),
                                     lost_after_s=self.settings.mavlink_lost_after_s)
-        # bus input beyond max_queued is dropped and counted (a robot's next repeat brings
-        # it back); the rest (presence, searches, vehicles, calls) has RESERVE more room
-        self._inbox = Inbox(self.settings.max_queued + RESERVE)
+        # bus input beyond max_queued items or MAX_QUEUED_BYTES is dropped and counted (a
+        # robot's next repeat brings it back); the rest (presence, queries, searches,
+        # vehicles, calls) has RESERVE more room, in the lane taken first
+        self._inbox = Inbox(self.settings.max_queued, MAX_QUEUED_BYTES, urgent_size=RESERVE)
+        self._present: set[str] = set()  # ids whose token is up (the event thread keeps it)
+        self.rations = Rations(self._present)
+        self._bytes_in, self._refusal_bytes, self._refusals_unsent = Tally(), 0, 0
         # what comes off the bus, checked once; its rejections are the core's count
         self.inbound = Inbound(self.keys, self.core.fleet.rejections)
         self._applied: dict[str, bytes] = {}  # agent → last accepted advertisement payload
-        self._repeats, self._dropped = Tally(), Tally()
+        self._repeats = Tally()
         self._searches: dict[int, AnytimeSolve] = {}
         self._lock = threading.Lock()  # guards what other threads read: plan, events
         self.plan = PlanRecord()
@@ -111,22 +121,24 @@ class Coordinator:
                 self._landing = Landing(self._publishing, self.keys, MAX_AGENTS)
             except zenoh.ZError as exc:  # published on the main session instead
                 log.warning("no publishing session (%s): publishing on the main one", exc)
-        k, put = self.keys, self._inbox.put
+        k, put = self.keys, self._urgent
         self.outbox = Outbox(self._publishing or s, k)
         self.queryables = Queryables(s, k, put)
-        applied, limit = self._applied, self.settings.max_queued
+        applied, rations, inbox = self._applied, self.rations, self._inbox
 
         def on_message(sample) -> None:
             """Only enqueue.  Periodic repeats of an accepted advertisement stop here (a
-            byte comparison); past `max_queued` events bus input is dropped and counted: a
-            flood costs bounded memory, and a robot's next repeat brings it back."""
+            byte comparison); then the sender's ration (rations.py), then the inbox's bound
+            in items and bytes: what is beyond them is dropped and counted, unread, so a
+            flood costs bounded memory, and a robot's next repeat brings an advertisement
+            back."""
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            if applied.get(k.agent_id(key)) == payload:
+            aid, size = k.agent_id(key), len(payload)
+            self._bytes_in.add(size)
+            if applied.get(aid) == payload:
                 self._repeats.add()
-            elif len(self._inbox) >= limit:
-                self._dropped.add()
-            else:
-                put(("message", key, payload))
+            elif rations.allow(aid, key.rsplit("/", 1)[-1], size, time.monotonic()):
+                inbox.put(("message", key, payload), size + len(key) + ITEM_BYTES)
 
         def on_token(kind: str) -> Callable:
             return lambda sample: put((kind, str(sample.key_expr),
@@ -144,6 +156,7 @@ class Coordinator:
         ]
         e = self.core.election
         e.name = f"{e.epoch}-{s.zid()}-{threading.get_ident() % 10**6}"
+        e.patience_ns = int((self.settings.verify_s + 1.0) * 1e9)  # a verification and more
         self.candidacy = Candidacy(s, k, e.name, self.settings.verify_s,
                                    lambda n, r: put(("event", ev.CandidateVerified(n, r))))
         # who else stands, verified before the first election (on this thread)
@@ -173,6 +186,10 @@ class Coordinator:
                 thing.close()
                 setattr(self, name, None)
 
+    def _urgent(self, item: tuple) -> bool:
+        """Queue what is not a robot's message: in the lane taken first."""
+        return self._inbox.put(item, urgent=True)
+
     def __enter__(self) -> Coordinator:
         return self.start()
 
@@ -194,7 +211,7 @@ class Coordinator:
                 box["error"] = exc
             done.set()
 
-        self._inbox.put(("call", job))
+        self._urgent(("call", job))
         if not done.wait(timeout):
             raise TimeoutError("the coordinator's event thread did not answer")
         if "error" in box:
@@ -212,7 +229,7 @@ class Coordinator:
 
     def note(self, text: str) -> None:
         """Add an event to the coordinator's timeline (the demo's own actions, say)."""
-        self._inbox.put(("event", ev.Noted(text)))
+        self._urgent(("event", ev.Noted(text)))
 
     @property
     def registry(self) -> Registry:
@@ -303,6 +320,10 @@ class Coordinator:
         elif kind == "alive":
             aid = self.keys.agent_id(item[1])
             if aid is not None:
+                if item[2]:
+                    self._present.add(aid)
+                else:
+                    self._present.discard(aid)
                 if self._landing is not None:
                     self._landing.present(aid, item[2])
                 self._feed(ev.Presence(aid, item[2]))
@@ -376,7 +397,7 @@ class Coordinator:
                 self._explainer.submit(number, make)
             case cmd.Solve(ticket, ctx, limit):
                 job = AnytimeSolve(ctx.team.Q, ctx.team.N, ctx.Y, "auto", limit,
-                                   on_change=lambda: self._inbox.put(("search", ticket)))
+                                   on_change=lambda: self._urgent(("search", ticket)))
                 self._searches[ticket] = job
                 job.start()
             case cmd.Cancel(ticket):
@@ -384,14 +405,22 @@ class Coordinator:
                 if job is not None:
                     job.cancel()
             case cmd.Refuse(agent, message):
-                self.outbox.refusal(agent, message)
+                # bytes out on refusals stay within the bytes robots' keys brought in
+                # (REFUSAL_CREDIT more): no amplification, whatever ids are made up
+                size = self.outbox.refusal(agent, message,
+                                           self._bytes_in.value + REFUSAL_CREDIT -
+                                           self._refusal_bytes)
+                if size is None:
+                    self._refusals_unsent += 1
+                else:
+                    self._refusal_bytes += size
             case cmd.Announce(agent, message):
                 self.outbox.put(self.keys.agent(agent, "mission"), message)
             case cmd.Attach(agent, system, component, endpoint):
                 try:
                     self.bridge.attach(agent, system, component, endpoint)
                 except (ValueError, OSError) as exc:  # e.g. a host that does not resolve
-                    self._inbox.put(("event", ev.VehicleUnreachable(agent, str(exc))))
+                    self._urgent(("event", ev.VehicleUnreachable(agent, str(exc))))
             case cmd.Detach(agent, clear_first):
                 self.bridge.detach(agent, clear_first)
             case cmd.Mission(agent, number, task, site):
@@ -420,10 +449,20 @@ class Coordinator:
     def _status(self) -> dict:
         out = self.core.status(self.bridge.states(), self.bridge.link_stats())
         m = self.core.fleet.members
+        box, rationed = self._inbox, self.rations.counts()
         out["adverts"] = {"applied": self.core.fleet.applied_adverts,
                           "repeats": self._repeats.value,
-                          "dropped_in_floods": self._dropped.value + self._inbox.dropped,
+                          "dropped_in_floods": box.dropped + sum(rationed.values()),
                           "waiting": len(m.waiting), "expired_unpresent": m.expired}
+        r = self.core.fleet.refusals
+        out["inbound"] = {"queued": box.ordinary, "queued_bytes": box.bytes,
+                          "max_queued": box.maxsize, "max_queued_bytes": box.max_bytes,
+                          "dropped_full": box.dropped, "dropped_full_bytes": box.dropped_bytes,
+                          "rationed": rationed, "bytes_in": self._bytes_in.value}
+        out["outbound"] = {"refusals": {"sent": r.sent, "over_budget": r.over_budget,
+                                        "unsent_for_bytes": self._refusals_unsent,
+                                        "bytes_out": self._refusal_bytes},
+                           "unsendable": dict(self.outbox.unsendable)}
         return out
 
     def _answer(self, leaf: str, query) -> None:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 EARLIEST_NS = 1_577_836_800 * 10**9  # 2020-01-01: no coordinator started before
 AHEAD_NS = 24 * 3600 * 10**9  # a candidate's clock may run at most a day ahead of ours
+PATIENCE_NS = 3 * 10**9  # waited at most for older candidates' verifications, in all
 
 
 def plausible(name: str, now_ns: int | None = None) -> bool:
@@ -59,6 +60,8 @@ class Election:
     ignored: int = 0  # candidate tokens seen and not counted: implausible or unverified
     pending: set[str] = field(default_factory=set)  # plausible, awaiting verification
     owed: bool = False  # a candidate joined while an older one awaited verification
+    patience_ns: int = PATIENCE_NS  # the longest a decision waits for pending candidates
+    waiting_since: int | None = None  # wall ns: since when a decision waits for them
 
     def seen(self, name: str, present: bool, now_ns: int | None = None) -> bool:
         """A candidate token came or went; True if it must now be verified (`verified`)."""
@@ -93,10 +96,22 @@ class Election:
         would be a third epoch, from a coordinator about to stand by, and it could be later
         than the one the older leader stamps as it comes back (a healed split: robots
         would follow the one that stood down).  The re-stamp is owed, and made once no
-        older candidate is pending, if this one still leads."""
+        older candidate is pending, if this one still leads.
+
+        It waits `patience_ns` at most, from the first decision it held off, however many
+        candidates come meanwhile: tokens trickling in 1.5 s apart, each pending for the
+        2 s its verification may take, kept a standby from taking over for good (issue 39).
+        A real coordinator's verification takes one round trip; after that the pending ones
+        are decided without."""
+        now = time.time_ns() if now_ns is None else now_ns
         if any(seniority(p) < seniority(self.name) for p in self.pending):
-            self.owed |= joined and self.leading
-            return None
+            if self.waiting_since is None:
+                self.waiting_since = now
+            if now - self.waiting_since < self.patience_ns:
+                self.owed |= joined and self.leading
+                return None
+        else:
+            self.waiting_since = None
         joined, self.owed = joined or self.owed, False
         lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:

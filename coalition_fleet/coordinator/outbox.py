@@ -31,8 +31,23 @@ class Outbox:
         self.session = session
         self.keys = keys
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self.unsendable: dict[str, int] = {}  # message type → not sent: over its limit
+
+    def _encode(self, message: Mapping) -> bytes | None:
+        """The message's bytes, or None (counted, one line logged) if it breaks its schema
+        or its limit: a bug of ours, which must cost that one message, not the fan-out."""
+        try:
+            return encode(dict(message))
+        except ValueError as exc:
+            tag = str(message.get("schema"))
+            self.unsendable[tag] = self.unsendable.get(tag, 0) + 1
+            log.error("not sent, %s", exc)
+            return None
 
     def put(self, key: str, message: Mapping) -> None:
+        data = self._encode(message)
+        if data is None:
+            return
         p = self._pubs.get(key)
         try:
             if p is None:
@@ -41,7 +56,7 @@ class Outbox:
                 p = self._pubs[key] = self.session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK,
                     priority=zenoh.Priority.INTERACTIVE_HIGH)
-            p.put(encode(dict(message)))
+            p.put(data)
         except zenoh.ZError as exc:  # closing
             log.debug("not published on %s: %s", key, exc)
 
@@ -55,9 +70,16 @@ class Outbox:
         if command.task_set is not None:
             self.put(k.task_set, command.task_set)
 
-    def refusal(self, agent: str, message: Mapping) -> None:
+    def refusal(self, agent: str, message: Mapping, budget: int | None = None) -> int | None:
+        """Put a refusal if its encoding fits in `budget` bytes (None: any); the bytes put,
+        or None if it was not (over the budget, an id no key can carry, closing)."""
+        data = self._encode(message)
+        if data is None or budget is not None and len(data) > budget:
+            return None
         try:
-            self.session.put(self.keys.agent(agent, "refusal"), encode(dict(message)),
+            self.session.put(self.keys.agent(agent, "refusal"), data,
                              congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, ValueError) as exc:  # closing; an id no key can carry
             log.debug("refusal to %s not sent: %s", agent, exc)
+            return None
+        return len(data)

@@ -21,6 +21,7 @@ from coalition_fleet.allocation.solver import REL_GAP, Allocation, Incumbent
 from coalition_fleet.coordinator.assign import assign_agents
 from coalition_fleet.coordinator.membership import Registry
 from coalition_fleet.fleets import TaskSpec
+from coalition_fleet.protocol import MAX_LISTED
 
 Sent = tuple[str | None, int | None, tuple[str, ...], bool]  # task, strategy, coalition, relaxed
 
@@ -199,8 +200,8 @@ def assignment(epoch: int, number: int, agent: str, held: Sent,
     where its task is (`site`, the task's location) so that a robot can go there."""
     task, strategy, coalition, relaxed = held
     msg = {"schema": "assignment/1", "epoch": epoch, "plan": number, "agent": agent,
-           "task": task, "strategy": strategy, "coalition": list(coalition),
-           "relaxed": relaxed}
+           "task": task, "strategy": strategy, "coalition": list(coalition[:MAX_LISTED]),
+           "coalition_size": len(coalition), "relaxed": relaxed}  # all of it: coalition/1
     if task is not None and site:
         msg["site"] = dict(site)
     return msg

@@ -123,12 +123,22 @@ def flood_limits(fleet: str) -> dict:
     no agent message or demonstration over the 64 KiB the coordinator accepts; both dropped
     at the router before anyone decodes them; poses at most 4 a second (the SDK sends 2; each
     replaces the last, so a dropped one is healed by the next). Acks and statuses are events,
-    not state: a dropped one would be lost, so their rate is not limited."""
+    not state: a dropped one would be lost, so they are limited far above what a robot sends
+    (100 a second each, one at least every 10 ms; the SDK spaces its own 50 ms apart,
+    coalition_agent.EVENT_GAP_S), which still cuts a flood on them to 6.4 MB/s a robot; the
+    coordinator rations the rest (coordinator/rations.py).  Downsampling keeps one message
+    per interval per rule and session, not a bucket: a burst closer than that loses all but
+    its first."""
     a = f"coalition/{fleet}/agent/*/*"  # every agent's keys: agent/<shard>/<id>/<leaf>
-    return {"downsampling": [{"id": "advertisements", "flows": ["ingress"], "messages": ["put"],
-                              "rules": [{"key_expr": f"{a}/advertisement", "freq": 10.0}]},
-                             {"id": "poses", "flows": ["ingress"], "messages": ["put"],
-                              "rules": [{"key_expr": f"{a}/pose", "freq": 4.0}]}],
+
+    def every(rid: str, leaf: str, freq: float) -> dict:
+        return {"id": rid, "flows": ["ingress"], "messages": ["put"],
+                "rules": [{"key_expr": f"{a}/{leaf}", "freq": freq}]}
+
+    return {"downsampling": [every("advertisements", "advertisement", 10.0),
+                             every("poses", "pose", 4.0),
+                             every("acks", "ack", 100.0),
+                             every("statuses", "status", 100.0)],
             "low_pass_filter": [{"id": "64 KiB", "flows": ["ingress"], "messages": ["put"],
                                  "key_exprs": [f"{a}/advertisement", f"{a}/ack", f"{a}/status",
                                                f"{a}/pose",
