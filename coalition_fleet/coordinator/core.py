@@ -154,8 +154,8 @@ class CoordinatorCore:
         f, p = self.fleet, self.planner
         decision = self.election.decide(joined, now_ns=int(wall * 1e9))
         if decision == "lead":
-            p.take_lead(now)
-            f.last_arrival = now
+            p.take_lead(now)  # the quiet time counts from the last arrival heard: a standby
+            # that heard the team arrive long ago plans at once (it waited 1 s more, issue 39)
             out: list[Command] = [Lead()] + f.vehicles(True)
             f.mark("leading the fleet", wall)
             return out

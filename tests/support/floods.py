@@ -20,8 +20,9 @@ HERE = ROOT / "examples" / "security"
 FLEET = "robotarium"
 
 
-def configure(tmp: Path, name: str, port: int) -> Path:
-    """The shipped `name` (examples/security) as zenoh reads it, on `port`, in `tmp`."""
+def configure(tmp: Path, name: str, port: int, changes: dict | None = None) -> Path:
+    """The shipped `name` (examples/security) as zenoh reads it, on `port`, in `tmp`, with
+    `changes` (a path → a value) made."""
     c = zenoh.Config.from_file(str(HERE / name))
     endpoints = json.dumps([f"tcp/127.0.0.1:{port}"])
     if c.get_json("mode") == '"router"':
@@ -30,6 +31,8 @@ def configure(tmp: Path, name: str, port: int) -> Path:
                        json.dumps(str(HERE / "credentials.txt")))
     else:
         c.insert_json5("connect/endpoints", endpoints)
+    for path, value in (changes or {}).items():
+        c.insert_json5(path, json.dumps(value))
     out = tmp / f"{port}-{name}"
     out.write_text(str(c))
     return out
@@ -61,11 +64,11 @@ def _coordinator(config_file: str, ready, stop) -> None:
 class CoordinatorProcess:
     """The real `Coordinator` with the shipped secure router.json5 embedded, in a process."""
 
-    def __init__(self, tmp: Path, port: int) -> None:
+    def __init__(self, tmp: Path, port: int, changes: dict | None = None) -> None:
         ctx = mp.get_context("spawn")
         self.ready, self.stop = ctx.Event(), ctx.Event()
         self.proc = ctx.Process(target=_coordinator, daemon=True, args=(
-            str(configure(tmp, "router.json5", port)), self.ready, self.stop))
+            str(configure(tmp, "router.json5", port, changes)), self.ready, self.stop))
 
     def start(self, timeout: float = 60.0) -> CoordinatorProcess:
         self.proc.start()
@@ -85,19 +88,22 @@ class CoordinatorProcess:
 
 
 def _flood(config_file: str, keys: list[str], payloads: list[bytes], count: int,
-           seconds: float | None, token: str | None, done) -> None:
+           seconds: float | None, token: str | None, declare: bool, done) -> None:
     s = zenoh.open(zenoh.Config.from_file(config_file))
     alive = None
     try:
         if token is not None:  # present, as a robot is: its liveliness token up
             alive = s.liveliness().declare_token(token)  # kept: undeclared when dropped
             time.sleep(0.5)  # seen by the coordinator before the flood (a sender's pause)
-        pubs = [s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-                for k in keys]
+        block = zenoh.CongestionControl.BLOCK
+        if declare:
+            puts = [s.declare_publisher(k, congestion_control=block).put for k in keys]
+        else:  # a put on each key, undeclared (many keys: made-up ids)
+            puts = [lambda p, k=k: s.put(k, p, congestion_control=block) for k in keys]
         end = None if seconds is None else time.monotonic() + seconds
         i = 0
         while i < count and (end is None or time.monotonic() < end):
-            pubs[i % len(pubs)].put(payloads[i % len(payloads)])
+            puts[i % len(puts)](payloads[i % len(payloads)])
             i += 1
         done.put(i)
         del alive
@@ -106,7 +112,7 @@ def _flood(config_file: str, keys: list[str], payloads: list[bytes], count: int,
 
 
 def flood(config_file: Path, keys: list[str], payloads: list[bytes], count: int,
-          seconds: float | None = None, token: str | None = None):
+          seconds: float | None = None, token: str | None = None, declare: bool = True):
     """Start a process that puts `count` messages (or as many as it can in `seconds`),
     `payloads` in turn, on `keys` in turn, as fast as the link takes them (declared
     publishers, congestion control BLOCK: none is dropped on the sender's side); returns
@@ -115,7 +121,8 @@ def flood(config_file: Path, keys: list[str], payloads: list[bytes], count: int,
     ctx = mp.get_context("spawn")
     done = ctx.Queue()
     proc = ctx.Process(target=_flood, daemon=True,
-                       args=(str(config_file), keys, payloads, count, seconds, token, done))
+                       args=(str(config_file), keys, payloads, count, seconds, token, declare,
+                             done))
     proc.start()
     return proc, done
 

@@ -1,0 +1,285 @@
+"""Floods and lies from inside the permitted space (issue 39), each a regression test.
+
+Real Zenoh on loopback: the coordinator with the shipped secure router embedded (in a
+process of its own where its memory is measured), robots holding their own credentials, and
+strangers where the default mode lets anyone speak.  Bounds are in bytes and counts, never
+in wall time; the figures printed (`-s`) are measurements, not assertions.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+from coalition_agent.inbox import Inbox
+from support.fake_shell import WALL0
+from support.fleet import (
+    ARRIVAL_QUIET_S,
+    LIBRARY,
+    TASKS,
+    free_port,
+    start_agents,
+    wait,
+)
+from support.floods import CoordinatorProcess, ask_status, configure, flood
+
+from coalition_fleet.coordinator import Coordinator, router_config
+from coalition_fleet.coordinator.daemon import MAX_QUEUED_BYTES, REFUSAL_CREDIT
+from coalition_fleet.coordinator.leadership import Election
+from coalition_fleet.coordinator.planning import assignment, coalition_message
+from coalition_fleet.coordinator.rations import Ration, Rations
+from coalition_fleet.coordinator.refusals import Refusals
+from coalition_fleet.protocol import MAX_LISTED, MAX_PAYLOAD, Keys, decode, encode
+
+K = Keys("robotarium")
+MEMORY_CAP_MIB = 256  # docs/limits.md, "Budgets": the most a flood adds to the coordinator
+
+
+# ---------------------------------------------------------------------- the pieces
+def test_the_inbox_is_bounded_in_bytes_and_its_urgent_lane_comes_first():
+    box = Inbox(100, max_bytes=1000, urgent_size=2)
+    assert [box.put(i, size=400) for i in range(3)] == [True, True, False]
+    assert box.dropped == 1 and box.dropped_bytes == 400 and box.bytes == 800
+    assert box.put("query", urgent=True) and box.put("presence", urgent=True)
+    assert not box.put("third", urgent=True)  # the urgent lane has a room of its own
+    assert [box.get(timeout=0) for _ in range(4)] == ["query", "presence", 0, 1]
+    assert box.bytes == 0 and box.put("again", size=1000)
+
+
+def test_a_robot_s_ration_and_the_strangers_shared_one():
+    present = {"alpha"}
+    r = Rations(present, robot=Ration(10, 5, 10_000, 2_000),
+                strangers=Ration(100, 3, 10**6, 10**6))
+    assert sum(r.allow("alpha", "status", 10, 0.0) for _ in range(20)) == 5  # the burst
+    assert r.allow("alpha", "status", 10, 0.1)  # refilled at 10 a second
+    assert not r.allow("alpha", "ack", 3_000, 0.2)  # over its bytes
+    # a million made-up ids cost what one stranger does: one shared bucket
+    assert sum(r.allow(f"made-up-{i}", "advertisement", 1, 1.0) for i in range(1000)) == 3
+    assert r.counts() == {"status": 15, "ack": 1, "advertisement (not present)": 997}
+
+
+def test_refusals_have_a_total_budget_over_all_ids():
+    r = Refusals(total_per_s=10.0, total_burst=20.0)
+    told = sum(r.due(f"made-up-{i}", "not msgpack", 0.0) for i in range(50_000))
+    assert told == 20 and r.over_budget == 50_000 - 20
+    assert sum(r.due(f"later-{i}", "not msgpack", 1.0) for i in range(100)) == 10
+
+
+def test_a_trickle_of_candidate_tokens_cannot_hold_a_takeover_off_for_ever():
+    now = int(WALL0 * 1e9)
+    e = Election(epoch=now, name=f"{now}-me-1", patience_ns=3 * 10**9)
+    lead_at = None
+    for step in range(20):  # a plausible older candidate every 1.5 s, none ever verified
+        t = now + step * 1_500_000_000
+        e.seen(f"{now - 10**9 - step}-stranger{step}-0", True, now_ns=t)
+        if step >= 2:  # each lies pending until its verification times out (2 s)
+            e.verified(f"{now - 10**9 - step + 2}-stranger{step - 2}-0", None)
+        if e.decide(now_ns=t) == "lead":
+            lead_at = step
+            break
+    assert lead_at is not None and lead_at * 1.5 <= 4.5  # within the patience and a step
+
+
+def test_an_assignment_for_a_coalition_of_1200_long_ids_fits_its_limit():
+    ids = [f"{i:04d}-" + "r" * 59 for i in range(1200)]  # 64 characters each
+    held = ("transport", 0, tuple(ids), False)
+    payload = encode(assignment(int(WALL0 * 1e9), 7, ids[0], held))
+    msg = decode(payload, "assignment/1")
+    assert len(payload) <= MAX_PAYLOAD and msg["coalition_size"] == 1200
+    assert msg["coalition"] == ids[:MAX_LISTED]
+    # the whole coalition goes out in coalition/1 (and the plan), within their limits
+    whole = coalition_message(7, "transport", ids, False)
+    assert decode(encode(whole), "coalition/1")["members"] == ids
+
+
+# ---------------------------------------------------------------------- on the bus
+def _poll_status(session: zenoh.Session, stop: threading.Event, answers: list) -> None:
+    while not stop.is_set():
+        got, took = ask_status(session, K.coordinator("status"), 30)
+        answers.append((got is not None, took))
+        time.sleep(0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("leaf", ["status", "ack"])
+def test_one_robot_flooding_its_own_key_costs_bounded_memory_and_status_is_answered(
+        tmp_path, leaf):
+    """Issue 39, finding 1: alpha, with its own credential, flooded its own status key and
+    grew the coordinator by 1,757 MiB in 20 s (its ack key: OOM in 15 s).  Here 40,000
+    messages of 60 KB (2.4 GB, on a router without its own rate limit, so that the
+    coordinator's budgets are what is tested) add less than MEMORY_CAP_MIB, and the status
+    query is answered throughout."""
+    port = free_port()
+    c = CoordinatorProcess(tmp_path, port, changes={"downsampling": []}).start()
+    try:
+        operator = zenoh.open(zenoh.Config.from_file(str(
+            configure(tmp_path, "operator.json5", port))))
+        got, _ = ask_status(operator, K.coordinator("status"), 10)
+        assert got is not None
+        before, _ = c.rss_kib()
+        answers: list = []
+        stop = threading.Event()
+        poller = threading.Thread(target=_poll_status, args=(operator, stop, answers))
+        poller.start()
+        junk = msgpack.packb({"schema": "task_status/1" if leaf == "status" else "ack/1",
+                              "agent": "alpha", "detail": "x" * 60_000})
+        proc, done = flood(configure(tmp_path, "agent-alpha.json5", port),
+                           [K.agent("alpha", leaf)], [junk], 40_000,
+                           token=K.agent("alpha", "alive"))
+        sent = done.get(timeout=300)
+        proc.join(30)
+        got, _ = ask_status(operator, K.coordinator("status"), 30)
+        stop.set()
+        poller.join()
+        _, peak = c.rss_kib()
+        grew = (peak - before) / 1024
+        slowest = max(t for _, t in answers)
+        print(f"\n{leaf} flood of {sent} x {len(junk)} B: peak RSS +{grew:.0f} MiB, "
+              f"{len(answers)} status answers, slowest {slowest:.2f} s; "
+              f"inbound {got['inbound']}")
+        assert sent == 40_000 and all(ok for ok, _ in answers) and len(answers) >= 1
+        assert grew < MEMORY_CAP_MIB
+        inbound = got["inbound"]
+        assert inbound["rationed"].get(leaf, 0) > 0  # counted where the operator looks
+        assert inbound["max_queued_bytes"] == MAX_QUEUED_BYTES
+        operator.close()
+    finally:
+        c.close()
+
+
+@pytest.mark.slow
+def test_the_router_limits_a_robots_acks_and_statuses_not_its_neighbours(tmp_path):
+    """Issue 39, deliverable 2: with the shipped router.json5, alpha's flood on its own ack
+    and status keys is cut at the router (100 a second each); beta's acks, spaced as the
+    SDK spaces them (EVENT_GAP_S), all arrive."""
+    from coalition_agent import EVENT_GAP_S
+    port = free_port()
+    router = zenoh.open(zenoh.Config.from_file(str(configure(tmp_path, "router.json5",
+                                                             port))))
+    heard: dict[str, int] = {}
+    lock = threading.Lock()
+
+    def count(sample) -> None:
+        with lock:
+            who = str(sample.key_expr).split("/")[-2:]
+            heard["/".join(who)] = heard.get("/".join(who), 0) + 1
+
+    subs = [router.declare_subscriber(K.agents(leaf), count) for leaf in ("ack", "status")]
+    beta = zenoh.open(zenoh.Config.from_file(str(configure(tmp_path, "agent-beta.json5",
+                                                           port))))
+    proc, done = flood(configure(tmp_path, "agent-alpha.json5", port),
+                       [K.agent("alpha", "ack"), K.agent("alpha", "status")],
+                       [b"\xc1" * 1000], 200_000)
+    for _ in range(20):  # beta acknowledges throughout alpha's flood
+        beta.put(K.agent("beta", "ack"), b"beta")
+        time.sleep(EVENT_GAP_S)
+    sent = done.get(timeout=120)
+    proc.join(30)
+    assert wait(lambda: heard.get("beta/ack") == 20, 5), heard
+    flooded = heard.get("alpha/ack", 0) + heard.get("alpha/status", 0)
+    print(f"\nalpha put {sent} acks and statuses, {flooded} passed the router; {heard}")
+    assert sent == 200_000 and 0 < flooded < sent // 50
+    del subs
+    beta.close()
+    router.close()
+
+
+@pytest.mark.slow
+def test_refusals_do_not_amplify_and_a_loss_is_planned_during_a_flood_of_made_up_ids():
+    """Issue 39, finding 2: 50,000 one-byte advertisements on made-up ids brought back
+    50,000 refusals (159 times the bytes) and held a real robot's loss off for 34-66 s.
+    Now the refusals' bytes stay within the bytes that came in (and REFUSAL_CREDIT), and
+    the loss is planned while the flood lasts."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([endpoint]),
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
+        agents = start_agents(port)
+        try:
+            assert wait(lambda: len(c.plan.assignments) >= 10, 20), c.status()
+            watcher = zenoh.open(zenoh.Config.from_json5(
+                f'{{mode: "client", connect: {{endpoints: ["{endpoint}"]}}, '
+                f'scouting: {{multicast: {{enabled: false}}}}}}'))
+            refused = [0, 0]  # refusals heard, their bytes
+            plans: list[tuple[float, set]] = []
+            lock = threading.Lock()
+
+            def on_refusal(sample) -> None:
+                with lock:
+                    refused[0] += 1
+                    refused[1] += len(sample.payload.to_bytes())
+
+            def on_plan(sample) -> None:
+                plan = msgpack.unpackb(sample.payload.to_bytes())
+                plans.append((time.monotonic(), set(plan["assignments"])))
+
+            subs = [watcher.declare_subscriber(K.agents("refusal"), on_refusal),
+                    watcher.declare_subscriber(K.plan, on_plan)]
+            cfg = tmp_config(endpoint)
+            ids = [f"made-up-{i}" for i in range(50_000)]
+            proc, done = flood(cfg, [K.agent(i, "advertisement") for i in ids], [b"\xc1"],
+                               len(ids), declare=False)
+            victim = next(a for a in agents if a.id in c.plan.assignments)
+            time.sleep(0.2)  # the flood is under way
+            lost_at = time.monotonic()
+            victim.close()
+            assert wait(lambda: any(t > lost_at and victim.id not in who
+                                    for t, who in plans), 30), c.status()["inbound"]
+            planned = next(t for t, who in plans if t > lost_at and victim.id not in who)
+            sent = done.get(timeout=120)
+            proc.join(30)
+            status = c.status()
+            out = status["outbound"]["refusals"]
+            print(f"\n{sent} made-up advertisements: {refused[0]} refusals heard "
+                  f"({refused[1]} B), loss planned after {planned - lost_at:.2f} s; {out}; "
+                  f"inbound {status['inbound']}")
+            assert sent == len(ids)
+            assert refused[0] <= sent  # at most one reply per message
+            assert out["bytes_out"] <= status["inbound"]["bytes_in"] + REFUSAL_CREDIT
+            assert refused[1] <= out["bytes_out"]
+            del subs
+            watcher.close()
+        finally:
+            for a in agents:
+                a.close()
+
+
+def tmp_config(endpoint: str):
+    """A plain client's configuration file (default mode: anyone may put anything)."""
+    import tempfile
+    from pathlib import Path
+    path = Path(tempfile.mkdtemp()) / "client.json5"
+    path.write_text(f'{{mode: "client", connect: {{endpoints: ["{endpoint}"]}}, '
+                    f'scouting: {{multicast: {{enabled: false}}}}}}')
+    return path
+
+
+@pytest.mark.slow
+def test_a_stranger_answering_candidate_queries_does_not_make_two_leaders():
+    """Issue 39, finding 4: a session answering every `coordinator/candidate/*` query hid
+    the leader's own answer, and a second coordinator led beside it.  Every reply is now
+    heard, and the one from the candidate's own session counts."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([endpoint]),
+                     debounce_s=0.02) as first:
+        stranger = zenoh.open(zenoh.Config.from_file(str(tmp_config(endpoint))))
+
+        def answer(query) -> None:
+            query.reply(query.key_expr, b"")
+
+        liar = stranger.declare_queryable(K.coordinator("candidate/*"), answer)
+        second = Coordinator("robotarium", TASKS, LIBRARY,
+                             router_config([f"tcp/127.0.0.1:{free_port()}"], [endpoint]),
+                             debounce_s=0.02).start()
+        try:
+            assert wait(lambda: len(second.candidates) == 2, 10), second.status()
+            assert first.leading and not second.leading
+            assert second.status()["role"] == "standby"
+        finally:
+            second.close()
+            liar.undeclare()
+            stranger.close()
