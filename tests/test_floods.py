@@ -18,6 +18,7 @@ from coalition_agent.inbox import Inbox
 from support.fake_shell import WALL0
 from support.fleet import (
     ARRIVAL_QUIET_S,
+    FLEET,
     LIBRARY,
     TASKS,
     free_port,
@@ -29,6 +30,7 @@ from support.floods import CoordinatorProcess, ask_status, configure, flood
 from coalition_fleet.coordinator import Coordinator, router_config
 from coalition_fleet.coordinator.daemon import MAX_QUEUED_BYTES, REFUSAL_CREDIT
 from coalition_fleet.coordinator.leadership import Election
+from coalition_fleet.coordinator.membership import Agent, Membership
 from coalition_fleet.coordinator.planning import assignment, coalition_message
 from coalition_fleet.coordinator.rations import Ration, Rations
 from coalition_fleet.coordinator.refusals import Refusals
@@ -283,3 +285,24 @@ def test_a_stranger_answering_candidate_queries_does_not_make_two_leaders():
             second.close()
             liar.undeclare()
             stranger.close()
+
+
+def test_a_configured_member_s_later_advertisement_is_held_to_its_species():
+    """Issue 39, finding 6: with `--species`, a `ground` member that joined with true traits
+    and then advertised `aerial=1` was kept, as a variant, and planned for an aerial task.
+    A change up is refused now, as a first advertisement's would be; a change down (a
+    drained battery) is still a variant."""
+    species = {sp.name: dict(sp.traits) for sp in FLEET.species}
+    m = Membership.of(tuple(LIBRARY.traits), species=species)
+    ground = species["ground"]
+    m.appeared("ground-1")
+    assert m.admit(Agent("ground-1", "ground", dict(ground)))
+    with pytest.raises(ValueError, match="above its configured species"):
+        m.admit(Agent("ground-1", "ground", {**ground, "aerial": 1.0}))
+    assert "ground-1" not in m.planned().agents  # refused: planned around ...
+    assert m.admit(Agent("ground-1", "ground", dict(ground)))  # ... until its traits fit
+    m.appeared("ground-2")
+    assert m.admit(Agent("ground-2", "ground", dict(ground)))
+    drained = {t: v / 2 for t, v in ground.items()}
+    assert m.admit(Agent("ground-2", "ground", drained))
+    assert {"ground-1", "ground-2"} <= set(m.planned().agents)

@@ -45,7 +45,10 @@ class Registry:
     the reference is refused; with a configuration, so is one naming a species it lacks, and
     a first member cannot set a false reference for the real ones.  A member whose traits
     change at run time (a drained battery, a failed sensor) is kept, as a variant species
-    `<name>~<digest of its traits>` shared by members with the same change; at most
+    `<name>~<digest of its traits>` shared by members with the same change (with a
+    configuration, only a change down: a trait above the configured species' is refused, as
+    a first advertisement's would be, since a `ground` member once advertised `aerial=1` and
+    was planned for an aerial task); at most
     MAX_VARIANTS of them, and MAX_SPECIES species in all, so drifting traits cannot grow the
     problem without bound (200 distinct variants once took a re-plan to 9 s, and 1,000 the
     coordinator to 23 GB).  A member refused for that leaves the team until its traits fit.
@@ -101,6 +104,13 @@ class Registry:
                 and not self._same_traits(ref, agent.traits):
             raise ValueError(f"agent {agent.id!r} joins species {agent.species!r} with traits "
                              "that disagree with the species' reference")
+        if self.grouping == "species" and self.configured and ref is not None:
+            above = [t for t in self.traits if agent.traits[t] > ref[t] and
+                     not math.isclose(agent.traits[t], ref[t], rel_tol=self.rel_tol,
+                                      abs_tol=1e-12)]
+            if above:  # a member's later advertisement, held to its species too (issue 39)
+                raise ValueError(f"agent {agent.id!r} advertises traits {above} above its "
+                                 f"configured species {agent.species!r}")
         self._check_room(agent)
 
     def _check_room(self, agent: Agent) -> None:
