@@ -306,3 +306,26 @@ def test_a_configured_member_s_later_advertisement_is_held_to_its_species():
     drained = {t: v / 2 for t, v in ground.items()}
     assert m.admit(Agent("ground-2", "ground", drained))
     assert {"ground-1", "ground-2"} <= set(m.planned().agents)
+
+
+@pytest.mark.slow
+def test_a_leader_sees_another_coordinator_s_plan_within_a_round_trip():
+    """Issue 39, deliverable 4: in the default mode a stranger can lead beside the real
+    leader (docs/protocol.md, "One leader"); the leader sees it: a plan/1 it did not send,
+    counted (`outbound.foreign_plans`) and on its timeline.  Its own plans are not counted."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with Coordinator("robotarium", TASKS, LIBRARY, router_config([endpoint]),
+                     debounce_s=0.02, settle_quiet_s=ARRIVAL_QUIET_S) as c:
+        agents = start_agents(port)
+        try:
+            assert wait(lambda: c.plans_made >= 1 and len(c.plan.assignments) >= 10, 20)
+            assert c.status()["outbound"]["foreign_plans"] == 0
+            stranger = zenoh.open(zenoh.Config.from_file(str(tmp_config(endpoint))))
+            stranger.put(K.plan, msgpack.packb({"schema": "plan/1", "plan": 10**6}))
+            assert wait(lambda: c.status()["outbound"]["foreign_plans"] == 1, 10)
+            assert any("two leaders" in text for _, text in c.events)
+            stranger.close()
+        finally:
+            for a in agents:
+                a.close()

@@ -59,6 +59,7 @@ RESERVE = 10_000  # inbox room beyond max_queued for what is not bus input (the 
 MAX_QUEUED_BYTES = 32 * 1024 * 1024  # bus input waiting, in bytes (payload, key, ITEM_BYTES)
 ITEM_BYTES = 200  # what a queued message costs beside its payload and key (tuple, objects)
 REFUSAL_CREDIT = 4096  # refusals may send this many bytes more than robots' keys brought
+FOREIGN_NOTE_S = 5.0  # "two leaders" goes on the timeline at most this often
 MAX_BATCH = 1000  # inbox items handled before a due timer is served regardless
 _TAGS = {"advertisement": "advertisement/1", "ack": "ack/1", "status": "task_status/1"}
 
@@ -96,6 +97,7 @@ class Coordinator:
         self._present: set[str] = set()  # ids whose token is up (the event thread keeps it)
         self.rations = Rations(self._present)
         self._bytes_in, self._refusal_bytes, self._refusals_unsent = Tally(), 0, 0
+        self._foreign_plans, self._foreign_noted = Tally(), -FOREIGN_NOTE_S
         # what comes off the bus, checked once; its rejections are the core's count
         self.inbound = Inbound(self.keys, self.core.fleet.rejections)
         self._applied: dict[str, bytes] = {}  # agent → last accepted advertisement payload
@@ -140,6 +142,19 @@ class Coordinator:
             elif rations.allow(aid, key.rsplit("/", 1)[-1], size, time.monotonic()):
                 inbox.put(("message", key, payload), size + len(key) + ITEM_BYTES)
 
+        def on_plan(sample) -> None:
+            """A plan/1 that is not ours, heard while we lead: another coordinator leads
+            too (a split, or a stranger where there is no access control).  Counted, and
+            noted on the timeline, so that two leaders are seen within a plan's round trip;
+            the re-stamp rule decides which one robots follow."""
+            if not self.core.election.leading or self.outbox.mine(sample.payload.to_bytes()):
+                return
+            self._foreign_plans.add()
+            now = time.monotonic()
+            if now >= self._foreign_noted + FOREIGN_NOTE_S:
+                self._foreign_noted = now
+                put(("event", ev.Noted("a plan from another coordinator: two leaders")))
+
         def on_token(kind: str) -> Callable:
             return lambda sample: put((kind, str(sample.key_expr),
                                        sample.kind == zenoh.SampleKind.PUT))
@@ -153,6 +168,7 @@ class Coordinator:
             *(d.declare_subscriber(k.agents(leaf), on_message) for leaf in _TAGS),
             s.liveliness().declare_subscriber(k.coordinator("candidate/*"),
                                               on_token("candidate"), history=True),
+            s.declare_subscriber(k.plan, on_plan),
         ]
         e = self.core.election
         e.name = f"{e.epoch}-{s.zid()}-{threading.get_ident() % 10**6}"
@@ -462,7 +478,8 @@ class Coordinator:
         out["outbound"] = {"refusals": {"sent": r.sent, "over_budget": r.over_budget,
                                         "unsent_for_bytes": self._refusals_unsent,
                                         "bytes_out": self._refusal_bytes},
-                           "unsendable": dict(self.outbox.unsendable)}
+                           "unsendable": dict(self.outbox.unsendable),
+                           "foreign_plans": self._foreign_plans.value}
         return out
 
     def _answer(self, leaf: str, query) -> None:

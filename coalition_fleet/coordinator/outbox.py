@@ -10,7 +10,10 @@ when the network is congested.  Called from the event thread only.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import threading
+from collections import OrderedDict
 from collections.abc import Mapping
 
 import zenoh
@@ -22,6 +25,7 @@ from coalition_fleet.protocol import Keys, encode
 log = logging.getLogger("coalition_fleet.coordinator")
 # an assignment and a mission key per agent, and the fleet's own keys
 MAX_PUBLISHERS = 2 * MAX_AGENTS + 1024
+KEEP_PLANS = 64  # digests of the plans this coordinator sent, to know a plan is its own
 
 
 class Outbox:
@@ -32,6 +36,15 @@ class Outbox:
         self.keys = keys
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.unsendable: dict[str, int] = {}  # message type → not sent: over its limit
+        self._mine: OrderedDict[bytes, None] = OrderedDict()  # digests of plans sent
+        self._mine_lock = threading.Lock()  # `mine` is asked from a Zenoh callback
+
+    def mine(self, payload: bytes) -> bool:
+        """Whether `payload` is a plan/1 this coordinator sent (one of its last KEEP_PLANS):
+        a plan that is not, heard while it leads, is another leader's."""
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        with self._mine_lock:
+            return digest in self._mine
 
     def _encode(self, message: Mapping) -> bytes | None:
         """The message's bytes, or None (counted, one line logged) if it breaks its schema
@@ -48,6 +61,11 @@ class Outbox:
         data = self._encode(message)
         if data is None:
             return
+        if key == self.keys.plan:  # known as ours before it can come back
+            with self._mine_lock:
+                self._mine[hashlib.blake2b(data, digest_size=16).digest()] = None
+                while len(self._mine) > KEEP_PLANS:
+                    self._mine.popitem(last=False)
         p = self._pubs.get(key)
         try:
             if p is None:
