@@ -329,3 +329,34 @@ def test_a_leader_sees_another_coordinator_s_plan_within_a_round_trip():
         finally:
             for a in agents:
                 a.close()
+
+
+@pytest.mark.slow
+def test_an_autopilot_s_position_out_of_range_is_counted_not_shown():
+    """Issue 39, finding 7: a GLOBAL_POSITION_INT with latitude 214.7° was shown on the
+    map.  Positions are range-checked now, and the bad ones counted on the link."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from coalition_fleet.mavlink.bridge import MavlinkBridge
+    from coalition_fleet.simulation.vehicle import SimulatedVehicle
+    vehicle = SimulatedVehicle(0, 5, 1).start()
+    bridge = MavlinkBridge(lost_after_s=3.0)
+    try:
+        bridge.attach("x", 5, 1, vehicle.endpoint)
+        assert wait(lambda: bridge.online("x"))
+        gcs = bridge.links[vehicle.endpoint].conn.port.getsockname()
+        enc = mavlink2.MAVLink(None, srcSystem=5, srcComponent=1)
+
+        def position(lat: int, lon: int, hdg: int = 65535) -> bytes:
+            return enc.global_position_int_encode(0, lat, lon, 0, 10_000, 0, 0, 0,
+                                                  hdg).pack(enc)
+        for bad in (position(2_147_000_000, 0), position(0, -1_900_000_000),
+                    position(0, 0, hdg=40_000)):
+            vehicle.conn.port.sendto(bad, gcs)
+        vehicle.conn.port.sendto(position(337_756_000, -843_963_000), gcs)
+        assert wait(lambda: (bridge.states()["x"].get("position") or {}).get("lat") ==
+                    pytest.approx(33.7756))
+        assert bridge.link_stats()[vehicle.endpoint]["bad_positions"] == 3
+    finally:
+        bridge.close()
+        vehicle.close()

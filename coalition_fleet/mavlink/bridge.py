@@ -87,6 +87,20 @@ class _Vehicle:
                 "items": [[i.lat, i.lon, i.alt] for i in holds[2]]}
 
 
+def checked_position(msg) -> dict | None:
+    """A GLOBAL_POSITION_INT as a position, or None if it is out of range: latitude
+    −90…90, longitude −180…180 degrees, altitude −1,000…100,000 m (pose/1's ranges), heading
+    0…359.99° or unknown (65535).  MAVLink's int32 fields hold ±214.7°, and an autopilot,
+    or anything that speaks for it, may send any of them."""
+    lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1000.0
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 100_000.0):
+        return None
+    if msg.hdg != 65535 and not 0 <= msg.hdg < 36000:
+        return None
+    return {"lat": lat, "lon": lon, "alt": alt,
+            "heading_deg": None if msg.hdg == 65535 else msg.hdg / 100.0}
+
+
 class _Abort(Exception):
     """Abandon the transfer: the vehicle went silent, or the link is closing."""
 
@@ -96,6 +110,7 @@ class _Link:
         self.bridge, self.endpoint = bridge, endpoint
         self.conn = None
         self.vehicles: dict[str, _Vehicle] = {}
+        self.bad_positions = 0  # GLOBAL_POSITION_INTs out of range, not taken
         self._last_beat = 0.0
         self._talking_to: _Vehicle | None = None
         self.stop = threading.Event()
@@ -229,10 +244,11 @@ class _Link:
                             v.online = True
                             events.append(MissionEvent(v.agent, "online"))
                     elif kind == "GLOBAL_POSITION_INT":  # where the autopilot says it is
-                        v.position = {"lat": msg.lat / 1e7, "lon": msg.lon / 1e7,
-                                      "alt": msg.relative_alt / 1000.0,
-                                      "heading_deg": None if msg.hdg == 65535
-                                      else msg.hdg / 100.0}
+                        position = checked_position(msg)
+                        if position is None:  # latitude 214.7° was once shown on the map
+                            self.bad_positions += 1
+                        else:
+                            v.position = position
                     elif kind in ("MISSION_CURRENT", "MISSION_ITEM_REACHED") and v.holds and \
                             v.holds[2]:
                         offset = 1 if v.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA else 0
@@ -374,12 +390,13 @@ class MavlinkBridge:
                     for a in sorted(link.vehicles)}
 
     def link_stats(self) -> dict[str, dict]:
-        """Per endpoint: vehicles behind it, and frames that failed to parse (garbage,
-        bad CRCs, frames cut short), counted rather than fatal."""
+        """Per endpoint: vehicles behind it, frames that failed to parse (garbage, bad
+        CRCs, frames cut short) and positions out of range, counted rather than fatal."""
         with self.lock:
             return {ep: {"vehicles": len(link.vehicles),
                          "receive_errors": int(getattr(getattr(link.conn, "mav", None),
-                                                       "total_receive_errors", 0) or 0)}
+                                                       "total_receive_errors", 0) or 0),
+                         "bad_positions": link.bad_positions}
                     for ep, link in self.links.items()}
 
     def close(self) -> None:
