@@ -360,3 +360,29 @@ def test_an_autopilot_s_position_out_of_range_is_counted_not_shown():
     finally:
         bridge.close()
         vehicle.close()
+
+
+def test_no_other_process_may_bind_an_autopilot_s_or_the_bridge_s_udp_port():
+    """Issue 39, finding 7: a local process that bound an autopilot's port with
+    SO_REUSEADDR (pymavlink sets it on every `udpin:`) took its datagrams and spoke for it.
+    The simulated autopilot and the bridge's own `udpin:` sockets are bound exclusively."""
+    import errno
+    import socket
+
+    from coalition_fleet.mavlink.mission import connect
+    from coalition_fleet.simulation.vehicle import SimulatedVehicle
+    vehicle = SimulatedVehicle(0, 5, 1).start()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    gcs = connect(f"udpin:127.0.0.1:{port}")
+    try:
+        for taken in (vehicle.port, port):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as thief:
+                thief.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                with pytest.raises(OSError) as exc:
+                    thief.bind(("127.0.0.1", taken))
+                assert exc.value.errno == errno.EADDRINUSE
+    finally:
+        gcs.close()
+        vehicle.close()

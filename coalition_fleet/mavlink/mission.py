@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,17 +84,38 @@ def connect(endpoint: str, source_system: int = GCS_SYSTEM,
 
     A `udpout:` socket is connected to the vehicle's address: it is bound to the interface
     that reaches the vehicle (loopback for a local one, so nothing off-host can reach it),
-    and the kernel drops datagrams from anyone but the vehicle.
+    and the kernel drops datagrams from anyone but the vehicle.  A `udpin:` socket is bound
+    exclusively (`exclusive`).
     """
     conn = mavutil.mavlink_connection(check_endpoint(endpoint), source_system=source_system,
                                       source_component=source_component, dialect="common")
-    if isinstance(conn, mavutil.mavudp) and not conn.udp_server:
+    if isinstance(conn, mavutil.mavudp) and conn.udp_server:
+        exclusive(conn)
+    elif isinstance(conn, mavutil.mavudp):
         try:
             conn.port.connect(conn.destination_addr)
         except OSError:
             conn.close()
             raise
     return whole_datagrams(conn)
+
+
+def exclusive(conn):
+    """Re-bind a `udpin:` connection's socket without SO_REUSEADDR, which pymavlink sets: with
+    it, a local process binding the same port (SO_REUSEADDR too) took the datagrams meant
+    for it and could answer in its name (issue 39).  Bound exclusively, a second bind of the
+    port is refused (EADDRINUSE).  OSError if the port was taken meanwhile."""
+    address = conn.port.getsockname()
+    conn.port.close()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(address)
+    except OSError:
+        sock.close()
+        raise
+    sock.setblocking(False)
+    conn.port, conn.fd = sock, sock.fileno()
+    return conn
 
 
 def whole_datagrams(conn):

@@ -16,7 +16,14 @@ import random
 import threading
 import time
 
-from coalition_fleet.mavlink.mission import MISSION, Item, mav, mavutil, whole_datagrams
+from coalition_fleet.mavlink.mission import (
+    MISSION,
+    Item,
+    exclusive,
+    mav,
+    mavutil,
+    whole_datagrams,
+)
 from coalition_fleet.simulation.motion import heading_deg, moved
 
 CLIMB_M_S = 3.0
@@ -37,9 +44,9 @@ class SimulatedVehicle:
                  seed: int = 0, home: tuple[float, float] | None = None,
                  speed_m_s: float = 8.0,
                  request_timeout_s: float = 0.3, item_s: float = 1.0) -> None:
-        self.conn = whole_datagrams(mavutil.mavlink_connection(
+        self.conn = whole_datagrams(exclusive(mavutil.mavlink_connection(
             f"udpin:127.0.0.1:{port}", source_system=system, source_component=component,
-            dialect="common"))
+            dialect="common")))  # no other process may bind its port beside it
         self.port = self.conn.port.getsockname()[1]
         self.system, self.component = system, component
         self.drop, self.refuse, self.legacy, self.silent = drop, refuse, legacy, False
