@@ -386,3 +386,44 @@ def test_no_other_process_may_bind_an_autopilot_s_or_the_bridge_s_udp_port():
     finally:
         gcs.close()
         vehicle.close()
+
+
+@pytest.mark.parametrize("cap", [50, pytest.param(None, marks=pytest.mark.slow)])
+def test_the_recorder_never_passes_mcap_s_channel_limit_and_keeps_recording(tmp_path, cap):
+    """Issue 39, finding 10: past 65,535 MCAP channels (uint16 ids; 40,000 made-up ids'
+    poses make a pose and a LocationFix channel each) every new topic failed.  A file that
+    is full of channels goes on in the next; every file opens in the mcap library and
+    nothing is left out.  With `cap` 50 the rule is shown on the bus; at the real cap
+    (None: MAX_CHANNELS) with 33,000 robots' poses, 66,000 channels (past the uint16)."""
+    from mcap.reader import make_reader
+
+    from coalition_fleet.logs.recorder import MAX_CHANNELS, Recorder
+    port = free_port()
+    router = zenoh.open(router_config([f"tcp/127.0.0.1:{port}"]))
+    n = 130 if cap else 33_000
+    rec = Recorder(router, "robotarium", tmp_path / "log.mcap",
+                   max_channels=cap or MAX_CHANNELS).start()
+    try:
+        for i in range(n):
+            aid = f"made-up-{i}"
+            pose = {"schema": "pose/1", "agent": aid, "lat": 10.0, "lon": 20.0, "alt": 0.0}
+            if cap:  # on the bus
+                router.put(K.agent(aid, "pose"), msgpack.packb(pose))
+            else:  # the writer's own path, without the bus's pace
+                rec.record(K.agent(aid, "pose"), "pose/1", pose)
+                rec.record_located(rec._locate(K.agent(aid, "pose"), "pose/1", pose, 1), 1)
+        assert wait(lambda: sum(rec.recorded.values()) == 2 * n, 30), rec.recorded
+    finally:
+        rec.close()
+        router.close()
+    total, most = 0, 0
+    for path in rec.files:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            most = max(most, len(summary.channels))
+            total += sum(1 for _ in reader.iter_messages())
+    print(f"\n{2 * n} messages on {2 * n} topics: {len(rec.files)} files, at most {most} "
+          f"channels a file, {rec.channel_rotations} rotations for channels")
+    assert total == 2 * n and most <= (cap or MAX_CHANNELS)
+    assert rec.channel_rotations == len(rec.files) - 1 >= 1

@@ -7,7 +7,8 @@ robot's `pose/1` and every task site of a `task_set/1` is also written as a
 `foxglove.LocationFix` on `/fleet/<fleet>/robot/<id>/location` or
 `/fleet/<fleet>/task/<name>/location` (`coalition_fleet.location_fix`, the same messages the
 live Foxglove server sends), so the log draws on Foxglove's Map panel.  Files are
-chunked and zstd-compressed; they rotate by size or duration; metadata records name the
+chunked and zstd-compressed; they rotate by size or duration, and when one holds
+MAX_CHANNELS channels (MCAP's ids are 16 bits); metadata records name the
 fleet, the software version and whatever the caller adds (strategy library, task set).
 
 A file is finished (summary and index written) by `close()`.  If the process dies first,
@@ -49,6 +50,10 @@ CHUNK_BYTES = 64 * 1024  # a chunk is what survives a crash: keep them small
 FLUSH_S = 1.0  # ... and it is closed this long after its first message at the latest
 LOCATED = frozenset({"pose/1", "task_set/1"})  # messages that also say where things are
 MAX_QUEUED = 100_000  # samples waiting for the writer thread; beyond: dropped, counted
+# channels in one file: MCAP's channel ids are uint16 (65,535), and 40,000 made-up ids' poses
+# once passed that, so that every new topic failed (7,286 tracebacks, nothing more recorded).
+# A file that has this many goes on in the next file (`channel_rotations`)
+MAX_CHANNELS = 60_000
 
 
 class McapLog:
@@ -70,6 +75,10 @@ class McapLog:
         self.unflushed = 0  # messages written since the last flush
         self.first_unflushed = 0.0  # when the first of them was written (monotonic)
         self.flush()  # the header and metadata are on disk before the first message
+
+    def full_for(self, topic: str, max_channels: int = MAX_CHANNELS) -> bool:
+        """Whether `topic` would need a channel this file has no room for."""
+        return topic not in self._channels and len(self._channels) >= max_channels
 
     def flush(self) -> None:
         """Close the chunk in progress and put everything written so far on disk: a reader
@@ -131,7 +140,7 @@ class Recorder:
                  rotate_bytes: int | None = None, rotate_s: float | None = None,
                  metadata: dict[str, dict[str, str]] | None = None,
                  on_error: Callable[[str], None] | None = None,
-                 flush_s: float = FLUSH_S) -> None:
+                 flush_s: float = FLUSH_S, max_channels: int = MAX_CHANNELS) -> None:
         if not 0.0 < flush_s <= 3600.0:
             raise ValueError(f"flush period must be in (0, 3600] s, got {flush_s:g}")
         self.session = session
@@ -139,6 +148,10 @@ class Recorder:
         self.keys = Keys(fleet)
         self.out = Path(out)
         self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
+        if not 1 <= max_channels <= MAX_CHANNELS:
+            raise ValueError(f"max_channels must be 1 to {MAX_CHANNELS}, got {max_channels}")
+        self.max_channels = max_channels
+        self.channel_rotations = 0  # files ended because they had max_channels channels
         self.metadata = {"fleet": {"name": fleet, "software": f"coalition-fleet {__version__}"},
                          **(metadata or {})}
         self.rejections = Rejections()
@@ -156,8 +169,8 @@ class Recorder:
         self.dropped = 0  # messages received after it stopped
 
     def _path(self) -> Path:
-        if not self.rotate_bytes and not self.rotate_s:
-            return self.out
+        if not self.rotate_bytes and not self.rotate_s and not self.files:
+            return self.out  # a single file, until it runs out of channels
         return self.out.with_name(f"{self.out.stem}-{len(self.files):04d}{self.out.suffix}")
 
     def start(self) -> Recorder:
@@ -218,6 +231,13 @@ class Recorder:
         self._log = McapLog(path, self.metadata)
         self.files.append(path)
 
+    def _room_for(self, topic: str) -> None:
+        """Go on in a new file if this one has no channel left for `topic`."""
+        if self._log.full_for(topic, self.max_channels):
+            self._log.close()
+            self._open()
+            self.channel_rotations += 1
+
     def _rotate_if_due(self) -> None:
         lg = self._log
         if (self.rotate_bytes and lg.bytes >= self.rotate_bytes) or \
@@ -235,6 +255,7 @@ class Recorder:
             if self._log is None:
                 return None
             try:
+                self._room_for(key)
                 out = self._log.write(key, tag, message, at_ns or time.time_ns(), data)
                 self.recorded[tag] = self.recorded.get(tag, 0) + 1
                 self._rotate_if_due()
@@ -253,6 +274,7 @@ class Recorder:
                 if self._log is None:
                     return
                 try:
+                    self._room_for(one.topic)
                     self._log.write_located(one, at_ns)
                     self.recorded[location_fix.SCHEMA_NAME] = \
                         self.recorded.get(location_fix.SCHEMA_NAME, 0) + 1
