@@ -462,6 +462,10 @@ def test_a_full_disk_stops_the_recording_in_one_line_and_keeps_what_was_written(
             a.close()
     kept = logs.info(out)  # read as it is, or recovered whole
     assert kept.messages > 0
+    # and both open in the mcap library itself (issue 39: they did not)
+    for path in (out, small_disk / "coordinator.mcap"):
+        with open(path, "rb") as f:
+            assert sum(1 for _ in make_reader(f).iter_messages()) > 0, path
 
 
 def test_the_recorder_takes_a_message_s_subject_from_its_key(bus, tmp_path):

@@ -28,6 +28,7 @@ notes it in its status and plans on.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -38,6 +39,8 @@ from pathlib import Path
 
 import zenoh
 from coalition_agent.inbox import Closed, Empty, Inbox
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
 from mcap.writer import CompressionType, Writer
 
 from coalition_fleet import __version__, location_fix
@@ -54,6 +57,7 @@ MAX_QUEUED = 100_000  # samples waiting for the writer thread; beyond: dropped, 
 # once passed that, so that every new topic failed (7,286 tracebacks, nothing more recorded).
 # A file that has this many goes on in the next file (`channel_rotations`)
 MAX_CHANNELS = 60_000
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # a file's first and last bytes (the MCAP spec)
 
 
 class McapLog:
@@ -74,6 +78,7 @@ class McapLog:
         self.opened = time.monotonic()
         self.unflushed = 0  # messages written since the last flush
         self.first_unflushed = 0.0  # when the first of them was written (monotonic)
+        self.good = 0  # the file's length as of the last flush: whole records up to there
         self.flush()  # the header and metadata are on disk before the first message
 
     def full_for(self, topic: str, max_channels: int = MAX_CHANNELS) -> bool:
@@ -84,8 +89,10 @@ class McapLog:
         """Close the chunk in progress and put everything written so far on disk: a reader
         (or `recover`) of a killed recorder's file gets every message up to here."""
         self._writer.flush()
+        self._file.flush()
         os.fsync(self._file.fileno())
         self.unflushed = 0
+        self.good = self._file.tell()
 
     def write(self, key: str, tag: str, message: dict, log_time_ns: int,
               data: bytes | None = None) -> bytes:
@@ -126,11 +133,32 @@ class McapLog:
         self._file.close()
 
     def abandon(self) -> None:
-        """Close the file as it is, after a failed write (no summary: it may not fit)."""
+        """Close the file after a failed write, as a file the mcap library opens: cut back
+        to the last flush (whole chunks), then a DataEnd, a Footer without a summary and the
+        closing magic, in the room the cut freed.  A file cut mid-chunk opened in `log info`
+        and `log recover` only, not in the mcap library (issue 39).  If even that tail does
+        not fit, the file stays cut at the last flush (`recover` still reads it)."""
         try:
             self._file.close()
         except OSError:
             pass  # the buffered tail cannot be written either
+        builder = RecordBuilder()
+        DataEnd(data_section_crc=0).write(builder)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+        tail = builder.end() + MCAP_MAGIC
+        try:
+            fd = os.open(self.path, os.O_WRONLY)
+        except OSError:
+            return
+        try:
+            os.ftruncate(fd, self.good)
+            os.pwrite(fd, tail, self.good)
+            os.fsync(fd)
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, self.good)
+        finally:
+            os.close(fd)
 
 
 class Recorder:
