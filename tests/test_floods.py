@@ -427,3 +427,49 @@ def test_the_recorder_never_passes_mcap_s_channel_limit_and_keeps_recording(tmp_
           f"channels a file, {rec.channel_rotations} rotations for channels")
     assert total == 2 * n and most <= (cap or MAX_CHANNELS)
     assert rec.channel_rotations == len(rec.files) - 1 >= 1
+
+
+@pytest.mark.slow
+def test_a_standby_takes_over_while_candidate_tokens_trickle_in():
+    """Issue 39, finding 4: while plausible candidate tokens, never answered, came 1.5 s
+    apart, the standby never took over (20 s).  It waits for them 3 s at most now."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    meeting = zenoh.open(router_config([endpoint]))  # a router of its own: none is the bus
+    first, second = (Coordinator("robotarium", TASKS, LIBRARY,
+                                 router_config([f"tcp/127.0.0.1:{free_port()}"], [endpoint]),
+                                 debounce_s=0.02).start() for _ in range(2))
+    stranger = zenoh.open(zenoh.Config.from_file(str(tmp_config(endpoint))))
+    stop, tokens = threading.Event(), []
+    # it holds every verification query unanswered (in a channel it never reads), so that
+    # each of its candidates lies pending for verify_s
+    silent = stranger.declare_queryable(K.coordinator("candidate/*"),
+                                        zenoh.handlers.FifoChannel(1024))
+
+    def trickle() -> None:
+        n = 0
+        while not stop.wait(0 if n == 0 else 1.5):  # older than both, plausibly named
+            name = f"{first.epoch - 10**9 - n}-{'ab' * 16}-{n}"
+            tokens.append(stranger.liveliness().declare_token(K.coordinator(
+                f"candidate/{name}")))
+            n += 1
+
+    dripping = threading.Thread(target=trickle)
+    try:
+        assert wait(lambda: len(second.candidates) == 2 and not second.leading, 10)
+        dripping.start()
+        assert wait(lambda: bool(second.election.pending), 10)  # the trickle is seen
+        t0 = time.monotonic()
+        first.close()
+        assert wait(lambda: second.leading, 20), second.status()
+        print(f"\ntook over after {time.monotonic() - t0:.2f} s with "
+              f"{len(tokens)} candidate tokens trickling in")
+        assert len(tokens) >= 2
+    finally:
+        stop.set()
+        if dripping.is_alive():
+            dripping.join()
+        second.close()
+        first.close()
+        silent.undeclare()
+        stranger.close()
+        meeting.close()

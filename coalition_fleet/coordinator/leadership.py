@@ -104,8 +104,13 @@ class Election:
         A real coordinator's verification takes one round trip; after that the pending ones
         are decided without."""
         now = time.time_ns() if now_ns is None else now_ns
+        lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if any(seniority(p) < seniority(self.name) for p in self.pending):
-            if self.waiting_since is None:
+            if not lead:  # an older verified one leads anyway: nothing to wait for
+                self.waiting_since = None
+                self.owed |= joined and self.leading
+                return None
+            if self.waiting_since is None:  # it would lead (or re-stamp): wait, not for ever
                 self.waiting_since = now
             if now - self.waiting_since < self.patience_ns:
                 self.owed |= joined and self.leading
@@ -113,7 +118,6 @@ class Election:
         else:
             self.waiting_since = None
         joined, self.owed = joined or self.owed, False
-        lead = min(self.candidates | {self.name}, key=seniority) == self.name
         if lead and not self.leading:
             self.leading = True
             self.restamp(now_ns)
