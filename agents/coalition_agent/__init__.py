@@ -20,6 +20,7 @@ message types and their records), `inbox`, `version` (the bus protocol's).
 from __future__ import annotations
 
 from .agent import (
+    EVENT_GAP_S,
     MAX_ASSIGNMENT_BYTES,
     MAX_INBOX,
     MAX_REFUSAL_BYTES,
@@ -55,4 +56,5 @@ __all__ = ["FleetAgent", "DEFAULT_FLEET", "PROTOCOL", "Keys", "client_config", "
            "Advertisement", "Assignment", "Ack", "TaskStatus", "Refusal", "Pose", "Mission",
            "Presence", "Coalition", "Plan", "Explanation", "TaskSet", "Demonstration",
            "STATES", "MAX_INBOX", "MAX_REFUSAL_BYTES", "MAX_ASSIGNMENT_BYTES", "POSE_PERIOD_S",
-           "NO_COORDINATOR_S", "MAX_CONFIG_BYTES", "MAX_CONFIG_DEPTH", "MAX_EPOCH_AHEAD_NS"]
+           "EVENT_GAP_S", "NO_COORDINATOR_S", "MAX_CONFIG_BYTES", "MAX_CONFIG_DEPTH",
+           "MAX_EPOCH_AHEAD_NS"]

@@ -184,8 +184,8 @@ class CoordinatorCore:
         decision = self.election.decide(joined, now_ns=int(wall * 1e9))
         if decision == "lead":
             self._book_sent = (-1, self._book_sent[1])  # the new leader publishes its book
-            p.take_lead(now)
-            f.last_arrival = now
+            p.take_lead(now)  # the quiet time counts from the last arrival heard: a standby
+            # that heard the team arrive long ago plans at once (it waited 1 s more, issue 39)
             out: list[Command] = [Lead()] + f.vehicles(True)
             f.mark("leading the fleet", wall)
             return out
