@@ -35,7 +35,7 @@ def key_of(entry: sdk.MessageType, agent: str = "ground-1") -> str:
                                  "state": KEYS.task_state("move_debris")}[entry.leaf],
                 "operator": lambda: KEYS.operator(entry.leaf),
                 "fleet": lambda: {"plan": KEYS.plan, "explanation": KEYS.explanation,
-                                  "tasks": KEYS.task_set}[entry.leaf]}
+                                  "tasks": KEYS.task_set, "book": KEYS.book}[entry.leaf]}
     return by_scope[entry.scope]()
 
 
@@ -73,7 +73,7 @@ def test_keys_parse_what_the_registry_says():
 
 def test_protocol_takes_its_tables_from_the_registry():
     assert protocol.MESSAGES == {t: e.schema for t, e in sdk.REGISTRY.items()}
-    assert protocol.FLEET_WIDE == {"plan/1", "explanation/1", "task_set/1"}
+    assert protocol.FLEET_WIDE == {"plan/1", "explanation/1", "task_set/1", "task_book/1"}
     assert protocol.TEAM_SIZED == {"coalition/1", "task_state/1"}  # a task's whole coalition
     for tag, entry in sdk.REGISTRY.items():
         assert protocol.payload_limit(tag) == entry.limit == (

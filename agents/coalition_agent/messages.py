@@ -315,6 +315,7 @@ class TaskState(Record):
     why: str = _f(str)
     source: str = _f(str)
     priority: str = _f(str)
+    weight: float | None = _f(*_NUMBER, _NULL, optional=True)  # an explicit one, else null
     request_id: str | None = _f(str, _NULL)
     submitted: float | None = _f(*_NUMBER, _NULL)
     started: float | None = _f(*_NUMBER, _NULL)
