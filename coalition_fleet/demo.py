@@ -325,7 +325,7 @@ class Story:
         self.held_before: dict[str, str] = {}  # agent → task, when step 4 submitted
         self.victim: str | None = None
         self.flyer: str | None = None
-        self.failed: Step | None = None  # the step that did not happen in STEP_TIMEOUT_S
+        self.failed: Step | None = None  # not done in STEP_TIMEOUT_S, or its request refused
         self._before = 0  # the plan in force when a step acted
         self.steps = [
             Step("1 join", f"start {len(sim.procs)} robot processes",
