@@ -4,6 +4,12 @@
                                           [--seed N] [--markdown FILE] [--peers NAME ...]
     .venv/bin/python benchmarks/solver.py --at 0.25 1 10 60 [--family fleet scale]
 
+`--programs` measures what weights, must tasks and shortfall-first cost (docs/solver.md,
+"Weights, must and shortfall-first"): ours alone on each team, the paper's program first,
+then with weights drawn from 0.25/1/4, with those weights and the first task must, shortfall-
+first, and both; per program the median wall time and nodes and the median ratio of time to
+the paper's program on the same team.  Default families: paper and fleet.
+
 `--at L ...` asks what each solver holds at each time limit L (issue 36, item 1): ours and
 Gurobi 1 thread (gaps 1e-9, the one-hot form of reference.py), one after the other on each team
 at each limit, shortest limits first; per limit both objectives, bounds and gaps, and who holds
@@ -808,6 +814,50 @@ def main_at(args, console: Console) -> int:
     return 0
 
 
+PROGRAMS = {  # name → (weighted, first task must, objective)
+    "paper": (False, False, "mismatch"),
+    "weighted": (True, False, "mismatch"),
+    "must": (True, True, "mismatch"),
+    "shortfall-first": (False, False, "shortfall-first"),
+    "must + shortfall-first": (True, True, "shortfall-first"),
+}
+
+
+def main_programs(args, console: Console, limit: float) -> int:
+    """`--programs` (module docstring): the cost of weights, must and shortfall-first."""
+    families = args.family or ["paper", "fleet"]
+    rows = []
+    for family in families:
+        cases = build_family(family, args.seed, args.quick, args.instances, args.dimensions)
+        runs: dict[str, list[tuple[float, int, str]]] = {p: [] for p in PROGRAMS}
+        for case in cases:
+            rng = np.random.default_rng([args.seed, FAMILY_IDS[family], case.index])
+            w = rng.choice([0.25, 1.0, 4.0], len(case.Y))
+            must = np.zeros(len(case.Y), bool)
+            must[0] = True
+            for name, (weighted, first_must, objective) in PROGRAMS.items():
+                t0 = time.perf_counter()
+                a = allocate(case.Q, case.N, case.Y, "auto", limit,
+                             weights=w if weighted else None,
+                             must=must if first_must else None, objective=objective)
+                runs[name].append((time.perf_counter() - t0, a.nodes, a.status))
+        base = [t for t, _, _ in runs["paper"]]
+        for name, got in runs.items():
+            ratios = [t / max(b, 1e-9) for (t, _, _), b in zip(got, base)]
+            rows.append([family, name, str(len(got)),
+                         f"{_median([t for t, _, _ in got]):.3g}",
+                         f"{_median(ratios):.2f}", f"{max(ratios):.2f}",
+                         f"{_median([n for _, n, _ in got]):.0f}",
+                         str(sum(st == 'optimal' for _, _, st in got))])
+    head = ["family", "program", "teams", "median s", "median ×paper", "max ×paper",
+            "median nodes", "optimal"]
+    console.print(rich_table(f"Weights, must and shortfall-first: seed {args.seed}, time "
+                             f"limit {limit:g} s", head, rows))
+    if args.markdown:
+        args.markdown.write_text(markdown_table(head, rows) + "\n")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -816,6 +866,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{' '.join(AT_FAMILIES)})")
     ap.add_argument("--at", nargs="+", type=float, default=None, metavar="S",
                     help="what ours and Gurobi 1 thread hold at each of these time limits")
+    ap.add_argument("--programs", action="store_true",
+                    help="ours alone: the cost of weights, must tasks and shortfall-first "
+                         "against the paper's program (default families paper, fleet)")
     ap.add_argument("--quick", action="store_true",
                     help=f"2–3 instances per family, time limit {QUICK_LIMIT:g} s by default")
     ap.add_argument("--instances", type=int, default=None, metavar="N",
@@ -840,6 +893,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     console = probe if probe.is_terminal else Console(width=max(probe.width, 180))
     if args.at:
         return main_at(args, console)
+    if args.programs:
+        return main_programs(args, console, limit)
     available, versions = _versions(peers)
     header = (f"seed {args.seed}, time limit {limit:g} s per solver and instance"
               f"{', quick' if args.quick else ''}"

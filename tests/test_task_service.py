@@ -189,6 +189,7 @@ def test_tasks_toml_gives_priorities_and_the_task_state_says_them(tmp_path):
     book = d.core.fleet.book.tasks
     assert book["move_debris"].message()["priority"] == "must"
     assert book["search_urban"].message()["weight"] == 0.5
+    assert "weight" not in book["move_debris"].message()  # the priority's applies
     for bad in ('priority = "vip"', "weight = -1", 'weight = "x"'):
         path.write_text(f'[[task]]\nname = "move_debris"\n{bad}\n')
         try:

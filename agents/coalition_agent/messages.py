@@ -312,6 +312,7 @@ class TaskState(Record):
     ended: float | None = _f(*_NUMBER, _NULL)
     coalition: tuple[str, ...] = _f(list)
     deadline: float | None = _f(*_NUMBER, _NULL)
+    weight: float | None = _f(*_NUMBER, optional=True)  # an explicit weight, if given
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -39,7 +39,7 @@ import numpy as np
 from scipy.optimize import Bounds, milp
 
 from coalition_fleet.allocation.incumbent import _Rows
-from coalition_fleet.allocation.requirements import FEAS_TOL, unit
+from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 
 LEX_GAP = 1e-7  # a level is optimal when its bound is within this (relative) of its best value
 GRID = 7  # first tangents per epigraph, spread over d's range
@@ -229,7 +229,7 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
             status, Xm, sm, _, used = trial.solve(None, node_limit - nodes,
                                                   deadline - time.perf_counter())
             nodes += used + 1
-            if status == "optimal":
+            if status == "optimal" and _meets(Xm, sm, Q, Y, level.tasks, tol):
                 master.met(level.tasks)
                 X, strategy = Xm, sm
                 values.append(0.0)
@@ -238,7 +238,7 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
                 if on_point is not None:
                     on_point(X, strategy)
                 continue
-            if status != "infeasible":
+            if status == "stopped":
                 return finish(stopped() or "node_limit")
         met_levels.append(False)
         best = level_value(level, X, strategy, Q, Y, w)  # the level before's point is feasible
@@ -260,8 +260,11 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
                 continue
             bound = max(bound, lb)
             key = Xm.tobytes() + sm.tobytes()
-            ok = all(level_value(levels[j], Xm, sm, Q, Y, w) <= values[j] * (1 + LEX_GAP)
-                     + LEX_GAP * 1e-3 for j in range(k) if not met_levels[j])
+            # the rows the MILP kept hold here by the shared rule, not only to HiGHS's
+            # feasibility tolerance
+            ok = all(_meets(Xm, sm, Q, Y, levels[j].tasks, tol) if met_levels[j] else
+                     level_value(levels[j], Xm, sm, Q, Y, w) <= values[j] * (1 + LEX_GAP)
+                     + LEX_GAP * 1e-3 for j in range(k))
             v = level_value(level, Xm, sm, Q, Y, w)
             if ok and v < best:
                 best, X, strategy = v, Xm, sm
@@ -277,6 +280,12 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
         bounds.append(bound)
         master.at_most(k, best * (1 + LEX_GAP) + LEX_GAP * 1e-3)
     return finish("optimal")
+
+
+def _meets(X: np.ndarray, strategy: np.ndarray, Q: np.ndarray, Y: list[np.ndarray],
+           tasks: np.ndarray, tol: float) -> bool:
+    """Every task of `tasks` meets its strategy at X (`requirements.met`)."""
+    return all(met(X[m] @ Q, Y[m][int(strategy[m])], tol) for m in np.flatnonzero(tasks))
 
 
 def lex_key(a) -> tuple[float, ...]:

@@ -75,10 +75,10 @@ class Task:
         """The `task_state/1` message (schemas/task-state.schema.json)."""
         return {"schema": "task_state/1", "task": self.name, "state": self.state,
                 "why": self.why[:2000], "source": self.source, "priority": self.priority,
-                "weight": self.weight,
                 "request_id": self.request_id, "submitted": self.submitted,
                 "started": self.started, "ended": self.ended,
-                "coalition": list(self.coalition), "deadline": self.deadline}
+                "coalition": list(self.coalition), "deadline": self.deadline} | \
+            ({} if self.weight is None else {"weight": self.weight})
 
 
 def _number(value, what: str, lo: float, hi: float) -> float:
