@@ -59,9 +59,7 @@ def _claims_hold(res, Q, N, Y, w, must, objective):
     assert _close(mismatch, res.objective)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(weighted_instances(), st.sampled_from(["strict", "relaxed"]))
-def test_weighted_matches_brute_force(inst, mode):
+def _weighted_matches_brute_force(inst, mode):
     """Σ_m w_m‖ŷ_m − Qᵀx_m‖² with random weights: the optimum of brute force, proved."""
     Q, N, Y, w, _ = inst
     res = allocate(Q, N, Y, mode=mode, time_limit_s=60, weights=w)
@@ -78,10 +76,7 @@ def test_weighted_matches_brute_force(inst, mode):
     _claims_hold(res, Q, N, Y, w, None, "mismatch")
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(weighted_instances(), st.sampled_from(["mismatch", "shortfall-first"]),
-       st.sampled_from(["auto", "relaxed"]))
-def test_must_and_shortfall_first_match_brute_force(inst, objective, mode):
+def _lexicographic_matches_brute_force(inst, objective, mode):
     """Every level of the lexicographic program (must shortfall, shortfall, mismatch) at
     brute force's optimum, proved."""
     Q, N, Y, w, must = inst
@@ -95,6 +90,39 @@ def test_must_and_shortfall_first_match_brute_force(inst, objective, mode):
     tol = tolerance(Q, Y)
     if must.any() and got[0] == 0.0:  # every must task met, by the one rule
         assert all(met(res.X[m] @ Q, Y[m][res.strategy[m]], tol) for m in np.flatnonzero(must))
+
+
+MODES = st.sampled_from(["strict", "relaxed"])
+OBJECTIVES = st.sampled_from(["mismatch", "shortfall-first"])
+LEX_MODES = st.sampled_from(["auto", "relaxed"])
+QUICK = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FULL = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@QUICK
+@given(weighted_instances(), MODES)
+def test_weighted_matches_brute_force(inst, mode):
+    _weighted_matches_brute_force(inst, mode)
+
+
+@pytest.mark.slow
+@FULL
+@given(weighted_instances(), MODES)
+def test_weighted_matches_brute_force_many(inst, mode):
+    _weighted_matches_brute_force(inst, mode)
+
+
+@QUICK
+@given(weighted_instances(), OBJECTIVES, LEX_MODES)
+def test_must_and_shortfall_first_match_brute_force(inst, objective, mode):
+    _lexicographic_matches_brute_force(inst, objective, mode)
+
+
+@pytest.mark.slow
+@FULL
+@given(weighted_instances(), OBJECTIVES, LEX_MODES)
+def test_must_and_shortfall_first_match_brute_force_many(inst, objective, mode):
+    _lexicographic_matches_brute_force(inst, objective, mode)
 
 
 def test_weights_of_one_are_the_papers_program_to_the_bit():
@@ -246,3 +274,48 @@ def test_lexicographic_matches_scip_on_paper_design(seed):
             assert len(got) == len(peer)
             for a, b in zip(got, peer):
                 assert abs(a - b) <= 1e-5 * max(1.0, abs(b)), (got, peer)
+
+
+@pytest.mark.slow
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(weighted_instances(), MODES)
+def test_weighted_coupling_dual_stays_exact(inst, mode):
+    """The Lagrangian bound (large teams only by default) on tiny weighted teams: each
+    task's pairs priced at μ / w_m keep pruning and screening exact."""
+    from support.brute_force import brute_force
+
+    from coalition_fleet.allocation import solver
+
+    Q, N, Y, w, _ = inst
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(solver, "LAGRANGE_FROM", 1)
+        res = allocate(Q, N, Y, mode=mode, time_limit_s=60, weights=w)
+    if mode == "strict" and np.isinf(brute_force(Q, N, Y, True)[0]):
+        assert res.status == "infeasible"
+        return
+    expected = brute_force_lexicographic(Q, N, Y, w, None, "mismatch",
+                                         "auto" if mode == "strict" else "relaxed")
+    assert res.status == "optimal" and _close(res.objective, expected[-1])
+    assert res.bound <= res.objective + 1e-9
+
+
+def test_weighted_coupling_dual_bounds_every_pattern():
+    """Σ_m w_m φ_m(μ / w_m) − μᵀN never exceeds a weighted pattern's integer optimum."""
+    import itertools
+
+    from support.brute_force import brute_force_lexicographic as lex
+
+    from coalition_fleet.allocation.lagrangian import CouplingDual
+
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        Q = rng.integers(0, 5, (2, 2)).astype(float)
+        N = rng.integers(1, 4, 2)
+        Y = [rng.integers(0, 9, (2, 2)).astype(float) for _ in range(2)]
+        w = rng.choice([0.25, 1.0, 4.0], 2)
+        dual = CouplingDual(Q, N, Y, False, 0.0, [np.ones(2, bool)] * 2, weights=w)
+        dual.ascend(np.inf, steps=20)
+        for pattern in itertools.product(range(2), range(2)):
+            opt = lex(Q, N, [Y[m][r:r + 1] for m, r in enumerate(pattern)], w, None,
+                      "mismatch", "relaxed")[-1]
+            assert dual.pattern(pattern, [np.ones(2, bool)] * 2) <= opt + 1e-7

@@ -27,6 +27,10 @@ linear term, and each value is the safeguarded bound at ProxSuite's point (as in
 small (`enumeration.py`) they are solved exactly over the integer counts instead, which
 gives a stronger table.  A fixed number of steps, so a node-limited search stays a function
 of its input.
+
+With task weights w_m (Σ_m w_m‖ŷ_m − Qᵀx_m‖²) a pair's priced problem is
+min w_m‖Qᵀx − ŷ‖² + μᵀx = w_m · φ(μ / w_m): the unweighted pair at the price μ / w_m, times
+w_m, so the same pairs serve and the bound stays valid (a lower bound times w_m > 0).
 """
 
 from __future__ import annotations
@@ -110,8 +114,9 @@ class CouplingDual:
 
     def __init__(self, Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], strict: bool,
                  ftol: float, candidates: list[np.ndarray],
-                 enum: PairEnumerator | None = None) -> None:
+                 enum: PairEnumerator | None = None, weights: np.ndarray | None = None) -> None:
         self.N = N.astype(float)
+        self.weights = weights  # w_m per task (None: all 1; module docstring)
         H = 2.0 * Q @ Q.T
 
         def pair(y: np.ndarray) -> _PricedPair | _EnumeratedPair:
@@ -131,12 +136,18 @@ class CouplingDual:
         table, used = [], np.zeros(len(self.N))
         total = -float(mu @ self.N)
         pattern, chosen = [], []
-        for row in self.pairs:
+        for m, row in enumerate(self.pairs):
             values = np.full(len(row), np.inf)
             points: list[np.ndarray | None] = [None] * len(row)
+            wm = None if self.weights is None else float(self.weights[m])
             for r, pair in enumerate(row):
-                if pair is not None:
+                if pair is None:
+                    continue
+                if wm is None:
                     values[r], points[r] = pair.value(mu)
+                else:  # w_m · φ(μ / w_m)
+                    v, points[r] = pair.value(mu / wm)
+                    values[r] = wm * v
             r = int(np.argmin(values))
             total += float(values[r])
             if points[r] is not None:

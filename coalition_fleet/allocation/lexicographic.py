@@ -17,7 +17,8 @@ here in turn.
 
 Each level is a convex integer program: every σ_m and e_m is a sum of convex functions of
 d_mu = Σ_r z_m^r ŷ_mu^(r) − (Qᵀx_m)_u, linear in the counts x and the one-hot strategy
-choice z.  It is solved by outer approximation (Duran & Grossmann): a MILP (HiGHS) over
+choice z.  It is solved by outer approximation (Duran & Grossmann): a MILP (highspy's HiGHS,
+silent; scipy's copy prints debugging lines on these models) over
 (x, z) whose epigraph variables t_mu ≥ φ(d_mu) carry tangents of φ; at each MILP optimum the
 tangents are made exact there, and the search ends when the MILP's bound reaches the best
 point's true value.  Every (x, z) is integer, so a point the MILP returns a second time is
@@ -35,12 +36,16 @@ import copy
 import time
 from dataclasses import dataclass
 
+import highspy
 import numpy as np
-from scipy.optimize import Bounds, milp
+from scipy.sparse import csc_matrix
 
 from coalition_fleet.allocation.incumbent import _Rows
+from coalition_fleet.allocation.node_lp import highs_model
 from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 
+_OPTIMAL = highspy.HighsModelStatus.kOptimal
+_INFEASIBLE = highspy.HighsModelStatus.kInfeasible
 LEX_GAP = 1e-7  # a level is optimal when its bound is within this (relative) of its best value
 GRID = 7  # first tangents per epigraph, spread over d's range
 MAX_ROUNDS = 5000  # outer-approximation rounds in all (each is one MILP and counts one node)
@@ -154,25 +159,35 @@ class _Master:
         if k is not None:
             cols, vals = self._objective(k)
             c[cols] = vals
-        integrality = np.r_[np.ones(self.nx + self.nz), np.zeros(self.n - self.t0)]
+        integer = np.r_[np.ones(self.nx + self.nz, bool), np.zeros(self.n - self.t0, bool)]
         upper = np.r_[np.tile(self.N.astype(float), self.M), np.ones(self.nz),
-                      np.full(self.n - self.t0, np.inf)]
-        options = {"disp": False, "mip_rel_gap": 0.0, "time_limit": max(seconds, 1e-3)}
+                      np.full(self.n - self.t0, highspy.kHighsInf)]
+        rows = self.rows.constraint(self.n)
+        A = csc_matrix(rows.A)
+        inf = highspy.kHighsInf
+        h = highs_model(c, A, np.where(np.isfinite(rows.lb), rows.lb, -inf),
+                        np.where(np.isfinite(rows.ub), rows.ub, inf), np.zeros(self.n), upper,
+                        max(seconds, 1e-3), integer)
+        h.setOptionValue("mip_rel_gap", 0.0)
+        h.setOptionValue("mip_abs_gap", 0.0)
         if np.isfinite(node_limit):
-            options["node_limit"] = int(max(node_limit, 1))
-        res = milp(c, integrality=integrality, bounds=Bounds(np.zeros(self.n), upper),
-                   constraints=[self.rows.constraint(self.n)], options=options)
-        nodes = int(getattr(res, "mip_node_count", 0) or 0)
-        if res.status == 2:
+            h.setOptionValue("mip_max_nodes", int(max(node_limit, 1)))
+        h.run()
+        status, info = h.getModelStatus(), h.getInfo()
+        nodes = int(max(info.mip_node_count, 0))
+        if status == _INFEASIBLE:
             return "infeasible", None, None, np.inf, nodes
-        if res.x is None:
+        if info.primal_solution_status != 2:  # no feasible point (stopped)
             return "stopped", None, None, 0.0, nodes
-        X = np.rint(res.x[:self.nx]).reshape(self.M, self.S).astype(np.int64)
-        strategy = np.array([int(np.argmax(res.x[self.z0[m]:self.z0[m] + Ym.shape[0]]))
+        x = np.asarray(h.getSolution().col_value)
+        X = np.rint(x[:self.nx]).reshape(self.M, self.S).astype(np.int64)
+        strategy = np.array([int(np.argmax(x[self.z0[m]:self.z0[m] + Ym.shape[0]]))
                              for m, Ym in enumerate(self.Y)], np.int64)
-        bound = float(res.fun) if res.status == 0 else float(getattr(res, "mip_dual_bound", 0.0)
-                                                              or 0.0)
-        return ("optimal" if res.status == 0 else "stopped"), X, strategy, bound, nodes
+        optimal = status == _OPTIMAL
+        dual = float(info.mip_dual_bound)
+        bound = dual if np.isfinite(dual) else \
+            float(info.objective_function_value) if optimal else 0.0
+        return ("optimal" if optimal else "stopped"), X, strategy, bound, nodes
 
     def tighten(self, X: np.ndarray, strategy: np.ndarray, upto: int) -> None:
         """Tangents exact at (X, strategy) for levels 0..upto."""

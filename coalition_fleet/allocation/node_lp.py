@@ -20,13 +20,14 @@ _INFEASIBLE = highspy.HighsModelStatus.kInfeasible
 
 def highs_model(cost: np.ndarray, A: csc_matrix, row_lower: np.ndarray, row_upper: np.ndarray,
                 col_lower: np.ndarray, col_upper: np.ndarray,
-                time_limit: float | None = None) -> highspy.Highs:
+                time_limit: float | None = None,
+                integer: np.ndarray | None = None) -> highspy.Highs:
     """min costᵀx over {row_lower ≤ A x ≤ row_upper, col_lower ≤ x ≤ col_upper} as a silent,
     single-threaded HiGHS model, ready to `run` (±kHighsInf for absent sides).
 
     Passing arrays straight to highspy skips what `scipy.optimize.linprog` adds around the same
     solver (argument checks, conversions, a result object): for the hull LP of the paper's
-    design that was half of its 3.8 ms.
+    design that was half of its 3.8 ms.  `integer` (bool per column) makes it a MILP.
     """
     lp = highspy.HighsLp()
     lp.num_col_, lp.num_row_ = A.shape[1], A.shape[0]
@@ -35,6 +36,9 @@ def highs_model(cost: np.ndarray, A: csc_matrix, row_lower: np.ndarray, row_uppe
     lp.row_lower_, lp.row_upper_ = row_lower, row_upper
     lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
     lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = A.indptr, A.indices, A.data
+    if integer is not None:
+        lp.integrality_ = [highspy.HighsVarType.kInteger if i else highspy.HighsVarType.kContinuous
+                           for i in integer]
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
     h.setOptionValue("threads", 1)

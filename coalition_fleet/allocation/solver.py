@@ -827,10 +827,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
     `weights` (None: all 1) weight each task's term.  A pair alone is the same integer
     program times w_m, so pairs are searched unweighted and their values and bounds enter
-    the joint tree times w_m.  The bounds that price the robots across tasks (the
-    Lagrangian table and the count nodes settled by enumeration) are of the unweighted
-    program, so a weighted search goes without them: its bounds are then the weighted pairs,
-    the weighted shared-traits bound and the weighted QPs (docs/solver.md).
+    the joint tree times w_m; the Lagrangian table prices each task's pairs at μ / w_m
+    (lagrangian.py).  Count nodes settled by enumeration (`PairEnumerator.pattern`) price
+    the unweighted program, so a weighted search goes without them (docs/solver.md).
     """
     w = np.ones(len(Y)) if weights is None else weights
     ftol = FEAS_TOL
@@ -1037,7 +1036,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     tol = tree._tol()
     dual = None
     if len(Y) > 1 and len(Y) * S >= LAGRANGE_FROM and tree.best > root_bound + tol \
-            and weights is None and not work.past(stop):
+            and not work.past(stop):
         # large teams: price the robots (lagrangian.py); each multiplier step is a node
         def halt() -> bool:
             if work.past(stop):
@@ -1047,7 +1046,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
         priced_exactly = enumerate_pairs and PRICE_ENUMERATE
         dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
-                            enum=enumerator() if priced_exactly else None)
+                            enum=enumerator() if priced_exactly else None, weights=weights)
         priced_patterns: set[tuple] = set()
 
         def lagrangian_heuristic(pattern: tuple, points: list) -> float:
