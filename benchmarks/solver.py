@@ -829,7 +829,7 @@ def main_programs(args, console: Console, limit: float) -> int:
     rows = []
     for family in families:
         cases = build_family(family, args.seed, args.quick, args.instances, args.dimensions)
-        runs: dict[str, list[tuple[float, int, str]]] = {p: [] for p in PROGRAMS}
+        runs: dict[str, list[tuple[float, int, str, float]]] = {p: [] for p in PROGRAMS}
         for case in cases:
             rng = np.random.default_rng([args.seed, FAMILY_IDS[family], case.index])
             w = rng.choice([0.25, 1.0, 4.0], len(case.Y))
@@ -840,17 +840,19 @@ def main_programs(args, console: Console, limit: float) -> int:
                 a = allocate(case.Q, case.N, case.Y, "auto", limit,
                              weights=w if weighted else None,
                              must=must if first_must else None, objective=objective)
-                runs[name].append((time.perf_counter() - t0, a.nodes, a.status))
-        base = [t for t, _, _ in runs["paper"]]
+                gap = a.gap if a.gap is not None else math.inf  # lexicographic: the last level's
+                runs[name].append((time.perf_counter() - t0, a.nodes, a.status, gap))
+        base = [t for t, *_ in runs["paper"]]
         for name, got in runs.items():
-            ratios = [t / max(b, 1e-9) for (t, _, _), b in zip(got, base)]
+            ratios = [t / max(b, 1e-9) for (t, *_), b in zip(got, base)]
             rows.append([family, name, str(len(got)),
-                         f"{_median([t for t, _, _ in got]):.3g}",
+                         f"{_median([t for t, *_ in got]):.3g}",
                          f"{_median(ratios):.2f}", f"{max(ratios):.2f}",
-                         f"{_median([n for _, n, _ in got]):.0f}",
-                         str(sum(st == 'optimal' for _, _, st in got))])
+                         f"{_median([n for _, n, *_ in got]):.0f}",
+                         str(sum(st == 'optimal' for _, _, st, _ in got)),
+                         f"{_median([g for *_, g in got]):.2%}"])
     head = ["family", "program", "teams", "median s", "median ×paper", "max ×paper",
-            "median nodes", "optimal"]
+            "median nodes", "optimal", "median gap"]
     console.print(rich_table(f"Weights, must and shortfall-first: seed {args.seed}, time "
                              f"limit {limit:g} s", head, rows))
     if args.markdown:

@@ -46,6 +46,7 @@ from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 
 _OPTIMAL = highspy.HighsModelStatus.kOptimal
 _INFEASIBLE = highspy.HighsModelStatus.kInfeasible
+_CUT_OFF = highspy.HighsModelStatus.kObjectiveBound
 LEX_GAP = 1e-7  # a level is optimal when its bound is within this (relative) of its best value
 GRID = 7  # first tangents per epigraph, spread over d's range
 MAX_ROUNDS = 5000  # outer-approximation rounds in all (each is one MILP and counts one node)
@@ -152,9 +153,12 @@ class _Master:
             vals += [float(self.w[m])] * self.U
         return cols, vals
 
-    def solve(self, k: int | None, node_limit: float, seconds: float):
-        """Minimise level k (None: any point meeting the rows).  Returns (status, X, strategy,
-        bound, HiGHS nodes); status "optimal", "infeasible" or "stopped"."""
+    def solve(self, k: int | None, node_limit: float, seconds: float,
+              cutoff: float = np.inf):
+        """Minimise level k (None: any point meeting the rows), among points whose MILP value
+        is below `cutoff` (the best point's true value, less the tolerance: HiGHS prunes by
+        it).  Returns (status, X, strategy, bound, HiGHS nodes); status "optimal",
+        "infeasible" (no point below the cutoff either) or "stopped"."""
         c = np.zeros(self.n)
         if k is not None:
             cols, vals = self._objective(k)
@@ -172,10 +176,12 @@ class _Master:
         h.setOptionValue("mip_abs_gap", 0.0)
         if np.isfinite(node_limit):
             h.setOptionValue("mip_max_nodes", int(max(node_limit, 1)))
+        if np.isfinite(cutoff):
+            h.setOptionValue("objective_bound", float(cutoff))
         h.run()
         status, info = h.getModelStatus(), h.getInfo()
         nodes = int(max(info.mip_node_count, 0))
-        if status == _INFEASIBLE:
+        if status in (_INFEASIBLE, _CUT_OFF):
             return "infeasible", None, None, np.inf, nodes
         if info.primal_solution_status != 2:  # no feasible point (stopped)
             return "stopped", None, None, 0.0, nodes
@@ -213,8 +219,10 @@ class LexResult:
 
 def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarray,
                  levels: list[Level], deadline: float, node_limit: float,
-                 cancel=None, on_point=None) -> LexResult:
-    """The levels, in turn, by outer approximation (module docstring), on scaled data."""
+                 cancel=None, on_point=None, unmet: bool = False) -> LexResult:
+    """The levels, in turn, by outer approximation (module docstring), on scaled data.
+    `unmet`: the strict program is known infeasible, so a level over every task need not
+    ask whether they can all be met."""
     tol = FEAS_TOL  # scaled data: the unit is 1
     master = _Master(Q, N, Y, w, levels, tol)
     M, S = len(Y), Q.shape[0]
@@ -237,7 +245,8 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
         return LexResult(status, X, strategy, vals, full, met_levels, nodes)
 
     for k, level in enumerate(levels):
-        if level.kind == "shortfall":  # can every task of the level be met? rows, if so
+        if level.kind == "shortfall" and not (unmet and level.tasks.all()):
+            # can every task of the level be met?  Rows, if so
             trial = copy.copy(master)  # the rows so far, and the level's own "met" rows
             trial.rows, trial.cuts = _copy_rows(master.rows), set(master.cuts)
             trial.met(level.tasks)
@@ -265,10 +274,11 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
                 bounds.append(bound)
                 return finish(why)
             rounds += 1
+            cutoff = best - LEX_GAP * max(1.0, abs(best))
             status, Xm, sm, lb, used = master.solve(k, node_limit - nodes,
-                                                    deadline - time.perf_counter())
+                                                    deadline - time.perf_counter(), cutoff)
             nodes += used + 1
-            if status == "infeasible":  # numerically: the earlier point stands as optimal
+            if status == "infeasible":  # nothing below the cutoff: the best point is optimal
                 bound = best
                 break
             if Xm is None:
@@ -352,6 +362,7 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
     levels = levels_of(M, must, objective)
     notes: list[str] = []
     nodes = qps = 0
+    proved_unmet = False  # the strict program proved infeasible
     if mode in ("auto", "strict"):
         # Algorithm 1's strict program first: if the team can meet every requirement, its
         # optimum is the lexicographic one (every level before the last is 0 there)
@@ -367,6 +378,7 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
             return first
         nodes, qps = first.nodes, first.qp_solves
         if first.status == "infeasible":
+            proved_unmet = True
             notes.append("requirements cannot all be met by this team: solved level by level "
                          f"({', '.join(lv.name for lv in levels)})")
         else:
@@ -381,7 +393,8 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
             on_incumbent(Incumbent(X.astype(np.int64), strategy, values[-1], True,
                                    nodes, time.perf_counter() - t0, values))
 
-    res = solve_levels(Qs, N, Ys, w, levels, t0 + seconds, limit - nodes, cancel, report)
+    res = solve_levels(Qs, N, Ys, w, levels, t0 + seconds, limit - nodes, cancel, report,
+                       unmet=proved_unmet)
     nodes += res.nodes
     values = [level_value(lv, res.X, res.strategy, Q, Y, w) for lv in levels]
     bounds = [min(b * sigma ** 2, v) for b, v in zip(res.bounds, values)]
