@@ -319,3 +319,32 @@ def test_weighted_coupling_dual_bounds_every_pattern():
             opt = lex(Q, N, [Y[m][r:r + 1] for m, r in enumerate(pattern)], w, None,
                       "mismatch", "relaxed")[-1]
             assert dual.pattern(pattern, [np.ones(2, bool)] * 2) <= opt + 1e-7
+
+
+def test_weighted_pattern_enumeration_is_exact():
+    """A weighted box settled by enumeration: its bound is below every allocation of the
+    box, and when complete its allocation is brute force's weighted optimum."""
+    import itertools
+
+    from coalition_fleet.allocation.enumeration import PairEnumerator
+
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        S, U, M = 2, 2, 2
+        Q = rng.integers(0, 4, (S, U)).astype(float)
+        N = rng.integers(1, 4, S)
+        Y = rng.integers(0, 9, (M, U)).astype(float)
+        w = rng.choice([0.25, 1.0, 4.0], M)
+        lam = rng.uniform(0, 3, S)
+        lo, hi = np.zeros((M, S), np.int64), np.repeat(N[None, :], M, axis=0)
+        enum = PairEnumerator(Q, N, False, 1e-9)
+        best = np.inf
+        for xs in itertools.product(*[range(n + 1) for n in np.repeat(N, M)]):
+            X = np.array(xs).reshape(S, M).T
+            if (X.sum(axis=0) <= N).all():
+                best = min(best, float((w * ((X @ Q - Y) ** 2).sum(axis=1)).sum()))
+        verdict = enum.pattern(Y, lam, lo, hi, np.inf, w)
+        assert verdict.bound <= best + 1e-9
+        if verdict.complete and verdict.X is not None:
+            got = float((w * ((verdict.X @ Q - Y) ** 2).sum(axis=1)).sum())
+            assert abs(got - best) <= 1e-9 * max(1.0, best)

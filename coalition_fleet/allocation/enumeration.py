@@ -303,7 +303,7 @@ class PairEnumerator:
         return float(h[k]) - window, x
 
     def pattern(self, Y: np.ndarray, lam: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                cut: float) -> PatternVerdict:
+                cut: float, weights: np.ndarray | None = None) -> PatternVerdict:
         """The best allocation of the box lo ≤ X ≤ hi (M×S) with task m held to requirement
         Y[m], if its value is below `cut`.
 
@@ -315,6 +315,10 @@ class PairEnumerator:
         in t), and the combinations of those whose excesses sum to at most Δ and that fit
         the team are compared exactly.  With λ the node QP's coupling duals, Δ is the QP's
         gap to the incumbent, and on the paper's design a few dozen counts per task remain.
+
+        With task weights (`weights`, f(X) = Σ_m w_m‖Qᵀx_m − ŷ_m‖²), h_m = w_m‖·‖² + λᵀx is
+        w_m times the unweighted h at the price λ / w_m: each task is priced so, and its
+        values, excesses and rounding window are taken times w_m.
         """
         M, S = Y.shape[0], self.Q.shape[0]
         lam = np.asarray(lam, float)
@@ -328,14 +332,19 @@ class PairEnumerator:
         tasks = []
         phi = np.zeros(M)
         window = 0.0
+        wt = np.ones(M) if weights is None else np.asarray(weights, float)
         for m in range(M):
             y = np.asarray(Y[m], float)
-            got = self._priced(y, lam_o, lam_s, lamN, lo[m], hi[m])
+            if weights is None:
+                got = self._priced(y, lam_o, lam_s, lamN, lo[m], hi[m])
+            else:  # w_m · (the unweighted h at λ / w_m)
+                got = self._priced(y, lam_o / wt[m], lam_s / wt[m], lamN / wt[m], lo[m],
+                                   hi[m])
             if got is None:  # no count of the box meets the task's requirements
                 return PatternVerdict(np.inf, True)
             mesh, base, lin, t_lo, t_hi, ok, h_min, _, w = got
-            phi[m] = h_min.min()
-            window += w
+            phi[m] = h_min.min() * wt[m]
+            window += w * wt[m]
             tasks.append((y, mesh, base, lin, t_lo, t_hi, ok))
         bound = float(phi.sum() - lamN)
         if not np.isfinite(bound) or not np.isfinite(window):  # overflow: prices too large
@@ -347,7 +356,8 @@ class PairEnumerator:
         for m, (y, mesh, base, lin, t_lo, t_hi, ok) in enumerate(tasks):
             # qq t² + lin t + base − φ_m − Δ ≤ 0: an interval of t, widened by one each
             # side against rounding and then tested exactly
-            c = base - phi[m] - gap
+            # in the unweighted h's units (unweighted, the expression it always was)
+            c = base - phi[m] - gap if weights is None else base - (phi[m] + gap) / wt[m]
             disc = lin * lin - 4.0 * self.qq * c
             keep = ok & (disc >= 0)
             root = np.sqrt(np.where(keep, disc, 0.0))
@@ -367,7 +377,7 @@ class PairEnumerator:
             X[:, self.others] = mesh[at]
             X[:, self.last] = t
             d = X @ self.Q - y
-            g = (d * d).sum(axis=1)
+            g = (d * d).sum(axis=1) * wt[m]
             if self.strict:  # the test `Evaluator` applies: Qᵀx ≥ ŷ − ftol
                 g = np.where((d >= -self.ftol).all(axis=1), g, np.inf)
             excess = g + X @ lam - phi[m]

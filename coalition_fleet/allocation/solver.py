@@ -556,7 +556,7 @@ class _Tree:
                 self._enum_misses < PATTERN_MISSES:
             verdict = self.enumerator().pattern(
                 np.array([self.Y[m][r] for m, r in enumerate(fixed)]), sol.coupling, lo, hi,
-                self.cut)
+                self.cut, self.weights)
             if verdict.complete:  # the box's best allocation is known: nothing to branch on
                 if verdict.X is not None:
                     self.offer(verdict.X)
@@ -827,9 +827,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
     `weights` (None: all 1) weight each task's term.  A pair alone is the same integer
     program times w_m, so pairs are searched unweighted and their values and bounds enter
-    the joint tree times w_m; the Lagrangian table prices each task's pairs at μ / w_m
-    (lagrangian.py).  Count nodes settled by enumeration (`PairEnumerator.pattern`) price
-    the unweighted program, so a weighted search goes without them (docs/solver.md).
+    the joint tree times w_m; the Lagrangian table (lagrangian.py) and the count nodes
+    settled by enumeration (`PairEnumerator.pattern`) price each task at μ / w_m and take
+    its value times w_m (docs/solver.md).
     """
     w = np.ones(len(Y)) if weights is None else weights
     ftol = FEAS_TOL
@@ -922,8 +922,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
                  on_improve=on_improve, weights=weights,
-                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE and
-                 weights is None else None)
+                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE else None)
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
