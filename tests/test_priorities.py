@@ -348,3 +348,33 @@ def test_weighted_pattern_enumeration_is_exact():
         if verdict.complete and verdict.X is not None:
             got = float((w * ((verdict.X @ Q - Y) ** 2).sum(axis=1)).sum())
             assert abs(got - best) <= 1e-9 * max(1.0, best)
+
+
+def test_solve_takes_the_objective_and_prints_the_levels(tmp_path, capsys):
+    """`coalition-fleet solve --objective shortfall-first`: the drone case of issue 34, in
+    JSON (valid against result.schema.json) and in words; a bad priority exits 2."""
+    import json
+
+    import jsonschema
+
+    from coalition_fleet.allocation.documents import schema
+    from coalition_fleet.cli import main
+
+    doc = {"traits": ["range", "payload"],
+           "species": [{"name": "ground", "count": 1, "traits": [2.0, 0.0]},
+                       {"name": "drone", "count": 1, "traits": [3.0, 6.0]}],
+           "tasks": [{"name": "search", "strategies": [[6.0, 0.0]], "priority": "high"}]}
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    assert main(["solve", str(path), "--json", "--objective", "shortfall-first"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    jsonschema.validate({k: v for k, v in out.items() if k != "file"}, schema("result"))
+    assert out["tasks"][0]["assignment"] == {"ground": 1, "drone": 1}
+    assert [lv["name"] for lv in out["levels"]] == ["shortfall", "mismatch"]
+    assert out["tasks"][0]["weight"] == 4.0
+    assert main(["solve", str(path), "--objective", "shortfall-first"]) == 0
+    assert "level shortfall: 4" in capsys.readouterr().out  # 4 · (6 − 5)²
+    path.write_text(json.dumps({**doc, "tasks": [doc["tasks"][0] | {"priority": "vip"}]}))
+    assert main(["solve", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "priority" in err and "Traceback" not in err and err.count("\n") == 1
