@@ -261,3 +261,17 @@ def test_a_must_task_takes_the_robots_a_normal_task_had_over_the_bus():
         finally:
             for a in agents:
                 a.close()
+
+
+def test_a_priority_changed_in_the_tasks_file_replans_and_restates():
+    from dataclasses import replace
+
+    d = Driver()
+    d.join()
+    d.settle()
+    before = len(d.plans)
+    raised = (replace(TASKS[0], priority="must"), *TASKS[1:])
+    d.feed(ev.TasksChanged(raised))
+    assert d.core.fleet.book.tasks[TASKS[0].name].priority == "must"
+    d.settle()
+    assert len(d.plans) > before and "task set changed" in d.last["reason"]
