@@ -196,6 +196,7 @@ def test_tasks_toml_gives_priorities_and_the_task_state_says_them(tmp_path):
     book = d.core.fleet.book.tasks
     assert book["move_debris"].message()["priority"] == "must"
     assert book["search_urban"].message()["weight"] == 0.5
+    assert "weight" not in book["move_debris"].message()  # the priority's applies
     for bad in ('priority = "vip"', "weight = -1", 'weight = "x"'):
         path.write_text(f'[[task]]\nname = "move_debris"\n{bad}\n')
         try:
@@ -267,3 +268,17 @@ def test_a_must_task_takes_the_robots_a_normal_task_had_over_the_bus():
         finally:
             for a in agents:
                 a.close()
+
+
+def test_a_priority_changed_in_the_tasks_file_replans_and_restates():
+    from dataclasses import replace
+
+    d = Driver()
+    d.join()
+    d.settle()
+    before = len(d.plans)
+    raised = (replace(TASKS[0], priority="must"), *TASKS[1:])
+    d.feed(ev.TasksChanged(raised))
+    assert d.core.fleet.book.tasks[TASKS[0].name].priority == "must"
+    d.settle()
+    assert len(d.plans) > before and "task set changed" in d.last["reason"]

@@ -17,7 +17,8 @@ here in turn.
 
 Each level is a convex integer program: every σ_m and e_m is a sum of convex functions of
 d_mu = Σ_r z_m^r ŷ_mu^(r) − (Qᵀx_m)_u, linear in the counts x and the one-hot strategy
-choice z.  It is solved by outer approximation (Duran & Grossmann): a MILP (HiGHS) over
+choice z.  It is solved by outer approximation (Duran & Grossmann): a MILP (highspy's HiGHS,
+silent; scipy's copy prints debugging lines on these models) over
 (x, z) whose epigraph variables t_mu ≥ φ(d_mu) carry tangents of φ; at each MILP optimum the
 tangents are made exact there, and the search ends when the MILP's bound reaches the best
 point's true value.  Every (x, z) is integer, so a point the MILP returns a second time is
@@ -35,12 +36,17 @@ import copy
 import time
 from dataclasses import dataclass
 
+import highspy
 import numpy as np
-from scipy.optimize import Bounds, milp
+from scipy.sparse import csc_matrix
 
 from coalition_fleet.allocation.incumbent import _Rows
-from coalition_fleet.allocation.requirements import FEAS_TOL, unit
+from coalition_fleet.allocation.node_lp import highs_model
+from coalition_fleet.allocation.requirements import FEAS_TOL, met, unit
 
+_OPTIMAL = highspy.HighsModelStatus.kOptimal
+_INFEASIBLE = highspy.HighsModelStatus.kInfeasible
+_CUT_OFF = highspy.HighsModelStatus.kObjectiveBound
 LEX_GAP = 1e-7  # a level is optimal when its bound is within this (relative) of its best value
 GRID = 7  # first tangents per epigraph, spread over d's range
 MAX_ROUNDS = 5000  # outer-approximation rounds in all (each is one MILP and counts one node)
@@ -147,32 +153,47 @@ class _Master:
             vals += [float(self.w[m])] * self.U
         return cols, vals
 
-    def solve(self, k: int | None, node_limit: float, seconds: float):
-        """Minimise level k (None: any point meeting the rows).  Returns (status, X, strategy,
-        bound, HiGHS nodes); status "optimal", "infeasible" or "stopped"."""
+    def solve(self, k: int | None, node_limit: float, seconds: float,
+              cutoff: float = np.inf):
+        """Minimise level k (None: any point meeting the rows), among points whose MILP value
+        is below `cutoff` (the best point's true value, less the tolerance: HiGHS prunes by
+        it).  Returns (status, X, strategy, bound, HiGHS nodes); status "optimal",
+        "infeasible" (no point below the cutoff either) or "stopped"."""
         c = np.zeros(self.n)
         if k is not None:
             cols, vals = self._objective(k)
             c[cols] = vals
-        integrality = np.r_[np.ones(self.nx + self.nz), np.zeros(self.n - self.t0)]
+        integer = np.r_[np.ones(self.nx + self.nz, bool), np.zeros(self.n - self.t0, bool)]
         upper = np.r_[np.tile(self.N.astype(float), self.M), np.ones(self.nz),
-                      np.full(self.n - self.t0, np.inf)]
-        options = {"disp": False, "mip_rel_gap": 0.0, "time_limit": max(seconds, 1e-3)}
+                      np.full(self.n - self.t0, highspy.kHighsInf)]
+        rows = self.rows.constraint(self.n)
+        A = csc_matrix(rows.A)
+        inf = highspy.kHighsInf
+        h = highs_model(c, A, np.where(np.isfinite(rows.lb), rows.lb, -inf),
+                        np.where(np.isfinite(rows.ub), rows.ub, inf), np.zeros(self.n), upper,
+                        max(seconds, 1e-3), integer)
+        h.setOptionValue("mip_rel_gap", 0.0)
+        h.setOptionValue("mip_abs_gap", 0.0)
         if np.isfinite(node_limit):
-            options["node_limit"] = int(max(node_limit, 1))
-        res = milp(c, integrality=integrality, bounds=Bounds(np.zeros(self.n), upper),
-                   constraints=[self.rows.constraint(self.n)], options=options)
-        nodes = int(getattr(res, "mip_node_count", 0) or 0)
-        if res.status == 2:
+            h.setOptionValue("mip_max_nodes", int(max(node_limit, 1)))
+        if np.isfinite(cutoff):
+            h.setOptionValue("objective_bound", float(cutoff))
+        h.run()
+        status, info = h.getModelStatus(), h.getInfo()
+        nodes = int(max(info.mip_node_count, 0))
+        if status in (_INFEASIBLE, _CUT_OFF):
             return "infeasible", None, None, np.inf, nodes
-        if res.x is None:
+        if info.primal_solution_status != 2:  # no feasible point (stopped)
             return "stopped", None, None, 0.0, nodes
-        X = np.rint(res.x[:self.nx]).reshape(self.M, self.S).astype(np.int64)
-        strategy = np.array([int(np.argmax(res.x[self.z0[m]:self.z0[m] + Ym.shape[0]]))
+        x = np.asarray(h.getSolution().col_value)
+        X = np.rint(x[:self.nx]).reshape(self.M, self.S).astype(np.int64)
+        strategy = np.array([int(np.argmax(x[self.z0[m]:self.z0[m] + Ym.shape[0]]))
                              for m, Ym in enumerate(self.Y)], np.int64)
-        bound = float(res.fun) if res.status == 0 else float(getattr(res, "mip_dual_bound", 0.0)
-                                                              or 0.0)
-        return ("optimal" if res.status == 0 else "stopped"), X, strategy, bound, nodes
+        optimal = status == _OPTIMAL
+        dual = float(info.mip_dual_bound)
+        bound = dual if np.isfinite(dual) else \
+            float(info.objective_function_value) if optimal else 0.0
+        return ("optimal" if optimal else "stopped"), X, strategy, bound, nodes
 
     def tighten(self, X: np.ndarray, strategy: np.ndarray, upto: int) -> None:
         """Tangents exact at (X, strategy) for levels 0..upto."""
@@ -198,8 +219,10 @@ class LexResult:
 
 def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarray,
                  levels: list[Level], deadline: float, node_limit: float,
-                 cancel=None, on_point=None) -> LexResult:
-    """The levels, in turn, by outer approximation (module docstring), on scaled data."""
+                 cancel=None, on_point=None, unmet: bool = False) -> LexResult:
+    """The levels, in turn, by outer approximation (module docstring), on scaled data.
+    `unmet`: the strict program is known infeasible, so a level over every task need not
+    ask whether they can all be met."""
     tol = FEAS_TOL  # scaled data: the unit is 1
     master = _Master(Q, N, Y, w, levels, tol)
     M, S = len(Y), Q.shape[0]
@@ -222,14 +245,15 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
         return LexResult(status, X, strategy, vals, full, met_levels, nodes)
 
     for k, level in enumerate(levels):
-        if level.kind == "shortfall":  # can every task of the level be met? rows, if so
+        if level.kind == "shortfall" and not (unmet and level.tasks.all()):
+            # can every task of the level be met?  Rows, if so
             trial = copy.copy(master)  # the rows so far, and the level's own "met" rows
             trial.rows, trial.cuts = _copy_rows(master.rows), set(master.cuts)
             trial.met(level.tasks)
             status, Xm, sm, _, used = trial.solve(None, node_limit - nodes,
                                                   deadline - time.perf_counter())
             nodes += used + 1
-            if status == "optimal":
+            if status == "optimal" and _meets(Xm, sm, Q, Y, level.tasks, tol):
                 master.met(level.tasks)
                 X, strategy = Xm, sm
                 values.append(0.0)
@@ -238,7 +262,7 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
                 if on_point is not None:
                     on_point(X, strategy)
                 continue
-            if status != "infeasible":
+            if status == "stopped":
                 return finish(stopped() or "node_limit")
         met_levels.append(False)
         best = level_value(level, X, strategy, Q, Y, w)  # the level before's point is feasible
@@ -250,18 +274,22 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
                 bounds.append(bound)
                 return finish(why)
             rounds += 1
+            cutoff = best - LEX_GAP * max(1.0, abs(best))
             status, Xm, sm, lb, used = master.solve(k, node_limit - nodes,
-                                                    deadline - time.perf_counter())
+                                                    deadline - time.perf_counter(), cutoff)
             nodes += used + 1
-            if status == "infeasible":  # numerically: the earlier point stands as optimal
+            if status == "infeasible":  # nothing below the cutoff: the best point is optimal
                 bound = best
                 break
             if Xm is None:
                 continue
             bound = max(bound, lb)
             key = Xm.tobytes() + sm.tobytes()
-            ok = all(level_value(levels[j], Xm, sm, Q, Y, w) <= values[j] * (1 + LEX_GAP)
-                     + LEX_GAP * 1e-3 for j in range(k) if not met_levels[j])
+            # the rows the MILP kept hold here by the shared rule, not only to HiGHS's
+            # feasibility tolerance
+            ok = all(_meets(Xm, sm, Q, Y, levels[j].tasks, tol) if met_levels[j] else
+                     level_value(levels[j], Xm, sm, Q, Y, w) <= values[j] * (1 + LEX_GAP)
+                     + LEX_GAP * 1e-3 for j in range(k))
             v = level_value(level, Xm, sm, Q, Y, w)
             if ok and v < best:
                 best, X, strategy = v, Xm, sm
@@ -277,6 +305,12 @@ def solve_levels(Q: np.ndarray, N: np.ndarray, Y: list[np.ndarray], w: np.ndarra
         bounds.append(bound)
         master.at_most(k, best * (1 + LEX_GAP) + LEX_GAP * 1e-3)
     return finish("optimal")
+
+
+def _meets(X: np.ndarray, strategy: np.ndarray, Q: np.ndarray, Y: list[np.ndarray],
+           tasks: np.ndarray, tol: float) -> bool:
+    """Every task of `tasks` meets its strategy at X (`requirements.met`)."""
+    return all(met(X[m] @ Q, Y[m][int(strategy[m])], tol) for m in np.flatnonzero(tasks))
 
 
 def lex_key(a) -> tuple[float, ...]:
@@ -328,6 +362,7 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
     levels = levels_of(M, must, objective)
     notes: list[str] = []
     nodes = qps = 0
+    proved_unmet = False  # the strict program proved infeasible
     if mode in ("auto", "strict"):
         # Algorithm 1's strict program first: if the team can meet every requirement, its
         # optimum is the lexicographic one (every level before the last is 0 there)
@@ -343,6 +378,7 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
             return first
         nodes, qps = first.nodes, first.qp_solves
         if first.status == "infeasible":
+            proved_unmet = True
             notes.append("requirements cannot all be met by this team: solved level by level "
                          f"({', '.join(lv.name for lv in levels)})")
         else:
@@ -357,7 +393,8 @@ def allocate_lexicographic(Q, N, Y, mode, time_limit_s, node_limit, on_incumbent
             on_incumbent(Incumbent(X.astype(np.int64), strategy, values[-1], True,
                                    nodes, time.perf_counter() - t0, values))
 
-    res = solve_levels(Qs, N, Ys, w, levels, t0 + seconds, limit - nodes, cancel, report)
+    res = solve_levels(Qs, N, Ys, w, levels, t0 + seconds, limit - nodes, cancel, report,
+                       unmet=proved_unmet)
     nodes += res.nodes
     values = [level_value(lv, res.X, res.strategy, Q, Y, w) for lv in levels]
     bounds = [min(b * sigma ** 2, v) for b, v in zip(res.bounds, values)]

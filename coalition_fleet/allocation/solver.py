@@ -556,7 +556,7 @@ class _Tree:
                 self._enum_misses < PATTERN_MISSES:
             verdict = self.enumerator().pattern(
                 np.array([self.Y[m][r] for m, r in enumerate(fixed)]), sol.coupling, lo, hi,
-                self.cut)
+                self.cut, self.weights)
             if verdict.complete:  # the box's best allocation is known: nothing to branch on
                 if verdict.X is not None:
                     self.offer(verdict.X)
@@ -827,10 +827,9 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     `give_up` is (seconds, nodes): without a feasible point by then, the mode stops.
     `weights` (None: all 1) weight each task's term.  A pair alone is the same integer
     program times w_m, so pairs are searched unweighted and their values and bounds enter
-    the joint tree times w_m.  The bounds that price the robots across tasks (the
-    Lagrangian table and the count nodes settled by enumeration) are of the unweighted
-    program, so a weighted search goes without them: its bounds are then the weighted pairs,
-    the weighted shared-traits bound and the weighted QPs (docs/solver.md).
+    the joint tree times w_m; the Lagrangian table (lagrangian.py) and the count nodes
+    settled by enumeration (`PairEnumerator.pattern`) price each task at μ / w_m and take
+    its value times w_m (docs/solver.md).
     """
     w = np.ones(len(Y)) if weights is None else weights
     ftol = FEAS_TOL
@@ -923,8 +922,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
     tree = _Tree(Q, N, Y, strict, ftol, work, pair_bounds=lb, pair_x=pair_x,
                  on_improve=on_improve, weights=weights,
-                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE and
-                 weights is None else None)
+                 enumerator=enumerator if enumerate_pairs and PATTERN_ENUMERATE else None)
     if strict:
         tree.offer(np.array([pair_x[m][r] for m, r in enumerate(heads)]))
     else:
@@ -1037,7 +1035,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
     tol = tree._tol()
     dual = None
     if len(Y) > 1 and len(Y) * S >= LAGRANGE_FROM and tree.best > root_bound + tol \
-            and weights is None and not work.past(stop):
+            and not work.past(stop):
         # large teams: price the robots (lagrangian.py); each multiplier step is a node
         def halt() -> bool:
             if work.past(stop):
@@ -1047,7 +1045,7 @@ def _solve_mode(Q, N, Y, strict, work: _Work, give_up=None, last=True,
 
         priced_exactly = enumerate_pairs and PRICE_ENUMERATE
         dual = CouplingDual(Q, N, Y, strict, ftol, [np.isfinite(p) for p in pair],
-                            enum=enumerator() if priced_exactly else None)
+                            enum=enumerator() if priced_exactly else None, weights=weights)
         priced_patterns: set[tuple] = set()
 
         def lagrangian_heuristic(pattern: tuple, points: list) -> float:
