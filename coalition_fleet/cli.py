@@ -8,6 +8,7 @@ User errors (bad files, bad values) print one line on stderr and exit with statu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -320,6 +321,14 @@ def cmd_agents(args) -> int:
     from coalition_fleet.simulation.fleet import SimulatedFleet
 
     spec = read_fleet(args.fleet_file)
+    if args.species:  # one site's share of the fleet (docs/deployment.md)
+        wanted = args.species.split(",")
+        unknown = sorted(set(wanted) - {s.name for s in spec.species})
+        if unknown:
+            raise ValueError(f"--species: {', '.join(unknown)} not in {args.fleet_file} "
+                             f"(it has {', '.join(s.name for s in spec.species)})")
+        spec = dataclasses.replace(spec, species=tuple(s for s in spec.species
+                                                       if s.name in wanted))
     if args.zenoh_config:  # every robot reads it: refuse a bad one once, before any starts
         from coalition_agent import load_config
 
@@ -895,6 +904,9 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("--zenoh-config", metavar="FILE",
                     help="a zenoh JSON5 configuration for every robot, instead of --connect "
                          "(e.g. examples/deployment/client.json5)")
+    ag.add_argument("--species", metavar="NAME[,NAME...]",
+                    help="start only these species' robots (one site's share of the fleet); "
+                         "their ids are as in the whole fleet")
     ag.add_argument("--kill-every", type=POSITIVE, metavar="S", help="SIGKILL a random agent")
     ag.add_argument("--add-every", type=POSITIVE, metavar="S", help="start another agent")
     ag.add_argument("--seed", type=COUNT, default=0)

@@ -13,7 +13,8 @@ import msgpack
 import pytest
 import zenoh
 from coalition_agent import FleetAgent, client_config
-from coalition_agent.keys import Keys
+from coalition_agent.keys import TUNNEL, Keys
+from coalition_agent.tunnel import MavlinkTunnel
 from support.fleet import ARRIVAL_QUIET_S, FLEET, LIBRARY, SITED_TASKS, free_port, subscribed, wait
 
 from coalition_fleet.coordinator import Coordinator, router_config
@@ -33,7 +34,10 @@ class Air:
     """The Robotarium fleet in one process: 13 agents, the 5 aerial ones with autopilots."""
 
     def __init__(self, refuse: tuple[str, ...] = (), busy: tuple[str, ...] = (),
-                 refusal_retry_s: float = 30.0, record: Path | None = None) -> None:
+                 refusal_retry_s: float = 30.0, record: Path | None = None,
+                 tunnel: bool = False) -> None:
+        """`tunnel`: every autopilot is system 1 (PX4's default) and each robot carries its
+        link over Zenoh (coalition_agent.tunnel), advertising endpoint "zenoh"."""
         self.port = free_port()
         self.c = Coordinator("robotarium", TASKS, LIBRARY,
                              router_config([f"tcp/127.0.0.1:{self.port}"]), debounce_s=0.02,
@@ -42,6 +46,7 @@ class Air:
                              settle_quiet_s=ARRIVAL_QUIET_S).start()
         self.vehicles: dict[str, SimulatedVehicle] = {}
         self.agents: dict[str, FleetAgent] = {}
+        self.tunnels: list[MavlinkTunnel] = []
         self.events: list[dict] = []
         self.watch = zenoh.open(client_config([f"tcp/127.0.0.1:{self.port}"]))
         self.watch.declare_subscriber(Keys("robotarium").agents("mission"), lambda s:
@@ -57,13 +62,18 @@ class Air:
         for n, (aid, sp) in enumerate(FLEET.agents()):
             mavlink = None
             if sp.mavlink:
-                v = self.vehicles[aid] = SimulatedVehicle(0, 10 + n, 1, refuse=aid in refuse,
+                v = self.vehicles[aid] = SimulatedVehicle(0, 1 if tunnel else 10 + n, 1,
+                                                          refuse=aid in refuse,
                                                           busy=3 * (aid in busy),
                                                           item_s=0.1).start()
-                mavlink = {"system": v.system, "component": 1, "endpoint": v.endpoint}
-            self.agents[aid] = FleetAgent("robotarium", aid, sp.name, sp.traits,
-                                          connect=[f"tcp/127.0.0.1:{self.port}"],
-                                          mavlink=mavlink, advertise_every_s=0).start()
+                mavlink = {"system": v.system, "component": 1,
+                           "endpoint": TUNNEL if tunnel else v.endpoint}
+            agent = self.agents[aid] = FleetAgent("robotarium", aid, sp.name, sp.traits,
+                                                  connect=[f"tcp/127.0.0.1:{self.port}"],
+                                                  mavlink=mavlink, advertise_every_s=0).start()
+            if tunnel and sp.mavlink:
+                self.tunnels.append(MavlinkTunnel.robot(agent.session, agent.keys, aid,
+                                                        self.vehicles[aid].endpoint).start())
 
     def flies_its_task(self, aid: str) -> bool:
         task = self.c.plan.assignments.get(aid)
@@ -73,6 +83,8 @@ class Air:
         return self.c.plan.number > 0 and all(self.flies_its_task(a) for a in self.vehicles)
 
     def close(self) -> None:
+        for t in self.tunnels:
+            t.close()
         for a in self.agents.values():
             a.close()
         self.watch.close()
@@ -122,6 +134,30 @@ def test_each_aerial_unit_flies_exactly_the_mission_for_its_task_and_reassignmen
     for aid in a.vehicles:
         if a.c.plan.assignments.get(aid) is None and before[aid]:
             assert a.vehicles[aid].clears >= 1 and after[aid] == []
+
+
+@pytest.mark.slow
+def test_autopilots_reached_only_over_zenoh_fly_their_tasks_and_a_silent_one_is_lost(air):
+    """Each robot carries its autopilot's link over the mesh: the coordinator is told no
+    UDP address, and every autopilot is system 1, which over one shared endpoint would
+    clash.  Each unit flies its task's mission; one gone silent is lost, planned around and
+    taken back, as over UDP."""
+    a = air(tunnel=True)
+    assert wait(a.all_fly_their_tasks, 30)
+    status = a.c.status()
+    assert {v["link"] for v in status["vehicles"].values()} == {"online"}
+    assert {v["system"] for v in status["vehicles"].values()} == {1}
+    # the bridge's links are the tunnels' local ends, one per unit
+    assert set(status["mavlink_links"]) == {t.endpoint for t in a.c.tunnels.open.values()}
+    assert set(a.c.tunnels.open) == set(a.vehicles)
+    assert all(t.counts.to_zenoh > 0 and t.counts.from_zenoh > 0 for t in a.tunnels)
+    aid = next(x for x in a.vehicles if a.c.plan.assignments.get(x))
+    a.vehicles[aid].silent = True
+    assert wait(lambda: aid in a.c.status()["vehicle_lost"]
+                and aid not in a.c.plan.assignments, 30)
+    a.vehicles[aid].silent = False
+    assert wait(lambda: aid not in a.c.status()["vehicle_lost"] and a.all_fly_their_tasks()
+                and sum(a.c.plan.message["team"].values()) == 13, 30)
 
 
 @pytest.mark.slow
@@ -218,6 +254,7 @@ def test_simulated_aerial_agent_processes_speak_mavlink_and_a_silenced_one_is_re
                 v["link"] == "online" and v["mission"]["state"] in ("accepted", "cleared")
                 and v["holds_task"] == c.plan.assignments.get(aid) for aid, v in vs.items())
         assert wait(lambda: len(c.plan.assignments) == 12 and missions_accepted(), 30)
+        assert set(c.tunnels.open) == set(fleet.systems)  # their links come over Zenoh
         aid = next(x for x in fleet.systems if c.plan.assignments.get(x))
         fleet.signal(aid, signal.SIGUSR1)  # the autopilot goes quiet; the agent stays
         assert wait(lambda: aid in c.status()["vehicle_lost"]

@@ -1,81 +1,89 @@
 """A fleet across four sites (docs/deployment.md): network namespaces joined in a ring by
-veth pairs, a Zenoh router per site, robots at the depot and the field, the leading
-coordinator in the control room, a standby at the field, the recorder at the depot, and a
-raw subscriber at every site.  Real routers, real processes, real links cut and healed.
+veth pairs, a Zenoh router per site, the shipped fleet's ground robots at the depot and its
+aerial units at the field (simulated autopilots, MAVLink carried over the Zenoh mesh), the
+leading coordinator in the control room, a standby at the field, the recorder at the depot,
+and a raw subscriber at every site, all started as the doc says.  Real routers, real
+processes, real links cut and healed.
 
 The tests share one deployment and run in order; each leaves it converged.  Each prints its
 figures (docs/deployment.md quotes them)."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 import shutil
 import signal
 import time
 
 import pytest
-from support.fleet import FLEET, ROOT
+from support.fleet import ROOT
 from support.sites import CLIENT, Mesh, settled, wait
 
-from coalition_fleet.allocation.documents import library_document
-from coalition_fleet.demo import paper_library
-from coalition_fleet.fleets import FleetSpec
+from coalition_fleet.fleets import read_fleet
 from coalition_fleet.logs import reading as logs
-from coalition_fleet.simulation.fleet import SimulatedFleet
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("sites")]
 PATHS = (("depot", "relay"), ("relay", "control"), ("depot", "field"), ("field", "control"))
 LEASE_S = 3.0  # the routers' lease (examples/deployment/router-*.json5)
-DEPOT_SPECIES = ("ground", "mini_ground")  # the rest are at the field
-GROUND_ONLY = {s.name: dataclasses.replace(s, mavlink=False) for s in FLEET.species}
+FLEET_FILE = ROOT / "agents" / "fleets" / "robotarium.toml"
+SITE_SPECIES = {"depot": "ground,mini_ground", "field": "aerial,mini_aerial"}  # the doc's
+AERIAL = ("aerial", "mini_aerial")  # mavlink = true: simulated autopilots, links over Zenoh
 
 
-def spec_of(species: tuple[str, ...]) -> FleetSpec:
-    return FleetSpec(FLEET.fleet, tuple(GROUND_ONLY[s] for s in species), FLEET.depot)
+def ids_of(species: str) -> set[str]:
+    return {aid for aid, sp in read_fleet(FLEET_FILE).agents() if sp.name in species.split(",")}
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
+    """docs/deployment.md's "Bringing it up", command for command (the processes' own
+    stdout read for readiness instead of the doc's `sleep 2`)."""
     if os.geteuid() != 0 or not shutil.which("ip"):
         pytest.skip("network namespaces need root and iproute2")
     tmp = tmp_path_factory.mktemp("sites")
-    (tmp / "strategies.json").write_text(json.dumps(library_document(paper_library())))
     mesh = Mesh(f"cft{os.getpid() % 1000}", tmp)
     try:
         mesh.up()
     except Exception as exc:
         mesh.down()
         pytest.skip(f"this machine does not allow network namespaces: {exc}")
-    fleets = []
     try:
         watch = {s: mesh.watch(s, "robotarium") for s in ("depot", "field", "control")}
         tasks = str(ROOT / "agents" / "fleets" / "robotarium-tasks.toml")
         coordinator = ["coordinator", "--fleet", "robotarium", "--tasks", tasks,
-                       "--strategies", str(tmp / "strategies.json"), "--zenoh-config", CLIENT]
+                       "--strategies", str(ROOT / "examples" / "robotarium.json"),
+                       "--zenoh-config", CLIENT]
         recorder = mesh.start("depot", "record", "--fleet", "robotarium", "--out",
-                              str(tmp / "log.mcap"), "--zenoh-config", CLIENT, "--flush-s", "0.2",
+                              str(tmp / "log.mcap"), "--zenoh-config", CLIENT,
                               log="recorder.log", ready=True)
         t0 = time.time()
         leader = mesh.start("control", *coordinator, log="leader.log")
         # the leader first: it is the older candidate, so it leads
         assert wait(lambda: watch["control"].of("plan"), 60)
         standby = mesh.start("field", *coordinator, log="standby.log")
-        depot = SimulatedFleet(spec_of(DEPOT_SPECIES), ["tcp/127.0.0.1:7447"],
-                               wrap=mesh.wrap("depot"), logs=tmp).start()
-        fleets.append(depot)
-        field = SimulatedFleet(spec_of(tuple(s for s in GROUND_ONLY if s not in DEPOT_SPECIES)),
-                               ["tcp/127.0.0.1:7447"], wrap=mesh.wrap("field"), logs=tmp).start()
-        fleets.append(field)
+        for site, species in SITE_SPECIES.items():  # each site's own robots
+            mesh.start(site, "agents", str(FLEET_FILE), "--species", species,
+                       "--zenoh-config", CLIENT, log=f"agents-{site}.log", ready=True)
+        depot, field = ids_of(SITE_SPECIES["depot"]), ids_of(SITE_SPECIES["field"])
         yield {"mesh": mesh, "watch": watch, "leader": leader, "standby": standby,
-               "recorder": recorder, "depot": set(depot.procs), "field": set(field.procs),
-               "robots": set(depot.procs) | set(field.procs), "t0": t0, "tmp": tmp,
-               "cuts": []}
+               "recorder": recorder, "depot": depot, "field": field,
+               "aerial": ids_of(",".join(AERIAL)), "robots": depot | field, "t0": t0,
+               "tmp": tmp, "cuts": []}
     finally:
-        for f in fleets:
-            f.stop()
-        mesh.down()
+        mesh.down()  # SIGTERM: `agents` stops its robots
+
+
+def flying(world, since: float = 0.0) -> bool:
+    """In the control room: every aerial unit's autopilot acknowledged the mission of the
+    task its robot holds (mission/1 accepted; cleared when it holds none), since `since`."""
+    control = world["watch"]["control"]
+    held = control.holding()
+    done: dict[str, dict] = {}
+    for e in control.of("mission", since):
+        if e["msg"]["state"] in ("accepted", "cleared"):
+            done[e["agent"]] = e["msg"]
+    return all(a in held and a in done and done[a].get("task") == held[a]["task"]
+               for a in world["aerial"])
 
 
 def state(world) -> str:
@@ -122,8 +130,18 @@ def test_the_fleet_converges_across_the_mesh(world):
     plan = world["watch"]["control"].last_plan()
     assert all(c["met"] for c in plan["coalitions"])  # 13 robots meet the paper's table
     epochs = {leader_epoch(world)}
-    print(f"\nconverged across 4 sites in {took:.1f} s from the leader's start: plan "
-          f"{plan['plan']}, {len(world['robots'])} robots, one epoch {epochs}")
+    # the aerial units are planned from the control room, and their missions reach the
+    # autopilots at the field over the Zenoh mesh (no IP route between the sites)
+    assert wait(lambda: flying(world), 60, 0.05), world["watch"]["control"].of("mission")[-5:]
+    flown = time.time() - world["t0"]
+    control = world["watch"]["control"]
+    aerial = {a: m["task"] for a, m in control.holding().items() if a in world["aerial"]}
+    joined = max(e["t"] for e in control.of("alive") if e["agent"] in world["robots"])
+    print(f"\nconverged across 4 sites in {took:.1f} s from the leader's start (robot "
+          f"processes starting included; {world['t0'] + took - joined:.1f} s after the last "
+          f"robot joined): plan {plan['plan']}, {len(world['robots'])} robots, one epoch "
+          f"{epochs}; every autopilot holds its unit's mission {flown:.1f} s after the start "
+          f"({world['t0'] + flown - joined:.1f} s after the last robot joined): {aerial}")
 
 
 def test_a_router_on_one_path_dies_and_traffic_takes_the_other(world):
@@ -189,6 +207,41 @@ def test_a_site_cut_off_is_seen_within_the_lease_and_heals(world):
     assert max(gone) < 4 * LEASE_S  # the lease, not the 10 s default, bounds detection
 
 
+def test_the_aerial_site_cut_off_loses_its_autopilots_and_they_fly_again_when_healed(world):
+    """The field (the aerial units and their autopilots) cut off: the control room plans the
+    depot's robots alone; healed, the leader talks to every autopilot again, over the mesh,
+    and each holds its unit's mission."""
+    mesh, control = world["mesh"], world["watch"]["control"]
+    assert wait(lambda: converged(world), 60) and wait(lambda: flying(world), 60, 0.05)
+    assert wait(lambda: all(mesh.joined(*p) for p in PATHS), 60), "a path is down"
+    t0 = time.time()
+    mesh.cut("field")
+    try:
+        assert wait(lambda: world["field"] <= {e["agent"] for e in control.of("gone", t0)},
+                    60)
+        assert wait(lambda: (control.last_plan() or {}).get("team") and
+                    sum(control.last_plan()["team"].values()) == len(world["depot"]), 30)
+    except AssertionError:
+        mesh.heal("field")
+        raise
+    gone = [e["t"] - t0 for e in control.of("gone", t0) if e["agent"] in world["field"]]
+    planned = control.of("plan", t0)[-1]["t"] - t0
+    t1 = time.time()
+    mesh.heal("field")
+    assert wait(lambda: converged(world), 90), state(world)
+    assert wait(lambda: flying(world, t1), 60, 0.05), control.of("mission", t1)[-5:]
+    flown = time.time() - t1
+    online = [e["t"] - t1 for e in control.of("mission", t1)
+              if e["msg"]["state"] == "online" and e["agent"] in world["aerial"]]
+    print(f"\nfield cut off: its {len(world['field'])} aerial units seen gone after "
+          f"{min(gone):.1f}-{max(gone):.1f} s, the depot's robots planned alone after "
+          f"{planned:.1f} s; healed, the autopilots online again after "
+          f"{min(online):.1f}-{max(online):.1f} s, every one holding its unit's mission "
+          f"after {flown:.1f} s")
+    assert {e["agent"] for e in control.of("mission", t1) if e["msg"]["state"] == "online"} \
+        >= world["aerial"]
+
+
 def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world):
     mesh, watch = world["mesh"], world["watch"]
     assert wait(lambda: converged(world), 60)
@@ -213,6 +266,9 @@ def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world
     assert wait(lambda: converged(world), 90), state(world)
     healed = time.time() - t1
     after = leader_epoch(world)
+    # the leader again talks to every autopilot (the standby let them go)
+    assert wait(lambda: flying(world, t1), 60, 0.05), watch["control"].of("mission", t1)[-5:]
+    flown = time.time() - t1
     # no robot acts on conflicting assignments: at every site, one assignment per robot and
     # (epoch, plan), and everything a robot would obey after the heal is one epoch's
     conflicts = []
@@ -230,7 +286,8 @@ def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world
             if e["msg"]["epoch"] != after]
     print(f"\ncontrol room cut off: the standby led every robot after {took:.1f} s (epoch "
           f"{before} → {standby_epoch}); healed, one leader again after {healed:.1f} s (epoch "
-          f"{after}); conflicting assignments: {len(conflicts)}")
+          f"{after}), every autopilot holding the leader's mission after {flown:.1f} s; "
+          f"conflicting assignments: {len(conflicts)}")
     assert conflicts == [] and standby_epoch != before and after not in (before, standby_epoch)
     assert late == [], late[:3]
 

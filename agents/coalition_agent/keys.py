@@ -27,6 +27,9 @@ ROOT = "coalition"
 DEFAULT_FLEET = "robotarium"
 NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # fleet names and agent ids: one key segment
 SHARDS = 64
+# the `mavlink.endpoint` an agent advertises when its MAVLink link is carried over Zenoh, on
+# its own `@mavlink/up` and `@mavlink/down` keys (Keys.mavlink, coalition_agent.tunnel)
+TUNNEL = "zenoh"
 
 
 def shard(agent_id: str) -> str:
@@ -59,6 +62,16 @@ class Keys:
         assignment, ack, status, mission, refusal, pose."""
         check_name(agent_id, "agent id")
         return f"{self.base}/agent/{shard(agent_id)}/{agent_id}/{leaf}"
+
+    def mavlink(self, agent_id: str, direction: str) -> str:
+        """`coalition/<fleet>/agent/<shard>/<id>/@mavlink/<up|down>`: the agent's MAVLink link
+        carried over Zenoh (coalition_agent.tunnel), `up` from its autopilot, `down` to it.
+        `@mavlink` is a verbatim chunk: no wildcard matches it, so the recorder's, console's
+        and bridge's `coalition/<fleet>/**` never receive the link's datagrams, and only the
+        coordinator that talks to the vehicle subscribes to them."""
+        if direction not in ("up", "down"):
+            raise ValueError(f"MAVLink direction {direction!r} is not up or down")
+        return self.agent(agent_id, f"@mavlink/{direction}")
 
     def agents(self, leaf: str) -> str:
         """Every agent's `leaf`: `coalition/<fleet>/agent/*/*/<leaf>`."""

@@ -39,6 +39,7 @@ from coalition_fleet.coordinator.membership import MAX_AGENTS, WAITING_S, Regist
 from coalition_fleet.coordinator.outbox import Outbox
 from coalition_fleet.coordinator.planning import PlanRecord
 from coalition_fleet.coordinator.sessions import publishing_config, router_config
+from coalition_fleet.coordinator.tunnels import Tunnels
 from coalition_fleet.coordinator.workers import (
     SOLVE_LIMIT_S,
     Explainer,
@@ -83,6 +84,7 @@ class Coordinator:
         self.config = config or router_config()
         self.bridge = MavlinkBridge(lambda e: self._inbox.put(("vehicle", e)),
                                     lost_after_s=self.settings.mavlink_lost_after_s)
+        self.tunnels = Tunnels(self.keys)  # links carried over Zenoh: their local ends
         # bus input beyond max_queued is dropped and counted (a robot's next repeat brings
         # it back); the rest (presence, searches, vehicles, calls) has RESERVE more room
         self._inbox = Inbox(self.settings.max_queued + RESERVE)
@@ -113,6 +115,7 @@ class Coordinator:
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._inbox.put
         self.outbox = Outbox(self._publishing or s, k)
+        self.tunnels.session = self._publishing or s
         self.queryables = Queryables(s, k, put)
         applied, limit = self._applied, self.settings.max_queued
 
@@ -178,6 +181,7 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        self.tunnels.close()
         for name in ("_landing", "_publishing", "session"):
             thing = getattr(self, name)
             if thing is not None:
@@ -405,11 +409,14 @@ class Coordinator:
                 self.outbox.put(self.keys.agent(agent, "mission"), message)
             case cmd.Attach(agent, system, component, endpoint):
                 try:
-                    self.bridge.attach(agent, system, component, endpoint)
+                    self.bridge.attach(agent, system, component,
+                                       self.tunnels.endpoint(agent, endpoint))
                 except (ValueError, OSError) as exc:  # e.g. a host that does not resolve
                     self._inbox.put(("event", ev.VehicleUnreachable(agent, str(exc))))
+                self.tunnels.sweep(set(self.bridge.link_stats()))
             case cmd.Detach(agent, clear_first):
                 self.bridge.detach(agent, clear_first)
+                self.tunnels.sweep(set(self.bridge.link_stats()))
             case cmd.Mission(agent, number, task, site):
                 self.bridge.assign(agent, number, task, dict(site) if site else None)
             case cmd.Verify(name):
@@ -435,6 +442,7 @@ class Coordinator:
         self.queryables.undeclare()
         for aid in agents:
             self.bridge.detach(aid, clear_first=False)  # one ground station per vehicle
+        self.tunnels.sweep(set(self.bridge.link_stats()))
         log.warning("fleet %s: another coordinator leads; standing by", self.keys.fleet)
 
     # ------------------------------------------------------------------ queries

@@ -28,7 +28,7 @@ from coalition_fleet.coordinator.refusals import Refusals, refusal_message
 from coalition_fleet.coordinator.task_book import Task, TaskBook, TaskRequest
 from coalition_fleet.fleets import TaskSpec
 from coalition_fleet.mavlink.bridge import MissionEvent
-from coalition_fleet.mavlink.mission import GCS_SYSTEM, check_endpoint
+from coalition_fleet.mavlink.mission import GCS_SYSTEM, TUNNEL, check_endpoint
 from coalition_fleet.protocol import Keys, Rejections
 
 MAX_SUBMITS_PER_S = 20.0  # task requests taken a second in all (a bucket of as many)
@@ -201,7 +201,8 @@ class FleetState:
 
     def _vehicle_problem(self, aid: str, mav: Mapping) -> str | None:
         """Why `aid` cannot have this vehicle, or None: a bad endpoint, the ground
-        station's system id, or a vehicle another admitted agent has."""
+        station's system id, or a vehicle another admitted agent has (at one endpoint; a
+        link over Zenoh is the agent's own, so any ids may repeat across tunnels)."""
         try:
             endpoint = check_endpoint(mav["endpoint"])
         except ValueError as exc:
@@ -211,7 +212,7 @@ class FleetState:
             return f"MAVLink system id {system} is the ground station's"
         for other in self.members.registry.agents.values():
             o = other.mavlink
-            if other.id != aid and o is not None and o["endpoint"] == endpoint and \
+            if other.id != aid and o is not None and o["endpoint"] == endpoint != TUNNEL and \
                     (o["system"], o["component"]) == (system, component):
                 return f"MAVLink vehicle {system}:{component} at {endpoint} is already " \
                        f"agent {other.id!r}"

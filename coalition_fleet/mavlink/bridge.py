@@ -302,6 +302,8 @@ class MavlinkBridge:
         """Start talking to an agent's vehicle (idempotent; a new address moves it).  Never
         blocks: the link's thread opens the connection."""
         endpoint = self.check(agent, system, component, endpoint)
+        if endpoint == ml.TUNNEL:  # the shell opens the tunnel's end and gives its address
+            raise ValueError(f"agent {agent}'s MAVLink is carried over Zenoh: no tunnel open")
         with self.lock:
             if self.closed:
                 return

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 os.environ.setdefault("MAVLINK20", "1")  # pymavlink speaks MAVLink 1 unless told otherwise
+from coalition_agent.keys import TUNNEL  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 mav = mavutil.mavlink
@@ -67,13 +68,16 @@ class UploadError(RuntimeError):
 def check_endpoint(endpoint: str) -> str:
     """A pymavlink connection string the coordinator may open: `udpout:host:port` (the
     vehicle listens), `udpin:host:port` (it sends to us), `udp:`, `tcp:`; a bare
-    `host:port` means udpout."""
+    `host:port` means udpout; or `zenoh` (TUNNEL): the link is carried over the Zenoh mesh on
+    the agent's own keys, and the coordinator's shell opens its local end."""
+    if endpoint == TUNNEL:
+        return endpoint
     if isinstance(endpoint, str) and re.fullmatch(r"[A-Za-z0-9_.-]{1,100}:[0-9]{1,5}", endpoint):
         endpoint = "udpout:" + endpoint
     if not isinstance(endpoint, str) or not ENDPOINT.fullmatch(endpoint) or \
             not 0 < int(endpoint.rsplit(":", 1)[1]) < 65536:
         raise ValueError(f"MAVLink endpoint {endpoint!r:.200} is not "
-                         "udpin|udpout|udp|tcp:host:port")
+                         f"udpin|udpout|udp|tcp:host:port or {TUNNEL}")
     return endpoint
 
 

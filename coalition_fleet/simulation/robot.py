@@ -13,8 +13,12 @@ site it reports progress (task_status "underway" with `progress`, once a second)
 to 1 over `--work-s` seconds; it never reports the task completed (an operator says when).
 
 With `--vehicle SYSTEM` it is an aerial unit: it also runs a simulated autopilot speaking
-MAVLink 2 on a free UDP port (coalition_fleet.simulation.vehicle) and advertises that vehicle,
-so the coordinator sends it missions.  `--vehicle-drop P` loses packets, `--vehicle-refuse` refuses
+MAVLink 2 on a free UDP port of its loopback (coalition_fleet.simulation.vehicle) and
+advertises that vehicle, so the coordinator sends it missions.  The link is carried over
+Zenoh (`--vehicle-link zenoh`, the default: coalition_agent.tunnel, advertised as endpoint
+"zenoh"), as a robot whose autopilot is reachable only from its own computer does; with
+`--vehicle-link udp` it advertises the loopback address itself, for a coordinator on the
+same host and network namespace.  `--vehicle-drop P` loses packets, `--vehicle-refuse` refuses
 missions; SIGUSR1 silences the vehicle (no heartbeats, no answers), SIGUSR2 brings it back.
 """
 
@@ -28,6 +32,8 @@ import threading
 import time
 
 from coalition_agent import Assignment, FleetAgent, client_config
+from coalition_agent.keys import TUNNEL
+from coalition_agent.tunnel import MavlinkTunnel
 
 from coalition_fleet.simulation.motion import heading_deg, moved
 
@@ -108,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed", type=float, default=None, help="m/s (ground 3, aerial 8)")
     p.add_argument("--work-s", type=float, default=120.0,
                    help="seconds on site to do its share of a task")
+    p.add_argument("--vehicle-link", choices=("zenoh", "udp"), default="zenoh",
+                   help="how the coordinator reaches the vehicle: over the Zenoh mesh "
+                        "(default), or at its loopback UDP address")
     p.add_argument("--vehicle-drop", type=float, default=0.0)
     p.add_argument("--vehicle-refuse", action="store_true")
     a = p.parse_args(argv)
@@ -128,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         vehicle = SimulatedVehicle(0, a.vehicle, 1, drop=a.vehicle_drop,
                                    refuse=a.vehicle_refuse, seed=a.vehicle, home=home,
                                    speed_m_s=a.speed or 8.0).start()
-        mavlink = {"system": a.vehicle, "component": 1, "endpoint": vehicle.endpoint}
+        mavlink = {"system": a.vehicle, "component": 1,
+                   "endpoint": TUNNEL if a.vehicle_link == "zenoh" else vehicle.endpoint}
 
         def silence(on: bool) -> None:
             vehicle.silent = on
@@ -159,10 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         print(f"{a.id}: cannot join the fleet: {exc}", file=sys.stderr)
         return 2
+    tunnel = None
+    if vehicle is not None and a.vehicle_link == "zenoh":  # the vehicle's link, over Zenoh
+        tunnel = MavlinkTunnel.robot(robot.session, robot.keys, a.id, vehicle.endpoint).start()
     print(f"{a.id} up", flush=True)
     while not stop.wait(TICK_S):
         if home is not None:
             body.step(robot)
+    if tunnel is not None:
+        tunnel.close()
     robot.close()
     if vehicle is not None:
         vehicle.close()

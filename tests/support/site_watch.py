@@ -1,12 +1,13 @@
 """A raw subscriber at one site of a deployment (run inside the site's network namespace):
-every assignment, plan and robot liveliness change of a fleet, and when each robot's
-advertisement was last heard, as JSON lines, so a test can check what each site saw.
+every assignment, plan, aerial unit's mission event (mission/1) and robot liveliness change
+of a fleet, and when each robot's advertisement was last heard, as JSON lines, so a test can
+check what each site saw.
 
     python tests/support/site_watch.py --fleet F --out FILE [--zenoh-config CLIENT.json5]
 
 Prints "ready" once its subscribers are declared; stops on SIGTERM.  Lines:
-{"t": wall seconds, "kind": "assignment" | "plan" | "alive" | "gone" | "advert",
- "agent": id or null, "msg": the decoded message (assignment, plan) or null}.
+{"t": wall seconds, "kind": "assignment" | "plan" | "mission" | "alive" | "gone" | "advert",
+ "agent": id or null, "msg": the decoded message (assignment, plan, mission) or null}.
 Advertisements are written at most once a second per robot (they come every 2 s).
 """
 
@@ -42,6 +43,7 @@ def main() -> None:
 
     subs = [session.declare_subscriber(keys.agents("assignment"), on("assignment")),
             session.declare_subscriber(keys.plan, on("plan")),
+            session.declare_subscriber(keys.agents("mission"), on("mission")),
             session.declare_subscriber(keys.agents("advertisement"), on("advert")),
             session.liveliness().declare_subscriber(
                 keys.agents("alive"), lambda s: inbox.put(
@@ -61,7 +63,7 @@ def main() -> None:
                 if t - heard.get(agent, 0.0) < 1.0:
                     continue
                 heard[agent] = t
-            elif kind in ("assignment", "plan"):
+            elif kind in ("assignment", "plan", "mission"):
                 msg = msgpack.unpackb(payload, raw=False)
             out.write(json.dumps({"t": t, "kind": kind, "agent": agent, "msg": msg}) + "\n")
     del subs
