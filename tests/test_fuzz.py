@@ -49,6 +49,7 @@ from coalition_fleet.mavlink.mission import (
     GCS_COMPONENT,
     GCS_SYSTEM,
     MISSION,
+    TUNNEL,
     check_endpoint,
     connect,
     mav,
@@ -640,7 +641,7 @@ def test_found_by_fuzzing(tmp_path, case):
 
 
 @PURE
-@given(endpoint=st.one_of(st.text(max_size=300), st.integers(), st.none(),
+@given(endpoint=st.one_of(st.text(max_size=300), st.integers(), st.none(), st.just(TUNNEL),
                           st.from_regex(r"(udpin|udpout|udp|tcp):[a-z0-9.]{1,20}:[0-9]{1,6}",
                                         fullmatch=True),
                           st.tuples(st.sampled_from(["udpout:127.0.0.1:14550", "h:1"]),
@@ -648,8 +649,8 @@ def test_found_by_fuzzing(tmp_path, case):
        system=st.one_of(st.integers(-5, 300), st.just(GCS_SYSTEM)), component=st.integers())
 def test_mavlink_endpoints_and_ids_from_advertisements(endpoint, system, component):
     out, reason = outcome(check_endpoint, endpoint)
-    if out is not None:
-        assert ENDPOINT.fullmatch(out) and 0 < int(out.rsplit(":", 1)[1]) < 65536
+    if out is not None:  # a connection string, or the link carried over Zenoh
+        assert out == TUNNEL or ENDPOINT.fullmatch(out) and 0 < int(out.rsplit(":", 1)[1]) < 65536
     bridge = MavlinkBridge()  # check() opens nothing
     out2, reason2 = outcome(bridge.check, "aerial-1", system, component, endpoint)
     assert reason is None or reason2 is not None

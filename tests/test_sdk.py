@@ -22,6 +22,7 @@ from support.fleet import (
     TASKS,
     free_port,
     interrupt,
+    subscribed,
     wait,
 )
 from support.process import Lines
@@ -196,3 +197,48 @@ def test_a_robots_keys_carry_the_shard_docs_protocol_md_defines():
     for i in range(10_000):
         counts[shard(f"r{i}")] = counts.get(shard(f"r{i}"), 0) + 1
     assert len(counts) == 64 and max(counts.values()) < 2 * 10_000 / 64
+
+
+def test_a_mavlink_tunnel_carries_datagrams_both_ways_bounded_and_out_of_wildcards():
+    """coalition_agent.tunnel over a real router: the robot's end talks to an "autopilot"
+    socket (udpout), the ground end answers whoever connects to its port (udpin); a datagram
+    beyond MAX_DATAGRAM is dropped and counted at either end; and the `@mavlink` keys reach
+    no `coalition/<fleet>/**` subscriber (the recorder's, the console's)."""
+    import socket
+
+    from coalition_agent.tunnel import MAX_DATAGRAM, MavlinkTunnel
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("robotarium")
+    wild: list[str] = []
+    with zenoh.open(router_config([ep])), zenoh.open(client_config([ep])) as robot_s, \
+            zenoh.open(client_config([ep])) as gcs_s, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as autopilot, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs_s.declare_subscriber(f"{keys.base}/**", lambda s: wild.append(str(s.key_expr)))
+        autopilot.bind(("127.0.0.1", 0))
+        autopilot.settimeout(10)
+        gcs.settimeout(10)
+        with MavlinkTunnel.robot(robot_s, keys, "aerial-1",
+                                 f"udpout:127.0.0.1:{autopilot.getsockname()[1]}") as up, \
+                MavlinkTunnel.ground(gcs_s, keys, "aerial-1") as down:
+            assert down.endpoint == f"udpout:127.0.0.1:{down.port}"
+            gcs.connect(("127.0.0.1", down.port))
+            assert subscribed(gcs_s, keys.mavlink("aerial-1", "down"))
+            assert subscribed(robot_s, keys.mavlink("aerial-1", "up"))
+            gcs.send(b"\xfd" + b"x" * (MAX_DATAGRAM + 1))  # too big: dropped at the ground end
+            gcs.send(b"\xfdheartbeat")
+            data, peer = autopilot.recvfrom(4096)
+            assert data == b"\xfdheartbeat" and down.counts.dropped == 1
+            autopilot.sendto(b"y" * (MAX_DATAGRAM + 1), peer)  # too big at the robot's end
+            autopilot.sendto(b"\xfdmission_ack", peer)
+            assert gcs.recv(4096) == b"\xfdmission_ack"
+            assert (up.counts.to_zenoh, up.counts.from_zenoh, up.counts.dropped) == (1, 1, 1)
+            assert (down.counts.to_zenoh, down.counts.from_zenoh) == (1, 1)
+            robot_s.put(keys.agent("aerial-1", "pose"), b"")  # the wildcard hears others
+            assert wait(lambda: keys.agent("aerial-1", "pose") in wild, 10)
+    assert not [k for k in wild if "mavlink" in k]
+    with pytest.raises(ValueError, match="is not udpin|udpout:host:port"):
+        MavlinkTunnel(None, "a", "b", "serial:/dev/ttyUSB0")
+    with pytest.raises(ValueError, match="up or down"):
+        keys.mavlink("aerial-1", "sideways")

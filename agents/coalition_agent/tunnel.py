@@ -122,9 +122,9 @@ class MavlinkTunnel:
                 self.counts.dropped += 1
                 continue
             self._peer = peer
+            self.counts.to_zenoh += 1  # counted first: what it carried, once it is on its way
             try:
                 self._pub.put(data)
-                self.counts.to_zenoh += 1
             except zenoh.ZError:  # the session is closing
                 return
 
@@ -140,9 +140,9 @@ class MavlinkTunnel:
                 continue
             if peer is None:  # udpin: nobody has spoken to us yet
                 continue
+            self.counts.from_zenoh += 1
             try:
                 self._sock.sendto(data, peer)
-                self.counts.from_zenoh += 1
             except OSError:  # closed, or nobody listening there (yet)
                 if self._stop.is_set():
                     return
