@@ -38,8 +38,9 @@ LOCAL = re.compile(r"^(udpin|udpout):([A-Za-z0-9_.-]{1,100}):([0-9]{1,5})\Z")
 
 @dataclass
 class Counts:
-    """What a tunnel carried: datagrams out to Zenoh, in from Zenoh, and dropped (too big;
-    a full queue's are in `MavlinkTunnel.queue.dropped`)."""
+    """What a tunnel carried: datagrams out to Zenoh, in from Zenoh, and dropped (too big, or
+    from Zenoh before a `udpin` end has a peer; a full queue's are in
+    `MavlinkTunnel.queue.dropped`)."""
 
     to_zenoh: int = 0
     from_zenoh: int = 0
@@ -138,7 +139,8 @@ class MavlinkTunnel:
             if len(data) > MAX_DATAGRAM:
                 self.counts.dropped += 1
                 continue
-            if peer is None:  # udpin: nobody has spoken to us yet
+            if peer is None:  # udpin: nobody has spoken to us yet, so nowhere to send it
+                self.counts.dropped += 1
                 continue
             self.counts.from_zenoh += 1
             try:
@@ -148,15 +150,17 @@ class MavlinkTunnel:
                     return
 
     def close(self) -> None:
+        """Stop both threads first (a publisher undeclared while a thread puts on it
+        raises), then undeclare and close the socket."""
         self._stop.set()
         self.queue.close()
+        for t in self._threads:
+            t.join(timeout=5)
         for thing in ("_sub", "_pub"):
             try:
                 getattr(self, thing).undeclare()
             except (AttributeError, zenoh.ZError):  # never started; the session closed first
                 pass
-        for t in self._threads:
-            t.join(timeout=5)
         self._sock.close()
 
     def __enter__(self) -> MavlinkTunnel:
