@@ -202,6 +202,8 @@ def test_operator_console_serves_then_exits_and_reports_a_taken_port_as_a_user_e
       "--plots", "{tmp}/taken"], "taken: File exists"),
     (["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--seed", "-1"],
      "argument --seed: must be at least 0"),
+    (["agents", str(ROOT / "agents/fleets/robotarium.toml"), "--species", "ground,drone"],
+     "--species: drone not in"),
     # issue 35: these blamed the router, with Zenoh's Rust debug text
     (["router", "--listen", "foo", "--seconds", "1"], "argument --listen: not a Zenoh "
      "endpoint: 'foo'"),
