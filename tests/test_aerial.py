@@ -280,6 +280,31 @@ def test_a_busy_autopilot_is_asked_again_and_a_refusing_one_retried_only_now_and
     assert refusals <= (time.monotonic() - t0) / 1.5 + 2
 
 
+def test_a_transfer_abandoned_because_the_coordinator_let_go_is_no_error_of_the_vehicle():
+    """A standby that stood down mid-upload published "failed: link closed" and counted it
+    as the vehicle's error; on taking over later it left the unit out of its plans for 30 s
+    (tests/test_sites.py, the control room cut off after the field's heal).  Letting go of a
+    vehicle (detach, standing by, closing) now ends its transfer without an event."""
+    from coalition_fleet.mavlink.bridge import MavlinkBridge
+
+    events = []
+    bridge = MavlinkBridge(events.append, lost_after_s=LOST_AFTER_S)
+    vehicle = SimulatedVehicle(0, 4, 1, busy=10).start()  # answers "busy" for a while
+    try:
+        bridge.attach("busy-1", 4, 1, vehicle.endpoint)
+        assert wait(lambda: bridge.online("busy-1"))
+        bridge.assign("busy-1", 1, "search", WHERE["search_urban"])
+        assert wait(lambda: vehicle.busy < 10)  # the upload is under way, being retried
+        link = bridge.links[vehicle.endpoint]
+        bridge.detach("busy-1", clear_first=False)  # as a coordinator standing by does
+        link.thread.join(timeout=10)
+        assert not link.thread.is_alive()
+    finally:
+        bridge.close()  # every event emitted is delivered before this returns
+        vehicle.close()
+    assert [e.kind for e in events] == ["online"], events
+
+
 @pytest.mark.slow
 def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_one():
     from coalition_fleet.mavlink.bridge import MavlinkBridge

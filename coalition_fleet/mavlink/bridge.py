@@ -199,7 +199,10 @@ class _Link:
                 v.holds, v.current, v.reached = wanted, None, None
             else:
                 v.holds = None  # unknown now
-        b.emit(MissionEvent(v.agent, kind, plan, task, result=name, detail=detail))
+        if detail != "link closed":  # we let go of the vehicle (detached, standing by, closing):
+            # no news of it, and no error of its own (a coordinator that stood by mid-transfer
+            # counted one, and on taking over later left the unit out of its plans for 30 s)
+            b.emit(MissionEvent(v.agent, kind, plan, task, result=name, detail=detail))
 
     def _pause(self, seconds: float) -> None:
         end = time.monotonic() + seconds
