@@ -290,6 +290,11 @@ def test_the_leaders_site_cut_off_the_standby_takes_over_without_conflicts(world
           f"conflicting assignments: {len(conflicts)}")
     assert conflicts == [] and standby_epoch != before and after not in (before, standby_epoch)
     assert late == [], late[:3]
+    # a coordinator letting go of a vehicle mid-upload (standing by) is no error of the
+    # vehicle's: once one was, and the next takeover planned without the unit for 30 s
+    let_go = [(site, e["agent"]) for site, w in watch.items() for e in w.of("mission")
+              if e["msg"].get("detail") == "link closed"]
+    assert let_go == [], let_go
 
 
 def leader_epoch_at(w) -> int | None:
