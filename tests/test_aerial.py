@@ -306,6 +306,35 @@ def test_a_transfer_abandoned_because_the_coordinator_let_go_is_no_error_of_the_
 
 
 @pytest.mark.slow
+def test_a_mission_another_ground_station_uploaded_is_replaced_by_the_leaders():
+    """After a split heals, the standby may still upload its plan's mission for a moment,
+    after the leader's: the leader's bridge believed the vehicle held its own and never sent
+    it again, so the unit flew the standby's task (tests/test_sites.py, the field healed).
+    A bridge that hears its vehicle ask another ground station for a mission sends its own
+    again once that upload is over."""
+    from coalition_fleet.mavlink.bridge import MavlinkBridge
+
+    leader, other = [], []
+    vehicle = SimulatedVehicle(0, 6, 1, item_s=0.1).start()
+    a = MavlinkBridge(leader.append, lost_after_s=LOST_AFTER_S)
+    b = MavlinkBridge(other.append, lost_after_s=LOST_AFTER_S)
+    try:
+        a.attach("aerial-1", 6, 1, vehicle.endpoint)
+        a.assign("aerial-1", 1, "search_urban", WHERE["search_urban"])
+        assert wait(lambda: vehicle.mission == mission_for(WHERE["search_urban"]), 10)
+        b.attach("aerial-1", 6, 1, vehicle.endpoint)  # the standby, before it stands by
+        b.assign("aerial-1", 1, "move_debris", WHERE["move_debris"])
+        assert wait(lambda: any(e.kind == "accepted" for e in other), 10)
+        b.detach("aerial-1", clear_first=False)  # it stands by
+        assert wait(lambda: vehicle.mission == mission_for(WHERE["search_urban"]), 10)
+        assert [e.task for e in leader if e.kind == "accepted"] == ["search_urban"] * 2
+    finally:
+        a.close()
+        b.close()
+        vehicle.close()
+
+
+@pytest.mark.slow
 def test_links_are_closed_with_their_last_vehicle_and_a_slow_connect_stalls_no_one():
     from coalition_fleet.mavlink.bridge import MavlinkBridge
 

@@ -38,7 +38,13 @@ class Tunnels:
         if t is None:
             if self.session is None:
                 raise ValueError(f"agent {agent}'s MAVLink is carried over Zenoh: no session")
-            t = self.open[agent] = MavlinkTunnel.ground(self.session, self.keys, agent).start()
+            t = MavlinkTunnel.ground(self.session, self.keys, agent)
+            try:
+                t.start()
+            except zenoh.ZError as exc:  # the session is closing
+                t.close()
+                raise ValueError(f"agent {agent}'s MAVLink tunnel: {exc}") from None
+            self.open[agent] = t
         return t.endpoint
 
     def sweep(self, linked: set[str]) -> None:

@@ -8,7 +8,8 @@ caller), sends the ground station's HEARTBEAT at 1 Hz, watches each vehicle's au
 heartbeat (silent for `lost_after_s`, judged only when the socket has nothing more to read,
 is lost) and its GLOBAL_POSITION_INT (the unit's position in `states()`), uploads the latest
 wanted mission of each online vehicle (the newest wins; one the vehicle already holds is not
-sent again; busy answers are retried) and reports MISSION_CURRENT and MISSION_ITEM_REACHED.
+sent again, unless the vehicle is seen asking another ground station for a mission since;
+busy answers are retried) and reports MISSION_CURRENT and MISSION_ITEM_REACHED.
 What happens is told through `on_event`, from one dispatcher thread, so a slow handler never
 delays a link.  No Zenoh here.
 """
@@ -30,6 +31,8 @@ HEARTBEAT_S = 1.0
 LOST_AFTER_S = 3.0  # three missed heartbeats
 REPLAN_GRACE_S = 1.0  # back from lost: time for the coordinator's re-plan to arrive
 BUSY_RETRIES = (0.5, 1.0, 2.0)  # waits before trying a busy vehicle again
+FOREIGN_GRACE_S = 1.0  # another ground station's upload seen: let it end, then send ours
+MISSION = ml.MISSION
 
 
 @dataclass(frozen=True)
@@ -236,6 +239,16 @@ class _Link:
                                       "alt": msg.relative_alt / 1000.0,
                                       "heading_deg": None if msg.hdg == 65535
                                       else msg.hdg / 100.0}
+                    elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and \
+                            self._talking_to is not v and int(msg.seq) == 0 and \
+                            getattr(msg, "mission_type", MISSION) == MISSION and \
+                            v.holds is not None:
+                        # the vehicle asks someone else for a mission (another ground
+                        # station: a coordinator that has not yet stood by after a split):
+                        # what it holds is unknown now, so ours goes again once theirs is in
+                        v.holds, v.tried, v.hold_until = None, None, now + FOREIGN_GRACE_S
+                        log.info("MAVLink %s: another ground station uploads to %s",
+                                 self.endpoint, v.agent)
                     elif kind in ("MISSION_CURRENT", "MISSION_ITEM_REACHED") and v.holds and \
                             v.holds[2]:
                         offset = 1 if v.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA else 0
