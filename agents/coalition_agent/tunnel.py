@@ -68,11 +68,15 @@ class MavlinkTunnel:
         self._sock.settimeout(0.2)  # how soon the reading thread sees `close`
         host, port = m.group(2), int(m.group(3))
         self._peer: tuple[str, int] | None = None
-        if m.group(1) == "udpin":
-            self._sock.bind((host, port))
-        else:  # connected: bound to the interface that reaches it, only its datagrams read
-            self._sock.connect((host, port))
-            self._peer = self._sock.getpeername()
+        try:
+            if m.group(1) == "udpin":
+                self._sock.bind((host, port))
+            else:  # connected: bound to the interface that reaches it, only its datagrams read
+                self._sock.connect((host, port))
+                self._peer = self._sock.getpeername()
+        except OSError:  # taken, or a host that does not resolve
+            self._sock.close()
+            raise
         self.port = self._sock.getsockname()[1]
         self._threads: list[threading.Thread] = []
 
