@@ -326,8 +326,10 @@ def test_a_mission_another_ground_station_uploaded_is_replaced_by_the_leaders():
         b.assign("aerial-1", 1, "move_debris", WHERE["move_debris"])
         assert wait(lambda: any(e.kind == "accepted" for e in other), 10)
         b.detach("aerial-1", clear_first=False)  # it stands by
-        assert wait(lambda: vehicle.mission == mission_for(WHERE["search_urban"]), 10)
-        assert [e.task for e in leader if e.kind == "accepted"] == ["search_urban"] * 2
+        # the leader's second upload (its event comes after the vehicle took the mission)
+        assert wait(lambda: [e.task for e in leader if e.kind == "accepted"]
+                    == ["search_urban"] * 2, 10), leader
+        assert vehicle.mission == mission_for(WHERE["search_urban"])
     finally:
         a.close()
         b.close()
