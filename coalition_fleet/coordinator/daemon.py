@@ -42,6 +42,7 @@ from coalition_fleet.coordinator.outbox import Outbox
 from coalition_fleet.coordinator.planning import PlanRecord
 from coalition_fleet.coordinator.rations import Rations
 from coalition_fleet.coordinator.sessions import publishing_config, router_config
+from coalition_fleet.coordinator.tunnels import Tunnels
 from coalition_fleet.coordinator.versions import Versions, older_advertisement_key
 from coalition_fleet.coordinator.workers import (
     SOLVE_LIMIT_S,
@@ -91,6 +92,7 @@ class Coordinator:
         self.config = config or router_config()
         self.bridge = MavlinkBridge(lambda e: self._urgent(("vehicle", e)),
                                     lost_after_s=self.settings.mavlink_lost_after_s)
+        self.tunnels = Tunnels(self.keys)  # links carried over Zenoh: their local ends
         # bus input beyond max_queued items or MAX_QUEUED_BYTES is dropped and counted (a
         # robot's next repeat brings it back); the rest (presence, queries, searches,
         # vehicles, calls) has RESERVE more room, in the lane taken first
@@ -127,6 +129,7 @@ class Coordinator:
                 log.warning("no publishing session (%s): publishing on the main one", exc)
         k, put = self.keys, self._urgent
         self.outbox = Outbox(self._publishing or s, k)
+        self.tunnels.session = self._publishing or s
         self.queryables = Queryables(s, k, put)
         applied, rations, inbox = self._applied, self.rations, self._inbox
 
@@ -216,6 +219,7 @@ class Coordinator:
             if hasattr(self, worker):
                 getattr(self, worker).close()
         self.bridge.close()
+        self.tunnels.close()
         for name in ("_landing", "_publishing", "session"):
             thing = getattr(self, name)
             if thing is not None:
@@ -474,11 +478,14 @@ class Coordinator:
                 self.outbox.put(self.keys.agent(agent, "mission"), message)
             case cmd.Attach(agent, system, component, endpoint):
                 try:
-                    self.bridge.attach(agent, system, component, endpoint)
+                    self.bridge.attach(agent, system, component,
+                                       self.tunnels.endpoint(agent, endpoint))
                 except (ValueError, OSError) as exc:  # e.g. a host that does not resolve
                     self._urgent(("event", ev.VehicleUnreachable(agent, str(exc))))
+                self.tunnels.sweep(set(self.bridge.link_stats()))
             case cmd.Detach(agent, clear_first):
                 self.bridge.detach(agent, clear_first)
+                self.tunnels.sweep(set(self.bridge.link_stats()))
             case cmd.Mission(agent, number, task, site):
                 self.bridge.assign(agent, number, task, dict(site) if site else None)
             case cmd.Verify(name):
@@ -504,6 +511,7 @@ class Coordinator:
         self.queryables.undeclare()
         for aid in agents:
             self.bridge.detach(aid, clear_first=False)  # one ground station per vehicle
+        self.tunnels.sweep(set(self.bridge.link_stats()))
         log.warning("fleet %s: another coordinator leads; standing by", self.keys.fleet)
 
     # ------------------------------------------------------------------ queries
