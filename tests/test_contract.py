@@ -39,6 +39,8 @@ def test_every_key_of_the_protocol_table_is_one_the_code_spells():
     spelt = {k.agent("ID", leaf).replace("F", "<fleet>", 1)
              .replace(f"/{shard('ID')}/ID/", "/<shard>/<id>/") for leaf in AGENT_LEAVES}
     spelt |= {"coalition/<fleet>/agent/<shard>/<id>/alive"}
+    spelt |= {k.mavlink("ID", d).replace("F", "<fleet>", 1)
+              .replace(f"/{shard('ID')}/ID/", "/<shard>/<id>/") for d in ("up", "down")}
     from coalition_fleet.coordinator.answers import LEAVES
     spelt |= {f"coalition/<fleet>/coordinator/{leaf}"  # a task request's key may name its
               + ("[/<requester>]" if leaf.startswith("tasks/") else "")  # requester

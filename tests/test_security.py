@@ -605,3 +605,28 @@ def test_every_command_the_security_readme_gives_parses_with_its_files_there():
                 from None
         if getattr(args, "zenoh_config", None):
             assert (ROOT / args.zenoh_config).is_file(), args.zenoh_config
+
+
+@pytest.mark.slow
+def test_an_agent_may_carry_only_its_own_autopilot_link_over_the_mesh(bus):
+    """The shipped rules let a robot tunnel its own autopilot (coalition_agent.tunnel:
+    `@mavlink/up` from it, `@mavlink/down` to it), and no other robot's."""
+    router = bus.router({"downsampling": []})  # the coordinator's side (trusted)
+    up = Heard()
+    for a in ("alpha", "beta"):
+        router.declare_subscriber(K.mavlink(a, "up"), up)
+    alpha = bus.client("agent-alpha.json5")
+    down = Heard()
+    alpha.declare_subscriber(K.mavlink("alpha", "down"), down)
+    alpha.declare_subscriber(K.mavlink("beta", "down"), down)  # denied
+    pub = alpha.declare_publisher(K.mavlink("alpha", "up"))
+    assert wait(lambda: pub.matching_status.matching)  # the router told it of the subscriber
+    alpha.put(K.mavlink("beta", "up"), b"alpha speaks for beta's autopilot")
+    pub.put(b"alpha's heartbeat")
+    assert wait(lambda: b"alpha's heartbeat" in up.payloads())
+    router.put(K.mavlink("alpha", "down"), b"mission for alpha")
+    router.put(K.mavlink("beta", "down"), b"mission for beta")
+    assert wait(lambda: b"mission for alpha" in down.payloads())
+    time.sleep(QUIET_S)  # what is denied never arrives: nothing to wait for
+    assert up.payloads() == {b"alpha's heartbeat"}
+    assert down.payloads() == {b"mission for alpha"}

@@ -103,7 +103,14 @@ def access_control(fleet: str, agents: list[str]) -> dict:
                rule(f"agent {a}: alive", ["ingress"], ["liveliness_token"], [k("alive")]),
                rule(f"agent {a}: subscribe", ["ingress"], ["declare_subscriber"],
                     [k("assignment"), k("refusal")]),
-               rule(f"agent {a}: hear", ["egress"], ["put"], [k("assignment"), k("refusal")])]
+               rule(f"agent {a}: hear", ["egress"], ["put"], [k("assignment"), k("refusal")]),
+               # its autopilot's link over the mesh (coalition_agent.tunnel): up from it,
+               # down to it, its own keys only
+               rule(f"agent {a}: autopilot link", ["ingress"], ["put", "declare_subscriber"],
+                    [Keys(fleet).mavlink(a, "up"), Keys(fleet).mavlink(a, "down")]),
+               rule(f"agent {a}: autopilot link down", ["egress"],
+                    ["put", "declare_subscriber"],
+                    [Keys(fleet).mavlink(a, "up"), Keys(fleet).mavlink(a, "down")])]
         rules += own
         subjects.append({"id": f"agent {a}", "usernames": [a]})
         policies.append({"subjects": [f"agent {a}"],
