@@ -140,5 +140,7 @@ def test_success_is_compared_paired_by_trial():
         [row(j, "RA", w) for j, w in worse.items()]
     s = summarize(rows, ("ours", "RA"), {})
     assert s["tests"]["sr"]["RA"] == {"pairs": 40, "ours_only": 20, "other_only": 10,
-                                      "p": pytest.approx(raw)}
+                                      "p": pytest.approx(raw),
+                                      # 20 against 10 discordant trials: p 0.099
+                                      "direction": "no difference"}
     assert "| RA | 40 | 20 | 10 |" in markdown(s, "x")

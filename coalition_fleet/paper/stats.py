@@ -7,6 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+ALPHA = 0.05  # the significance level every count of seeds uses
+LOWER, HIGHER, NONE = "lower", "higher", "no difference"  # one method against another
+DIRECTIONS = (LOWER, HIGHER, NONE)
+
 
 @dataclass(frozen=True)
 class Comparison:
@@ -17,9 +21,22 @@ class Comparison:
     kruskal_h: float
     kruskal_p: float
     dunn_p: np.ndarray  # methods×methods, BH-adjusted; NaN on the diagonal
+    mean_ranks: np.ndarray  # per method, its mean rank in the pooled sample (Dunn's statistic)
 
     def p(self, a: str, b: str) -> float:
         return float(self.dunn_p[self.methods.index(a), self.methods.index(b)])
+
+    def direction(self, a: str, b: str, alpha: float) -> str:
+        """How `a` stands against `b`: LOWER or HIGHER where Dunn's two-sided test finds a
+        difference at `alpha` (the sign of the mean-rank difference it tests), else NONE.
+
+        A two-sided p-value says the two differ, not which is better: the audit of issue 38
+        found "ours lower" counted on a seed where the other method was the lower one."""
+        p = self.p(a, b)
+        ra, rb = self.mean_ranks[self.methods.index(a)], self.mean_ranks[self.methods.index(b)]
+        if not p < alpha or ra == rb:
+            return NONE
+        return LOWER if ra < rb else HIGHER
 
 
 def compare(metric: str, samples: dict[str, np.ndarray]) -> Comparison:
@@ -28,21 +45,24 @@ def compare(metric: str, samples: dict[str, np.ndarray]) -> Comparison:
     Identical samples everywhere (e.g. all zeros) leave the tests undefined: p = 1 then.
     """
     import scikit_posthocs as sp
-    from scipy.stats import kruskal
+    from scipy.stats import kruskal, rankdata
 
     methods = tuple(samples)
     data = [np.asarray(samples[m], float) for m in methods]
     if len(methods) < 2:
         raise ValueError("compare needs at least two methods")
     pooled = np.concatenate(data)
+    ranks = rankdata(pooled)  # mid-ranks for ties, as Dunn's test ranks them
+    bounds = np.cumsum([0] + [len(d) for d in data])
+    mean_ranks = np.array([ranks[a:b].mean() for a, b in zip(bounds[:-1], bounds[1:])])
     if np.ptp(pooled) == 0:
         p = np.ones((len(methods), len(methods)))
         np.fill_diagonal(p, np.nan)
-        return Comparison(metric, methods, 0.0, 1.0, p)
+        return Comparison(metric, methods, 0.0, 1.0, p, mean_ranks)
     h, p_kw = kruskal(*data)
     dunn = sp.posthoc_dunn(data, p_adjust="fdr_bh").to_numpy(dtype=float, copy=True)
     np.fill_diagonal(dunn, np.nan)
-    return Comparison(metric, methods, float(h), float(p_kw), dunn)
+    return Comparison(metric, methods, float(h), float(p_kw), dunn, mean_ranks)
 
 
 @dataclass(frozen=True)
@@ -53,6 +73,13 @@ class PairedSuccess:
     ours_only: int  # trials ours won and the other lost
     other_only: int  # and the reverse
     p: float  # BH-adjusted over the comparisons made together
+
+    def direction(self, alpha: float) -> str:
+        """Ours' success against the other's: HIGHER or LOWER where the test finds a
+        difference at `alpha` (by which side won more of the discordant trials), else NONE."""
+        if not self.p < alpha or self.ours_only == self.other_only:
+            return NONE
+        return HIGHER if self.ours_only > self.other_only else LOWER
 
 
 def paired_success(ours: dict, others: dict[str, dict]) -> dict[str, PairedSuccess]:

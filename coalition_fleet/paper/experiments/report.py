@@ -16,7 +16,7 @@ import numpy as np
 
 from coalition_fleet.paper.baselines import Outcome
 from coalition_fleet.paper.metrics import min_mismatch, score_tasks
-from coalition_fleet.paper.stats import compare, paired_success
+from coalition_fleet.paper.stats import ALPHA, compare, paired_success
 
 METRICS = ("e_min", "e_exact", "ru")
 INFERRED = ("e_min_inferred", "e_exact_inferred")  # the same, against the learned strategies
@@ -132,11 +132,16 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
             out["tests"][k] = {
                 "kruskal_h": c.kruskal_h, "kruskal_p": c.kruskal_p,
                 "dunn_bh": {a: {b: (None if a == b or math.isnan(c.p(a, b)) else c.p(a, b))
-                                for b in present} for a in present}}
+                                for b in present} for a in present},
+                "mean_rank": dict(zip(present, c.mean_ranks.tolist()))}
+            if "ours" in present:  # which way ours differs (stats.Comparison.direction)
+                out["tests"][k]["ours_direction"] = {
+                    b: c.direction("ours", b, ALPHA) for b in present if b != "ours"}
     judged = {m: {(r.team, r.task): r.success for r in rows if r.method == m
                   and r.success is not None} for m in present}
     if "ours" in present and judged["ours"] and any(judged[m] for m in present if m != "ours"):
-        out["tests"]["sr"] = {m: asdict(v) for m, v in paired_success(
+        out["tests"]["sr"] = {m: {**asdict(v), "direction": v.direction(ALPHA)}
+                              for m, v in paired_success(
             judged["ours"], {m: judged[m] for m in present if m != "ours" and judged[m]}).items()}
     return out
 
@@ -221,15 +226,24 @@ def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]
     if not summary["tests"] or "ours" not in meths:
         return []
     lines = ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
-             "adjustment: p-values of ours against each method.", ""]
+             f"adjustment: p-values of ours against each method, and where p < {ALPHA} "
+             "whether ours is lower or higher (by mean rank).", ""]
     others = [m for m in meths if m != "ours"]
     lines.append("| metric | Kruskal–Wallis p | " + " | ".join(f"vs {m}" for m in others) + " |")
     lines.append("|" + "---|" * (2 + len(others)))
     for k in metrics:
         t = summary["tests"][k]
         lines.append(f"| {LABELS[k]} | {p_text(t['kruskal_p'])} | "
-                     + " | ".join(p_text(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+                     + " | ".join(_directed(t["dunn_bh"]["ours"][m],
+                                            t.get("ours_direction", {}).get(m))
+                                  for m in others) + " |")
     return lines
+
+
+def _directed(p, direction: str | None) -> str:
+    """A p-value with the way ours differs, where it does ("2.1e-06, ours lower")."""
+    return p_text(p) if direction in (None, "no difference") else \
+        f"{p_text(p)}, ours {direction}"
 
 
 def _success_tests(summary: dict) -> list[str]:
@@ -238,10 +252,12 @@ def _success_tests(summary: dict) -> list[str]:
     if not sr:
         return []
     lines = ["", "Success, paired by trial (every method meets the same trials): exact "
-             "McNemar test, BH-adjusted.", "",
-             "| vs | trials | ours won, it lost | it won, ours lost | p |", "|---|---|---|---|---|"]
-    lines += [f"| {m} | {t['pairs']} | {t['ours_only']} | {t['other_only']} | {p_text(t['p'])} |"
-              for m, t in sr.items()]
+             "McNemar test, BH-adjusted; ours higher or lower where p < "
+             f"{ALPHA}.", "",
+             "| vs | trials | ours won, it lost | it won, ours lost | p | ours |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {m} | {t['pairs']} | {t['ours_only']} | {t['other_only']} | {p_text(t['p'])} "
+              f"| {t.get('direction', '—')} |" for m, t in sr.items()]
     return lines
 
 
@@ -283,6 +299,35 @@ def success_plot(summary: dict, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def read_rows(out: Path) -> list[Row]:
+    """The rows a run wrote (rows.csv, with measures.csv's times and memory)."""
+    kinds = {fl.name: fl.type for fl in fields(Row)}
+
+    def value(name: str, text: str):
+        kind = kinds[name]
+        if "bool" in kind:
+            return None if text == "" else text == "True"
+        return int(text) if kind == "int" else float(text) if kind == "float" else text
+
+    with open(out / "rows.csv", newline="") as f, open(out / "measures.csv", newline="") as g:
+        got = [{k: value(k, v) for k, v in row.items()} for row in csv.DictReader(f)]
+        measures = [{k: value(k, v) for k, v in row.items() if k in ("seconds", "peak_mib")}
+                    for row in csv.DictReader(g)]
+    return [Row(**r, **m) for r, m in zip(got, measures, strict=True)]
+
+
+def resummarize(out: Path) -> dict:
+    """A run's summary with its figures and tests recomputed from its rows by this code
+    (the rest of summary.json, the experiment's own additions, kept); written back."""
+    summary = json.loads((out / "summary.json").read_text())
+    rows = read_rows(out)
+    methods = list(dict.fromkeys(r.method for r in rows))
+    fresh = summarize(rows, methods, summary["meta"])
+    summary.update(methods=fresh["methods"], tests=fresh["tests"])
+    save_json(out, summary)
+    return summary
 
 
 def save_json(out: Path, summary: dict) -> None:

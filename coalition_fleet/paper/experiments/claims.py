@@ -1,0 +1,238 @@
+"""Does the paper's claim hold?  The rows of docs/results.md's claims table, computed from a
+multi-seed run (`seeds.across` and each seed's summary), never typed by hand.
+
+Issue 38, item 1: the table used to count a seed as "ours lower" whenever a two-sided test
+was significant, so a seed where the other method was the lower one counted for ours.  Every
+count here keeps the direction apart (`stats.Comparison.direction`): per comparison, on how
+many seeds ours is significantly lower, how many higher, and the verdict follows from both.
+`run_seeds` writes `claims.md` and `claims.json` beside `seeds.md`; the lead pastes (or a
+script copies) the rows into docs/results.md, and tests/test_claims.py recomputes them from
+the rows.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coalition_fleet.paper.experiments.report import LABELS
+from coalition_fleet.paper.stats import HIGHER, LOWER
+
+
+@dataclass(frozen=True)
+class Directional:
+    """The paper claims ours is `want` (lower/higher) than each of `against` in `metrics`,
+    at p < `paper_p` where the paper gives a threshold."""
+
+    paper: str
+    metrics: tuple[str, ...]
+    against: tuple[str, ...]
+    want: str = LOWER
+    paper_p: float | None = None
+
+
+@dataclass(frozen=True)
+class Ranked:
+    """The paper claims `method` has the highest (or lowest) success rate of all."""
+
+    paper: str
+    method: str
+    highest: bool
+
+
+@dataclass(frozen=True)
+class Rates:
+    """The paper's success rates per method (%), against the medians over seeds."""
+
+    paper: str
+    rates: dict
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The paper's time per instance: `slow` far slower than ours."""
+
+    paper: str
+    slow: str
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """Learning finds the strategies the demonstrations come from (the paper's premise)."""
+
+    paper: str
+
+
+CLAIMS: dict[str, tuple] = {
+    "numerical": (
+        Directional("ours has lower E_min and E_exact than NH, NC, NA and BC, p < 1e-5",
+                    ("e_min", "e_exact"), ("NH", "NC", "NA", "BC", "RA"), LOWER, 1e-5),
+        Directional("(the paper's reference, circular for ours: each method against the "
+                    "inferred strategies) ours lower", ("e_exact_inferred",),
+                    ("NH", "NC", "NA", "BC", "RA"), LOWER),
+        Timing("NA costs far more time: 1067.7 ± 441.5 s against 11.12 ± 26.94 s per "
+               "instance", "NA"),
+        Recovery("learning finds the 3 strategies planted per task"),
+    ),
+    "grid": (
+        Directional("the errors \"follow similar trends\" with 2–10 species and 2–5 tasks, "
+                    "against RA, NH and NC", ("e_min", "e_exact"), ("NH", "NC", "RA"), LOWER),
+        Recovery("learning finds the 3 strategies planted per task"),
+    ),
+    "starcraft": (
+        Ranked("ours has the highest success rate", "ours", True),
+        Ranked("NH the lowest success rate", "NH", False),
+        Directional("ours succeeds more often than each baseline", ("sr",),
+                    ("NH", "NC", "NA", "RA"), HIGHER),
+        Directional("ours' errors lower than NH's and NC's, p < 0.01", ("e_min", "e_exact"),
+                    ("NH", "NC"), LOWER, 0.01),
+        Recovery("learning finds the paper's inferred strategies (3)"),
+    ),
+    "robotarium": (
+        Rates("ours 100 %, NC 35.7 %, RA 19.7 %, NH 0 % success",
+              {"ours": 100.0, "NC": 35.7, "RA": 19.7, "NH": 0.0}),
+        Directional("ours succeeds more often than NH, NC and RA", ("sr",),
+                    ("NH", "NC", "RA"), HIGHER),
+    ),
+}
+
+
+def _verdict(lower: int, higher: int, of: int, want: str) -> str:
+    good, bad = (lower, higher) if want == LOWER else (higher, lower)
+    if good == of and of:
+        return "holds"
+    if bad:
+        return f"reversed on {bad}/{of}"
+    return "seed-dependent" if good else "no difference"
+
+
+def directional(claim: Directional, agg: dict) -> tuple[str, str]:
+    """What was measured, and the verdict per method, from the seeds' directions."""
+    measured, verdicts = [], {}
+    for k in claim.metrics:
+        cells = []
+        for m in claim.against:
+            c = agg["ours_vs"].get(m, {}).get(k)
+            if c is None:
+                continue
+            low, high, of = c["lower"], c["higher"], c["of"]
+            cell = f"{m} lower {low}, higher {high} of {of}"
+            if claim.paper_p is not None:
+                hit = sum(p is not None and p < claim.paper_p and d == claim.want
+                          for p, d in zip(c["per_seed"], c["direction_per_seed"]))
+                cell += f" (p < {claim.paper_p:g}: {hit})"
+            cells.append(cell)
+            verdicts.setdefault(_verdict(low, high, of, claim.want), []).append(
+                f"{m} ({LABELS[k].split(' ')[0]})")
+        measured.append(f"{LABELS[k].split(' ')[0]}: " + "; ".join(cells))
+    order = ("holds", "seed-dependent", "no difference")
+    keys = sorted(verdicts, key=lambda v: (order.index(v) if v in order else 3, v))
+    verdict = "; ".join(f"{v}: {', '.join(verdicts[v])}" for v in keys)
+    return " — ".join(measured), verdict
+
+
+def ranked(claim: Ranked, agg: dict) -> tuple[str, str]:
+    srs = {m: e["sr"]["per_seed"] for m, e in agg["methods"].items() if "sr" in e}
+    n = len(agg["seeds"])
+    pick = max if claim.highest else min
+    hits = sum(srs[claim.method][s] == pick(v[s] for v in srs.values()) for s in range(n))
+    medians = ", ".join(f"{m} {np.median(v):.1f}" for m, v in srs.items())
+    word = "highest" if claim.highest else "lowest"
+    return (f"SR median % {medians}; {claim.method} {word} (or tied) on {hits} of {n} seeds",
+            "holds" if hits == n else ("seed-dependent" if hits else "does not hold"))
+
+
+def rates(claim: Rates, agg: dict) -> tuple[str, str]:
+    cells = []
+    for m, paper in claim.rates.items():
+        e = agg["methods"].get(m, {}).get("sr")
+        if e is not None:
+            cells.append(f"{m} {e['median']:.1f} [{e['min']:.1f}, {e['max']:.1f}] "
+                         f"(paper {paper:g})")
+    off = [m for m, paper in claim.rates.items() if m in agg["methods"]
+           and abs(agg["methods"][m]["sr"]["median"] - paper) > 10]
+    return ("SR median % [range over seeds]: " + ", ".join(cells),
+            "holds within 10 points" if not off else
+            f"off by more than 10 points: {', '.join(off)}")
+
+
+def timing(claim: Timing, summaries: Sequence[dict]) -> tuple[str, str]:
+    ratio = [s["methods"][claim.slow]["seconds"]["mean"] / s["methods"]["ours"]["seconds"]["mean"]
+             for s in summaries if s["methods"].get(claim.slow, {}).get("teams")]
+    stopped = [s["methods"][claim.slow]["limit_teams"] for s in summaries
+               if claim.slow in s["methods"]]
+    if not ratio:
+        return "—", "—"
+    return (f"{claim.slow}'s mean time per team {min(ratio):.0f}–{max(ratio):.0f}× ours' "
+            f"(per seed; this machine's seconds, measures.csv); {claim.slow} stopped at its "
+            f"node limit on {min(stopped)}–{max(stopped)} teams a seed",
+            "holds" if min(ratio) > 1 else "does not hold")
+
+
+def recovery(claim: Recovery, summaries: Sequence[dict]) -> tuple[str, str]:
+    """Per seed, the strategies learned per task, and the farthest planted strategy's
+    distance to its nearest learned one (relative to its norm), per task."""
+    cells, exact = [], 0
+    for s in summaries:
+        meta = s["meta"]
+        if "recovery" in meta:  # numerical: planted strategies
+            rec = meta["recovery"]
+            found = [r["learned"] for r in rec]
+            far = [max(r["relative_distance"]) for r in rec]
+            exact += all(r["learned"] == r["planted"] for r in rec)
+        elif "paper_table_to_learned" in meta:  # starcraft: the paper's table
+            found = [meta["learned_strategies"]]
+            far = [max(meta["paper_table_to_learned"])]
+            exact += found == [3]
+        elif "recovery_per_dataset" in meta:
+            found, far = meta["recovery_per_dataset"]
+            exact += 0
+        else:
+            continue
+        cells.append(f"({', '.join(map(str, found))}) at ≤ "
+                     f"({', '.join(f'{d:.2f}' for d in far)})")
+    if not cells:
+        return "—", "—"
+    return ("strategies learned per task, seed by seed, and the farthest reference "
+            "strategy's distance to the nearest learned one, relative to its norm: "
+            + "; ".join(cells),
+            f"the count is right on {exact} of {len(cells)} seeds"
+            if exact < len(cells) else "holds")
+
+
+def rows(name: str, agg: dict, summaries: Sequence[dict]) -> list[tuple[str, str, str, str]]:
+    """The claims table's rows for one experiment: (experiment, the paper, measured, verdict)."""
+    out = []
+    for claim in CLAIMS.get(name, ()):
+        if isinstance(claim, Directional):
+            got = directional(claim, agg)
+        elif isinstance(claim, Ranked):
+            got = ranked(claim, agg)
+        elif isinstance(claim, Rates):
+            got = rates(claim, agg)
+        elif isinstance(claim, Timing):
+            got = timing(claim, summaries)
+        else:
+            got = recovery(claim, summaries)
+        out.append((name, claim.paper, *got))
+    return out
+
+
+HEAD = ["| experiment | the paper | measured here | verdict |", "|---|---|---|---|"]
+
+
+def markdown(table: list[tuple[str, str, str, str]]) -> str:
+    return "\n".join(HEAD + [f"| {' | '.join(r)} |" for r in table]) + "\n"
+
+
+def write(out: Path, name: str, agg: dict, summaries: Sequence[dict], meta: dict) -> list:
+    """claims.md and claims.json into `out` (`meta`: the command and the commit)."""
+    table = rows(name, agg, summaries)
+    (out / "claims.json").write_text(json.dumps({**meta, "rows": table}, indent=2) + "\n")
+    note = ", ".join(f"{k}: {v}" for k, v in meta.items())
+    (out / "claims.md").write_text(f"<!-- {note} -->\n" + markdown(table))
+    return table
