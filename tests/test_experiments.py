@@ -263,3 +263,29 @@ def test_a_mix_of_teams_out_of_reach_is_completed_with_the_other_kind_and_counte
     teams, under = target_teams(never_short, Y, 3, REGIMES["paper"], 50)
     assert len(teams) == 3 and under == 0  # completed with teams that meet it, and counted
     assert len(drawn) == 200 * 3  # MAX_DRAWS × n draws were tried first
+
+
+def test_robotarium_learns_its_strategies_and_scores_against_the_table(results):
+    """Issue 38, item 3: ours and NC learn from the seed's demonstrations; the paper's table
+    is the reference only.  The learned strategies are the learner's on the same
+    demonstrations, and the capability check's agreement with the simulation is counted
+    from the rows."""
+    from coalition_fleet.allocation.documents import parse_demonstrations
+    from coalition_fleet.learning.learn import StrategyLearner
+    from coalition_fleet.paper.experiments import robotarium
+
+    d, summary = results["robotarium"]
+    meta = summary["meta"]
+    rng = np.random.default_rng([0, 4])  # the run's stream: the demonstrations come first
+    traits, tasks, demos = parse_demonstrations(robotarium.demonstrations(24, rng))
+    learned = StrategyLearner().fit(demos, traits, tasks).strategies_.requirements()
+    assert meta["learned"] == {t: np.round(y, 2).tolist() for t, y in zip(tasks, learned)}
+    rows = list(csv.DictReader(open(d / "rows.csv")))
+    check = meta["check_against_simulation"]["all"]
+    assert check["rows"] == len(rows)
+    assert check["agree"] == sum(r["met"] == r["success"] for r in rows)
+    assert check["done_not_met"] == sum(r["success"] == "True" and r["met"] == "False"
+                                        for r in rows)
+    # one allocation repeated over the trials: no p-value on its errors
+    assert meta["distinct_allocations"]["ours"] == 1 and not meta["errors_tested"]
+    assert "e_min" not in summary["tests"] and "sr" in summary["tests"]

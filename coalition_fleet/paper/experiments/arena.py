@@ -107,12 +107,21 @@ def _covered_by(robots: list[Robot], arrived: np.ndarray, area: float) -> bool:
     return bool((rate[on] * np.maximum(DEADLINE_S - arrived[on], 0.0)).sum() >= area)
 
 
-def task_succeeds(task: str, robots: list[Robot], arrived: np.ndarray) -> bool:
-    """Whether one task's coalition, arriving at its site at `arrived`, does the task in
-    time (module docstring)."""
+DONE, LATE, SHORT = "done", "late", "short"  # a task's outcome (`task_outcome`)
+
+
+def task_outcome(task: str, robots: list[Robot], arrived: np.ndarray) -> str:
+    """One task's coalition, arriving at its site at `arrived`: DONE in time, LATE (it has
+    what the work needs, but travel and work do not fit before the deadline) or SHORT (it
+    lacks what the work needs even on arrival at once: payload of one kind, coverage, or
+    miniature robots for the passage).  Why a capability check and the simulation disagree
+    is one of these (docs/results.md, Robotarium)."""
     if task == "move_debris":
         drop = float(np.hypot(DROP[0] - SITES[task][0], DROP[1] - SITES[task][1]))
+        enough = False
         for aerial in (False, True):  # pushers and lifters cannot share the load
+            kind = [r for r in robots if r.aerial == aerial]
+            enough |= sum(r.payload for r in kind) >= DEBRIS_LB
             crew = sorted((i for i, r in enumerate(robots)
                            if r.aerial == aerial and np.isfinite(arrived[i])),
                           key=lambda i: arrived[i])
@@ -122,16 +131,30 @@ def task_succeeds(task: str, robots: list[Robot], arrived: np.ndarray) -> bool:
                 if load >= DEBRIS_LB:
                     slowest = min(robots[c].speed for c in crew[:n + 1])
                     if arrived[i] + drop / slowest <= DEADLINE_S:
-                        return True
+                        return DONE
                     break
-        return False
-    return _covered_by(robots, arrived, AREA_M2[task])
+        return LATE if enough else SHORT
+    if _covered_by(robots, arrived, AREA_M2[task]):
+        return DONE
+    capacity = sum(r.coverage for r in robots) / SWEEP_S * DEADLINE_S
+    return LATE if robots and capacity >= AREA_M2[task] else SHORT
+
+
+def task_succeeds(task: str, robots: list[Robot], arrived: np.ndarray) -> bool:
+    """Whether one task's coalition does the task in time (module docstring)."""
+    return task_outcome(task, robots, arrived) == DONE
 
 
 def trial(X: np.ndarray, species: list[str], traits: dict[str, dict[str, float]],
           tasks: list[str], seed: int) -> list[bool]:
     """Each task's success for the assignment X (tasks × species) in the trial `seed`: the
     same seed draws the same robots whatever X, so methods meet the same trials."""
+    return [o == DONE for o in outcomes(X, species, traits, tasks, seed)]
+
+
+def outcomes(X: np.ndarray, species: list[str], traits: dict[str, dict[str, float]],
+             tasks: list[str], seed: int) -> list[str]:
+    """Each task's outcome (`task_outcome`) for X in the trial `seed` (`trial`)."""
     coalitions, goals = [], []
     for m, task in enumerate(tasks):
         rng = np.random.default_rng([seed, m])  # per task: X elsewhere does not shift it
@@ -145,6 +168,6 @@ def trial(X: np.ndarray, species: list[str], traits: dict[str, dict[str, float]]
                     DEADLINE_S)
     out, at = [], 0
     for task, robots in zip(tasks, coalitions):
-        out.append(task_succeeds(task, robots, arrived[at:at + len(robots)]))
+        out.append(task_outcome(task, robots, arrived[at:at + len(robots)]))
         at += len(robots)
     return out

@@ -67,6 +67,21 @@ class Recovery:
     paper: str
 
 
+@dataclass(frozen=True)
+class Replication:
+    """How many distinct allocations ours sent over the seeds: a deterministic allocator
+    meets every trial of a seed with one, so its seeds replicate allocations, not trials."""
+
+    paper: str
+
+
+@dataclass(frozen=True)
+class CheckAgreement:
+    """How often the capability check (the paper's table) and the simulation agree."""
+
+    paper: str
+
+
 CLAIMS: dict[str, tuple] = {
     "numerical": (
         Directional("ours has lower E_min and E_exact than NH, NC, NA and BC, p < 1e-5",
@@ -97,6 +112,10 @@ CLAIMS: dict[str, tuple] = {
               {"ours": 100.0, "NC": 35.7, "RA": 19.7, "NH": 0.0}),
         Directional("ours succeeds more often than NH, NC and RA", ("sr",),
                     ("NH", "NC", "RA"), HIGHER),
+        Replication("(the seeds as replicates: ours' allocations)"),
+        CheckAgreement("(success as the table's capability check: a coalition that meets a "
+                       "strategy succeeds)"),
+        Recovery("learning finds the paper's strategies (2 per task)"),
     ),
 }
 
@@ -204,6 +223,47 @@ def recovery(claim: Recovery, summaries: Sequence[dict]) -> tuple[str, str]:
             if exact < len(cells) else "holds")
 
 
+def replication(claim: Replication, summaries: Sequence[dict]) -> tuple[str, str]:
+    per_seed = [s["meta"].get("distinct_allocations", {}).get("ours") for s in summaries]
+    seen = {tuple(a) for s in summaries for a in s["meta"].get("allocations", {}).get("ours", [])}
+    if None in per_seed:
+        return "—", "—"
+    one = all(n == 1 for n in per_seed) and len(seen) == 1
+    return (f"ours' distinct allocations per seed: {', '.join(map(str, per_seed))}; over "
+            f"the {len(summaries)} seeds: {len(seen) if seen else 'more than 3 a seed'}",
+            "one allocation on every seed: its SR comparisons are of that allocation under "
+            "execution noise, not replicated over seeds" if one else
+            f"{len(seen)} allocations over the seeds")
+
+
+def check_agreement(claim: CheckAgreement, summaries: Sequence[dict]) -> tuple[str, str]:
+    tot = {"rows": 0, "agree": 0, "met_not_done": 0, "late": 0, "short": 0, "done_not_met": 0}
+    per_task: dict[str, list[int]] = {}
+    for s in summaries:
+        c = s["meta"].get("check_against_simulation")
+        if c is None:
+            return "—", "—"
+        for k in tot:
+            tot[k] += c["all"][k]
+        for t, v in c.items():
+            if t != "all":
+                d = per_task.setdefault(t, [0, 0])
+                d[0] += v["met_not_done"]
+                d[1] += v["done_not_met"]
+    tasks = "; ".join(f"{t} {a} / {b}" for t, (a, b) in per_task.items())
+    return (f"the check agrees with the simulation on {tot['agree']} of {tot['rows']} (trial, "
+            f"task, method) rows; met but not done {tot['met_not_done']} (late "
+            f"{tot['late']}, short {tot['short']}), done but not met {tot['done_not_met']}; "
+            f"per task (met not done / done not met): {tasks}",
+            "holds" if tot["agree"] == tot["rows"] else "; ".join(
+                ([f"stricter than the simulation on {tot['done_not_met']} rows (a strategy "
+                  "names counts of one kind the work does not need)"]
+                 if tot["done_not_met"] else [])
+                + ([f"looser on {tot['met_not_done']} ({tot['late']} late: the robots "
+                    f"arrive too late to finish; {tot['short']} short)"]
+                   if tot["met_not_done"] else [])))
+
+
 def rows(name: str, agg: dict, summaries: Sequence[dict]) -> list[tuple[str, str, str, str]]:
     """The claims table's rows for one experiment: (experiment, the paper, measured, verdict)."""
     out = []
@@ -216,6 +276,10 @@ def rows(name: str, agg: dict, summaries: Sequence[dict]) -> list[tuple[str, str
             got = rates(claim, agg)
         elif isinstance(claim, Timing):
             got = timing(claim, summaries)
+        elif isinstance(claim, Replication):
+            got = replication(claim, summaries)
+        elif isinstance(claim, CheckAgreement):
+            got = check_agreement(claim, summaries)
         else:
             got = recovery(claim, summaries)
         out.append((name, claim.paper, *got))

@@ -88,7 +88,8 @@ LIMITS = ("node_limit", "time_limit")  # a search that stopped before its proof
 
 def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
     """Per method: median and IQR of each metric (in %), SR, time and memory per team; per
-    metric: Kruskal–Wallis and Dunn (BH) p-values between methods.
+    metric: Kruskal–Wallis and Dunn (BH) p-values between methods (none where
+    `meta["errors_tested"]` is False: the rows repeat one allocation per method).
 
     No headline number is built from unfinished searches (issue 17, item 5): a method's
     rows on teams where its search stopped at a limit are left out of its medians and of
@@ -125,7 +126,9 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
         entry["limit_teams"] = entry["stopped"]["teams"]
         out["methods"][m] = entry
     present = [m for m in methods if out["methods"].get(m, {}).get("teams")]
-    if len(present) >= 2:
+    # where every row of a method is one allocation repeated (the Robotarium's trials), a
+    # test on its errors would compare copies: the experiment says so (meta) and none is made
+    if len(present) >= 2 and meta.get("errors_tested", True):
         for k in METRICS + INFERRED:
             c = compare(k, {m: np.array([getattr(r, k) for r in rows if r.method == m])
                             for m in present})
@@ -223,7 +226,10 @@ def markdown(summary: dict, title: str) -> str:
 
 def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]:
     """The p-values of ours against each method, for `metrics`."""
-    if not summary["tests"] or "ours" not in meths:
+    if not summary["meta"].get("errors_tested", True):
+        return ["", "No test on these errors: each method's rows repeat its allocations "
+                "(summary.json, `distinct_allocations`), so a p-value would compare copies."]
+    if not all(k in summary["tests"] for k in metrics) or "ours" not in meths:
         return []
     lines = ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
              f"adjustment: p-values of ours against each method, and where p < {ALPHA} "
