@@ -751,10 +751,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--resume", action="store_true",
                    help="with --seeds: keep the seeds this command already finished in DIR "
                         "(the same seed gives the same rows), run the rest")
-    e.add_argument("--regime", choices=("paper", "audit"), default=None,
+    e.add_argument("--regime", choices=("paper", "audit", "double", "large"), default=None,
                    help="numerical and grid: how the world is drawn (default paper: strategies "
                         "apart, a third of the teams under-resourced; audit: as before "
-                        "2026-12-18)")
+                        "2026-12-18); starcraft: the target teams' units per species (default "
+                        "paper: 10-50; double: 20-100; large: 40-100)")
     e.add_argument("--scheduler", default="local", metavar="ADDRESS",
                    help="where the (method, team) runs go: local (a process per CPU, the "
                         "default), serial, or a Dask scheduler, e.g. tcp://10.0.0.5:8786")

@@ -64,7 +64,7 @@ def test_robotarium_success_is_simulated_and_ours_succeeds_most(results):
 
 def test_starcraft_demonstrations_are_coalitions_that_win_in_the_simulator(results):
     """Issue 17, item 6: the demonstrations are searched for in the simulator, not derived
-    from the paper's table.  Each found coalition wins a majority of its expert's battles,
+    from the paper's table.  Each found coalition wins every one of its expert's battles,
     one unit fewer does not, and learning is then measured against the paper's table."""
     from coalition_fleet.paper.experiments import skirmish, starcraft
     from coalition_fleet.paper.scenarios import load
@@ -90,7 +90,15 @@ def test_starcraft_demonstrations_are_coalitions_that_win_in_the_simulator(resul
         both = np.array([starcraft.counts(e.coalition(size), names)
                          for size in (n, n - 1) for _ in e.seeds])
         won = skirmish.fight(species, both, enemy, list(e.seeds) * 2).won.reshape(2, -1)
-        assert won[0].sum() > len(e.seeds) / 2 >= won[1].sum(), f
+        assert won[0].sum() >= starcraft.DEMO_WINS > won[1].sum(), f
+        # issue 38: reliable on battles no expert saw, not just on its own
+        assert f["fresh_wins"] >= starcraft.RELIABLE * starcraft.FRESH_BATTLES - 3, f
+    assert meta["demonstrations_reliable"] == sum(
+        f["fresh_wins"] >= starcraft.RELIABLE * starcraft.FRESH_BATTLES for f in found)
+    # every team counts: a stopped search's rows are in the figures, and counted apart
+    assert meta["stopped_counted"]
+    for m, e in summary["methods"].items():
+        assert e["teams"] == meta["target_teams"], m
     assert meta["learned_strategies"] >= 1
     assert len(meta["paper_table_to_learned"]) == 3  # the distances are reported
     assert all(d >= 0 for d in meta["paper_table_to_learned"])

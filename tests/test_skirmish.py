@@ -134,3 +134,35 @@ def test_a_battle_is_the_same_alone_or_in_a_batch():
         alone = K.fight(SPECIES, mixed[b:b + 1], ENEMY, [5 + b])
         assert alone.won[0] == together.won[b] and alone.seconds[0] == together.seconds[b]
         assert alone.ours_left[0] == together.ours_left[b]
+
+
+def test_bonus_damage_against_armoured_units_follows_the_game():
+    """Issue 38: the game's +5 (Stalker) and +10 (Marauder) per hit against armoured units,
+    before armour and against shields too; the Roach has no shields (the paper's 16 is a
+    typo) and the Marauder fires one 10-damage hit; `game=False` is the paper's table."""
+    sc = load("starcraft")
+    game = {s.name: s for s in K.species_of(sc)}
+    table = {s.name: s for s in K.species_of(sc, game=False)}
+    assert (game["stalker"].bonus, game["marauder"].bonus) == (5.0, 10.0)
+    assert {n for n, s in game.items() if s.armoured} == {"stalker", "marauder", "roach"}
+    assert game["roach"].shield == 0 and table["roach"].shield == 16
+    assert (game["marauder"].damage, game["marauder"].hits) == (10.0, 1)
+    assert (table["marauder"].damage, table["marauder"].hits) == (5.0, 2)
+    assert not any(s.armoured or s.bonus for s in table.values())
+    names = list(game)
+    species = list(game.values())
+
+    def one_volley(attacker: str, target: str) -> tuple[float, float]:
+        b = K.Battles(species, np.eye(len(names), dtype=int)[[names.index(attacker)]],
+                             np.eye(len(names), dtype=int)[[names.index(target)]], [0])
+        a, e = b.ours, b.enemy
+        a.target[:] = 0
+        K._strike(a, e, np.ones_like(a.alive), 1.0)
+        return float(e.shield[0, 0]), float(e.health[0, 0])
+
+    # a Stalker on a Marauder: 13 + 5 − 1 armour to health; on a Zealot: 13 to shields
+    assert one_volley("stalker", "marauder") == (0.0, 125 - 17)
+    assert one_volley("stalker", "zealot") == (50 - 13, 100)
+    # a Marauder on a Stalker: 20 to shields; on a Marine: 10
+    assert one_volley("marauder", "stalker") == (80 - 20, 80)
+    assert one_volley("marauder", "marine") == (0.0, 45 - 10)

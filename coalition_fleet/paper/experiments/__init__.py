@@ -12,21 +12,24 @@ from pathlib import Path
 EXPERIMENTS = ("numerical", "grid", "starcraft", "robotarium")
 
 
-REGIME_OF = ("numerical", "grid")  # the experiments whose world is drawn (numerical.Regime)
+# the experiments whose world can be drawn otherwise, and their regimes' names: the
+# numerical world (numerical.REGIMES) and StarCraft's team sizes (starcraft.SIZES)
+REGIMES_OF = {"numerical": ("paper", "audit"), "grid": ("paper", "audit"),
+              "starcraft": ("paper", "double", "large")}
+REGIME_OF = tuple(REGIMES_OF)
+REGIMES = tuple(dict.fromkeys(r for rs in REGIMES_OF.values() for r in rs))
 
 
 def run(name: str, out: Path, seed: int = 0, quick: bool = False,
         regime: str | None = None) -> dict:
-    """Run one experiment and return its summary (`regime`: numerical.REGIMES' names)."""
+    """Run one experiment and return its summary (`regime`: one of REGIMES_OF[name])."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)}")
     kw = {}
     if regime is not None:
-        from coalition_fleet.paper.experiments.numerical import REGIMES
-
-        if name not in REGIME_OF or regime not in REGIMES:
-            raise ValueError(f"regime {regime!r}: one of {', '.join(REGIMES)}, for "
-                             f"{' and '.join(REGIME_OF)} only")
+        if regime not in REGIMES_OF.get(name, ()):
+            raise ValueError(f"regime {regime!r}: " + "; ".join(
+                f"{', '.join(rs)} for {n}" for n, rs in REGIMES_OF.items()))
         kw["regime"] = regime
     return import_module(f".{name}", __name__).run(Path(out), seed=seed, quick=quick, **kw)
 

@@ -82,6 +82,21 @@ class CheckAgreement:
     paper: str
 
 
+@dataclass(frozen=True)
+class Reliable:
+    """The demonstrations are expert plays that win: their win rate on fresh battles."""
+
+    paper: str
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """How many teams' searches stopped at the node limit (counted with their best
+    allocation where the experiment says so, else left out)."""
+
+    paper: str
+
+
 CLAIMS: dict[str, tuple] = {
     "numerical": (
         Directional("ours has lower E_min and E_exact than NH, NC, NA and BC, p < 1e-5",
@@ -105,6 +120,8 @@ CLAIMS: dict[str, tuple] = {
                     ("NH", "NC", "NA", "RA"), HIGHER),
         Directional("ours' errors lower than NH's and NC's, p < 0.01", ("e_min", "e_exact"),
                     ("NH", "NC"), LOWER, 0.01),
+        Reliable("the demonstrations are expert plays that win"),
+        Stopped("(every team counts)"),
         Recovery("learning finds the paper's inferred strategies (3)"),
     ),
     "robotarium": (
@@ -264,6 +281,34 @@ def check_agreement(claim: CheckAgreement, summaries: Sequence[dict]) -> tuple[s
                    if tot["met_not_done"] else [])))
 
 
+def reliable(claim: Reliable, summaries: Sequence[dict]) -> tuple[str, str]:
+    rates, ok, n = [], 0, 0
+    for s in summaries:
+        search = s["meta"].get("demonstration_search", {})
+        fresh = search.get("fresh_battles")
+        if not fresh:
+            return "—", "—"
+        wins = [e["fresh_wins"] for e in search["experts"]]
+        rates += [w / fresh for w in wins]
+        ok += s["meta"]["demonstrations_reliable"]
+        n += len(wins)
+    return (f"each demonstration wins {100 * min(rates):.0f}–{100 * max(rates):.0f} % "
+            f"(median {100 * float(np.median(rates)):.0f} %) of its fresh battles; "
+            f"{ok} of {n} reach 90 %", "holds" if ok == n else f"holds for {ok} of {n}")
+
+
+def stopped(claim: Stopped, agg: dict, summaries: Sequence[dict]) -> tuple[str, str]:
+    counted = all(s["meta"].get("stopped_counted") for s in summaries)
+    cells = []
+    for m, e in agg["methods"].items():
+        won = [s["methods"][m]["stopped"].get("won", 0) for s in summaries]
+        judged = [s["methods"][m]["stopped"].get("judged", 0) for s in summaries]
+        cells.append(f"{m} {', '.join(map(str, e['limit_teams']))}"
+                     + (f" (won {sum(won)} of {sum(judged)})" if sum(judged) else ""))
+    return ("teams whose search stopped at the node limit, per seed: " + "; ".join(cells),
+            "counted, with the best allocation found" if counted else "left out")
+
+
 def rows(name: str, agg: dict, summaries: Sequence[dict]) -> list[tuple[str, str, str, str]]:
     """The claims table's rows for one experiment: (experiment, the paper, measured, verdict)."""
     out = []
@@ -280,6 +325,10 @@ def rows(name: str, agg: dict, summaries: Sequence[dict]) -> list[tuple[str, str
             got = replication(claim, summaries)
         elif isinstance(claim, CheckAgreement):
             got = check_agreement(claim, summaries)
+        elif isinstance(claim, Reliable):
+            got = reliable(claim, summaries)
+        elif isinstance(claim, Stopped):
+            got = stopped(claim, agg, summaries)
         else:
             got = recovery(claim, summaries)
         out.append((name, claim.paper, *got))

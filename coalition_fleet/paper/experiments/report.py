@@ -96,7 +96,11 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
     the tests, and summarised apart ("stopped": how many, and their errors)."""
     out: dict = {"meta": meta, "methods": {}, "tests": {}}
     every = rows
-    rows = [r for r in every if r.status not in LIMITS]
+    # `meta["stopped_counted"]`: a stopped search plays its best allocation and counts
+    # (StarCraft's battles, issue 38: leaving the largest teams out moved the verdict);
+    # it is still counted apart ("stopped")
+    rows = list(every) if meta.get("stopped_counted") else \
+        [r for r in every if r.status not in LIMITS]
     for m in methods:
         stopped = [r for r in every if r.method == m and r.status in LIMITS]
         rs = [r for r in rows if r.method == m]
@@ -155,6 +159,9 @@ def _stopped(rs: Sequence[Row]) -> dict:
     for k in ("e_min", "e_exact"):
         xs = 100.0 * np.array([getattr(r, k) for r in rs])
         entry[k] = {"median": _q(xs, 50), "q25": _q(xs, 25), "q75": _q(xs, 75)}
+    wins = [r.success for r in rs if r.success is not None]
+    if wins:  # an experiment with an outcome: what their best allocations won
+        entry["won"], entry["judged"] = int(sum(wins)), len(wins)
     return entry
 
 
@@ -178,7 +185,8 @@ def markdown(summary: dict, title: str) -> str:
     has_sr = any("sr" in e for e in summary["methods"].values())
     if has_sr:
         head.append("SR (%)")
-    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "stopped (left out)",
+    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams",
+             "stopped (counted)" if meta.get("stopped_counted") else "stopped (left out)",
              "BC violations"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -197,15 +205,20 @@ def markdown(summary: dict, title: str) -> str:
     lines += _success_tests(summary)
     stopped = {m: e["stopped"] for m, e in summary["methods"].items() if e["stopped"]["teams"]}
     if stopped:
+        counted = meta.get("stopped_counted")
         lines += ["", "## Runs stopped at their limit", "",
-                  "Left out of every figure above and below (no headline number comes from an "
-                  "unfinished search): how many teams, and their errors against the planted "
-                  "strategies, median [IQR] (%).", "",
-                  "| method | teams | E_min (%) | E_exact (%) |", "|---|---|---|---|"]
+                  ("Counted in every figure above and below, each with the best allocation "
+                   "its search had found" if counted else
+                   "Left out of every figure above and below (no headline number comes from "
+                   "an unfinished search)")
+                  + ": how many teams, and their errors against the reference strategies, "
+                  "median [IQR] (%), and the battles their allocations won.", "",
+                  "| method | teams | E_min (%) | E_exact (%) | won |", "|---|---|---|---|---|"]
         for m, e in stopped.items():
             lines.append(f"| {m} | {e['teams']} | " + " | ".join(
                 f"{_fmt(e[k]['median'])} [{_fmt(e[k]['q25'])}, {_fmt(e[k]['q75'])}]"
-                for k in ("e_min", "e_exact")) + " |")
+                for k in ("e_min", "e_exact"))
+                + (f" | {e['won']} of {e['judged']} |" if "judged" in e else " | — |"))
     lines += ["", "## Against the inferred strategies", "",
               "The same errors scored against the strategies learned from the "
               "demonstrations, as the paper's formulas score them. Ours optimises against "

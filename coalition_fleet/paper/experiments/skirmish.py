@@ -12,9 +12,13 @@ start, when their weapons are ready) makes one battle differ from the next.
   the game); what spills over reaches health less the target's armour per hit, at least
   `MIN_DAMAGE` per hit (the game's minimum).
 - a weapon: *Att. (G)* damage per hit, and hits per attack = DPS (G) · cooldown / Att. (G),
-  rounded (2 for the Zealot's and the Marauder's rows, 1 for the others); one attack per
-  *cooldown*.  The table has no bonus damage (e.g. against armoured units), so there is
-  none here.
+  rounded (2 for the Zealot, 1 for the others); one attack per *cooldown*.
+- the game's data where the table has none or departs from it (`species_of`, the
+  scenario's "game" block, public unit data): *bonus damage against armoured units*
+  (Stalker +5, Marauder +10 per hit; Stalker, Marauder and Roach are armoured), added per
+  hit before armour and against shields too, as the game does; the Roach without shields
+  (the table's 16 is a typo) and the Marauder's one 10-damage hit (the table's Att. (G) 5;
+  its DPS 9.3 is the game's).  `species_of(..., game=False)` gives the table alone.
 - *range* (0: melee), to which `CONTACT` is added: units are points, and `CONTACT` stands
   for the two units' radii.  Units do not collide, so a crowd of melee units is not kept
   off a target by its own bodies (a real limit in the game, not modelled).
@@ -87,19 +91,31 @@ class Species:
     cooldown_s: float
     range: float
     speed: float
+    armoured: bool = False  # the game's Armored attribute
+    bonus: float = 0.0  # extra damage per hit against an armoured target
 
     @classmethod
-    def from_table(cls, name: str, row: Sequence[float]) -> Species:
-        t = dict(zip(RAW, map(float, row)))
+    def from_table(cls, name: str, row: Sequence[float], armoured: bool = False,
+                   bonus: float = 0.0, **departures: float) -> Species:
+        """A row of the paper's table, with `departures` (table column -> the game's value)."""
+        t = {**dict(zip(RAW, map(float, row))), **departures}
         hits = int(round(t["dps_ground"] * t["cooldown_s"] / t["attack_ground"])) \
             if t["attack_ground"] > 0 else 0
         return cls(name, t["armor"], t["health"], t["shield"], t["attack_ground"], hits,
-                   t["cooldown_s"], t["range"], t["speed"])
+                   t["cooldown_s"], t["range"], t["speed"], armoured, float(bonus))
 
 
-def species_of(scenario: dict) -> list[Species]:
-    """The scenario's species (`load("starcraft")`), in its order."""
-    return [Species.from_table(n, row) for n, row in scenario["species"].items()]
+def species_of(scenario: dict, game: bool = True) -> list[Species]:
+    """The scenario's species (`load("starcraft")`), in its order: the paper's table with the
+    game's data of its "game" block (bonus damage, armoured, the departures), or with
+    `game=False` the table alone."""
+    g = scenario.get("game", {}) if game else {}
+    out = []
+    for n, row in scenario["species"].items():
+        fix = {k: float(v) for k, v in g.get("departures", {}).get(n, {}).items() if k != "why"}
+        out.append(Species.from_table(n, row, n in g.get("armoured", ()),
+                                      g.get("bonus_vs_armoured", {}).get(n, 0.0), **fix))
+    return out
 
 
 @dataclass
@@ -118,6 +134,8 @@ class Side:
     cooldown: np.ndarray
     reach: np.ndarray
     speed: np.ndarray
+    armoured: np.ndarray  # 1.0 for an armoured unit
+    bonus: np.ndarray  # extra damage per hit against an armoured target
     ready_in: np.ndarray  # s until the weapon can fire again
     last_hit: np.ndarray  # when the unit last took damage (s)
     alive: np.ndarray
@@ -147,6 +165,7 @@ class Side:
         cooldown = col("cooldown_s")
         return cls(pos, col("health"), col("shield"), col("shield"), col("armour"),
                    col("damage"), col("hits"), cooldown, col("range") + CONTACT, col("speed"),
+                   col("armoured").astype(float), col("bonus"),
                    ready * cooldown, np.full((B, n), -np.inf), alive, np.full((B, n), -1))
 
     def count(self) -> np.ndarray:
@@ -208,8 +227,9 @@ def _strike(me: Side, them: Side, fire: np.ndarray, t: float) -> None:
     b, i = np.nonzero(fire)
     j = me.target[b, i]
     flat = b * them.alive.shape[1] + j
-    raw = me.damage[b, i] * me.hits[b, i]
-    to_health = np.maximum(me.damage[b, i] - them.armour[b, j], MIN_DAMAGE) * me.hits[b, i]
+    per_hit = me.damage[b, i] + me.bonus[b, i] * them.armoured[b, j]  # bonus before armour
+    raw = per_hit * me.hits[b, i]
+    to_health = np.maximum(per_hit - them.armour[b, j], MIN_DAMAGE) * me.hits[b, i]
     size = them.alive.size
     R = np.bincount(flat, raw, minlength=size).reshape(them.alive.shape)
     H = np.bincount(flat, to_health, minlength=size).reshape(them.alive.shape)

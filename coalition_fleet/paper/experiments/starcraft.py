@@ -7,19 +7,25 @@
   table.
 - **Demonstrations are searched for, not derived from the paper's table.**  For each
   species mix the paper demonstrated (Stalkers with Zealots; Marines; Zealots with
-  Marauders), three experts each find the smallest coalition of that mix that wins a
-  majority of their own `DEMO_BATTLES` seeded battles against the enemy (10 Stalkers and 15
-  Zealots).  An expert of a two-species mix first draws the share of the first species
-  (uniform in `SHARE`); the count is found by bisection (`smallest_winning`).  The expert's
+  Marauders), three experts each find the smallest coalition of that mix that wins
+  `DEMO_WINS` of their own `DEMO_BATTLES` seeded battles against the enemy (10 Stalkers and
+  15 Zealots): the paper's demonstrations are expert plays that win, and the smallest
+  coalition winning a majority won only 8–24 of 25 fresh battles (issue 38).  Each one's
+  wins on `FRESH_BATTLES` battles no expert saw are reported.  An expert of a two-species
+  mix first draws the share of the first species (uniform in `SHARE`); the count is found
+  by doubling, then bisection (`smallest_winning`).  The expert's
   team holds the coalition plus a few spare units.  Learning is then judged on how close
   it comes to the paper's inferred-strategies table, which it never sees.
-- **Ten target teams** each hold three to five of the five species (10–50 units each), so
-  Roach, never demonstrated, appears in some.  Each team's coalitions fight four battles,
+- **Ten target teams** each hold three to five of the five species (10–50 units each in the
+  paper's sizes; `SIZES` has the team-size regimes), so Roach, never demonstrated, appears
+  in some.  Each team's coalitions fight four battles,
   each from its own seed: the enemy's placement and everything else that is drawn differs
   from battle to battle, and every method meets the same four battles of a team.
 - **Success** of a (team, battle) pair: the coalition a method sent to that battle wipes
   the enemy out within `skirmish.MAX_S` and keeps at least one unit, in the simulator.  A
-  method that sends nobody loses.
+  method that sends nobody loses.  Every team counts: a search stopped at its node limit
+  plays the best allocation it found (issue 38: leaving those out dropped the largest
+  teams), and the summary says how many stopped.
 - The pooled Lanchester model (`combat.py`) judges the same coalitions alongside, as a
   fast check: the summary gives how often it agrees with the simulator.
 
@@ -42,7 +48,11 @@ METHODS = ("ours", "NH", "NC", "NA", "RA")
 DEMO_SPECIES = ("zealot", "stalker", "marine", "marauder")
 MIXES = (("stalker", "zealot"), ("marine",), ("zealot", "marauder"))  # the paper's mixes
 EXPERTS = 3  # demonstrations per mix, as in the paper
-DEMO_BATTLES = 5  # an expert's battles; a coalition is a winner if it wins a majority
+DEMO_BATTLES = 20  # an expert's own battles
+DEMO_WINS = 20  # of them, a coalition must win this many to be the expert's: all (reliable)
+FRESH_BATTLES = 25  # battles no expert saw, on which each demonstration's win rate is reported
+RELIABLE = 0.9  # the win rate on fresh battles a demonstration is meant to reach
+PAPER_BATTLES = 5  # battles each of the paper's own nine coalitions fights
 SHARE = (0.25, 0.75)  # the first species' share of a two-species coalition
 MAX_UNITS = 256  # the largest coalition the search considers
 BATTLES = 4
@@ -85,24 +95,30 @@ def counts(coalition: dict[str, int], names: list[str]) -> np.ndarray:
 
 
 def smallest_winning(experts: list[Expert], species: list[skirmish.Species],
-                     enemy: np.ndarray) -> list[int]:
-    """Per expert, the size n at which its coalition wins a majority of its battles while
-    n − 1 does not, found by bisection on [0, MAX_UNITS] (the smallest such size if winning
-    is monotone in size).  All experts bisect in lockstep, so each round's battles run as
-    one batch."""
+                     enemy: np.ndarray, wins: int | None = None) -> list[int]:
+    """Per expert, the size n at which its coalition wins at least `wins` of its battles
+    (default: a majority) while n − 1 does not: doubling from 8 units until it wins (at
+    most MAX_UNITS), then bisection (the smallest such size if winning is monotone in
+    size).  All experts search in lockstep, so each round's battles run as one batch."""
     names = [s.name for s in species]
     k = len(experts[0].seeds)
+    need = k // 2 + 1 if wins is None else wins
 
     def winners(sizes: list[int]) -> np.ndarray:
         ours = np.array([counts(e.coalition(n), names) for e, n in zip(experts, sizes)
                          for _ in range(k)])
         seeds = [s for e in experts for s in e.seeds]
         won = skirmish.fight(species, ours, enemy, seeds).won.reshape(len(experts), k)
-        return won.sum(axis=1) > k / 2
+        return won.sum(axis=1) >= need
 
-    lo, hi = np.zeros(len(experts), int), np.full(len(experts), MAX_UNITS)
-    if not winners(hi.tolist()).all():
-        raise RuntimeError(f"a mix does not win with {MAX_UNITS} units")
+    lo, hi = np.zeros(len(experts), int), np.full(len(experts), 8)
+    won = winners(hi.tolist())
+    while not won.all():  # double the sizes that do not win yet
+        if (hi[~won] >= MAX_UNITS).any():
+            raise RuntimeError(f"a mix does not win with {MAX_UNITS} units")
+        lo = np.where(won, lo, hi)
+        hi = np.where(won, hi, np.minimum(2 * hi, MAX_UNITS))
+        won = winners(hi.tolist())
     while (hi - lo > 1).any():
         mid = (lo + hi) // 2
         won = winners(mid.tolist())
@@ -119,7 +135,13 @@ def distances(table: np.ndarray, learned: np.ndarray) -> list[float]:
             for y in table]
 
 
-def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
+SIZES = {"paper": (10, 50), "double": (20, 100), "large": (40, 100)}  # units per species
+
+
+def run(out: Path, seed: int = 0, quick: bool = False, regime: str = "paper") -> dict:
+    """One seed; `regime` names the target teams' units per species (`SIZES`)."""
+    if regime not in SIZES:
+        raise ValueError(f"regime {regime!r}: one of {', '.join(SIZES)}")
     rng = np.random.default_rng([seed, 3])
     sc = load("starcraft")
     names = list(sc["species"])
@@ -135,8 +157,13 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
     experts = [Expert(mix, float(rng.uniform(*SHARE)) if len(mix) > 1 else 1.0,
                       tuple(int(s) for s in rng.integers(2**62, size=DEMO_BATTLES)))
                for mix in MIXES for _ in range(EXPERTS)]
-    sizes = smallest_winning(experts, species, enemy)
+    sizes = smallest_winning(experts, species, enemy, DEMO_WINS)
     found = [e.coalition(n) for e, n in zip(experts, sizes)]
+    # each demonstration on battles no expert saw: how reliably it wins
+    fresh_seeds = [int(s) for s in rng.integers(2**62, size=FRESH_BATTLES)]
+    fresh = skirmish.fight(species, np.repeat([counts(c, names) for c in found],
+                                              FRESH_BATTLES, axis=0), enemy,
+                           fresh_seeds * len(found)).won.reshape(len(found), -1)
     idx = [names.index(s) for s in DEMO_SPECIES]
     Qd = model_traits(raw[idx])
     teams, Xs = [], []
@@ -146,10 +173,10 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
         Xs.append(x[None, :])
     demos = Demonstrations(DEMO_SPECIES, traits, ("battle",), teams, Xs, [])
     learned, k = learned_strategies(demos)
-    paper_seeds = [int(s) for s in rng.integers(2**62, size=DEMO_BATTLES)]
+    paper_seeds = [int(s) for s in rng.integers(2**62, size=PAPER_BATTLES)]
     paper = skirmish.fight(species, np.repeat([counts(c, names) for c in PAPER_COALITIONS],
-                                              DEMO_BATTLES, axis=0), enemy,
-                           paper_seeds * len(PAPER_COALITIONS)).won.reshape(-1, DEMO_BATTLES)
+                                              PAPER_BATTLES, axis=0), enemy,
+                           paper_seeds * len(PAPER_COALITIONS)).won.reshape(-1, PAPER_BATTLES)
     t_sim = time.perf_counter() - t_sim
 
     tasks = [f"battle_{b + 1}" for b in range(BATTLES)]
@@ -162,7 +189,8 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
         present = np.sort(rng.choice(len(names), size=int(rng.integers(3, 6)), replace=False))
         members.append(present)
         targets.append((model_traits(raw[present]),
-                        rng.integers(10, 51, size=len(present)).astype(np.int64)))
+                        rng.integers(SIZES[regime][0], SIZES[regime][1] + 1,
+                                     size=len(present)).astype(np.int64)))
     # battle b of team j: one seed, the same for every method (the enemy is placed alike)
     battle_seeds = rng.integers(2**62, size=(n_teams, BATTLES))
     verdicts = {}
@@ -194,9 +222,12 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
                        "unit-level simulator (skirmish.py); each (team, battle) its own seed",
             "demonstrations": len(found),
             "demonstration_search": {
-                "experts": [{**asdict(e), "seeds": len(e.seeds), "coalition": c}
-                            for e, c in zip(experts, found)],
-                "battles_per_expert": DEMO_BATTLES, "max_units": MAX_UNITS},
+                "experts": [{**asdict(e), "seeds": len(e.seeds), "coalition": c,
+                             "fresh_wins": int(w.sum())}
+                            for e, c, w in zip(experts, found, fresh)],
+                "battles_per_expert": DEMO_BATTLES, "wins_needed": DEMO_WINS,
+                "fresh_battles": FRESH_BATTLES, "max_units": MAX_UNITS},
+            "demonstrations_reliable": int(sum(w.mean() >= RELIABLE for w in fresh)),
             "learned_strategies": k["battle"],
             "learned": [[round(float(v), 2) for v in y] for y in learned[0]],
             "paper_table_to_learned": distances(table, learned[0]),
@@ -208,16 +239,19 @@ def run(out: Path, seed: int = 0, quick: bool = False) -> dict:
             "battle_seeds": battle_seeds.tolist(),
             "teams": [{names[s]: int(n) for s, n in zip(p, N)} for p, (_, N) in
                       zip(members, targets)],
+            "regime": regime, "units_per_species": list(SIZES[regime]),
+            "stopped_counted": True,
             "seed": seed, "quick": quick}
     summary = report.write(out, "starcraft", rows, METHODS, meta)
     summary["simulator_seconds"] = t_sim  # machine-dependent: summary.json only
     lines = ["", "## Demonstrations found in the simulator", "",
-             f"Each expert's coalition is the smallest of its mix (and share) that wins a "
-             f"majority of its {DEMO_BATTLES} battles.", "",
-             "| mix | first species' share | coalition |", "|---|---|---|"]
+             f"Each expert's coalition is the smallest of its mix (and share) that wins "
+             f"{DEMO_WINS} of its {DEMO_BATTLES} battles; its wins on {FRESH_BATTLES} fresh "
+             f"battles (no expert's) say how reliable it is ({RELIABLE:.0%} is the aim).", "",
+             "| mix | first species' share | coalition | fresh wins |", "|---|---|---|---|"]
     lines += [f"| {' + '.join(e.mix)} | {e.share:.2f} | "
-              + ", ".join(f"{n} {s}" for s, n in c.items()) + " |"
-              for e, c in zip(experts, found)]
+              + ", ".join(f"{n} {s}" for s, n in c.items()) + f" | {int(w.sum())} of "
+              f"{FRESH_BATTLES} |" for e, c, w in zip(experts, found, fresh)]
     lines += ["", f"Learned {k['battle']} strategies.  Each strategy of the paper's table, "
               "distance to the nearest learned one relative to its norm: "
               + ", ".join(f"{v:.3f}" for v in meta["paper_table_to_learned"]) + ".",
