@@ -225,6 +225,11 @@ def test_the_numerical_world_is_drawn_in_the_papers_regime_and_recovery_is_repor
         assert task["planted"] == 3 and 1 <= task["learned"] <= 6
         assert task["planted_separation"] >= meta["regime"]["separation"]
         assert len(task["relative_distance"]) == 3
+        # issue 38, item 4: the floor a perfect clustering reaches (the mean of the
+        # demonstrations aimed at each planted strategy), and the clusters against the aims
+        assert len(task["demonstrated_distance"]) == 3
+        assert all(d is None or d >= 0 for d in task["demonstrated_distance"])
+        assert -1 <= task["rand_index_to_aims"] <= 1
 
 
 def test_classifying_a_team_stops_at_its_first_allocation_with_the_full_searchs_verdict():

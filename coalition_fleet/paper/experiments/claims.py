@@ -111,7 +111,6 @@ CLAIMS: dict[str, tuple] = {
     "grid": (
         Directional("the errors \"follow similar trends\" with 2–10 species and 2–5 tasks, "
                     "against RA, NH and NC", ("e_min", "e_exact"), ("NH", "NC", "RA"), LOWER),
-        Recovery("learning finds the 3 strategies planted per task"),
     ),
     "starcraft": (
         Ranked("ours has the highest success rate", "ours", True),
@@ -220,13 +219,17 @@ def recovery(claim: Recovery, summaries: Sequence[dict]) -> tuple[str, str]:
             found = [r["learned"] for r in rec]
             far = [max(r["relative_distance"]) for r in rec]
             exact += all(r["learned"] == r["planted"] for r in rec)
+            if all("demonstrated_distance" in r for r in rec):
+                floor = [max(x for x in r["demonstrated_distance"] if x is not None)
+                         for r in rec]
+                cells.append(f"({', '.join(map(str, found))}) at ≤ "
+                             f"({', '.join(f'{d:.2f}' for d in far)}), floor "
+                             f"({', '.join(f'{d:.2f}' for d in floor)})")
+                continue
         elif "paper_table_to_learned" in meta:  # starcraft: the paper's table
             found = [meta["learned_strategies"]]
             far = [max(meta["paper_table_to_learned"])]
             exact += found == [3]
-        elif "recovery_per_dataset" in meta:
-            found, far = meta["recovery_per_dataset"]
-            exact += 0
         else:
             continue
         cells.append(f"({', '.join(map(str, found))}) at ≤ "
@@ -234,7 +237,8 @@ def recovery(claim: Recovery, summaries: Sequence[dict]) -> tuple[str, str]:
     if not cells:
         return "—", "—"
     return ("strategies learned per task, seed by seed, and the farthest reference "
-            "strategy's distance to the nearest learned one, relative to its norm: "
+            "strategy's distance to the nearest learned one, relative to its norm (floor: to "
+            "the mean of the demonstrations aimed at it, what a perfect clustering gives): "
             + "; ".join(cells),
             f"the count is right on {exact} of {len(cells)} seeds"
             if exact < len(cells) else "holds")

@@ -139,16 +139,38 @@ def target_teams(draw_team, Y, n: int, regime: Regime,
     return [team for _, team, _ in taken], sum(kind for _, _, kind in taken)
 
 
-def recovery(Y: list[np.ndarray], learned: list[np.ndarray]) -> list[dict]:
+def recovery(Y: list[np.ndarray], learned: list[np.ndarray],
+             demos: Demonstrations | None = None) -> list[dict]:
     """How well learning found the planted strategies, per task: how many it found, and each
-    planted strategy's distance to the nearest learned one (relative to its norm)."""
+    planted strategy's distance to the nearest learned one (relative to its norm).
+
+    With the demonstrations, also the floor no clustering can beat (issue 38, item 4): each
+    planted strategy's distance to the mean of the demonstrations whose expert aimed at it
+    (`demonstrated_distance`: the learned strategy a perfect clustering would give), and the
+    adjusted Rand index of the learned clusters against the experts' aims (1: the aims'
+    partition exactly).  A learned strategy far from its planted one with a floor as far is
+    the demonstrations' doing (experts over-provision: species bundle traits), not the
+    clustering's; a wrong count with a low index is clouds that overlap."""
+    from sklearn.metrics import adjusted_rand_score
+
     out = []
-    for Ym, Lm in zip(Y, learned):
+    demonstrated = demos.demonstrated() if demos is not None and demos.intended else None
+    for m, (Ym, Lm) in enumerate(zip(Y, learned)):
         d = [float(np.linalg.norm(Lm - y, axis=1).min() / max(np.linalg.norm(y), 1e-12))
              for y in Ym]
-        out.append({"planted": len(Ym), "learned": len(Lm),
-                    "relative_distance": [round(x, 4) for x in d],
-                    "planted_separation": round(separated(Ym), 4)})
+        entry = {"planted": len(Ym), "learned": len(Lm),
+                 "relative_distance": [round(x, 4) for x in d],
+                 "planted_separation": round(separated(Ym), 4)}
+        if demonstrated is not None:
+            aims = np.array([pick[m] for pick in demos.intended])
+            Z = demonstrated[m]
+            entry["demonstrated_distance"] = [
+                round(float(np.linalg.norm(Z[aims == r].mean(axis=0) - y)
+                            / max(np.linalg.norm(y), 1e-12)), 4) if (aims == r).any() else None
+                for r, y in enumerate(Ym)]
+            nearest = np.argmin(np.linalg.norm(Z[:, None, :] - Lm[None], axis=2), axis=1)
+            entry["rand_index_to_aims"] = round(float(adjusted_rand_score(aims, nearest)), 3)
+        out.append(entry)
     return out
 
 
@@ -179,7 +201,7 @@ def run_dataset(rng: np.random.Generator, out: Path | None, name: str, methods, 
             "demonstrations": n_demos, "target_teams": n_teams,
             "under_resourced_teams": int(under), "node_limit": node_limit,
             "learned_strategies": k, "regime": asdict(world),
-            "recovery": recovery(Y, strategies), **(meta or {})}
+            "recovery": recovery(Y, strategies, demos), **(meta or {})}
     summary = report.write(out, name, rows, methods, info) if out is not None else {}
     return rows, summary
 
