@@ -130,6 +130,7 @@ def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
     function of the seed and the code (the searches are bounded by nodes), so a rerun would
     write the same rows.  An unmarked or differently marked directory is run afresh.
     """
+    made = provenance(name, params, seeds)  # before the run: the code that ran it
     summaries = {}
     for s in seeds:
         where = out / f"seed-{s}"
@@ -146,7 +147,6 @@ def run_seeds(run_one: Callable[[Path, int], dict], name: str, out: Path,
         marker.write_text(json.dumps(mark, sort_keys=True) + "\n")
     agg = across(summaries)
     out.mkdir(parents=True, exist_ok=True)
-    made = provenance(name, params, seeds)
     (out / "seeds.json").write_text(json.dumps({"experiment": name, **made, **agg}, indent=2)
                                     + "\n")
     (out / "seeds.md").write_text(markdown(name, agg))
