@@ -106,3 +106,40 @@ def test_the_claims_table_is_recomputed_from_the_rows(tmp_path):
     run_many("numerical", tmp_path, seeds=2, quick=True, resume=True)
     assert (tmp_path / "claims.md").read_text() == before
     assert re.search(r"learned per task", before)
+
+
+RECORDS = sorted((__import__("pathlib").Path(__file__).parent.parent / "benchmarks" / "history"
+                  / "paper-runs").glob("*/claims.json"))
+
+
+@pytest.mark.parametrize("record", RECORDS, ids=[r.parent.name for r in RECORDS])
+def test_the_recorded_claims_are_the_rows_and_docs_show_them(record, tmp_path):
+    """A recorded five-seed run (benchmarks/history/paper-runs/<run>/: each seed's rows and
+    summary, gzipped, and the claims the command wrote): the claims recomputed from the
+    rows by this code are the recorded ones, and docs/results.md's claims table shows each
+    of them as recorded."""
+    import gzip
+    import shutil
+
+    from coalition_fleet.paper.experiments.report import resummarize
+
+    run = record.parent
+    saved = json.loads(record.read_text())
+    name = run.name.split("-")[0]
+    summaries = {}
+    for seed_dir in sorted(run.glob("seed-*")):
+        where = tmp_path / seed_dir.name
+        where.mkdir()
+        for f in seed_dir.iterdir():
+            if f.suffix == ".gz":
+                with gzip.open(f) as src, open(where / f.stem, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+            else:
+                shutil.copy(f, where / f.name)
+        summaries[int(seed_dir.name.split("-")[1])] = resummarize(where)
+    agg = seeds.across(summaries)
+    again = claims.rows(name, agg, [summaries[s] for s in sorted(summaries)])
+    assert [list(r) for r in again] == saved["rows"]
+    doc = (run.parent.parent.parent / "docs" / "results.md").read_text()
+    for row in saved["rows"]:
+        assert f"| {' | '.join(row)} |" in doc, row[1]
