@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,7 +109,7 @@ def test_the_claims_table_is_recomputed_from_the_rows(tmp_path):
     assert re.search(r"learned per task", before)
 
 
-RECORDS = sorted((__import__("pathlib").Path(__file__).parent.parent / "benchmarks" / "history"
+RECORDS = sorted((Path(__file__).parent.parent / "benchmarks" / "history"
                   / "paper-runs").glob("*/claims.json"))
 
 
@@ -140,6 +141,6 @@ def test_the_recorded_claims_are_the_rows_and_docs_show_them(record, tmp_path):
     agg = seeds.across(summaries)
     again = claims.rows(name, agg, [summaries[s] for s in sorted(summaries)])
     assert [list(r) for r in again] == saved["rows"]
-    doc = (run.parent.parent.parent / "docs" / "results.md").read_text()
+    doc = (Path(__file__).parent.parent / "docs" / "results.md").read_text()
     for row in saved["rows"]:
         assert f"| {' | '.join(row)} |" in doc, row[1]
