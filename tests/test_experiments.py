@@ -37,7 +37,11 @@ def test_quick_run_writes_rows_summary_and_plots(results, name):
     for r in rows:  # every metric is a finite percentage-able number
         assert all(np.isfinite(float(r[k])) for k in ("e_min", "e_exact", "ru"))
     md = (d / "summary.md").read_text()
-    assert "Kruskal–Wallis" in md and "ours" in md
+    assert "ours" in md
+    if summary["meta"].get("errors_tested", True):
+        assert "Kruskal–Wallis" in md
+    else:  # the Robotarium: one allocation repeated per method, no test on copies
+        assert "No test on these errors" in md and "Kruskal–Wallis" not in md
     assert "## Against the inferred strategies" in md  # both references (issue 17, item 3)
     for r in rows:
         assert all(np.isfinite(float(r[k])) for k in ("e_min_inferred", "e_exact_inferred"))
