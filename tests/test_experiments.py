@@ -37,7 +37,11 @@ def test_quick_run_writes_rows_summary_and_plots(results, name):
     for r in rows:  # every metric is a finite percentage-able number
         assert all(np.isfinite(float(r[k])) for k in ("e_min", "e_exact", "ru"))
     md = (d / "summary.md").read_text()
-    assert "Kruskal–Wallis" in md and "ours" in md
+    assert "ours" in md
+    if summary["meta"].get("errors_tested", True):
+        assert "Kruskal–Wallis" in md
+    else:  # the Robotarium: one allocation repeated per method, no test on copies
+        assert "No test on these errors" in md and "Kruskal–Wallis" not in md
     assert "## Against the inferred strategies" in md  # both references (issue 17, item 3)
     for r in rows:
         assert all(np.isfinite(float(r[k])) for k in ("e_min_inferred", "e_exact_inferred"))
@@ -64,7 +68,7 @@ def test_robotarium_success_is_simulated_and_ours_succeeds_most(results):
 
 def test_starcraft_demonstrations_are_coalitions_that_win_in_the_simulator(results):
     """Issue 17, item 6: the demonstrations are searched for in the simulator, not derived
-    from the paper's table.  Each found coalition wins a majority of its expert's battles,
+    from the paper's table.  Each found coalition wins every one of its expert's battles,
     one unit fewer does not, and learning is then measured against the paper's table."""
     from coalition_fleet.paper.experiments import skirmish, starcraft
     from coalition_fleet.paper.scenarios import load
@@ -90,7 +94,15 @@ def test_starcraft_demonstrations_are_coalitions_that_win_in_the_simulator(resul
         both = np.array([starcraft.counts(e.coalition(size), names)
                          for size in (n, n - 1) for _ in e.seeds])
         won = skirmish.fight(species, both, enemy, list(e.seeds) * 2).won.reshape(2, -1)
-        assert won[0].sum() > len(e.seeds) / 2 >= won[1].sum(), f
+        assert won[0].sum() >= starcraft.DEMO_WINS > won[1].sum(), f
+        # issue 38: reliable on battles no expert saw, not just on its own
+        assert f["fresh_wins"] >= starcraft.RELIABLE * starcraft.FRESH_BATTLES - 3, f
+    assert meta["demonstrations_reliable"] == sum(
+        f["fresh_wins"] >= starcraft.RELIABLE * starcraft.FRESH_BATTLES for f in found)
+    # every team counts: a stopped search's rows are in the figures, and counted apart
+    assert meta["stopped_counted"]
+    for m, e in summary["methods"].items():
+        assert e["teams"] == meta["target_teams"], m
     assert meta["learned_strategies"] >= 1
     assert len(meta["paper_table_to_learned"]) == 3  # the distances are reported
     assert all(d >= 0 for d in meta["paper_table_to_learned"])
@@ -217,6 +229,11 @@ def test_the_numerical_world_is_drawn_in_the_papers_regime_and_recovery_is_repor
         assert task["planted"] == 3 and 1 <= task["learned"] <= 6
         assert task["planted_separation"] >= meta["regime"]["separation"]
         assert len(task["relative_distance"]) == 3
+        # issue 38, item 4: the floor a perfect clustering reaches (the mean of the
+        # demonstrations aimed at each planted strategy), and the clusters against the aims
+        assert len(task["demonstrated_distance"]) == 3
+        assert all(d is None or d >= 0 for d in task["demonstrated_distance"])
+        assert -1 <= task["rand_index_to_aims"] <= 1
 
 
 def test_classifying_a_team_stops_at_its_first_allocation_with_the_full_searchs_verdict():
@@ -263,3 +280,29 @@ def test_a_mix_of_teams_out_of_reach_is_completed_with_the_other_kind_and_counte
     teams, under = target_teams(never_short, Y, 3, REGIMES["paper"], 50)
     assert len(teams) == 3 and under == 0  # completed with teams that meet it, and counted
     assert len(drawn) == 200 * 3  # MAX_DRAWS × n draws were tried first
+
+
+def test_robotarium_learns_its_strategies_and_scores_against_the_table(results):
+    """Issue 38, item 3: ours and NC learn from the seed's demonstrations; the paper's table
+    is the reference only.  The learned strategies are the learner's on the same
+    demonstrations, and the capability check's agreement with the simulation is counted
+    from the rows."""
+    from coalition_fleet.allocation.documents import parse_demonstrations
+    from coalition_fleet.learning.learn import StrategyLearner
+    from coalition_fleet.paper.experiments import robotarium
+
+    d, summary = results["robotarium"]
+    meta = summary["meta"]
+    rng = np.random.default_rng([0, 4])  # the run's stream: the demonstrations come first
+    traits, tasks, demos = parse_demonstrations(robotarium.demonstrations(24, rng))
+    learned = StrategyLearner().fit(demos, traits, tasks).strategies_.requirements()
+    assert meta["learned"] == {t: np.round(y, 2).tolist() for t, y in zip(tasks, learned)}
+    rows = list(csv.DictReader(open(d / "rows.csv")))
+    check = meta["check_against_simulation"]["all"]
+    assert check["rows"] == len(rows)
+    assert check["agree"] == sum(r["met"] == r["success"] for r in rows)
+    assert check["done_not_met"] == sum(r["success"] == "True" and r["met"] == "False"
+                                        for r in rows)
+    # one allocation repeated over the trials: no p-value on its errors
+    assert meta["distinct_allocations"]["ours"] == 1 and not meta["errors_tested"]
+    assert "e_min" not in summary["tests"] and "sr" in summary["tests"]

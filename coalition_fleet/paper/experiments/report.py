@@ -16,7 +16,7 @@ import numpy as np
 
 from coalition_fleet.paper.baselines import Outcome
 from coalition_fleet.paper.metrics import min_mismatch, score_tasks
-from coalition_fleet.paper.stats import compare, paired_success
+from coalition_fleet.paper.stats import ALPHA, compare, paired_success
 
 METRICS = ("e_min", "e_exact", "ru")
 INFERRED = ("e_min_inferred", "e_exact_inferred")  # the same, against the learned strategies
@@ -88,14 +88,19 @@ LIMITS = ("node_limit", "time_limit")  # a search that stopped before its proof
 
 def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
     """Per method: median and IQR of each metric (in %), SR, time and memory per team; per
-    metric: Kruskal–Wallis and Dunn (BH) p-values between methods.
+    metric: Kruskal–Wallis and Dunn (BH) p-values between methods (none where
+    `meta["errors_tested"]` is False: the rows repeat one allocation per method).
 
     No headline number is built from unfinished searches (issue 17, item 5): a method's
     rows on teams where its search stopped at a limit are left out of its medians and of
     the tests, and summarised apart ("stopped": how many, and their errors)."""
     out: dict = {"meta": meta, "methods": {}, "tests": {}}
     every = rows
-    rows = [r for r in every if r.status not in LIMITS]
+    # `meta["stopped_counted"]`: a stopped search plays its best allocation and counts
+    # (StarCraft's battles, issue 38: leaving the largest teams out moved the verdict);
+    # it is still counted apart ("stopped")
+    rows = list(every) if meta.get("stopped_counted") else \
+        [r for r in every if r.status not in LIMITS]
     for m in methods:
         stopped = [r for r in every if r.method == m and r.status in LIMITS]
         rs = [r for r in rows if r.method == m]
@@ -125,18 +130,25 @@ def summarize(rows: Sequence[Row], methods: Sequence[str], meta: dict) -> dict:
         entry["limit_teams"] = entry["stopped"]["teams"]
         out["methods"][m] = entry
     present = [m for m in methods if out["methods"].get(m, {}).get("teams")]
-    if len(present) >= 2:
+    # where every row of a method is one allocation repeated (the Robotarium's trials), a
+    # test on its errors would compare copies: the experiment says so (meta) and none is made
+    if len(present) >= 2 and meta.get("errors_tested", True):
         for k in METRICS + INFERRED:
             c = compare(k, {m: np.array([getattr(r, k) for r in rows if r.method == m])
                             for m in present})
             out["tests"][k] = {
                 "kruskal_h": c.kruskal_h, "kruskal_p": c.kruskal_p,
                 "dunn_bh": {a: {b: (None if a == b or math.isnan(c.p(a, b)) else c.p(a, b))
-                                for b in present} for a in present}}
+                                for b in present} for a in present},
+                "mean_rank": dict(zip(present, c.mean_ranks.tolist()))}
+            if "ours" in present:  # which way ours differs (stats.Comparison.direction)
+                out["tests"][k]["ours_direction"] = {
+                    b: c.direction("ours", b, ALPHA) for b in present if b != "ours"}
     judged = {m: {(r.team, r.task): r.success for r in rows if r.method == m
                   and r.success is not None} for m in present}
     if "ours" in present and judged["ours"] and any(judged[m] for m in present if m != "ours"):
-        out["tests"]["sr"] = {m: asdict(v) for m, v in paired_success(
+        out["tests"]["sr"] = {m: {**asdict(v), "direction": v.direction(ALPHA)}
+                              for m, v in paired_success(
             judged["ours"], {m: judged[m] for m in present if m != "ours" and judged[m]}).items()}
     return out
 
@@ -147,6 +159,9 @@ def _stopped(rs: Sequence[Row]) -> dict:
     for k in ("e_min", "e_exact"):
         xs = 100.0 * np.array([getattr(r, k) for r in rs])
         entry[k] = {"median": _q(xs, 50), "q25": _q(xs, 25), "q75": _q(xs, 75)}
+    wins = [r.success for r in rs if r.success is not None]
+    if wins:  # an experiment with an outcome: what their best allocations won
+        entry["won"], entry["judged"] = int(sum(wins)), len(wins)
     return entry
 
 
@@ -170,7 +185,8 @@ def markdown(summary: dict, title: str) -> str:
     has_sr = any("sr" in e for e in summary["methods"].values())
     if has_sr:
         head.append("SR (%)")
-    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams", "stopped (left out)",
+    head += ["s per team (mean ± sd)", "peak MiB", "relaxed teams",
+             "stopped (counted)" if meta.get("stopped_counted") else "stopped (left out)",
              "BC violations"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -189,15 +205,20 @@ def markdown(summary: dict, title: str) -> str:
     lines += _success_tests(summary)
     stopped = {m: e["stopped"] for m, e in summary["methods"].items() if e["stopped"]["teams"]}
     if stopped:
+        counted = meta.get("stopped_counted")
         lines += ["", "## Runs stopped at their limit", "",
-                  "Left out of every figure above and below (no headline number comes from an "
-                  "unfinished search): how many teams, and their errors against the planted "
-                  "strategies, median [IQR] (%).", "",
-                  "| method | teams | E_min (%) | E_exact (%) |", "|---|---|---|---|"]
+                  ("Counted in every figure above and below, each with the best allocation "
+                   "its search had found" if counted else
+                   "Left out of every figure above and below (no headline number comes from "
+                   "an unfinished search)")
+                  + ": how many teams, and their errors against the reference strategies, "
+                  "median [IQR] (%), and the battles their allocations won.", "",
+                  "| method | teams | E_min (%) | E_exact (%) | won |", "|---|---|---|---|---|"]
         for m, e in stopped.items():
             lines.append(f"| {m} | {e['teams']} | " + " | ".join(
                 f"{_fmt(e[k]['median'])} [{_fmt(e[k]['q25'])}, {_fmt(e[k]['q75'])}]"
-                for k in ("e_min", "e_exact")) + " |")
+                for k in ("e_min", "e_exact"))
+                + (f" | {e['won']} of {e['judged']} |" if "judged" in e else " | — |"))
     lines += ["", "## Against the inferred strategies", "",
               "The same errors scored against the strategies learned from the "
               "demonstrations, as the paper's formulas score them. Ours optimises against "
@@ -218,18 +239,30 @@ def markdown(summary: dict, title: str) -> str:
 
 def _tests(summary: dict, metrics: Sequence[str], meths: list[str]) -> list[str]:
     """The p-values of ours against each method, for `metrics`."""
-    if not summary["tests"] or "ours" not in meths:
+    if not summary["meta"].get("errors_tested", True):
+        return ["", "No test on these errors: each method's rows repeat its allocations "
+                "(summary.json, `distinct_allocations`), so a p-value would compare copies."]
+    if not all(k in summary["tests"] for k in metrics) or "ours" not in meths:
         return []
     lines = ["", "Kruskal–Wallis across methods, then Dunn's test with Benjamini–Hochberg "
-             "adjustment: p-values of ours against each method.", ""]
+             f"adjustment: p-values of ours against each method, and where p < {ALPHA} "
+             "whether ours is lower or higher (by mean rank).", ""]
     others = [m for m in meths if m != "ours"]
     lines.append("| metric | Kruskal–Wallis p | " + " | ".join(f"vs {m}" for m in others) + " |")
     lines.append("|" + "---|" * (2 + len(others)))
     for k in metrics:
         t = summary["tests"][k]
         lines.append(f"| {LABELS[k]} | {p_text(t['kruskal_p'])} | "
-                     + " | ".join(p_text(t["dunn_bh"]["ours"][m]) for m in others) + " |")
+                     + " | ".join(_directed(t["dunn_bh"]["ours"][m],
+                                            t.get("ours_direction", {}).get(m))
+                                  for m in others) + " |")
     return lines
+
+
+def _directed(p, direction: str | None) -> str:
+    """A p-value with the way ours differs, where it does ("2.1e-06, ours lower")."""
+    return p_text(p) if direction in (None, "no difference") else \
+        f"{p_text(p)}, ours {direction}"
 
 
 def _success_tests(summary: dict) -> list[str]:
@@ -238,10 +271,12 @@ def _success_tests(summary: dict) -> list[str]:
     if not sr:
         return []
     lines = ["", "Success, paired by trial (every method meets the same trials): exact "
-             "McNemar test, BH-adjusted.", "",
-             "| vs | trials | ours won, it lost | it won, ours lost | p |", "|---|---|---|---|---|"]
-    lines += [f"| {m} | {t['pairs']} | {t['ours_only']} | {t['other_only']} | {p_text(t['p'])} |"
-              for m, t in sr.items()]
+             "McNemar test, BH-adjusted; ours higher or lower where p < "
+             f"{ALPHA}.", "",
+             "| vs | trials | ours won, it lost | it won, ours lost | p | ours |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {m} | {t['pairs']} | {t['ours_only']} | {t['other_only']} | {p_text(t['p'])} "
+              f"| {t.get('direction', '—')} |" for m, t in sr.items()]
     return lines
 
 
@@ -283,6 +318,35 @@ def success_plot(summary: dict, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def read_rows(out: Path) -> list[Row]:
+    """The rows a run wrote (rows.csv, with measures.csv's times and memory)."""
+    kinds = {fl.name: fl.type for fl in fields(Row)}
+
+    def value(name: str, text: str):
+        kind = kinds[name]
+        if "bool" in kind:
+            return None if text == "" else text == "True"
+        return int(text) if kind == "int" else float(text) if kind == "float" else text
+
+    with open(out / "rows.csv", newline="") as f, open(out / "measures.csv", newline="") as g:
+        got = [{k: value(k, v) for k, v in row.items()} for row in csv.DictReader(f)]
+        measures = [{k: value(k, v) for k, v in row.items() if k in ("seconds", "peak_mib")}
+                    for row in csv.DictReader(g)]
+    return [Row(**r, **m) for r, m in zip(got, measures, strict=True)]
+
+
+def resummarize(out: Path) -> dict:
+    """A run's summary with its figures and tests recomputed from its rows by this code
+    (the rest of summary.json, the experiment's own additions, kept); written back."""
+    summary = json.loads((out / "summary.json").read_text())
+    rows = read_rows(out)
+    methods = list(dict.fromkeys(r.method for r in rows))
+    fresh = summarize(rows, methods, summary["meta"])
+    summary.update(methods=fresh["methods"], tests=fresh["tests"])
+    save_json(out, summary)
+    return summary
 
 
 def save_json(out: Path, summary: dict) -> None:
