@@ -30,6 +30,22 @@ BEGIN = "<!-- table {name}: written by {source}; do not edit by hand -->"
 END = "<!-- end table {name} -->"
 
 
+def run_header(script: str, argv: list[str]) -> str:
+    """The line a benchmark's `--markdown` file starts with: the command, the commit, when,
+    and the machine (its cores and load average at the end), so that a table kept in
+    benchmarks/history/ says what it was measured on."""
+    import os
+    import subprocess
+    import time
+
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parent).stdout.strip()
+    load = Path("/proc/loadavg").read_text().split()[:3]
+    return (f"`benchmarks/{script} {' '.join(argv)}` at {head}, "
+            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores, "
+            f"load average at the end {' / '.join(load)}\n\n")
+
+
 def tables(markdown: str) -> dict[str, list[str]]:
     """The tables of a benchmark's or an experiment's Markdown output, by their `**title**`
     or `## heading` just above, in order (a file of several runs has several of one

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -251,13 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(rows)
     print(table)
     if args.markdown:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=HERE).stdout.strip()
-        load = Path("/proc/loadavg").read_text().split()[:3]
-        Path(args.markdown).write_text(
-            f"`benchmarks/tasks.py {' '.join(argv if argv is not None else sys.argv[1:])}` at "
-            f"{head}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-            f"{os.cpu_count()} cores, load average at the end {' / '.join(load)}\n\n" + table)
+        from doc_tables import run_header
+
+        argv = argv if argv is not None else sys.argv[1:]
+        Path(args.markdown).write_text(run_header("tasks.py", argv) + table)
     return 0
 
 
