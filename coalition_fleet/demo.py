@@ -61,6 +61,7 @@ HOLD_S = 6.0  # between steps: time to look (robots drive meanwhile)
 # Step 4's task: the highest priority the task service's schema offers (its enum,
 # schemas/task-request.schema.json): must, met before any lower task gets a robot
 PRIORITY = "must"
+OBJECTIVE = "shortfall-first"  # the fleet's objective (docs/solver.md); the paper's: mismatch
 # two aerial units' worth (coverage, ground, payload, miniature, aerial: the paper's traits):
 # the team cannot meet it beside the other three, so the fleet re-forms around it
 URGENT = {"name": "rescue", "strategies": [[4.0, 0.0, 20.0, 0.0, 2.0]],
@@ -247,7 +248,10 @@ def run(seconds: float | None = None, listen: str = "tcp/127.0.0.1:7447", consol
     # before it closes; with the coordinator as the router, the console lost the bus with
     # it and its pages kept "coordinator up"
     with zenoh.open(router_config([listen])):
-        c = Coordinator(fleet.fleet, tasks, library, client_config([listen]))
+        # shortfall-first: every shortfall the team can close is closed before surplus
+        # counts, so a robot lost leaves no healthy robot idle (README, "What the demo shows")
+        c = Coordinator(fleet.fleet, tasks, library, client_config([listen]),
+                        objective=OBJECTIVE)
         page = sim = None
         try:
             c.start()
