@@ -174,3 +174,23 @@ def test_the_demo_submits_the_highest_priority_the_task_service_offers():
 
     enum = schema("task-request")["properties"]["priority"]["enum"]
     assert PRIORITY == enum[-1], f"demo.PRIORITY should be {enum[-1]!r} (of {enum})"
+
+
+@pytest.mark.parametrize("objective, idle", [("shortfall-first", 0), ("mismatch", 3)])
+def test_after_the_kill_the_demo_s_objective_leaves_no_healthy_robot_idle(objective, idle):
+    """Step 2's team (one ground robot lost) under the demo's objective: every healthy robot
+    works; under the paper's, three ground robots would stay idle (README)."""
+    import numpy as np
+
+    from coalition_fleet.allocation.documents import load_json, parse_strategies
+    from coalition_fleet.allocation.solver import allocate
+    from coalition_fleet.demo import OBJECTIVE
+
+    assert OBJECTIVE == "shortfall-first"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    lib = parse_strategies(load_json(os.path.join(root, "examples", "robotarium.json")))
+    Q = np.array([[sp.traits.get(t, 0.0) for t in lib.traits] for sp in FLEET.species])
+    N = np.array([sp.count - (sp.name == "ground") for sp in FLEET.species])
+    a = allocate(Q, N, [t.requirements for t in lib.tasks], "auto", None, 2000,
+                 objective=objective)
+    assert a.relaxed and int((N - np.asarray(a.X).sum(axis=0)).sum()) == idle
