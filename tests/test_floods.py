@@ -233,15 +233,17 @@ def test_refusals_do_not_amplify_and_a_loss_is_planned_during_a_flood_of_made_up
             planned = next(t for t, who in plans if t > lost_at and victim.id not in who)
             sent = done.get(timeout=120)
             proc.join(30)
+            with lock:  # heard before the count is read: whatever was heard was counted
+                heard = list(refused)  # (the coordinator may still be refusing the flood)
             status = c.status()
             out = status["outbound"]["refusals"]
             print(f"\n{sent} made-up advertisements: {refused[0]} refusals heard "
                   f"({refused[1]} B), loss planned after {planned - lost_at:.2f} s; {out}; "
                   f"inbound {status['inbound']}")
             assert sent == len(ids)
-            assert refused[0] <= sent  # at most one reply per message
+            assert heard[0] <= sent  # at most one reply per message
             assert out["bytes_out"] <= status["inbound"]["bytes_in"] + REFUSAL_CREDIT
-            assert refused[1] <= out["bytes_out"]
+            assert heard[1] <= out["bytes_out"]
             del subs
             watcher.close()
         finally:
