@@ -23,6 +23,7 @@ from __future__ import annotations
 import re
 import socket
 import threading
+from contextlib import suppress
 from dataclasses import dataclass
 
 import zenoh
@@ -161,10 +162,8 @@ class MavlinkTunnel:
         for t in self._threads:
             t.join(timeout=5)
         for thing in ("_sub", "_pub"):
-            try:
+            with suppress(AttributeError, zenoh.ZError):  # never started; the session closed
                 getattr(self, thing).undeclare()
-            except (AttributeError, zenoh.ZError):  # never started; the session closed first
-                pass
         self._sock.close()
 
     def __enter__(self) -> MavlinkTunnel:
